@@ -1,0 +1,63 @@
+# The tiny stand-in: Alpamayo's architecture at ~0.35M parameters, for tests and the embedded default.
+# 64x64 frames, patch 8, merge 2 -> 16 image tokens per frame; 2 text layers with one DeepStack tap.
+model_type: alpamayo_r1
+vlm:
+  text:
+    vocab_size: 668  # 256 text + 384 <i*> + 28 specials
+    hidden_size: 64
+    intermediate_size: 192
+    num_hidden_layers: 2
+    num_attention_heads: 4
+    num_key_value_heads: 2
+    head_dim: 16
+    rms_norm_eps: 1.0e-6
+    rope_theta: 10000.0
+    mrope_section: [2, 3, 3]
+    max_position_embeddings: 4096
+  vision:
+    depth: 2
+    hidden_size: 32
+    intermediate_size: 64
+    num_heads: 2
+    patch_size: 8
+    temporal_patch_size: 2
+    spatial_merge_size: 2
+    out_hidden_size: 64
+    num_position_embeddings: 64
+    deepstack_visual_indexes: [0]
+  # the tiny word tokenizer puts Qwen's specials first (flashdrive_train.model.tokens.QWEN_SPECIALS)
+  image_token_id: 5
+  video_token_id: 6
+  vision_start_token_id: 3
+  vision_end_token_id: 4
+expert:
+  hidden_size: 64
+  intermediate_size: 128
+  num_attention_heads: 4
+  head_dim: 16
+action_in_proj:
+  hidden_size: 64
+  num_enc_layers: 2
+  num_fourier_feats: 8
+  max_freq: 100.0
+action_space:
+  n_waypoints: 64
+  dt: 0.1
+diffusion:
+  num_inference_steps: 10
+tokens:
+  base_vocab_size: 256
+  num_future_bins: 128
+  num_history_bins: 256
+  traj_vocab_size: 384
+  im_start_token_id: 1
+  im_end_token_id: 2
+image:
+  min_pixels: 4096
+  max_pixels: 4096
+window:
+  num_frames: 4
+  num_history_steps: 16
+  num_future_steps: 64
+  image_height: 64
+  image_width: 64

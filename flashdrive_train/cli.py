@@ -1,0 +1,114 @@
+"""``python -m flashdrive_train JOB [overrides]``: one Hydra entry for every job.
+
+The job word becomes ``--config-name=JOB`` (and ``recipes/`` joins the search path) instead of being
+dropped, so that the argv Lightning re-launches DDP children with still names the job.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+from .paths import CONF_DIR, RECIPES_DIR
+
+
+@dataclass(frozen=True)
+class Job:
+    module: str  # exposes run(cfg) -> dict
+    summary: str
+
+
+# Only jobs that work are listed; each has a primary config conf/<name>.yaml.
+JOBS: dict[str, Job] = {
+    "describe": Job("flashdrive_train.jobs.describe", "build a model preset and print its modules and parameter counts"),
+}
+
+
+def job_table() -> str:
+    width = max(len(n) for n in JOBS)
+    lines = ["usage: python -m flashdrive_train JOB [hydra overrides]", "", "jobs:"]
+    lines += [f"  {name:<{width}}  {job.summary}" for name, job in JOBS.items()]
+    lines += ["", "Show a job's config: python -m flashdrive_train JOB --cfg job"]
+    return "\n".join(lines)
+
+
+def _task(cfg: Any) -> Any:
+    result = importlib.import_module(JOBS[cfg.job].module).run(cfg)
+    metric = cfg.get("optimized_metric")
+    return result.get(metric) if metric and isinstance(result, dict) else result
+
+
+def _hydra_argv(job: str, overrides: list[str]) -> list[str]:
+    return [f"--config-name={job}", f"--config-dir={RECIPES_DIR}", *overrides]
+
+
+def _is_group(key: str) -> bool:
+    key = key.lstrip("+~").split("@", 1)[0]
+    return any((root / key).is_dir() for root in (CONF_DIR, RECIPES_DIR))
+
+
+def _plain_key(override: str) -> str | None:
+    """The dotted key of a plain ``key=value`` override; None for group choices, +/~ and flags."""
+    if override.startswith(("-", "+", "~")) or "=" not in override:
+        return None
+    key = override.split("=", 1)[0]
+    return None if key.startswith("hydra.") or _is_group(key) else key
+
+
+def check_overrides(job: str, overrides: list[str]) -> None:
+    """Fail early on a mistyped key, naming the closest valid keys (Hydra names group options itself)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+
+    groups = [o for o in overrides if "=" in o and _is_group(o.split("=", 1)[0])]
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3", job_name=job):
+        try:
+            cfg = compose(job, overrides=[f"hydra.searchpath=[file://{RECIPES_DIR}]", *groups])
+        except HydraException as err:
+            raise SystemExit(f"flashdrive_train {job}: {err}") from None
+    for override in overrides:
+        key = _plain_key(override)
+        if key is None or OmegaConf.select(cfg, key, throw_on_missing=False, default="__absent__") != "__absent__":
+            continue
+        parent, _, leaf = key.rpartition(".")
+        node = OmegaConf.select(cfg, parent) if parent else cfg
+        if node is None or not OmegaConf.is_dict(node):  # the parent itself is wrong: list the top
+            node, parent, leaf = cfg, "", key.split(".", 1)[0]
+        valid = sorted(str(k) for k in node.keys())
+        where = f"'{parent}'" if parent else "the top level"
+        close = difflib.get_close_matches(leaf, valid, n=3)
+        hint = f" Did you mean {', '.join(repr(f'{parent}.{c}' if parent else c) for c in close)}?" if close else ""
+        raise SystemExit(
+            f"flashdrive_train {job}: unknown config key '{key}'.{hint}\n"
+            f"Valid keys at {where}: {', '.join(valid)}\n"
+            f"(prefix with '+' to add a new key)"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(job_table())
+        return 0
+    if argv[0].startswith("--config-name"):  # a re-launched DDP child: already rewritten
+        hydra_argv = argv
+    else:
+        job, overrides = argv[0], argv[1:]
+        if job not in JOBS:
+            close = difflib.get_close_matches(job, JOBS, n=1)
+            hint = f" Did you mean '{close[0]}'?" if close else ""
+            print(f"flashdrive_train: unknown job '{job}'.{hint} Valid jobs: {', '.join(JOBS)}", file=sys.stderr)
+            return 2
+        if not any(o.startswith("-") for o in overrides):  # --cfg/--help/-m go to Hydra untouched
+            check_overrides(job, overrides)
+        hydra_argv = _hydra_argv(job, overrides)
+
+    import hydra
+
+    sys.argv = [sys.argv[0], *hydra_argv]
+    hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=None)(_task)()
+    return 0

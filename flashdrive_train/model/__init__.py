@@ -1,0 +1,1 @@
+"""The Alpamayo-layout VLA, written once for training and inference."""

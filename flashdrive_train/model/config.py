@@ -1,0 +1,345 @@
+"""Model configuration: one set of dataclasses for the tiny stand-in and the real Alpamayo shapes.
+
+Field names follow transformers' Qwen3-VL config and Alpamayo's ``config.json`` so that a real
+checkpoint's config maps onto them key for key. Presets live as YAML in ``conf/model/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class TextConfig:
+    """Qwen3-VL text decoder (also the template the action expert is built from)."""
+
+    vocab_size: int = 155697
+    hidden_size: int = 4096
+    intermediate_size: int = 12288
+    num_hidden_layers: int = 36
+    num_attention_heads: int = 32
+    num_key_value_heads: int = 8
+    head_dim: int = 128
+    rms_norm_eps: float = 1e-6
+    rope_theta: float = 5_000_000.0
+    mrope_section: tuple[int, int, int] = (24, 20, 20)
+    max_position_embeddings: int = 262144
+    attention_bias: bool = False
+    hidden_act: str = "silu"
+
+    def __post_init__(self) -> None:
+        self.mrope_section = tuple(self.mrope_section)
+        if sum(self.mrope_section) * 2 != self.head_dim:
+            raise ValueError(
+                f"text config: mrope_section {list(self.mrope_section)} must sum to head_dim/2 = "
+                f"{self.head_dim // 2}"
+            )
+        if self.num_attention_heads % self.num_key_value_heads:
+            raise ValueError(
+                f"text config: num_attention_heads={self.num_attention_heads} must be a multiple of "
+                f"num_key_value_heads={self.num_key_value_heads}"
+            )
+
+
+@dataclass
+class VisionConfig:
+    """Qwen3-VL vision tower."""
+
+    depth: int = 27
+    hidden_size: int = 1152
+    intermediate_size: int = 4304
+    num_heads: int = 16
+    in_channels: int = 3
+    patch_size: int = 16
+    temporal_patch_size: int = 2
+    spatial_merge_size: int = 2
+    out_hidden_size: int = 4096
+    num_position_embeddings: int = 2304
+    deepstack_visual_indexes: tuple[int, ...] = (8, 16, 24)
+    hidden_act: str = "gelu_pytorch_tanh"
+
+    def __post_init__(self) -> None:
+        self.deepstack_visual_indexes = tuple(self.deepstack_visual_indexes)
+        side = int(round(self.num_position_embeddings**0.5))
+        if side * side != self.num_position_embeddings:
+            raise ValueError(
+                f"vision config: num_position_embeddings={self.num_position_embeddings} must be a square"
+            )
+        bad = [i for i in self.deepstack_visual_indexes if not 0 <= i < self.depth]
+        if bad:
+            raise ValueError(f"vision config: deepstack_visual_indexes {bad} outside depth {self.depth}")
+
+
+@dataclass
+class ImageProcessorConfig:
+    """Qwen2-VL-style smart resize + normalisation (Alpamayo uses Qwen3-VL-2B's processor)."""
+
+    min_pixels: int = 163840
+    max_pixels: int = 196608
+    image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+
+    def __post_init__(self) -> None:
+        self.image_mean = tuple(self.image_mean)
+        self.image_std = tuple(self.image_std)
+
+
+@dataclass
+class VLMConfig:
+    """The Qwen3-VL backbone: text + vision + the Qwen ids that the model itself reads."""
+
+    text: TextConfig = field(default_factory=TextConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    image_token_id: int = 151655
+    video_token_id: int = 151656
+    vision_start_token_id: int = 151652
+    vision_end_token_id: int = 151653
+    tie_word_embeddings: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.text, dict):
+            self.text = TextConfig(**self.text)
+        if isinstance(self.vision, dict):
+            self.vision = VisionConfig(**self.vision)
+        if self.vision.out_hidden_size != self.text.hidden_size:
+            raise ValueError(
+                f"vlm config: vision.out_hidden_size={self.vision.out_hidden_size} must equal "
+                f"text.hidden_size={self.text.hidden_size}"
+            )
+
+    @classmethod
+    def from_hf(cls, d: dict[str, Any]) -> "VLMConfig":
+        """Parse a transformers ``Qwen3VLConfig`` dict (``config.json``), old or new rope keys."""
+        t = dict(d["text_config"])
+        rope = t.get("rope_parameters") or t.get("rope_scaling") or {}
+        text = TextConfig(
+            vocab_size=t["vocab_size"],
+            hidden_size=t["hidden_size"],
+            intermediate_size=t["intermediate_size"],
+            num_hidden_layers=t["num_hidden_layers"],
+            num_attention_heads=t["num_attention_heads"],
+            num_key_value_heads=t.get("num_key_value_heads") or t["num_attention_heads"],
+            head_dim=t.get("head_dim") or t["hidden_size"] // t["num_attention_heads"],
+            rms_norm_eps=t.get("rms_norm_eps", 1e-6),
+            rope_theta=rope.get("rope_theta", t.get("rope_theta", 5_000_000.0)),
+            mrope_section=tuple(rope.get("mrope_section", (24, 20, 20))),
+            max_position_embeddings=t.get("max_position_embeddings", 262144),
+            attention_bias=t.get("attention_bias", False),
+            hidden_act=t.get("hidden_act", "silu"),
+        )
+        v = dict(d["vision_config"])
+        vision = VisionConfig(
+            depth=v["depth"],
+            hidden_size=v["hidden_size"],
+            intermediate_size=v["intermediate_size"],
+            num_heads=v["num_heads"],
+            in_channels=v.get("in_channels", 3),
+            patch_size=v["patch_size"],
+            temporal_patch_size=v["temporal_patch_size"],
+            spatial_merge_size=v["spatial_merge_size"],
+            out_hidden_size=v["out_hidden_size"],
+            num_position_embeddings=v["num_position_embeddings"],
+            deepstack_visual_indexes=tuple(v["deepstack_visual_indexes"]),
+            hidden_act=v.get("hidden_act", "gelu_pytorch_tanh"),
+        )
+        return cls(
+            text=text,
+            vision=vision,
+            image_token_id=d.get("image_token_id", 151655),
+            video_token_id=d.get("video_token_id", 151656),
+            vision_start_token_id=d.get("vision_start_token_id", 151652),
+            vision_end_token_id=d.get("vision_end_token_id", 151653),
+            tie_word_embeddings=d.get("tie_word_embeddings", False),
+        )
+
+    def to_hf(self) -> dict[str, Any]:
+        """The transformers ``Qwen3VLConfig`` dict for these shapes (for parity tests and export)."""
+        t = dataclasses.asdict(self.text)
+        rope_theta, mrope = t.pop("rope_theta"), list(t.pop("mrope_section"))
+        t["rope_parameters"] = {
+            "rope_type": "default",
+            "rope_theta": rope_theta,
+            "mrope_section": mrope,
+            "mrope_interleaved": True,
+        }
+        v = dataclasses.asdict(self.vision)
+        v["deepstack_visual_indexes"] = list(v["deepstack_visual_indexes"])
+        return {
+            "model_type": "qwen3_vl",
+            "architectures": ["Qwen3VLForConditionalGeneration"],
+            "text_config": t,
+            "vision_config": v,
+            "image_token_id": self.image_token_id,
+            "video_token_id": self.video_token_id,
+            "vision_start_token_id": self.vision_start_token_id,
+            "vision_end_token_id": self.vision_end_token_id,
+            "tie_word_embeddings": self.tie_word_embeddings,
+        }
+
+
+@dataclass
+class ExpertConfig:
+    """Overrides applied to the text config to build the action expert (Alpamayo's ``expert_cfg``).
+
+    Layer count, KV heads and head_dim are inherited from the VLM so that expert layer i can attend
+    over the VLM's layer-i KV cache.
+    """
+
+    hidden_size: int = 2048
+    intermediate_size: int = 8256
+    num_attention_heads: int = 16
+    head_dim: int = 128
+
+    def text_config(self, vlm_text: TextConfig) -> TextConfig:
+        if self.head_dim != vlm_text.head_dim:
+            raise ValueError(
+                f"expert_cfg.head_dim={self.head_dim} must equal the VLM's head_dim={vlm_text.head_dim} "
+                "(the expert reads the VLM's per-layer KV cache)"
+            )
+        return dataclasses.replace(
+            vlm_text,
+            hidden_size=self.hidden_size,
+            intermediate_size=self.intermediate_size,
+            num_attention_heads=self.num_attention_heads,
+        )
+
+
+@dataclass
+class ActionInProjConfig:
+    """``PerWaypointActionInProjV2``: Fourier features of each action channel and of t, MLP, LayerNorm."""
+
+    hidden_size: int = 512
+    num_enc_layers: int = 2
+    num_fourier_feats: int = 20
+    max_freq: float = 100.0
+
+    def __post_init__(self) -> None:
+        if self.num_fourier_feats % 2:
+            raise ValueError(f"action_in_proj_cfg.num_fourier_feats={self.num_fourier_feats} must be even")
+
+
+@dataclass
+class ActionSpaceConfig:
+    """``UnicycleAccelCurvatureActionSpace``: (acceleration, curvature) per waypoint, z-scored."""
+
+    n_waypoints: int = 64
+    dt: float = 0.1
+    accel_mean: float = 0.029027
+    accel_std: float = 0.681043
+    curvature_mean: float = 0.000269217
+    curvature_std: float = 0.0261483
+    accel_bounds: tuple[float, float] = (-9.8, 9.8)
+    curvature_bounds: tuple[float, float] = (-0.33, 0.33)
+    theta_lambda: float = 1e-6
+    theta_ridge: float = 1e-8
+    v_lambda: float = 1e-6
+    v_ridge: float = 1e-4
+    a_lambda: float = 1e-4
+    a_ridge: float = 1e-4
+    kappa_lambda: float = 1e-4
+    kappa_ridge: float = 1e-4
+
+    def __post_init__(self) -> None:
+        self.accel_bounds = tuple(self.accel_bounds)
+        self.curvature_bounds = tuple(self.curvature_bounds)
+
+
+@dataclass
+class DiffusionConfig:
+    """Flow matching: noise at t=0, data at t=1; Euler sampling on ``num_inference_steps``."""
+
+    num_inference_steps: int = 10
+    int_method: str = "euler"  # Alpamayo's diffusion_cfg name; Euler is the only method
+    t_sampler: str = "beta"  # "beta" (Alpamayo default) or "uniform"
+    beta_alpha: float = 1.5
+    beta_beta: float = 1.0
+    t_max: float = 0.999
+
+
+@dataclass
+class TokenConfig:
+    """Alpamayo's id scheme: base text vocab, then ``<i*>`` bins (future, then history), then specials."""
+
+    base_vocab_size: int = 151669  # the text tokenizer's length; <i0> starts here
+    num_future_bins: int = 3000
+    num_history_bins: int = 1000
+    traj_vocab_size: int = 4000
+    history_delta_min: tuple[float, float, float] = (-4.0, -4.0, -10.0)
+    history_delta_max: tuple[float, float, float] = (4.0, 4.0, 10.0)
+    # Qwen chat ids the prompt uses (inside the base vocab)
+    im_start_token_id: int = 151644
+    im_end_token_id: int = 151645
+
+    def __post_init__(self) -> None:
+        self.history_delta_min = tuple(self.history_delta_min)
+        self.history_delta_max = tuple(self.history_delta_max)
+        if self.num_future_bins + self.num_history_bins > self.traj_vocab_size:
+            raise ValueError(
+                f"tokens: num_future_bins + num_history_bins = "
+                f"{self.num_future_bins + self.num_history_bins} exceeds traj_vocab_size={self.traj_vocab_size}"
+            )
+
+
+@dataclass
+class WindowConfig:
+    """What one sample holds: cameras x frames, history and future poses (10 Hz)."""
+
+    cameras: tuple[str, ...] = (
+        "camera_cross_left_120fov",
+        "camera_front_wide_120fov",
+        "camera_cross_right_120fov",
+        "camera_front_tele_30fov",
+    )
+    num_frames: int = 4
+    num_history_steps: int = 16
+    num_future_steps: int = 64
+    image_height: int = 1080  # raw frame size before the processor's smart resize
+    image_width: int = 1920
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+
+
+@dataclass
+class VLAConfig:
+    """The whole Alpamayo-layout VLA: backbone, expert overrides, action head, tokens, window."""
+
+    model_type: str = "alpamayo_r1"
+    vlm: VLMConfig = field(default_factory=VLMConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    expert_non_causal_attention: bool = True
+    action_in_proj: ActionInProjConfig = field(default_factory=ActionInProjConfig)
+    action_space: ActionSpaceConfig = field(default_factory=ActionSpaceConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    tokens: TokenConfig = field(default_factory=TokenConfig)
+    image: ImageProcessorConfig = field(default_factory=ImageProcessorConfig)
+    window: WindowConfig = field(default_factory=WindowConfig)
+
+    def __post_init__(self) -> None:
+        for name, cls in (
+            ("vlm", VLMConfig),
+            ("expert", ExpertConfig),
+            ("action_in_proj", ActionInProjConfig),
+            ("action_space", ActionSpaceConfig),
+            ("diffusion", DiffusionConfig),
+            ("tokens", TokenConfig),
+            ("image", ImageProcessorConfig),
+            ("window", WindowConfig),
+        ):
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                setattr(self, name, cls(**value))
+        if self.window.num_future_steps != self.action_space.n_waypoints:
+            raise ValueError(
+                f"window.num_future_steps={self.window.num_future_steps} must equal "
+                f"action_space.n_waypoints={self.action_space.n_waypoints}"
+            )
+
+    @property
+    def expert_text(self) -> TextConfig:
+        return self.expert.text_config(self.vlm.text)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
