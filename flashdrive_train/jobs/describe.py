@@ -1,0 +1,56 @@
+"""``describe``: a model preset's components and parameter counts, without allocating weights."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from rich.console import Console
+from rich.table import Table
+
+from ..model.config import VLAConfig
+from ..model.vla import AlpamayoVLA
+
+# Components in Alpamayo's checkpoint layout, most specific prefix first.
+COMPONENTS: tuple[tuple[str, str], ...] = (
+    ("vision tower", "vlm.model.visual."),
+    ("text embeddings", "vlm.model.language_model.embed_tokens."),
+    ("text layers + norm", "vlm.model.language_model."),
+    ("lm_head", "vlm.lm_head."),
+    ("action expert", "expert."),
+    ("action_in_proj", "action_in_proj."),
+    ("action_out_proj", "action_out_proj."),
+)
+
+
+def count_parameters(model: torch.nn.Module) -> dict[str, int]:
+    counts = {name: 0 for name, _ in COMPONENTS}
+    for pname, p in model.named_parameters():
+        for name, prefix in COMPONENTS:
+            if pname.startswith(prefix):
+                counts[name] += p.numel()
+                break
+        else:
+            raise KeyError(f"parameter {pname} belongs to no known component")
+    counts["total"] = sum(counts.values())
+    return counts
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    vla_cfg = VLAConfig(**OmegaConf.to_container(cfg.model, resolve=True))
+    with torch.device(cfg.device):
+        model = AlpamayoVLA(vla_cfg)
+    counts = count_parameters(model)
+    table = Table(title=f"{cfg.model.get('model_type')} ({cfg.device})")
+    table.add_column("component")
+    table.add_column("parameters", justify="right")
+    for name, n in counts.items():
+        table.add_row(name, f"{n:,}")
+    Console().print(table)
+    out = Path(cfg.paths.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "model_summary.json").write_text(json.dumps(counts, indent=2))
+    return counts

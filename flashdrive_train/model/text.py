@@ -1,0 +1,233 @@
+"""Qwen3-VL text decoder: GQA with q/k RMSNorm, interleaved mRoPE, SwiGLU, DeepStack injection.
+
+The same module is the VLM's language model and (built with ``with_embeddings=False`` from the
+expert's config, fed ``inputs_embeds``) the action expert, which reads the VLM's per-layer cache
+through ``cache=vlm_cache, write_cache=False`` without modifying it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from flashdrive_train.model.config import TextConfig
+from flashdrive_train.model.kv_cache import KVCache
+from flashdrive_train.model.rope import MRoPE, apply_rope
+
+
+class RMSNorm(nn.Module):
+    def __init__(self, dim: int, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(dim))
+        self.eps = eps
+
+    def forward(self, x: Tensor) -> Tensor:
+        # normalise in fp32, scale in the input dtype (transformers' rounding order)
+        xf = x.float()
+        xf = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)
+        return self.weight * xf.to(x.dtype)
+
+
+def causal_mask(q_slots: Tensor, kv_len: int, key_padding: Tensor | None = None) -> Tensor:
+    """Bool mask [B or 1, 1, T, kv_len]: query t sees key slots <= q_slots[t] that are not padding.
+
+    q_slots [T] are the queries' own slots among the keys; key_padding [B, kv_len] is 1/True for real
+    tokens (a transformers-style 2D attention mask over cache + new tokens).
+    """
+    mask = torch.arange(kv_len, device=q_slots.device) <= q_slots[:, None]  # [T, S]
+    mask = mask[None, None]
+    if key_padding is not None:
+        mask = mask & key_padding.bool()[:, None, None, :]
+    return mask
+
+
+@dataclass
+class _Attend:
+    """What every layer needs from one forward, computed once in ``TextModel.forward``."""
+
+    cos: Tensor  # rotation of the new tokens [B, T, D]
+    sin: Tensor
+    kv_cos: Tensor | None  # rotation of all keys read, for a pre-RoPE cache
+    kv_sin: Tensor | None
+    mask: Tensor | None  # bool [B|1, 1, T, S]; None = plain causal (is_causal) or see everything
+    row_ok: Tensor | None  # [B|1, 1, T, 1]: False where the given mask allowed no key at all
+    is_causal: bool
+    cache: KVCache | None
+    cache_index: Tensor | None
+    write_cache: bool
+
+
+class TextAttention(nn.Module):
+    def __init__(self, cfg: TextConfig, layer_idx: int) -> None:
+        super().__init__()
+        self.layer_idx = layer_idx
+        self.n_heads, self.n_kv, self.head_dim = cfg.num_attention_heads, cfg.num_key_value_heads, cfg.head_dim
+        bias = cfg.attention_bias
+        self.q_proj = nn.Linear(cfg.hidden_size, self.n_heads * self.head_dim, bias=bias)
+        self.k_proj = nn.Linear(cfg.hidden_size, self.n_kv * self.head_dim, bias=bias)
+        self.v_proj = nn.Linear(cfg.hidden_size, self.n_kv * self.head_dim, bias=bias)
+        self.o_proj = nn.Linear(self.n_heads * self.head_dim, cfg.hidden_size, bias=bias)
+        self.q_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
+        self.k_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
+
+    def forward(self, x: Tensor, a: _Attend) -> Tensor:
+        B, T, _ = x.shape
+        q = self.q_norm(self.q_proj(x).view(B, T, -1, self.head_dim)).transpose(1, 2)
+        k = self.k_norm(self.k_proj(x).view(B, T, -1, self.head_dim)).transpose(1, 2)
+        v = self.v_proj(x).view(B, T, -1, self.head_dim).transpose(1, 2)
+        q = apply_rope(q, a.cos, a.sin)
+        cache = a.cache
+        if cache is None or not cache.pre_rope:
+            k = apply_rope(k, a.cos, a.sin)
+        if cache is not None:
+            if a.write_cache:
+                k, v = cache.update(self.layer_idx, k, v, a.cache_index)
+            else:
+                k, v = cache.read(self.layer_idx, k, v)
+            if cache.pre_rope:
+                k = apply_rope(k, a.kv_cos, a.kv_sin)
+        if a.mask is None:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=a.is_causal, enable_gqa=self.n_kv != self.n_heads)
+        else:
+            # SDPA kernels with a mask do not all support enable_gqa; expand the KV heads instead
+            rep = self.n_heads // self.n_kv
+            k, v = k.repeat_interleave(rep, 1), v.repeat_interleave(rep, 1)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=a.mask)
+        if a.row_ok is not None:
+            y = y * a.row_ok  # rows with no visible key output exactly 0 on every backend
+        return self.o_proj(y.transpose(1, 2).reshape(B, T, -1))
+
+
+class TextMLP(nn.Module):
+    def __init__(self, cfg: TextConfig) -> None:
+        super().__init__()
+        if cfg.hidden_act != "silu":
+            raise ValueError(f"text config: hidden_act={cfg.hidden_act!r} is not supported (only 'silu')")
+        self.gate_proj = nn.Linear(cfg.hidden_size, cfg.intermediate_size, bias=False)
+        self.up_proj = nn.Linear(cfg.hidden_size, cfg.intermediate_size, bias=False)
+        self.down_proj = nn.Linear(cfg.intermediate_size, cfg.hidden_size, bias=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, cfg: TextConfig, layer_idx: int) -> None:
+        super().__init__()
+        self.self_attn = TextAttention(cfg, layer_idx)
+        self.mlp = TextMLP(cfg)
+        self.input_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+
+    def forward(self, x: Tensor, a: _Attend) -> Tensor:
+        x = x + self.self_attn(self.input_layernorm(x), a)
+        return x + self.mlp(self.post_attention_layernorm(x))
+
+
+@dataclass
+class TextOutput:
+    last_hidden_state: Tensor  # after the final norm [B, T, hidden]
+    # transformers' layout: [0] = the input embeddings, [i] = decoder layer i-1's output (before
+    # DeepStack adds to it), except the last entry, which is last_hidden_state (after the norm)
+    hidden_states: tuple[Tensor, ...] | None = None
+
+
+class TextModel(nn.Module):
+    def __init__(self, cfg: TextConfig, with_embeddings: bool = True) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.hidden_size) if with_embeddings else None
+        self.layers = nn.ModuleList(DecoderLayer(cfg, i) for i in range(cfg.num_hidden_layers))
+        self.norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.rotary_emb = MRoPE(cfg)
+
+    def forward(
+        self,
+        inputs_embeds: Tensor | None = None,
+        input_ids: Tensor | None = None,
+        position_ids: Tensor | None = None,
+        attention_mask: Tensor | None = None,
+        cache: KVCache | None = None,
+        cache_index: Tensor | None = None,
+        write_cache: bool = True,
+        deepstack: tuple[Tensor, list[Tensor]] | None = None,
+        output_hidden_states: bool = False,
+    ) -> TextOutput:
+        """Run the decoder on T new tokens.
+
+        position_ids [3, B, T]: mRoPE positions; None = text positions continuing after the cache's
+          largest position (0 for an empty cache), which is what decoding after a prefill needs.
+        attention_mask: bool [B or 1, 1, T, S], True = may attend, over every key this forward reads:
+          the whole cache after writing (S = cache length) or, with ``write_cache=False``, the cache
+          followed by the new tokens (S = cache length + T). None = causal by slot: each new token sees
+          the slots up to its own (appended tokens sit after the cache, ``cache_index`` gives explicit
+          slots). Rows with no True give an output of exactly 0 (transformers' behaviour for padding).
+        cache / cache_index / write_cache: append the new K/V (cache_index None), write them at slots
+          cache_index [T], or (write_cache=False) read the cache plus the new K/V and write nothing.
+        deepstack: (visual_pos_mask [B, T], features): features[k] [N_visual, hidden] are added to the
+          visual positions' hidden states after decoder layer k.
+        """
+        if (inputs_embeds is None) == (input_ids is None):
+            raise ValueError("pass exactly one of inputs_embeds and input_ids")
+        if inputs_embeds is None:
+            if self.embed_tokens is None:
+                raise ValueError("this TextModel has no embeddings; pass inputs_embeds")
+            inputs_embeds = self.embed_tokens(input_ids)
+        B, T, _ = inputs_embeds.shape
+        dev = inputs_embeds.device
+        cached = 0 if cache is None else cache.length
+        if cache_index is not None and (cache is None or not write_cache):
+            raise ValueError("cache_index (slots to write) needs a cache and write_cache=True")
+
+        if position_ids is None:
+            start = cache.positions.amax(dim=(0, 2)) + 1 if cached else torch.zeros(B, dtype=torch.long, device=dev)
+            position_ids = (start[:, None] + torch.arange(T, device=dev)).expand(3, B, T)
+        cos, sin = self.rotary_emb(position_ids)
+
+        kv_cos = kv_sin = None
+        if cache is not None:
+            if write_cache:
+                kv_pos = cache.write_positions(position_ids, cache_index)
+            else:
+                kv_pos = torch.cat((cache.positions, position_ids), -1) if cached else position_ids
+            if cache.pre_rope:
+                kv_cos, kv_sin = self.rotary_emb(kv_pos)
+            kv_len = kv_pos.shape[-1]
+        else:
+            kv_len = T
+
+        mask, is_causal = attention_mask, False
+        appended = cache_index is None
+        if mask is None:
+            if appended and cached == 0:
+                is_causal = T > 1
+            elif not (appended and T == 1):  # a single appended token sees everything: no mask
+                q_slots = cache_index if not appended else cached + torch.arange(T, device=dev)
+                mask = causal_mask(q_slots, kv_len)
+        row_ok = None
+        if mask is not None:
+            if mask.dtype != torch.bool or mask.ndim != 4 or mask.shape[-2:] != (T, kv_len):
+                raise ValueError(
+                    f"attention_mask must be bool [B, 1, {T}, {kv_len}] (new tokens x keys read), "
+                    f"got {mask.dtype} {tuple(mask.shape)}"
+                )
+            row_ok = mask.any(-1, keepdim=True)
+            mask = mask | ~row_ok  # an all-False row would make some SDPA kernels return NaN
+        a = _Attend(cos, sin, kv_cos, kv_sin, mask, row_ok, is_causal, cache, cache_index, write_cache)
+
+        h = inputs_embeds
+        hidden = [h] if output_hidden_states else None
+        feats = deepstack[1] if deepstack is not None else []
+        for i, layer in enumerate(self.layers):
+            h = layer(h, a)
+            if hidden is not None:
+                hidden.append(h)
+            if i < len(feats):
+                h = h.index_put((deepstack[0],), feats[i].to(h.dtype), accumulate=True)
+        h = self.norm(h)
+        if hidden is not None:
+            hidden[-1] = h
+        return TextOutput(h, tuple(hidden) if hidden is not None else None)

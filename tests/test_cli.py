@@ -1,0 +1,82 @@
+"""The CLI as a user runs it: subprocesses of ``python -m flashdrive_train``."""
+
+import json
+import subprocess
+import sys
+
+from flashdrive_train.cli import JOBS
+from flashdrive_train.paths import RECIPES_DIR
+
+
+def cli(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "flashdrive_train", *args], capture_output=True, text=True, cwd=cwd, timeout=120
+    )
+
+
+def test_no_job_prints_table():
+    r = cli()
+    assert r.returncode == 0
+    for name in JOBS:
+        assert name in r.stdout
+
+
+def test_unknown_job_names_valid_jobs():
+    r = cli("describ")
+    assert r.returncode == 2
+    assert "unknown job 'describ'" in r.stderr and "Did you mean 'describe'" in r.stderr
+    assert all(name in r.stderr for name in JOBS)
+
+
+def test_mistyped_key_names_closest(tmp_path):
+    r = cli("describe", "model.vlm.text.hiden_size=8", f"hydra.run.dir={tmp_path}")
+    assert r.returncode != 0
+    assert "unknown config key 'model.vlm.text.hiden_size'" in r.stderr
+    assert "model.vlm.text.hidden_size" in r.stderr
+    assert not (tmp_path / "model_summary.json").exists()
+
+
+def test_mistyped_group_option_names_choices(tmp_path):
+    r = cli("describe", "model=tinyy", f"hydra.run.dir={tmp_path}")
+    assert r.returncode != 0
+    assert "model/tinyy" in r.stderr and "alpamayo_r1" in r.stderr and "tiny" in r.stderr
+
+
+# Parameter counts of Alpamayo-R1-10B derived from its config in the reference note (alpamayo_arch.md
+# §5: vision 0.576B, embed_tokens 0.638B, LM layers 6.946B, lm_head 0.638B, expert 2.279B,
+# action_in_proj 1.35M, action_out_proj 4.1k). Rounded as the note rounds them.
+R1_COUNTS = {
+    "vision tower": (0.576e9, 0.0005e9),
+    "text embeddings": (0.638e9, 0.0005e9),
+    "text layers + norm": (6.946e9, 0.0005e9),
+    "lm_head": (0.638e9, 0.0005e9),
+    "action expert": (2.279e9, 0.0005e9),
+    "action_in_proj": (1.35e6, 0.005e6),
+    "action_out_proj": (4.1e3, 0.05e3),
+}
+
+
+def test_describe_real_shapes(tmp_path):
+    r = cli("describe", "model=alpamayo_r1", f"hydra.run.dir={tmp_path}")
+    assert r.returncode == 0, r.stderr
+    counts = json.loads((tmp_path / "model_summary.json").read_text())
+    for name, (want, tol) in R1_COUNTS.items():
+        assert abs(counts[name] - want) <= tol, (name, counts[name])
+    assert abs(counts["total"] - 11.08e9) < 0.005e9
+
+
+def test_ddp_relaunch_argv(tmp_path):
+    """Lightning re-runs ``python -m flashdrive_train`` with sys.argv[1:] (already rewritten) plus
+    hydra.run.dir; the job must still be found."""
+    r = cli(
+        "--config-name=describe", f"--config-dir={RECIPES_DIR}", "model=tiny",
+        f"hydra.run.dir={tmp_path}", "hydra.output_subdir=null",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    counts = json.loads((tmp_path / "model_summary.json").read_text())
+    assert 2e5 < counts["total"] < 6e5  # the tiny stand-in is a few hundred thousand parameters
+
+
+def test_cfg_passthrough():
+    r = cli("describe", "model=small", "--cfg", "job")
+    assert r.returncode == 0 and "job: describe" in r.stdout and "hidden_size: 512" in r.stdout

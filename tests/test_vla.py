@@ -1,0 +1,120 @@
+"""The VLA wiring: the expert over the VLM cache, its bidirectional mask and its positions."""
+
+import pytest
+import torch
+
+from flashdrive_train.model.image_processing import preprocess_images
+from flashdrive_train.model.kv_cache import KVCache
+from flashdrive_train.model.presets import load_preset
+from flashdrive_train.model.tokens import PromptBuilder, add_alpamayo_tokens, prompt_words, word_tokenizer
+from flashdrive_train.model.vla import AlpamayoVLA, action_positions, expert_attention_mask
+
+
+def tiny_vla(seed: int = 0) -> AlpamayoVLA:
+    torch.manual_seed(seed)
+    return AlpamayoVLA(load_preset("tiny")).eval()
+
+
+def tiny_inputs(model: AlpamayoVLA, batch: int = 2, seed: int = 0):
+    """A full teacher-forced prompt for each sample: 16 random frames, a history, a short CoC."""
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    tok = add_alpamayo_tokens(word_tokenizer(prompt_words() + ["stop", "go", "left"], cfg.tokens.base_vocab_size), cfg.tokens)
+    builder = PromptBuilder(tok, cfg)
+    n_img = len(cfg.window.cameras) * cfg.window.num_frames
+    frames = torch.randint(0, 256, (batch * n_img, cfg.window.image_height, cfg.window.image_width, 3), generator=g)
+    pixel_values, grid = preprocess_images(frames.to(torch.uint8), cfg.image, cfg.vlm.vision)
+    per_image = int(grid[0].prod()) // cfg.vlm.vision.spatial_merge_size**2
+    hist = torch.cumsum(torch.rand(batch, 16, 3, generator=g), 1) - 8.0
+    ids, layouts = [], []
+    for b in range(batch):
+        hist_ids = model.history_token_ids(hist[b : b + 1])[0].tolist()
+        lay = builder.build(per_image, hist_ids, coc_ids=builder.encode_text("stop go left"))
+        ids.append(lay.input_ids)
+        layouts.append(lay)
+    return torch.tensor(ids), pixel_values, grid, layouts
+
+
+def prefill(model, input_ids, pixel_values, grid):
+    cache = KVCache(model.cfg.vlm.text.num_hidden_layers)
+    with torch.no_grad():
+        model.vlm(input_ids=input_ids, pixel_values=pixel_values, image_grid_thw=grid, cache=cache)
+    return cache
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = tiny_vla()
+    input_ids, pv, grid, layouts = tiny_inputs(model)
+    cache = prefill(model, input_ids, pv, grid)
+    tfs = torch.tensor([lay.traj_future_start for lay in layouts])
+    pos = action_positions(cache.positions, tfs, model.n_waypoints)
+    visible = torch.ones(input_ids.shape, dtype=torch.bool)
+    return model, cache, pos, visible, tfs
+
+
+def test_action_positions_follow_traj_future_start(setup):
+    model, cache, pos, _, tfs = setup
+    assert pos.shape == (3, 2, model.n_waypoints)
+    for b in range(2):
+        p_tfs = cache.positions[:, b, tfs[b]]
+        assert torch.all(p_tfs == p_tfs[0])  # a text token: one id on every axis
+        assert torch.equal(pos[:, b], (p_tfs[0] + 1 + torch.arange(model.n_waypoints)).expand(3, -1))
+    # positions continue text-style after the largest prefix position, not after the token count
+    assert int(pos[0, 0, 0]) == int(cache.positions[:, 0].max()) + 1 < cache.length + 1
+
+
+def test_expert_mask_is_bidirectional_over_visible_prefix():
+    visible = torch.tensor([[True, False, True]])
+    m = expert_attention_mask(visible, 2)
+    want = torch.tensor([[True, False, True, True, True]] * 2)
+    assert m.shape == (1, 1, 2, 5) and torch.equal(m[0, 0], want)
+
+
+def test_expert_reads_cache_and_mask(setup):
+    model, cache, pos, visible, _ = setup
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(2, model.n_waypoints, 2, generator=g)
+    t = torch.full((2,), 0.3)
+    with torch.no_grad():
+        v = model.velocity(x, t, cache, pos, visible)
+        # the cache is read, never written
+        assert cache.length == visible.shape[1]
+        # bidirectional: the last waypoint's input moves the first waypoint's output
+        x2 = x.clone()
+        x2[:, -1] += 1.0
+        v2 = model.velocity(x2, t, cache, pos, visible)
+        assert (v2[:, 0] - v[:, 0]).abs().max() > 1e-4
+        # the VLM cache matters: perturb the values of a visible slot in every layer
+        saved = [val.clone() for val in cache.values]
+        for val in cache.values:
+            val[:, :, 10] += 1.0
+        v3 = model.velocity(x, t, cache, pos, visible)
+        assert (v3 - v).abs().max() > 1e-4
+        # ... unless that slot is masked out: then only the mask decides
+        hidden = visible.clone()
+        hidden[:, 10] = False
+        v4 = model.velocity(x, t, cache, pos, hidden)
+        for val, s in zip(cache.values, saved):
+            val.copy_(s)
+        v5 = model.velocity(x, t, cache, pos, hidden)
+        torch.testing.assert_close(v4, v5, rtol=0, atol=1e-6)
+        assert (v5 - v).abs().max() > 1e-4  # and hiding it changes the answer
+
+
+def test_flow_loss_and_sampling_shapes(setup):
+    model, cache, pos, visible, _ = setup
+    g = torch.Generator().manual_seed(2)
+    actions = torch.randn(2, model.n_waypoints, 2, generator=g)
+    noise = torch.randn(2, model.n_waypoints, 2, generator=g)
+    t = torch.tensor([0.2, 0.9])
+    loss = model.flow_matching_loss(actions, cache, pos, visible, noise=noise, t=t)
+    with torch.no_grad():
+        x_t = t[:, None, None] * actions + (1 - t[:, None, None]) * noise
+        manual = ((model.velocity(x_t, t, cache, pos, visible) - (actions - noise)) ** 2).mean()
+    torch.testing.assert_close(loss.detach(), manual)
+    loss.backward()
+    assert model.expert.layers[0].self_attn.q_proj.weight.grad is not None
+    assert model.vlm.lm_head.weight.grad is None  # the cache was built without grad
+    out = model.sample_actions(cache, pos, visible, num_steps=3, noise=noise)
+    assert out.shape == actions.shape and torch.isfinite(out).all()
