@@ -8,7 +8,8 @@ import math
 import pytest
 import torch
 
-from flashdrive_train.model.action_proj import FourierEncoder, PerWaypointActionInProj, RMSNorm
+from flashdrive_train.model.action_proj import FourierEncoder, PerWaypointActionInProj
+from flashdrive_train.model.text import RMSNorm
 from flashdrive_train.model.action_space import UnicycleAccelCurvatureActionSpace, yaw_to_rot
 from flashdrive_train.model.config import (
     ActionInProjConfig,

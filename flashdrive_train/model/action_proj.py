@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from flashdrive_train.model.config import ActionInProjConfig
+from flashdrive_train.model.text import RMSNorm
 
 
 class FourierEncoder(nn.Module):
@@ -48,20 +49,6 @@ class FourierEncoder(nn.Module):
         return torch.cat([torch.sin(arg), torch.cos(arg)], dim=-1) * math.sqrt(2.0)
 
 
-class RMSNorm(nn.Module):
-    """RMSNorm computed in fp32 (Alpamayo's trunk norm, eps 1e-5)."""
-
-    def __init__(self, dim: int, eps: float = 1e-5) -> None:
-        super().__init__()
-        self.eps = eps
-        self.weight = nn.Parameter(torch.ones(dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        xf = x.float()
-        xf = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)
-        return xf.type_as(x) * self.weight
-
-
 class MLPEncoder(nn.Module):
     """``trunk`` = Linear(in→H), SiLU, then (num_layers−1)×[RMSNorm, Linear(H→H), SiLU],
     then RMSNorm, Linear(H→out). With 2 layers the Linears sit at trunk.{0,3,6}, the norms at {2,5}."""
@@ -72,8 +59,8 @@ class MLPEncoder(nn.Module):
             raise ValueError(f"action_in_proj: num_enc_layers={num_layers} must be >= 1")
         layers: list[nn.Module] = [nn.Linear(in_dim, hidden_size), nn.SiLU()]
         for _ in range(num_layers - 1):
-            layers += [RMSNorm(hidden_size), nn.Linear(hidden_size, hidden_size), nn.SiLU()]
-        layers += [RMSNorm(hidden_size), nn.Linear(hidden_size, out_dim)]
+            layers += [RMSNorm(hidden_size, eps=1e-5), nn.Linear(hidden_size, hidden_size), nn.SiLU()]
+        layers += [RMSNorm(hidden_size, eps=1e-5), nn.Linear(hidden_size, out_dim)]
         self.trunk = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -117,4 +104,4 @@ class PerWaypointActionInProj(nn.Module):
         return self.norm(self.encoder(x))
 
 
-__all__ = ["FourierEncoder", "MLPEncoder", "PerWaypointActionInProj", "RMSNorm"]
+__all__ = ["FourierEncoder", "MLPEncoder", "PerWaypointActionInProj"]

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from flashdrive_train.model.config import VisionConfig
+from flashdrive_train.model.rope import rotate_half
 
 # Qwen3-VL's vision rope base; the checkpoint config never changes it, so it is not a config field.
 VISION_ROPE_THETA = 10000.0
@@ -82,19 +83,14 @@ class VisionAttention(nn.Module):
         return self.proj(out)
 
 
-def _rotate_half(x: torch.Tensor) -> torch.Tensor:
-    a, b = x.chunk(2, dim=-1)
-    return torch.cat((-b, a), dim=-1)
-
-
 def _apply_rope(
     q: torch.Tensor, k: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     # Rotate in fp32 (as the reference does) so bf16 towers keep the same angles.
     cos, sin = cos[:, None, :], sin[:, None, :]
     qf, kf = q.float(), k.float()
-    q_out = qf * cos + _rotate_half(qf) * sin
-    k_out = kf * cos + _rotate_half(kf) * sin
+    q_out = qf * cos + rotate_half(qf) * sin
+    k_out = kf * cos + rotate_half(kf) * sin
     return q_out.to(q.dtype), k_out.to(k.dtype)
 
 
