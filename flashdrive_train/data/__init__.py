@@ -1,0 +1,1 @@
+"""Driving clips: sources (synthetic world, PhysicalAI-AV), prepare, samplers, DataModules."""
