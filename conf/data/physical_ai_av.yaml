@@ -1,0 +1,10 @@
+# A local copy of NVIDIA's PhysicalAI-AV dataset, read through the physical-ai-av devkit (offline).
+# data.root: the folder the dataset's own download leaves (files at their repository paths), or a
+# Hugging Face cache (a hub dir or the datasets--nvidia--PhysicalAI-Autonomous-Vehicles folder).
+source: physical_ai_av
+root: ???
+clip_ids: null  # a list of clip UUIDs; null = every valid clip in clip_index.parquet
+max_clips: null
+prepared_dir: ${paths.output_dir}/prepared
+part_size: 16
+strict: false

@@ -1,0 +1,8 @@
+# The procedural driving world (flashdrive_train.data.synthetic), deterministic by seed.
+source: synthetic
+num_clips: 64
+seed: 0  # clip i is generated from seed + i
+world: {}  # SyntheticWorldConfig overrides, e.g. data.world.duration_s=10
+prepared_dir: ${paths.output_dir}/prepared
+part_size: 16  # clips per resumable part
+strict: false  # true: a bad clip is an error naming it, instead of a counted skip

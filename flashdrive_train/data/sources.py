@@ -1,0 +1,65 @@
+"""Clip sources for prepare: the synthetic world and a local PhysicalAI-AV copy, picked by ``data.source``."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from .clip import Clip
+from .prepare import ClipSource
+
+
+class SyntheticSource:
+    def __init__(self, num_clips: int, seed: int, world: Mapping[str, Any] | None = None):
+        from .synthetic import SyntheticWorldConfig
+
+        self.world = SyntheticWorldConfig(**dict(world or {}))
+        self.seeds = {f"synth-{seed + i:06d}": seed + i for i in range(num_clips)}
+
+    def clip_ids(self) -> list[str]:
+        return list(self.seeds)
+
+    def load(self, clip_id: str) -> Clip:
+        from .synthetic import generate_clip
+
+        return generate_clip(self.seeds[clip_id], self.world)
+
+    def describe(self) -> dict[str, Any]:
+        return {"source": "synthetic", "world": dataclasses.asdict(self.world), "seeds": list(self.seeds.values())}
+
+
+class PhysicalAIAVSource:
+    def __init__(self, root: str | Path, cameras: Sequence[str], clip_ids: Sequence[str] | None = None,
+                 max_clips: int | None = None):
+        from . import physical_ai_av as pai
+
+        self.root = pai.resolve_root(root)
+        self.cameras = list(cameras)
+        ids = list(clip_ids) if clip_ids else pai.list_clips(self.root)
+        self.ids = ids[:max_clips] if max_clips else ids
+
+    def clip_ids(self) -> list[str]:
+        return self.ids
+
+    def load(self, clip_id: str) -> Clip:
+        from .physical_ai_av import read_clip
+
+        return read_clip(self.root, clip_id, self.cameras)
+
+    def describe(self) -> dict[str, Any]:
+        return {"source": "physical_ai_av", "root": str(self.root), "cameras": self.cameras}
+
+
+def make_source(data_cfg: Mapping[str, Any], cameras: Sequence[str]) -> ClipSource:
+    kind = data_cfg.get("source")
+    if kind == "synthetic":
+        return SyntheticSource(data_cfg["num_clips"], data_cfg["seed"], data_cfg.get("world"))
+    if kind == "physical_ai_av":
+        root = data_cfg.get("root")
+        if not root or not Path(root).exists():
+            raise FileNotFoundError(
+                f"data.root={root!r}: point it at a local PhysicalAI-AV copy, e.g. data.root=/datasets/PhysicalAI-AV"
+            )
+        return PhysicalAIAVSource(root, cameras, data_cfg.get("clip_ids"), data_cfg.get("max_clips"))
+    raise ValueError(f"data.source={kind!r}; expected 'synthetic' or 'physical_ai_av'")

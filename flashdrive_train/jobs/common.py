@@ -1,0 +1,43 @@
+"""What every job does first: resolve and show its config, save it, seed, read the model config."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from rich.console import Console
+from rich.syntax import Syntax
+from rich.tree import Tree
+
+from ..model.config import VLAConfig
+
+
+def config_tree(cfg: DictConfig) -> Tree:
+    tree = Tree("config", guide_style="dim")
+    for key, value in cfg.items():
+        text = OmegaConf.to_yaml(value, resolve=True) if OmegaConf.is_config(value) else f"{value}\n"
+        tree.add(f"[bold]{key}[/bold]").add(Syntax(text.rstrip(), "yaml", background_color="default"))
+    return tree
+
+
+def start(cfg: DictConfig, *, print_config: bool = True) -> Path:
+    """Print the resolved config as a tree and save it as ``config.yaml`` in the run dir."""
+    out = Path(cfg.paths.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
+    if print_config:
+        console = Console()
+        console.print(config_tree(cfg))
+        with (out / "config_tree.log").open("w") as f:
+            Console(file=f, width=120).print(config_tree(cfg))
+    return out
+
+
+def vla_config(cfg: DictConfig) -> VLAConfig:
+    return VLAConfig(**OmegaConf.to_container(cfg.model, resolve=True))
+
+
+def to_plain(node: Any) -> Any:
+    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
