@@ -23,6 +23,8 @@ class Job:
 
 # Only jobs that work are listed; each has a primary config conf/<name>.yaml.
 JOBS: dict[str, Job] = {
+    "prepare": Job("flashdrive_train.jobs.prepare", "clips (synthetic world or PhysicalAI-AV) -> a prepared HF dataset"),
+    "sft": Job("flashdrive_train.jobs.sft", "train the tiny stand-in Alpamayo: VLM CE, then expert flow matching"),
     "describe": Job("flashdrive_train.jobs.describe", "build a model preset and print its modules and parameter counts"),
 }
 

@@ -80,3 +80,19 @@ def test_ddp_relaunch_argv(tmp_path):
 def test_cfg_passthrough():
     r = cli("describe", "model=small", "--cfg", "job")
     assert r.returncode == 0 and "job: describe" in r.stdout and "hidden_size: 512" in r.stdout
+
+
+def test_sft_cfg_job_and_overrides():
+    r = cli("sft", "trainer.max_steps=7", "seed=3", "logger=none", "--cfg", "job")
+    assert r.returncode == 0, r.stderr
+    assert "max_steps: 7" in r.stdout and "seed: 3" in r.stdout and "job: sft" in r.stdout
+    bad = cli("sft", "trainer.max_stepz=7")
+    assert bad.returncode != 0 and "trainer.max_steps" in bad.stderr
+
+
+def test_sft_fast_dev_run(tmp_path):
+    env_dirs = [f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run"]
+    r = cli("sft", "debug=fdr", "logger=none", *env_dirs)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "run" / "export" / "model.safetensors").is_file()
+    assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "result.json").is_file()

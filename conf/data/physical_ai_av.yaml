@@ -8,3 +8,8 @@ max_clips: null
 prepared_dir: ${paths.output_dir}/prepared
 part_size: 16
 strict: false
+# training jobs
+batch_size: 8
+num_workers: 2
+val_fraction: 0.05
+per_clip_cap: 150

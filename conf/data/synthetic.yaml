@@ -6,3 +6,8 @@ world: {}  # SyntheticWorldConfig overrides, e.g. data.world.duration_s=10
 prepared_dir: ${paths.output_dir}/prepared
 part_size: 16  # clips per resumable part
 strict: false  # true: a bad clip is an error naming it, instead of a counted skip
+# training jobs
+batch_size: 8
+num_workers: 0
+val_fraction: 0.1
+per_clip_cap: null

@@ -6,3 +6,7 @@ sweep:
   subdir: ${hydra:job.num}
 job:
   chdir: false
+# Hydra's log file keeps everything; the console shows Lightning's and rich's output only once.
+job_logging:
+  root:
+    handlers: [file]

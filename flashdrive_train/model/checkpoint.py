@@ -92,6 +92,8 @@ def alpamayo_config(cfg: VLAConfig, dtype: torch.dtype = torch.float32) -> dict[
         "traj_tokenizer_cfg": {
             "_target_": f"{pkg}.action_space.discrete_action_space.DiscreteTrajectoryTokenizer",
             "num_bins": t.num_future_bins,
+            "dims_min": [-t.future_action_bound] * 2,
+            "dims_max": [t.future_action_bound] * 2,
         },
         "im_start_token_id": t.im_start_token_id,
         "im_end_token_id": t.im_end_token_id,
@@ -128,6 +130,7 @@ def vla_config_from_alpamayo(d: dict[str, Any], source: str = "config.json") -> 
         traj_vocab_size=d.get("traj_vocab_size", base.tokens.traj_vocab_size),
         num_history_bins=hist.get("num_bins", base.tokens.num_history_bins),
         num_future_bins=fut.get("num_bins", base.tokens.num_future_bins),
+        future_action_bound=float(fut.get("dims_max", [base.tokens.future_action_bound])[0]),
         history_delta_min=tuple(hist.get("ego_xyz_min", base.tokens.history_delta_min)),
         history_delta_max=tuple(hist.get("ego_xyz_max", base.tokens.history_delta_max)),
         im_start_token_id=d.get("im_start_token_id", base.tokens.im_start_token_id),

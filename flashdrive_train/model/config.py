@@ -268,6 +268,7 @@ class TokenConfig:
     traj_vocab_size: int = 4000
     history_delta_min: tuple[float, float, float] = (-4.0, -4.0, -10.0)
     history_delta_max: tuple[float, float, float] = (4.0, 4.0, 10.0)
+    future_action_bound: float = 10.0  # discrete future path: bins over +/- this, in normalised units
     # Qwen chat ids the prompt uses (inside the base vocab)
     im_start_token_id: int = 151644
     im_end_token_id: int = 151645

@@ -1,0 +1,16 @@
+model_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: "step{step:07d}"
+  auto_insert_metric_name: false
+  save_last: true
+  every_n_train_steps: 200
+  save_top_k: -1
+rich_progress_bar:
+  _target_: lightning.pytorch.callbacks.RichProgressBar
+rich_model_summary:
+  _target_: lightning.pytorch.callbacks.RichModelSummary
+  max_depth: 2
+lr_monitor:  # dropped automatically with logger=none
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: step

@@ -1,0 +1,36 @@
+# sft: train the tiny stand-in Alpamayo on the synthetic world (stage 1 VLM CE, stage 2 expert FM).
+defaults:
+  - paths: default
+  - hydra: default
+  - model: tiny
+  - data: synthetic
+  - trainer: default
+  - logger: csv
+  - callbacks: default
+  - debug: null
+  - _self_
+
+job: sft
+seed: 0
+ckpt_path: null  # resume from a Lightning .ckpt (e.g. <run dir>/checkpoints/last.ckpt)
+
+data:
+  # reused across runs: prepare skips the work when an identical prepare already ran here
+  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
+
+trainer:
+  max_steps: 1200
+
+sft:
+  stage1_fraction: 0.5  # stage 1 = the first half of trainer.max_steps
+  future_tokens: true  # stage 1 also predicts the discrete future path, as Alpamayo's stage 1
+  stage1: {lr: 3.0e-3, weight_decay: 0.01, warmup: 50}
+  stage2: {lr: 2.0e-3, weight_decay: 0.0, warmup: 50}
+
+eval:
+  max_windows_per_clip: 12
+  max_windows: null
+  batch_size: 16
+  num_samples: 6
+  num_steps: null  # model.diffusion.num_inference_steps
+  max_new_tokens: 40

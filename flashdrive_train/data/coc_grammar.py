@@ -1,0 +1,191 @@
+"""Chain-of-causation (CoC) text for the synthetic world: a small grammar over the observable scene.
+
+A ``SceneState`` holds only what the four frames and the ego history show at t0 (light colour and
+distance, the lead car's brake lamps and motion, a crossing pedestrian's direction, the road's curve,
+the ego's speed and lane-change manoeuvre) plus the ego's decision that follows from it. The text is
+a deterministic function of that state: one cause clause, "so", one action clause, like Alpamayo's
+template-like CoC. The wording varies only with state (near/far, firm/gentle braking, speed class),
+so a drafter can learn to predict it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+from dataclasses import dataclass
+
+# ---------------------------------------------------------------------------------------------
+# state
+
+
+@dataclass(frozen=True)
+class SceneState:
+    """Discretised, observable scene at one t0. Field values are the words/classes listed below."""
+
+    speed: str = "moderate"  # "stopped" | "slow" | "moderate" | "high"
+    speed_up: bool = False  # below the speed the road allows, nothing ahead holds the ego back
+    # traffic light the ego is approaching ("none" if none within mention range)
+    light: str = "none"  # "none" | "green" | "yellow" | "red"
+    light_near: bool = False
+    light_action: str = "none"  # "stop" | "go" | "wait" | "start" | "none"
+    light_just_changed: bool = False  # the colour changed within the last few frames
+    light_brake_firm: bool = False  # stopping needs more than gentle braking
+    light_far: bool = False  # stopping needs no real braking yet (ease off first)
+    queued: bool = False  # a car sits between the ego and the stop line
+    # the car ahead in the ego's lane
+    lead: str = "none"  # "none" | "braking" | "stopped" | "pulling_away" | "closing" | "following"
+    lead_near: bool = False
+    # a pedestrian at a crosswalk ahead
+    pedestrian: str = "none"  # "none" | "crossing" | "cleared" | "waiting"
+    pedestrian_side: str = "right"  # where it came from ("left" | "right")
+    pedestrian_near: bool = False
+    # road geometry
+    curve: str = "none"  # "none" | "left" | "right"
+    in_curve: bool = False
+    curve_slow: bool = False  # the curve forces the ego to slow down
+    # lane change
+    lane_change: str = "none"  # "none" | "left" | "right"
+    lane_change_started: bool = False  # it starts now (else it is under way)
+    lane_change_pass: bool = True  # to pass a slow car (else to move back)
+
+
+# slot fillers, so COC_WORDS can list everything the grammar emits
+SPEED_WORDS = {"slow": "low", "moderate": "moderate", "high": "high", "stopped": "low"}
+SIDES = ("left", "right")
+COLOURS = ("green", "yellow", "red")
+
+# templates: {slot} names are filled from SLOTS below
+TEMPLATES: dict[str, str] = {
+    # pedestrians
+    "ped_yield_moving": "a pedestrian is crossing from the {side} ahead so slow down and yield until it has crossed",
+    "ped_yield_near": "a pedestrian is crossing from the {side} just ahead so brake and stop until it has crossed",
+    "ped_yield_stopped": "a pedestrian is crossing in front of us so stay stopped and wait until it has crossed",
+    "ped_cleared": "the pedestrian ahead has passed our lane so keep going with care at {speed} speed",
+    "ped_waiting": "a pedestrian is waiting at the crosswalk on the {side} so keep going with care at {speed} speed",
+    # traffic lights
+    "light_prepare": "the traffic light ahead is {colour} so ease off and prepare to stop at the line",
+    "light_stop": "the traffic light ahead is {colour} so slow down and stop before the stop line",
+    "light_stop_near": "the traffic light just ahead is {colour} so brake and stop before the stop line",
+    "light_just_red": "the traffic light ahead just turned red so keep braking and stop before the line",
+    "light_yellow_stop": "the traffic light ahead turns yellow and we can stop in time so brake {firmness} and stop at the line",
+    "light_yellow_go": "the traffic light ahead turns yellow but we are too close to stop so keep going through",
+    "light_red_go": "the traffic light ahead is red but we are already at the line so keep going through",
+    "light_wait": "we are stopped at a red light so stay behind the stop line and wait for green",
+    "light_queue_prepare": "the car ahead is heading for the {colour} light so ease off and prepare to stop behind it",
+    "light_queue_moving": "the car ahead is stopping for the {colour} light so slow down and stop behind it",
+    "light_queue_wait": "we are waiting behind a car at the red light so stay stopped and keep the gap",
+    "light_start": "the traffic light ahead turns green so accelerate and drive through the intersection",
+    "light_start_queue": "the light turns green and the car ahead moves off so accelerate and follow it",
+    "light_green": "the traffic light ahead is green so keep going through the intersection at {speed} speed",
+    # lead car
+    "lead_braking": "the car ahead is braking with its brake lights on so slow down and keep a safe gap",
+    "lead_braking_near": "the car close ahead is braking with its brake lights on so brake firmly and keep a safe gap",
+    "lead_stopped": "the car ahead has stopped so slow down and stop behind it at a safe gap",
+    "lead_stopped_wait": "the car ahead is stopped so we stay stopped behind it until it moves off",
+    "lead_pulling_away": "the car ahead is pulling away so speed up and follow it at a safe gap",
+    "lead_closing": "we are closing in on a slower car ahead so ease off and follow it at a safe gap",
+    "lead_following": "we are following the car ahead at {speed} speed so keep the lane and hold a safe gap",
+    # lane changes
+    "lane_pass_start": "the car ahead is slow and the {side} lane is clear so change to the {side} lane to pass it",
+    "lane_pass_progress": "we are changing to the {side} lane to pass the slow car so keep steering {side} and hold speed",
+    "lane_back_start": "the {side} lane is clear so move back into the {side} lane and keep {speed} speed",
+    "lane_back_progress": "we are moving back into the {side} lane so keep steering {side} and hold speed",
+    # road shape
+    "curve_slow": "the road curves {side} ahead so slow down a little and steer {side} to stay in the lane",
+    "curve_keep": "the road curves {side} ahead so steer {side} and keep {speed} speed in the lane",
+    "curve_in": "we are in a {side} curve so keep steering {side} and hold {speed} speed in the lane",
+    # nothing in the way
+    "clear_speed_up": "the road ahead is clear so speed up smoothly and keep the lane",
+    "clear_pull_away": "the road ahead is clear so pull away and speed up smoothly in the lane",
+    "clear_cruise": "the road ahead is clear and straight so keep the lane and hold {speed} speed",
+}
+
+SLOTS: dict[str, tuple[str, ...]] = {
+    "side": SIDES,
+    "speed": tuple(dict.fromkeys(SPEED_WORDS.values())),
+    "colour": COLOURS,
+    "firmness": ("gently", "firmly"),
+}
+
+
+def _words_of(template: str) -> list[str]:
+    return re.sub(r"\{\w+\}", " ", template).split()
+
+
+COC_WORDS: list[str] = sorted(
+    set(itertools.chain.from_iterable(_words_of(t) for t in TEMPLATES.values()))
+    | set(itertools.chain.from_iterable(SLOTS.values()))
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# the grammar
+
+
+def _render(key: str, **slots: str) -> str:
+    return TEMPLATES[key].format(**slots)
+
+
+def coc_template(st: SceneState) -> tuple[str, dict[str, str]]:
+    """The template key and slot values for a state (priority: pedestrian, light, lead, lane
+    change, curve, clear road — the first cause that constrains the ego)."""
+    speed = SPEED_WORDS[st.speed]
+    stopped = st.speed == "stopped"
+    if st.pedestrian == "crossing":
+        if stopped:
+            return "ped_yield_stopped", {}
+        key = "ped_yield_near" if st.pedestrian_near else "ped_yield_moving"
+        return key, {"side": st.pedestrian_side}
+    if st.light in ("yellow", "red") and st.light_action in ("stop", "wait"):
+        if st.queued:
+            if stopped:
+                return "light_queue_wait", {}
+            return ("light_queue_prepare" if st.light_far else "light_queue_moving"), {"colour": st.light}
+        if st.light_action == "wait":
+            return "light_wait", {}
+        if st.light == "yellow":
+            return "light_yellow_stop", {"firmness": "firmly" if st.light_brake_firm else "gently"}
+        if st.light_far:
+            return "light_prepare", {"colour": st.light}
+        if st.light_just_changed:
+            return "light_just_red", {}
+        return ("light_stop_near" if st.light_near else "light_stop"), {"colour": st.light}
+    if st.light in ("yellow", "red") and st.light_action == "go":
+        return ("light_yellow_go" if st.light == "yellow" else "light_red_go"), {}
+    if st.light == "green" and st.light_action == "start":
+        return ("light_start_queue" if st.queued else "light_start"), {}
+    if st.lead == "braking":
+        return ("lead_braking_near" if st.lead_near else "lead_braking"), {}
+    if st.lead == "stopped":
+        return ("lead_stopped_wait" if stopped else "lead_stopped"), {}
+    if st.lane_change != "none":  # a manoeuvre under way outranks following the car it passes
+        phase = "start" if st.lane_change_started else "progress"
+        kind = "pass" if st.lane_change_pass else "back"
+        return f"lane_{kind}_{phase}", {"side": st.lane_change, "speed": speed}
+    if st.lead == "pulling_away":
+        return "lead_pulling_away", {}
+    if st.lead == "closing":
+        return "lead_closing", {}
+    if st.lead == "following":
+        return "lead_following", {"speed": speed}
+    if st.curve != "none":
+        if st.in_curve:
+            return "curve_in", {"side": st.curve, "speed": speed}
+        return ("curve_slow" if st.curve_slow else "curve_keep"), {"side": st.curve, "speed": speed}
+    if st.pedestrian == "cleared":
+        return "ped_cleared", {"speed": speed}
+    if st.pedestrian == "waiting":
+        return "ped_waiting", {"side": st.pedestrian_side, "speed": speed}
+    if st.light == "green":
+        return "light_green", {"speed": speed}
+    if stopped:
+        return "clear_pull_away", {}
+    if st.speed_up:
+        return "clear_speed_up", {}
+    return "clear_cruise", {"speed": speed}
+
+
+def coc_text(st: SceneState) -> str:
+    """The CoC sentence for a scene state (lower case, space separated, no punctuation)."""
+    key, slots = coc_template(st)
+    return _render(key, **slots)

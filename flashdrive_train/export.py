@@ -1,0 +1,74 @@
+"""The export writer and reader shared by every job and the engine (DESIGN §6).
+
+``<run dir>/export`` is a symlink to ``<run dir>/exports/step-NNNNNNN``. A new export is written into
+a temporary folder, renamed into ``exports/``, and only then is the ``export`` link swapped with an
+atomic ``os.replace``, so a job killed at any point leaves the previous export whole and loadable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+from omegaconf import OmegaConf
+
+EXPORT = "export"
+
+
+def git_revision() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def write_export(
+    run_dir: str | Path,
+    write_model: Callable[[Path], None],
+    *,
+    train_config: Any,
+    metadata: dict[str, Any],
+) -> Path:
+    """Write an export: ``write_model(folder)`` puts the model files there (safetensors, config.json,
+    tokenizer); this adds ``train_config.yaml`` (resolved) and ``metadata.json``. Returns the link."""
+    run_dir = Path(run_dir)
+    exports = run_dir / "exports"
+    exports.mkdir(parents=True, exist_ok=True)
+    step = int(metadata.get("step", 0))
+    tmp = exports / f".tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        write_model(tmp)
+        cfg = OmegaConf.to_container(train_config, resolve=True) if OmegaConf.is_config(train_config) else train_config
+        (tmp / "train_config.yaml").write_text(OmegaConf.to_yaml(cfg))
+        meta = {"git_revision": git_revision(), **metadata}
+        (tmp / "metadata.json").write_text(json.dumps(meta, indent=2, default=str))
+        for f in tmp.iterdir():  # durable before it becomes visible
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+        final = exports / f"step-{step:07d}"
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.rename(final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    link_tmp = run_dir / f".{EXPORT}-{uuid.uuid4().hex[:8]}"
+    os.symlink(final.relative_to(run_dir), link_tmp)
+    os.replace(link_tmp, run_dir / EXPORT)
+    return run_dir / EXPORT
+
+
+def read_metadata(export_dir: str | Path) -> dict[str, Any]:
+    path = Path(export_dir) / "metadata.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{export_dir} is not an export of this project: {path} is missing")
+    return json.loads(path.read_text())

@@ -1,0 +1,92 @@
+"""Prefill a prompt and decode the chain of causation until ``<|traj_future_start|>`` is in the cache.
+
+Alpamayo's rules: the ``<i*>`` trajectory tokens are never sampled (ExpertLogitsProcessor), and
+generation stops one token after ``<|traj_future_start|>`` so that token's KV is cached before the
+expert runs (StopAfterEOS). Rows of a batch are right-padded; padding slots stay masked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..model.kv_cache import KVCache
+from ..model.vla import AlpamayoVLA
+
+
+@dataclass
+class Decoded:
+    coc: list[list[int]]  # generated CoC ids per row, without <|cot_end|> / <|traj_future_start|>
+    cache: KVCache  # prompt + generated tokens, <|traj_future_start|> included
+    visible: Tensor  # [B, S] bool: real slots through <|traj_future_start|> (what the expert reads)
+    traj_future_start: Tensor  # [B] slot of <|traj_future_start|>
+
+
+def _pick(logits: Tensor, temperature: float, top_p: float, generator: torch.Generator | None) -> Tensor:
+    if temperature <= 0:
+        return logits.argmax(-1)
+    probs = torch.softmax(logits.float() / temperature, -1)
+    sorted_p, idx = probs.sort(-1, descending=True)
+    keep = sorted_p.cumsum(-1) - sorted_p < top_p  # smallest set whose mass reaches top_p
+    sorted_p = sorted_p * keep
+    choice = torch.multinomial(sorted_p / sorted_p.sum(-1, keepdim=True), 1, generator=generator)
+    return idx.gather(-1, choice).squeeze(-1)
+
+
+@torch.no_grad()
+def decode_coc(
+    model: AlpamayoVLA,
+    input_ids: Tensor,
+    attention_mask: Tensor,
+    pixel_values: Tensor,
+    image_grid_thw: Tensor,
+    *,
+    max_new_tokens: int = 64,
+    temperature: float = 0.0,
+    top_p: float = 1.0,
+    generator: torch.Generator | None = None,
+    cache: KVCache | None = None,
+) -> Decoded:
+    """Prefill prompts ending at ``<|cot_start|>`` and decode each row's CoC (greedy at temperature 0).
+
+    A row that reaches ``max_new_tokens`` without ``<|cot_end|>`` gets ``<|cot_end|>`` and
+    ``<|traj_future_start|>`` appended, so every row ends with the latter in the cache.
+    """
+    ids = model.token_ids
+    cot_end, tfs = ids["cot_end"], ids["traj_future_start"]
+    banned = torch.tensor(list(ids.traj_token_ids), device=input_ids.device)
+    B, T = input_ids.shape
+    cache = cache if cache is not None else KVCache(model.cfg.vlm.text.num_hidden_layers)
+    out = model.vlm(input_ids, pixel_values, image_grid_thw, attention_mask=attention_mask, cache=cache)
+    last = attention_mask.long().sum(1) - 1
+    logits = out.logits[torch.arange(B), last]
+    mask = attention_mask.bool()
+    coc: list[list[int]] = [[] for _ in range(B)]
+    state = torch.zeros(B, dtype=torch.long, device=input_ids.device)  # 0 CoC, 1 need tfs, 2 done
+    tfs_slot = torch.full((B,), -1, dtype=torch.long, device=input_ids.device)
+    for step in range(max_new_tokens + 2):
+        logits[:, banned] = float("-inf")
+        nxt = _pick(logits, temperature, top_p, generator)
+        force_end = (state == 0) & (step >= max_new_tokens)
+        nxt = torch.where(force_end, torch.full_like(nxt, cot_end), nxt)
+        nxt = torch.where(state == 1, torch.full_like(nxt, tfs), nxt)  # after <|cot_end|> comes tfs
+        active = state < 2
+        for b in torch.nonzero(active & (state == 0) & (nxt != cot_end)).flatten().tolist():
+            coc[b].append(int(nxt[b]))
+        slot = cache.length
+        tfs_slot = torch.where(active & (nxt == tfs), torch.full_like(tfs_slot, slot), tfs_slot)
+        mask = torch.cat([mask, active[:, None]], 1)
+        state = torch.where(active & (nxt == tfs), torch.full_like(state, 2), state)
+        state = torch.where((state == 0) & (nxt == cot_end), torch.ones_like(state), state)
+        if not bool(active.any()):
+            mask = mask[:, :-1]
+            break
+        step_ids = torch.where(active, nxt, torch.zeros_like(nxt))[:, None]
+        logits = model.vlm(step_ids, attention_mask=mask, cache=cache).logits[:, -1]
+        if bool((state == 2).all()):
+            break
+    slots = torch.arange(cache.length, device=input_ids.device)
+    visible = mask[:, : cache.length] & (slots[None] <= tfs_slot[:, None])
+    return Decoded(coc, cache, visible, tfs_slot)

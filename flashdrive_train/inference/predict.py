@@ -1,0 +1,57 @@
+"""Full (non-streaming) prediction for a batch of windows: decode the CoC, then sample trajectories."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+
+from ..data.batch import BatchBuilder
+from ..data.windows import Window
+from ..model.vla import AlpamayoVLA, action_positions
+from .decode import decode_coc
+
+
+@dataclass
+class Prediction:
+    xyz: torch.Tensor  # [B, K, 64, 3] ego frame at t0
+    coc: list[list[int]]  # generated CoC ids per row
+    reference_coc: list[list[int]]  # the world's CoC ids per row
+    fut_xyz: torch.Tensor  # [B, 64, 3] ground truth
+    clip_ids: list[str]
+
+
+@torch.no_grad()
+def predict(
+    model: AlpamayoVLA,
+    builder: BatchBuilder,
+    windows: Sequence[Window],
+    *,
+    num_samples: int = 6,
+    num_steps: int | None = None,
+    max_new_tokens: int = 48,
+    temperature: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> Prediction:
+    """One VLM rollout per window (greedy CoC by default), then ``num_samples`` flow-matching draws."""
+    device = next(model.parameters()).device
+    batch = builder(windows, with_coc=False).to(device)
+    dec = decode_coc(
+        model, batch.input_ids, batch.attention_mask, batch.pixel_values, batch.image_grid_thw,
+        max_new_tokens=max_new_tokens, temperature=temperature, generator=generator,
+    )  # fmt: skip
+    pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
+    samples = []
+    for _ in range(num_samples):
+        noise = torch.randn(len(windows), model.n_waypoints, 2, generator=generator, device=device)
+        actions = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise)
+        xyz, _ = model.action_space.action_to_traj(actions, batch.hist_xyz, batch.hist_rot)
+        samples.append(xyz)
+    return Prediction(
+        xyz=torch.stack(samples, 1),
+        coc=dec.coc,
+        reference_coc=[builder.coc_ids(w.coc) for w in windows],
+        fut_xyz=batch.fut_xyz,
+        clip_ids=[w.clip_id for w in windows],
+    )

@@ -1,0 +1,213 @@
+"""``sft``: Alpamayo's two supervised stages on the tiny stand-in, in one Lightning run.
+
+Stage 1 (the first ``sft.stage1_fraction`` of ``trainer.max_steps``) trains the VLM with
+cross-entropy on the assistant turn: the CoC, ``<|cot_end|>``, ``<|traj_future_start|>`` and the
+discrete future path (64 x (acceleration, curvature) ``<i*>`` tokens + ``<|traj_future_end|>``).
+Stage 2 freezes the VLM (eval mode, no grad) and trains the expert and its projections with the
+flow-matching loss over the VLM's KV cache of the prompt through ``<|traj_future_start|>``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+from omegaconf import DictConfig
+from rich.console import Console
+from rich.table import Table
+
+from ..data.batch import IGNORE, BatchBuilder, VLABatch
+from ..data.synthetic import COC_WORDS
+from ..export import write_export
+from ..inference.predict import predict
+from ..metrics import mean_of_clip_means, min_ade, token_accuracy
+from ..model.checkpoint import save_vla
+from ..model.kv_cache import KVCache
+from ..model.tokens import add_alpamayo_tokens, prompt_words, word_tokenizer
+from ..model.vla import AlpamayoVLA, action_positions
+from .common import start, to_plain, vla_config
+from .training import (
+    DrivingDataModule,
+    build_trainer,
+    ensure_prepared,
+    finish_loggers,
+    step_generator,
+    warmup_cosine,
+)
+
+log = logging.getLogger(__name__)
+
+
+def expert_parameters(model: AlpamayoVLA) -> list[torch.nn.Parameter]:
+    return [*model.expert.parameters(), *model.action_in_proj.parameters(), *model.action_out_proj.parameters()]
+
+
+def vlm_cache(model: AlpamayoVLA, batch: VLABatch) -> tuple[KVCache, torch.Tensor, torch.Tensor]:
+    """The frozen VLM's cache of each prompt through <|traj_future_start|>, the action positions and
+    the cache slots the expert may read."""
+    T = int(batch.traj_future_start.max()) + 1  # nothing after tfs is read: skip computing it
+    cache = KVCache(model.cfg.vlm.text.num_hidden_layers)
+    with torch.no_grad():
+        model.vlm(batch.input_ids[:, :T], batch.pixel_values, batch.image_grid_thw,
+                  attention_mask=batch.attention_mask[:, :T], cache=cache)  # fmt: skip
+    pos = action_positions(cache.positions, batch.traj_future_start, model.n_waypoints)
+    return cache, pos, batch.prefix_visible[:, :T]
+
+
+class SFTModule(L.LightningModule):
+    def __init__(self, model: AlpamayoVLA, sft: dict[str, Any], total_steps: int, seed: int):
+        super().__init__()
+        self.model, self.sft, self.seed = model, sft, seed
+        self.total_steps = total_steps
+        self.stage1_steps = int(round(sft["stage1_fraction"] * total_steps))
+
+    @property
+    def stage(self) -> int:
+        return 1 if self.global_step < self.stage1_steps else 2
+
+    def train(self, mode: bool = True) -> "SFTModule":
+        super().train(mode)
+        if self.stage == 2:  # Lightning calls train() every epoch: the frozen VLM stays in eval
+            self.model.vlm.eval()
+        return self
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        frozen = self.stage == 2
+        self.model.vlm.requires_grad_(not frozen)
+        if frozen:
+            self.model.vlm.eval()
+
+    def training_step(self, batch: VLABatch, batch_idx: int) -> torch.Tensor:
+        if self.stage == 1:
+            logits = self.model.vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw,
+                                    attention_mask=batch.attention_mask).logits  # fmt: skip
+            loss = F.cross_entropy(logits[:, :-1].flatten(0, 1).float(), batch.labels[:, 1:].flatten(), ignore_index=IGNORE)
+            self.log("train/ce", loss, prog_bar=True)
+        else:
+            cache, pos, visible = vlm_cache(self.model, batch)
+            g = step_generator(self.seed, self.global_step, batch.actions.device)
+            noise = torch.randn(batch.actions.shape, generator=g, device=batch.actions.device)
+            t = self.model.flow.sample_t(batch.actions.shape[0], generator=g, device=batch.actions.device)
+            loss = self.model.flow_matching_loss(batch.actions, cache, pos, visible, noise=noise, t=t)
+            self.log("train/flow", loss, prog_bar=True)
+        self.log("train/stage", float(self.stage))
+        return loss
+
+    def configure_optimizers(self):
+        s1, s2 = self.sft["stage1"], self.sft["stage2"]
+        opt = torch.optim.AdamW(
+            [
+                {"params": list(self.model.vlm.parameters()), "lr": s1["lr"], "weight_decay": s1["weight_decay"]},
+                {"params": expert_parameters(self.model), "lr": s2["lr"], "weight_decay": s2["weight_decay"]},
+            ],
+            betas=(0.9, 0.95),
+        )
+        n1, n2 = self.stage1_steps, self.total_steps - self.stage1_steps
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt,
+            [
+                lambda step: warmup_cosine(step, 0, n1, s1["warmup"]),
+                lambda step: warmup_cosine(step, n1, n2, s2["warmup"]),
+            ],
+        )
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def constant_velocity(batch: VLABatch) -> torch.Tensor:
+    """The baseline: extrapolate the velocity of the last history step over the 64 future steps."""
+    v = batch.hist_xyz[:, -1] - batch.hist_xyz[:, -2]  # per 0.1 s, ego frame at t0
+    k = torch.arange(1, batch.fut_xyz.shape[1] + 1, dtype=v.dtype)
+    return batch.hist_xyz[:, -1:, :] + k[None, :, None] * v[:, None, :]
+
+
+@torch.no_grad()
+def evaluate(model: AlpamayoVLA, builder: BatchBuilder, windows, eval_cfg: dict[str, Any], seed: int) -> dict[str, float]:
+    """minADE_1 / minADE_6 at 6.4 s (mean of per-clip means), the constant-velocity baseline on the
+    same windows, and greedy CoC exact-token accuracy."""
+    model.eval()
+    g = torch.Generator().manual_seed(seed)
+    m1, mk, cv, clips, coc_pred, coc_ref = [], [], [], [], [], []
+    bs = eval_cfg["batch_size"]
+    for i in range(0, len(windows), bs):
+        chunk = windows[i : i + bs]
+        p = predict(model, builder, chunk, num_samples=eval_cfg["num_samples"], num_steps=eval_cfg.get("num_steps"),
+                    max_new_tokens=eval_cfg["max_new_tokens"], generator=g)  # fmt: skip
+        best, first = min_ade(p.xyz, p.fut_xyz)
+        batch = builder(chunk)
+        cv_ade = torch.linalg.vector_norm((constant_velocity(batch) - batch.fut_xyz)[..., :2], dim=-1).mean(-1)
+        mk += best.tolist()
+        m1 += first.tolist()
+        cv += cv_ade.tolist()
+        clips += p.clip_ids
+        coc_pred += p.coc
+        coc_ref += p.reference_coc
+    k = eval_cfg["num_samples"]
+    return {
+        "minade_1": mean_of_clip_means(m1, clips),
+        f"minade_{k}": mean_of_clip_means(mk, clips),
+        "cv_ade": mean_of_clip_means(cv, clips),
+        "coc_token_accuracy": token_accuracy(coc_pred, coc_ref),
+        "windows": len(windows),
+        "clips": len(set(clips)),
+    }
+
+
+def build_tokenizer(model_cfg):
+    return add_alpamayo_tokens(word_tokenizer(prompt_words() + COC_WORDS, model_cfg.tokens.base_vocab_size), model_cfg.tokens)
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    out = start(cfg)
+    L.seed_everything(cfg.seed, workers=True)
+    model_cfg = vla_config(cfg)
+    prepared_dir, prep = ensure_prepared(cfg, model_cfg)
+    tokenizer = build_tokenizer(model_cfg)
+    model = AlpamayoVLA(model_cfg)
+    sft = to_plain(cfg.sft)
+    builder = BatchBuilder(model, tokenizer, future_tokens=sft["future_tokens"])
+    data = to_plain(cfg.data)
+    dm = DrivingDataModule(
+        prepared_dir, model_cfg, lambda items: builder([w[0] for w in items]),
+        batch_size=data["batch_size"], per_clip_cap=data.get("per_clip_cap"), val_fraction=data["val_fraction"],
+        seed=cfg.seed, num_workers=data["num_workers"],
+    )  # fmt: skip
+    trainer = build_trainer(cfg)
+    total = trainer.max_steps if trainer.max_steps > 0 else 1
+    module = SFTModule(model, sft, total, cfg.seed)
+    try:
+        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+        eval_cfg = to_plain(cfg.eval)
+        windows = dm.eval_windows(eval_cfg["max_windows_per_clip"])[: eval_cfg.get("max_windows")]
+        metrics = evaluate(model, builder, windows, eval_cfg, cfg.seed)
+        result = {**metrics, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
+        _report(result, out)
+        if trainer.is_global_zero:
+            result["export"] = str(
+                write_export(
+                    out,
+                    lambda d: (save_vla(model, d), tokenizer.save(str(d / "tokenizer.json"))),
+                    train_config=cfg,
+                    metadata={"job": "sft", "step": trainer.global_step, "parent_checkpoint": None,
+                              "data_fingerprint": prep["fingerprint"], "eval": metrics},
+                )  # fmt: skip
+            )
+    finally:
+        finish_loggers(trainer)
+    (out / "result.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def _report(result: dict[str, Any], out: Path) -> None:
+    table = Table(title="sft: held-out evaluation (mean of per-clip means)")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k in ("minade_1", "minade_6", "cv_ade", "coc_token_accuracy", "windows", "clips"):
+        if k in result:
+            v = result[k]
+            table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
+    Console().print(table)

@@ -1,0 +1,38 @@
+"""Metrics of DESIGN §7: ADE over xy at 6.4 s, minADE_K, per-clip aggregation, CoC token accuracy."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Sequence
+
+import numpy as np
+import torch
+
+
+def ade(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean over waypoints of the xy L2 error: pred [..., T, >=2], gt broadcastable -> [...]."""
+    return torch.linalg.vector_norm(pred[..., :2] - gt[..., :2], dim=-1).mean(-1)
+
+
+def min_ade(pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """pred [B, K, T, 3] (K samples of one run), gt [B, T, 3] -> (minADE_K [B], ADE of sample 0 [B])."""
+    per_sample = ade(pred, gt[:, None])
+    return per_sample.min(1).values, per_sample[:, 0]
+
+
+def mean_of_clip_means(values: Sequence[float], clip_ids: Sequence[str]) -> float:
+    """Average per clip first, then over clips, so long clips do not dominate (how we report)."""
+    by_clip: dict[str, list[float]] = defaultdict(list)
+    for v, c in zip(values, clip_ids):
+        by_clip[c].append(float(v))
+    return float(np.mean([np.mean(v) for v in by_clip.values()])) if by_clip else float("nan")
+
+
+def token_accuracy(pred: Sequence[Sequence[int]], ref: Sequence[Sequence[int]]) -> float:
+    """Exact-token accuracy of generated against reference CoC: position-wise matches over reference
+    tokens (a missing or extra token counts against it), pooled over rows."""
+    hits = total = 0
+    for p, r in zip(pred, ref):
+        hits += sum(int(a == b) for a, b in zip(p, r))
+        total += max(len(r), len(p))
+    return hits / total if total else float("nan")

@@ -1,0 +1,108 @@
+"""sft on CPU: both stages learn, stage 2 leaves the VLM untouched, exports reload, resume is exact."""
+
+import csv
+
+import lightning as L
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from flashdrive_train.data.batch import BatchBuilder
+from flashdrive_train.jobs import sft
+from flashdrive_train.jobs.common import vla_config
+from flashdrive_train.jobs.training import DrivingDataModule, ensure_prepared
+from flashdrive_train.model import load_vla
+from flashdrive_train.model.vla import AlpamayoVLA
+from flashdrive_train.paths import CONF_DIR
+
+
+def compose_sft(tmp_path, *overrides):
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose(
+            "sft",
+            overrides=[
+                f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/run", f"paths.cache_dir={tmp_path}/cache",
+                "logger=csv", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2",
+                "trainer.log_every_n_steps=1", "callbacks.model_checkpoint.every_n_train_steps=2",
+                "eval.max_windows=2", "eval.num_samples=2", "eval.max_new_tokens=6", "eval.batch_size=2",
+                *overrides,
+            ],
+        )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def prepared(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sft")
+    cfg = compose_sft(tmp)
+    model_cfg = vla_config(cfg)
+    path, _ = ensure_prepared(cfg, model_cfg)
+    return tmp, cfg, model_cfg, path
+
+
+class Recorder(L.Callback):
+    def __init__(self, boundary: int):
+        self.boundary, self.losses, self.vlm, self.expert = boundary, {}, None, None
+
+    def on_train_batch_start(self, trainer, module, batch, idx):
+        if trainer.global_step == self.boundary:
+            self.vlm = {k: v.clone() for k, v in module.model.vlm.state_dict().items()}
+            self.expert = {k: v.clone() for k, v in module.model.expert.state_dict().items()}
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, idx):
+        self.losses[trainer.global_step] = float(outputs["loss"])
+
+
+def test_stages_learn_and_stage2_freezes_vlm(prepared):
+    tmp, cfg, model_cfg, path = prepared
+    torch.manual_seed(0)
+    model = AlpamayoVLA(model_cfg)
+    builder = BatchBuilder(model, sft.build_tokenizer(model_cfg), future_tokens=True)
+    dm = DrivingDataModule(path, model_cfg, lambda items: builder([w[0] for w in items]), batch_size=2,
+                           val_fraction=0.0, per_clip_cap=2)  # fmt: skip
+    total = 24
+    opts = {"stage1_fraction": 0.5, "stage1": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
+            "stage2": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2}}  # fmt: skip
+    module = sft.SFTModule(model, opts, total, seed=0)
+    rec = Recorder(boundary=module.stage1_steps)
+    trainer = L.Trainer(max_steps=total, callbacks=[rec], logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, use_distributed_sampler=False)  # fmt: skip
+    trainer.fit(module, datamodule=dm)
+    ce = [rec.losses[s] for s in range(1, 13)]
+    flow = [rec.losses[s] for s in range(13, 25)]
+    assert sum(ce[-3:]) / 3 < 0.7 * sum(ce[:3]) / 3, ce  # stage 1 cross-entropy drops
+    assert sum(flow[-4:]) / 4 < sum(flow[:4]) / 4, flow  # stage 2 flow-matching loss drops
+    for k, v in model.vlm.state_dict().items():
+        assert torch.equal(v, rec.vlm[k]), f"stage 2 changed VLM tensor {k}"
+    assert any(not torch.equal(v, rec.expert[k]) for k, v in model.expert.state_dict().items())
+    assert not model.vlm.training  # a train() call in stage 2 kept the frozen VLM in eval
+
+
+def _losses(run_dir):
+    with open(run_dir / "csv" / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    out = {}
+    for r in rows:
+        for key in ("train/ce", "train/flow"):
+            if r.get(key):
+                out[int(r["step"])] = float(r[key])
+    return out
+
+
+def test_run_exports_and_resumes_exactly(prepared):
+    tmp, _, _, _ = prepared
+    cfg = compose_sft(tmp, "trainer.max_steps=6", f"paths.output_dir={tmp}/a")
+    result = sft.run(cfg)
+    assert result["step"] == 6 and set(result) >= {"minade_1", "minade_2", "cv_ade", "coc_token_accuracy"}
+    # the export reloads through load_vla and equals the trained weights in the last checkpoint
+    exported = load_vla(tmp / "a" / "export")
+    ckpt = torch.load(tmp / "a" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    trained = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
+    for k, v in exported.state_dict().items():
+        assert torch.equal(v, trained[k]), k
+    assert (tmp / "a" / "export" / "tokenizer.json").is_file()
+    # resume from the step-4 checkpoint: the step count continues and the losses repeat
+    resumed = compose_sft(tmp, "trainer.max_steps=6", f"paths.output_dir={tmp}/b",
+                          f"ckpt_path={tmp}/a/checkpoints/step0000004.ckpt")  # fmt: skip
+    assert sft.run(resumed)["step"] == 6
+    a, b = _losses(tmp / "a"), _losses(tmp / "b")
+    assert sorted(b) == [4, 5] and all(abs(a[s] - b[s]) < 1e-6 for s in b), (a, b)
