@@ -24,6 +24,7 @@ trainer:
 sft:
   stage1_fraction: 0.5  # stage 1 = the first half of trainer.max_steps
   future_tokens: true  # stage 1 also predicts the discrete future path, as Alpamayo's stage 1
+  future_loss_weight: 1.0  # stage-1 loss = CE(CoC span) + w * CE(future path), each a per-token mean
   stage1: {lr: 3.0e-3, weight_decay: 0.01, warmup: 50}
   stage2: {lr: 2.0e-3, weight_decay: 0.0, warmup: 50}
 

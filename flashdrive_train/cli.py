@@ -74,10 +74,12 @@ def check_overrides(job: str, overrides: list[str]) -> None:
             raise SystemExit(f"flashdrive_train {job}: {err}") from None
     for override in overrides:
         key = _plain_key(override)
-        if key is None or OmegaConf.select(cfg, key, throw_on_missing=False, default="__absent__") != "__absent__":
+        if key is None:
             continue
         parent, _, leaf = key.rpartition(".")
-        node = OmegaConf.select(cfg, parent) if parent else cfg
+        node = OmegaConf.select(cfg, parent, throw_on_missing=False) if parent else cfg
+        if OmegaConf.is_dict(node) and leaf in node.keys():  # keys(): `in` is False for a "???" value
+            continue
         if node is None or not OmegaConf.is_dict(node):  # the parent itself is wrong: list the top
             node, parent, leaf = cfg, "", key.split(".", 1)[0]
         valid = sorted(str(k) for k in node.keys())

@@ -96,3 +96,19 @@ def test_sft_fast_dev_run(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "run" / "export" / "model.safetensors").is_file()
     assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "result.json").is_file()
+
+
+def test_prepare_physical_ai_av_from_cli(tmp_path):
+    """The documented command on a local copy in the dataset's own layout (written by this repo)."""
+    from flashdrive_train.data.physical_ai_av import write_dataset
+    from flashdrive_train.data.synthetic import SyntheticWorldConfig, generate_clip
+
+    world = SyntheticWorldConfig(duration_s=9.0)
+    write_dataset([generate_clip(s, world) for s in (1, 2)], tmp_path / "pav")
+    r = cli("prepare", "data=physical_ai_av", f"data.root={tmp_path / 'pav'}", "data.prepare_workers=0",
+            f"data.prepared_dir={tmp_path / 'prep'}", f"hydra.run.dir={tmp_path / 'run'}")  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((tmp_path / "prep" / "summary.json").read_text())
+    assert summary["kept"] == 2 and summary["skipped"] == {}
+    missing = cli("prepare", "data=physical_ai_av", f"hydra.run.dir={tmp_path / 'run2'}")
+    assert missing.returncode != 0 and "data.root" in missing.stderr

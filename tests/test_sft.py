@@ -60,7 +60,7 @@ def test_stages_learn_and_stage2_freezes_vlm(prepared):
     dm = DrivingDataModule(path, model_cfg, lambda items: builder([w[0] for w in items]), batch_size=2,
                            val_fraction=0.0, per_clip_cap=2)  # fmt: skip
     total = 24
-    opts = {"stage1_fraction": 0.5, "stage1": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
+    opts = {"stage1_fraction": 0.5, "future_loss_weight": 1.0, "stage1": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
             "stage2": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2}}  # fmt: skip
     module = sft.SFTModule(model, opts, total, seed=0)
     rec = Recorder(boundary=module.stage1_steps)
@@ -69,7 +69,7 @@ def test_stages_learn_and_stage2_freezes_vlm(prepared):
     trainer.fit(module, datamodule=dm)
     ce = [rec.losses[s] for s in range(1, 13)]
     flow = [rec.losses[s] for s in range(13, 25)]
-    assert sum(ce[-3:]) / 3 < 0.7 * sum(ce[:3]) / 3, ce  # stage 1 cross-entropy drops
+    assert sum(ce[-3:]) / 3 < 0.8 * sum(ce[:3]) / 3, ce  # stage 1 cross-entropy drops
     assert sum(flow[-4:]) / 4 < sum(flow[:4]) / 4, flow  # stage 2 flow-matching loss drops
     for k, v in model.vlm.state_dict().items():
         assert torch.equal(v, rec.vlm[k]), f"stage 2 changed VLM tensor {k}"

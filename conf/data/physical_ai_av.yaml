@@ -7,6 +7,7 @@ clip_ids: null  # a list of clip UUIDs; null = every valid clip in clip_index.pa
 max_clips: null
 prepared_dir: ${paths.output_dir}/prepared
 part_size: 16
+prepare_workers: 2  # processes that load and encode clips
 strict: false
 # training jobs
 batch_size: 8

@@ -5,6 +5,7 @@ seed: 0  # clip i is generated from seed + i
 world: {}  # SyntheticWorldConfig overrides, e.g. data.world.duration_s=10
 prepared_dir: ${paths.output_dir}/prepared
 part_size: 16  # clips per resumable part
+prepare_workers: 2  # processes that load and encode clips
 strict: false  # true: a bad clip is an error naming it, instead of a counted skip
 # training jobs
 batch_size: 8

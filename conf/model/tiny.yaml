@@ -43,6 +43,12 @@ action_in_proj:
 action_space:
   n_waypoints: 64
   dt: 0.1
+  # z-scoring statistics of the synthetic world (scripts/action_stats.py --clips 64);
+  # Alpamayo's real-data values (alpamayo_r1.yaml) leave its curvature at a third of unit scale
+  accel_mean: -0.2806
+  accel_std: 1.1636
+  curvature_mean: -0.000185
+  curvature_std: 0.007895
 diffusion:
   num_inference_steps: 10
 tokens:

@@ -147,6 +147,7 @@ def prepare(
     part_size: int = 16,
     strict: bool = False,
     progress: bool = True,
+    num_workers: int = 0,
 ) -> PrepareSummary:
     """Prepare every clip of ``source`` into ``out_dir/dataset``; reuse what an identical run left."""
     out = Path(out_dir)
@@ -182,13 +183,13 @@ def prepare(
                 advance(len(chunk))
                 continue
             rows, part_skipped = [], {}
-            for clip_id in chunk:
-                try:
-                    rows.append(clip_to_row(source.load(clip_id), cameras, size, spec))
-                except ClipError as err:
+            for clip_id, result in _rows(source, chunk, cameras, size, spec, num_workers):
+                if isinstance(result, ClipError):
                     if strict:
-                        raise ClipError(err.clip_id, err.reason, f"{err.detail} (data.strict=true)") from err
-                    part_skipped[clip_id] = err.reason
+                        raise ClipError(result.clip_id, result.reason, f"{result.detail} (data.strict=true)") from result
+                    part_skipped[clip_id] = result.reason
+                else:
+                    rows.append(result)
                 advance(1)
             ds = datasets.Dataset.from_list(rows, features=features(len(cameras))) if rows else None
             _atomic_save(ds, dest, {"fingerprint": part_fp, "skipped": part_skipped, "kept": len(rows)})
@@ -214,6 +215,26 @@ def prepare(
     )
     summary_path.write_text(json.dumps({**summary.to_dict(), "config_fingerprint": config_fp}, indent=2))
     return summary
+
+
+def _load_row(args: tuple) -> Any:
+    source, clip_id, cameras, size, spec = args
+    try:
+        return clip_to_row(source.load(clip_id), cameras, size, spec)
+    except ClipError as err:
+        return err
+
+
+def _rows(source: ClipSource, ids: Sequence[str], cameras, size, spec, num_workers: int):
+    """(clip_id, row or ClipError) in order; loading and encoding in ``num_workers`` processes."""
+    jobs = [(source, clip_id, cameras, size, spec) for clip_id in ids]
+    if num_workers <= 1:
+        yield from zip(ids, map(_load_row, jobs))
+        return
+    import multiprocessing as mp
+
+    with mp.get_context("fork").Pool(num_workers) as pool:  # rendering is numpy: fork is safe and cheap
+        yield from zip(ids, pool.imap(_load_row, jobs))
 
 
 class _progress:

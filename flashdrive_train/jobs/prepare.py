@@ -18,7 +18,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     model_cfg = vla_config(cfg)
     data = to_plain(cfg.data)
     source = make_source(data, model_cfg.window.cameras)
-    summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"])
+    summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"],
+                      num_workers=data.get("prepare_workers", 0))  # fmt: skip
     table = Table(title=f"prepared {data['prepared_dir']}")
     table.add_column("")
     table.add_column("", justify="right")

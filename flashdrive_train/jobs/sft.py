@@ -59,6 +59,19 @@ def vlm_cache(model: AlpamayoVLA, batch: VLABatch) -> tuple[KVCache, torch.Tenso
     return cache, pos, batch.prefix_visible[:, :T]
 
 
+def assistant_ce(logits: torch.Tensor, batch: VLABatch) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Next-token cross-entropy over the CoC span (through <|traj_future_start|>) and, when present,
+    over the discrete future path after it."""
+    labels = batch.labels[:, 1:]
+    pos = torch.arange(1, batch.labels.shape[1], device=labels.device)[None]
+    per_tok = F.cross_entropy(logits[:, :-1].transpose(1, 2).float(), labels, ignore_index=IGNORE, reduction="none")
+    supervised = labels != IGNORE
+    coc = supervised & (pos <= batch.traj_future_start[:, None])
+    fut = supervised & ~coc
+    ce_coc = per_tok[coc].mean()
+    return ce_coc, (per_tok[fut].mean() if bool(fut.any()) else None)
+
+
 class SFTModule(L.LightningModule):
     def __init__(self, model: AlpamayoVLA, sft: dict[str, Any], total_steps: int, seed: int):
         super().__init__()
@@ -86,8 +99,14 @@ class SFTModule(L.LightningModule):
         if self.stage == 1:
             logits = self.model.vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw,
                                     attention_mask=batch.attention_mask).logits  # fmt: skip
-            loss = F.cross_entropy(logits[:, :-1].flatten(0, 1).float(), batch.labels[:, 1:].flatten(), ignore_index=IGNORE)
+            ce_coc, ce_future = assistant_ce(logits, batch)
+            # each part a mean over its own tokens: the ~20 CoC tokens would otherwise drown among
+            # the 129 discrete future tokens
+            loss = ce_coc + (self.sft["future_loss_weight"] * ce_future if ce_future is not None else 0.0)
             self.log("train/ce", loss, prog_bar=True)
+            self.log("train/ce_coc", ce_coc)
+            if ce_future is not None:
+                self.log("train/ce_future", ce_future)
         else:
             cache, pos, visible = vlm_cache(self.model, batch)
             g = step_generator(self.seed, self.global_step, batch.actions.device)

@@ -27,7 +27,8 @@ def ensure_prepared(cfg: DictConfig, model_cfg: VLAConfig) -> tuple[Path, dict[s
     """Prepare ``cfg.data`` into ``data.prepared_dir`` unless an identical prepare already did."""
     data = to_plain(cfg.data)
     source = make_source(data, model_cfg.window.cameras)
-    summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"])
+    summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"],
+                      num_workers=data.get("prepare_workers", 0))  # fmt: skip
     return Path(data["prepared_dir"]), summary.to_dict()
 
 
