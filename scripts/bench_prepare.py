@@ -14,12 +14,10 @@ import argparse
 import tempfile
 import time
 
-import numpy as np
-
 from flashdrive_train.data.prepare import PreparedClips, load_prepared, prepare
 from flashdrive_train.data.sources import SyntheticSource
 from flashdrive_train.data.windows import WindowSpec, cut_window, valid_t0_indices
-from flashdrive_train.model.image_processing import preprocess_images
+from flashdrive_train.model.image_processing import num_image_tokens, preprocess_images
 from flashdrive_train.model.presets import load_preset
 
 AUTHORS_WINDOWS = 120  # windows per clip in the authors' dumps
@@ -38,22 +36,23 @@ def main() -> None:
     ap.add_argument("--clips", type=int, default=8)
     ap.add_argument("--model", default="tiny")
     ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--workers", type=int, default=0, help="prepare processes (0: in this process)")
     args = ap.parse_args()
     cfg = load_preset(args.model)
     source = SyntheticSource(args.clips, args.seed)
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
-        summary = prepare(source, tmp, cfg, progress=False)
+        summary = prepare(source, tmp, cfg, progress=False, num_workers=args.workers)
         seconds = time.perf_counter() - t
         clips = PreparedClips(load_prepared(tmp)[0])
         spec = WindowSpec.from_config(cfg.window)
-        tokens_per_image = int(np.prod(preprocess_images(np.zeros((1, cfg.window.image_height, cfg.window.image_width, 3), np.uint8), cfg.image, cfg.vlm.vision)[1][0])) // cfg.vlm.vision.spatial_merge_size**2
+        tokens_per_image = num_image_tokens(cfg.window.image_height, cfg.window.image_width, cfg.image, cfg.vlm.vision)
         prompt_tokens = 16 * (tokens_per_image + 2) + 50 + 40  # images, history block, text (approx.)
         w = cut_window(clips.row(0), valid_t0_indices(clips.num_poses[0], spec)[0], spec)
         authors = AUTHORS_WINDOWS * per_window_bytes(w, cfg, prompt_tokens)
     ours = summary.bytes_on_disk / summary.kept
     print(f"model={args.model} clips={summary.kept} frames={cfg.window.image_height}x{cfg.window.image_width}")
-    print(f"prepare throughput: {summary.kept / seconds:.2f} clips/s ({seconds:.1f} s total)")
+    print(f"prepare throughput: {summary.kept / seconds:.2f} clips/s ({seconds:.1f} s total, workers={args.workers})")
     print(f"stored per clip: {ours / 1e6:.2f} MB (frames once, PNG)")
     print(f"authors' per-window layout per clip: {authors / 1e6:.1f} MB ({AUTHORS_WINDOWS} windows, float32 pixel_values)")
     print(f"ratio authors/ours: {authors / ours:.0f}x")

@@ -10,7 +10,8 @@ from hydra import compose, initialize_config_dir
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.jobs import sft
 from flashdrive_train.jobs.common import vla_config
-from flashdrive_train.jobs.training import DrivingDataModule, ensure_prepared
+from flashdrive_train.data.datamodule import DrivingDataModule
+from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import load_vla
 from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR

@@ -22,6 +22,7 @@ from rich.console import Console
 from rich.table import Table
 
 from ..data.batch import IGNORE, BatchBuilder, VLABatch
+from ..data.datamodule import DrivingDataModule
 from ..data.synthetic import COC_WORDS
 from ..export import write_export
 from ..inference.predict import predict
@@ -32,7 +33,6 @@ from ..model.tokens import add_alpamayo_tokens, prompt_words, word_tokenizer
 from ..model.vla import AlpamayoVLA, action_positions
 from .common import start, to_plain, vla_config
 from .training import (
-    DrivingDataModule,
     build_trainer,
     ensure_prepared,
     finish_loggers,

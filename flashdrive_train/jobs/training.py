@@ -4,19 +4,16 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import lightning as L
 import torch
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor
 from omegaconf import DictConfig
-from torch.utils.data import DataLoader, Dataset
 
-from ..data.prepare import PreparedClips, load_prepared, prepare
-from ..data.samplers import RolloutBatchSampler, RolloutSample, eval_windows, held_out_split
+from ..data.prepare import prepare
 from ..data.sources import make_source
-from ..data.windows import Window, WindowSpec, cut_window
 from ..model.config import VLAConfig
 from .common import to_plain
 
@@ -30,89 +27,6 @@ def ensure_prepared(cfg: DictConfig, model_cfg: VLAConfig) -> tuple[Path, dict[s
     summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"],
                       num_workers=data.get("prepare_workers", 0))  # fmt: skip
     return Path(data["prepared_dir"]), summary.to_dict()
-
-
-class RolloutDataset(Dataset):
-    """Map-style over RolloutSample keys: a sample is its L consecutive windows."""
-
-    def __init__(self, clips: PreparedClips, spec: WindowSpec):
-        self.clips, self.spec = clips, spec
-
-    def __getitem__(self, sample: RolloutSample) -> list[Window]:
-        row = self.clips.row(sample.clip_index)
-        return [cut_window(row, i0, self.spec) for i0 in sample.i0s]
-
-    def window(self, clip_index: int, i0: int) -> Window:
-        return cut_window(self.clips.row(clip_index), i0, self.spec)
-
-
-class ResumableLoader(DataLoader):
-    """A DataLoader Lightning can checkpoint mid-epoch: it records how many batches were consumed
-    and, on restore, its batch sampler skips them (exact resume with ``ckpt_path=...``)."""
-
-    def __iter__(self):
-        self._consumed = self.batch_sampler.state_dict()["batches_yielded"]
-        for batch in super().__iter__():
-            self._consumed += 1
-            yield batch
-
-    def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.batch_sampler.state_dict()["epoch"], "batches_yielded": getattr(self, "_consumed", 0)}
-
-    def load_state_dict(self, state: dict[str, int]) -> None:
-        self.batch_sampler.load_state_dict(state)
-
-
-class DrivingDataModule(L.LightningDataModule):
-    """Rollouts of a prepared dataset for training; fixed held-out windows for evaluation."""
-
-    def __init__(
-        self,
-        prepared_dir: str | Path,
-        model_cfg: VLAConfig,
-        collate: Callable[[list[list[Window]]], Any],
-        *,
-        batch_size: int,
-        l_range: tuple[int, int] = (1, 1),
-        per_clip_cap: int | None = None,
-        val_fraction: float = 0.1,
-        seed: int = 0,
-        num_workers: int = 0,
-    ):
-        super().__init__()
-        self.prepared_dir, self.model_cfg, self.collate = Path(prepared_dir), model_cfg, collate
-        self.batch_size, self.l_range, self.per_clip_cap = batch_size, tuple(l_range), per_clip_cap
-        self.val_fraction, self.seed, self.num_workers = val_fraction, seed, num_workers
-        self.spec = WindowSpec.from_config(model_cfg.window)
-        self.dataset: RolloutDataset | None = None
-
-    def setup(self, stage: str | None = None) -> None:
-        if self.dataset is not None:
-            return
-        ds, self.summary = load_prepared(self.prepared_dir, cameras=self.model_cfg.window.cameras)
-        clips = PreparedClips(ds)
-        self.dataset = RolloutDataset(clips, self.spec)
-        self.train_idx, self.val_idx = held_out_split(clips.clip_ids, self.val_fraction, self.seed)
-
-    def train_dataloader(self) -> DataLoader:
-        trainer = self.trainer
-        sampler = RolloutBatchSampler(
-            self.dataset.clips.num_poses, self.spec, self.batch_size, l_range=self.l_range,
-            per_clip_cap=self.per_clip_cap, seed=self.seed,
-            rank=trainer.global_rank if trainer else 0, world_size=trainer.world_size if trainer else 1,
-            clip_indices=self.train_idx,
-        )  # fmt: skip
-        if trainer is not None:
-            sampler.set_epoch(trainer.current_epoch)
-        return ResumableLoader(self.dataset, batch_sampler=sampler, collate_fn=self.collate, num_workers=self.num_workers)
-
-    def eval_windows(self, max_windows_per_clip: int, stride: int = 5) -> list[Window]:
-        self.setup()
-        keys = eval_windows(
-            self.dataset.clips.num_poses, self.spec, stride=stride, max_per_clip=max_windows_per_clip,
-            clip_indices=self.val_idx,
-        )  # fmt: skip
-        return [self.dataset.window(c, i0) for c, i0 in keys]
 
 
 def resolve_precision(trainer_cfg: dict[str, Any]) -> str:
