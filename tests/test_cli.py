@@ -1,6 +1,7 @@
 """The CLI as a user runs it: subprocesses of ``python -m flashdrive_train``."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -8,9 +9,10 @@ from flashdrive_train.cli import JOBS
 from flashdrive_train.paths import RECIPES_DIR
 
 
-def cli(*args, cwd=None):
+def cli(*args, cwd=None, env=None):
     return subprocess.run(
-        [sys.executable, "-m", "flashdrive_train", *args], capture_output=True, text=True, cwd=cwd, timeout=120
+        [sys.executable, "-m", "flashdrive_train", *args], capture_output=True, text=True, cwd=cwd, timeout=180,
+        env=None if env is None else {**os.environ, **env},
     )
 
 
@@ -112,3 +114,13 @@ def test_prepare_physical_ai_av_from_cli(tmp_path):
     assert summary["kept"] == 2 and summary["skipped"] == {}
     missing = cli("prepare", "data=physical_ai_av", f"hydra.run.dir={tmp_path / 'run2'}")
     assert missing.returncode != 0 and "data.root" in missing.stderr
+
+
+def test_wandb_offline(tmp_path):
+    # not debug=fdr: Lightning's fast_dev_run swaps every logger for a dummy
+    r = cli("sft", "logger=wandb", "trainer.max_steps=2", "data.num_clips=3", "+data.world.duration_s=10",
+            "eval.max_windows=2", "eval.num_samples=1", "eval.max_new_tokens=4",
+            f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run", env={"WANDB_MODE": "offline"})  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
