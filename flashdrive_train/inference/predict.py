@@ -19,6 +19,7 @@ class Prediction:
     coc: list[list[int]]  # generated CoC ids per row
     reference_coc: list[list[int]]  # the world's CoC ids per row
     fut_xyz: torch.Tensor  # [B, 64, 3] ground truth
+    hist_xyz: torch.Tensor  # [B, 16, 3]
     clip_ids: list[str]
 
 
@@ -53,5 +54,6 @@ def predict(
         coc=dec.coc,
         reference_coc=[builder.coc_ids(w.coc) for w in windows],
         fut_xyz=batch.fut_xyz,
+        hist_xyz=batch.hist_xyz,
         clip_ids=[w.clip_id for w in windows],
     )

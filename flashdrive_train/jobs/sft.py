@@ -26,7 +26,7 @@ from ..data.datamodule import DrivingDataModule
 from ..data.synthetic import COC_WORDS
 from ..export import write_export
 from ..inference.predict import predict
-from ..metrics import mean_of_clip_means, min_ade, token_accuracy
+from ..metrics import ade, mean_of_clip_means, min_ade, token_accuracy
 from ..model.checkpoint import save_vla
 from ..model.kv_cache import KVCache
 from ..model.tokens import add_alpamayo_tokens, prompt_words, word_tokenizer
@@ -137,11 +137,11 @@ class SFTModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
-def constant_velocity(batch: VLABatch) -> torch.Tensor:
-    """The baseline: extrapolate the velocity of the last history step over the 64 future steps."""
-    v = batch.hist_xyz[:, -1] - batch.hist_xyz[:, -2]  # per 0.1 s, ego frame at t0
-    k = torch.arange(1, batch.fut_xyz.shape[1] + 1, dtype=v.dtype)
-    return batch.hist_xyz[:, -1:, :] + k[None, :, None] * v[:, None, :]
+def constant_velocity(hist_xyz: torch.Tensor, n: int) -> torch.Tensor:
+    """The baseline: extrapolate the velocity of the last history step [B, 16, 3] over n future steps."""
+    v = hist_xyz[:, -1] - hist_xyz[:, -2]  # per 0.1 s, ego frame at t0
+    k = torch.arange(1, n + 1, dtype=v.dtype, device=v.device)
+    return hist_xyz[:, -1:, :] + k[None, :, None] * v[:, None, :]
 
 
 @torch.no_grad()
@@ -157,8 +157,7 @@ def evaluate(model: AlpamayoVLA, builder: BatchBuilder, windows, eval_cfg: dict[
         p = predict(model, builder, chunk, num_samples=eval_cfg["num_samples"], num_steps=eval_cfg.get("num_steps"),
                     max_new_tokens=eval_cfg["max_new_tokens"], generator=g)  # fmt: skip
         best, first = min_ade(p.xyz, p.fut_xyz)
-        batch = builder(chunk)
-        cv_ade = torch.linalg.vector_norm((constant_velocity(batch) - batch.fut_xyz)[..., :2], dim=-1).mean(-1)
+        cv_ade = ade(constant_velocity(p.hist_xyz, p.fut_xyz.shape[1]), p.fut_xyz)
         mk += best.tolist()
         m1 += first.tolist()
         cv += cv_ade.tolist()

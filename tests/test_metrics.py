@@ -1,0 +1,35 @@
+import torch
+
+from flashdrive_train.jobs.sft import constant_velocity
+from flashdrive_train.metrics import ade, mean_of_clip_means, min_ade, token_accuracy
+
+
+def test_ade_is_xy_mean_l2():
+    gt = torch.zeros(1, 4, 3)
+    pred = torch.tensor([[[3.0, 4.0, 100.0]] * 4])  # z is ignored
+    assert ade(pred, gt).item() == 5.0
+
+
+def test_min_ade_picks_best_sample_and_reports_sample0():
+    gt = torch.zeros(2, 3, 3)
+    pred = torch.stack([torch.full((2, 3, 3), 2.0), torch.full((2, 3, 3), 1.0)], 1)  # [B, K=2, T, 3]
+    best, first = min_ade(pred, gt)
+    assert torch.allclose(best, torch.full((2,), 2**0.5)) and torch.allclose(first, torch.full((2,), 8**0.5))
+
+
+def test_mean_of_clip_means_weights_clips_equally():
+    assert mean_of_clip_means([1.0, 1.0, 1.0, 5.0], ["a", "a", "a", "b"]) == 3.0
+
+
+def test_token_accuracy_is_positional():
+    assert token_accuracy([[1, 2, 3]], [[1, 2, 3]]) == 1.0
+    assert token_accuracy([[1, 9, 3]], [[1, 2, 3]]) == 2 / 3
+    assert token_accuracy([[1, 2]], [[1, 2, 3, 4]]) == 0.5  # missing tokens count as wrong
+    assert token_accuracy([[1, 2, 3, 4]], [[1, 2]]) == 0.5  # so do extra ones
+
+
+def test_constant_velocity_is_exact_on_constant_velocity():
+    t = torch.arange(-15, 65, dtype=torch.float32) * 0.1
+    path = torch.stack([12.0 * t, -0.5 * t, torch.zeros_like(t)], -1)[None]
+    cv = constant_velocity(path[:, :16], 64)
+    assert torch.allclose(cv, path[:, 16:], atol=1e-4)
