@@ -19,7 +19,7 @@ data:
   prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
 
 trainer:
-  max_steps: 1200
+  max_steps: 2400
 
 sft:
   stage1_fraction: 0.5  # stage 1 = the first half of trainer.max_steps
@@ -34,4 +34,4 @@ eval:
   batch_size: 16
   num_samples: 6
   num_steps: null  # model.diffusion.num_inference_steps
-  max_new_tokens: 40
+  max_new_tokens: 24  # the longest CoC is 20 words

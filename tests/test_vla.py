@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from flashdrive_train.model.image_processing import preprocess_images
+from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import load_preset
 from flashdrive_train.model.tokens import PromptBuilder, add_alpamayo_tokens, prompt_words, word_tokenizer
@@ -11,8 +12,11 @@ from flashdrive_train.model.vla import AlpamayoVLA, action_positions, expert_att
 
 
 def tiny_vla(seed: int = 0) -> AlpamayoVLA:
+    """A tiny VLA with weights 10x the training init, so wiring effects stand far above rounding."""
     torch.manual_seed(seed)
-    return AlpamayoVLA(load_preset("tiny")).eval()
+    model = AlpamayoVLA(load_preset("tiny")).eval()
+    init_weights(model, std=0.2)
+    return model
 
 
 def tiny_inputs(model: AlpamayoVLA, batch: int = 2, seed: int = 0):

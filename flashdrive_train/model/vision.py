@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from flashdrive_train.model.config import VisionConfig
+from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.rope import rotate_half
 
 # Qwen3-VL's vision rope base; the checkpoint config never changes it, so it is not a config field.
@@ -164,20 +165,9 @@ class VisionModel(nn.Module):
         self.deepstack_merger_list = nn.ModuleList(
             PatchMerger(cfg, postshuffle_norm=True) for _ in self.deepstack_visual_indexes
         )
-        self.init_weights()
+        init_weights(self)
 
     @torch.no_grad()
-    def init_weights(self, std: float = 0.02) -> None:
-        """transformers' default init: N(0, std) weights, zero biases, unit LayerNorms."""
-        for m in self.modules():
-            if isinstance(m, (nn.Linear, nn.Conv3d, nn.Embedding)):
-                m.weight.normal_(0.0, std)
-                if getattr(m, "bias", None) is not None:
-                    m.bias.zero_()
-            elif isinstance(m, nn.LayerNorm):
-                m.weight.fill_(1.0)
-                m.bias.zero_()
-
     def rot_pos_emb(
         self, grid_thw: torch.Tensor, device: torch.device
     ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -20,6 +20,7 @@ from .action_space import UnicycleAccelCurvatureActionSpace
 from .config import VLAConfig
 from .flow_matching import FlowMatching
 from .history_tokenizer import DeltaTrajectoryTokenizer
+from .init import init_weights
 from .kv_cache import KVCache
 from .text import TextModel
 from .tokens import TokenIds
@@ -67,6 +68,8 @@ class AlpamayoVLA(nn.Module):
         self.expert = TextModel(expert_text, with_embeddings=False)
         self.action_in_proj = PerWaypointActionInProj(cfg.action_in_proj, action_dim=2, out_dim=expert_text.hidden_size)
         self.action_out_proj = nn.Linear(expert_text.hidden_size, 2)
+        for part in (self.expert, self.action_in_proj, self.action_out_proj):
+            init_weights(part)
         self.action_space = UnicycleAccelCurvatureActionSpace(cfg.action_space)
         self.flow = FlowMatching(cfg.diffusion)
         self.history_tokenizer = DeltaTrajectoryTokenizer.from_config(cfg.tokens)

@@ -18,6 +18,7 @@ from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.rope import get_rope_index
 from flashdrive_train.model.text import TextModel, causal_mask
 from flashdrive_train.model.vision import VisionModel
+from flashdrive_train.model.init import init_weights
 
 
 class VLMModel(nn.Module):
@@ -42,6 +43,7 @@ class VLM(nn.Module):
         self.cfg = cfg
         self.model = VLMModel(cfg)
         self.lm_head = nn.Linear(cfg.text.hidden_size, cfg.text.vocab_size, bias=False)
+        init_weights(self)
         self.tie_weights()
 
     def tie_weights(self) -> None:
