@@ -132,3 +132,12 @@ def test_physical_ai_av_end_to_end(tmp_path):
 def test_missing_root_is_clear():
     with pytest.raises(FileNotFoundError, match="data.root"):
         make_source({"source": "physical_ai_av", "root": "/nonexistent/pav"}, CAMS)
+
+
+def test_world_version_is_part_of_the_fingerprint(monkeypatch):
+    from flashdrive_train.data import synthetic
+    from flashdrive_train.data.sources import SyntheticSource
+
+    before = SyntheticSource(2, 0).describe()
+    monkeypatch.setattr(synthetic, "WORLD_VERSION", synthetic.WORLD_VERSION + 1)
+    assert SyntheticSource(2, 0).describe() != before

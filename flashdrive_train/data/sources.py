@@ -26,7 +26,10 @@ class SyntheticSource:
         return generate_clip(self.seeds[clip_id], self.world)
 
     def describe(self) -> dict[str, Any]:
-        return {"source": "synthetic", "world": dataclasses.asdict(self.world), "seeds": list(self.seeds.values())}
+        from .synthetic import WORLD_VERSION
+
+        return {"source": "synthetic", "version": WORLD_VERSION, "world": dataclasses.asdict(self.world),
+                "seeds": list(self.seeds.values())}  # fmt: skip
 
 
 class PhysicalAIAVSource:

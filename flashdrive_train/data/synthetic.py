@@ -42,7 +42,12 @@ from flashdrive_train.data.render import (
     render_frames,
 )
 
+# Bump whenever generated clips change for the same seed and config (simulation, rendering or the
+# CoC grammar): prepared datasets fingerprint it, so a stale cache is never reused.
+WORLD_VERSION = 1
+
 __all__ = [
+    "WORLD_VERSION",
     "COC_WORDS",
     "DriverConfig",
     "ScenarioSpec",
