@@ -6,7 +6,13 @@ sweep:
   subdir: ${hydra:job.num}
 job:
   chdir: false
-# Hydra's log file keeps everything; the console shows Lightning's and rich's output only once.
+# Hydra's log file keeps everything; the console shows Lightning's, rich's and our own messages
+# once each (Lightning logs to the console through its own handler).
 job_logging:
   root:
     handlers: [file]
+  loggers:
+    flashdrive_train:
+      level: INFO
+      handlers: [console, file]
+      propagate: false
