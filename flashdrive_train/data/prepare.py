@@ -67,10 +67,11 @@ def decode_png(data: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
 
 
-def _on_grid(frames: np.ndarray, frame_ts: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """The latest frame at or before each grid time (the first frame before the video starts)."""
-    idx = np.searchsorted(frame_ts, grid, side="right") - 1
-    return frames[np.clip(idx, 0, len(frames) - 1)], frame_ts[np.clip(idx, 0, len(frames) - 1)]
+def _on_grid(frames: np.ndarray, frame_ts: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The latest frame at or before each grid time (the first frame before the video starts), and
+    that frame's own timestamp."""
+    idx = np.clip(np.searchsorted(frame_ts, grid, side="right") - 1, 0, len(frames) - 1)
+    return frames[idx], frame_ts[idx]
 
 
 def clip_to_row(clip: Clip, cameras: Sequence[str], size: tuple[int, int], spec: WindowSpec) -> dict[str, Any]:

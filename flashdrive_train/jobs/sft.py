@@ -224,7 +224,8 @@ def _report(result: dict[str, Any], out: Path) -> None:
     table = Table(title="sft: held-out evaluation (mean of per-clip means)")
     table.add_column("metric")
     table.add_column("value", justify="right")
-    for k in ("minade_1", "minade_6", "cv_ade", "coc_token_accuracy", "windows", "clips"):
+    keys = [k for k in result if k.startswith("minade_")] + ["cv_ade", "coc_token_accuracy", "windows", "clips"]
+    for k in keys:  # minADE_K follows eval.num_samples
         if k in result:
             v = result[k]
             table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
