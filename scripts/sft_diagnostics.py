@@ -41,13 +41,14 @@ def main() -> None:
     ap.add_argument("run_dir")
     ap.add_argument("prepared_dir")
     ap.add_argument("--windows", type=int, default=200)
+    ap.add_argument("--split", choices=["val", "train"], default="val", help="train: memorised or learned?")
     args = ap.parse_args()
     model = load_vla(f"{args.run_dir}/export").eval()
     tok = Tokenizer.from_file(f"{args.run_dir}/export/tokenizer.json")
     builder = BatchBuilder(model, tok)
     dm = DrivingDataModule(args.prepared_dir, model.cfg, None, batch_size=8, val_fraction=0.1, seed=0)
     dm.setup()
-    keys = eval_windows(dm.dataset.clips.num_poses, dm.spec, stride=2, max_per_clip=40, clip_indices=dm.val_idx)
+    keys = eval_windows(dm.dataset.clips.num_poses, dm.spec, stride=2, max_per_clip=40, clip_indices=dm.val_idx if args.split == "val" else dm.train_idx)
     windows = [dm.dataset.window(c, i0) for c, i0 in keys][: args.windows]
 
     sample = windows[:48]

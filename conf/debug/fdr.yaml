@@ -5,6 +5,10 @@ trainer:
 data:
   num_clips: 3
   world: {duration_s: 10.0}
+base_sft_overrides: [debug=fdr]  # jobs that start from the tiny base build (and cache) a debug one
 eval:
-  max_windows: 4
+  max_windows: 4  # sft
   num_samples: 2
+  steps: 6  # streaming_ft
+  warmup: 2
+  max_clips: 2

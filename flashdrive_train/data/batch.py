@@ -14,7 +14,7 @@ import torch
 from tokenizers import Tokenizer
 
 from ..model.config import VLAConfig
-from ..model.image_processing import preprocess_images
+from ..model.image_processing import num_image_tokens, preprocess_images
 from ..model.tokens import PromptBuilder, PromptLayout
 from ..model.vla import AlpamayoVLA
 from .windows import Window
@@ -75,18 +75,33 @@ class BatchBuilder:
     def coc_ids(self, text: str) -> list[int]:
         return self.prompts.encode_text(text)
 
+    def generation_layout(self) -> PromptLayout:
+        """The layout every generation prompt (ending at ``<|cot_start|>``) shares."""
+        cfg = self.cfg
+        per_image = num_image_tokens(cfg.window.image_height, cfg.window.image_width, cfg.image, cfg.vlm.vision)
+        hist = [self.model.token_ids.hist_token_start] * (3 * cfg.window.num_history_steps)
+        return self.prompts.build(per_image, hist)
+
     @torch.no_grad()
     def __call__(
-        self, windows: Sequence[Window], coc_override: Sequence[list[int]] | None = None, *, with_coc: bool = True
+        self,
+        windows: Sequence[Window],
+        coc_override: Sequence[list[int]] | None = None,
+        *,
+        with_coc: bool = True,
+        newest_frames_only: bool = False,
     ) -> VLABatch:
         """Teacher-forced prompts through ``<|traj_future_start|>`` (the window's CoC, or
-        ``coc_override``); with ``with_coc=False`` prompts end at ``<|cot_start|>`` for decoding."""
+        ``coc_override``); with ``with_coc=False`` prompts end at ``<|cot_start|>`` for decoding.
+        ``newest_frames_only``: pixels of each view's newest frame only (a streaming step's input);
+        the prompt ids still describe the whole window."""
         cfg = self.cfg
         to_t = lambda name: torch.from_numpy(np.stack([getattr(w, name) for w in windows])).float()  # noqa: E731
         hist_xyz, hist_rot, fut_xyz, fut_rot = (to_t(n) for n in ("hist_xyz", "hist_rot", "fut_xyz", "fut_rot"))
         actions = self.model.action_space.traj_to_action(fut_xyz, fut_rot, hist_xyz, hist_rot)
         hist_ids = self.model.history_token_ids(hist_xyz)
-        frames = np.concatenate([w.frames.reshape(-1, *w.frames.shape[-3:]) for w in windows])  # view-major
+        pick = (lambda f: f[:, -1:]) if newest_frames_only else (lambda f: f)  # noqa: E731
+        frames = np.concatenate([pick(w.frames).reshape(-1, *w.frames.shape[-3:]) for w in windows])  # view-major
         pixel_values, grid = preprocess_images(frames, cfg.image, cfg.vlm.vision)
         per_image = int(grid[0].prod()) // cfg.vlm.vision.spatial_merge_size**2
         fut_tok = future_action_tokens(actions, self.model) if self.future_tokens else None

@@ -55,45 +55,48 @@ SIDES = ("left", "right")
 COLOURS = ("green", "yellow", "red")
 
 # templates: {slot} names are filled from SLOTS below
+# Each family's sentences open the same way, category first ("a pedestrian", "the traffic light ahead
+# is {colour}", "the car ahead", "the {side} lane", "the road"), so the first words make one coarse,
+# visible decision at a time; subtype distinctions (near, firm, queued, starting) come later, where
+# the words before them already narrow the choice.
 TEMPLATES: dict[str, str] = {
     # pedestrians
     "ped_yield_moving": "a pedestrian is crossing from the {side} ahead so slow down and yield until it has crossed",
     "ped_yield_near": "a pedestrian is crossing from the {side} just ahead so brake and stop until it has crossed",
     "ped_yield_stopped": "a pedestrian is crossing in front of us so stay stopped and wait until it has crossed",
-    "ped_cleared": "the pedestrian ahead has passed our lane so keep going with care at {speed} speed",
+    "ped_cleared": "a pedestrian has passed our lane ahead so keep going with care at {speed} speed",
     "ped_waiting": "a pedestrian is waiting at the crosswalk on the {side} so keep going with care at {speed} speed",
     # traffic lights
     "light_prepare": "the traffic light ahead is {colour} so ease off and prepare to stop at the line",
     "light_stop": "the traffic light ahead is {colour} so slow down and stop before the stop line",
-    "light_stop_near": "the traffic light just ahead is {colour} so brake and stop before the stop line",
-    "light_just_red": "the traffic light ahead just turned red so keep braking and stop before the line",
-    "light_yellow_stop": "the traffic light ahead turns yellow and we can stop in time so brake {firmness} and stop at the line",
-    "light_yellow_go": "the traffic light ahead turns yellow but we are too close to stop so keep going through",
+    "light_stop_near": "the traffic light ahead is {colour} and close so brake and stop before the stop line",
+    "light_just_red": "the traffic light ahead is red and just changed so keep braking and stop before the line",
+    "light_yellow_stop": "the traffic light ahead is yellow and we can stop in time so brake {firmness} and stop at the line",
+    "light_yellow_go": "the traffic light ahead is yellow but we are too close to stop so keep going through",
     "light_red_go": "the traffic light ahead is red but we are already at the line so keep going through",
-    "light_wait": "we are stopped at a red light so stay behind the stop line and wait for green",
-    "light_queue_prepare": "the car ahead is heading for the {colour} light so ease off and prepare to stop behind it",
-    "light_queue_moving": "the car ahead is stopping for the {colour} light so slow down and stop behind it",
-    "light_queue_wait": "we are waiting behind a car at the red light so stay stopped and keep the gap",
-    "light_start": "the traffic light ahead turns green so accelerate and drive through the intersection",
-    "light_start_queue": "the light turns green and the car ahead moves off so accelerate and follow it",
+    "light_wait": "the traffic light ahead is red and we are stopped so stay behind the line and wait for green",
+    "light_queue_prepare": "the traffic light ahead is {colour} with a car before it so ease off and prepare to stop behind it",
+    "light_queue_moving": "the traffic light ahead is {colour} with a car stopping for it so slow down and stop behind it",
+    "light_queue_wait": "the traffic light ahead is red with a car waiting at it so stay stopped and keep the gap",
+    "light_start": "the traffic light ahead is green and we can move off so accelerate and drive through the intersection",
+    "light_start_queue": "the traffic light ahead is green and the car ahead moves off so accelerate and follow it",
     "light_green": "the traffic light ahead is green so keep going through the intersection at {speed} speed",
-    # lead car
+    # lead car (near or not changes only the action words, so the sentences stay aligned)
     "lead_braking": "the car ahead is braking with its brake lights on so slow down and keep a safe gap",
-    "lead_braking_near": "the car close ahead is braking with its brake lights on so brake firmly and keep a safe gap",
+    "lead_braking_near": "the car ahead is braking with its brake lights on so brake firmly and keep a safe gap",
     "lead_stopped": "the car ahead has stopped so slow down and stop behind it at a safe gap",
     "lead_stopped_wait": "the car ahead is stopped so we stay stopped behind it until it moves off",
     "lead_pulling_away": "the car ahead is pulling away so speed up and follow it at a safe gap",
-    "lead_closing": "we are closing in on a slower car ahead so ease off and follow it at a safe gap",
-    "lead_following": "we are following the car ahead at {speed} speed so keep the lane and hold a safe gap",
+    "lead_following": "the car ahead is in our lane so follow it at {speed} speed and keep a safe gap",
     # lane changes
-    "lane_pass_start": "the car ahead is slow and the {side} lane is clear so change to the {side} lane to pass it",
-    "lane_pass_progress": "we are changing to the {side} lane to pass the slow car so keep steering {side} and hold speed",
+    "lane_pass_start": "the {side} lane is clear and the car ahead is slow so change to the {side} lane to pass it",
+    "lane_pass_progress": "the {side} lane change to pass the slow car is under way so keep steering {side} and hold speed",
     "lane_back_start": "the {side} lane is clear so move back into the {side} lane and keep {speed} speed",
-    "lane_back_progress": "we are moving back into the {side} lane so keep steering {side} and hold speed",
+    "lane_back_progress": "the {side} lane change back is under way so keep steering {side} and hold speed",
     # road shape
     "curve_slow": "the road curves {side} ahead so slow down a little and steer {side} to stay in the lane",
     "curve_keep": "the road curves {side} ahead so steer {side} and keep {speed} speed in the lane",
-    "curve_in": "we are in a {side} curve so keep steering {side} and hold {speed} speed in the lane",
+    "curve_in": "the road curves {side} here so keep steering {side} and hold {speed} speed in the lane",
     # nothing in the way
     "clear_speed_up": "the road ahead is clear so speed up smoothly and keep the lane",
     "clear_pull_away": "the road ahead is clear so pull away and speed up smoothly in the lane",
@@ -164,9 +167,7 @@ def coc_template(st: SceneState) -> tuple[str, dict[str, str]]:
         return f"lane_{kind}_{phase}", {"side": st.lane_change, "speed": speed}
     if st.lead == "pulling_away":
         return "lead_pulling_away", {}
-    if st.lead == "closing":
-        return "lead_closing", {}
-    if st.lead == "following":
+    if st.lead in ("closing", "following"):  # a 1.5 m/s speed difference is invisible in 0.3 s of frames
         return "lead_following", {"speed": speed}
     if st.curve != "none":
         if st.in_curve:

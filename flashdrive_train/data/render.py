@@ -55,9 +55,9 @@ class RenderConfig:
     grass_checker_m: float = 6.0  # ground texture: gives motion parallax in every view
     grass_checker_contrast: float = 12.0
     light_radius_m: float = 0.35
-    min_light_radius_px: float = 1.6  # the light colour must stay readable at 64x64
+    min_light_radius_px: float = 2.4  # the light colour must stay readable at 64x64
     brake_lamp_size_m: float = 0.35
-    min_brake_lamp_px: float = 1.3
+    min_brake_lamp_px: float = 2.0
     min_line_px: float = 0.9
     min_object_px: float = 1.0
 

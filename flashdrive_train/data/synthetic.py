@@ -44,7 +44,7 @@ from flashdrive_train.data.render import (
 
 # Bump whenever generated clips change for the same seed and config (simulation, rendering or the
 # CoC grammar): prepared datasets fingerprint it, so a stale cache is never reused.
-WORLD_VERSION = 1
+WORLD_VERSION = 3
 
 __all__ = [
     "WORLD_VERSION",
@@ -187,6 +187,7 @@ class SyntheticWorldConfig:
     lead_mention_m: float = 45.0
     pedestrian_mention_m: float = 70.0
     near_m: float = 20.0
+    just_changed_s: float = 0.35  # a colour change counts as "just" while the oldest frame still shows it
     curve_preview_m: tuple[float, float] = (5.0, 80.0)
     curve_mention_curvature: float = 1 / 350
     driver: DriverConfig = field(default_factory=DriverConfig)
@@ -971,7 +972,7 @@ def _scene_state(
         st, dist = raw["lstate"], raw["ldist"]
         f["light"] = ("green", "yellow", "red")[st]
         f["light_near"] = dist < cfg.near_m
-        f["light_just_changed"] = raw["lsince"] < 1.0
+        f["light_just_changed"] = raw["lsince"] < cfg.just_changed_s
         f["queued"] = lead_here and raw["lead_gap"] < dist
         # deceleration a stop needs (behind the queued car: about one car length and gap earlier)
         stop_at = (

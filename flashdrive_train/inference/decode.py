@@ -49,23 +49,48 @@ def decode_coc(
     generator: torch.Generator | None = None,
     cache: KVCache | None = None,
 ) -> Decoded:
-    """Prefill prompts ending at ``<|cot_start|>`` and decode each row's CoC (greedy at temperature 0).
+    """Prefill prompts ending at ``<|cot_start|>`` and decode each row's CoC (greedy at temperature 0)."""
+    B = input_ids.shape[0]
+    cache = cache if cache is not None else KVCache(model.cfg.vlm.text.num_hidden_layers)
+    out = model.vlm(input_ids, pixel_values, image_grid_thw, attention_mask=attention_mask, cache=cache)
+    last = attention_mask.long().sum(1) - 1
+    logits = out.logits[torch.arange(B), last]
+    return decode_after_prefill(
+        model, logits, cache, attention_mask.bool(),
+        max_new_tokens=max_new_tokens, temperature=temperature, top_p=top_p, generator=generator,
+    )  # fmt: skip
+
+
+@torch.no_grad()
+def decode_after_prefill(
+    model: AlpamayoVLA,
+    logits: Tensor,
+    cache: KVCache,
+    mask: Tensor,
+    *,
+    max_new_tokens: int = 64,
+    temperature: float = 0.0,
+    top_p: float = 1.0,
+    generator: torch.Generator | None = None,
+) -> Decoded:
+    """Decode from a prefilled cache: ``logits`` [B, V] at each row's last prompt token, ``mask`` [B, S]
+    the cache slots each row may read. Every decode step passes an explicit mask (prompt slots plus the
+    row's own generated tokens), so nothing stale or empty in the cache is ever attended.
 
     A row that reaches ``max_new_tokens`` without ``<|cot_end|>`` gets ``<|cot_end|>`` and
     ``<|traj_future_start|>`` appended, so every row ends with the latter in the cache.
     """
     ids = model.token_ids
     cot_end, tfs = ids["cot_end"], ids["traj_future_start"]
-    banned = torch.tensor(list(ids.traj_token_ids), device=input_ids.device)
-    B, T = input_ids.shape
-    cache = cache if cache is not None else KVCache(model.cfg.vlm.text.num_hidden_layers)
-    out = model.vlm(input_ids, pixel_values, image_grid_thw, attention_mask=attention_mask, cache=cache)
-    last = attention_mask.long().sum(1) - 1
-    logits = out.logits[torch.arange(B), last]
-    mask = attention_mask.bool()
+    logits = logits.clone()  # banned ids are masked in place
+    device = logits.device
+    banned = torch.tensor(list(ids.traj_token_ids), device=device)
+    B = logits.shape[0]
+    if mask.shape != (B, cache.length):
+        raise ValueError(f"mask must be [B, cache length] = [{B}, {cache.length}], got {tuple(mask.shape)}")
     coc: list[list[int]] = [[] for _ in range(B)]
-    state = torch.zeros(B, dtype=torch.long, device=input_ids.device)  # 0 CoC, 1 need tfs, 2 done
-    tfs_slot = torch.full((B,), -1, dtype=torch.long, device=input_ids.device)
+    state = torch.zeros(B, dtype=torch.long, device=device)  # 0 CoC, 1 need tfs, 2 done
+    tfs_slot = torch.full((B,), -1, dtype=torch.long, device=device)
     for step in range(max_new_tokens + 2):
         logits[:, banned] = float("-inf")
         nxt = _pick(logits, temperature, top_p, generator)
@@ -87,6 +112,6 @@ def decode_coc(
         logits = model.vlm(step_ids, attention_mask=mask, cache=cache).logits[:, -1]
         if bool((state == 2).all()):
             break
-    slots = torch.arange(cache.length, device=input_ids.device)
+    slots = torch.arange(cache.length, device=device)
     visible = mask[:, : cache.length] & (slots[None] <= tfs_slot[:, None])
     return Decoded(coc, cache, visible, tfs_slot)

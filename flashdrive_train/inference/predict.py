@@ -10,7 +10,7 @@ import torch
 from ..data.batch import BatchBuilder
 from ..data.windows import Window
 from ..model.vla import AlpamayoVLA, action_positions
-from .decode import decode_coc
+from .decode import Decoded, decode_coc
 
 
 @dataclass
@@ -21,6 +21,25 @@ class Prediction:
     fut_xyz: torch.Tensor  # [B, 64, 3] ground truth
     hist_xyz: torch.Tensor  # [B, 16, 3]
     clip_ids: list[str]
+
+
+@torch.no_grad()
+def sample_trajectories(
+    model: AlpamayoVLA,
+    dec: Decoded,
+    hist_xyz: torch.Tensor,
+    hist_rot: torch.Tensor,
+    noise: torch.Tensor,
+    num_steps: int | None = None,
+) -> torch.Tensor:
+    """[B, K, 64, 3] trajectories (ego frame at t0) from the expert over a decoded cache, one per
+    noise draw ``noise`` [B, K, 64, 2]; the same noise gives the same draw for any expert."""
+    pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
+    samples = []
+    for k in range(noise.shape[1]):
+        actions = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise[:, k])
+        samples.append(model.action_space.action_to_traj(actions, hist_xyz, hist_rot)[0])
+    return torch.stack(samples, 1)
 
 
 @torch.no_grad()
@@ -42,15 +61,12 @@ def predict(
         model, batch.input_ids, batch.attention_mask, batch.pixel_values, batch.image_grid_thw,
         max_new_tokens=max_new_tokens, temperature=temperature, generator=generator,
     )  # fmt: skip
-    pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
-    samples = []
-    for _ in range(num_samples):
-        noise = torch.randn(len(windows), model.n_waypoints, 2, generator=generator, device=device)
-        actions = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise)
-        xyz, _ = model.action_space.action_to_traj(actions, batch.hist_xyz, batch.hist_rot)
-        samples.append(xyz)
+    # drawn sample-major, as before this helper existed, so seeded evaluations keep their numbers
+    noise = torch.stack(
+        [torch.randn(len(windows), model.n_waypoints, 2, generator=generator, device=device) for _ in range(num_samples)], 1
+    )
     return Prediction(
-        xyz=torch.stack(samples, 1),
+        xyz=sample_trajectories(model, dec, batch.hist_xyz, batch.hist_rot, noise, num_steps),
         coc=dec.coc,
         reference_coc=[builder.coc_ids(w.coc) for w in windows],
         fut_xyz=batch.fut_xyz,

@@ -7,6 +7,7 @@ build it with ``sft`` the first time (logged), so every job runs out of the box.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 from pathlib import Path
 
@@ -45,13 +46,15 @@ def resolve_base(cfg: DictConfig) -> Path:
             f"base is required for model_type={cfg.model.model_type} with this preset: point base=… at a local "
             "checkpoint directory (the embedded default exists for model=tiny only)"
         )
-    cache = Path(cfg.paths.cache_dir) / "tiny_base"
+    extra = list(to_plain(cfg.get("base_sft_overrides")) or [])
+    # one cached base per distinct override list, so e.g. a debug base never stands in for the real one
+    tag = "" if not extra else "-" + hashlib.sha1("\n".join(extra).encode()).hexdigest()[:8]
+    cache = Path(cfg.paths.cache_dir) / f"tiny_base{tag}"
     export = cache / "export"
     if (export / "config.json").is_file():
         log.info("base: using the cached tiny base %s", export)
         return export
-    log.warning("base: no tiny base in %s yet; building it with `sft` (first time only)", cache)
-    extra = list(to_plain(cfg.get("base_sft_overrides")) or [])
+    log.warning("base: no tiny base in %s yet; building it with `sft` %s(first time only)", cache, " ".join(extra) + " " if extra else "")
     sft_cfg = _compose_sft(
         [f"paths.root_dir={cache}", f"paths.output_dir={cache}", f"paths.cache_dir={cfg.paths.cache_dir}",
          "logger=none", *extra]  # fmt: skip

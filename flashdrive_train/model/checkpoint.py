@@ -27,7 +27,13 @@ from .config import (
     VLMConfig,
     WindowConfig,
 )
-from .loading import load_state_dict_strict, read_config_json, read_safetensors_dir, write_safetensors_dir
+from .loading import (
+    CheckpointMismatchError,
+    load_state_dict_strict,
+    read_config_json,
+    read_safetensors_dir,
+    write_safetensors_dir,
+)
 from .presets import load_preset
 from .vla import AlpamayoVLA
 
@@ -181,10 +187,33 @@ def save_vla(
     return path
 
 
+def overlay_vla(model: AlpamayoVLA, path: str | Path) -> list[str]:
+    """Copy a partial checkpoint's tensors (e.g. a streaming_ft export: expert and projections) onto
+    ``model``; every tensor must exist in the model with the same shape. Returns the names copied."""
+    path = Path(path)
+    state = read_safetensors_dir(path)
+    own = model.state_dict()
+    bad = [k for k in state if k not in own]
+    if bad:
+        raise CheckpointMismatchError(f"{path}: overlay tensors the model does not have: {bad[:5]}")
+    shapes = [f"{k}: {tuple(v.shape)} vs model {tuple(own[k].shape)}" for k, v in state.items() if v.shape != own[k].shape]
+    if shapes:
+        raise CheckpointMismatchError(f"{path}: overlay shapes differ: {shapes[:5]}")
+    with torch.no_grad():
+        for k, v in state.items():
+            own[k].copy_(v)
+    return sorted(state)
+
+
 def load_vla(
-    path: str | Path, *, dtype: torch.dtype | None = None, device: str | torch.device = "cpu"
+    path: str | Path,
+    *,
+    overlay: str | Path | None = None,
+    dtype: torch.dtype | None = None,
+    device: str | torch.device = "cpu",
 ) -> AlpamayoVLA:
-    """Read an Alpamayo checkpoint directory (real or tiny) into the VLA, strictly by name and shape.
+    """Read an Alpamayo checkpoint directory (real or tiny) into the VLA, strictly by name and shape,
+    then copy ``overlay``'s tensors over it (a partial export such as streaming_ft's).
 
     Buffers that Alpamayo 1.5 omits are rebuilt from the config when absent; every other missing,
     unexpected or mis-shaped tensor is an error naming it.
@@ -199,5 +228,13 @@ def load_vla(
     model.vlm.tie_weights()  # to_empty unties shared parameters
     model.reset_buffers()
     state = read_safetensors_dir(path, device=device)
+    if not any(k.startswith("vlm.") for k in state) and (path / "metadata.json").is_file():
+        parent = json.loads((path / "metadata.json").read_text()).get("parent_checkpoint")
+        raise CheckpointMismatchError(
+            f"{path} holds only {sorted({k.split('.')[0] for k in state})} tensors (a partial export): "
+            f"load_vla(<base>, overlay='{path}') with its base, e.g. {parent}"
+        )
     load_state_dict_strict(model, state, source=str(path), allow_missing=ALPAMAYO_1_5_OMITTED)
+    if overlay is not None:
+        overlay_vla(model, overlay)
     return model

@@ -1,0 +1,44 @@
+# streaming_ft: teach the action expert to act on the streaming cache (FlashDrive's rollout fine-tune).
+# A sample is L consecutive windows: a full prefill, L-2 no-grad streaming steps, then a streaming step,
+# the frozen VLM's CoC decoding and the expert's flow-matching loss with gradient. The VLM stays frozen.
+# The paper's recipe: experiment=streaming_ft/paper.
+defaults:
+  - paths: default
+  - hydra: default
+  - model: tiny
+  - data: synthetic
+  - trainer: default
+  - logger: csv
+  - callbacks: default
+  - debug: null
+  - optional experiment: null
+  - _self_
+
+job: streaming_ft
+seed: 0
+ckpt_path: null  # resume from a Lightning .ckpt
+base: null  # checkpoint dir to start from (config.json + safetensors + tokenizer.json); null = the tiny base
+base_sft_overrides: []  # sft overrides used to build the tiny base (cached per distinct list)
+
+data:
+  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
+  batch_size: 8
+
+trainer:
+  max_steps: 400
+  gradient_clip_val: 1.0
+
+streaming_ft:
+  rollout: [5, 9]  # L drawn per batch from [lo, hi] (paper: 5..17); the tiny world's staleness saturates by 5
+  decode: {temperature: 0.0, top_p: 0.98, max_new_tokens: 24}  # the frozen VLM's CoC at the last step
+  optimizer: {lr: 1.0e-3, weight_decay: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8}
+  warmup: 20  # steps of linear warm-up, then cosine to 0.1x
+
+eval:  # held-out clips streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)
+  max_clips: null
+  steps: 24  # consecutive windows per clip (2.4 s)
+  warmup: 4  # streaming steps before the first scored window
+  every: 2  # score every n-th window after warm-up
+  num_samples: 6
+  num_steps: null  # model.diffusion.num_inference_steps
+  max_new_tokens: 24

@@ -1,0 +1,138 @@
+"""Streaming KV reuse across overlapping windows (DESIGN §5): one state for streaming_ft, eval and the engine.
+
+Consecutive windows of a clip are 0.1 s apart, so each view's frames 1-3 of one window are frames 0-2
+of the next. A ``StreamingState`` keeps one KV cache per clip (a batch of clips runs in lockstep) whose
+slots are fixed: slot s always holds the token at prompt index s and keeps the 3-axis mRoPE position
+the first window's full prompt gave it. Keys are cached before RoPE and rotated at their slot's
+position when read, so a frame whose KV moves one frame-slot left takes the position of its new slot.
+
+Each step after the first:
+  1. drop the previous step's CoC tokens (slots >= prompt length),
+  2. move every view's frames 1-3 into the slots of frames 0-2 (all layers),
+  3. encode only the newest frame of each view and run it, plus the history/text tail, through the
+     decoder at their own slots under the streaming mask, overwriting those slots.
+Older frames keep KV computed in older contexts: exact in layer 0, stale deeper (what streaming_ft
+trains the expert to tolerate).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..data.batch import VLABatch
+from ..model.kv_cache import KVCache
+from ..model.text import causal_mask
+from ..model.tokens import PromptLayout
+from ..model.vla import AlpamayoVLA
+from .decode import Decoded, decode_after_prefill
+
+
+@dataclass(frozen=True)
+class StreamingLayout:
+    """Slot ranges of a prompt that ends at ``<|cot_start|>`` (the same for every window of a clip).
+
+    ``frames[v][f]`` is (first, end) of view v, frame f including its ``<|vision_start|>`` and
+    ``<|vision_end|>``; ``tail`` is everything after the last frame through ``<|cot_start|>``.
+    """
+
+    frames: tuple[tuple[tuple[int, int], ...], ...]
+    tail: tuple[int, int]
+
+    @classmethod
+    def from_prompt(cls, layout: PromptLayout) -> "StreamingLayout":
+        frames = tuple(tuple((s - 1, e + 1) for s, e in view) for view in layout.image_spans)
+        sizes = {e - s for view in frames for s, e in view}
+        if len(sizes) != 1:
+            raise ValueError(f"streaming needs equal-sized frames, got sizes {sorted(sizes)}")
+        return cls(frames, (frames[-1][-1][1], layout.cot_start + 1))
+
+    @property
+    def length(self) -> int:
+        """Prompt slots: through ``<|cot_start|>``."""
+        return self.tail[1]
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frames[0])
+
+    def shift(self) -> tuple[Tensor, Tensor]:
+        """(src, dst) slots: every view's frames 1..F-1 onto frames 0..F-2."""
+        src = [torch.arange(view[1][0], view[-1][1]) for view in self.frames]
+        dst = [torch.arange(view[0][0], view[-2][1]) for view in self.frames]
+        return torch.cat(src), torch.cat(dst)
+
+    def step_slots(self) -> Tensor:
+        """Slots a streaming step recomputes: each view's newest frame, then the tail (query order)."""
+        parts = [torch.arange(*view[-1]) for view in self.frames] + [torch.arange(*self.tail)]
+        return torch.cat(parts)
+
+
+def streaming_mask(layout: StreamingLayout, q_slots: Tensor) -> Tensor:
+    """Bool [1, 1, Q, P]: view i's new frame sees the system prompt, views < i in full, its own older
+    frames and itself causally; the tail sees every view and itself causally; nothing past the prompt.
+
+    Slots follow prompt order (system, view 0 frames 0..3, view 1, ..., tail), so this is exactly
+    "key slot <= query slot" over the prompt's P slots.
+    """
+    return causal_mask(q_slots, layout.length)
+
+
+class StreamingState:
+    """The streaming cache of a batch of clips. ``step`` takes one window per clip, in clip order."""
+
+    def __init__(self, model: AlpamayoVLA) -> None:
+        self.model = model
+        self.cache: KVCache | None = None
+        self.layout: StreamingLayout | None = None
+        self.steps = 0
+
+    def reset(self) -> None:
+        self.cache, self.layout, self.steps = None, None, 0
+
+    @torch.no_grad()
+    def step(self, batch: VLABatch, layout: StreamingLayout) -> Tensor:
+        """Prefill one window per clip; returns the logits [B, V] at ``<|cot_start|>``.
+
+        The first step is a full prefill of ``batch`` (all frames); later steps want ``batch`` built
+        with only each view's newest frame (``BatchBuilder(..., newest_frames_only=True)``).
+        """
+        vlm = self.model.vlm
+        if self.cache is None:
+            if batch.input_ids.shape[1] != layout.length:
+                raise ValueError(f"first streaming step: prompt has {batch.input_ids.shape[1]} tokens, layout {layout.length}")
+            self.cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers, pre_rope=True)
+            self.layout = layout
+            out = vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw, cache=self.cache, logits_to_keep=1)
+            self.steps = 1
+            return out.logits[:, -1]
+        if layout != self.layout:
+            raise ValueError("streaming step: the window's prompt layout differs from the clip's first window")
+        cache = self.cache
+        cache.crop(layout.length)  # the previous step's CoC: never read again
+        cache.move(*(s.to(batch.input_ids.device) for s in layout.shift()))
+        slots = layout.step_slots().to(batch.input_ids.device)
+        ids = batch.input_ids[:, slots]
+        images = vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
+        embeds, deepstack = vlm.embed(ids, images)
+        out = vlm.model.language_model(
+            inputs_embeds=embeds,
+            position_ids=cache.positions[:, :, slots],
+            attention_mask=streaming_mask(layout, slots),
+            cache=cache,
+            cache_index=slots,
+            deepstack=deepstack,
+        )
+        self.steps += 1
+        return vlm.lm_head(out.last_hidden_state[:, -1])
+
+    def decode(self, logits: Tensor, **decode_kwargs) -> Decoded:
+        """Decode the CoC after ``step`` (see ``decode_after_prefill``); every decode step is masked to
+        the prompt plus the row's own generated tokens."""
+        if self.cache is None or self.cache.length != self.layout.length:
+            raise ValueError("StreamingState.decode must follow step()")
+        B = logits.shape[0]
+        mask = torch.ones(B, self.layout.length, dtype=torch.bool, device=logits.device)
+        return decode_after_prefill(self.model, logits, self.cache, mask, **decode_kwargs)

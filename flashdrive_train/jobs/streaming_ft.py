@@ -1,0 +1,276 @@
+"""``streaming_ft``: fine-tune the action expert on the streaming cache (FlashDrive, reference note A).
+
+A rollout sample is L consecutive windows of one clip (L drawn per batch). Window 1 is a full prefill,
+windows 2..L-1 are streaming steps without gradient, and window L is a streaming step followed by the
+frozen VLM's CoC decoding and the expert's flow-matching loss, the only part with gradient. So the
+expert learns on exactly the stale cache it will read at inference. Only ``expert``,
+``action_in_proj`` and ``action_out_proj`` train and are exported (Alpamayo's names), so the export
+overlays the base checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import lightning as L
+import torch
+from omegaconf import DictConfig
+from rich.console import Console
+from rich.table import Table
+from safetensors.torch import save_file
+from tokenizers import Tokenizer
+
+from ..data.batch import BatchBuilder, VLABatch
+from ..data.datamodule import DrivingDataModule
+from ..data.windows import Window
+from ..export import write_export
+from ..inference.decode import decode_coc
+from ..inference.predict import sample_trajectories
+from ..inference.streaming import StreamingLayout, StreamingState
+from ..metrics import mean_of_clip_means, min_ade, token_accuracy
+from ..model import load_vla
+from ..model.checkpoint import alpamayo_config
+from ..model.vla import AlpamayoVLA, action_positions
+from .base import resolve_base
+from .common import start, to_plain
+from .training import build_trainer, ensure_prepared, finish_loggers, step_generator, warmup_cosine
+
+log = logging.getLogger(__name__)
+
+TRAINED = ("expert", "action_in_proj", "action_out_proj")
+# AdamW without decay for biases and norms (the authors' list misses q_norm/k_norm and the in-proj norm)
+NO_DECAY = ("bias", "norm")
+
+
+@dataclass
+class Rollout:
+    """One batch of rollout samples: per step the windows of every sample (step 0 with all frames,
+    later steps with each view's newest frame only)."""
+
+    steps: list[VLABatch]
+    layout: StreamingLayout
+
+    @property
+    def L(self) -> int:
+        return len(self.steps)
+
+    def to(self, device: torch.device | str) -> "Rollout":  # Lightning moves batches through .to()
+        return Rollout([b.to(device) for b in self.steps], self.layout)
+
+
+class RolloutCollate:
+    def __init__(self, builder: BatchBuilder):
+        self.builder = builder
+        self.layout = StreamingLayout.from_prompt(builder.generation_layout())
+
+    def __call__(self, samples: Sequence[list[Window]]) -> Rollout:
+        n = len(samples[0])
+        steps = [
+            self.builder([s[k] for s in samples], with_coc=False, newest_frames_only=k > 0) for k in range(n)
+        ]
+        return Rollout(steps, self.layout)
+
+
+def trained_state(model: AlpamayoVLA) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in model.state_dict().items() if k.split(".", 1)[0] in TRAINED}
+
+
+def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: dict[str, Any], generator=None):
+    """Run a rollout through the frozen VLM: steps 1..L-1 prefill only, step L also decodes the CoC.
+    Returns the decoded streaming cache of the last window (no autograd graph anywhere)."""
+    state = StreamingState(model)
+    with torch.no_grad():
+        for batch in rollout.steps[:-1]:
+            state.step(batch, rollout.layout)
+        logits = state.step(rollout.steps[-1], rollout.layout)
+        return state.decode(logits, generator=generator, **decode)
+
+
+class StreamingFTModule(L.LightningModule):
+    def __init__(self, model: AlpamayoVLA, cfg: dict[str, Any], total_steps: int, seed: int):
+        super().__init__()
+        self.model, self.cfg, self.total_steps, self.seed = model, cfg, total_steps, seed
+        model.vlm.requires_grad_(False)
+        model.vlm.eval()
+
+    def train(self, mode: bool = True) -> "StreamingFTModule":
+        super().train(mode)
+        self.model.vlm.eval()  # frozen: Lightning's train() calls must not turn dropout etc. back on
+        return self
+
+    def training_step(self, rollout: Rollout, batch_idx: int) -> torch.Tensor:
+        g = step_generator(self.seed, self.global_step, rollout.steps[-1].actions.device)
+        dec = streaming_cache(self.model, rollout, self.cfg["decode"], generator=g)
+        last = rollout.steps[-1]
+        pos = action_positions(dec.cache.positions, dec.traj_future_start, self.model.n_waypoints)
+        noise = torch.randn(last.actions.shape, generator=g, device=last.actions.device)
+        t = self.model.flow.sample_t(last.actions.shape[0], generator=g, device=last.actions.device)
+        loss = self.model.flow_matching_loss(last.actions, dec.cache, pos, dec.visible, noise=noise, t=t)
+        self.log("train/flow", loss, prog_bar=True, batch_size=last.actions.shape[0])
+        self.log("train/L", float(rollout.L), batch_size=last.actions.shape[0])
+        return loss
+
+    def configure_optimizers(self):
+        o = self.cfg["optimizer"]
+        decay, no_decay = [], []
+        for name, p in self.model.named_parameters():
+            if name.split(".", 1)[0] in TRAINED:
+                (no_decay if any(k in name for k in NO_DECAY) else decay).append(p)
+        opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": o["weight_decay"]}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=o["lr"], betas=tuple(o["betas"]), eps=o["eps"],
+        )  # fmt: skip
+        n, w = self.total_steps, self.cfg["warmup"]
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: warmup_cosine(step, 0, n, w))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluation: the paper's Table A1 in miniature
+
+SETTINGS = ("full_base", "streaming_base", "streaming_ft")
+
+
+@torch.no_grad()
+def evaluate_streaming(
+    base: AlpamayoVLA, tuned: AlpamayoVLA, builder: BatchBuilder, clips: list[list[Window]], eval_cfg: dict[str, Any], seed: int
+) -> dict[str, dict[str, float]]:
+    """Stream held-out clips in lockstep and score windows after warm-up three ways: full recompute
+    with the base expert, streaming with the base expert, streaming with the fine-tuned expert. All
+    three see the same noise per (window, sample); the two streaming settings share the CoC."""
+    base.eval(), tuned.eval()
+    layout = StreamingLayout.from_prompt(builder.generation_layout())
+    state = StreamingState(base)  # the VLM is frozen: base and tuned share its weights
+    k_samples, num_steps = eval_cfg["num_samples"], eval_cfg.get("num_steps")
+    dec_kw = {"max_new_tokens": eval_cfg["max_new_tokens"]}
+    g = torch.Generator().manual_seed(seed)
+    per: dict[str, dict[str, list]] = {s: {"m1": [], "mk": [], "coc": []} for s in SETTINGS}
+    clip_ids, refs = [], []
+    for k in range(len(clips[0])):
+        ws = [c[k] for c in clips]
+        full = builder(ws, with_coc=False)
+        logits = state.step(full if k == 0 else builder(ws, with_coc=False, newest_frames_only=True), layout)
+        if k < eval_cfg["warmup"] or (k - eval_cfg["warmup"]) % eval_cfg["every"]:
+            continue
+        noise = torch.randn(len(ws), k_samples, base.n_waypoints, 2, generator=g)
+        stream = state.decode(logits, **dec_kw)
+        recompute = decode_coc(base, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, **dec_kw)
+        for name, model, dec in (("full_base", base, recompute), ("streaming_base", base, stream), ("streaming_ft", tuned, stream)):
+            xyz = sample_trajectories(model, dec, full.hist_xyz, full.hist_rot, noise, num_steps)
+            best, first = min_ade(xyz, full.fut_xyz)
+            per[name]["m1"] += first.tolist()
+            per[name]["mk"] += best.tolist()
+            per[name]["coc"] += dec.coc
+        clip_ids += [w.clip_id for w in ws]
+        refs += [builder.coc_ids(w.coc) for w in ws]
+    out = {}
+    for name, r in per.items():
+        out[name] = {
+            "minade_1": mean_of_clip_means(r["m1"], clip_ids),
+            f"minade_{k_samples}": mean_of_clip_means(r["mk"], clip_ids),
+            "coc_token_accuracy": token_accuracy(r["coc"], refs),
+        }
+    full1, stream1, ft1 = (out[s]["minade_1"] for s in SETTINGS)
+    gap = stream1 - full1
+    out["summary"] = {
+        "windows": len(clip_ids),
+        "clips": len(set(clip_ids)),
+        "streaming_gap_minade_1": gap,
+        "recovered_fraction_minade_1": (stream1 - ft1) / gap if gap > 0 else float("nan"),
+    }
+    return out
+
+
+def eval_clips(dm: DrivingDataModule, eval_cfg: dict[str, Any]) -> list[list[Window]]:
+    """Per held-out clip, ``eval.steps`` consecutive windows from its first valid t0."""
+    from ..data.windows import valid_t0_indices
+
+    dm.setup()
+    n = eval_cfg["steps"]
+    out = []
+    for c in dm.val_idx[: eval_cfg.get("max_clips")]:
+        valid = valid_t0_indices(dm.dataset.clips.num_poses[c], dm.spec)
+        if len(valid) >= n:
+            out.append([dm.dataset.window(c, i0) for i0 in valid[:n]])
+    if not out:
+        raise ValueError(f"eval: no held-out clip holds eval.steps={n} consecutive windows")
+    return out
+
+
+def report(result: dict[str, Any], out: Path, k: int) -> None:
+    cols = ["minade_1", f"minade_{k}", "coc_token_accuracy"]
+    table = Table(title=f"streaming_ft: held-out, {result['summary']['windows']} windows of "
+                        f"{result['summary']['clips']} clips (mean of per-clip means)")  # fmt: skip
+    table.add_column("setting")
+    for c in cols:
+        table.add_column(c, justify="right")
+    md = ["| setting | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    for s in SETTINGS:
+        vals = [f"{result[s][c]:.3f}" for c in cols]
+        table.add_row(s, *vals)
+        md.append(f"| {s} | " + " | ".join(vals) + " |")
+    s = result["summary"]
+    note = (f"streaming gap in minADE_1: {s['streaming_gap_minade_1']:+.3f} m; "
+            f"fine-tuning recovers {s['recovered_fraction_minade_1']:.2f} of it")  # fmt: skip
+    Console().print(table)
+    Console().print(note)
+    (out / "eval_table.md").write_text("\n".join(md) + f"\n\n{note}\n")
+    (out / "eval_table.json").write_text(json.dumps(result, indent=2))
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def load_base(base_dir: Path) -> tuple[AlpamayoVLA, Tokenizer]:
+    tok_path = base_dir / "tokenizer.json"
+    if not tok_path.is_file():
+        raise FileNotFoundError(f"base={base_dir}: {tok_path.name} is missing (the tokenizer the base was trained with)")
+    return load_vla(base_dir), Tokenizer.from_file(str(tok_path))
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    out = start(cfg)
+    L.seed_everything(cfg.seed, workers=True)
+    base_dir = resolve_base(cfg)
+    model, tokenizer = load_base(base_dir)
+    log.info("streaming_ft: base %s", base_dir)
+    prepared_dir, prep = ensure_prepared(cfg, model.cfg)
+    sft = to_plain(cfg.streaming_ft)
+    builder = BatchBuilder(model, tokenizer)
+    data = to_plain(cfg.data)
+    dm = DrivingDataModule(
+        prepared_dir, model.cfg, RolloutCollate(builder), batch_size=data["batch_size"],
+        l_range=tuple(sft["rollout"]), per_clip_cap=data.get("per_clip_cap"), val_fraction=data["val_fraction"],
+        seed=cfg.seed, num_workers=data["num_workers"],
+    )  # fmt: skip
+    trainer = build_trainer(cfg)
+    total = trainer.max_steps if trainer.max_steps > 0 else 1
+    module = StreamingFTModule(model, sft, total, cfg.seed)
+    try:
+        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+        eval_cfg = to_plain(cfg.eval)
+        base, _ = load_base(base_dir)
+        metrics = evaluate_streaming(base, model, builder, eval_clips(dm, eval_cfg), eval_cfg, cfg.seed)
+        report(metrics, out, eval_cfg["num_samples"])
+        result = {**metrics, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
+        if trainer.is_global_zero:
+
+            def write(d: Path) -> None:
+                save_file({k: v.contiguous() for k, v in trained_state(model).items()}, str(d / "model.safetensors"))
+                (d / "config.json").write_text(json.dumps(alpamayo_config(model.cfg, torch.float32), indent=2))
+
+            result["export"] = str(
+                write_export(
+                    out, write, train_config=cfg,
+                    metadata={"job": "streaming_ft", "step": trainer.global_step, "parent_checkpoint": str(base_dir),
+                              "data_fingerprint": prep["fingerprint"], "overlays": list(TRAINED), "eval": metrics},
+                )  # fmt: skip
+            )
+    finally:
+        finish_loggers(trainer)
+    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
+    return result

@@ -1,0 +1,209 @@
+"""The streaming contract (DESIGN §5): what is exact is tested as exact."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from flashdrive_train.data.batch import BatchBuilder
+from flashdrive_train.data.windows import Window
+from flashdrive_train.inference.decode import decode_coc
+from flashdrive_train.inference.streaming import StreamingLayout, StreamingState, streaming_mask
+from flashdrive_train.model.init import init_weights
+from flashdrive_train.model.kv_cache import KVCache
+from flashdrive_train.model.presets import load_preset
+from flashdrive_train.model.rope import apply_rope
+from flashdrive_train.model.tokens import add_alpamayo_tokens, prompt_words, word_tokenizer
+from flashdrive_train.model.vla import AlpamayoVLA
+
+VIEWS, FRAMES = 4, 4
+
+
+def make_model(layers: int = 2, seed: int = 0) -> AlpamayoVLA:
+    cfg = load_preset("tiny")
+    text = dataclasses.replace(cfg.vlm.text, num_hidden_layers=layers)
+    vision = dataclasses.replace(cfg.vlm.vision, deepstack_visual_indexes=[0] if layers > 1 else [])
+    cfg = dataclasses.replace(cfg, vlm=dataclasses.replace(cfg.vlm, text=text, vision=vision))
+    torch.manual_seed(seed)
+    model = AlpamayoVLA(cfg).eval()
+    init_weights(model, std=0.2)  # large weights: context effects stand far above rounding
+    return model
+
+
+def clip_windows(model: AlpamayoVLA, n: int, seed: int = 0) -> list[Window]:
+    """n consecutive windows of one clip: window k shows frames k..k+3 of each view."""
+    cfg = model.cfg.window
+    rng = np.random.default_rng(seed)
+    video = rng.integers(0, 256, (VIEWS, n + FRAMES - 1, cfg.image_height, cfg.image_width, 3), dtype=np.uint8)
+    out = []
+    for k in range(n):
+        hist = np.cumsum(rng.uniform(0.5, 1.5, (16, 3)), 0).astype(np.float32) - 16.0
+        hist[:, 2] = 0.0
+        rot = np.broadcast_to(np.eye(3, dtype=np.float32), (16, 3, 3)).copy()
+        fut = np.cumsum(np.ones((64, 3), np.float32), 0)
+        out.append(Window(
+            clip_id="c", t0_us=100_000 * k, cameras=tuple(cfg.cameras), frames=video[:, k : k + FRAMES],
+            frame_timestamps=np.zeros((VIEWS, FRAMES), np.int64), hist_timestamps=np.zeros(16, np.int64),
+            hist_xyz=hist, hist_rot=rot, fut_timestamps=np.zeros(64, np.int64), fut_xyz=fut,
+            fut_rot=np.broadcast_to(np.eye(3, dtype=np.float32), (64, 3, 3)).copy(), coc="",
+        ))  # fmt: skip
+    return out
+
+
+def builder_for(model: AlpamayoVLA) -> BatchBuilder:
+    tok = add_alpamayo_tokens(word_tokenizer(prompt_words(), model.cfg.tokens.base_vocab_size), model.cfg.tokens)
+    return BatchBuilder(model, tok)
+
+
+def run_stream(model, builder, windows_per_clip: list[list[Window]]):
+    """Stream B clips in lockstep; yields (step, streaming logits, full-recompute logits)."""
+    layout = StreamingLayout.from_prompt(builder.generation_layout())
+    state = StreamingState(model)
+    for k in range(len(windows_per_clip[0])):
+        ws = [clip[k] for clip in windows_per_clip]
+        full = builder(ws, with_coc=False)
+        batch = full if k == 0 else builder(ws, with_coc=False, newest_frames_only=True)
+        logits = state.step(batch, layout)
+        with torch.no_grad():
+            ref = model.vlm(full.input_ids, full.pixel_values, full.image_grid_thw, logits_to_keep=1).logits[:, -1]
+        yield k, logits, ref, state
+
+
+def test_layout_slots():
+    model = make_model()
+    b = builder_for(model)
+    prompt = b.generation_layout()
+    lay = StreamingLayout.from_prompt(prompt)
+    ids = torch.tensor(prompt.input_ids)
+    vs, ve = model.cfg.vlm.vision_start_token_id, model.cfg.vlm.vision_end_token_id
+    for view in lay.frames:
+        for s, e in view:
+            assert ids[s] == vs and ids[e - 1] == ve
+    assert lay.length == len(prompt.input_ids) and ids[lay.length - 1] == model.token_ids["cot_start"]
+    src, dst = lay.shift()
+    size = lay.frames[0][0][1] - lay.frames[0][0][0]
+    assert torch.equal(src - dst, torch.full_like(src, size))  # each frame moves exactly one frame-slot left
+    assert len(lay.step_slots()) == VIEWS * size + (lay.tail[1] - lay.tail[0])
+
+
+def test_mask_matches_an_independent_reference():
+    """Built here region by region from DESIGN §5's rule, not from slot order."""
+    model = make_model()
+    lay = StreamingLayout.from_prompt(builder_for(model).generation_layout())
+    slots = lay.step_slots()
+    P = lay.length
+    system_end = lay.frames[0][0][0]
+    ref = torch.zeros(len(slots), P, dtype=torch.bool)
+    q = 0
+    for i, view in enumerate(lay.frames):
+        new_s, new_e = view[-1]
+        for t in range(new_s, new_e):
+            ref[q, :system_end] = True  # system prompt
+            for j in range(i):  # earlier views in full
+                ref[q, lay.frames[j][0][0] : lay.frames[j][-1][1]] = True
+            ref[q, view[0][0] : view[-2][1]] = True  # own older frames
+            ref[q, new_s : t + 1] = True  # itself, causally
+            q += 1
+    for t in range(*lay.tail):
+        ref[q, : lay.tail[0]] = True  # every view
+        ref[q, lay.tail[0] : t + 1] = True  # itself, causally
+        q += 1
+    assert torch.equal(streaming_mask(lay, slots)[0, 0], ref)
+
+
+def test_first_step_equals_full_prefill():
+    model = make_model(layers=2)
+    b = builder_for(model)
+    clips = [clip_windows(model, 1, seed=s) for s in (0, 1)]
+    k, logits, ref, _ = next(run_stream(model, b, clips))
+    assert torch.equal(logits, ref)
+
+
+def test_one_layer_streaming_equals_full_recompute():
+    """Layer-0 KV do not depend on context, so with one layer streaming is exact at every step."""
+    model = make_model(layers=1)
+    b = builder_for(model)
+    clips = [clip_windows(model, 6, seed=s) for s in (0, 1)]
+    steps = 0
+    for k, logits, ref, _ in run_stream(model, b, clips):
+        torch.testing.assert_close(logits, ref, rtol=0, atol=2e-5)
+        steps += 1
+    assert steps == 6
+
+
+def test_deeper_backbone_streaming_is_approximate():
+    """With two layers the shifted frames' layer-1 KV are stale: streaming must differ from recompute
+    (else the test above would prove nothing about the shift)."""
+    model = make_model(layers=2)
+    b = builder_for(model)
+    clips = [clip_windows(model, 3, seed=0)]
+    diffs = [float((logits - ref).abs().max()) for k, logits, ref, _ in run_stream(model, b, clips)]
+    assert diffs[0] == 0.0 and diffs[2] > 1e-3
+
+
+def test_rerotated_pre_rope_keys_equal_keys_at_new_positions():
+    """After a shift, the moved pre-RoPE keys rotated at their new slots equal the keys a fresh
+    prefill of the new window computes there (layer 0, where keys are context-free)."""
+    model = make_model(layers=2)
+    b = builder_for(model)
+    clip = clip_windows(model, 2)
+    stream = run_stream(model, b, [clip])
+    next(stream)
+    _, _, _, state = next(stream)
+    cache = state.cache
+    fresh = KVCache(model.cfg.vlm.text.num_hidden_layers)  # keys stored rotated
+    full = b([clip[1]], with_coc=False)
+    with torch.no_grad():
+        model.vlm(full.input_ids, full.pixel_values, full.image_grid_thw, cache=fresh)
+    lay = state.layout
+    _, dst = lay.shift()
+    cos, sin = model.vlm.model.language_model.rotary_emb(cache.positions)
+    rotated = apply_rope(cache.keys[0], cos, sin)
+    torch.testing.assert_close(rotated[:, :, dst], fresh.keys[0][:, :, dst], rtol=0, atol=1e-5)
+    assert torch.equal(cache.positions, fresh.positions)  # positions belong to slots
+    # and the raw moved keys are not simply the old rotated ones: rotation happens at read time
+    assert not torch.allclose(cache.keys[0][:, :, dst], fresh.keys[0][:, :, dst], atol=1e-3)
+
+
+def test_decode_after_streaming_sees_only_the_prompt_and_its_own_tokens():
+    """The CoC decoded after step 2 does not depend on how much step 1 generated (stale CoC slots are
+    dropped and every decode step is masked), and <|traj_future_start|> ends the cache."""
+    model = make_model(layers=2)
+    b = builder_for(model)
+    clip = clip_windows(model, 2)
+    lay = StreamingLayout.from_prompt(b.generation_layout())
+    outs = []
+    for first_tokens in (3, 9):
+        state = StreamingState(model)
+        state.decode(state.step(b([clip[0]], with_coc=False), lay), max_new_tokens=first_tokens)
+        assert state.cache.length > lay.length
+        logits = state.step(b([clip[1]], with_coc=False, newest_frames_only=True), lay)
+        assert state.cache.length == lay.length
+        d2 = state.decode(logits, max_new_tokens=8)
+        outs.append((d2.coc, logits))
+        assert int(d2.traj_future_start[0]) == state.cache.length - 1
+    assert outs[0][0] == outs[1][0] and torch.equal(outs[0][1], outs[1][1])
+
+
+def test_streaming_decode_matches_full_decode_on_the_first_step():
+    model = make_model(layers=2)
+    b = builder_for(model)
+    ws = [clip_windows(model, 1, seed=s)[0] for s in (0, 1)]
+    full = b(ws, with_coc=False)
+    ref = decode_coc(model, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, max_new_tokens=6)
+    state = StreamingState(model)
+    dec = state.decode(state.step(full, StreamingLayout.from_prompt(b.generation_layout())), max_new_tokens=6)
+    assert dec.coc == ref.coc
+    assert torch.equal(dec.traj_future_start, ref.traj_future_start)
+
+
+def test_layout_mismatch_is_an_error():
+    model = make_model(layers=1)
+    b = builder_for(model)
+    lay = StreamingLayout.from_prompt(b.generation_layout())
+    state = StreamingState(model)
+    state.step(b(clip_windows(model, 1), with_coc=False), lay)
+    other = dataclasses.replace(lay, tail=(lay.tail[0], lay.tail[1] + 1))
+    with pytest.raises(ValueError, match="layout"):
+        state.step(b(clip_windows(model, 1), with_coc=False, newest_frames_only=True), other)

@@ -1,0 +1,129 @@
+"""streaming_ft on CPU: only the expert and projections train, the VLM stays frozen and in eval mode,
+the rollout keeps no autograd graph, and the export is an overlay of the base under Alpamayo's names."""
+
+import json
+
+import lightning as L
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from flashdrive_train.data.batch import BatchBuilder
+from flashdrive_train.data.datamodule import DrivingDataModule
+from flashdrive_train.jobs import sft, streaming_ft
+from flashdrive_train.jobs.common import vla_config
+from flashdrive_train.jobs.training import ensure_prepared
+from flashdrive_train.model import load_vla, save_vla
+from flashdrive_train.model.loading import CheckpointMismatchError, read_safetensors_dir
+from flashdrive_train.model.vla import AlpamayoVLA
+from flashdrive_train.paths import CONF_DIR
+
+FT = {"rollout": [3, 4], "decode": {"temperature": 0.0, "top_p": 0.98, "max_new_tokens": 4},
+      "optimizer": {"lr": 3e-3, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eps": 1e-8}, "warmup": 2}  # fmt: skip
+
+
+def compose_ft(tmp_path, *overrides):
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose(
+            "streaming_ft",
+            overrides=[
+                f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/run", f"paths.cache_dir={tmp_path}/cache",
+                "logger=csv", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2",
+                "trainer.log_every_n_steps=1", "callbacks.model_checkpoint.every_n_train_steps=2",
+                "streaming_ft.rollout=[3,4]", "streaming_ft.decode.max_new_tokens=4",
+                "eval.steps=5", "eval.warmup=2", "eval.num_samples=2", "eval.max_new_tokens=4", "eval.max_clips=1",
+                *overrides,
+            ],
+        )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """Prepared clips and an (untrained) tiny base checkpoint with its tokenizer."""
+    tmp = tmp_path_factory.mktemp("streaming_ft")
+    cfg = compose_ft(tmp)
+    model_cfg = vla_config(cfg)
+    path, _ = ensure_prepared(cfg, model_cfg)
+    torch.manual_seed(0)
+    base = tmp / "base"
+    save_vla(AlpamayoVLA(model_cfg), base)
+    sft.build_tokenizer(model_cfg).save(str(base / "tokenizer.json"))
+    return tmp, path, base
+
+
+class Recorder(L.Callback):
+    def __init__(self):
+        self.losses, self.Ls = [], []
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, idx):
+        self.losses.append(float(outputs["loss"]))
+        self.Ls.append(batch.L)
+
+
+def test_only_expert_and_projections_train(setup):
+    tmp, path, base = setup
+    model, tok = streaming_ft.load_base(base)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    builder = BatchBuilder(model, tok)
+    dm = DrivingDataModule(path, model.cfg, streaming_ft.RolloutCollate(builder), batch_size=2, l_range=(3, 4),
+                           val_fraction=0.0, per_clip_cap=4)  # fmt: skip
+    module = streaming_ft.StreamingFTModule(model, FT, total_steps=6, seed=0)
+    rec = Recorder()
+    trainer = L.Trainer(max_steps=6, callbacks=[rec], logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, use_distributed_sampler=False)  # fmt: skip
+    trainer.fit(module, datamodule=dm)
+    module.train()
+    assert not model.vlm.training and not any(p.requires_grad for p in model.vlm.parameters())
+    changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed, "nothing trained"
+    assert all(k.split(".", 1)[0] in streaming_ft.TRAINED for k in changed), sorted(changed)
+    for part in streaming_ft.TRAINED:  # each trained part moved
+        assert any(k.startswith(part + ".") for k in changed), part
+    assert set(rec.Ls) <= {3, 4} and len(rec.losses) == 6
+
+
+def test_rollout_keeps_no_graph_and_the_loss_reaches_the_expert(setup):
+    tmp, path, base = setup
+    model, tok = streaming_ft.load_base(base)
+    builder = BatchBuilder(model, tok)
+    dm = DrivingDataModule(path, model.cfg, streaming_ft.RolloutCollate(builder), batch_size=2, l_range=(4, 4),
+                           val_fraction=0.0)  # fmt: skip
+    dm.setup()
+    rollout = next(iter(dm.train_dataloader()))
+    assert rollout.L == 4
+    # step 0 carries all 16 frames per sample, later steps only the 4 newest
+    assert rollout.steps[0].image_grid_thw.shape[0] == 2 * 16 and rollout.steps[1].image_grid_thw.shape[0] == 2 * 4
+    module = streaming_ft.StreamingFTModule(model, FT, total_steps=1, seed=0)
+    dec = streaming_ft.streaming_cache(model, rollout, FT["decode"])
+    assert all(not k.requires_grad and k.grad_fn is None for k in dec.cache.keys)
+    loss = module.training_step(rollout, 0)
+    loss.backward()
+    assert all(p.grad is None for p in model.vlm.parameters())
+    for part in (model.expert, model.action_in_proj, model.action_out_proj):
+        assert all(p.grad is not None for p in part.parameters()), part
+
+
+def test_run_exports_an_overlay_and_reports_three_settings(setup):
+    tmp, path, base = setup
+    cfg = compose_ft(tmp, f"base={base}", "trainer.max_steps=2", f"paths.output_dir={tmp}/a")
+    result = streaming_ft.run(cfg)
+    assert result["step"] == 2
+    assert set(result) >= set(streaming_ft.SETTINGS)
+    export = tmp / "a" / "export"
+    tensors = read_safetensors_dir(export)
+    model = load_vla(base)
+    want = {k for k in model.state_dict() if k.split(".", 1)[0] in streaming_ft.TRAINED}
+    assert set(tensors) == want  # exactly the trained parts, under Alpamayo's names
+    # base + overlay == the trained weights of the last checkpoint
+    merged = load_vla(base, overlay=export)
+    ckpt = torch.load(tmp / "a" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    trained = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
+    for k, v in merged.state_dict().items():
+        assert torch.equal(v, trained[k]), k
+    assert any(not torch.equal(merged.state_dict()[k], model.state_dict()[k]) for k in want)
+    meta = json.loads((export / "metadata.json").read_text())
+    assert meta["job"] == "streaming_ft" and meta["parent_checkpoint"] == str(base)
+    with pytest.raises(CheckpointMismatchError, match="overlay="):
+        load_vla(export)  # a partial export says how to load it
+    table = (tmp / "a" / "eval_table.md").read_text()
+    assert all(s in table for s in streaming_ft.SETTINGS)
