@@ -7,8 +7,9 @@ defaults:
   - trainer: default
   - logger: csv
   - callbacks: default
-  - debug: null
   - _self_
+  # after _self_: these override the job's own values
+  - debug: null
 
 job: sft
 seed: 0

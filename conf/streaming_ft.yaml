@@ -10,9 +10,10 @@ defaults:
   - trainer: default
   - logger: csv
   - callbacks: default
-  - debug: null
-  - optional experiment: null
   - _self_
+  # after _self_: these override the job's own values
+  - optional experiment: null
+  - debug: null
 
 job: streaming_ft
 seed: 0

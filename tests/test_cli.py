@@ -92,6 +92,14 @@ def test_sft_cfg_job_and_overrides():
     assert bad.returncode != 0 and "trainer.max_steps" in bad.stderr
 
 
+def test_streaming_ft_paper_recipe():
+    r = cli("streaming_ft", "experiment=streaming_ft/paper", "--cfg", "job")
+    assert r.returncode == 0, r.stderr
+    assert "lr: 1.0e-05" in r.stdout and "warmup: 1000" in r.stdout and "- 17" in r.stdout
+    bad = cli("streaming_ft", "streaming_ft.rolout=[5,9]")
+    assert bad.returncode != 0 and "streaming_ft.rollout" in bad.stderr
+
+
 def test_sft_fast_dev_run(tmp_path):
     env_dirs = [f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run"]
     r = cli("sft", "debug=fdr", "logger=none", *env_dirs)

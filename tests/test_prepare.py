@@ -141,3 +141,24 @@ def test_world_version_is_part_of_the_fingerprint(monkeypatch):
     before = SyntheticSource(2, 0).describe()
     monkeypatch.setattr(synthetic, "WORLD_VERSION", synthetic.WORLD_VERSION + 1)
     assert SyntheticSource(2, 0).describe() != before
+
+
+def test_concurrent_prepares_of_one_folder_share_the_work(tmp_path):
+    """Two jobs preparing the same folder at once (a sweep, sft + streaming_ft): the second waits for
+    the first and reuses its dataset instead of racing on the same parts."""
+    import threading
+
+    clips = {f"c{i}": fake_clip(f"c{i}", seed=i) for i in range(4)}
+    sources = [FakeSource(clips), FakeSource(clips)]
+    results = [None, None]
+
+    def run(i):
+        results[i] = prepare(sources[i], tmp_path, CFG, part_size=2, progress=False)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert results[0].fingerprint == results[1].fingerprint and results[0].kept == 4
+    assert sorted(len(s.loads) for s in sources) == [0, 4]  # exactly one of them did the work

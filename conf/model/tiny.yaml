@@ -9,10 +9,13 @@ vlm:
     num_hidden_layers: 2
     num_attention_heads: 4
     num_key_value_heads: 2
-    head_dim: 16
+    # head_dim bounds how sharply a query can single out one of ~380 keys (q/k are RMS-normed, so
+    # logits stay below ~sqrt(head_dim)); at 16 the CoC positions could not pick a light or a brake
+    # lamp out of 256 image tokens. Qwen3-VL uses 128.
+    head_dim: 32
     rms_norm_eps: 1.0e-6
     rope_theta: 10000.0
-    mrope_section: [2, 3, 3]
+    mrope_section: [6, 5, 5]  # Qwen3-VL's [24, 20, 20] scaled to head_dim 32
     max_position_embeddings: 4096
   vision:
     depth: 2
@@ -34,7 +37,7 @@ expert:
   hidden_size: 64
   intermediate_size: 128
   num_attention_heads: 4
-  head_dim: 16
+  head_dim: 32  # the VLM's: the expert reads its cache
 action_in_proj:
   hidden_size: 64
   num_enc_layers: 2

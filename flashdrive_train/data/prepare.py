@@ -8,6 +8,7 @@ or killed prepare keeps every finished part and a re-run resumes from there.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import io
 import json
@@ -159,10 +160,21 @@ def prepare(
     config_fp = _hash({"v": FORMAT_VERSION, "source": source.describe(), "cameras": cameras, "size": size, "ids": ids})
     final = out / "dataset"
     summary_path = out / "summary.json"
-    if final.is_dir() and summary_path.is_file():
-        prev = json.loads(summary_path.read_text())
-        if prev.get("config_fingerprint") == config_fp:
-            return PrepareSummary(**{k: v for k, v in prev.items() if k != "config_fingerprint"})
+    out.mkdir(parents=True, exist_ok=True)
+    # one prepare per folder at a time: two jobs started together (a sweep, sft + streaming_ft) wait
+    # for the first, then reuse its result instead of racing on the same parts
+    with open(out / ".prepare.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if final.is_dir() and summary_path.is_file():
+            prev = json.loads(summary_path.read_text())
+            if prev.get("config_fingerprint") == config_fp:
+                return PrepareSummary(**{k: v for k, v in prev.items() if k != "config_fingerprint"})
+        return _prepare_locked(source, out, ids, cameras, size, spec, config_fp, part_size, strict, progress, num_workers)
+
+
+def _prepare_locked(source, out, ids, cameras, size, spec, config_fp, part_size, strict, progress, num_workers):
+    final = out / "dataset"
+    summary_path = out / "summary.json"
 
     datasets.disable_progress_bars()  # ours is the one bar over clips
     t_start = time.perf_counter()

@@ -99,13 +99,23 @@ class StreamingState:
         The first step is a full prefill of ``batch`` (all frames); later steps want ``batch`` built
         with only each view's newest frame (``BatchBuilder(..., newest_frames_only=True)``).
         """
+        return self.prefill(batch, layout, self.encode(batch))
+
+    @torch.no_grad()
+    def encode(self, batch: VLABatch) -> tuple[Tensor, list[Tensor]]:
+        """The vision tower over the batch's frames (all of them first, the newest ones after)."""
+        return self.model.vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
+
+    @torch.no_grad()
+    def prefill(self, batch: VLABatch, layout: StreamingLayout, images: tuple[Tensor, list[Tensor]]) -> Tensor:
+        """``step`` after the vision tower (benchmarks time the two apart)."""
         vlm = self.model.vlm
         if self.cache is None:
             if batch.input_ids.shape[1] != layout.length:
                 raise ValueError(f"first streaming step: prompt has {batch.input_ids.shape[1]} tokens, layout {layout.length}")
             self.cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers, pre_rope=True)
             self.layout = layout
-            out = vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw, cache=self.cache, logits_to_keep=1)
+            out = vlm(batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images, cache=self.cache, logits_to_keep=1)
             self.steps = 1
             return out.logits[:, -1]
         if layout != self.layout:
@@ -114,9 +124,7 @@ class StreamingState:
         cache.crop(layout.length)  # the previous step's CoC: never read again
         cache.move(*(s.to(batch.input_ids.device) for s in layout.shift()))
         slots = layout.step_slots().to(batch.input_ids.device)
-        ids = batch.input_ids[:, slots]
-        images = vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
-        embeds, deepstack = vlm.embed(ids, images)
+        embeds, deepstack = vlm.embed(batch.input_ids[:, slots], images)
         out = vlm.model.language_model(
             inputs_embeds=embeds,
             position_ids=cache.positions[:, :, slots],

@@ -36,6 +36,7 @@ from .training import (
     build_trainer,
     ensure_prepared,
     finish_loggers,
+    param_groups,
     step_generator,
     warmup_cosine,
 )
@@ -43,8 +44,7 @@ from .training import (
 log = logging.getLogger(__name__)
 
 
-def expert_parameters(model: AlpamayoVLA) -> list[torch.nn.Parameter]:
-    return [*model.expert.parameters(), *model.action_in_proj.parameters(), *model.action_out_proj.parameters()]
+EXPERT_PARTS = ("expert", "action_in_proj", "action_out_proj")  # what stage 2 (and streaming_ft) trains
 
 
 def vlm_cache(model: AlpamayoVLA, batch: VLABatch) -> tuple[KVCache, torch.Tensor, torch.Tensor]:
@@ -119,21 +119,15 @@ class SFTModule(L.LightningModule):
 
     def configure_optimizers(self):
         s1, s2 = self.sft["stage1"], self.sft["stage2"]
-        opt = torch.optim.AdamW(
-            [
-                {"params": list(self.model.vlm.parameters()), "lr": s1["lr"], "weight_decay": s1["weight_decay"]},
-                {"params": expert_parameters(self.model), "lr": s2["lr"], "weight_decay": s2["weight_decay"]},
-            ],
-            betas=(0.9, 0.95),
+        vlm = param_groups(list(self.model.vlm.named_parameters()), s1["lr"], s1["weight_decay"])
+        expert = param_groups(
+            [(n, p) for n, p in self.model.named_parameters() if n.split(".", 1)[0] in EXPERT_PARTS], s2["lr"], s2["weight_decay"]
         )
+        opt = torch.optim.AdamW(vlm + expert, betas=(0.9, 0.95))
         n1, n2 = self.stage1_steps, self.total_steps - self.stage1_steps
-        sched = torch.optim.lr_scheduler.LambdaLR(
-            opt,
-            [
-                lambda step: warmup_cosine(step, 0, n1, s1["warmup"]),
-                lambda step: warmup_cosine(step, n1, n2, s2["warmup"]),
-            ],
-        )
+        stage1 = lambda step: warmup_cosine(step, 0, n1, s1["warmup"])  # noqa: E731
+        stage2 = lambda step: warmup_cosine(step, n1, n2, s2["warmup"])  # noqa: E731
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, [stage1] * len(vlm) + [stage2] * len(expert))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 

@@ -37,13 +37,12 @@ from ..model.checkpoint import alpamayo_config
 from ..model.vla import AlpamayoVLA, action_positions
 from .base import resolve_base
 from .common import start, to_plain
-from .training import build_trainer, ensure_prepared, finish_loggers, step_generator, warmup_cosine
+from .sft import EXPERT_PARTS
+from .training import build_trainer, ensure_prepared, finish_loggers, param_groups, step_generator, warmup_cosine
 
 log = logging.getLogger(__name__)
 
-TRAINED = ("expert", "action_in_proj", "action_out_proj")
-# AdamW without decay for biases and norms (the authors' list misses q_norm/k_norm and the in-proj norm)
-NO_DECAY = ("bias", "norm")
+TRAINED = EXPERT_PARTS
 
 
 @dataclass
@@ -116,14 +115,8 @@ class StreamingFTModule(L.LightningModule):
 
     def configure_optimizers(self):
         o = self.cfg["optimizer"]
-        decay, no_decay = [], []
-        for name, p in self.model.named_parameters():
-            if name.split(".", 1)[0] in TRAINED:
-                (no_decay if any(k in name for k in NO_DECAY) else decay).append(p)
-        opt = torch.optim.AdamW(
-            [{"params": decay, "weight_decay": o["weight_decay"]}, {"params": no_decay, "weight_decay": 0.0}],
-            lr=o["lr"], betas=tuple(o["betas"]), eps=o["eps"],
-        )  # fmt: skip
+        named = [(n, p) for n, p in self.model.named_parameters() if n.split(".", 1)[0] in TRAINED]
+        opt = torch.optim.AdamW(param_groups(named, o["lr"], o["weight_decay"]), betas=tuple(o["betas"]), eps=o["eps"])
         n, w = self.total_steps, self.cfg["warmup"]
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: warmup_cosine(step, 0, n, w))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

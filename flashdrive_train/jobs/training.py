@@ -60,6 +60,18 @@ def finish_loggers(trainer: L.Trainer | None) -> None:
         pass
 
 
+# no weight decay on biases and norm gains (RMSNorm, q/k-norm, LayerNorm): decaying a gain towards 0
+# fights the scale the norm exists to set (the FlashDrive authors' list also missed q/k-norm)
+NO_DECAY = ("bias", "norm")
+
+
+def param_groups(named: Sequence[tuple[str, torch.nn.Parameter]], lr: float, weight_decay: float) -> list[dict[str, Any]]:
+    """Two AdamW groups: decayed weights, and biases/norms without decay."""
+    decay = [p for n, p in named if not any(k in n for k in NO_DECAY)]
+    rest = [p for n, p in named if any(k in n for k in NO_DECAY)]
+    return [{"params": decay, "lr": lr, "weight_decay": weight_decay}, {"params": rest, "lr": lr, "weight_decay": 0.0}]
+
+
 def step_generator(seed: int, step: int, device: torch.device | str = "cpu") -> torch.Generator:
     """Noise and flow times drawn from (seed, step): a resumed run sees the same draws."""
     return torch.Generator(device=device).manual_seed(seed * 1_000_003 + step)

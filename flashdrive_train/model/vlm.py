@@ -95,6 +95,7 @@ class VLM(nn.Module):
         cache: KVCache | None = None,
         output_hidden_states: bool = False,
         logits_to_keep: int | None = None,
+        images: tuple[Tensor, list[Tensor]] | None = None,
     ) -> VLMOutput:
         """A prefill or decode step that appends to ``cache`` (if given).
 
@@ -102,8 +103,10 @@ class VLM(nn.Module):
         position_ids: None = from ``position_ids()`` on an empty cache, else text positions
           continuing after the cache's largest position per row.
         logits_to_keep: compute logits for the last n tokens only (None = all).
+        images: ``encode_images``' output, when the caller already ran the vision tower.
         """
-        images = self.encode_images(pixel_values, image_grid_thw) if pixel_values is not None else None
+        if images is None and pixel_values is not None:
+            images = self.encode_images(pixel_values, image_grid_thw)
         embeds, deepstack = self.embed(input_ids, images)
         B, T = input_ids.shape
         cached = 0 if cache is None else cache.length
