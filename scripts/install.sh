@@ -12,4 +12,8 @@ if ! "$PY" -c "import torch" 2>/dev/null; then
   "$PY" -m pip install -q "${TORCH_SPEC:-torch==2.13.0}"
 fi
 "$PY" -m pip install -q -e ".[dev]"
+# z-lab's DFlash package: the tests load our drafter exports with its model class. Its release pins
+# datasets/tqdm/requests to exact versions that would downgrade ours, and it needs only torch and
+# transformers (both installed above), so it goes in without its pins.
+"$PY" -m pip install -q --no-deps "dflash==0.1.0"
 echo "installed flashdrive_train into $VENV"

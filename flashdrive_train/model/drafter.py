@@ -1,0 +1,265 @@
+"""The DFlash block-diffusion drafter (z-lab DFlash; FlashDrive reference note B).
+
+Qwen3-style layers whose queries come only from the block's token embeddings ([anchor, MASK, ...]);
+in every layer the keys and values are the fused target context (the tapped target layers' hidden
+states of the last ``context_len`` tokens, concatenated, through ``fc`` and ``hidden_norm``) followed
+by the block itself, with no causal mask. The drafter has no embeddings or head of its own: it reads
+the frozen target's ``embed_tokens`` and ``lm_head``; the MASK token's embedding (id = target vocab
+size, as the authors append it) lives here, initialised to the mean target embedding.
+
+Tensor names equal z-lab's ``DFlashDraftModel`` (``layers.N.*``, ``fc``, ``hidden_norm``, ``norm``), so
+the export loads into the ``dflash`` package's model class.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .config import TextConfig
+from .rope import MRoPE, apply_rope
+from .text import RMSNorm, TextMLP
+
+
+def spread_layers(num_target_layers: int, num_taps: int) -> list[int]:
+    """DFlash's default taps: evenly from layer 1 to N-3 (``build_target_layer_ids``)."""
+    if num_taps == 1:
+        return [num_target_layers // 2]
+    start, end = 1, max(1, num_target_layers - 3)
+    return [round(start + i * (end - start) / (num_taps - 1)) for i in range(num_taps)]
+
+
+@dataclass
+class DrafterConfig:
+    hidden_size: int  # the target's: the drafter shares its embeddings and head
+    intermediate_size: int
+    num_attention_heads: int
+    num_key_value_heads: int
+    head_dim: int
+    vocab_size: int  # the target's; MASK gets id vocab_size
+    num_target_layers: int
+    num_hidden_layers: int = 2
+    block_size: int = 8
+    context_len: int = 8  # target tokens whose hidden states form the context
+    target_layer_ids: list[int] = field(default_factory=list)  # empty: spread_layers(num_target_layers, 5)
+    num_taps: int = 5
+    rms_norm_eps: float = 1e-6
+    rope_theta: float = 1_000_000.0
+
+    def __post_init__(self) -> None:
+        if not self.target_layer_ids:  # every layer of a target too shallow to spread num_taps over
+            n = self.num_target_layers
+            self.target_layer_ids = list(range(n)) if n <= self.num_taps + 3 else spread_layers(n, self.num_taps)
+        self.target_layer_ids = [int(i) for i in self.target_layer_ids]
+        bad = [i for i in self.target_layer_ids if not 0 <= i < self.num_target_layers]
+        if bad:
+            raise ValueError(f"drafter: target_layer_ids {bad} outside the target's {self.num_target_layers} layers")
+        if self.block_size < 2:
+            raise ValueError(f"drafter: block_size must be >= 2, got {self.block_size}")
+
+    @property
+    def mask_token_id(self) -> int:
+        return self.vocab_size
+
+    def text_config(self) -> TextConfig:
+        """The layer shapes as a TextConfig (1-D RoPE: mRoPE with equal axes is plain RoPE)."""
+        half = self.head_dim // 2
+        sections = (half - 2 * (half // 3), half // 3, half // 3)
+        return TextConfig(
+            vocab_size=self.vocab_size, hidden_size=self.hidden_size, intermediate_size=self.intermediate_size,
+            num_hidden_layers=self.num_hidden_layers, num_attention_heads=self.num_attention_heads,
+            num_key_value_heads=self.num_key_value_heads, head_dim=self.head_dim, rms_norm_eps=self.rms_norm_eps,
+            rope_theta=self.rope_theta, mrope_section=sections,
+        )  # fmt: skip
+
+
+class DrafterAttention(nn.Module):
+    def __init__(self, cfg: DrafterConfig) -> None:
+        super().__init__()
+        self.n_heads, self.n_kv, self.head_dim = cfg.num_attention_heads, cfg.num_key_value_heads, cfg.head_dim
+        h = cfg.hidden_size
+        self.q_proj = nn.Linear(h, self.n_heads * self.head_dim, bias=False)
+        self.k_proj = nn.Linear(h, self.n_kv * self.head_dim, bias=False)
+        self.v_proj = nn.Linear(h, self.n_kv * self.head_dim, bias=False)
+        self.o_proj = nn.Linear(self.n_heads * self.head_dim, h, bias=False)
+        self.q_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
+        self.k_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
+
+    def forward(self, x: Tensor, ctx: Tensor, cos: Tensor, sin: Tensor, key_mask: Tensor | None) -> Tensor:
+        B, Q, _ = x.shape
+        kv_in = torch.cat([ctx, x], 1)  # context first, then the block
+        S = kv_in.shape[1]
+        q = self.q_norm(self.q_proj(x).view(B, Q, -1, self.head_dim)).transpose(1, 2)
+        k = self.k_norm(self.k_proj(kv_in).view(B, S, -1, self.head_dim)).transpose(1, 2)
+        v = self.v_proj(kv_in).view(B, S, -1, self.head_dim).transpose(1, 2)
+        q, k = apply_rope(q, cos[:, -Q:], sin[:, -Q:]), apply_rope(k, cos, sin)
+        rep = self.n_heads // self.n_kv
+        k, v = k.repeat_interleave(rep, 1), v.repeat_interleave(rep, 1)
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # non-causal: the block sees itself
+        return self.o_proj(y.transpose(1, 2).reshape(B, Q, -1))
+
+
+class DrafterLayer(nn.Module):
+    def __init__(self, cfg: DrafterConfig) -> None:
+        super().__init__()
+        self.self_attn = DrafterAttention(cfg)
+        self.mlp = TextMLP(cfg.text_config())
+        self.input_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+
+    def forward(self, x: Tensor, ctx: Tensor, cos: Tensor, sin: Tensor, key_mask: Tensor | None) -> Tensor:
+        x = x + self.self_attn(self.input_layernorm(x), ctx, cos, sin, key_mask)
+        return x + self.mlp(self.post_attention_layernorm(x))
+
+
+class Drafter(nn.Module):
+    """``forward(block_embeds [B, blk, H], target_hidden [B, C, taps*H]) -> hidden [B, blk, H]``."""
+
+    def __init__(self, cfg: DrafterConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.layers = nn.ModuleList(DrafterLayer(cfg) for _ in range(cfg.num_hidden_layers))
+        self.norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.fc = nn.Linear(len(cfg.target_layer_ids) * cfg.hidden_size, cfg.hidden_size, bias=False)
+        self.hidden_norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.rotary = MRoPE(cfg.text_config())
+        self.mask_embedding = nn.Parameter(torch.zeros(cfg.hidden_size))
+
+    def init_mask_embedding(self, target_embeddings: Tensor) -> None:
+        """The authors' choice: the MASK row starts at the mean target embedding."""
+        with torch.no_grad():
+            self.mask_embedding.copy_(target_embeddings.float().mean(0))
+
+    def embed_block(self, embed_tokens: nn.Embedding, anchor: Tensor) -> Tensor:
+        """[anchor, MASK x (blk-1)] embeddings [B, blk, H] for anchor ids [B]."""
+        B, blk = anchor.shape[0], self.cfg.block_size
+        first = embed_tokens(anchor)[:, None]
+        rest = self.mask_embedding.to(first.dtype).expand(B, blk - 1, -1)
+        return torch.cat([first, rest], 1)
+
+    def forward(self, block_embeds: Tensor, target_hidden: Tensor, context_mask: Tensor | None = None) -> Tensor:
+        """context_mask [B, C] bool: which context entries are real (False: padding before the CoC start)."""
+        B, Q, _ = block_embeds.shape
+        C = target_hidden.shape[1]
+        ctx = self.hidden_norm(self.fc(target_hidden))
+        pos = torch.arange(C + Q, device=block_embeds.device)  # context 0..C-1, block C..C+Q-1
+        cos, sin = self.rotary(pos.expand(3, B, -1))
+        key_mask = None
+        if context_mask is not None:
+            key_mask = torch.cat([context_mask.bool(), torch.ones(B, Q, dtype=torch.bool, device=ctx.device)], 1)
+        h = block_embeds
+        for layer in self.layers:
+            h = layer(h, ctx, cos, sin, key_mask)
+        return self.norm(h)
+
+
+def drafter_config_for(target_text: TextConfig, **overrides) -> DrafterConfig:
+    """A drafter sized like the target's layers (DFlash's choice), with ``overrides`` on top."""
+    base = dict(
+        hidden_size=target_text.hidden_size, intermediate_size=target_text.intermediate_size,
+        num_attention_heads=target_text.num_attention_heads, num_key_value_heads=target_text.num_key_value_heads,
+        head_dim=target_text.head_dim, vocab_size=target_text.vocab_size,
+        num_target_layers=target_text.num_hidden_layers, rms_norm_eps=target_text.rms_norm_eps,
+    )  # fmt: skip
+    names = {f.name for f in dataclasses.fields(DrafterConfig)}
+    unknown = set(overrides) - names
+    if unknown:
+        raise ValueError(f"drafter config: unknown keys {sorted(unknown)}; valid: {sorted(names)}")
+    return DrafterConfig(**{**base, **overrides})
+
+
+# ---------------------------------------------------------------------------------------------
+# the z-lab DFlash checkpoint format (DESIGN §6)
+
+DFLASH_TENSORS = ("fc.weight", "hidden_norm.weight", "norm.weight")  # plus layers.N.*
+MASK_EMBEDDING_FILE = "mask_embedding.safetensors"  # the MASK row the target's embedding table lacks
+
+
+def dflash_config(cfg: DrafterConfig) -> dict:
+    """A Qwen3-style ``config.json`` that z-lab's ``DFlashDraftModel`` (and vLLM/SGLang's DFlash
+    loaders) read; ``context_len`` is ours (the authors' TODO: read it from the draft config)."""
+    return {
+        "architectures": ["DFlashDraftModel"],
+        "model_type": "qwen3",
+        "hidden_size": cfg.hidden_size,
+        "intermediate_size": cfg.intermediate_size,
+        "num_hidden_layers": cfg.num_hidden_layers,
+        "num_attention_heads": cfg.num_attention_heads,
+        "num_key_value_heads": cfg.num_key_value_heads,
+        "head_dim": cfg.head_dim,
+        "hidden_act": "silu",
+        "rms_norm_eps": cfg.rms_norm_eps,
+        "rope_theta": cfg.rope_theta,
+        "rope_parameters": {"rope_type": "default", "rope_theta": cfg.rope_theta},
+        "attention_bias": False,
+        "tie_word_embeddings": False,
+        "vocab_size": cfg.vocab_size + 1,  # the target's vocabulary plus MASK
+        "max_position_embeddings": 4 * (cfg.context_len + cfg.block_size),
+        "block_size": cfg.block_size,
+        "num_target_layers": cfg.num_target_layers,
+        "dflash_config": {
+            "target_layer_ids": list(cfg.target_layer_ids),
+            "mask_token_id": cfg.mask_token_id,
+            "context_len": cfg.context_len,
+        },
+    }
+
+
+def drafter_config_from_dflash(d: dict, source: str = "config.json") -> DrafterConfig:
+    try:
+        dc = d["dflash_config"]
+        return DrafterConfig(
+            hidden_size=d["hidden_size"], intermediate_size=d["intermediate_size"],
+            num_attention_heads=d["num_attention_heads"], num_key_value_heads=d["num_key_value_heads"],
+            head_dim=d.get("head_dim", d["hidden_size"] // d["num_attention_heads"]),
+            vocab_size=int(dc["mask_token_id"]), num_target_layers=d["num_target_layers"],
+            num_hidden_layers=d["num_hidden_layers"], block_size=d["block_size"],
+            context_len=int(dc.get("context_len", 8)), target_layer_ids=list(dc["target_layer_ids"]),
+            rms_norm_eps=d["rms_norm_eps"],
+            rope_theta=float(d.get("rope_parameters", {}).get("rope_theta", d.get("rope_theta", 1e6))),
+        )  # fmt: skip
+    except KeyError as err:
+        raise ValueError(f"{source}: not a DFlash drafter config, missing key {err}") from None
+
+
+def save_drafter(drafter: Drafter, path) -> None:
+    """``config.json`` + ``model.safetensors`` (DFlash's tensor names) + the MASK embedding."""
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous() for k, v in drafter.state_dict().items() if k != "mask_embedding"}
+    save_file(state, str(path / "model.safetensors"), metadata={"format": "pt"})
+    save_file({"mask_embedding": drafter.mask_embedding.detach().contiguous()}, str(path / MASK_EMBEDDING_FILE))
+    (path / "config.json").write_text(json.dumps(dflash_config(drafter.cfg), indent=2))
+
+
+def load_drafter(path, device: str | torch.device = "cpu") -> Drafter:
+    """Read a DFlash drafter directory strictly (missing or unexpected tensors name themselves)."""
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    from .loading import load_state_dict_strict
+
+    path = Path(path)
+    cfg = drafter_config_from_dflash(json.loads((path / "config.json").read_text()), str(path / "config.json"))
+    drafter = Drafter(cfg).to(device)
+    state = load_file(str(path / "model.safetensors"), device=str(device))
+    mask = path / MASK_EMBEDDING_FILE
+    if mask.is_file():
+        state.update(load_file(str(mask), device=str(device)))
+    missing = [k for k in DFLASH_TENSORS if k not in state]
+    if missing:
+        raise ValueError(f"{path}: not a DFlash drafter, missing {missing}")
+    load_state_dict_strict(drafter, state, source=str(path), allow_missing=("mask_embedding",))
+    return drafter
