@@ -142,6 +142,16 @@ class Drafter(nn.Module):
         rest = self.mask_embedding.to(first.dtype).expand(B, blk - 1, -1)
         return torch.cat([first, rest], 1)
 
+    def logits(self, embed_tokens: nn.Embedding, lm_head: nn.Module, anchor: Tensor, context: Tensor,
+               context_mask: Tensor | None = None) -> Tensor:  # fmt: skip
+        """[B, blk-1, V]: the target head over the drafter's hidden states of block positions 1.."""
+        return lm_head(self(self.embed_block(embed_tokens, anchor), context, context_mask)[:, 1:])
+
+    def propose(self, embed_tokens: nn.Embedding, lm_head: nn.Module, anchor: Tensor, context: Tensor,
+                banned: Tensor | None = None) -> Tensor:  # fmt: skip
+        """[B, blk-1] greedy draft tokens after ``anchor`` [B]."""
+        return greedy(self.logits(embed_tokens, lm_head, anchor, context), banned)
+
     def forward(self, block_embeds: Tensor, target_hidden: Tensor, context_mask: Tensor | None = None) -> Tensor:
         """context_mask [B, C] bool: which context entries are real (False: padding before the CoC start)."""
         B, Q, _ = block_embeds.shape
@@ -156,6 +166,14 @@ class Drafter(nn.Module):
         for layer in self.layers:
             h = layer(h, ctx, cos, sin, key_mask)
         return self.norm(h)
+
+
+def greedy(logits: Tensor, banned: Tensor | None = None) -> Tensor:
+    """Argmax over the vocabulary with ``banned`` ids (the <i*> trajectory tokens) excluded."""
+    if banned is not None and len(banned):
+        logits = logits.clone()
+        logits[..., banned] = float("-inf")
+    return logits.argmax(-1)
 
 
 def drafter_config_for(target_text: TextConfig, **overrides) -> DrafterConfig:

@@ -1,0 +1,102 @@
+"""Lossless speculative CoC decoding with a DFlash drafter (greedy), one clip at a time.
+
+Each round the drafter fills a block [last token, MASK x (B-1)] from the tapped target hidden states
+of the last ``context_len`` committed tokens; the target verifies the whole block in one forward;
+the matching prefix of the drafts plus the target's own next token (the bonus) is committed, the
+cache is cut back to what was committed, and the context slides by the verified positions. The
+output is the target's greedy CoC token for token: there is no output-rewriting heuristic, and the
+stop rules (``<|cot_end|>``, ``max_new_tokens``) are those of ``decode_after_prefill``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ..model.drafter import Drafter, greedy
+from ..model.kv_cache import KVCache
+from ..model.vla import AlpamayoVLA
+from .decode import Decoded
+
+
+@dataclass
+class SpecStats:
+    accepted: list[int] = field(default_factory=list)  # drafts accepted per round (0..B-1)
+
+    @property
+    def rounds(self) -> int:
+        return len(self.accepted)
+
+    @property
+    def tau(self) -> float:
+        """Mean tokens committed per target verify (accepted drafts + the bonus)."""
+        return sum(a + 1 for a in self.accepted) / max(1, len(self.accepted))
+
+
+def tapped(hidden_states: tuple[Tensor, ...], layer_ids: list[int]) -> Tensor:
+    """[B, T, taps*H]: the outputs of the tapped decoder layers (DFlash's ``extract_context_feature``)."""
+    return torch.cat([hidden_states[i + 1] for i in layer_ids], -1)
+
+
+def _greedy(logits: Tensor, banned: Tensor) -> Tensor:
+    return greedy(logits, banned)
+
+
+@torch.no_grad()
+def speculative_decode(
+    model: AlpamayoVLA,
+    drafter: Drafter,
+    logits: Tensor,
+    context: Tensor,
+    cache: KVCache,
+    *,
+    max_new_tokens: int = 64,
+) -> tuple[Decoded, SpecStats]:
+    """Decode after a prefill of one prompt (batch 1): ``logits`` [1, V] at ``<|cot_start|>``,
+    ``context`` [1, >=1, taps*H] its tapped hidden states (the last ``context_len`` are used), and
+    ``cache`` holding exactly the prompt. Returns the same ``Decoded`` as plain greedy decoding."""
+    if logits.shape[0] != 1:
+        raise ValueError(f"speculative_decode runs one clip at a time, got batch {logits.shape[0]}")
+    ids = model.token_ids
+    cot_end, tfs = ids["cot_end"], ids["traj_future_start"]
+    banned = torch.tensor(list(ids.traj_token_ids), device=logits.device)
+    embed, head = model.vlm.model.language_model.embed_tokens, model.vlm.lm_head
+    C = drafter.cfg.context_len
+    prompt_len = cache.length
+    ctx = context[:, -C:]
+    out = [int(_greedy(logits[0], banned))]  # committed tokens; the last one is not in the cache yet
+    stats = SpecStats()
+    while cot_end not in out and len(out) < max_new_tokens:
+        anchor = torch.tensor([out[-1]], device=logits.device)
+        drafts = drafter.propose(embed, head, anchor, ctx, banned)[0]  # [blk-1]
+        block = torch.cat([anchor, drafts])[None]  # [1, blk]
+        n_cached = cache.length
+        mask = torch.ones(1, n_cached + block.shape[1], dtype=torch.bool, device=logits.device)
+        res = model.vlm(block, attention_mask=mask, cache=cache, output_hidden_states=True)
+        posterior = _greedy(res.logits[0], banned)  # the target's next token after each block position
+        match = (drafts == posterior[:-1]).long().cumprod(0)
+        acc = int(match.sum())
+        stats.accepted.append(acc)
+        out += drafts[:acc].tolist() + [int(posterior[acc])]
+        cache.crop(n_cached + acc + 1)  # anchor + accepted drafts stay; rejected drafts go
+        ctx = torch.cat([ctx, tapped(res.hidden_states, drafter.cfg.target_layer_ids)[:, : acc + 1]], 1)[:, -C:]
+    # the plain decoder's stop rules: the CoC ends at <|cot_end|> or after max_new_tokens tokens
+    coc = out[: out.index(cot_end)] if cot_end in out else out
+    coc = coc[:max_new_tokens]
+    cache.crop(min(cache.length, prompt_len + len(coc)))  # drop anything cached past the CoC
+    tail = coc[cache.length - prompt_len :] + [cot_end, tfs]
+    mask = torch.ones(1, cache.length + len(tail), dtype=torch.bool, device=logits.device)
+    model.vlm(torch.tensor([tail], device=logits.device), attention_mask=mask, cache=cache)
+    visible = torch.ones(1, cache.length, dtype=torch.bool, device=logits.device)
+    return Decoded([coc], cache, visible, torch.tensor([cache.length - 1], device=logits.device)), stats
+
+
+@torch.no_grad()
+def prefill_with_context(model: AlpamayoVLA, drafter: Drafter, batch, cache: KVCache | None = None):
+    """Full prefill of one prompt ending at ``<|cot_start|>``: (logits [1, V], context, cache)."""
+    cache = cache if cache is not None else KVCache(model.cfg.vlm.text.num_hidden_layers)
+    out = model.vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw, cache=cache, output_hidden_states=True)
+    ctx = tapped(out.hidden_states, drafter.cfg.target_layer_ids)[:, -drafter.cfg.context_len :]
+    return out.logits[:, -1], ctx, cache

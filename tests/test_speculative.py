@@ -1,0 +1,100 @@
+"""Speculative decoding is lossless: the same CoC and cache as plain greedy decoding, whatever the
+drafter proposes (a random drafter, a perfect one, one that errs at a given block position)."""
+
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from flashdrive_train.inference.decode import decode_coc
+from flashdrive_train.inference.speculative import prefill_with_context, speculative_decode
+from flashdrive_train.model.drafter import Drafter, drafter_config_for, greedy
+
+from test_streaming import builder_for, clip_windows, make_model
+
+MAX_NEW = 20
+
+
+class OracleDrafter:
+    """Proposes the target's true greedy continuation, with a wrong token at block position
+    ``wrong_at`` (None: never); reads how much is committed from the cache length."""
+
+    def __init__(self, cfg, reference: list[int], cache, prompt_len: int, wrong_at: int | None, vocab: int):
+        self.cfg, self.ref, self.cache, self.prompt_len, self.wrong_at, self.vocab = cfg, reference, cache, prompt_len, wrong_at, vocab
+
+    def propose(self, embed, head, anchor, ctx, banned):
+        done = self.cache.length - self.prompt_len + 1  # committed tokens: cached ones + the anchor
+        assert self.ref[done - 1] == int(anchor[0])
+        nxt = (self.ref + [0] * 64)[done : done + self.cfg.block_size - 1]
+        if self.wrong_at is not None:
+            nxt[self.wrong_at] = (nxt[self.wrong_at] + 1) % 200
+        return torch.tensor([nxt])
+
+
+def plain(model, builder, window):
+    full = builder([window], with_coc=False)
+    return decode_coc(model, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw,
+                      max_new_tokens=MAX_NEW)  # fmt: skip
+
+
+@pytest.mark.parametrize("block", [4, 8, 16])
+def test_speculative_equals_greedy(block):
+    model = make_model(layers=2)
+    b = builder_for(model)
+    torch.manual_seed(0)
+    drafter = Drafter(drafter_config_for(model.cfg.vlm.text, block_size=block)).eval()
+    drafter.init_mask_embedding(model.vlm.model.language_model.embed_tokens.weight)
+    for seed in range(3):  # three clips
+        window = clip_windows(model, 1, seed=seed)[0]
+        ref = plain(model, b, window)
+        full = b([window], with_coc=False)
+        cases = [("random drafter", None), ("oracle", None), ("oracle", (seed * 3) % (block - 1))]
+        for name, wrong_at in cases:
+            logits, ctx, cache = prefill_with_context(model, drafter, full)
+            d = drafter
+            if name == "oracle":
+                d = OracleDrafter(drafter.cfg, ref.coc[0] + [model.token_ids["cot_end"]], cache, cache.length, wrong_at,
+                                  model.cfg.vlm.text.vocab_size)  # fmt: skip
+            dec, stats = speculative_decode(model, d, logits, ctx, cache, max_new_tokens=MAX_NEW)
+            assert dec.coc == ref.coc, (name, wrong_at, seed)
+            assert torch.equal(dec.traj_future_start, ref.traj_future_start)
+            assert dec.cache.length == ref.cache.length
+            for k_ours, k_ref in zip(dec.cache.keys, ref.cache.keys):
+                torch.testing.assert_close(k_ours, k_ref, rtol=0, atol=1e-4)
+            if name == "oracle" and wrong_at is None:
+                assert max(stats.accepted) == block - 1  # full blocks accepted
+            if name == "oracle" and wrong_at is not None:
+                assert max(stats.accepted) <= wrong_at
+
+
+def test_context_slides_by_the_verified_positions():
+    """After a round that accepts a drafts, the context's newest a+1 entries are the tapped hidden
+    states of the anchor and the accepted drafts, at their positions in a full forward."""
+    model = make_model(layers=2)
+    b = builder_for(model)
+    torch.manual_seed(0)
+    drafter = Drafter(drafter_config_for(model.cfg.vlm.text, block_size=4, context_len=8)).eval()
+    window = clip_windows(model, 1, seed=0)[0]
+    ref = plain(model, b, window)
+    seq = ref.coc[0]
+    full = b([window], with_coc=False)
+    seen = []
+
+    class Spy(OracleDrafter):
+        def propose(self, embed, head, anchor, ctx, banned):
+            seen.append(ctx.clone())
+            return super().propose(embed, head, anchor, ctx, banned)
+
+    logits, ctx0, cache = prefill_with_context(model, drafter, full)
+    spy = Spy(drafter.cfg, seq + [model.token_ids["cot_end"]], cache, cache.length, 2, 0)
+    speculative_decode(model, spy, logits, ctx0, cache, max_new_tokens=MAX_NEW)
+    # the reference: tapped hidden states of prompt + CoC from one full forward
+    ids = torch.cat([full.input_ids, torch.tensor([seq])], 1)
+    with torch.no_grad():
+        out = model.vlm(ids, full.pixel_values, full.image_grid_thw, output_hidden_states=True)
+    feats = torch.cat([out.hidden_states[i + 1] for i in drafter.cfg.target_layer_ids], -1)
+    P = full.input_ids.shape[1]
+    torch.testing.assert_close(seen[0], feats[:, P - 8 : P], rtol=0, atol=1e-4)  # nothing accepted yet
+    # wrong at position 2: each round accepts 2 drafts and commits 3 tokens (anchor + 2 verified)
+    torch.testing.assert_close(seen[1], feats[:, P - 5 : P + 3], rtol=0, atol=1e-4)
+    torch.testing.assert_close(seen[2], feats[:, P - 2 : P + 6], rtol=0, atol=1e-4)
