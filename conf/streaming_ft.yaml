@@ -26,13 +26,13 @@ data:
   batch_size: 8
 
 trainer:
-  max_steps: 400
+  max_steps: 300
   gradient_clip_val: 1.0
 
 streaming_ft:
   rollout: [5, 9]  # L drawn per batch from [lo, hi] (paper: 5..17); the tiny world's staleness saturates by 5
   decode: {temperature: 0.0, top_p: 0.98, max_new_tokens: 24}  # the frozen VLM's CoC at the last step
-  optimizer: {lr: 1.0e-3, weight_decay: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8}
+  optimizer: {lr: 2.0e-4, weight_decay: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8}
   warmup: 20  # steps of linear warm-up, then cosine to 0.1x
 
 eval:  # held-out clips streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)

@@ -26,6 +26,7 @@ JOBS: dict[str, Job] = {
     "prepare": Job("flashdrive_train.jobs.prepare", "clips (synthetic world or PhysicalAI-AV) -> a prepared HF dataset"),
     "sft": Job("flashdrive_train.jobs.sft", "train the tiny stand-in Alpamayo: VLM CE, then expert flow matching"),
     "streaming_ft": Job("flashdrive_train.jobs.streaming_ft", "fine-tune the action expert on the streaming KV cache (rollouts)"),
+    "drafter": Job("flashdrive_train.jobs.drafter", "train a DFlash drafter on the frozen target's hidden states (block=8|16)"),
     "describe": Job("flashdrive_train.jobs.describe", "build a model preset and print its modules and parameter counts"),
 }
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from flashdrive_train.inference.decode import decode_coc
-from flashdrive_train.inference.speculative import prefill_with_context, speculative_decode
+from flashdrive_train.inference.speculative import ReferenceDrafter, prefill_with_context, speculative_decode
 from flashdrive_train.model.drafter import Drafter, drafter_config_for, greedy
 
 from test_streaming import builder_for, clip_windows, make_model
@@ -15,20 +15,19 @@ from test_streaming import builder_for, clip_windows, make_model
 MAX_NEW = 20
 
 
-class OracleDrafter:
-    """Proposes the target's true greedy continuation, with a wrong token at block position
-    ``wrong_at`` (None: never); reads how much is committed from the cache length."""
+class OracleDrafter(ReferenceDrafter):
+    """The perfect drafter, with a wrong token at block position ``wrong_at`` (None: never)."""
 
     def __init__(self, cfg, reference: list[int], cache, prompt_len: int, wrong_at: int | None, vocab: int):
-        self.cfg, self.ref, self.cache, self.prompt_len, self.wrong_at, self.vocab = cfg, reference, cache, prompt_len, wrong_at, vocab
+        super().__init__(cfg, reference, cache, prompt_len)
+        self.wrong_at = wrong_at
 
     def propose(self, embed, head, anchor, ctx, banned):
-        done = self.cache.length - self.prompt_len + 1  # committed tokens: cached ones + the anchor
-        assert self.ref[done - 1] == int(anchor[0])
-        nxt = (self.ref + [0] * 64)[done : done + self.cfg.block_size - 1]
+        assert self.ref[self.cache.length - self.prompt_len] == int(anchor[0])
+        nxt = super().propose(embed, head, anchor, ctx, banned)
         if self.wrong_at is not None:
-            nxt[self.wrong_at] = (nxt[self.wrong_at] + 1) % 200
-        return torch.tensor([nxt])
+            nxt[0, self.wrong_at] = (nxt[0, self.wrong_at] + 1) % 200
+        return nxt
 
 
 def plain(model, builder, window):

@@ -100,3 +100,17 @@ def prefill_with_context(model: AlpamayoVLA, drafter: Drafter, batch, cache: KVC
     out = model.vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw, cache=cache, output_hidden_states=True)
     ctx = tapped(out.hidden_states, drafter.cfg.target_layer_ids)[:, -drafter.cfg.context_len :]
     return out.logits[:, -1], ctx, cache
+
+
+class ReferenceDrafter:
+    """A perfect drafter for one known continuation: it proposes the reference tokens that follow
+    what is committed (read from the cache length). Speculative decoding with it gives the ceiling
+    τ of a CoC: full blocks, except those cut short at the end of the text."""
+
+    def __init__(self, cfg, reference: list[int], cache: KVCache, prompt_len: int):
+        self.cfg, self.ref, self.cache, self.prompt_len = cfg, list(reference), cache, prompt_len
+
+    def propose(self, embed, head, anchor: Tensor, ctx: Tensor, banned: Tensor | None = None) -> Tensor:
+        done = self.cache.length - self.prompt_len + 1  # committed: the cached tokens and the anchor
+        pad = self.ref[-1:] * self.cfg.block_size  # past the end: anything (never accepted past cot_end)
+        return torch.tensor([(self.ref + pad)[done : done + self.cfg.block_size - 1]], device=anchor.device)

@@ -1,0 +1,44 @@
+# drafter: train a DFlash block-diffusion drafter on the frozen target's own greedy CoC.
+# Hidden states are captured online from the target inside the job; a block is anchored on each CoC
+# token, its context the tapped hidden states of the `drafter.context_len` tokens before the anchor.
+defaults:
+  - paths: default
+  - hydra: default
+  - model: tiny
+  - data: synthetic
+  - trainer: default
+  - logger: csv
+  - callbacks: default
+  - _self_
+  # after _self_: these override the job's own values
+  - optional experiment: null
+  - debug: null
+
+job: drafter
+seed: 0
+ckpt_path: null
+base: null  # the target checkpoint dir; null = the tiny base (built by sft the first time)
+base_sft_overrides: []
+block: 8  # the block size: the drafter, its training blocks and the export all read this one key
+
+data:
+  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
+  batch_size: 8  # windows per step; every CoC token of each is an anchor
+
+trainer:
+  max_steps: 300
+  val_check_interval: 100  # closed-loop τ on held-out windows every n steps; the best τ is exported
+  check_val_every_n_epoch: null
+
+drafter:
+  num_hidden_layers: 2
+  context_len: 8
+  target_layer_ids: []  # empty: DFlash's even spread (every layer of a target shallower than 8)
+  gamma: null  # position-weight decay exp(-(k-1)/gamma); null: 4 for block 8, 7 for block 16, block/2 else
+  decode: {max_new_tokens: 24}  # the target's CoC, greedy as it is served
+  optimizer: {lr: 3.0e-3, weight_decay: 0.01, warmup: 30}
+
+eval:  # closed-loop draft + verify against the frozen target on held-out windows
+  max_windows: 48
+  windows_per_clip: 6
+  max_new_tokens: 24

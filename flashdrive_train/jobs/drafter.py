@@ -1,0 +1,308 @@
+"""``drafter``: train a DFlash drafter from the frozen target's hidden states (reference note B).
+
+Per step, for a batch of windows the frozen target (1) greedily decodes its own CoC, as it is served,
+and (2) runs one teacher-forced forward over prompt + that CoC + ``<|cot_end|>``, from which the
+tapped layers' hidden states are captured (online: nothing is written to disk). Every CoC token is an
+anchor: context = the tapped states of the ``context_len`` tokens before it, block input = [anchor,
+MASK x (B-1)], labels = the next B-1 tokens (through ``<|cot_end|>``), cross-entropy weighted
+exp(-(k-1)/gamma) over block positions k >= 1. Validation drafts and verifies closed-loop against the
+frozen target on held-out windows; the best checkpoint is the one with the highest τ.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+from lightning.pytorch.callbacks import ModelCheckpoint
+from omegaconf import DictConfig
+from rich.console import Console
+from rich.table import Table
+from torch.utils.data import DataLoader
+
+from ..data.batch import IGNORE, BatchBuilder
+from ..data.datamodule import DrivingDataModule
+from ..data.windows import Window
+from ..export import write_export
+from ..inference.decode import decode_after_prefill
+from ..inference.speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode, tapped
+from ..model.drafter import Drafter, drafter_config_for, save_drafter
+from ..model.kv_cache import KVCache
+from ..model.vla import AlpamayoVLA
+from .base import resolve_base
+from .common import start, to_plain
+from .streaming_ft import load_base
+from .training import build_trainer, ensure_prepared, finish_loggers, param_groups, warmup_cosine
+
+log = logging.getLogger(__name__)
+
+
+def default_gamma(block: int) -> float:
+    """DFlash's recommendation: 4 for block 8, 7 for block 16; block/2 otherwise."""
+    return {8: 4.0, 16: 7.0}.get(block, block / 2)
+
+
+def position_weights(block: int, gamma: float) -> torch.Tensor:
+    """[B-1] weights of block positions k = 1..B-1: exp(-(k-1)/gamma) (position 0 is the anchor)."""
+    return torch.exp(-torch.arange(block - 1, dtype=torch.float32) / gamma)
+
+
+def make_blocks(ids: torch.Tensor, feats: torch.Tensor, first: int, last: int, block: int, context_len: int):
+    """Training blocks of one sequence: anchors first..last-1 (CoC tokens), each with the features of
+    the ``context_len`` tokens before it and labels ids[a+1 : a+block] up to ``last`` (cot_end)."""
+    anchors = torch.arange(first, last)
+    ctx = torch.stack([feats[a - context_len : a] for a in anchors.tolist()])
+    labels = torch.full((len(anchors), block - 1), IGNORE, dtype=torch.long)
+    for i, a in enumerate(anchors.tolist()):
+        n = min(block - 1, last - a)
+        labels[i, :n] = ids[a + 1 : a + 1 + n]
+    return ids[anchors], ctx, labels
+
+
+@torch.no_grad()
+def capture(target: AlpamayoVLA, builder: BatchBuilder, windows: Sequence[Window], layer_ids, max_new_tokens: int):
+    """The target's greedy CoC per window and the tapped hidden states over prompt + CoC + cot_end.
+
+    One prefill serves both: its hidden states cover the prompt, the cache (cut back to the prompt)
+    then takes the teacher-forced CoC + ``<|cot_end|>`` in one forward for the rest (exact: the KV of
+    a cached prefix equal the full forward's). Returns (ids [B, T], feats [B, T, F], first CoC index,
+    cot_end index per row)."""
+    gen = builder(windows, with_coc=False)
+    B, P = gen.input_ids.shape
+    cache = KVCache(target.cfg.vlm.text.num_hidden_layers)
+    out = target.vlm(gen.input_ids, gen.pixel_values, gen.image_grid_thw, attention_mask=gen.attention_mask,
+                     cache=cache, output_hidden_states=True)  # fmt: skip
+    prompt_feats = tapped(out.hidden_states, layer_ids)
+    dec = decode_after_prefill(target, out.logits[:, -1], cache, gen.attention_mask.bool(), max_new_tokens=max_new_tokens)
+    cache.crop(P)
+    cot_end = target.token_ids["cot_end"]
+    rows = [c + [cot_end] for c in dec.coc]
+    T = max(map(len, rows))
+    coc = torch.full((B, T), builder.pad_id, dtype=torch.long)
+    mask = torch.zeros(B, P + T, dtype=torch.bool)
+    mask[:, :P] = True
+    for r, row in enumerate(rows):
+        coc[r, : len(row)] = torch.tensor(row)
+        mask[r, P : P + len(row)] = True
+    tail = target.vlm(coc, attention_mask=mask, cache=cache, output_hidden_states=True)
+    feats = torch.cat([prompt_feats, tapped(tail.hidden_states, layer_ids)], 1)
+    ends = [P + len(row) - 1 for row in rows]  # <|cot_end|>
+    return torch.cat([gen.input_ids, coc], 1), feats, P, ends
+
+
+class DrafterModule(L.LightningModule):
+    def __init__(self, target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, cfg: dict[str, Any],
+                 total_steps: int, max_new_tokens: int):  # fmt: skip
+        super().__init__()
+        self.target, self.drafter, self.builder, self.cfg = target, drafter, builder, cfg
+        self.total_steps, self.max_new_tokens = total_steps, max_new_tokens
+        target.requires_grad_(False)
+        target.eval()
+        gamma = cfg.get("gamma") or default_gamma(drafter.cfg.block_size)
+        self.register_buffer("weights", position_weights(drafter.cfg.block_size, gamma), persistent=False)
+        self.val_stats: list[tuple[SpecStats, SpecStats]] = []
+
+    def train(self, mode: bool = True) -> "DrafterModule":
+        super().train(mode)
+        self.target.eval()  # frozen, always
+        return self
+
+    def state_dict(self, *args, **kwargs):  # checkpoints hold the drafter only, not the frozen target
+        return {k: v for k, v in super().state_dict(*args, **kwargs).items() if not k.startswith("target.")}
+
+    def load_state_dict(self, state, strict: bool = True, assign: bool = False):
+        return self.drafter.load_state_dict({k.removeprefix("drafter."): v for k, v in state.items()}, strict=strict)
+
+    def blocks(self, windows: Sequence[Window]):
+        d = self.drafter.cfg
+        ids, feats, first, ends = capture(self.target, self.builder, windows, d.target_layer_ids, self.max_new_tokens)
+        parts = [make_blocks(ids[r], feats[r], first, ends[r], d.block_size, d.context_len) for r in range(len(windows))]
+        return tuple(torch.cat(p) for p in zip(*parts))
+
+    def loss(self, anchor: torch.Tensor, ctx: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lm = self.target.vlm
+        logits = self.drafter.logits(lm.model.language_model.embed_tokens, lm.lm_head, anchor, ctx)
+        ce = F.cross_entropy(logits.transpose(1, 2).float(), labels, ignore_index=IGNORE, reduction="none")
+        valid = (labels != IGNORE).float()
+        w = self.weights[None] * valid
+        acc = ((logits.argmax(-1) == labels).float() * valid).sum(0) / valid.sum(0).clamp_min(1)
+        return (ce * w).sum() / w.sum().clamp_min(1e-8), acc
+
+    def training_step(self, windows: list[Window], batch_idx: int) -> torch.Tensor:
+        anchor, ctx, labels = self.blocks(windows)
+        loss, acc = self.loss(anchor, ctx, labels)
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(anchor))
+        self.log("train/acc_pos1", acc[0], batch_size=len(anchor))
+        return loss
+
+    def validation_step(self, windows: list[Window], batch_idx: int) -> None:
+        self.val_stats += closed_loop(self.target, self.drafter, self.builder, windows, self.max_new_tokens)[0]
+
+    def on_validation_epoch_end(self) -> None:
+        if not self.val_stats:
+            return
+        s = summarize(self.val_stats, self.drafter.cfg.block_size)
+        self.log("val/tau", s["tau"], prog_bar=True)
+        self.log("val/tau_ceiling", s["tau_ceiling"])
+        self.log("val/tau_ratio", s["tau_ratio"])
+        self.val_stats = []
+
+    def configure_optimizers(self):
+        o = self.cfg["optimizer"]
+        opt = torch.optim.AdamW(param_groups(list(self.drafter.named_parameters()), o["lr"], o["weight_decay"]))
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 0, self.total_steps, o["warmup"]))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+@torch.no_grad()
+def closed_loop(target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, windows: Sequence[Window],
+                max_new_tokens: int):  # fmt: skip
+    """Per window: speculative decoding with ``drafter`` and with a perfect drafter (the ceiling),
+    both checked against plain greedy decoding. Returns ([(stats, ceiling)], seconds plain, seconds spec)."""
+    drafter.eval()
+    out, t_plain, t_spec = [], 0.0, 0.0
+    for w in windows:
+        full = builder([w], with_coc=False)
+        logits, ctx, cache = prefill_with_context(target, drafter, full)
+        prompt_len = cache.length
+        t = time.perf_counter()
+        ref = _plain_after(target, logits, cache, max_new_tokens)
+        t_plain += time.perf_counter() - t
+        cache.crop(prompt_len)
+        t = time.perf_counter()
+        dec, stats = speculative_decode(target, drafter, logits, ctx, cache, max_new_tokens=max_new_tokens)
+        t_spec += time.perf_counter() - t
+        if dec.coc != ref.coc:
+            raise AssertionError(f"speculative decoding changed the CoC of {w.clip_id}@{w.t0_us}: {dec.coc} vs {ref.coc}")
+        cache.crop(prompt_len)
+        perfect = ReferenceDrafter(drafter.cfg, ref.coc[0] + [target.token_ids["cot_end"]], cache, prompt_len)
+        _, ceiling = speculative_decode(target, perfect, logits, ctx, cache, max_new_tokens=max_new_tokens)
+        out.append((stats, ceiling))
+    drafter.train()
+    return out, t_plain, t_spec
+
+
+def _plain_after(target, logits, cache, max_new_tokens):
+    mask = torch.ones(1, cache.length, dtype=torch.bool, device=logits.device)
+    return decode_after_prefill(target, logits, cache, mask, max_new_tokens=max_new_tokens)
+
+
+def summarize(pairs: list[tuple[SpecStats, SpecStats]], block: int) -> dict[str, Any]:
+    acc = [a for s, _ in pairs for a in s.accepted]
+    ceil = [a for _, c in pairs for a in c.accepted]
+    tau = float(np.mean([a + 1 for a in acc])) if acc else float("nan")
+    tau_c = float(np.mean([a + 1 for a in ceil])) if ceil else float("nan")
+    per_pos = [float(np.mean([a >= k for a in acc])) for k in range(1, block)]  # P(draft k accepted)
+    return {"tau": tau, "tau_ceiling": tau_c, "tau_ratio": tau / tau_c, "acceptance_by_position": per_pos,
+            "rounds": len(acc), "windows": len(pairs), "accepted_histogram": np.bincount(acc, minlength=block).tolist(),
+            "ceiling_histogram": np.bincount(ceil, minlength=block).tolist()}  # fmt: skip
+
+
+def save_histogram(summary: dict[str, Any], block: int, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = np.arange(block)
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    h, c = np.array(summary["accepted_histogram"]), np.array(summary["ceiling_histogram"])
+    ax[0].bar(k - 0.2, h / max(1, h.sum()), 0.4, label=f"drafter (τ {summary['tau']:.2f})")
+    ax[0].bar(k + 0.2, c / max(1, c.sum()), 0.4, label=f"perfect drafter (τ {summary['tau_ceiling']:.2f})")
+    ax[0].set(xlabel="draft tokens accepted per round", ylabel="fraction of rounds", title=f"block {block}")
+    ax[0].legend()
+    ax[1].plot(range(1, block), summary["acceptance_by_position"], marker="o")
+    ax[1].set(xlabel="block position k", ylabel="P(accepted)", ylim=(0, 1.02), title="per-position acceptance")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+class _Windows(torch.utils.data.Dataset):
+    def __init__(self, windows: list[Window]):
+        self.windows = windows
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> Window:
+        return self.windows[i]
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    out = start(cfg)
+    L.seed_everything(cfg.seed, workers=True)
+    block = int(cfg.block)
+    base_dir = resolve_base(cfg)
+    target, tokenizer = load_base(base_dir)
+    prepared_dir, prep = ensure_prepared(cfg, target.cfg)
+    dcfg = to_plain(cfg.drafter)
+    drafter = Drafter(drafter_config_for(
+        target.cfg.vlm.text, block_size=block, num_hidden_layers=dcfg["num_hidden_layers"],
+        context_len=dcfg["context_len"], target_layer_ids=list(dcfg["target_layer_ids"] or []),
+    ))  # fmt: skip
+    drafter.init_mask_embedding(target.vlm.model.language_model.embed_tokens.weight)
+    builder = BatchBuilder(target, tokenizer)
+    data = to_plain(cfg.data)
+    dm = DrivingDataModule(prepared_dir, target.cfg, lambda items: [w[0] for w in items], batch_size=data["batch_size"],
+                           per_clip_cap=data.get("per_clip_cap"), val_fraction=data["val_fraction"], seed=cfg.seed,
+                           num_workers=data["num_workers"])  # fmt: skip
+    eval_cfg = to_plain(cfg.eval)
+    val = dm.eval_windows(eval_cfg["windows_per_clip"])[: eval_cfg["max_windows"]]
+    val_loader = DataLoader(_Windows(val), batch_size=8, collate_fn=list)
+    best = ModelCheckpoint(dirpath=Path(cfg.paths.output_dir) / "checkpoints", filename="best-tau", monitor="val/tau",
+                           mode="max", save_top_k=1, auto_insert_metric_name=False)  # fmt: skip
+    trainer = build_trainer(cfg, callbacks=[best])
+    total = trainer.max_steps if trainer.max_steps > 0 else 1
+    module = DrafterModule(target, drafter, builder, dcfg, total, dcfg["decode"]["max_new_tokens"])
+    try:
+        trainer.fit(module, train_dataloaders=_train_loader(dm, trainer), val_dataloaders=val_loader,
+                    ckpt_path=cfg.get("ckpt_path"))  # fmt: skip
+        if best.best_model_path:
+            module.load_state_dict(torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"])
+            log.info("drafter: best τ checkpoint %s", best.best_model_path)
+        pairs, t_plain, t_spec = closed_loop(target, drafter, builder, val, eval_cfg["max_new_tokens"])
+        summary = summarize(pairs, block)
+        summary.update(block=block, decode_seconds_plain=t_plain, decode_seconds_speculative=t_spec,
+                       decode_speedup=t_plain / t_spec, paper_tau_block8=5.6)  # fmt: skip
+        save_histogram(summary, block, out / "acceptance.png")
+        _report(summary, out)
+        result = {**summary, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
+        if trainer.is_global_zero:
+            result["export"] = str(write_export(
+                out, lambda d: save_drafter(drafter, d), train_config=cfg,
+                metadata={"job": "drafter", "step": trainer.global_step, "parent_checkpoint": str(base_dir),
+                          "data_fingerprint": prep["fingerprint"], "block_size": block,
+                          "context_len": drafter.cfg.context_len, "eval": summary},
+            ))  # fmt: skip
+    finally:
+        finish_loggers(trainer)
+    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
+    return result
+
+
+def _train_loader(dm: DrivingDataModule, trainer: L.Trainer) -> DataLoader:
+    dm.trainer = trainer
+    dm.setup()
+    return dm.train_dataloader()
+
+
+def _report(s: dict[str, Any], out: Path) -> None:
+    t = Table(title=f"drafter block {s['block']}: closed-loop on {s['windows']} held-out windows ({s['rounds']} rounds)")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    t.add_row("τ (accepted + 1 per verify)", f"{s['tau']:.2f}")
+    t.add_row("τ ceiling (perfect drafter, same CoCs)", f"{s['tau_ceiling']:.2f}")
+    t.add_row("τ / ceiling", f"{s['tau_ratio']:.2f}")
+    t.add_row("paper τ (block 8, Alpamayo 1.5)", "5.6")
+    t.add_row("acceptance by position", " ".join(f"{a:.2f}" for a in s["acceptance_by_position"]))
+    t.add_row("decode speed-up vs greedy (CPU ratio)", f"{s['decode_speedup']:.2f}x")
+    Console().print(t)
+    (out / "drafter_eval.json").write_text(json.dumps(s, indent=2))

@@ -1,0 +1,65 @@
+"""drafter training pieces: block labels/context alignment, online capture, position weights, and the
+one-clip overfit gate (full-block acceptance closed-loop against the frozen target)."""
+
+import math
+
+import torch
+
+from flashdrive_train.data.batch import IGNORE
+from flashdrive_train.inference.speculative import tapped
+from flashdrive_train.jobs import drafter as job
+from flashdrive_train.model.drafter import Drafter, drafter_config_for
+
+from test_streaming import builder_for, clip_windows, make_model
+
+
+def test_blocks_context_and_labels_line_up():
+    ids = torch.arange(100, 120)
+    feats = torch.arange(20, dtype=torch.float32)[:, None].expand(20, 2)  # feature of token t = t
+    anchor, ctx, labels = job.make_blocks(ids, feats, first=10, last=15, block=4, context_len=3)
+    assert anchor.tolist() == [110, 111, 112, 113, 114]  # every CoC token, not <|cot_end|> (15)
+    assert ctx[:, :, 0].tolist() == [[7, 8, 9], [8, 9, 10], [9, 10, 11], [10, 11, 12], [11, 12, 13]]  # strictly before
+    assert labels.tolist()[0] == [111, 112, 113]  # position 0 (the anchor itself) is not a label
+    assert labels.tolist()[-1] == [115, IGNORE, IGNORE]  # cut at <|cot_end|>
+    assert labels.tolist()[-2] == [114, 115, IGNORE]
+
+
+def test_position_weights():
+    w = job.position_weights(8, job.default_gamma(8))
+    assert w.shape == (7,) and w[0] == 1.0 and math.isclose(float(w[1]), math.exp(-1 / 4), rel_tol=1e-6)
+    assert job.default_gamma(16) == 7.0
+
+
+def test_capture_equals_one_full_forward():
+    model = make_model(layers=2)
+    b = builder_for(model)
+    ws = [clip_windows(model, 1, seed=s)[0] for s in (0, 1)]
+    ids, feats, first, ends = job.capture(model, b, ws, [0, 1], max_new_tokens=6)
+    with torch.no_grad():
+        full = b(ws, with_coc=False)
+        out = model.vlm(ids, full.pixel_values, full.image_grid_thw, attention_mask=ids != b.pad_id, output_hidden_states=True)
+    ref = tapped(out.hidden_states, [0, 1])
+    for r, end in enumerate(ends):
+        assert int(ids[r, end]) == model.token_ids["cot_end"]
+        torch.testing.assert_close(feats[r, : end + 1], ref[r, : end + 1], rtol=0, atol=1e-4)
+
+
+def test_overfit_one_clip_reaches_full_block_acceptance():
+    target = make_model(layers=2)
+    b = builder_for(target)
+    window = clip_windows(target, 1, seed=3)[0]
+    torch.manual_seed(0)
+    drafter = Drafter(drafter_config_for(target.cfg.vlm.text, block_size=4, num_hidden_layers=1))
+    drafter.init_mask_embedding(target.vlm.model.language_model.embed_tokens.weight)
+    module = job.DrafterModule(target, drafter, b, {"optimizer": {"lr": 1e-2, "weight_decay": 0.0, "warmup": 1}},
+                               total_steps=1, max_new_tokens=16)  # fmt: skip
+    anchor, ctx, labels = module.blocks([window])
+    opt = torch.optim.Adam(drafter.parameters(), lr=1e-2)
+    for _ in range(150):
+        loss, _ = module.loss(anchor, ctx, labels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    (stats, ceiling), = job.closed_loop(target, drafter, b, [window], max_new_tokens=16)[0]
+    assert ceiling.tau > 3.0  # the CoC is long enough to fill blocks
+    assert stats.accepted == ceiling.accepted  # every round as long as a perfect drafter's
