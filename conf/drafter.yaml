@@ -26,8 +26,8 @@ data:
   batch_size: 8  # windows per step; every CoC token of each is an anchor
 
 trainer:
-  max_steps: 300
-  val_check_interval: 100  # closed-loop τ on held-out windows every n steps; the best τ is exported
+  max_steps: 600
+  val_check_interval: 200  # closed-loop τ on held-out windows every n steps; the best τ is exported
   check_val_every_n_epoch: null
 
 drafter:
