@@ -59,6 +59,7 @@ def build(preset: str, seed: int = 0) -> tuple[AlpamayoVLA, BatchBuilder]:
 
 
 def timed(fn, reps: int) -> float:
+    fn()  # warm-up: first-call allocations and kernel selection are not the steady state
     times = []
     for _ in range(reps):
         t = time.perf_counter()

@@ -66,7 +66,8 @@ def test_speculative_equals_greedy(block):
                 assert max(stats.accepted) <= wrong_at
 
 
-def test_context_slides_by_the_verified_positions():
+@pytest.mark.parametrize("wrong_at", [None, 0, 2])  # full block accepted, nothing accepted, 2 accepted
+def test_context_slides_by_the_verified_positions(wrong_at):
     """After a round that accepts a drafts, the context's newest a+1 entries are the tapped hidden
     states of the anchor and the accepted drafts, at their positions in a full forward."""
     model = make_model(layers=2)
@@ -85,7 +86,7 @@ def test_context_slides_by_the_verified_positions():
             return super().propose(embed, head, anchor, ctx, banned)
 
     logits, ctx0, cache = prefill_with_context(model, drafter, full)
-    spy = Spy(drafter.cfg, seq + [model.token_ids["cot_end"]], cache, cache.length, 2, 0)
+    spy = Spy(drafter.cfg, seq + [model.token_ids["cot_end"]], cache, cache.length, wrong_at, 0)
     speculative_decode(model, spy, logits, ctx0, cache, max_new_tokens=MAX_NEW)
     # the reference: tapped hidden states of prompt + CoC from one full forward
     ids = torch.cat([full.input_ids, torch.tensor([seq])], 1)
@@ -93,7 +94,7 @@ def test_context_slides_by_the_verified_positions():
         out = model.vlm(ids, full.pixel_values, full.image_grid_thw, output_hidden_states=True)
     feats = torch.cat([out.hidden_states[i + 1] for i in drafter.cfg.target_layer_ids], -1)
     P = full.input_ids.shape[1]
-    torch.testing.assert_close(seen[0], feats[:, P - 8 : P], rtol=0, atol=1e-4)  # nothing accepted yet
-    # wrong at position 2: each round accepts 2 drafts and commits 3 tokens (anchor + 2 verified)
-    torch.testing.assert_close(seen[1], feats[:, P - 5 : P + 3], rtol=0, atol=1e-4)
-    torch.testing.assert_close(seen[2], feats[:, P - 2 : P + 6], rtol=0, atol=1e-4)
+    per_round = 4 if wrong_at is None else wrong_at + 1  # tokens cached per round: anchor + accepted
+    for r in range(3):  # round r sees the 8 newest cached tokens
+        end = P + r * per_round
+        torch.testing.assert_close(seen[r], feats[:, end - 8 : end], rtol=0, atol=1e-4)
