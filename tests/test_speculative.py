@@ -1,14 +1,13 @@
 """Speculative decoding is lossless: the same CoC and cache as plain greedy decoding, whatever the
 drafter proposes (a random drafter, a perfect one, one that errs at a given block position)."""
 
-from types import SimpleNamespace
 
 import pytest
 import torch
 
 from flashdrive_train.inference.decode import decode_coc
 from flashdrive_train.inference.speculative import ReferenceDrafter, prefill_with_context, speculative_decode
-from flashdrive_train.model.drafter import Drafter, drafter_config_for, greedy
+from flashdrive_train.model.drafter import Drafter, drafter_config_for
 
 from test_streaming import builder_for, clip_windows, make_model
 

@@ -39,7 +39,7 @@ from ..model.vla import AlpamayoVLA
 from .base import resolve_base
 from .common import start, to_plain
 from .streaming_ft import load_base
-from .training import build_trainer, ensure_prepared, finish_loggers, param_groups, warmup_cosine
+from .training import build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, warmup_cosine
 
 log = logging.getLogger(__name__)
 
@@ -250,10 +250,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     ))  # fmt: skip
     drafter.init_mask_embedding(target.vlm.model.language_model.embed_tokens.weight)
     builder = BatchBuilder(target, tokenizer)
-    data = to_plain(cfg.data)
-    dm = DrivingDataModule(prepared_dir, target.cfg, lambda items: [w[0] for w in items], batch_size=data["batch_size"],
-                           per_clip_cap=data.get("per_clip_cap"), val_fraction=data["val_fraction"], seed=cfg.seed,
-                           num_workers=data["num_workers"])  # fmt: skip
+    dm = build_datamodule(cfg, prepared_dir, target.cfg, lambda items: [w[0] for w in items])
     eval_cfg = to_plain(cfg.eval)
     val = dm.eval_windows(eval_cfg["windows_per_clip"])[: eval_cfg["max_windows"]]
     val_loader = DataLoader(_Windows(val), batch_size=8, collate_fn=list)

@@ -22,7 +22,6 @@ from rich.console import Console
 from rich.table import Table
 
 from ..data.batch import IGNORE, BatchBuilder, VLABatch
-from ..data.datamodule import DrivingDataModule
 from ..data.synthetic import COC_WORDS
 from ..export import write_export
 from ..inference.predict import predict
@@ -33,6 +32,7 @@ from ..model.tokens import add_alpamayo_tokens, prompt_words, word_tokenizer
 from ..model.vla import AlpamayoVLA, action_positions
 from .common import start, to_plain, vla_config
 from .training import (
+    build_datamodule,
     build_trainer,
     ensure_prepared,
     finish_loggers,
@@ -182,12 +182,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     model = AlpamayoVLA(model_cfg)
     sft = to_plain(cfg.sft)
     builder = BatchBuilder(model, tokenizer, future_tokens=sft["future_tokens"])
-    data = to_plain(cfg.data)
-    dm = DrivingDataModule(
-        prepared_dir, model_cfg, lambda items: builder([w[0] for w in items]),
-        batch_size=data["batch_size"], per_clip_cap=data.get("per_clip_cap"), val_fraction=data["val_fraction"],
-        seed=cfg.seed, num_workers=data["num_workers"],
-    )  # fmt: skip
+    dm = build_datamodule(cfg, prepared_dir, model_cfg, lambda items: builder([w[0] for w in items]))
     trainer = build_trainer(cfg)
     total = trainer.max_steps if trainer.max_steps > 0 else 1
     module = SFTModule(model, sft, total, cfg.seed)

@@ -38,7 +38,7 @@ from ..model.vla import AlpamayoVLA, action_positions
 from .base import resolve_base
 from .common import start, to_plain
 from .sft import EXPERT_PARTS
-from .training import build_trainer, ensure_prepared, finish_loggers, param_groups, step_generator, warmup_cosine
+from .training import build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, step_generator, warmup_cosine
 
 log = logging.getLogger(__name__)
 
@@ -234,12 +234,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     prepared_dir, prep = ensure_prepared(cfg, model.cfg)
     sft = to_plain(cfg.streaming_ft)
     builder = BatchBuilder(model, tokenizer)
-    data = to_plain(cfg.data)
-    dm = DrivingDataModule(
-        prepared_dir, model.cfg, RolloutCollate(builder), batch_size=data["batch_size"],
-        l_range=tuple(sft["rollout"]), per_clip_cap=data.get("per_clip_cap"), val_fraction=data["val_fraction"],
-        seed=cfg.seed, num_workers=data["num_workers"],
-    )  # fmt: skip
+    dm = build_datamodule(cfg, prepared_dir, model.cfg, RolloutCollate(builder), l_range=tuple(sft["rollout"]))
     trainer = build_trainer(cfg)
     total = trainer.max_steps if trainer.max_steps > 0 else 1
     module = StreamingFTModule(model, sft, total, cfg.seed)

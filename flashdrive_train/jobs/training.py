@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import lightning as L
 import torch
@@ -12,6 +12,7 @@ from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor
 from omegaconf import DictConfig
 
+from ..data.datamodule import DrivingDataModule
 from ..data.prepare import prepare
 from ..data.sources import make_source
 from ..model.config import VLAConfig
@@ -27,6 +28,18 @@ def ensure_prepared(cfg: DictConfig, model_cfg: VLAConfig) -> tuple[Path, dict[s
     summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"],
                       num_workers=data.get("prepare_workers", 0))  # fmt: skip
     return Path(data["prepared_dir"]), summary.to_dict()
+
+
+def build_datamodule(
+    cfg: DictConfig, prepared_dir: Path, model_cfg: VLAConfig, collate: Callable, l_range: tuple[int, int] = (1, 1)
+) -> DrivingDataModule:
+    """The job's DataModule from ``cfg.data`` (batch size, per-clip cap, split) and ``cfg.seed``."""
+    data = to_plain(cfg.data)
+    return DrivingDataModule(
+        prepared_dir, model_cfg, collate, batch_size=data["batch_size"], l_range=tuple(l_range),
+        per_clip_cap=data.get("per_clip_cap"), val_fraction=data["val_fraction"], seed=cfg.seed,
+        num_workers=data["num_workers"],
+    )  # fmt: skip
 
 
 def resolve_precision(trainer_cfg: dict[str, Any]) -> str:

@@ -22,7 +22,6 @@ from .config import (
     DiffusionConfig,
     ExpertConfig,
     ImageProcessorConfig,
-    TokenConfig,
     VLAConfig,
     VLMConfig,
     WindowConfig,
