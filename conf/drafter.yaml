@@ -35,6 +35,10 @@ drafter:
   context_len: 8
   target_layer_ids: []  # empty: DFlash's even spread (every layer of a target shallower than 8)
   gamma: null  # position-weight decay exp(-(k-1)/gamma); null: 4 for block 8, 7 for block 16, block/2 else
+  # the target prefill contexts are captured under: full (the authors') or streaming (as served:
+  # `rollout` windows streamed, the last one captured)
+  context: full
+  rollout: [2, 5]
   decode: {max_new_tokens: 24}  # the target's CoC, greedy as it is served
   optimizer: {lr: 3.0e-3, weight_decay: 0.01, warmup: 30}
 

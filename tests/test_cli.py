@@ -3,6 +3,8 @@
 import json
 import os
 import subprocess
+
+import pytest
 import sys
 
 from flashdrive_train.cli import JOBS
@@ -106,6 +108,17 @@ def test_sft_fast_dev_run(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "run" / "export" / "model.safetensors").is_file()
     assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "result.json").is_file()
+
+
+@pytest.mark.parametrize("job", ["streaming_ft", "drafter"])
+def test_base_jobs_fast_dev_run_build_a_debug_base(tmp_path, job):
+    """debug=fdr builds (and caches apart) a debug tiny base with sft, then runs one step of the job."""
+    env_dirs = [f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run"]
+    r = cli(job, "debug=fdr", "logger=none", *env_dirs)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "building it with `sft` debug=fdr" in r.stderr + r.stdout
+    assert (tmp_path / "run" / "export" / "model.safetensors").is_file()
+    assert not (tmp_path / "cache" / "tiny_base").exists()  # the real base's cache slot stays free
 
 
 def test_prepare_physical_ai_av_from_cli(tmp_path):

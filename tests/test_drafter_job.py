@@ -44,6 +44,28 @@ def test_capture_equals_one_full_forward():
         torch.testing.assert_close(feats[r, : end + 1], ref[r, : end + 1], rtol=0, atol=1e-4)
 
 
+def test_streaming_capture_is_exact_with_one_layer_and_stale_with_two():
+    """Contexts captured under the streaming state: with a one-layer target they equal the full
+    prefill's (layer-0 KV do not depend on context); with two layers they differ (what serving sees)."""
+    diffs = []
+    for layers in (1, 2):
+        model = make_model(layers=layers)
+        b = builder_for(model)
+        rollouts = [clip_windows(model, 3, seed=s) for s in (0, 1)]
+        taps = list(range(layers))
+        ids_f, feats_f, first, ends_f = job.capture(model, b, [r[-1] for r in rollouts], taps, max_new_tokens=6)
+        ids_s, feats_s, first_s, ends_s = job.capture_streaming(model, b, rollouts, taps, max_new_tokens=6)
+        assert first == first_s
+        if layers == 1:
+            assert torch.equal(ids_f, ids_s) and ends_f == ends_s  # the same CoC
+            for r, end in enumerate(ends_f):  # every position a context can reach
+                torch.testing.assert_close(feats_s[r, first - 8 : end + 1], feats_f[r, first - 8 : end + 1], rtol=0, atol=1e-4)
+        else:
+            n = min(feats_f.shape[1], feats_s.shape[1])
+            diffs.append(float((feats_s[:, first - 8 : n] - feats_f[:, first - 8 : n]).abs().max()))
+    assert diffs[0] > 1e-3
+
+
 def test_overfit_one_clip_reaches_full_block_acceptance():
     target = make_model(layers=2)
     b = builder_for(target)
@@ -53,7 +75,7 @@ def test_overfit_one_clip_reaches_full_block_acceptance():
     drafter.init_mask_embedding(target.vlm.model.language_model.embed_tokens.weight)
     module = job.DrafterModule(target, drafter, b, {"optimizer": {"lr": 1e-2, "weight_decay": 0.0, "warmup": 1}},
                                total_steps=1, max_new_tokens=16)  # fmt: skip
-    anchor, ctx, labels = module.blocks([window])
+    anchor, ctx, labels = module.blocks([[window]])
     opt = torch.optim.Adam(drafter.parameters(), lr=1e-2)
     for _ in range(150):
         loss, _ = module.loss(anchor, ctx, labels)

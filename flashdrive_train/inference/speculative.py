@@ -24,6 +24,7 @@ from .decode import Decoded
 @dataclass
 class SpecStats:
     accepted: list[int] = field(default_factory=list)  # drafts accepted per round (0..B-1)
+    lossless: bool = True  # set by callers that compare against plain greedy decoding
 
     @property
     def rounds(self) -> int:

@@ -93,13 +93,15 @@ class StreamingState:
         self.cache, self.layout, self.steps = None, None, 0
 
     @torch.no_grad()
-    def step(self, batch: VLABatch, layout: StreamingLayout) -> Tensor:
+    def step(self, batch: VLABatch, layout: StreamingLayout, output_hidden_states: bool = False):
         """Prefill one window per clip; returns the logits [B, V] at ``<|cot_start|>``.
 
         The first step is a full prefill of ``batch`` (all frames); later steps want ``batch`` built
         with only each view's newest frame (``BatchBuilder(..., newest_frames_only=True)``).
+        ``output_hidden_states``: also return the decoder's hidden states of the slots this step
+        computed and those slots, ``(logits, hidden_states, slots)``.
         """
-        return self.prefill(batch, layout, self.encode(batch))
+        return self.prefill(batch, layout, self.encode(batch), output_hidden_states)
 
     @torch.no_grad()
     def encode(self, batch: VLABatch) -> tuple[Tensor, list[Tensor]]:
@@ -107,7 +109,9 @@ class StreamingState:
         return self.model.vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
 
     @torch.no_grad()
-    def prefill(self, batch: VLABatch, layout: StreamingLayout, images: tuple[Tensor, list[Tensor]]) -> Tensor:
+    def prefill(
+        self, batch: VLABatch, layout: StreamingLayout, images: tuple[Tensor, list[Tensor]], output_hidden_states: bool = False
+    ):
         """``step`` after the vision tower (benchmarks time the two apart)."""
         vlm = self.model.vlm
         if self.cache is None:
@@ -115,8 +119,11 @@ class StreamingState:
                 raise ValueError(f"first streaming step: prompt has {batch.input_ids.shape[1]} tokens, layout {layout.length}")
             self.cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers, pre_rope=True)
             self.layout = layout
-            out = vlm(batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images, cache=self.cache, logits_to_keep=1)
+            out = vlm(batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images, cache=self.cache,
+                      logits_to_keep=1, output_hidden_states=output_hidden_states)  # fmt: skip
             self.steps = 1
+            if output_hidden_states:
+                return out.logits[:, -1], out.hidden_states, torch.arange(layout.length, device=batch.input_ids.device)
             return out.logits[:, -1]
         if layout != self.layout:
             raise ValueError("streaming step: the window's prompt layout differs from the clip's first window")
@@ -132,9 +139,11 @@ class StreamingState:
             cache=cache,
             cache_index=slots,
             deepstack=deepstack,
+            output_hidden_states=output_hidden_states,
         )
         self.steps += 1
-        return vlm.lm_head(out.last_hidden_state[:, -1])
+        logits = vlm.lm_head(out.last_hidden_state[:, -1])
+        return (logits, out.hidden_states, slots) if output_hidden_states else logits
 
     def decode(self, logits: Tensor, **decode_kwargs) -> Decoded:
         """Decode the CoC after ``step`` (see ``decode_after_prefill``); every decode step is masked to
