@@ -39,6 +39,7 @@ drafter:
   # `rollout` windows streamed, the last one captured)
   context: full
   rollout: [2, 5]
+  offline_cache: null  # a folder: captured blocks are kept there (datasets shards) and reused by later runs
   decode: {max_new_tokens: 24}  # the target's CoC, greedy as it is served
   optimizer: {lr: 3.0e-3, weight_decay: 0.01, warmup: 30}
 

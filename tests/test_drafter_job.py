@@ -85,3 +85,24 @@ def test_overfit_one_clip_reaches_full_block_acceptance():
     (stats, ceiling), = job.closed_loop(target, drafter, b, [window], max_new_tokens=16)[0]
     assert ceiling.tau > 3.0  # the CoC is long enough to fill blocks
     assert stats.accepted == ceiling.accepted  # every round as long as a perfect drafter's
+
+
+def test_offline_cache_reuses_captured_blocks(tmp_path):
+    from flashdrive_train.data.hidden_cache import HiddenStateCache
+
+    target = make_model(layers=2)
+    b = builder_for(target)
+    samples = [[w] for w in clip_windows(target, 3, seed=4)]
+    settings = {"target": "t", "taps": [0, 1]}
+    module = job.DrafterModule(target, Drafter(drafter_config_for(target.cfg.vlm.text, block_size=4)), b,
+                               {"optimizer": {}}, total_steps=1, max_new_tokens=6)  # fmt: skip
+    module.hidden_cache = HiddenStateCache(tmp_path, settings)
+    fresh = module.blocks(samples)
+    module.hidden_cache.flush()
+    again = job.DrafterModule(target, module.drafter, b, {"optimizer": {}}, total_steps=1, max_new_tokens=6)
+    again.hidden_cache = HiddenStateCache(tmp_path, settings)
+    assert len(again.hidden_cache) == 3
+    again._capture = lambda s: (_ for _ in ()).throw(AssertionError("captured although cached"))
+    for x, y in zip(fresh, again.blocks(samples)):
+        assert torch.equal(x, y)
+    assert len(HiddenStateCache(tmp_path, {**settings, "taps": [1]})) == 0  # other settings: other folder

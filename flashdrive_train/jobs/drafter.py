@@ -29,6 +29,7 @@ from torch.utils.data import DataLoader
 
 from ..data.batch import IGNORE, BatchBuilder
 from ..data.datamodule import DrivingDataModule
+from ..data.hidden_cache import HiddenStateCache
 from ..data.windows import Window
 from ..export import write_export
 from ..inference.decode import decode_after_prefill
@@ -136,6 +137,7 @@ class DrafterModule(L.LightningModule):
         gamma = cfg.get("gamma") or default_gamma(drafter.cfg.block_size)
         self.register_buffer("weights", position_weights(drafter.cfg.block_size, gamma), persistent=False)
         self.val_stats: list[tuple[SpecStats, SpecStats]] = []
+        self.hidden_cache: HiddenStateCache | None = None  # set by run() when drafter.offline_cache is
 
     def train(self, mode: bool = True) -> "DrafterModule":
         super().train(mode)
@@ -149,7 +151,19 @@ class DrafterModule(L.LightningModule):
         return self.drafter.load_state_dict({k.removeprefix("drafter."): v for k, v in state.items()}, strict=strict)
 
     def blocks(self, samples: Sequence[Sequence[Window]]):
-        """Training blocks of a batch of rollout samples (the last window of each is captured)."""
+        """Training blocks of a batch of rollout samples (the last window of each is captured), from
+        the offline cache where it has them."""
+        keys = [(s[-1].clip_id, int(s[0].t0_us), int(s[-1].t0_us)) for s in samples]
+        cache = self.hidden_cache
+        todo = [i for i, k in enumerate(keys) if cache is None or cache.get(k) is None]
+        fresh = dict(zip(todo, self._capture([samples[i] for i in todo]))) if todo else {}
+        if cache is not None:
+            for i, part in fresh.items():
+                cache.put(keys[i], *part)
+        parts = [fresh[i] if i in fresh else cache.get(k) for i, k in enumerate(keys)]
+        return tuple(torch.cat(p) for p in zip(*parts))
+
+    def _capture(self, samples: Sequence[Sequence[Window]]) -> list[tuple[torch.Tensor, ...]]:
         d = self.drafter.cfg
         if self.cfg.get("context", "full") == "streaming":
             ids, feats, first, ends = capture_streaming(self.target, self.builder, samples, d.target_layer_ids,
@@ -157,8 +171,13 @@ class DrafterModule(L.LightningModule):
         else:
             ids, feats, first, ends = capture(self.target, self.builder, [s[-1] for s in samples], d.target_layer_ids,
                                               self.max_new_tokens)  # fmt: skip
-        parts = [make_blocks(ids[r], feats[r], first, ends[r], d.block_size, d.context_len) for r in range(len(samples))]
-        return tuple(torch.cat(p) for p in zip(*parts))
+        return [make_blocks(ids[r], feats[r], first, ends[r], d.block_size, d.context_len) for r in range(len(samples))]
+
+    def on_train_end(self) -> None:
+        if self.hidden_cache is not None:
+            shard = self.hidden_cache.flush()
+            log.info("drafter: offline cache %s holds %d samples (new shard: %s)", self.hidden_cache.dir,
+                     len(self.hidden_cache), shard)  # fmt: skip
 
     def loss(self, anchor: torch.Tensor, ctx: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         lm = self.target.vlm
@@ -299,6 +318,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     trainer = build_trainer(cfg, callbacks=[best])
     total = trainer.max_steps if trainer.max_steps > 0 else 1
     module = DrafterModule(target, drafter, builder, dcfg, total, dcfg["decode"]["max_new_tokens"])
+    if dcfg.get("offline_cache"):
+        module.hidden_cache = HiddenStateCache(dcfg["offline_cache"], {
+            "target": str(base_dir), "target_metadata": _metadata_or_none(base_dir), "taps": drafter.cfg.target_layer_ids,
+            "context": dcfg["context"], "decode": dcfg["decode"], "block": block, "context_len": drafter.cfg.context_len,
+            "data": prep["fingerprint"],
+        })  # fmt: skip
+        log.info("drafter: offline cache %s (%d samples already captured)", module.hidden_cache.dir, len(module.hidden_cache))
     try:
         trainer.fit(module, train_dataloaders=_train_loader(dm, trainer), val_dataloaders=val_loader,
                     ckpt_path=cfg.get("ckpt_path"))  # fmt: skip
@@ -323,6 +349,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         finish_loggers(trainer)
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     return result
+
+
+def _metadata_or_none(path: Path) -> dict | None:
+    meta = path / "metadata.json"
+    return json.loads(meta.read_text()) if meta.is_file() else None
 
 
 def _train_loader(dm: DrivingDataModule, trainer: L.Trainer) -> DataLoader:
