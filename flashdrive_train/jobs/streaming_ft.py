@@ -135,7 +135,8 @@ def evaluate_streaming(
     """Stream held-out clips in lockstep and score windows after warm-up three ways: full recompute
     with the base expert, streaming with the base expert, streaming with the fine-tuned expert. All
     three see the same noise per (window, sample); the two streaming settings share the CoC."""
-    base.eval(), tuned.eval()
+    base.eval()
+    tuned.eval()
     layout = StreamingLayout.from_prompt(builder.generation_layout())
     state = StreamingState(base)  # the VLM is frozen: base and tuned share its weights
     k_samples, num_steps = eval_cfg["num_samples"], eval_cfg.get("num_steps")
