@@ -21,7 +21,6 @@ import torch
 from omegaconf import DictConfig
 from rich.console import Console
 from rich.table import Table
-from safetensors.torch import save_file
 from tokenizers import Tokenizer
 
 from ..data.batch import BatchBuilder, VLABatch
@@ -34,6 +33,7 @@ from ..inference.streaming import StreamingLayout, StreamingState
 from ..metrics import mean_of_clip_means, min_ade, token_accuracy
 from ..model import load_vla
 from ..model.checkpoint import alpamayo_config
+from ..model.loading import write_safetensors_dir
 from ..model.vla import AlpamayoVLA, action_positions
 from .base import resolve_base
 from .common import start, to_plain
@@ -249,7 +249,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         if trainer.is_global_zero:
 
             def write(d: Path) -> None:
-                save_file({k: v.contiguous() for k, v in trained_state(model).items()}, str(d / "model.safetensors"))
+                write_safetensors_dir(trained_state(model), d)  # the project's one safetensors writer
                 (d / "config.json").write_text(json.dumps(alpamayo_config(model.cfg, torch.float32), indent=2))
 
             result["export"] = str(
