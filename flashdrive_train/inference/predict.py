@@ -31,13 +31,15 @@ def sample_trajectories(
     hist_rot: torch.Tensor,
     noise: torch.Tensor,
     num_steps: int | None = None,
+    reuse: list[bool] | None = None,
 ) -> torch.Tensor:
     """[B, K, 64, 3] trajectories (ego frame at t0) from the expert over a decoded cache, one per
-    noise draw ``noise`` [B, K, 64, 2]; the same noise gives the same draw for any expert."""
+    noise draw ``noise`` [B, K, 64, 2]; the same noise gives the same draw for any expert. ``reuse``:
+    the adaptive-step schedule (``FlowMatching.sample``)."""
     pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
     samples = []
     for k in range(noise.shape[1]):
-        actions = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise[:, k])
+        actions = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise[:, k], reuse=reuse)
         samples.append(model.action_space.action_to_traj(actions, hist_xyz, hist_rot)[0])
     return torch.stack(samples, 1)
 

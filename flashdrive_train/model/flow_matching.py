@@ -99,12 +99,14 @@ class FlowMatching:
     def sample(self, velocity_fn: VelocityFn, shape: Sequence[int], num_steps: int | None = None,
                noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
                reuse: Sequence[bool] | None = None, device: torch.device | str | None = None,
-               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+               dtype: torch.dtype = torch.float32, trace: list | None = None) -> torch.Tensor:
         """Integrate dx/dt = velocity_fn(x_t, t) from noise (t=0) to data (t=1) with Euler steps.
 
         velocity_fn gets x_t (shape) and fp32 t of shape (B, 1, ..., 1), the start of the interval.
         ``reuse[i]`` True skips the model on step i and reuses the last velocity (step 0 always
-        evaluates). Gradients flow if the caller enables them; wrap in ``torch.no_grad`` for inference.
+        evaluates). ``trace``, if given, receives the velocity used on every step (what the velocity
+        similarity analysis measures). Gradients flow if the caller enables them; wrap in
+        ``torch.no_grad`` for inference.
         """
         n = num_steps or self.cfg.num_inference_steps
         if reuse is not None:
@@ -124,6 +126,8 @@ class FlowMatching:
         for i in range(n):
             if v is None or not (reuse is not None and reuse[i]):
                 v = velocity_fn(x, grid[i].expand(t_shape))
+            if trace is not None:
+                trace.append(v)
             x = x + (grid[i + 1] - grid[i]) * v
         return x
 

@@ -73,11 +73,28 @@ class TextAttention(nn.Module):
         self.q_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
         self.k_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
 
+    @torch.no_grad()
+    def fuse(self) -> None:
+        """Replace q/k/v_proj by one ``qkv_proj`` (one matmul instead of three; inference only: the
+        state dict's names change, so checkpoints are written from the unfused model)."""
+        if hasattr(self, "qkv_proj"):
+            return
+        parts = (self.q_proj, self.k_proj, self.v_proj)
+        self.qkv_proj = _concat_linear(parts)
+        self.qkv_split = [p.out_features for p in parts]
+        del self.q_proj, self.k_proj, self.v_proj
+
+    def _qkv(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        if hasattr(self, "qkv_proj"):
+            return self.qkv_proj(x).split(self.qkv_split, -1)
+        return self.q_proj(x), self.k_proj(x), self.v_proj(x)
+
     def forward(self, x: Tensor, a: _Attend) -> Tensor:
         B, T, _ = x.shape
-        q = self.q_norm(self.q_proj(x).view(B, T, -1, self.head_dim)).transpose(1, 2)
-        k = self.k_norm(self.k_proj(x).view(B, T, -1, self.head_dim)).transpose(1, 2)
-        v = self.v_proj(x).view(B, T, -1, self.head_dim).transpose(1, 2)
+        q, k, v = self._qkv(x)
+        q = self.q_norm(q.view(B, T, -1, self.head_dim)).transpose(1, 2)
+        k = self.k_norm(k.view(B, T, -1, self.head_dim)).transpose(1, 2)
+        v = v.view(B, T, -1, self.head_dim).transpose(1, 2)
         q = apply_rope(q, a.cos, a.sin)
         cache = a.cache
         if cache is None or not cache.pre_rope:
@@ -110,8 +127,42 @@ class TextMLP(nn.Module):
         self.up_proj = nn.Linear(cfg.hidden_size, cfg.intermediate_size, bias=False)
         self.down_proj = nn.Linear(cfg.intermediate_size, cfg.hidden_size, bias=False)
 
+    @torch.no_grad()
+    def fuse(self) -> None:
+        """Replace gate/up_proj by one ``gate_up_proj`` (inference only, see ``TextAttention.fuse``)."""
+        if hasattr(self, "gate_up_proj"):
+            return
+        self.gate_up_proj = _concat_linear((self.gate_proj, self.up_proj))
+        del self.gate_proj, self.up_proj
+
     def forward(self, x: Tensor) -> Tensor:
-        return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
+        if hasattr(self, "gate_up_proj"):
+            gate, up = self.gate_up_proj(x).chunk(2, -1)
+        else:
+            gate, up = self.gate_proj(x), self.up_proj(x)
+        return self.down_proj(F.silu(gate) * up)
+
+
+def _concat_linear(parts: tuple[nn.Linear, ...]) -> nn.Linear:
+    """One Linear whose output is the concatenation of ``parts``' outputs (same input, dtype, device)."""
+    w = parts[0].weight
+    bias = parts[0].bias is not None
+    fused = nn.Linear(w.shape[1], sum(p.out_features for p in parts), bias=bias, device=w.device, dtype=w.dtype)
+    fused.weight.copy_(torch.cat([p.weight for p in parts]))
+    if bias:
+        fused.bias.copy_(torch.cat([p.bias for p in parts]))
+    fused.weight.requires_grad_(w.requires_grad)
+    return fused
+
+
+def fuse_projections(model: nn.Module) -> int:
+    """Fuse QKV and gate/up in every text decoder layer of ``model`` (the VLM and the expert alike);
+    returns the number of modules fused. The paper's kernel fusion; the outputs equal the unfused ones
+    up to floating-point summation order."""
+    mods = [m for m in model.modules() if isinstance(m, (TextAttention, TextMLP))]
+    for m in mods:
+        m.fuse()
+    return len(mods)
 
 
 class DecoderLayer(nn.Module):

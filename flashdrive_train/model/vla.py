@@ -129,13 +129,16 @@ class AlpamayoVLA(nn.Module):
         num_steps: int | None = None,
         noise: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        reuse: list[bool] | None = None,
+        trace: list | None = None,
     ) -> torch.Tensor:
-        """Euler-integrate the expert's velocity field from noise to normalised actions [B, n, 2]."""
+        """Euler-integrate the expert's velocity field from noise to normalised actions [B, n, 2];
+        ``reuse``/``trace`` as in ``FlowMatching.sample`` (adaptive steps, velocity analysis)."""
         b = prefix_visible.shape[0]
         shape = (b, self.n_waypoints, 2)
         dtype = self.action_out_proj.weight.dtype
         return self.flow.sample(
             lambda x, t: self.velocity(x, t, cache, positions, prefix_visible),
             shape, num_steps=num_steps, noise=noise, generator=generator,
-            device=prefix_visible.device, dtype=dtype,
+            device=prefix_visible.device, dtype=dtype, reuse=reuse, trace=trace,
         )  # fmt: skip

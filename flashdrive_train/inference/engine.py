@@ -1,0 +1,206 @@
+"""The accelerated inference engine: a clip step by step through encode, prefill, decode and action.
+
+Each FlashDrive technique is a switch over the same pipeline and the same interface:
+
+  streaming       encode only each view's newest frame and reuse the clip's KV cache (``StreamingState``)
+  speculative     DFlash draft-and-verify CoC decoding (``speculative_decode``; lossless against greedy)
+  adaptive_steps  flow matching on ``adaptive.num_steps`` Euler steps, reusing the velocity on
+                  ``adaptive.reuse`` (the paper: 8 steps, steps 3-6 reuse step 2's velocity)
+  fused           one QKV and one gate/up matmul per decoder layer (``fuse_projections``)
+  compile         ``torch.compile`` of every stage's modules; on CUDA in a CUDA-graph mode
+
+The engine owns its model (fusing and compiling change it in place) and runs one clip at a time,
+batch 1, as a car would. ``step`` returns the CoC, the trajectories and each stage's latency; stages
+are timed with a device synchronisation at both ends, so on a GPU they are wall-clock per stage.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ..data.batch import BatchBuilder
+from ..data.windows import Window
+from ..model.drafter import Drafter
+from ..model.kv_cache import KVCache
+from ..model.text import fuse_projections
+from ..model.vla import AlpamayoVLA, action_positions
+from .decode import Decoded, decode_after_prefill
+from .speculative import SpecStats, speculative_decode, tapped
+from .streaming import StreamingLayout, StreamingState
+
+STAGES = ("encode", "prefill", "decode", "action")
+SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile")
+
+
+@dataclass(frozen=True)
+class Switches:
+    streaming: bool = False
+    speculative: bool = False
+    adaptive_steps: bool = False
+    fused: bool = False
+    compile: bool = False
+
+    @classmethod
+    def parse(cls, d: dict) -> "Switches":
+        unknown = sorted(set(d) - set(SWITCHES))
+        if unknown:
+            raise ValueError(f"engine switches: unknown {unknown}; expected any of {list(SWITCHES)}")
+        return cls(**{k: bool(v) for k, v in d.items()})
+
+    def label(self) -> str:
+        on = [s for s in SWITCHES if getattr(self, s)]
+        return "+".join(on) if on else "baseline"
+
+
+@dataclass(frozen=True)
+class AdaptiveSteps:
+    """Euler steps and the 0-based steps that reuse the last computed velocity."""
+
+    num_steps: int = 8
+    reuse: tuple[int, ...] = (3, 4, 5, 6)
+
+    def schedule(self) -> list[bool]:
+        bad = [i for i in self.reuse if not 0 < i < self.num_steps]
+        if bad:
+            raise ValueError(
+                f"adaptive steps: reuse steps {bad} must be in 1..{self.num_steps - 1} (step 0 has no velocity to reuse)"
+            )
+        return [i in self.reuse for i in range(self.num_steps)]
+
+
+@dataclass
+class EngineConfig:
+    max_new_tokens: int = 64
+    num_samples: int = 1  # trajectories per window; only the first is timed ("latency with 1 trajectory")
+    num_steps: int | None = None  # plain Euler steps (None: the model's diffusion.num_inference_steps)
+    adaptive: AdaptiveSteps = field(default_factory=AdaptiveSteps)
+    compile_mode: str = "auto"  # auto: max-autotune (CUDA graphs) on CUDA, default on CPU
+    temperature: float = 0.0  # speculative decoding is greedy; sampling only without it
+    top_p: float = 1.0
+
+
+@dataclass
+class StepOutput:
+    coc: list[int]
+    xyz: Tensor  # [K, 64, 3] in the ego frame at t0
+    latency: dict[str, float]  # seconds per stage
+    decoded_tokens: int  # CoC tokens + <|cot_end|> + <|traj_future_start|>
+    spec: SpecStats | None = None
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class Engine:
+    def __init__(
+        self,
+        model: AlpamayoVLA,
+        builder: BatchBuilder,
+        switches: Switches = Switches(),
+        cfg: EngineConfig | None = None,
+        drafter: Drafter | None = None,
+    ) -> None:
+        self.model, self.builder, self.switches = model.eval(), builder, switches
+        self.cfg = cfg or EngineConfig()
+        if switches.speculative:
+            if drafter is None:
+                raise ValueError("engine: speculative=True needs a drafter (a `drafter` job export)")
+            if self.cfg.temperature > 0:
+                raise ValueError("engine: speculative decoding is greedy; set temperature=0")
+        self.drafter = drafter.eval() if drafter is not None else None
+        self.device = next(model.parameters()).device
+        self.reuse = self.cfg.adaptive.schedule() if switches.adaptive_steps else None
+        self.num_steps = self.cfg.adaptive.num_steps if switches.adaptive_steps else self.cfg.num_steps
+        if switches.fused:
+            fuse_projections(model)
+            if self.drafter is not None:
+                fuse_projections(self.drafter)
+        if switches.compile:
+            self._compile()
+        self.layout = StreamingLayout.from_prompt(builder.generation_layout())
+        self.state = StreamingState(model) if switches.streaming else None
+        self.latency: dict[str, float] = {}
+
+    def _compile(self) -> None:
+        mode = self.cfg.compile_mode
+        if mode == "auto":
+            mode = "max-autotune" if self.device.type == "cuda" else "default"
+        m = self.model
+        # the decoder sees a growing cache while decoding: dynamic shapes, one graph for every length
+        m.vlm.model.visual.compile(mode=mode)
+        m.vlm.model.language_model.compile(mode=mode, dynamic=True)
+        for part in (m.expert, m.action_in_proj, m.action_out_proj):
+            part.compile(mode=mode)
+        if self.drafter is not None:
+            self.drafter.compile(mode=mode)
+
+    def reset(self) -> None:
+        """Start a new clip."""
+        if self.state is not None:
+            self.state.reset()
+
+    @contextmanager
+    def _stage(self, name: str):
+        _sync(self.device)
+        t = time.perf_counter()
+        yield
+        _sync(self.device)
+        self.latency[name] = time.perf_counter() - t
+
+    @torch.no_grad()
+    def step(self, window: Window, noise: Tensor, generator: torch.Generator | None = None) -> StepOutput:
+        """One window of the current clip; ``noise`` [K, 64, 2] the flow-matching draws."""
+        self.latency = {}
+        streaming_step = self.state is not None and self.state.steps > 0
+        batch = self.builder([window], with_coc=False, newest_frames_only=streaming_step).to(self.device)
+        spec = self.switches.speculative
+        with self._stage("encode"):
+            images = self.model.vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
+        with self._stage("prefill"):
+            if self.state is not None:
+                out = self.state.prefill(batch, self.layout, images, output_hidden_states=spec)
+                logits, hidden = (out[0], out[1]) if spec else (out, None)
+                cache = self.state.cache
+            else:
+                cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers)
+                res = self.model.vlm(batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images,
+                                     cache=cache, logits_to_keep=1, output_hidden_states=spec)  # fmt: skip
+                logits, hidden = res.logits[:, -1], res.hidden_states
+        with self._stage("decode"):
+            dec, stats = self._decode(logits, hidden, cache, generator)
+        xyz = self._act(dec, batch, noise)
+        tokens = len(dec.coc[0]) + 2
+        return StepOutput(dec.coc[0], xyz, dict(self.latency), tokens, stats)
+
+    def _decode(self, logits: Tensor, hidden, cache: KVCache, generator) -> tuple[Decoded, SpecStats | None]:
+        n = self.cfg.max_new_tokens
+        if self.switches.speculative:
+            ctx = tapped(hidden, self.drafter.cfg.target_layer_ids)[:, -self.drafter.cfg.context_len :]
+            return speculative_decode(self.model, self.drafter, logits, ctx, cache, max_new_tokens=n)
+        mask = torch.ones(1, cache.length, dtype=torch.bool, device=self.device)
+        dec = decode_after_prefill(self.model, logits, cache, mask, max_new_tokens=n,
+                                   temperature=self.cfg.temperature, top_p=self.cfg.top_p, generator=generator)  # fmt: skip
+        return dec, None
+
+    def _act(self, dec: Decoded, batch, noise: Tensor) -> Tensor:
+        m = self.model
+        pos = action_positions(dec.cache.positions, dec.traj_future_start, m.n_waypoints)
+        xyz = []
+        for k in range(noise.shape[0]):
+            with self._stage("action") if k == 0 else _untimed():
+                actions = m.sample_actions(dec.cache, pos, dec.visible, num_steps=self.num_steps,
+                                           noise=noise[k : k + 1].to(self.device), reuse=self.reuse)  # fmt: skip
+                xyz.append(m.action_space.action_to_traj(actions, batch.hist_xyz, batch.hist_rot)[0][0])
+        return torch.stack(xyz)
+
+
+@contextmanager
+def _untimed():
+    yield

@@ -1,0 +1,136 @@
+"""The engine: every switch combination runs; fusion and compilation change nothing beyond rounding;
+adaptive steps with nothing reused are plain Euler; speculative decoding stays lossless inside it."""
+
+import copy
+import itertools
+
+import pytest
+import torch
+
+from flashdrive_train.inference.engine import STAGES, AdaptiveSteps, Engine, EngineConfig, Switches
+from flashdrive_train.model.drafter import Drafter, drafter_config_for
+from flashdrive_train.model.init import init_weights
+
+from test_streaming import builder_for, clip_windows, make_model
+
+STEPS, K, MAX_NEW = 3, 2, 12
+
+
+@pytest.fixture(scope="module")
+def world():
+    model = make_model(layers=2)  # large VLM weights: greedy CoC has clear margins, so no near-ties
+    for part in (model.expert, model.action_in_proj, model.action_out_proj):
+        init_weights(part)  # a smooth expert: rounding differences do not blow up over the Euler steps
+    torch.manual_seed(1)
+    drafter = Drafter(drafter_config_for(model.cfg.vlm.text, block_size=4)).eval()
+    drafter.init_mask_embedding(model.vlm.model.language_model.embed_tokens.weight)
+    windows = clip_windows(model, STEPS, seed=3)
+    noise = torch.randn(STEPS, K, model.n_waypoints, 2, generator=torch.Generator().manual_seed(0))
+    return model, builder_for(model), drafter, windows, noise
+
+
+def run(world, switches: Switches, cfg: EngineConfig | None = None, steps: int = STEPS):
+    model, builder, drafter, windows, noise = world
+    cfg = cfg or EngineConfig(max_new_tokens=MAX_NEW, num_samples=K)
+    engine = Engine(copy.deepcopy(model), builder, switches, cfg, copy.deepcopy(drafter))
+    return [engine.step(w, noise[i]) for i, w in enumerate(windows[:steps])]
+
+
+COMBOS = [dict(zip(("streaming", "speculative", "adaptive_steps", "fused"), bits)) for bits in itertools.product([False, True], repeat=4)]
+
+
+@pytest.mark.parametrize("combo", COMBOS, ids=lambda c: Switches(**c).label())
+def test_every_switch_combination_runs(world, combo):
+    outs = run(world, Switches(**combo), steps=2)  # the second step is a streaming one
+    for out in outs:
+        assert out.xyz.shape == (K, 64, 3) and torch.isfinite(out.xyz).all()
+        assert set(out.latency) == set(STAGES) and all(v > 0 for v in out.latency.values())
+        assert 0 < len(out.coc) <= MAX_NEW and out.decoded_tokens == len(out.coc) + 2
+        assert (out.spec is not None) == combo["speculative"]
+
+
+@pytest.mark.parametrize("streaming", [False, True])
+def test_speculative_is_lossless_inside_the_engine(world, streaming):
+    plain = run(world, Switches(streaming=streaming))
+    spec = run(world, Switches(streaming=streaming, speculative=True))
+    for a, b in zip(plain, spec):
+        assert a.coc == b.coc
+        # the verify forward runs blocks, not single tokens: its KV round differently, and the unicycle
+        # integration over 6.4 s turns that into millimetres
+        torch.testing.assert_close(b.xyz, a.xyz, atol=1e-2, rtol=0)
+        assert b.spec.rounds >= 1
+
+
+@pytest.mark.parametrize("streaming", [False, True])
+def test_fused_equals_unfused(world, streaming):
+    plain = run(world, Switches(streaming=streaming))
+    fused = run(world, Switches(streaming=streaming, fused=True))
+    for a, b in zip(plain, fused):
+        assert a.coc == b.coc
+        torch.testing.assert_close(b.xyz, a.xyz, atol=1e-4, rtol=1e-4)
+
+
+def test_fusion_is_one_matmul_per_group(world):
+    model = copy.deepcopy(world[0])
+    Engine(model, world[1], Switches(fused=True))
+    layer = model.vlm.model.language_model.layers[0]
+    assert hasattr(layer.self_attn, "qkv_proj") and not hasattr(layer.self_attn, "q_proj")
+    assert hasattr(layer.mlp, "gate_up_proj") and not hasattr(layer.mlp, "up_proj")
+    assert hasattr(model.expert.layers[0].mlp, "gate_up_proj")
+
+
+def test_compiled_equals_eager(world):
+    sw = dict(streaming=True, adaptive_steps=True, fused=True)
+    eager = run(world, Switches(**sw))
+    compiled = run(world, Switches(**sw, compile=True))
+    for a, b in zip(eager, compiled):
+        assert a.coc == b.coc
+        torch.testing.assert_close(b.xyz, a.xyz, atol=1e-3, rtol=1e-3)
+
+
+def test_adaptive_steps_without_reuse_is_plain_euler(world):
+    n = world[0].cfg.diffusion.num_inference_steps
+    plain = run(world, Switches())
+    cfg = EngineConfig(max_new_tokens=MAX_NEW, num_samples=K, adaptive=AdaptiveSteps(num_steps=n, reuse=()))
+    adaptive = run(world, Switches(adaptive_steps=True), cfg)
+    for a, b in zip(plain, adaptive):
+        assert a.coc == b.coc and torch.equal(a.xyz, b.xyz)
+
+
+def test_adaptive_steps_reuse_the_cached_velocity(world):
+    """The paper's schedule calls the expert on steps 0, 1, 2, 7 only, and steps 3-6 move along step 2's
+    velocity: the result equals a hand-written Euler loop doing exactly that."""
+    model, builder, _, windows, noise = world
+    model = copy.deepcopy(model)
+    engine = Engine(model, builder, Switches(adaptive_steps=True), EngineConfig(max_new_tokens=MAX_NEW))
+    calls = []
+    hook = model.action_out_proj.register_forward_hook(lambda *a: calls.append(1))
+    out = engine.step(windows[0], noise[0, :1])
+    hook.remove()
+    assert len(calls) == 4
+
+    from flashdrive_train.inference.decode import decode_coc
+    from flashdrive_train.model.vla import action_positions
+
+    batch = builder([windows[0]], with_coc=False)
+    dec = decode_coc(model, batch.input_ids, batch.attention_mask, batch.pixel_values, batch.image_grid_thw,
+                     max_new_tokens=MAX_NEW)  # fmt: skip
+    pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
+    x, grid = noise[0, :1].clone(), torch.linspace(0, 1, 9)
+    with torch.no_grad():
+        for i in range(8):
+            if i not in (3, 4, 5, 6):
+                v = model.velocity(x, grid[i].expand(1, 1, 1), dec.cache, pos, dec.visible)
+            x = x + (grid[i + 1] - grid[i]) * v
+    xyz = model.action_space.action_to_traj(x, batch.hist_xyz, batch.hist_rot)[0][0]
+    torch.testing.assert_close(out.xyz[0], xyz, atol=1e-5, rtol=1e-5)
+
+
+def test_bad_engine_settings_are_named(world):
+    model, builder = world[0], world[1]
+    with pytest.raises(ValueError, match="needs a drafter"):
+        Engine(copy.deepcopy(model), builder, Switches(speculative=True))
+    with pytest.raises(ValueError, match="reuse steps \\[0\\]"):
+        AdaptiveSteps(num_steps=8, reuse=(0, 3)).schedule()
+    with pytest.raises(ValueError, match="unknown \\['stream'\\]"):
+        Switches.parse({"stream": True})
