@@ -12,10 +12,12 @@ defaults:
   - _self_
   # after _self_: these override the job's own values
   - optional experiment: null
+  - optional sweep: null  # recipes/sweep/*: multirun presets
   - debug: null
 
 job: drafter
 seed: 0
+summary_metrics: [tau, tau_ceiling, tau_ratio, decode_speedup]  # a sweep's summary table columns
 ckpt_path: null
 base: null  # the target checkpoint dir; null = the tiny base (built by sft the first time)
 base_sft_overrides: []

@@ -9,10 +9,12 @@ defaults:
   - callbacks: default
   - _self_
   # after _self_: these override the job's own values
+  - optional experiment: null
   - debug: null
 
 job: sft
 seed: 0
+summary_metrics: [minade_1, minade_6, cv_ade, coc_token_accuracy]  # a sweep's summary table columns
 ckpt_path: null  # resume from a Lightning .ckpt (e.g. <run dir>/checkpoints/last.ckpt)
 
 data:

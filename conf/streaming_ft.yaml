@@ -13,10 +13,12 @@ defaults:
   - _self_
   # after _self_: these override the job's own values
   - optional experiment: null
+  - optional sweep: null  # recipes/sweep/*: multirun presets
   - debug: null
 
 job: streaming_ft
 seed: 0
+summary_metrics: [full_base.minade_1, streaming_base.minade_1, streaming_ft.minade_1, streaming_ft.minade_6, summary.recovered_fraction_minade_1]
 ckpt_path: null  # resume from a Lightning .ckpt
 base: null  # checkpoint dir to start from (config.json + safetensors + tokenizer.json); null = the tiny base
 base_sft_overrides: []  # sft overrides used to build the tiny base (cached per distinct list)

@@ -27,22 +27,50 @@ JOBS: dict[str, Job] = {
     "sft": Job("flashdrive_train.jobs.sft", "train the tiny stand-in Alpamayo: VLM CE, then expert flow matching"),
     "streaming_ft": Job("flashdrive_train.jobs.streaming_ft", "fine-tune the action expert on the streaming KV cache (rollouts)"),
     "drafter": Job("flashdrive_train.jobs.drafter", "train a DFlash drafter on the frozen target's hidden states (block=8|16)"),
+    "eval": Job("flashdrive_train.jobs.eval", "the paper's Table 1: per-stage latency and minADE per engine configuration"),
+    "velocity": Job("flashdrive_train.jobs.velocity", "velocity similarity across flow-matching steps -> PNG and a proposed reuse schedule"),
     "describe": Job("flashdrive_train.jobs.describe", "build a model preset and print its modules and parameter counts"),
 }
+
+
+def recipe_summary(path) -> str:
+    """A recipe's first comment line after ``# @package``: what it is."""
+    for line in path.read_text().splitlines():
+        if line.startswith("#") and not line.startswith("# @package"):
+            return line.lstrip("# ").strip()
+    return ""
+
+
+def recipes() -> list[tuple[str, str, str]]:
+    """(job, override, summary) for every recipe: experiment=<job>/<name> and sweep=<name>."""
+    out = [(p.parent.name, f"experiment={p.parent.name}/{p.stem}", recipe_summary(p))
+           for p in sorted((RECIPES_DIR / "experiment").glob("*/*.yaml"))]  # fmt: skip
+    for p in sorted((RECIPES_DIR / "sweep").glob("*.yaml")):  # named <job>_<what>
+        job = max((j for j in JOBS if p.stem.startswith(j + "_")), key=len, default="?")
+        out.append((job, f"sweep={p.stem}", recipe_summary(p)))
+    return out
 
 
 def job_table() -> str:
     width = max(len(n) for n in JOBS)
     lines = ["usage: python -m flashdrive_train JOB [hydra overrides]", "", "jobs:"]
     lines += [f"  {name:<{width}}  {job.summary}" for name, job in JOBS.items()]
+    rec = recipes()
+    rw = max(len(f"{j} {o}") for j, o, _ in rec)
+    lines += ["", "recipes (recipes/README.md):"]
+    lines += [f"  {f'{j} {o}':<{rw}}  {s[:90]}" for j, o, s in rec]
     lines += ["", "Show a job's config: python -m flashdrive_train JOB --cfg job"]
     return "\n".join(lines)
 
 
 def _task(cfg: Any) -> Any:
     result = importlib.import_module(JOBS[cfg.job].module).run(cfg)
-    metric = cfg.get("optimized_metric")
-    return result.get(metric) if metric and isinstance(result, dict) else result
+    metric = cfg.get("optimized_metric")  # a dotted path into the result, for Optuna-style sweepers
+    if not (metric and isinstance(result, dict)):
+        return result
+    from .sweep import _get
+
+    return _get(result, metric)
 
 
 def _hydra_argv(job: str, overrides: list[str]) -> list[str]:

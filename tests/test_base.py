@@ -43,5 +43,23 @@ def test_tiny_base_built_once_and_cached(tmp_path, caplog):
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="flashdrive_train.jobs.base"):
         again = resolve_base(cfg)
-    assert again == path and "using the cached tiny base" in caplog.text
+    assert again == path and "using the cached tiny_base" in caplog.text
     assert read_metadata(again) == meta
+
+
+def test_cache_tag_follows_the_recipe(monkeypatch):
+    """A cached build is keyed by what shapes it: the composed job config (not its paths), the world
+    version and the parent export; so a changed default rebuilds instead of reusing a stale base."""
+    from flashdrive_train.data import synthetic
+    from flashdrive_train.jobs.base import _recipe_tag
+
+    def tag(*overrides, parent=None):
+        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+            return _recipe_tag(compose("sft", overrides=list(overrides)), parent)
+
+    plain = tag()
+    assert tag("paths.cache_dir=/elsewhere") == plain
+    assert tag("sft.stage1.lr=1e-3") != plain and tag("debug=fdr") != plain
+    assert tag(parent="/a") != tag(parent="/b")
+    monkeypatch.setattr(synthetic, "WORLD_VERSION", synthetic.WORLD_VERSION + 1)
+    assert tag() != plain

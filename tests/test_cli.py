@@ -11,9 +11,9 @@ from flashdrive_train.cli import JOBS
 from flashdrive_train.paths import RECIPES_DIR
 
 
-def cli(*args, cwd=None, env=None):
+def cli(*args, cwd=None, env=None, timeout=180):
     return subprocess.run(
-        [sys.executable, "-m", "flashdrive_train", *args], capture_output=True, text=True, cwd=cwd, timeout=180,
+        [sys.executable, "-m", "flashdrive_train", *args], capture_output=True, text=True, cwd=cwd, timeout=timeout,
         env=None if env is None else {**os.environ, **env},
     )
 
@@ -118,7 +118,7 @@ def test_base_jobs_fast_dev_run_build_a_debug_base(tmp_path, job):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "building it with `sft` debug=fdr" in r.stderr + r.stdout
     assert (tmp_path / "run" / "export" / "model.safetensors").is_file()
-    assert not (tmp_path / "cache" / "tiny_base").exists()  # the real base's cache slot stays free
+    assert len(list((tmp_path / "cache").glob("tiny_base-*"))) == 1  # keyed by the debug recipe
 
 
 def test_prepare_physical_ai_av_from_cli(tmp_path):
@@ -145,3 +145,28 @@ def test_wandb_offline(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
+
+
+def test_eval_fast_dev_run_builds_its_exports_and_writes_the_table(tmp_path):
+    """eval debug=fdr: the debug base, streaming_ft and drafter exports are built once and cached, every
+    row of the paper's ablation is scored on the same windows, and the table lands as JSON, md and PNG."""
+    env_dirs = [f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run"]
+    eager = [f"rows.{r}.compile=false" for r in ("system", "streaming", "speculative", "adaptive_steps", "all")]
+    r = cli("eval", "debug=fdr", *eager, *env_dirs, timeout=420)  # compilation is tested in test_engine
+    assert r.returncode == 0, r.stderr[-3000:]
+    log = r.stderr + r.stdout
+    assert "building it with `streaming_ft` debug=fdr" in log and "building it with `drafter` debug=fdr" in log
+    run = tmp_path / "run"
+    table = json.loads((run / "eval_table.json").read_text())
+    rows = table["rows"]
+    assert list(rows) == ["baseline", "system", "streaming", "speculative", "adaptive_steps", "all"]
+    assert {row["windows"] for row in rows.values()} == {table["meta"]["windows"]} and table["meta"]["windows"] > 0
+    assert all(v == 1.0 for v in rows["baseline"]["speedup"].values())
+    assert rows["speculative"]["tau"] >= 1.0 and rows["baseline"]["tau"] is None
+    assert rows["streaming"]["switches"]["streaming"] and not rows["system"]["switches"]["streaming"]
+    assert (run / "latency.png").stat().st_size > 0 and "| speculative |" in (run / "eval_table.md").read_text()
+    drop = ["~rows.system", "~rows.speculative", "~rows.adaptive_steps", "~rows.all", "rows.streaming.compile=false"]
+    again = cli("eval", "debug=fdr", *drop, f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run2")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "building it" not in again.stderr + again.stdout  # the cached exports are reused
+    assert list(json.loads((tmp_path / "run2" / "eval_table.json").read_text())["rows"]) == ["baseline", "streaming"]

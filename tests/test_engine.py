@@ -7,7 +7,8 @@ import itertools
 import pytest
 import torch
 
-from flashdrive_train.inference.engine import STAGES, AdaptiveSteps, Engine, EngineConfig, Switches
+from flashdrive_train.inference.adaptive import AdaptiveSteps
+from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.init import init_weights
 

@@ -12,3 +12,4 @@ eval:
   steps: 6  # streaming_ft
   warmup: 2
   max_clips: 2
+  max_new_tokens: 8  # an untrained CoC never ends

@@ -6,6 +6,10 @@ sweep:
   subdir: ${hydra:job.num}
 job:
   chdir: false
+# every multirun ends with one table of its jobs' results (<sweep dir>/summary.md, summary.json)
+callbacks:
+  sweep_summary:
+    _target_: flashdrive_train.sweep.SweepSummary
 # Hydra's log file keeps everything; the console shows Lightning's, rich's and our own messages
 # once each (Lightning logs to the console through its own handler).
 job_logging:

@@ -11,7 +11,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..model.config import VLAConfig
 from .prepare import PreparedClips, load_prepared
 from .samplers import RolloutBatchSampler, RolloutSample, eval_windows, held_out_split
-from .windows import Window, WindowSpec, cut_window
+from .windows import Window, WindowSpec, cut_window, valid_t0_indices
 
 
 class RolloutDataset(Dataset):
@@ -95,3 +95,16 @@ class DrivingDataModule(L.LightningDataModule):
             clip_indices=self.val_idx,
         )  # fmt: skip
         return [self.dataset.window(c, i0) for c, i0 in keys]
+
+    def held_out_clips(self, steps: int, max_clips: int | None = None) -> list[list[Window]]:
+        """Per held-out clip, ``steps`` consecutive windows from its first valid t0 (what streaming
+        evaluations run through, one clip at a time)."""
+        self.setup()
+        out = []
+        for c in self.val_idx[:max_clips]:
+            valid = valid_t0_indices(self.dataset.clips.num_poses[c], self.spec)
+            if len(valid) >= steps:
+                out.append([self.dataset.window(c, i0) for i0 in valid[:steps]])
+        if not out:
+            raise ValueError(f"eval: no held-out clip of {self.prepared_dir} holds steps={steps} consecutive windows")
+        return out

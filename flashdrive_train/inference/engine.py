@@ -29,6 +29,7 @@ from ..model.drafter import Drafter
 from ..model.kv_cache import KVCache
 from ..model.text import fuse_projections
 from ..model.vla import AlpamayoVLA, action_positions
+from .adaptive import AdaptiveSteps
 from .decode import Decoded, decode_after_prefill
 from .speculative import SpecStats, speculative_decode, tapped
 from .streaming import StreamingLayout, StreamingState
@@ -55,22 +56,6 @@ class Switches:
     def label(self) -> str:
         on = [s for s in SWITCHES if getattr(self, s)]
         return "+".join(on) if on else "baseline"
-
-
-@dataclass(frozen=True)
-class AdaptiveSteps:
-    """Euler steps and the 0-based steps that reuse the last computed velocity."""
-
-    num_steps: int = 8
-    reuse: tuple[int, ...] = (3, 4, 5, 6)
-
-    def schedule(self) -> list[bool]:
-        bad = [i for i in self.reuse if not 0 < i < self.num_steps]
-        if bad:
-            raise ValueError(
-                f"adaptive steps: reuse steps {bad} must be in 1..{self.num_steps - 1} (step 0 has no velocity to reuse)"
-            )
-        return [i in self.reuse for i in range(self.num_steps)]
 
 
 @dataclass
@@ -133,6 +118,9 @@ class Engine:
         if mode == "auto":
             mode = "max-autotune" if self.device.type == "cuda" else "default"
         m = self.model
+        # one code object (TextModel.forward) serves the full and streaming prefill, decode, verify and
+        # the expert, each its own graph: dynamo's default of 8 per code object would fall back to eager
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         # the decoder sees a growing cache while decoding: dynamic shapes, one graph for every length
         m.vlm.model.visual.compile(mode=mode)
         m.vlm.model.language_model.compile(mode=mode, dynamic=True)

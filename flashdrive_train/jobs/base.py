@@ -1,19 +1,22 @@
-"""``base=…`` for the jobs that start from a trained VLA, and the embedded tiny default.
+"""``base=…`` (and ``streaming_ft=…`` / ``drafter=…`` exports) for the jobs that start from trained
+weights, and the embedded tiny defaults.
 
 With ``base`` unset and the tiny preset, jobs use a tiny base cached under ``paths.cache_dir`` and
-build it with ``sft`` the first time (logged), so every job runs out of the box.
+build it with ``sft`` the first time (logged), so every job runs out of the box. ``eval`` resolves
+its ``streaming_ft`` and ``drafter`` exports the same way, training them on the tiny base once.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import logging
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..model.presets import load_preset
 from ..paths import CONF_DIR
@@ -22,11 +25,44 @@ from .common import to_plain, vla_config
 log = logging.getLogger(__name__)
 
 
-def _compose_sft(overrides: list[str]) -> DictConfig:
+def _compose(job: str, overrides: list[str]) -> DictConfig:
     if GlobalHydra.instance().is_initialized():  # inside a running job
-        return compose("sft", overrides=overrides)
+        return compose(job, overrides=overrides)
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose("sft", overrides=overrides)
+        return compose(job, overrides=overrides)
+
+
+def _recipe_tag(job_cfg: DictConfig, parent: Path | None) -> str:
+    """A short hash of everything that shapes a cached build: the job's composed config (paths aside),
+    the synthetic world's version and the parent export, so a changed default or world rebuilds the
+    cache instead of silently reusing a stale one (and a debug build never stands in for the real one)."""
+    from ..data.synthetic import WORLD_VERSION
+
+    recipe = OmegaConf.to_container(job_cfg, resolve=False)
+    recipe.pop("paths", None)
+    key = json.dumps({"recipe": recipe, "world": WORLD_VERSION, "parent": str(parent)}, sort_keys=True, default=str)
+    return hashlib.sha1(key.encode()).hexdigest()[:8]
+
+
+def _cached_build(cfg: DictConfig, job: str, name: str, overrides: list[str], extra: dict | None = None,
+                  parent: Path | None = None) -> Path:  # fmt: skip
+    """``<cache_dir>/<name>-<tag>/export``, built by running ``job`` there the first time."""
+    job_cfg = _compose(job, [f"paths.cache_dir={cfg.paths.cache_dir}", "logger=none", *overrides])
+    with open_dict(job_cfg):
+        for k, v in (extra or {}).items():
+            job_cfg[k] = v
+    cache = Path(cfg.paths.cache_dir) / f"{name}-{_recipe_tag(job_cfg, parent)}"
+    export = cache / "export"
+    if (export / "config.json").is_file():
+        log.info("%s: using the cached %s %s", cfg.job, name, export)
+        return export
+    log.warning("%s: no %s in %s yet; building it with `%s` %s(first time only)", cfg.job, name, cache, job,
+                " ".join(overrides) + " " if overrides else "")  # fmt: skip
+    job_cfg.paths.root_dir = job_cfg.paths.output_dir = str(cache)
+    import importlib
+
+    importlib.import_module(f"{__package__}.{job}").run(job_cfg)
+    return export
 
 
 def resolve_base(cfg: DictConfig) -> Path:
@@ -46,20 +82,22 @@ def resolve_base(cfg: DictConfig) -> Path:
             f"base is required for model_type={cfg.model.model_type} with this preset: point base=… at a local "
             "checkpoint directory (the embedded default exists for model=tiny only)"
         )
-    extra = list(to_plain(cfg.get("base_sft_overrides")) or [])
-    # one cached base per distinct override list, so e.g. a debug base never stands in for the real one
-    tag = "" if not extra else "-" + hashlib.sha1("\n".join(extra).encode()).hexdigest()[:8]
-    cache = Path(cfg.paths.cache_dir) / f"tiny_base{tag}"
-    export = cache / "export"
-    if (export / "config.json").is_file():
-        log.info("base: using the cached tiny base %s", export)
-        return export
-    log.warning("base: no tiny base in %s yet; building it with `sft` %s(first time only)", cache, " ".join(extra) + " " if extra else "")
-    sft_cfg = _compose_sft(
-        [f"paths.root_dir={cache}", f"paths.output_dir={cache}", f"paths.cache_dir={cfg.paths.cache_dir}",
-         "logger=none", *extra]  # fmt: skip
-    )
-    from . import sft
+    return _cached_build(cfg, "sft", "tiny_base", list(to_plain(cfg.get("base_sft_overrides")) or []))
 
-    sft.run(sft_cfg)
-    return export
+
+def resolve_job_export(cfg: DictConfig, job: str) -> Path:
+    """The export of ``job`` (``streaming_ft`` or ``drafter``) named by ``cfg[job]``; unset with the
+    tiny base, one trained on it once and cached (``<job>_overrides`` are that job's overrides)."""
+    given = cfg.get(job)
+    if given:
+        path = Path(given)
+        if not (path / "config.json").is_file():
+            raise FileNotFoundError(f"{job}={given}: expected a `{job}` export directory (config.json + model.safetensors)")
+        return path
+    if cfg.get("base"):
+        raise ValueError(f"{job}=… is required with base={cfg.base}: the cached {job} export is trained on the tiny base only")
+    base = resolve_base(cfg)  # the same error as the other jobs for a non-tiny preset without base
+    overrides = list(to_plain(cfg.get(f"{job}_overrides")) or [])
+    base_overrides = list(to_plain(cfg.get("base_sft_overrides")) or [])
+    extra = {"base_sft_overrides": base_overrides} if base_overrides else None
+    return _cached_build(cfg, job, f"tiny_{job}", overrides, extra, parent=base)

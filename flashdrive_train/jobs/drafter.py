@@ -41,7 +41,7 @@ from ..model.vla import AlpamayoVLA
 from .base import resolve_base
 from .common import start, to_plain
 from .streaming_ft import load_base
-from .training import build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, warmup_cosine
+from .training import build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, run_steps, warmup_cosine
 
 log = logging.getLogger(__name__)
 
@@ -210,7 +210,8 @@ class DrafterModule(L.LightningModule):
     def configure_optimizers(self):
         o = self.cfg["optimizer"]
         opt = torch.optim.AdamW(param_groups(list(self.drafter.named_parameters()), o["lr"], o["weight_decay"]))
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 0, self.total_steps, o["warmup"]))
+        n = run_steps(self, self.total_steps)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 0, n, o["warmup"]))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
@@ -316,7 +317,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     best = ModelCheckpoint(dirpath=Path(cfg.paths.output_dir) / "checkpoints", filename="best-tau", monitor="val/tau",
                            mode="max", save_top_k=1, auto_insert_metric_name=False)  # fmt: skip
     trainer = build_trainer(cfg, callbacks=[best])
-    total = trainer.max_steps if trainer.max_steps > 0 else 1
+    total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
     module = DrafterModule(target, drafter, builder, dcfg, total, dcfg["decode"]["max_new_tokens"])
     if dcfg.get("offline_cache"):
         module.hidden_cache = HiddenStateCache(dcfg["offline_cache"], {

@@ -38,7 +38,9 @@ from ..model.vla import AlpamayoVLA, action_positions
 from .base import resolve_base
 from .common import start, to_plain
 from .sft import EXPERT_PARTS
-from .training import build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, step_generator, warmup_cosine
+from .training import (
+    build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, step_generator, run_steps, warmup_cosine,
+)
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +119,7 @@ class StreamingFTModule(L.LightningModule):
         o = self.cfg["optimizer"]
         named = [(n, p) for n, p in self.model.named_parameters() if n.split(".", 1)[0] in TRAINED]
         opt = torch.optim.AdamW(param_groups(named, o["lr"], o["weight_decay"]), betas=tuple(o["betas"]), eps=o["eps"])
-        n, w = self.total_steps, self.cfg["warmup"]
+        n, w = run_steps(self, self.total_steps), self.cfg["warmup"]
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: warmup_cosine(step, 0, n, w))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
@@ -179,22 +181,6 @@ def evaluate_streaming(
     return out
 
 
-def eval_clips(dm: DrivingDataModule, eval_cfg: dict[str, Any]) -> list[list[Window]]:
-    """Per held-out clip, ``eval.steps`` consecutive windows from its first valid t0."""
-    from ..data.windows import valid_t0_indices
-
-    dm.setup()
-    n = eval_cfg["steps"]
-    out = []
-    for c in dm.val_idx[: eval_cfg.get("max_clips")]:
-        valid = valid_t0_indices(dm.dataset.clips.num_poses[c], dm.spec)
-        if len(valid) >= n:
-            out.append([dm.dataset.window(c, i0) for i0 in valid[:n]])
-    if not out:
-        raise ValueError(f"eval: no held-out clip holds eval.steps={n} consecutive windows")
-    return out
-
-
 def report(result: dict[str, Any], out: Path, k: int) -> None:
     cols = ["minade_1", f"minade_{k}", "coc_token_accuracy"]
     table = Table(title=f"streaming_ft: held-out, {result['summary']['windows']} windows of "
@@ -237,13 +223,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     builder = BatchBuilder(model, tokenizer)
     dm = build_datamodule(cfg, prepared_dir, model.cfg, RolloutCollate(builder), l_range=tuple(sft["rollout"]))
     trainer = build_trainer(cfg)
-    total = trainer.max_steps if trainer.max_steps > 0 else 1
+    total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
     module = StreamingFTModule(model, sft, total, cfg.seed)
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
         eval_cfg = to_plain(cfg.eval)
         base, _ = load_base(base_dir)
-        metrics = evaluate_streaming(base, model, builder, eval_clips(dm, eval_cfg), eval_cfg, cfg.seed)
+        metrics = evaluate_streaming(
+            base, model, builder, dm.held_out_clips(eval_cfg["steps"], eval_cfg.get("max_clips")), eval_cfg, cfg.seed
+        )
         report(metrics, out, eval_cfg["num_samples"])
         result = {**metrics, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
         if trainer.is_global_zero:

@@ -90,11 +90,13 @@ def step_generator(seed: int, step: int, device: torch.device | str = "cpu") -> 
     return torch.Generator(device=device).manual_seed(seed * 1_000_003 + step)
 
 
-def warmup_cosine(step: int, start: int, length: int, warmup: int, min_ratio: float = 0.1) -> float:
-    """LR multiplier for a phase [start, start + length): linear warm-up, then cosine to min_ratio;
-    0 outside the phase."""
+def warmup_cosine(step: int, start: int, length: int, warmup: float, min_ratio: float = 0.1) -> float:
+    """LR multiplier for a phase [start, start + length): linear warm-up (``warmup`` steps, or that
+    fraction of the phase when below 1), then cosine to min_ratio; 0 outside the phase."""
     import math
 
+    if 0 < warmup < 1:
+        warmup = max(1, round(warmup * length))
     s = step - start
     if s < 0 or s >= length:
         return 0.0
@@ -102,3 +104,9 @@ def warmup_cosine(step: int, start: int, length: int, warmup: int, min_ratio: fl
         return (s + 1) / warmup
     progress = (s - warmup) / max(1, length - warmup)
     return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def run_steps(module: L.LightningModule, given: int) -> int:
+    """The run's optimizer steps: ``given`` (``trainer.max_steps``) when positive, else Lightning's
+    estimate for epoch-based runs (``max_steps=-1, max_epochs=N``, as the paper recipes train)."""
+    return given if given > 0 else int(module.trainer.estimated_stepping_batches)

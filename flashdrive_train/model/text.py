@@ -254,7 +254,7 @@ class TextModel(nn.Module):
         appended = cache_index is None
         if mask is None:
             if appended and cached == 0:
-                is_causal = T > 1
+                is_causal = True  # also right for T == 1; a plain bool keeps torch.compile's shapes symbolic
             elif not (appended and T == 1):  # a single appended token sees everything: no mask
                 q_slots = cache_index if not appended else cached + torch.arange(T, device=dev)
                 mask = causal_mask(q_slots, kv_len)

@@ -1,0 +1,47 @@
+# eval: the paper's Table 1 on held-out clips. Each row is one set of engine switches; every row runs the
+# same clips, steps and noise. Latency: per stage, first trajectory, warm-up steps excluded; speedups
+# against the first row on CPU, milliseconds too on a GPU.
+defaults:
+  - paths: default
+  - hydra: default
+  - model: tiny
+  - data: synthetic
+  - _self_
+  # after _self_: these override the job's own values
+  - optional experiment: null
+  - debug: null
+
+job: eval
+seed: 0
+summary_metrics: [rows.baseline.minade_1, rows.all.minade_1, rows.all.speedup.total]
+device: auto  # auto: cuda when available
+base: null  # checkpoint dir; null = the tiny base (built by sft the first time)
+streaming_ft: null  # a streaming_ft export, overlaid on base in the streaming rows; null = the tiny one (built once)
+drafter: null  # a drafter export for the speculative rows; null = the tiny one (built once)
+base_sft_overrides: []
+streaming_ft_overrides: ${base_sft_overrides}  # overrides of the cached streaming_ft / drafter builds
+drafter_overrides: ${base_sft_overrides}
+
+data:
+  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
+
+engine:
+  num_steps: null  # plain Euler steps; null = model.diffusion.num_inference_steps (Alpamayo: 10)
+  adaptive: {num_steps: 8, reuse: [3, 4, 5, 6]}  # the paper's schedule: steps 3-6 reuse step 2's velocity
+  compile_mode: auto  # torch.compile mode; auto = max-autotune (CUDA graphs) on CUDA, default on CPU
+
+eval:
+  max_clips: 4
+  steps: 20  # consecutive windows per clip
+  warmup: 4  # steps per clip run but not scored
+  num_samples: 6
+  max_new_tokens: 24  # the longest tiny-world CoC is 20 words (Alpamayo: 128)
+
+# the paper's ablation: the baseline, system optimisations, each technique on top of them, all together
+rows:
+  baseline: {}
+  system: {fused: true, compile: true}
+  streaming: {fused: true, compile: true, streaming: true}
+  speculative: {fused: true, compile: true, speculative: true}
+  adaptive_steps: {fused: true, compile: true, adaptive_steps: true}
+  all: {fused: true, compile: true, streaming: true, speculative: true, adaptive_steps: true}

@@ -1,0 +1,30 @@
+# velocity: how much the expert's velocity changes from one Euler step to the next, on held-out windows,
+# and which steps adaptive-step flow matching may reuse for a given tolerance (PNG + JSON + table).
+defaults:
+  - paths: default
+  - hydra: default
+  - model: tiny
+  - data: synthetic
+  - _self_
+  - optional experiment: null
+  - debug: null
+
+job: velocity
+seed: 0
+base: null  # checkpoint dir; null = the tiny base (built by sft the first time)
+base_sft_overrides: []
+
+data:
+  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
+
+velocity:
+  num_steps: 8  # the paper's adaptive grid
+  tolerances: [0.02, 0.05, 0.1]  # mean ||v_j - v_anchor|| / ||v_anchor|| a reused step may cost
+  paper_reuse: [3, 4, 5, 6]  # scored alongside the proposals
+
+eval:
+  max_windows_per_clip: 6
+  max_windows: 48
+  batch_size: 16
+  num_samples: 6
+  max_new_tokens: 24

@@ -1,0 +1,124 @@
+"""``velocity``: measure how the expert's velocity changes across flow-matching steps and propose
+which steps adaptive-step sampling may reuse (the paper's velocity-similarity figure, made a tool).
+
+On held-out windows (full prefill, greedy CoC) every Euler step's velocity is recorded for
+``eval.num_samples`` draws. The job plots cos(v_i, v_{i+1}) and ||v_{i+1} - v_i|| / ||v_i|| per step
+(PNG), proposes a reuse schedule per tolerance (``inference.adaptive.propose_reuse``), and scores
+each proposal and the paper's fixed schedule by the ADE between its trajectory and the all-steps
+trajectory from the same noise, with the expert calls it saves.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from rich.console import Console
+from rich.table import Table
+
+from ..data.batch import BatchBuilder
+from ..inference.adaptive import AdaptiveSteps, propose_reuse, velocity_stats
+from ..inference.decode import decode_coc
+from ..metrics import ade
+from ..model.vla import action_positions
+from .base import resolve_base
+from .common import start, to_plain
+from .streaming_ft import load_base
+from .training import build_datamodule, ensure_prepared
+
+log = logging.getLogger(__name__)
+
+
+@torch.no_grad()
+def measure(model, builder: BatchBuilder, windows, num_steps: int, num_samples: int, max_new_tokens: int,
+            batch_size: int, seed: int, schedules: dict[str, list[int]] | None = None):  # fmt: skip
+    """Velocities [W*K, N, 64, 2] of every step, the all-steps trajectories, and (for each schedule)
+    the trajectories of the same draws with those steps reused."""
+    g = torch.Generator().manual_seed(seed)
+    vel, full, sched_xyz = [], [], {name: [] for name in schedules or {}}
+    for i in range(0, len(windows), batch_size):
+        ws = windows[i : i + batch_size]
+        batch = builder(ws, with_coc=False)
+        dec = decode_coc(model, batch.input_ids, batch.attention_mask, batch.pixel_values, batch.image_grid_thw,
+                         max_new_tokens=max_new_tokens)  # fmt: skip
+        pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
+        for _ in range(num_samples):
+            noise = torch.randn(len(ws), model.n_waypoints, 2, generator=g)
+            trace: list[torch.Tensor] = []
+            a = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise, trace=trace)
+            vel.append(torch.stack(trace, 1))
+            full.append(model.action_space.action_to_traj(a, batch.hist_xyz, batch.hist_rot)[0])
+            for name, reuse in (schedules or {}).items():
+                flags = AdaptiveSteps(num_steps, tuple(reuse)).schedule()
+                a = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise, reuse=flags)
+                sched_xyz[name].append(model.action_space.action_to_traj(a, batch.hist_xyz, batch.hist_rot)[0])
+    return torch.cat(vel), torch.cat(full), {k: torch.cat(v) for k, v in sched_xyz.items()}
+
+
+def plot(stats: dict[str, torch.Tensor], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [f"{i}->{i + 1}" for i in range(len(stats["cosine"]))]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    a.plot(steps, stats["cosine"].tolist(), marker="o")
+    a.set_title("cos(v_i, v_i+1)")
+    b.plot(steps, (100 * stats["rel_diff"]).tolist(), marker="o", color="tab:red")
+    b.set_title("||v_i+1 - v_i|| / ||v_i|| (%)")
+    for ax in (a, b):
+        ax.set_xlabel("Euler step")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    out = start(cfg)
+    base_dir = resolve_base(cfg)
+    model, tokenizer = load_base(base_dir)
+    model.eval()
+    prepared_dir, prep = ensure_prepared(cfg, model.cfg)
+    v, ev = to_plain(cfg.velocity), to_plain(cfg.eval)
+    dm = build_datamodule(cfg, prepared_dir, model.cfg, collate=None)
+    windows = dm.eval_windows(ev["max_windows_per_clip"])[: ev.get("max_windows")]
+    builder = BatchBuilder(model, tokenizer)
+    n = v["num_steps"]
+    args = (model, builder, windows, n, ev["num_samples"], ev["max_new_tokens"], ev["batch_size"], cfg.seed)
+    vel, _, _ = measure(*args)
+    stats = velocity_stats(vel)
+    schedules = {f"tol {t:g}": propose_reuse(stats["rel_to"], t) for t in v["tolerances"]}
+    schedules["paper"] = list(v["paper_reuse"])
+    _, full, xyz = measure(*args, schedules=schedules)  # the same draws again (same seed), now per schedule
+    rows = {
+        name: {"reuse": reuse, "expert_calls": n - len(reuse), "ade_to_all_steps": float(ade(xyz[name], full).mean())}
+        for name, reuse in schedules.items()
+    }
+    result = {
+        "windows": len(windows), "samples": ev["num_samples"], "num_steps": n, "base": str(base_dir),
+        "cosine": stats["cosine"].tolist(), "rel_diff": stats["rel_diff"].tolist(), "rel_to": stats["rel_to"].tolist(),
+        "schedules": rows, "data_fingerprint": prep["fingerprint"],
+    }  # fmt: skip
+    plot(stats, out / "velocity_similarity.png")
+    table = Table(title=f"velocity similarity over {len(windows)} held-out windows x {ev['num_samples']} draws, {n} Euler steps")
+    for c in ("step", "cos(v_i, v_i+1)", "rel diff %"):
+        table.add_column(c, justify="right")
+    for i, (c, r) in enumerate(zip(result["cosine"], result["rel_diff"])):
+        table.add_row(f"{i}->{i + 1}", f"{c:.4f}", f"{100 * r:.2f}")
+    sched = Table(title="proposed schedules (ADE to the all-steps trajectory, same noise; mean over draws)")
+    for c in ("schedule", "reused steps", "expert calls", "ADE (m)"):
+        sched.add_column(c, justify="right")
+    for name, r in rows.items():
+        sched.add_row(name, str(r["reuse"]), str(r["expert_calls"]), f"{r['ade_to_all_steps']:.4f}")
+    console = Console()
+    console.print(table)
+    console.print(sched)
+    (out / "velocity_similarity.json").write_text(json.dumps(result, indent=2))
+    (out / "result.json").write_text(json.dumps(result, indent=2))
+    return result

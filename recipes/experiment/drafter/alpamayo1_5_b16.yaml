@@ -1,0 +1,32 @@
+# @package _global_
+# The authors' block-16 DFlash drafter for Alpamayo 1.5-10B (their `Alpamayo1_5-DFlash-B16`; otherwise
+# the settings of experiment=drafter/alpamayo1_5, reference note B): 2 draft layers, tapped target
+# layers [24, 30, 31, 32, 34], context 8, gamma 3, AdamW 3e-4 per GPU, batch 64 per GPU, 15 epochs.
+#   python -m flashdrive_train drafter experiment=drafter/alpamayo1_5_b16 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
+defaults:
+  - override /model: alpamayo1_5
+  - override /data: physical_ai_av
+  - override /logger: wandb
+
+required:  # the job refuses to start without these
+  base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
+  data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
+block: 16
+data:
+  batch_size: 64
+trainer:
+  max_steps: -1
+  max_epochs: 15
+  gradient_clip_val: 1.0
+  precision: bf16-mixed
+  val_check_interval: 1.0
+  check_val_every_n_epoch: 1
+drafter:
+  num_hidden_layers: 2
+  context_len: 8
+  target_layer_ids: [24, 30, 31, 32, 34]
+  gamma: 3
+  optimizer: {lr: 2.4e-3, weight_decay: 0.01, warmup: 0.1}
+  decode: {max_new_tokens: 256}
+eval:
+  max_new_tokens: 128

@@ -1,0 +1,33 @@
+# @package _global_
+# A DFlash drafter for Alpamayo-R1-10B with the settings of the authors' Alpamayo 1.5 run (reference
+# note B; the R1 backbone has the same 36 layers): 2 draft layers, block 8, tapped target layers
+# [24, 30, 31, 32, 34], context 8, prefix-weighted CE with gamma 3, AdamW (wd 0.01) at 3e-4 per GPU
+# (2.4e-3 on their 8), 10% warm-up then cosine, clip 1.0, batch 64 per GPU, 15 epochs.
+#   python -m flashdrive_train drafter experiment=drafter/alpamayo_r1 base=/ckpt/Alpamayo-R1-10B data.root=/data/PhysicalAI-AV
+defaults:
+  - override /model: alpamayo_r1
+  - override /data: physical_ai_av
+  - override /logger: wandb
+
+required:  # the job refuses to start without these
+  base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
+  data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
+block: 8
+data:
+  batch_size: 64
+trainer:
+  max_steps: -1
+  max_epochs: 15
+  gradient_clip_val: 1.0
+  precision: bf16-mixed
+  val_check_interval: 1.0
+  check_val_every_n_epoch: 1
+drafter:
+  num_hidden_layers: 2
+  context_len: 8
+  target_layer_ids: [24, 30, 31, 32, 34]
+  gamma: 3
+  optimizer: {lr: 2.4e-3, weight_decay: 0.01, warmup: 0.1}
+  decode: {max_new_tokens: 256}
+eval:
+  max_new_tokens: 128

@@ -1,0 +1,20 @@
+# @package _global_
+# FlashDrive's streaming fine-tune of Alpamayo 1.5-10B's action expert, the paper's settings: rollout
+# L 5..17, AdamW lr 1e-5 (wd 1e-4, none on biases/norms), cosine after 1000 warm-up steps, grad clip
+# 1.0, 5 epochs, batch 32 (reference note A: v1.5 config). Needs a local checkpoint and dataset:
+#   python -m flashdrive_train streaming_ft experiment=streaming_ft/alpamayo1_5 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
+defaults:
+  - streaming_ft/paper
+  - override /model: alpamayo1_5
+  - override /data: physical_ai_av
+  - override /logger: wandb
+
+required:  # the job refuses to start without these
+  base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
+  data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
+data:
+  batch_size: 32
+trainer:
+  max_steps: -1
+  max_epochs: 5
+  precision: bf16-mixed

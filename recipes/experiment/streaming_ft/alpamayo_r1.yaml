@@ -1,0 +1,19 @@
+# @package _global_
+# The same fine-tune for Alpamayo-R1-10B: the authors' v1 config differs only in batch 16 (reference
+# note A); rollout L 5..17, AdamW lr 1e-5, cosine after 1000 warm-up steps, 5 epochs.
+#   python -m flashdrive_train streaming_ft experiment=streaming_ft/alpamayo_r1 base=/ckpt/Alpamayo-R1-10B data.root=/data/PhysicalAI-AV
+defaults:
+  - streaming_ft/paper
+  - override /model: alpamayo_r1
+  - override /data: physical_ai_av
+  - override /logger: wandb
+
+required:  # the job refuses to start without these
+  base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
+  data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
+data:
+  batch_size: 16
+trainer:
+  max_steps: -1
+  max_epochs: 5
+  precision: bf16-mixed

@@ -1,0 +1,146 @@
+"""The engine's rows (conf/eval.yaml) on random weights: per-stage latency against the baseline row.
+
+Random weights are enough for stage latencies, except that a random drafter is never accepted; so the
+speculative rows use an oracle drafter that runs the real drafter forward every round (its cost is
+paid) but proposes the target's own greedy continuation, recorded in an untimed pass of the same row
+without speculation. Its τ is therefore the ceiling for the block size, and the decode figure the best
+case; the tiny stand-in's `eval` job gives the τ a trained drafter reaches.
+
+Every row runs the same clip(s) with the same noise; the first --warmup steps of each clip are run
+but not timed (compilation, the first full prefill). CPU figures are ratios; milliseconds only mean
+something on a GPU. The paper (Table 1, RTX PRO 6000, on top of the system-optimised baseline):
+encode 3.4x, prefill 3.2x, decode 2.9x, action 2.4x, end to end 2.9x.
+
+    python scripts/bench_engine.py --model small
+    python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16   # CUDA graphs
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+
+import torch
+from omegaconf import OmegaConf
+
+from bench_streaming import build, clip_windows
+from flashdrive_train.inference.adaptive import AdaptiveSteps
+from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
+from flashdrive_train.model.drafter import Drafter, drafter_config_for
+from flashdrive_train.paths import CONF_DIR
+
+
+class OracleDrafter(Drafter):
+    """A real drafter forward per round, proposing a known continuation (see the module docstring)."""
+
+    def follow(self, reference: list[int], cot_end: int) -> None:
+        self.ref, self.done = list(reference) + [cot_end], 1  # the first token comes from the prefill
+
+    def propose(self, embed_tokens, lm_head, anchor, context, banned=None):
+        super().propose(embed_tokens, lm_head, anchor, context, banned)  # the drafting cost
+        b = self.cfg.block_size
+        nxt = (self.ref + self.ref[-1:] * b)[self.done : self.done + b - 1]
+        self.done += b
+        return torch.tensor([nxt], device=anchor.device)
+
+
+def make_engine(args, switches: Switches, cfg: EngineConfig):
+    model, builder = build(args.model)
+    model = model.to(args.device, args.dtype)
+    drafter = None
+    if switches.speculative:
+        torch.manual_seed(1)
+        drafter = OracleDrafter(drafter_config_for(model.cfg.vlm.text, block_size=args.block)).to(args.device, args.dtype)
+        drafter.init_mask_embedding(model.vlm.model.language_model.embed_tokens.weight)
+    return Engine(model, builder, switches, cfg, drafter)
+
+
+def run_row(args, switches: Switches, clips, noise) -> dict:
+    cfg = EngineConfig(max_new_tokens=args.max_new_tokens, num_samples=1, adaptive=AdaptiveSteps(*args.adaptive))
+    refs = None
+    if switches.speculative:  # the target's greedy CoC under the same switches, for the oracle drafter
+        plain = make_engine(args, Switches(**{**vars(switches), "speculative": False, "compile": False}), cfg)
+        refs = []
+        for c, clip in enumerate(clips):
+            plain.reset()
+            refs.append([plain.step(w, noise[c, k]).coc for k, w in enumerate(clip)])
+        del plain
+    engine = make_engine(args, switches, cfg)
+    cot_end = engine.model.token_ids["cot_end"]
+    lat = {s: [] for s in STAGES}
+    tokens, accepted = 0, []
+    for c, clip in enumerate(clips):
+        engine.reset()
+        for k, w in enumerate(clip):
+            if refs is not None:
+                engine.drafter.follow(refs[c][k], cot_end)
+            out = engine.step(w, noise[c, k])
+            if k < args.warmup:
+                continue
+            for s in STAGES:
+                lat[s].append(out.latency[s])
+            tokens += out.decoded_tokens
+            if out.spec is not None:
+                accepted += out.spec.accepted
+    med = {s: statistics.median(v) for s, v in lat.items()}
+    med["total"] = sum(med[s] for s in STAGES)
+    return {
+        "latency_s": med,
+        "decode_tokens_per_s": tokens / sum(lat["decode"]),
+        "tau": sum(a + 1 for a in accepted) / len(accepted) if accepted else None,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default="small")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--clips", type=int, default=1)
+    p.add_argument("--steps", type=int, default=8, help="windows per clip")
+    p.add_argument("--warmup", type=int, default=3, help="untimed steps per clip")
+    p.add_argument("--max-new-tokens", type=int, default=32)
+    p.add_argument("--block", type=int, default=8)
+    p.add_argument("--adaptive", type=int, nargs="+", default=[8, 3, 4, 5, 6], help="num_steps then reused steps")
+    p.add_argument("--rows", nargs="*", default=None, help="rows of conf/eval.yaml (default: all)")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--json", default=None, help="also write the results here")
+    args = p.parse_args()
+    args.dtype = getattr(torch, args.dtype)
+    args.adaptive = (args.adaptive[0], tuple(args.adaptive[1:]))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    rows_cfg = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "eval.yaml").rows)
+    names = args.rows or list(rows_cfg)
+    model, _ = build(args.model)
+    clips = [clip_windows(model, args.steps, seed=s) for s in range(args.clips)]
+    noise = torch.randn(args.clips, args.steps, 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(0))
+    del model
+    gpu = args.device.startswith("cuda")
+    results = {}
+    for name in names:
+        sw = Switches.parse(rows_cfg[name] or {})
+        results[name] = run_row(args, sw, clips, noise)
+        r = results[name]
+        print(f"{name:>15}: " + "  ".join(f"{s} {r['latency_s'][s] * 1e3:8.1f} ms" for s in [*STAGES, "total"])
+              + (f"  tau {r['tau']:.2f}" if r["tau"] else ""), flush=True)  # fmt: skip
+    base = results[names[0]]["latency_s"]
+    print(f"\n{args.model} on {args.device} ({'ms, ' if gpu else ''}speedup vs '{names[0]}'; median of "
+          f"{args.clips * (args.steps - args.warmup)} steps after {args.warmup} warm-up steps per clip, 1 trajectory)")  # fmt: skip
+    header = f"{'row':>15} " + " ".join(f"{s:>16}" for s in [*STAGES, "total"]) + f" {'tok/s':>8} {'tau':>5}"
+    print(header)
+    for name, r in results.items():
+        cells = []
+        for s in [*STAGES, "total"]:
+            x = base[s] / r["latency_s"][s]
+            cells.append(f"{r['latency_s'][s] * 1e3:7.1f} ms {x:5.2f}x" if gpu else f"{x:15.2f}x")
+        tps = r["decode_tokens_per_s"] / results[names[0]]["decode_tokens_per_s"]
+        print(f"{name:>15} " + " ".join(f"{c:>16}" for c in cells) + f" {tps:7.2f}x {r['tau'] or 0:5.2f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"args": {k: str(v) for k, v in vars(args).items()}, "rows": results}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

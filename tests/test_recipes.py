@@ -1,0 +1,81 @@
+"""Recipes compose as documented, real-run recipes refuse to start without their inputs, and a
+multirun ends with a summary table of its jobs."""
+
+import json
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from flashdrive_train.cli import recipes
+from flashdrive_train.paths import CONF_DIR, RECIPES_DIR
+from flashdrive_train.sweep import markdown, summarize
+
+from test_cli import cli
+
+
+def composed(job, *overrides):
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose(job, overrides=[f"hydra.searchpath=[file://{RECIPES_DIR}]", *overrides])
+
+
+@pytest.mark.parametrize("job,recipe,model,batch,extra", [
+    ("streaming_ft", "streaming_ft/alpamayo1_5", "alpamayo1_5", 32, {"streaming_ft.rollout": [5, 17], "streaming_ft.optimizer.lr": 1e-5,
+                                                                    "streaming_ft.warmup": 1000, "trainer.max_epochs": 5}),
+    ("streaming_ft", "streaming_ft/alpamayo_r1", "alpamayo_r1", 16, {"streaming_ft.rollout": [5, 17], "trainer.max_epochs": 5}),
+    ("drafter", "drafter/alpamayo1_5", "alpamayo1_5", 64, {"block": 8, "drafter.num_hidden_layers": 2,
+                                                            "drafter.target_layer_ids": [24, 30, 31, 32, 34]}),
+    ("drafter", "drafter/alpamayo1_5_b16", "alpamayo1_5", 64, {"block": 16}),
+    ("drafter", "drafter/alpamayo_r1", "alpamayo_r1", 64, {"block": 8}),
+])  # fmt: skip
+def test_paper_recipes_compose_with_the_papers_settings(job, recipe, model, batch, extra):
+    cfg = composed(job, f"experiment={recipe}")
+    assert cfg.model.model_type == model and cfg.data.source == "physical_ai_av" and cfg.data.batch_size == batch
+    for key, want in extra.items():
+        assert OmegaConf.to_container(OmegaConf.create({"v": OmegaConf.select(cfg, key)}))["v"] == want, key
+    assert set(cfg.required) == {"base", "data.root"}
+
+
+def test_every_listed_recipe_composes():
+    listed = recipes()
+    assert len(listed) >= 12
+    for job, override, summary in listed:
+        if override.startswith("sweep=") and "optuna" in override:
+            continue  # needs the optional sweeper plugin
+        composed(job, override)
+        assert summary, override
+
+
+def test_real_run_recipe_refuses_to_start_without_base_and_data(tmp_path):
+    r = cli("streaming_ft", "experiment=streaming_ft/alpamayo1_5", f"paths.cache_dir={tmp_path}/c", f"hydra.run.dir={tmp_path}/run")
+    assert r.returncode != 0
+    assert "this recipe needs base=…" in r.stderr and "data.root=…" in r.stderr
+    assert not (tmp_path / "run" / "config.yaml").exists() and not (tmp_path / "c").exists()  # nothing started
+
+
+def test_summary_table_from_job_dirs(tmp_path):
+    for num, block, tau in ((0, 8, 5.5), (1, 16, 7.25), (2, 32, None)):
+        d = tmp_path / str(num) / ".hydra"
+        d.mkdir(parents=True)
+        (d / "overrides.yaml").write_text(f"- block={block}\n- debug=fdr\n")
+        if tau is not None:  # job 2 failed: no result
+            (tmp_path / str(num) / "result.json").write_text(json.dumps({"tau": tau, "nested": {"x": num}}))
+    s = summarize(tmp_path, ["tau", "nested.x"])
+    assert s["swept"] == ["block"]  # debug=fdr is common to all jobs
+    assert [r["metrics"] for r in s["rows"]] == [{"tau": 5.5, "nested.x": 0}, {"tau": 7.25, "nested.x": 1}, None]
+    md = markdown(s)
+    assert "| job | block | tau | nested.x |" in md and "| 1 | 16 | 7.25 | 1 |" in md and "| 2 | 32 | failed | failed |" in md
+
+
+@pytest.mark.slow
+def test_drafter_block_sweep_on_the_embedded_default(tmp_path):
+    """`-m block=8,16` (debug=fdr): one run dir per job, each with its export, and the summary table."""
+    r = cli("drafter", "-m", "block=8,16", "debug=fdr", "logger=none", f"paths.cache_dir={tmp_path}/cache",
+            f"hydra.sweep.dir={tmp_path}/sweep", timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    for num, block in ((0, 8), (1, 16)):
+        cfg = json.loads((tmp_path / "sweep" / str(num) / "export" / "config.json").read_text())
+        assert cfg["block_size"] == block
+    summary = json.loads((tmp_path / "sweep" / "summary.json").read_text())
+    assert summary["swept"] == ["block"] and all(row["metrics"]["tau"] >= 1 for row in summary["rows"])
+    assert "sweep summary" in r.stdout
