@@ -42,8 +42,9 @@ def write_export(
     run_dir = Path(run_dir)
     exports = run_dir / "exports"
     exports.mkdir(parents=True, exist_ok=True)
+    _sweep_abandoned(exports)
     step = int(metadata.get("step", 0))
-    tmp = exports / f".tmp-{uuid.uuid4().hex[:8]}"
+    tmp = exports / f".tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
         write_model(tmp)
@@ -55,8 +56,8 @@ def write_export(
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
         final = exports / f"step-{step:07d}"
-        if final.exists():
-            shutil.rmtree(final)
+        if final.exists():  # a second export at this step (a resumed run): never delete what the link may show
+            final = exports / f"step-{step:07d}-{uuid.uuid4().hex[:8]}"
         tmp.rename(final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -65,6 +66,19 @@ def write_export(
     os.symlink(final.relative_to(run_dir), link_tmp)
     os.replace(link_tmp, run_dir / EXPORT)
     return run_dir / EXPORT
+
+
+def _sweep_abandoned(exports: Path) -> None:
+    """Remove temporary folders of writers that died mid-export (SIGKILL leaves no chance to clean up);
+    a live writer's folder (its pid is in the name) is left alone."""
+    for tmp in exports.glob(".tmp-*"):
+        try:
+            pid = int(tmp.name.split("-")[1])
+            os.kill(pid, 0)
+        except (ValueError, IndexError, ProcessLookupError):
+            shutil.rmtree(tmp, ignore_errors=True)
+        except PermissionError:  # alive, another user's
+            pass
 
 
 def read_metadata(export_dir: str | Path) -> dict[str, Any]:

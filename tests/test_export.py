@@ -46,3 +46,60 @@ def test_metadata_missing_is_named(tmp_path):
 def test_precision_auto_is_fp32_on_cpu():
     assert resolve_precision({"precision": "auto", "accelerator": "cpu"}) == "32-true"
     assert resolve_precision({"precision": "bf16-mixed"}) == "bf16-mixed"
+
+
+def test_sigkill_mid_export_leaves_the_previous_export_loadable(tmp_path):
+    """A real model export, then a second writer SIGKILLed halfway through its safetensors: the link
+    still shows the first export, it loads, and the next export sweeps the dead writer's folder."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import torch
+
+    from flashdrive_train.model import load_vla
+    from flashdrive_train.model.loading import write_safetensors_dir
+    from test_streaming import make_model
+
+    model = make_model(layers=1)
+    from flashdrive_train.model.checkpoint import alpamayo_config
+
+    def write(d):
+        write_safetensors_dir(model.state_dict(), d)
+        (d / "config.json").write_text(json.dumps(alpamayo_config(model.cfg, torch.float32)))
+
+    write_export(tmp_path, write, train_config={}, metadata={"step": 1})
+    started = tmp_path / "started"
+    child = subprocess.Popen([sys.executable, "-c", f"""
+import time, pathlib
+from flashdrive_train.export import write_export
+def write(d):
+    (d / "model.safetensors").write_bytes(b"half a tensor")
+    pathlib.Path({str(started)!r}).touch()
+    time.sleep(60)
+write_export({str(tmp_path)!r}, write, train_config={{}}, metadata={{"step": 2}})
+"""])
+    for _ in range(600):
+        if started.exists():
+            break
+        time.sleep(0.1)
+    assert started.exists()
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    assert [p.name.startswith(".tmp-") for p in (tmp_path / "exports").iterdir()].count(True) == 1  # the corpse
+    reloaded = load_vla(tmp_path / "export")
+    assert read_metadata(tmp_path / "export")["step"] == 1
+    for k, v in model.state_dict().items():
+        assert torch.equal(reloaded.state_dict()[k], v), k
+    write_export(tmp_path, write_files("three"), train_config={}, metadata={"step": 3})
+    assert not [p for p in (tmp_path / "exports").iterdir() if p.name.startswith(".tmp-")]
+
+
+def test_a_second_export_at_the_same_step_never_removes_the_shown_one(tmp_path):
+    write_export(tmp_path, write_files("one"), train_config={}, metadata={"step": 4})
+    shown = (tmp_path / "export").resolve()
+    write_export(tmp_path, write_files("again"), train_config={}, metadata={"step": 4})
+    assert (tmp_path / "export" / "model.safetensors").read_text() == "again"
+    assert (shown / "model.safetensors").read_text() == "one"  # the old folder was not deleted under the link

@@ -14,3 +14,9 @@ rich_model_summary:
 lr_monitor:  # dropped automatically with logger=none
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
+sigterm_checkpoint:  # preemption: save where we are, exit cleanly
+  _target_: flashdrive_train.jobs.callbacks.CheckpointOnSigterm
+  dirpath: ${paths.output_dir}/checkpoints
+finite_loss:  # a NaN/inf loss stops the run before it reaches the weights
+  _target_: flashdrive_train.jobs.callbacks.StopOnNonFiniteLoss
+  dirpath: ${paths.output_dir}/checkpoints

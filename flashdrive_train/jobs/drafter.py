@@ -328,7 +328,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         log.info("drafter: offline cache %s (%d samples already captured)", module.hidden_cache.dir, len(module.hidden_cache))
     try:
         trainer.fit(module, train_dataloaders=_train_loader(dm, trainer), val_dataloaders=val_loader,
-                    ckpt_path=cfg.get("ckpt_path"))  # fmt: skip
+                    ckpt_path=cfg.get("ckpt_path"), weights_only=True)  # fmt: skip
         if best.best_model_path:
             module.load_state_dict(torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"])
             log.info("drafter: best τ checkpoint %s", best.best_model_path)

@@ -187,7 +187,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     total = trainer.max_steps if trainer.max_steps > 0 else 1
     module = SFTModule(model, sft, total, cfg.seed)
     try:
-        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
         eval_cfg = to_plain(cfg.eval)
         windows = dm.eval_windows(eval_cfg["max_windows_per_clip"])[: eval_cfg.get("max_windows")]
         metrics = evaluate(model, builder, windows, eval_cfg, cfg.seed)

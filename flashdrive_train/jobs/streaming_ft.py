@@ -226,7 +226,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
     module = StreamingFTModule(model, sft, total, cfg.seed)
     try:
-        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
         eval_cfg = to_plain(cfg.eval)
         base, _ = load_base(base_dir)
         metrics = evaluate_streaming(

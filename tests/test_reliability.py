@@ -1,0 +1,92 @@
+"""Faults: a non-finite loss, a SIGTERM, an untrusted checkpoint. Each leaves something a run can
+continue from and never a broken export."""
+
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from flashdrive_train.jobs import streaming_ft
+from flashdrive_train.jobs.callbacks import NonFiniteLossError
+from flashdrive_train.model import load_vla
+from flashdrive_train.model.vla import AlpamayoVLA
+
+from test_streaming_ft import compose_ft, setup  # noqa: F401  (the module fixture)
+
+
+def test_non_finite_loss_stops_before_the_weights_and_keeps_the_export(setup, monkeypatch):  # noqa: F811
+    tmp, _, base = setup
+    out = tmp / "nan"
+    first = streaming_ft.run(compose_ft(tmp, f"base={base}", "trainer.max_steps=1", f"paths.output_dir={out}"))
+    shown = (out / "export").resolve()
+
+    calls = []
+    real = AlpamayoVLA.flow_matching_loss
+
+    def poisoned(self, *a, **k):
+        calls.append(1)
+        loss = real(self, *a, **k)
+        return loss * float("nan") if len(calls) == 3 else loss
+
+    monkeypatch.setattr(AlpamayoVLA, "flow_matching_loss", poisoned)
+    with pytest.raises(NonFiniteLossError, match=r"loss is nan at step 2.*last-good\.ckpt"):
+        streaming_ft.run(compose_ft(tmp, f"base={base}", "trainer.max_steps=6", f"paths.output_dir={out}"))
+    ckpt = torch.load(out / "checkpoints" / "last-good.ckpt", map_location="cpu", weights_only=True)
+    assert ckpt["global_step"] == 2
+    assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
+    assert (out / "export").resolve() == shown  # the failed run wrote no export
+    load_vla(base, overlay=out / "export")
+    assert json.loads((out / "export" / "metadata.json").read_text())["step"] == first["step"]
+
+
+def test_sigterm_saves_a_checkpoint_and_exits_cleanly(setup):  # noqa: F811
+    tmp, _, base = setup
+    out = tmp / "term"
+    args = [f"base={base}", f"paths.root_dir={tmp}", f"paths.cache_dir={tmp}/cache", f"hydra.run.dir={out}",
+            "logger=none", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2",
+            "streaming_ft.rollout=[3,4]", "streaming_ft.decode.max_new_tokens=4", "trainer.max_steps=500",
+            "callbacks.model_checkpoint.every_n_train_steps=2"]  # fmt: skip
+    child = subprocess.Popen([sys.executable, "-m", "flashdrive_train", "streaming_ft", *args],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    started = out / "checkpoints" / "step0000002.ckpt"
+    for _ in range(1800):
+        if started.exists() or child.poll() is not None:
+            break
+        time.sleep(0.1)
+    assert started.exists(), child.communicate()[0][-3000:]
+    child.send_signal(signal.SIGTERM)
+    log = child.communicate(timeout=300)[0]
+    assert child.returncode == 0, log[-3000:]
+    assert "SIGTERM: saved step" in log
+    ckpt = torch.load(out / "checkpoints" / "sigterm.ckpt", map_location="cpu", weights_only=True)
+    assert 2 <= ckpt["global_step"] < 500
+    assert not (out / "export").exists()  # stopped early: no export of a half-trained expert
+    resumed = streaming_ft.run(compose_ft(tmp, f"base={base}", f"trainer.max_steps={ckpt['global_step'] + 1}",
+                                          f"paths.output_dir={tmp}/resumed", f"ckpt_path={out}/checkpoints/sigterm.ckpt"))  # fmt: skip
+    assert resumed["step"] == ckpt["global_step"] + 1
+
+
+class _Exploit:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_untrusted_checkpoint_is_never_unpickled(setup):  # noqa: F811
+    tmp, _, base = setup
+    marker = tmp / "pwned"
+    evil = tmp / "evil.ckpt"
+    with open(evil, "wb") as f:
+        pickle.dump({"state_dict": {}, "payload": _Exploit(marker)}, f)
+    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
+        streaming_ft.run(compose_ft(tmp, f"base={base}", "trainer.max_steps=1", f"paths.output_dir={tmp}/evil",
+                                    f"ckpt_path={evil}"))  # fmt: skip
+    assert not marker.exists()
