@@ -90,3 +90,42 @@ def test_untrusted_checkpoint_is_never_unpickled(setup):  # noqa: F811
         streaming_ft.run(compose_ft(tmp, f"base={base}", "trainer.max_steps=1", f"paths.output_dir={tmp}/evil",
                                     f"ckpt_path={evil}"))  # fmt: skip
     assert not marker.exists()
+
+
+def test_streaming_ft_resumes_exactly(setup):  # noqa: F811
+    """Stop at step 2, resume to 4: the same exported expert, bit for bit, as one run of 4 steps (the
+    data position and the per-step RNG come back with the checkpoint)."""
+    tmp, _, base = setup
+    straight = compose_ft(tmp, f"base={base}", "trainer.max_steps=4", f"paths.output_dir={tmp}/straight")
+    streaming_ft.run(straight)
+    resumed = compose_ft(tmp, f"base={base}", "trainer.max_steps=4", f"paths.output_dir={tmp}/resumed4",
+                         f"ckpt_path={tmp}/straight/checkpoints/step0000002.ckpt")  # fmt: skip
+    assert streaming_ft.run(resumed)["step"] == 4
+    from flashdrive_train.model.loading import read_safetensors_dir
+
+    a, b = read_safetensors_dir(tmp / "straight" / "export"), read_safetensors_dir(tmp / "resumed4" / "export")
+    assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_drafter_resumes_exactly(setup):  # noqa: F811
+    from hydra import compose, initialize_config_dir
+
+    from flashdrive_train.jobs import drafter
+    from flashdrive_train.paths import CONF_DIR
+
+    tmp, _, base = setup
+
+    def cfg(out, *extra):
+        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+            return compose("drafter", overrides=[
+                f"base={base}", f"paths.root_dir={tmp}", f"paths.output_dir={tmp}/{out}", f"paths.cache_dir={tmp}/cache",
+                "logger=none", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2", "block=4",
+                "trainer.max_steps=4", "trainer.val_check_interval=4", "callbacks.model_checkpoint.every_n_train_steps=2",
+                "drafter.decode.max_new_tokens=6", "eval.max_windows=2", "eval.windows_per_clip=2", "eval.max_new_tokens=6",
+                *extra])  # fmt: skip
+
+    drafter.run(cfg("d_straight"))
+    drafter.run(cfg("d_resumed", f"ckpt_path={tmp}/d_straight/checkpoints/step0000002.ckpt"))
+    a = torch.load(tmp / "d_straight" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
+    b = torch.load(tmp / "d_resumed" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
+    assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
