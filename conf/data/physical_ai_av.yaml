@@ -14,3 +14,4 @@ batch_size: 8
 num_workers: 2
 val_fraction: 0.05
 per_clip_cap: 150
+record_samples: null  # a folder: each rank appends the (clip, start, L) it trains on to rank<r>.jsonl

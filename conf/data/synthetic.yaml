@@ -12,3 +12,4 @@ batch_size: 8
 num_workers: 0
 val_fraction: 0.1
 per_clip_cap: null
+record_samples: null  # a folder: each rank appends the (clip, start, L) it trains on to rank<r>.jsonl

@@ -2,6 +2,8 @@
 # precision "auto": 32-true on CPU, bf16-mixed (fp32 master weights) on GPU.
 accelerator: auto
 devices: 1
+num_nodes: 1
+strategy: auto  # ddp for several devices/nodes (scripts/launch.sh); the drafter's frozen target: fsdp
 precision: auto
 max_steps: 1000
 max_epochs: -1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any, Callable
 
@@ -26,6 +27,27 @@ class RolloutDataset(Dataset):
 
     def window(self, clip_index: int, i0: int) -> Window:
         return cut_window(self.clips.row(clip_index), i0, self.spec)
+
+
+class RecordingBatchSampler:
+    """Passes a batch sampler through, appending every batch's (clip, start, L) keys to a JSON-lines
+    file: what a rank actually trained on (``data.record_samples``; checks sharding across ranks)."""
+
+    def __init__(self, inner, path: Path):
+        self.inner, self.path = inner, path
+        path.parent.mkdir(parents=True, exist_ok=True)
+
+    def __iter__(self):
+        for batch in self.inner:
+            with self.path.open("a") as f:
+                f.write(json.dumps([[int(s.clip_index), int(s.start_i0), int(s.L)] for s in batch]) + "\n")
+            yield batch
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    def __getattr__(self, name: str):  # state_dict, load_state_dict, set_epoch, ...
+        return getattr(self.inner, name)
 
 
 class ResumableLoader(DataLoader):
@@ -60,8 +82,10 @@ class DrivingDataModule(L.LightningDataModule):
         val_fraction: float = 0.1,
         seed: int = 0,
         num_workers: int = 0,
+        record_samples: str | Path | None = None,
     ):
         super().__init__()
+        self.record_samples = Path(record_samples) if record_samples else None
         self.prepared_dir, self.model_cfg, self.collate = Path(prepared_dir), model_cfg, collate
         self.batch_size, self.l_range, self.per_clip_cap = batch_size, tuple(l_range), per_clip_cap
         self.val_fraction, self.seed, self.num_workers = val_fraction, seed, num_workers
@@ -86,6 +110,8 @@ class DrivingDataModule(L.LightningDataModule):
         )  # fmt: skip
         if trainer is not None:
             sampler.set_epoch(trainer.current_epoch)
+        if self.record_samples is not None:
+            sampler = RecordingBatchSampler(sampler, self.record_samples / f"rank{trainer.global_rank if trainer else 0}.jsonl")
         return ResumableLoader(self.dataset, batch_sampler=sampler, collate_fn=self.collate, num_workers=self.num_workers)
 
     def eval_windows(self, max_windows_per_clip: int, stride: int = 5) -> list[Window]:

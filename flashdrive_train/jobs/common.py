@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
 from rich.syntax import Syntax
@@ -42,6 +43,8 @@ def start(cfg: DictConfig, *, print_config: bool = True) -> Path:
     check_required(cfg)
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if rank_zero_only.rank != 0:  # DDP children: the run dir is rank 0's; it writes the config once
+        return out
     resolved = OmegaConf.to_container(cfg, resolve=True)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
     if print_config:

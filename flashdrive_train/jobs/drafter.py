@@ -329,6 +329,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     try:
         trainer.fit(module, train_dataloaders=_train_loader(dm, trainer), val_dataloaders=val_loader,
                     ckpt_path=cfg.get("ckpt_path"), weights_only=True)  # fmt: skip
+        if not trainer.is_global_zero:  # rank 0 alone evaluates, reports and exports
+            return {"step": trainer.global_step, "global_rank": trainer.global_rank}
         if best.best_model_path:
             module.load_state_dict(torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"])
             log.info("drafter: best τ checkpoint %s", best.best_model_path)
@@ -339,13 +341,12 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         save_histogram(summary, block, out / "acceptance.png")
         _report(summary, out)
         result = {**summary, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
-        if trainer.is_global_zero:
-            result["export"] = str(write_export(
-                out, lambda d: save_drafter(drafter, d), train_config=cfg,
-                metadata={"job": "drafter", "step": trainer.global_step, "parent_checkpoint": str(base_dir),
-                          "data_fingerprint": prep["fingerprint"], "block_size": block,
-                          "context_len": drafter.cfg.context_len, "eval": summary},
-            ))  # fmt: skip
+        result["export"] = str(write_export(
+            out, lambda d: save_drafter(drafter, d), train_config=cfg,
+            metadata={"job": "drafter", "step": trainer.global_step, "parent_checkpoint": str(base_dir),
+                      "data_fingerprint": prep["fingerprint"], "block_size": block,
+                      "context_len": drafter.cfg.context_len, "eval": summary},
+        ))  # fmt: skip
     finally:
         finish_loggers(trainer)
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))

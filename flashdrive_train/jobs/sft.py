@@ -188,21 +188,22 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     module = SFTModule(model, sft, total, cfg.seed)
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
+        if not trainer.is_global_zero:  # rank 0 alone evaluates, reports and exports
+            return {"step": trainer.global_step, "global_rank": trainer.global_rank}
         eval_cfg = to_plain(cfg.eval)
         windows = dm.eval_windows(eval_cfg["max_windows_per_clip"])[: eval_cfg.get("max_windows")]
         metrics = evaluate(model, builder, windows, eval_cfg, cfg.seed)
         result = {**metrics, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
         _report(result, out)
-        if trainer.is_global_zero:
-            result["export"] = str(
-                write_export(
-                    out,
-                    lambda d: (save_vla(model, d), tokenizer.save(str(d / "tokenizer.json"))),
-                    train_config=cfg,
-                    metadata={"job": "sft", "step": trainer.global_step, "parent_checkpoint": None,
-                              "data_fingerprint": prep["fingerprint"], "eval": metrics},
-                )  # fmt: skip
-            )
+        result["export"] = str(
+            write_export(
+                out,
+                lambda d: (save_vla(model, d), tokenizer.save(str(d / "tokenizer.json"))),
+                train_config=cfg,
+                metadata={"job": "sft", "step": trainer.global_step, "parent_checkpoint": None,
+                          "data_fingerprint": prep["fingerprint"], "eval": metrics},
+            )  # fmt: skip
+        )
     finally:
         finish_loggers(trainer)
     (out / "result.json").write_text(json.dumps(result, indent=2))

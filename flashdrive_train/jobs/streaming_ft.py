@@ -227,6 +227,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     module = StreamingFTModule(model, sft, total, cfg.seed)
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
+        if not trainer.is_global_zero:  # rank 0 alone evaluates, reports and exports
+            return {"step": trainer.global_step, "global_rank": trainer.global_rank}
         eval_cfg = to_plain(cfg.eval)
         base, _ = load_base(base_dir)
         metrics = evaluate_streaming(
@@ -234,19 +236,18 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         )
         report(metrics, out, eval_cfg["num_samples"])
         result = {**metrics, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
-        if trainer.is_global_zero:
 
-            def write(d: Path) -> None:
-                write_safetensors_dir(trained_state(model), d)  # the project's one safetensors writer
-                (d / "config.json").write_text(json.dumps(alpamayo_config(model.cfg, torch.float32), indent=2))
+        def write(d: Path) -> None:
+            write_safetensors_dir(trained_state(model), d)  # the project's one safetensors writer
+            (d / "config.json").write_text(json.dumps(alpamayo_config(model.cfg, torch.float32), indent=2))
 
-            result["export"] = str(
-                write_export(
-                    out, write, train_config=cfg,
-                    metadata={"job": "streaming_ft", "step": trainer.global_step, "parent_checkpoint": str(base_dir),
-                              "data_fingerprint": prep["fingerprint"], "overlays": list(TRAINED), "eval": metrics},
-                )  # fmt: skip
-            )
+        result["export"] = str(
+            write_export(
+                out, write, train_config=cfg,
+                metadata={"job": "streaming_ft", "step": trainer.global_step, "parent_checkpoint": str(base_dir),
+                          "data_fingerprint": prep["fingerprint"], "overlays": list(TRAINED), "eval": metrics},
+            )  # fmt: skip
+        )
     finally:
         finish_loggers(trainer)
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))

@@ -38,7 +38,7 @@ def build_datamodule(
     return DrivingDataModule(
         prepared_dir, model_cfg, collate, batch_size=data["batch_size"], l_range=tuple(l_range),
         per_clip_cap=data.get("per_clip_cap"), val_fraction=data["val_fraction"], seed=cfg.seed,
-        num_workers=data["num_workers"],
+        num_workers=data["num_workers"], record_samples=data.get("record_samples"),
     )  # fmt: skip
 
 
