@@ -107,25 +107,36 @@ def test_streaming_ft_resumes_exactly(setup):  # noqa: F811
     assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_drafter_resumes_exactly(setup):  # noqa: F811
+def drafter_cfg(tmp, base, out, *extra):
     from hydra import compose, initialize_config_dir
 
-    from flashdrive_train.jobs import drafter
     from flashdrive_train.paths import CONF_DIR
 
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose("drafter", overrides=[
+            f"base={base}", f"paths.root_dir={tmp}", f"paths.output_dir={tmp}/{out}", f"paths.cache_dir={tmp}/cache",
+            "logger=none", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2", "block=4",
+            "trainer.max_steps=4", "trainer.val_check_interval=4", "callbacks.model_checkpoint.every_n_train_steps=2",
+            "drafter.decode.max_new_tokens=6", "eval.max_windows=2", "eval.windows_per_clip=2", "eval.max_new_tokens=6",
+            *extra])  # fmt: skip
+
+
+def test_drafter_resumes_exactly(setup):  # noqa: F811
+    from flashdrive_train.jobs import drafter
+
     tmp, _, base = setup
-
-    def cfg(out, *extra):
-        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-            return compose("drafter", overrides=[
-                f"base={base}", f"paths.root_dir={tmp}", f"paths.output_dir={tmp}/{out}", f"paths.cache_dir={tmp}/cache",
-                "logger=none", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2", "block=4",
-                "trainer.max_steps=4", "trainer.val_check_interval=4", "callbacks.model_checkpoint.every_n_train_steps=2",
-                "drafter.decode.max_new_tokens=6", "eval.max_windows=2", "eval.windows_per_clip=2", "eval.max_new_tokens=6",
-                *extra])  # fmt: skip
-
-    drafter.run(cfg("d_straight"))
-    drafter.run(cfg("d_resumed", f"ckpt_path={tmp}/d_straight/checkpoints/step0000002.ckpt"))
+    drafter.run(drafter_cfg(tmp, base, "d_straight"))
+    drafter.run(drafter_cfg(tmp, base, "d_resumed", f"ckpt_path={tmp}/d_straight/checkpoints/step0000002.ckpt"))
     a = torch.load(tmp / "d_straight" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
     b = torch.load(tmp / "d_resumed" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
     assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_drafter_resume_with_another_block_size_is_refused(setup):  # noqa: F811
+    from flashdrive_train.jobs import drafter
+
+    tmp, _, base = setup
+    drafter.run(drafter_cfg(tmp, base, "d_b4", "trainer.max_steps=2"))
+    resume = drafter_cfg(tmp, base, "d_b8", "block=8", f"ckpt_path={tmp}/d_b4/checkpoints/last.ckpt")
+    with pytest.raises(ValueError, match=r"block_size=4, but this run has block=8; resume with block=4"):
+        drafter.run(resume)

@@ -11,6 +11,8 @@ frozen target on held-out windows; the best checkpoint is the one with the highe
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import logging
 import time
@@ -149,6 +151,20 @@ class DrafterModule(L.LightningModule):
 
     def load_state_dict(self, state, strict: bool = True, assign: bool = False):
         return self.drafter.load_state_dict({k.removeprefix("drafter."): v for k, v in state.items()}, strict=strict)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["drafter_config"] = dataclasses.asdict(self.drafter.cfg)
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """A resume must continue the same drafter: the weights would load into another block size or
+        tap set, and silently train a mix."""
+        saved = checkpoint.get("drafter_config") or {}
+        for key in ("block_size", "target_layer_ids", "context_len", "num_hidden_layers"):
+            if key in saved and saved[key] != getattr(self.drafter.cfg, key):
+                name = {"block_size": "block", "target_layer_ids": "drafter.target_layer_ids",
+                        "context_len": "drafter.context_len", "num_hidden_layers": "drafter.num_hidden_layers"}[key]  # fmt: skip
+                raise ValueError(f"ckpt_path: the checkpoint is of a drafter with {key}={saved[key]}, but this run has "
+                                 f"{name}={getattr(self.drafter.cfg, key)}; resume with {name}={saved[key]} or start a new run")  # fmt: skip
 
     def blocks(self, samples: Sequence[Sequence[Window]]):
         """Training blocks of a batch of rollout samples (the last window of each is captured), from
