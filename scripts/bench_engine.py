@@ -24,11 +24,24 @@ import statistics
 import torch
 from omegaconf import OmegaConf
 
-from bench_streaming import build, clip_windows
+from bench_streaming import clip_windows
+from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
+from flashdrive_train.jobs import sft
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
+from flashdrive_train.model.presets import load_preset
+from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR
+
+
+def build(preset: str, device: str = "cpu", dtype: torch.dtype = torch.float32):
+    """Random weights, built on the device itself (alpamayo1_5 in fp32 on the host would need 40 GB)."""
+    torch.manual_seed(0)
+    with torch.device(device):
+        model = AlpamayoVLA(load_preset(preset))
+    model = model.to(dtype).eval()
+    return model, BatchBuilder(model, sft.build_tokenizer(model.cfg))
 
 
 class OracleDrafter(Drafter):
@@ -46,8 +59,7 @@ class OracleDrafter(Drafter):
 
 
 def make_engine(args, switches: Switches, cfg: EngineConfig):
-    model, builder = build(args.model)
-    model = model.to(args.device, args.dtype)
+    model, builder = build(args.model, args.device, args.dtype)
     drafter = None
     if switches.speculative:
         torch.manual_seed(1)
@@ -113,7 +125,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     rows_cfg = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "eval.yaml").rows)
     names = args.rows or list(rows_cfg)
-    model, _ = build(args.model)
+    model, _ = build(args.model, "meta")  # shapes only: the clips need the window config
     clips = [clip_windows(model, args.steps, seed=s) for s in range(args.clips)]
     noise = torch.randn(args.clips, args.steps, 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(0))
     del model
