@@ -79,3 +79,18 @@ def test_drafter_block_sweep_on_the_embedded_default(tmp_path):
     summary = json.loads((tmp_path / "sweep" / "summary.json").read_text())
     assert summary["swept"] == ["block"] and all(row["metrics"]["tau"] >= 1 for row in summary["rows"])
     assert "sweep summary" in r.stdout
+
+
+def test_multirun_gives_each_job_its_run_dir_wandb_run_and_a_summary(tmp_path):
+    r = cli("sft", "-m", "seed=0,1", "logger=wandb", "trainer.max_steps=2", "data.num_clips=3", "+data.world.duration_s=10",
+            "eval.max_windows=2", "eval.num_samples=1", "eval.max_new_tokens=4", f"paths.cache_dir={tmp_path}/cache",
+            f"hydra.sweep.dir={tmp_path}/sweep", env={"WANDB_MODE": "offline"}, timeout=420)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    for num in (0, 1):
+        job = tmp_path / "sweep" / str(num)
+        assert (job / "export" / "model.safetensors").is_file() and (job / "result.json").is_file()
+        assert len(list((job / "wandb").glob("offline-run-*"))) == 1  # its own run, finished before the next job
+    summary = json.loads((tmp_path / "sweep" / "summary.json").read_text())
+    assert summary["swept"] == ["seed"] and [row["overrides"]["seed"] for row in summary["rows"]] == ["0", "1"]
+    assert all(isinstance(row["metrics"]["coc_token_accuracy"], float) for row in summary["rows"])
+    assert "| job | seed | minade_1 |" in (tmp_path / "sweep" / "summary.md").read_text()
