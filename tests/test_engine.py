@@ -2,6 +2,7 @@
 adaptive steps with nothing reused are plain Euler; speculative decoding stays lossless inside it."""
 
 import copy
+import dataclasses
 import itertools
 
 import pytest
@@ -135,3 +136,26 @@ def test_bad_engine_settings_are_named(world):
         AdaptiveSteps(num_steps=8, reuse=(0, 3)).schedule()
     with pytest.raises(ValueError, match="unknown \\['stream'\\]"):
         Switches.parse({"stream": True})
+
+
+def test_engine_loads_base_overlay_and_drafter_exports(world, tmp_path):
+    from flashdrive_train.jobs import sft
+    from flashdrive_train.model import save_vla
+    from flashdrive_train.model.drafter import save_drafter
+    from flashdrive_train.model.loading import write_safetensors_dir
+
+    model, _, drafter, windows, noise = world
+    save_vla(model, tmp_path / "base")
+    sft.build_tokenizer(model.cfg).save(str(tmp_path / "base" / "tokenizer.json"))
+    tuned = copy.deepcopy(model)
+    torch.nn.init.normal_(tuned.action_out_proj.weight)
+    write_safetensors_dir({k: v for k, v in tuned.state_dict().items() if k.startswith("action_out_proj.")}, tmp_path / "ft")
+    save_drafter(drafter, tmp_path / "dft")
+    engine = Engine.load(tmp_path / "base", Switches(speculative=True), EngineConfig(max_new_tokens=MAX_NEW),
+                         streaming_ft=tmp_path / "ft", drafter=tmp_path / "dft")  # fmt: skip
+    assert torch.equal(engine.model.action_out_proj.weight, tuned.action_out_proj.weight)
+    assert engine.step(windows[0], noise[0, :1]).spec.rounds >= 1
+    other = Drafter(drafter_config_for(dataclasses.replace(model.cfg.vlm.text, hidden_size=32), block_size=4))
+    save_drafter(other, tmp_path / "wrong")
+    with pytest.raises(ValueError, match=r"drafter=.*wrong: built for a target with \{'hidden_size': 32"):
+        Engine.load(tmp_path / "base", Switches(speculative=True), drafter=tmp_path / "wrong")

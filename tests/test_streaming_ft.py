@@ -14,6 +14,7 @@ from flashdrive_train.jobs import sft, streaming_ft
 from flashdrive_train.jobs.common import vla_config
 from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import load_vla, save_vla
+from flashdrive_train.model.checkpoint import load_base
 from flashdrive_train.model.loading import CheckpointMismatchError, read_safetensors_dir
 from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR
@@ -62,7 +63,7 @@ class Recorder(L.Callback):
 
 def test_only_expert_and_projections_train(setup):
     tmp, path, base = setup
-    model, tok = streaming_ft.load_base(base)
+    model, tok = load_base(base)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     builder = BatchBuilder(model, tok)
     dm = DrivingDataModule(path, model.cfg, streaming_ft.RolloutCollate(builder), batch_size=2, l_range=(3, 4),
@@ -84,7 +85,7 @@ def test_only_expert_and_projections_train(setup):
 
 def test_rollout_keeps_no_graph_and_the_loss_reaches_the_expert(setup):
     tmp, path, base = setup
-    model, tok = streaming_ft.load_base(base)
+    model, tok = load_base(base)
     builder = BatchBuilder(model, tok)
     dm = DrivingDataModule(path, model.cfg, streaming_ft.RolloutCollate(builder), batch_size=2, l_range=(4, 4),
                            val_fraction=0.0)  # fmt: skip

@@ -19,13 +19,15 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 from torch import Tensor
 
 from ..data.batch import BatchBuilder
 from ..data.windows import Window
-from ..model.drafter import Drafter
+from ..model.checkpoint import load_base
+from ..model.drafter import Drafter, load_drafter
 from ..model.kv_cache import KVCache
 from ..model.text import fuse_projections
 from ..model.vla import AlpamayoVLA, action_positions
@@ -78,6 +80,15 @@ class StepOutput:
     spec: SpecStats | None = None
 
 
+def check_drafter(drafter: Drafter, target: AlpamayoVLA, path: Path) -> None:
+    """A drafter export must belong to this target: same hidden size, vocabulary and layer count."""
+    t = target.cfg.vlm.text
+    want = {"hidden_size": t.hidden_size, "vocab_size": t.vocab_size, "num_target_layers": t.num_hidden_layers}
+    got = {k: getattr(drafter.cfg, k) for k in want}
+    if got != want:
+        raise ValueError(f"drafter={path}: built for a target with {got}, but the base has {want}")
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -112,6 +123,27 @@ class Engine:
         self.layout = StreamingLayout.from_prompt(builder.generation_layout())
         self.state = StreamingState(model) if switches.streaming else None
         self.latency: dict[str, float] = {}
+
+    @classmethod
+    def load(
+        cls,
+        base: str | Path,
+        switches: Switches = Switches(),
+        cfg: EngineConfig | None = None,
+        *,
+        streaming_ft: str | Path | None = None,
+        drafter: str | Path | None = None,
+        device: str | torch.device = "cpu",
+    ) -> "Engine":
+        """An engine over a base checkpoint directory (with its ``tokenizer.json``), a ``streaming_ft``
+        export overlaid on its expert, and a ``drafter`` export for speculative decoding."""
+        model, tokenizer = load_base(base, overlay=streaming_ft)
+        model = model.to(device)
+        d = None
+        if drafter is not None:
+            d = load_drafter(drafter, device=device)
+            check_drafter(d, model, Path(drafter))
+        return cls(model, BatchBuilder(model, tokenizer), switches, cfg, d)
 
     def _compile(self) -> None:
         mode = self.cfg.compile_mode

@@ -37,12 +37,12 @@ from ..export import write_export
 from ..inference.decode import decode_after_prefill
 from ..inference.speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode, tapped
 from ..inference.streaming import StreamingLayout, StreamingState
+from ..model.checkpoint import load_base
 from ..model.drafter import Drafter, drafter_config_for, save_drafter
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
 from .base import resolve_base
 from .common import start, to_plain
-from .streaming_ft import load_base
 from .training import build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, run_steps, warmup_cosine
 
 log = logging.getLogger(__name__)

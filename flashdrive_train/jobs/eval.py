@@ -21,16 +21,12 @@ from omegaconf import DictConfig
 from rich.console import Console
 from rich.table import Table
 
-from ..data.batch import BatchBuilder
 from ..inference.adaptive import AdaptiveSteps
 from ..inference.engine import STAGES, Engine, EngineConfig, Switches
 from ..metrics import mean_of_clip_means, min_ade, token_accuracy
-from ..model import load_vla
-from ..model.drafter import Drafter, load_drafter
-from ..model.vla import AlpamayoVLA
+from ..model.checkpoint import vla_config_from_alpamayo
 from .base import resolve_base, resolve_job_export
 from .common import start, to_plain
-from .streaming_ft import load_base
 from .training import build_datamodule, ensure_prepared
 
 log = logging.getLogger(__name__)
@@ -44,18 +40,8 @@ def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
     )  # fmt: skip
 
 
-def check_drafter(drafter: Drafter, target: AlpamayoVLA, path: Path) -> None:
-    """A drafter export must belong to this target: same hidden size, vocabulary and layer count."""
-    t = target.cfg.vlm.text
-    want = {"hidden_size": t.hidden_size, "vocab_size": t.vocab_size, "num_target_layers": t.num_hidden_layers}
-    got = {k: getattr(drafter.cfg, k) for k in want}
-    if got != want:
-        raise ValueError(f"drafter={path}: built for a target with {got}, but the base has {want}")
-
-
-def score_row(model: AlpamayoVLA, builder: BatchBuilder, switches: Switches, ecfg: EngineConfig, drafter,
-              clips, noise: torch.Tensor, warmup: int) -> dict[str, Any]:  # fmt: skip
-    engine = Engine(model, builder, switches, ecfg, drafter)
+def score_row(engine: Engine, clips, noise: torch.Tensor, warmup: int) -> dict[str, Any]:
+    builder, switches = engine.builder, engine.switches
     lat = {s: [] for s in STAGES}
     tokens, m1, mk, coc, refs, ids, accepted = 0, [], [], [], [], [], []
     for c, windows in enumerate(clips):
@@ -158,25 +144,22 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     base_dir = resolve_base(cfg)
     ft_dir = resolve_job_export(cfg, "streaming_ft") if any(s.streaming for s in rows_cfg.values()) else None
     drafter_dir = resolve_job_export(cfg, "drafter") if any(s.speculative for s in rows_cfg.values()) else None
-    model, tokenizer = load_base(base_dir)
-    prepared_dir, prep = ensure_prepared(cfg, model.cfg)
+    model_cfg = vla_config_from_alpamayo(json.loads((base_dir / "config.json").read_text()), str(base_dir / "config.json"))
+    prepared_dir, prep = ensure_prepared(cfg, model_cfg)
     ev = to_plain(cfg.eval)
-    dm = build_datamodule(cfg, prepared_dir, model.cfg, collate=None)
+    dm = build_datamodule(cfg, prepared_dir, model_cfg, collate=None)
     clips = dm.held_out_clips(ev["steps"], ev.get("max_clips"))
     device = torch.device(cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
     g = torch.Generator().manual_seed(cfg.seed)
-    noise = torch.randn(len(clips), ev["steps"], ev["num_samples"], model.n_waypoints, 2, generator=g)
+    n_waypoints = model_cfg.action_space.n_waypoints
+    noise = torch.randn(len(clips), ev["steps"], ev["num_samples"], n_waypoints, 2, generator=g)
     ecfg = engine_config(to_plain(cfg.engine), ev)
-    builder = BatchBuilder(model, tokenizer)
     rows = {}
     for name, sw in rows_cfg.items():
         log.info("eval: row %s (%s)", name, sw.label())
-        row_model = load_vla(base_dir, overlay=ft_dir if sw.streaming else None).to(device)
-        drafter = None
-        if sw.speculative:
-            drafter = load_drafter(drafter_dir, device=device)
-            check_drafter(drafter, row_model, drafter_dir)
-        rows[name] = score_row(row_model, builder, sw, ecfg, drafter, clips, noise, ev["warmup"])
+        engine = Engine.load(base_dir, sw, ecfg, streaming_ft=ft_dir if sw.streaming else None,
+                             drafter=drafter_dir if sw.speculative else None, device=device)  # fmt: skip
+        rows[name] = score_row(engine, clips, noise, ev["warmup"])
     add_speedups(rows, next(iter(rows)))
     result = {
         "rows": rows,

@@ -21,18 +21,15 @@ import torch
 from omegaconf import DictConfig
 from rich.console import Console
 from rich.table import Table
-from tokenizers import Tokenizer
 
 from ..data.batch import BatchBuilder, VLABatch
-from ..data.datamodule import DrivingDataModule
 from ..data.windows import Window
 from ..export import write_export
 from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
 from ..inference.streaming import StreamingLayout, StreamingState
 from ..metrics import mean_of_clip_means, min_ade, token_accuracy
-from ..model import load_vla
-from ..model.checkpoint import alpamayo_config
+from ..model.checkpoint import alpamayo_config, load_base
 from ..model.loading import write_safetensors_dir
 from ..model.vla import AlpamayoVLA, action_positions
 from .base import resolve_base
@@ -203,13 +200,6 @@ def report(result: dict[str, Any], out: Path, k: int) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-
-
-def load_base(base_dir: Path) -> tuple[AlpamayoVLA, Tokenizer]:
-    tok_path = base_dir / "tokenizer.json"
-    if not tok_path.is_file():
-        raise FileNotFoundError(f"base={base_dir}: {tok_path.name} is missing (the tokenizer the base was trained with)")
-    return load_vla(base_dir), Tokenizer.from_file(str(tok_path))
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:

@@ -24,10 +24,10 @@ from ..data.batch import BatchBuilder
 from ..inference.adaptive import AdaptiveSteps, propose_reuse, velocity_stats
 from ..inference.decode import decode_coc
 from ..metrics import ade
+from ..model.checkpoint import load_base
 from ..model.vla import action_positions
 from .base import resolve_base
 from .common import start, to_plain
-from .streaming_ft import load_base
 from .training import build_datamodule, ensure_prepared
 
 log = logging.getLogger(__name__)

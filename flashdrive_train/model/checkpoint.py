@@ -237,3 +237,19 @@ def load_vla(
     if overlay is not None:
         overlay_vla(model, overlay)
     return model
+
+
+def load_tokenizer(base_dir: str | Path):
+    """The tokenizer a base was trained with (``tokenizer.json`` beside its weights)."""
+    from tokenizers import Tokenizer
+
+    path = Path(base_dir) / "tokenizer.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"base={base_dir}: {path.name} is missing (the tokenizer the base was trained with)")
+    return Tokenizer.from_file(str(path))
+
+
+def load_base(base_dir: str | Path, overlay: str | Path | None = None):
+    """(model, tokenizer) of a base checkpoint directory, optionally overlaid (``load_vla``)."""
+    tokenizer = load_tokenizer(base_dir)  # first: a missing tokenizer fails before any weights load
+    return load_vla(base_dir, overlay=overlay), tokenizer
