@@ -44,7 +44,7 @@ from flashdrive_train.data.render import (
 
 # Bump whenever generated clips change for the same seed and config (simulation, rendering or the
 # CoC grammar): prepared datasets fingerprint it, so a stale cache is never reused.
-WORLD_VERSION = 3
+WORLD_VERSION = 4
 
 __all__ = [
     "WORLD_VERSION",
