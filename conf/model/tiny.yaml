@@ -1,5 +1,5 @@
-# The tiny stand-in: Alpamayo's architecture at ~0.35M parameters, for tests and the embedded default.
-# 64x64 frames, patch 8, merge 2 -> 16 image tokens per frame; 2 text layers with one DeepStack tap.
+# The tiny stand-in: Alpamayo's architecture at ~0.9M parameters, for tests and the embedded default.
+# 64x64 frames, patch 8, merge 4 -> 4 image tokens per frame; 2 text layers with one DeepStack tap.
 model_type: alpamayo_r1
 vlm:
   text:
@@ -9,9 +9,9 @@ vlm:
     num_hidden_layers: 2
     num_attention_heads: 4
     num_key_value_heads: 2
-    # head_dim bounds how sharply a query can single out one of ~380 keys (q/k are RMS-normed, so
+    # head_dim bounds how sharply a query can single out one of the keys (q/k are RMS-normed, so
     # logits stay below ~sqrt(head_dim)); at 16 the CoC positions could not pick a light or a brake
-    # lamp out of 256 image tokens. Qwen3-VL uses 128.
+    # lamp out of 256 image tokens (merge 2). Qwen3-VL uses 128.
     head_dim: 32
     rms_norm_eps: 1.0e-6
     rope_theta: 10000.0
@@ -24,7 +24,12 @@ vlm:
     num_heads: 2
     patch_size: 8
     temporal_patch_size: 2
-    spatial_merge_size: 2
+    # 4x4 patches (32x32 px) per image token: 64 image tokens for 4 cameras x 4 frames instead of
+    # 256 at merge 2. With 256 the decoder did not learn to pick the few tokens holding a light or a
+    # brake lamp (the CoC ignored which window's frames it read); fewer, wider tokens give it fewer
+    # keys to choose among, and the merger still sees every patch. It also shortens the sequence
+    # (~335 tokens instead of ~527), so training steps are cheaper.
+    spatial_merge_size: 4
     out_hidden_size: 64
     num_position_embeddings: 64
     deepstack_visual_indexes: [0]

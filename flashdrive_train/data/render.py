@@ -56,8 +56,8 @@ class RenderConfig:
     grass_checker_contrast: float = 12.0
     light_radius_m: float = 0.35
     # The light colour and brake lamps must stay readable at 64x64, and not only to the vision tower:
-    # the decoder has to single the cue out among 256 image tokens. At a 2.4 px radius (2 px lamps)
-    # a cue covered ~7% of its 16x16 px image token, and the CoC ignored which window it was reading
+    # the decoder has to single the cue out among the image tokens. At a 2.4 px radius (2 px lamps)
+    # a cue covered ~7% of a 16x16 px image token, and the CoC ignored which window it was reading
     # (shuffling frames between windows did not raise its loss); at 4 px (3 px lamps) it covers
     # about a fifth of the token, like a high-resolution camera's view of the head.
     min_light_radius_px: float = 4.0
