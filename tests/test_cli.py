@@ -78,7 +78,8 @@ def test_ddp_relaunch_argv(tmp_path):
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     counts = json.loads((tmp_path / "model_summary.json").read_text())
-    assert 2e5 < counts["total"] < 6e5  # the tiny stand-in is a few hundred thousand parameters
+    # the tiny stand-in is under a million parameters (~0.9M; its 4x4 merger is half of them)
+    assert 2e5 < counts["total"] < 1e6
 
 
 def test_cfg_passthrough():
