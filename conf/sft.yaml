@@ -18,7 +18,7 @@ ckpt_path: null  # resume from a Lightning .ckpt (e.g. <run dir>/checkpoints/las
 data:
   # 64 clips (58 for training) let stage 1 memorise its clips: train CoC CE 0.04 against 0.23
   # held out, greedy CoC 0.8 on training windows and 0.4 on held-out ones. With 192, stage 1's
-  # 9600 windows are under half an epoch of ~20k and the held-out split has 19 clips, not 9.
+  # 9600 windows are under half an epoch of ~20k and the held-out split has 16 clips with eval windows, not 9.
   num_clips: 192
   # reused across runs: prepare skips the work when an identical prepare already ran here
   prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
