@@ -60,47 +60,49 @@ COLOURS = ("green", "yellow", "red")
 # visible decision at a time; subtype distinctions (near, firm, queued, starting) come later, where
 # the words before them already narrow the choice.
 TEMPLATES: dict[str, str] = {
-    # pedestrians
-    "ped_yield_moving": "a pedestrian is crossing from the {side} ahead so slow down and yield until it has crossed",
-    "ped_yield_near": "a pedestrian is crossing from the {side} just ahead so brake and stop until it has crossed",
-    "ped_yield_stopped": "a pedestrian is crossing in front of us so stay stopped and wait until it has crossed",
-    "ped_cleared": "a pedestrian has passed our lane ahead so keep going with care at {speed} speed",
-    "ped_waiting": "a pedestrian is waiting at the crosswalk on the {side} so keep going with care at {speed} speed",
-    # traffic lights
-    "light_prepare": "the traffic light ahead is {colour} so ease off and prepare to stop at the line",
-    "light_stop": "the traffic light ahead is {colour} so slow down and stop before the stop line",
-    "light_stop_near": "the traffic light ahead is {colour} and close so brake and stop before the stop line",
-    "light_just_red": "the traffic light ahead is red and just changed so keep braking and stop before the line",
-    "light_yellow_stop": "the traffic light ahead is yellow and we can stop in time so brake {firmness} and stop at the line",
-    "light_yellow_go": "the traffic light ahead is yellow but we are too close to stop so keep going through",
-    "light_red_go": "the traffic light ahead is red but we are already at the line so keep going through",
-    "light_wait": "the traffic light ahead is red and we are stopped so stay behind the line and wait for green",
-    "light_queue_prepare": "the traffic light ahead is {colour} with a car before it so ease off and prepare to stop behind it",
-    "light_queue_moving": "the traffic light ahead is {colour} with a car stopping for it so slow down and stop behind it",
-    "light_queue_wait": "the traffic light ahead is red with a car waiting at it so stay stopped and keep the gap",
-    "light_start": "the traffic light ahead is green and we can move off so accelerate and drive through the intersection",
-    "light_start_queue": "the traffic light ahead is green and the car ahead moves off so accelerate and follow it",
-    "light_green": "the traffic light ahead is green so keep going through the intersection at {speed} speed",
-    # lead car (near or not changes only the action words, so the sentences stay aligned)
-    "lead_braking": "the car ahead is braking with its brake lights on so slow down and keep a safe gap",
-    "lead_braking_near": "the car ahead is braking with its brake lights on so brake firmly and keep a safe gap",
-    "lead_stopped": "the car ahead has stopped so slow down and stop behind it at a safe gap",
-    "lead_stopped_wait": "the car ahead is stopped so we stay stopped behind it until it moves off",
-    "lead_pulling_away": "the car ahead is pulling away so speed up and follow it at a safe gap",
-    "lead_following": "the car ahead is in our lane so follow it at {speed} speed and keep a safe gap",
-    # lane changes
-    "lane_pass_start": "the {side} lane is clear and the car ahead is slow so change to the {side} lane to pass it",
-    "lane_pass_progress": "the {side} lane change to pass the slow car is under way so keep steering {side} and hold speed",
-    "lane_back_start": "the {side} lane is clear so move back into the {side} lane and keep {speed} speed",
-    "lane_back_progress": "the {side} lane change back is under way so keep steering {side} and hold speed",
-    # road shape
+    # Within a family the cause clause has one length and its subtypes differ by substituted words, not
+    # inserted ones ("... red and near so" / "... red and close so"), so a wrong subtype costs its own
+    # words and the sentence stays aligned after it (exact-token accuracy compares position by position).
+    # pedestrians: "a pedestrian <5 words with the side> so ..."
+    "ped_yield_moving": "a pedestrian is crossing from the {side} further ahead so slow down and yield until it has crossed",
+    "ped_yield_near": "a pedestrian is crossing from the {side} close ahead so brake hard and stop until it has crossed",
+    "ped_yield_stopped": "a pedestrian is crossing from the {side} in front so stay stopped and wait until it has crossed",
+    "ped_cleared": "a pedestrian has crossed from the {side} and cleared so keep going with care at {speed} speed",
+    "ped_waiting": "a pedestrian is waiting to cross from the {side} so keep going with care at {speed} speed",
+    # traffic lights: "the traffic light ahead is {colour} and <one word> so ..."
+    "light_prepare": "the traffic light ahead is {colour} and far so ease off and prepare to stop at the line",
+    "light_stop": "the traffic light ahead is {colour} and near so slow down and stop before the stop line",
+    "light_stop_near": "the traffic light ahead is {colour} and close so brake hard and stop before the stop line",
+    "light_just_red": "the traffic light ahead is red and changed so keep braking and stop before the stop line",
+    "light_yellow_stop": "the traffic light ahead is yellow and early so brake {firmness} and stop at the line",
+    "light_yellow_go": "the traffic light ahead is yellow and late so keep going through the intersection",
+    "light_red_go": "the traffic light ahead is red and reached so keep going through the intersection",
+    "light_wait": "the traffic light ahead is red and waiting so stay behind the line and wait for green",
+    "light_queue_prepare": "the traffic light ahead is {colour} and queued so ease off and prepare to stop behind the car",
+    "light_queue_moving": "the traffic light ahead is {colour} and queued so slow down and stop behind the car",
+    "light_queue_wait": "the traffic light ahead is red and queued so stay stopped and keep the gap",
+    "light_start": "the traffic light ahead is green and changed so accelerate and drive through the intersection",
+    "light_start_queue": "the traffic light ahead is green and queued so accelerate and follow the car ahead",
+    "light_green": "the traffic light ahead is green and steady so keep going through the intersection at {speed} speed",
+    # lead car: "the car ahead <6 words> so ..."; near or not, stopped ego or not change the action only
+    "lead_braking": "the car ahead is braking with brake lights on so slow down and keep a safe gap",
+    "lead_braking_near": "the car ahead is braking with brake lights on so brake firmly and keep a safe gap",
+    "lead_stopped": "the car ahead has stopped with brake lights on so slow down and stop behind it at a safe gap",
+    "lead_stopped_wait": "the car ahead has stopped with brake lights on so stay stopped behind it until it moves off",
+    "lead_pulling_away": "the car ahead is pulling away and speeding up so speed up and follow it at a safe gap",
+    "lead_following": "the car ahead is driving in our lane steadily so follow it at {speed} speed and keep a safe gap",
+    # lane changes: "the {side} lane <4 words> so ..."
+    "lane_pass_start": "the {side} lane is clear to pass so change to the {side} lane to pass the slow car",
+    "lane_pass_progress": "the {side} lane change is under way so keep steering {side} and hold speed to pass",
+    "lane_back_start": "the {side} lane is clear again so move back into the {side} lane and keep {speed} speed",
+    "lane_back_progress": "the {side} lane change is under way so keep steering {side} and hold {speed} speed",
+    # road shape and nothing in the way: "the road <3 words> so ..."
     "curve_slow": "the road curves {side} ahead so slow down a little and steer {side} to stay in the lane",
     "curve_keep": "the road curves {side} ahead so steer {side} and keep {speed} speed in the lane",
     "curve_in": "the road curves {side} here so keep steering {side} and hold {speed} speed in the lane",
-    # nothing in the way
     "clear_speed_up": "the road ahead is clear so speed up smoothly and keep the lane",
     "clear_pull_away": "the road ahead is clear so pull away and speed up smoothly in the lane",
-    "clear_cruise": "the road ahead is clear and straight so keep the lane and hold {speed} speed",
+    "clear_cruise": "the road ahead is clear so keep the lane and hold {speed} speed",
 }
 
 SLOTS: dict[str, tuple[str, ...]] = {
@@ -136,7 +138,7 @@ def coc_template(st: SceneState) -> tuple[str, dict[str, str]]:
     stopped = st.speed == "stopped"
     if st.pedestrian == "crossing":
         if stopped:
-            return "ped_yield_stopped", {}
+            return "ped_yield_stopped", {"side": st.pedestrian_side}
         key = "ped_yield_near" if st.pedestrian_near else "ped_yield_moving"
         return key, {"side": st.pedestrian_side}
     if st.light in ("yellow", "red") and st.light_action in ("stop", "wait"):
@@ -174,7 +176,7 @@ def coc_template(st: SceneState) -> tuple[str, dict[str, str]]:
             return "curve_in", {"side": st.curve, "speed": speed}
         return ("curve_slow" if st.curve_slow else "curve_keep"), {"side": st.curve, "speed": speed}
     if st.pedestrian == "cleared":
-        return "ped_cleared", {"speed": speed}
+        return "ped_cleared", {"side": st.pedestrian_side, "speed": speed}
     if st.pedestrian == "waiting":
         return "ped_waiting", {"side": st.pedestrian_side, "speed": speed}
     if st.light == "green":

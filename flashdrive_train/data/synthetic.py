@@ -44,7 +44,7 @@ from flashdrive_train.data.render import (
 
 # Bump whenever generated clips change for the same seed and config (simulation, rendering or the
 # CoC grammar): prepared datasets fingerprint it, so a stale cache is never reused.
-WORLD_VERSION = 4
+WORLD_VERSION = 5  # 4: larger light discs and brake lamps; 5: CoC subtypes substitute words instead of inserting them
 
 __all__ = [
     "WORLD_VERSION",
