@@ -176,13 +176,13 @@ def test_decode_after_streaming_sees_only_the_prompt_and_its_own_tokens():
     outs = []
     for first_tokens in (3, 9):
         state = StreamingState(model)
-        state.decode(state.step(b([clip[0]], with_coc=False), lay), max_new_tokens=first_tokens)
-        assert state.cache.length > lay.length
+        d1 = state.decode(state.step(b([clip[0]], with_coc=False), lay), max_new_tokens=first_tokens)
+        assert d1.cache.length > lay.length and state.cache.length == lay.length  # decoding reads a rotated copy
         logits = state.step(b([clip[1]], with_coc=False, newest_frames_only=True), lay)
         assert state.cache.length == lay.length
         d2 = state.decode(logits, max_new_tokens=8)
         outs.append((d2.coc, logits))
-        assert int(d2.traj_future_start[0]) == state.cache.length - 1
+        assert int(d2.traj_future_start[0]) == d2.cache.length - 1
     assert outs[0][0] == outs[1][0] and torch.equal(outs[0][1], outs[1][1])
 
 

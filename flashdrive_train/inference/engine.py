@@ -187,7 +187,7 @@ class Engine:
             if self.state is not None:
                 out = self.state.prefill(batch, self.layout, images, output_hidden_states=spec)
                 logits, hidden = (out[0], out[1]) if spec else (out, None)
-                cache = self.state.cache
+                cache = self.state.read_cache()  # rotated once; the streaming cache stays pre-RoPE
             else:
                 cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers)
                 res = self.model.vlm(batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images,

@@ -24,6 +24,7 @@ from torch import Tensor
 
 from ..data.batch import VLABatch
 from ..model.kv_cache import KVCache
+from ..model.rope import apply_rope
 from ..model.text import causal_mask
 from ..model.tokens import PromptLayout
 from ..model.vla import AlpamayoVLA
@@ -145,11 +146,26 @@ class StreamingState:
         logits = vlm.lm_head(out.last_hidden_state[:, -1])
         return (logits, out.hidden_states, slots) if output_hidden_states else logits
 
+    @torch.no_grad()
+    def read_cache(self) -> KVCache:
+        """The prompt's KV after ``step``, keys rotated once at their slots' positions, as a plain
+        (post-RoPE) cache for decoding and the expert to read and append to. Reading the pre-RoPE cache
+        directly would re-rotate every prompt key on every decode token and every flow-matching step;
+        the result is the same either way (the same rotation of the same keys). The streaming cache
+        itself stays pre-RoPE and untouched, ready for the next shift."""
+        c = self.cache
+        if c is None or c.length != self.layout.length:
+            raise ValueError("StreamingState.read_cache must follow step()")
+        cos, sin = self.model.vlm.model.language_model.rotary_emb(c.positions)
+        out = KVCache(len(c.keys), pre_rope=False)
+        out.keys = [apply_rope(k, cos, sin) for k in c.keys]
+        out.values = list(c.values)  # appends concatenate into new tensors: these are never written
+        out.positions = c.positions.clone()
+        return out
+
     def decode(self, logits: Tensor, **decode_kwargs) -> Decoded:
-        """Decode the CoC after ``step`` (see ``decode_after_prefill``); every decode step is masked to
-        the prompt plus the row's own generated tokens."""
-        if self.cache is None or self.cache.length != self.layout.length:
-            raise ValueError("StreamingState.decode must follow step()")
-        B = logits.shape[0]
-        mask = torch.ones(B, self.layout.length, dtype=torch.bool, device=logits.device)
-        return decode_after_prefill(self.model, logits, self.cache, mask, **decode_kwargs)
+        """Decode the CoC after ``step`` (see ``decode_after_prefill``) over ``read_cache()``; every
+        decode step is masked to the prompt plus the row's own generated tokens."""
+        cache = self.read_cache()
+        mask = torch.ones(logits.shape[0], self.layout.length, dtype=torch.bool, device=logits.device)
+        return decode_after_prefill(self.model, logits, cache, mask, **decode_kwargs)

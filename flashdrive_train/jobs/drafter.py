@@ -103,7 +103,7 @@ def capture_streaming(target: AlpamayoVLA, builder: BatchBuilder, rollouts: Sequ
     feats = tapped(hidden, layer_ids)
     prompt_feats = feats.new_zeros(feats.shape[0], layout.length, feats.shape[-1])
     prompt_feats[:, slots] = feats
-    return _with_coc(target, builder, batch.input_ids, prompt_feats, logits, state.cache, layer_ids, max_new_tokens)
+    return _with_coc(target, builder, batch.input_ids, prompt_feats, logits, state.read_cache(), layer_ids, max_new_tokens)
 
 
 def _with_coc(target, builder, prompt_ids, prompt_feats, logits, cache, layer_ids, max_new_tokens):
