@@ -51,25 +51,18 @@ def test_every_switch_combination_runs(world, combo):
         assert (out.spec is not None) == combo["speculative"]
 
 
+# The same CoC token for token as the plain engine, and the same trajectories within rounding. The
+# speculative verify forward runs blocks, not single tokens: its KV round differently, and the unicycle
+# integration over 6.4 s turns that into millimetres (1 cm + 0.1% allowed); fusion only reorders sums.
 @pytest.mark.parametrize("streaming", [False, True])
-def test_speculative_is_lossless_inside_the_engine(world, streaming):
+@pytest.mark.parametrize("switch,atol,rtol", [("speculative", 1e-2, 1e-3), ("fused", 1e-4, 1e-4)])
+def test_speculative_and_fused_equal_the_plain_engine(world, streaming, switch, atol, rtol):
     plain = run(world, Switches(streaming=streaming))
-    spec = run(world, Switches(streaming=streaming, speculative=True))
-    for a, b in zip(plain, spec):
+    other = run(world, Switches(streaming=streaming, **{switch: True}))
+    for a, b in zip(plain, other):
         assert a.coc == b.coc
-        # the verify forward runs blocks, not single tokens: its KV round differently, and the unicycle
-        # integration over 6.4 s turns that into millimetres (1 cm + 0.1% allowed)
-        torch.testing.assert_close(b.xyz, a.xyz, atol=1e-2, rtol=1e-3)
-        assert b.spec.rounds >= 1
-
-
-@pytest.mark.parametrize("streaming", [False, True])
-def test_fused_equals_unfused(world, streaming):
-    plain = run(world, Switches(streaming=streaming))
-    fused = run(world, Switches(streaming=streaming, fused=True))
-    for a, b in zip(plain, fused):
-        assert a.coc == b.coc
-        torch.testing.assert_close(b.xyz, a.xyz, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(b.xyz, a.xyz, atol=atol, rtol=rtol)
+        assert (b.spec is not None and b.spec.rounds >= 1) == (switch == "speculative")
 
 
 def test_fusion_is_one_matmul_per_group(world):
