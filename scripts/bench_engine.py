@@ -69,7 +69,7 @@ def make_engine(args, switches: Switches, cfg: EngineConfig):
 
 
 def run_row(args, switches: Switches, clips, noise) -> dict:
-    cfg = EngineConfig(max_new_tokens=args.max_new_tokens, num_samples=1, adaptive=AdaptiveSteps(*args.adaptive))
+    cfg = EngineConfig(max_new_tokens=args.max_new_tokens, adaptive=AdaptiveSteps(*args.adaptive))
     refs = None
     if switches.speculative:  # the target's greedy CoC under the same switches, for the oracle drafter
         plain = make_engine(args, Switches(**{**vars(switches), "speculative": False, "compile": False}), cfg)

@@ -33,7 +33,7 @@ def world():
 
 def run(world, switches: Switches, cfg: EngineConfig | None = None, steps: int = STEPS):
     model, builder, drafter, windows, noise = world
-    cfg = cfg or EngineConfig(max_new_tokens=MAX_NEW, num_samples=K)
+    cfg = cfg or EngineConfig(max_new_tokens=MAX_NEW)
     engine = Engine(copy.deepcopy(model), builder, switches, cfg, copy.deepcopy(drafter))
     return [engine.step(w, noise[i]) for i, w in enumerate(windows[:steps])]
 
@@ -86,7 +86,7 @@ def test_compiled_equals_eager(world):
 def test_adaptive_steps_without_reuse_is_plain_euler(world):
     n = world[0].cfg.diffusion.num_inference_steps
     plain = run(world, Switches())
-    cfg = EngineConfig(max_new_tokens=MAX_NEW, num_samples=K, adaptive=AdaptiveSteps(num_steps=n, reuse=()))
+    cfg = EngineConfig(max_new_tokens=MAX_NEW, adaptive=AdaptiveSteps(num_steps=n, reuse=()))
     adaptive = run(world, Switches(adaptive_steps=True), cfg)
     for a, b in zip(plain, adaptive):
         assert a.coc == b.coc and torch.equal(a.xyz, b.xyz)

@@ -17,7 +17,7 @@ are timed with a device synchronisation at both ends, so on a GPU they are wall-
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,7 +63,6 @@ class Switches:
 @dataclass
 class EngineConfig:
     max_new_tokens: int = 64
-    num_samples: int = 1  # trajectories per window; only the first is timed ("latency with 1 trajectory")
     num_steps: int | None = None  # plain Euler steps (None: the model's diffusion.num_inference_steps)
     adaptive: AdaptiveSteps = field(default_factory=AdaptiveSteps)
     compile_mode: str = "auto"  # auto: max-autotune (CUDA graphs) on CUDA, default on CPU
@@ -214,13 +213,9 @@ class Engine:
         pos = action_positions(dec.cache.positions, dec.traj_future_start, m.n_waypoints)
         xyz = []
         for k in range(noise.shape[0]):
-            with self._stage("action") if k == 0 else _untimed():
+            # only the first trajectory is timed: the paper's "latency with 1 trajectory"
+            with self._stage("action") if k == 0 else nullcontext():
                 actions = m.sample_actions(dec.cache, pos, dec.visible, num_steps=self.num_steps,
                                            noise=noise[k : k + 1].to(self.device), reuse=self.reuse)  # fmt: skip
                 xyz.append(m.action_space.action_to_traj(actions, batch.hist_xyz, batch.hist_rot)[0][0])
         return torch.stack(xyz)
-
-
-@contextmanager
-def _untimed():
-    yield

@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
     a = e["adaptive"]
     return EngineConfig(
-        max_new_tokens=ev["max_new_tokens"], num_samples=ev["num_samples"], num_steps=e.get("num_steps"),
+        max_new_tokens=ev["max_new_tokens"], num_steps=e.get("num_steps"),
         adaptive=AdaptiveSteps(num_steps=a["num_steps"], reuse=tuple(a["reuse"])), compile_mode=e["compile_mode"],
     )  # fmt: skip
 
