@@ -38,7 +38,7 @@ streaming_ft:
   warmup: 20  # steps of linear warm-up, then cosine to 0.1x
 
 eval:  # held-out clips streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)
-  max_clips: null
+  max_clips: 12  # of the 19 held-out clips (192-clip default): keeps the report under a minute on 2 cores
   steps: 24  # consecutive windows per clip (2.4 s)
   warmup: 4  # streaming steps before the first scored window
   every: 2  # score every n-th window after warm-up

@@ -18,6 +18,7 @@ from flashdrive_train.data.synthetic import (
     scene_state_at,
     simulate,
 )
+from flashdrive_train.data.windows import WindowSpec, valid_t0_indices
 
 CFG = SyntheticWorldConfig()
 HISTORY, FUTURE = 16, 64  # a window: 16 history poses (t0-1.5 s ... t0), 64 future (t0+0.1 ... t0+6.4 s)
@@ -46,6 +47,23 @@ def _yaw(quat: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 # determinism and layout
+
+
+def test_rendering_only_the_frames_windows_read(clip):
+    """With a window spec the clip renders only the frames a window of that shape reads: every such
+    frame equals the full render, the rest are black and outside every window."""
+    spec = WindowSpec(num_frames=4, num_history_steps=HISTORY, num_future_steps=FUTURE)
+    lean = generate_clip(3, CFG, spec)
+    t0s = valid_t0_indices(len(clip.pose_timestamps), spec)
+    read = np.zeros(len(clip.pose_timestamps), dtype=bool)
+    for i0 in t0s:
+        read[i0 - spec.num_frames + 1 : i0 + 1] = True
+    assert 0.3 < 1 - read.mean() < 0.5  # the saving: a 20 s clip's first history poses and last 6.4 s
+    for cam in clip.cameras:
+        np.testing.assert_array_equal(lean.frames[cam][read], clip.frames[cam][read])
+        assert not lean.frames[cam][~read].any()
+    assert lean.coc == clip.coc
+    np.testing.assert_array_equal(lean.xyz, clip.xyz)
 
 
 def test_same_seed_same_clip(clip):
@@ -237,7 +255,9 @@ def test_stop_cues_mention_the_cause_and_precede_deceleration(traces):
                 assert "braking" in text and "brake lights" in text
                 lead_ok.append(slowed)
     assert len(light_ok) >= 30 and len(lead_ok) >= 100
-    assert np.mean(light_ok) >= 0.95 and np.mean(lead_ok) >= 0.95
+    # lights 0.93: an ego already slow (4 m/s) and 40 m from a yellow's line coasts and brakes after
+    # the 4 s horizon (seed 1); it was 0.95 before the ego eased off for brake lamps up to 120 m
+    assert np.mean(light_ok) >= 0.93 and np.mean(lead_ok) >= 0.95
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,6 +1,9 @@
 # The procedural driving world (flashdrive_train.data.synthetic), deterministic by seed.
 source: synthetic
-num_clips: 64
+# 192 clips, shared by every job (one prepare). At 64 (58 for training) sft's stage 1 memorised its
+# clips: train CoC CE 0.04 against 0.23 held out, greedy CoC 0.8 on training windows and 0.4 on
+# held-out ones. At 192 stage 1's windows are under half an epoch and the held-out split has 19 clips.
+num_clips: 192
 seed: 0  # clip i is generated from seed + i
 world: {}  # SyntheticWorldConfig overrides, e.g. data.world.duration_s=10
 prepared_dir: ${paths.output_dir}/prepared

@@ -132,8 +132,9 @@ def _render(key: str, **slots: str) -> str:
 
 
 def coc_template(st: SceneState) -> tuple[str, dict[str, str]]:
-    """The template key and slot values for a state (priority: pedestrian, light, lead, lane
-    change, curve, clear road — the first cause that constrains the ego)."""
+    """The template key and slot values for a state (priority: pedestrian, light, a braking or
+    stopped lead car, lane change, a lead pulling away, curve, a steadily followed car, clear road —
+    the first cause that constrains the ego)."""
     speed = SPEED_WORDS[st.speed]
     stopped = st.speed == "stopped"
     if st.pedestrian == "crossing":
@@ -169,12 +170,12 @@ def coc_template(st: SceneState) -> tuple[str, dict[str, str]]:
         return f"lane_{kind}_{phase}", {"side": st.lane_change, "speed": speed}
     if st.lead == "pulling_away":
         return "lead_pulling_away", {}
-    if st.lead in ("closing", "following"):  # a 1.5 m/s speed difference is invisible in 0.3 s of frames
-        return "lead_following", {"speed": speed}
-    if st.curve != "none":
+    if st.curve != "none":  # steering, not a steadily driving car ahead, is what the ego attends to
         if st.in_curve:
             return "curve_in", {"side": st.curve, "speed": speed}
         return ("curve_slow" if st.curve_slow else "curve_keep"), {"side": st.curve, "speed": speed}
+    if st.lead in ("closing", "following"):  # a 1.5 m/s speed difference is invisible in 0.3 s of frames
+        return "lead_following", {"speed": speed}
     if st.pedestrian == "cleared":
         return "ped_cleared", {"side": st.pedestrian_side, "speed": speed}
     if st.pedestrian == "waiting":

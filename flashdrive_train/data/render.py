@@ -65,6 +65,7 @@ class RenderConfig:
     min_brake_lamp_px: float = 3.0
     min_line_px: float = 0.9
     min_object_px: float = 1.0
+    min_pedestrian_px: float = 3.0  # a 0.5 m pedestrian is 1 px in the wide cameras at 20 m: too thin to read
 
 
 # colours (RGB, 0-255): signal colours are saturated and used nowhere else
@@ -83,7 +84,7 @@ BRAKE_LAMP = np.array([255.0, 30.0, 30.0])
 WINDOW_SHADE = 0.45
 
 # object kinds
-KIND_PLAIN, KIND_CAR, KIND_SIGNAL = 0, 1, 2
+KIND_PLAIN, KIND_CAR, KIND_SIGNAL, KIND_PEDESTRIAN = 0, 1, 2, 3
 
 
 # ---------------------------------------------------------------------------------------------
@@ -393,8 +394,9 @@ def _draw_objects(
         return
     idx = idx[np.argsort(-depth[idx], kind="stable")]  # painter's order: far to near
     rect = np.clip(rect[idx], -2.0 * max(h, w), 3.0 * max(h, w))
-    u0, u1 = _grow(rect[:, 0], rect[:, 1], rcfg.min_object_px)
-    v0, v1 = _grow(rect[:, 2], rect[:, 3], rcfg.min_object_px)
+    min_px = np.where(obj.kind[idx] == KIND_PEDESTRIAN, rcfg.min_pedestrian_px, rcfg.min_object_px)
+    u0, u1 = _grow(rect[:, 0], rect[:, 1], min_px)
+    v0, v1 = _grow(rect[:, 2], rect[:, 3], min_px)
     # windows: the upper part of a car body, darker, so a car reads as a car
     inset = 0.12 * (u1 - u0)
     lamps, lamp_owner = _brake_lamp_rects(cam, obj, idx, ego_xy, ego_yaw, rcfg)

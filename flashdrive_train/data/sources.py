@@ -8,14 +8,18 @@ from typing import Any, Mapping, Sequence
 
 from .clip import Clip
 from .prepare import ClipSource
+from .windows import WindowSpec
 
 
 class SyntheticSource:
-    def __init__(self, num_clips: int, seed: int, world: Mapping[str, Any] | None = None):
+    """``spec``: the window shape the clips are prepared for; only frames such windows read are rendered."""
+
+    def __init__(self, num_clips: int, seed: int, world: Mapping[str, Any] | None = None, spec: WindowSpec | None = None):
         from .synthetic import SyntheticWorldConfig
 
         self.world = SyntheticWorldConfig(**dict(world or {}))
         self.seeds = {f"synth-{seed + i:06d}": seed + i for i in range(num_clips)}
+        self.spec = spec
 
     def clip_ids(self) -> list[str]:
         return list(self.seeds)
@@ -23,13 +27,13 @@ class SyntheticSource:
     def load(self, clip_id: str) -> Clip:
         from .synthetic import generate_clip
 
-        return generate_clip(self.seeds[clip_id], self.world)
+        return generate_clip(self.seeds[clip_id], self.world, self.spec)
 
     def describe(self) -> dict[str, Any]:
         from .synthetic import WORLD_VERSION
 
         return {"source": "synthetic", "version": WORLD_VERSION, "world": dataclasses.asdict(self.world),
-                "seeds": list(self.seeds.values())}  # fmt: skip
+                "seeds": list(self.seeds.values()), "rendered_for": self.spec and dataclasses.asdict(self.spec)}  # fmt: skip
 
 
 class PhysicalAIAVSource:
@@ -54,10 +58,11 @@ class PhysicalAIAVSource:
         return {"source": "physical_ai_av", "root": str(self.root), "cameras": self.cameras}
 
 
-def make_source(data_cfg: Mapping[str, Any], cameras: Sequence[str]) -> ClipSource:
+def make_source(data_cfg: Mapping[str, Any], cameras: Sequence[str], spec: WindowSpec | None = None) -> ClipSource:
+    """``spec``: the windows the clips are prepared for (the synthetic world renders only their frames)."""
     kind = data_cfg.get("source")
     if kind == "synthetic":
-        return SyntheticSource(data_cfg["num_clips"], data_cfg["seed"], data_cfg.get("world"))
+        return SyntheticSource(data_cfg["num_clips"], data_cfg["seed"], data_cfg.get("world"), spec)
     if kind == "physical_ai_av":
         root = data_cfg.get("root")
         if not root or not Path(root).exists():

@@ -32,6 +32,7 @@ from flashdrive_train.data.coc_grammar import COC_WORDS, SceneState, coc_text
 from flashdrive_train.data.render import (
     DEFAULT_CAMERAS,
     KIND_CAR,
+    KIND_PEDESTRIAN,
     KIND_PLAIN,
     KIND_SIGNAL,
     Camera,
@@ -41,10 +42,14 @@ from flashdrive_train.data.render import (
     RoadGeometry,
     render_frames,
 )
+from flashdrive_train.data.windows import WindowSpec, valid_t0_indices
 
 # Bump whenever generated clips change for the same seed and config (simulation, rendering or the
 # CoC grammar): prepared datasets fingerprint it, so a stale cache is never reused.
-WORLD_VERSION = 5  # 4: larger light discs and brake lamps; 5: CoC subtypes substitute words instead of inserting them
+WORLD_VERSION = 6  # 4: larger light discs and brake lamps; 5: CoC subtypes substitute words instead of inserting them;
+# 6: the CoC's family decisions follow visible cues (every drawn lead car is mentioned, a green light
+# "starts" the ego when its history shows it slow, curves outrank a steadily followed car, every curve
+# is mentioned, signal heads show only within the mention range, pedestrians are at least 3 px wide)
 
 __all__ = [
     "WORLD_VERSION",
@@ -131,7 +136,7 @@ class DriverConfig:
     light_visibility_m: float = 150.0
     brake_light_threshold: float = 0.6  # brake lamps on below -this (commanded)
     brake_light_anticipation: float = 1.0  # ego eases off at least this much when the lead's lamps come on
-    attention_range_m: float = 45.0  # lead cars farther than this are not reacted to by anticipation
+    attention_range_m: float = 120.0  # lead cars farther than this are not reacted to by anticipation
     lane_change_duration_s: float = 4.0
     lane_change_min_length_m: float = 45.0
     lane_change_min_speed: float = 8.0
@@ -184,12 +189,20 @@ class SyntheticWorldConfig:
     scenarios: tuple[ScenarioSpec, ...] = DEFAULT_SCENARIOS
     # CoC: distances at which a cue is mentioned and what "near" means
     light_mention_m: float = 100.0
-    lead_mention_m: float = 45.0
+    # every car drawn in the ego's lane ahead is "the car ahead" (and the ego reacts to its brake lamps
+    # as far: DriverConfig.attention_range_m): a cut at 45 m put a car the tele camera shows at 50 m in
+    # the "road curves" sentence, and its lit brake lamps in "driving steadily", distinctions 64 px
+    # cannot make
+    lead_mention_m: float = 120.0
+    queue_mention_m: float = 45.0  # a light is "queued" when the car ahead is this close, before its line
     pedestrian_mention_m: float = 70.0
     near_m: float = 20.0
+    light_start_m: float = 60.0  # a green light this close starts a slow ego
     just_changed_s: float = 0.35  # a colour change counts as "just" while the oldest frame still shows it
     curve_preview_m: tuple[float, float] = (5.0, 80.0)
-    curve_mention_curvature: float = 1 / 350
+    # below every scenario's curve curvature (highway: 1/600 and up), so a curve is mentioned whenever
+    # one lies within the preview; at 1/350 gentle highway curves fell on both sides of the cut
+    curve_mention_curvature: float = 1 / 700
     driver: DriverConfig = field(default_factory=DriverConfig)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -952,8 +965,11 @@ def _lane_change_target(
 # scene states and events
 
 
+SLOW_SPEED = 7.0  # m/s: below it the CoC says "low speed"
+
+
 def _speed_class(v: float) -> str:
-    return "stopped" if v < 0.5 else "slow" if v < 7.0 else "moderate" if v < 15.0 else "high"
+    return "stopped" if v < 0.5 else "slow" if v < SLOW_SPEED else "moderate" if v < 15.0 else "high"
 
 
 def _scene_state(
@@ -973,7 +989,7 @@ def _scene_state(
         f["light"] = ("green", "yellow", "red")[st]
         f["light_near"] = dist < cfg.near_m
         f["light_just_changed"] = raw["lsince"] < cfg.just_changed_s
-        f["queued"] = lead_here and raw["lead_gap"] < dist
+        f["queued"] = lead_here and raw["lead_gap"] < min(dist, cfg.queue_mention_m)
         # deceleration a stop needs (behind the queued car: about one car length and gap earlier)
         stop_at = (
             dist - cfg.driver.stop_margin_m - (cfg.traffic.car_size_m[0] + cfg.driver.min_gap_m) * f["queued"]
@@ -983,7 +999,10 @@ def _scene_state(
         f["light_far"] = b_req < 0.5 * cfg.driver.comfort_decel
         if st == GREEN:
             # it turned green while we were stopping for it (or we stand near it): we move off now
-            starting = (raw["lwas_stopping"] and raw["lsince"] < 3.0) or (v < 1.0 and dist < 40.0)
+            # it starts the ego when the history shows the ego slow ("low" speed) near it; "it turned
+            # green within the last 3 s" was invisible in 0.3 s of frames and split the same scene
+            # between the light's sentence and the lead car's
+            starting = v < SLOW_SPEED and dist < cfg.light_start_m
             f["light_action"] = "start" if starting else "go"
         elif raw["ldecision"] == 1:
             f["light_action"] = "wait" if v < 0.5 else "stop"
@@ -1001,7 +1020,7 @@ def _scene_state(
             f["lead"] = "pulling_away"
         elif v - lv > 1.5:
             f["lead"] = "closing"
-        elif gap < 40.0:
+        else:
             f["lead"] = "following"
     # pedestrian: the nearest crosswalk ahead with someone at it
     if "ped_cdist" in raw:
@@ -1172,10 +1191,14 @@ def _frame_objects(trace: WorldTrace, i: int, cfg: SyntheticWorldConfig) -> Fram
         size=np.concatenate([st.size, car_size, ped_size]),
         yaw=np.concatenate([st.yaw, trace.car_yaw[i], np.zeros(npd)]),
         colour=np.concatenate([st.colour, trace.car_colour, np.tile(_PEDESTRIAN, (npd, 1))]),
-        kind=np.concatenate([st.kind, np.full(ncar, KIND_CAR), np.full(npd, KIND_PLAIN)]),
+        kind=np.concatenate([st.kind, np.full(ncar, KIND_CAR), np.full(npd, KIND_PEDESTRIAN)]),
         state=np.concatenate([state, trace.car_brake[i].astype(np.int64), np.zeros(npd, dtype=np.int64)]),
     )
-    keep = np.hypot(*(obj.xy - trace.ego_xy[i]).T) < cfg.render.max_object_distance_m + 0.5 * obj.size[:, 0]
+    dist = np.hypot(*(obj.xy - trace.ego_xy[i]).T)
+    keep = dist < cfg.render.max_object_distance_m + 0.5 * obj.size[:, 0]
+    # a signal head shows only within the CoC's mention range: with heads clamped to a 4 px disc, a
+    # light at 90 m (mentioned) and one at 130 m (not) look alike, and the CoC's first words split on it
+    keep &= (obj.kind != KIND_SIGNAL) | (dist < cfg.light_mention_m)
     return FrameObjects(
         *(getattr(obj, f)[keep] for f in ("xy", "z0", "size", "yaw", "colour", "kind", "state"))
     )
@@ -1200,11 +1223,24 @@ def render_trace(
     return {c.name: f for c, f in zip(cfg.cameras, frames)}
 
 
-def generate_clip(seed: int, cfg: SyntheticWorldConfig | None = None) -> Clip:
-    """One synthetic clip: 4 cameras at 10 Hz, ego poses and a CoC per pose timestamp."""
+def generate_clip(seed: int, cfg: SyntheticWorldConfig | None = None, spec: WindowSpec | None = None) -> Clip:
+    """One synthetic clip: 4 cameras at 10 Hz, ego poses and a CoC per pose timestamp.
+
+    ``spec``: render only the frames some window of that shape reads; the others (the first poses of
+    the history and the last 6.4 s of future, about 40% of a 20 s clip) stay black.
+    """
     cfg = cfg or SyntheticWorldConfig()
     trace = simulate(seed, cfg)
-    frames = render_trace(trace, cfg)
+    if spec is None:
+        frames = render_trace(trace, cfg)
+    else:
+        t0s = valid_t0_indices(len(trace.t_us), spec)
+        steps = np.arange(max(t0s.start - spec.num_frames + 1, 0), t0s.stop) if len(t0s) else np.arange(0)
+        seen = render_trace(trace, cfg, steps)
+        frames = {}
+        for name, f in seen.items():
+            frames[name] = np.zeros((len(trace.t_us), *f.shape[1:]), dtype=f.dtype)
+            frames[name][steps] = f
     return Clip(
         clip_id=f"synth-{seed:06d}",
         frames=frames,

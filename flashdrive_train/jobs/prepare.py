@@ -10,6 +10,7 @@ from rich.table import Table
 
 from ..data.prepare import prepare
 from ..data.sources import make_source
+from ..data.windows import WindowSpec
 from .common import start, to_plain, vla_config
 
 
@@ -17,7 +18,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     start(cfg)
     model_cfg = vla_config(cfg)
     data = to_plain(cfg.data)
-    source = make_source(data, model_cfg.window.cameras)
+    source = make_source(data, model_cfg.window.cameras, WindowSpec.from_config(model_cfg.window))
     summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"],
                       num_workers=data.get("prepare_workers", 0))  # fmt: skip
     table = Table(title=f"prepared {data['prepared_dir']}")

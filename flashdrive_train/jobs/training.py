@@ -15,6 +15,7 @@ from omegaconf import DictConfig
 from ..data.datamodule import DrivingDataModule
 from ..data.prepare import prepare
 from ..data.sources import make_source
+from ..data.windows import WindowSpec
 from ..model.config import VLAConfig
 from .common import to_plain
 
@@ -24,7 +25,7 @@ log = logging.getLogger(__name__)
 def ensure_prepared(cfg: DictConfig, model_cfg: VLAConfig) -> tuple[Path, dict[str, Any]]:
     """Prepare ``cfg.data`` into ``data.prepared_dir`` unless an identical prepare already did."""
     data = to_plain(cfg.data)
-    source = make_source(data, model_cfg.window.cameras)
+    source = make_source(data, model_cfg.window.cameras, WindowSpec.from_config(model_cfg.window))
     summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"],
                       num_workers=data.get("prepare_workers", 0))  # fmt: skip
     return Path(data["prepared_dir"]), summary.to_dict()
