@@ -18,10 +18,6 @@ summary_metrics: [minade_1, minade_6, cv_ade, coc_token_accuracy]  # a sweep's s
 ckpt_path: null  # resume from a Lightning .ckpt (e.g. <run dir>/checkpoints/last.ckpt)
 
 data:
-  # 64 clips (58 for training) let stage 1 memorise its clips: train CoC CE 0.04 against 0.23
-  # held out, greedy CoC 0.8 on training windows and 0.4 on held-out ones. With 192, stage 1's
-  # 9600 windows are under half an epoch of ~20k and the held-out split has 16 clips with eval windows, not 9.
-  num_clips: 192
   # reused across runs: prepare skips the work when an identical prepare already ran here
   prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
 
@@ -30,7 +26,10 @@ trainer:
 
 sft:
   stage1_fraction: 0.5  # stage 1 = the first half of trainer.max_steps
-  future_tokens: true  # stage 1 also predicts the discrete future path, as Alpamayo's stage 1
+  # Alpamayo's stage 1 also predicts the discrete future path (128 more tokens per window). Off here:
+  # it made stage-1 steps ~40% dearer for no gain in CoC accuracy (0.547 with, 0.530 without, 2 layers),
+  # and that time buys the tiny's third layer; stage 2 trains the expert for the trajectory
+  future_tokens: false
   future_loss_weight: 1.0  # stage-1 loss = CE(CoC span) + w * CE(future path), each a per-token mean
   stage1: {lr: 3.0e-3, weight_decay: 0.01, warmup: 50}
   stage2: {lr: 2.0e-3, weight_decay: 0.0, warmup: 50}

@@ -78,8 +78,9 @@ def test_ddp_relaunch_argv(tmp_path):
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     counts = json.loads((tmp_path / "model_summary.json").read_text())
-    # the tiny stand-in is under a million parameters (~0.9M; its 4x4 merger is half of them)
-    assert 2e5 < counts["total"] < 1e6
+    # the tiny stand-in is about a million parameters (~1.05M with 3 text layers; its 4x4 merger is
+    # 0.4M of them)
+    assert 9e5 < counts["total"] < 1.2e6
 
 
 def test_cfg_passthrough():

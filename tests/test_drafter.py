@@ -32,7 +32,7 @@ def test_spread_layers_matches_dflash():
         assert spread_layers(n, k) == dflash.build_target_layer_ids(n, k)
     assert spread_layers(36, 5) == [1, 9, 17, 25, 33]  # SpecForge's Qwen3-8B config
     # a target too shallow to spread over taps all its layers (dflash's formula would give layer -1)
-    assert drafter_config_for(load_preset("tiny").vlm.text).target_layer_ids == [0, 1]
+    assert drafter_config_for(load_preset("tiny").vlm.text).target_layer_ids == [0, 1, 2]
 
 
 @pytest.mark.parametrize("block", [4, 8, 16])
