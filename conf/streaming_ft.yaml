@@ -34,7 +34,9 @@ trainer:
 streaming_ft:
   rollout: [5, 9]  # L drawn per batch from [lo, hi] (paper: 5..17); the tiny world's staleness saturates by 5
   decode: {temperature: 0.0, top_p: 0.98, max_new_tokens: 24}  # the frozen VLM's CoC at the last step
-  optimizer: {lr: 2.0e-4, weight_decay: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8}
+  # 2e-5 on the tiny base (3 layers, world v6): streaming_ft minADE_1 -0.018 m against the base
+  # expert on the same streamed windows; 2e-4 moved it +0.108 m (worse), with no streaming gap to close
+  optimizer: {lr: 2.0e-5, weight_decay: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8}
   warmup: 20  # steps of linear warm-up, then cosine to 0.1x
 
 eval:  # held-out clips streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)

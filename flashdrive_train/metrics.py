@@ -28,6 +28,19 @@ def mean_of_clip_means(values: Sequence[float], clip_ids: Sequence[str]) -> floa
     return float(np.mean([np.mean(v) for v in by_clip.values()])) if by_clip else float("nan")
 
 
+def paired_clip_difference(a: Sequence[float], b: Sequence[float], clip_ids: Sequence[str]) -> tuple[float, float]:
+    """Mean of per-clip means of ``a - b`` (paired rows: same windows, same noise) and its standard
+    error over clips (clips, not windows, are the independent units). The mean equals
+    ``mean_of_clip_means(a) - mean_of_clip_means(b)``."""
+    by_clip: dict[str, list[float]] = defaultdict(list)
+    for x, y, c in zip(a, b, clip_ids):
+        by_clip[c].append(float(x) - float(y))
+    d = np.array([np.mean(v) for v in by_clip.values()])
+    if len(d) == 0:
+        return float("nan"), float("nan")
+    return float(d.mean()), float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+
+
 def token_accuracy(pred: Sequence[Sequence[int]], ref: Sequence[Sequence[int]]) -> float:
     """Exact-token accuracy of generated against reference CoC: position-wise matches over reference
     tokens (a missing or extra token counts against it), pooled over rows."""

@@ -1,7 +1,9 @@
 import torch
 
 from flashdrive_train.jobs.sft import constant_velocity
-from flashdrive_train.metrics import ade, mean_of_clip_means, min_ade, token_accuracy
+import math
+
+from flashdrive_train.metrics import ade, mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
 
 
 def test_ade_is_xy_mean_l2():
@@ -19,6 +21,15 @@ def test_min_ade_picks_best_sample_and_reports_sample0():
 
 def test_mean_of_clip_means_weights_clips_equally():
     assert mean_of_clip_means([1.0, 1.0, 1.0, 5.0], ["a", "a", "a", "b"]) == 3.0
+
+
+def test_paired_clip_difference_is_the_clip_mean_gap_with_its_standard_error():
+    a, b = [3.0, 5.0, 2.0, 2.0, 10.0], [1.0, 1.0, 1.0, 1.0, 4.0]
+    clips = ["x", "x", "y", "y", "z"]
+    mean, se = paired_clip_difference(a, b, clips)  # per-clip gaps: x 3, y 1, z 6
+    assert math.isclose(mean, 10 / 3) and math.isclose(mean, mean_of_clip_means(a, clips) - mean_of_clip_means(b, clips))
+    assert math.isclose(se, math.sqrt(((3 - 10 / 3) ** 2 + (1 - 10 / 3) ** 2 + (6 - 10 / 3) ** 2) / 2 / 3))
+    assert math.isnan(paired_clip_difference([1.0], [0.0], ["x"])[1])  # one clip: no spread to measure
 
 
 def test_token_accuracy_is_positional():

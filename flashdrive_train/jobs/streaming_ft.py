@@ -28,7 +28,7 @@ from ..export import write_export
 from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
 from ..inference.streaming import StreamingLayout, StreamingState
-from ..metrics import mean_of_clip_means, min_ade, token_accuracy
+from ..metrics import mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
 from ..model.checkpoint import alpamayo_config, load_base
 from ..model.loading import write_safetensors_dir
 from ..model.vla import AlpamayoVLA, action_positions
@@ -167,13 +167,18 @@ def evaluate_streaming(
             f"minade_{k_samples}": mean_of_clip_means(r["mk"], clip_ids),
             "coc_token_accuracy": token_accuracy(r["coc"], refs),
         }
-    full1, stream1, ft1 = (out[s]["minade_1"] for s in SETTINGS)
-    gap = stream1 - full1
+    m1 = {s: per[s]["m1"] for s in SETTINGS}
+    gap, gap_se = paired_clip_difference(m1["streaming_base"], m1["full_base"], clip_ids)
+    gain, gain_se = paired_clip_difference(m1["streaming_base"], m1["streaming_ft"], clip_ids)
     out["summary"] = {
         "windows": len(clip_ids),
         "clips": len(set(clip_ids)),
         "streaming_gap_minade_1": gap,
-        "recovered_fraction_minade_1": (stream1 - ft1) / gap if gap > 0 else float("nan"),
+        "streaming_gap_se_minade_1": gap_se,
+        "ft_gain_minade_1": gain,  # streaming_base - streaming_ft
+        "ft_gain_se_minade_1": gain_se,
+        # a fraction of a gap within its noise is noise: reported only for a gap over 2 standard errors
+        "recovered_fraction_minade_1": gain / gap if gap > 2.0 * gap_se else float("nan"),
     }
     return out
 
@@ -191,8 +196,11 @@ def report(result: dict[str, Any], out: Path, k: int) -> None:
         table.add_row(s, *vals)
         md.append(f"| {s} | " + " | ".join(vals) + " |")
     s = result["summary"]
-    note = (f"streaming gap in minADE_1: {s['streaming_gap_minade_1']:+.3f} m; "
-            f"fine-tuning recovers {s['recovered_fraction_minade_1']:.2f} of it")  # fmt: skip
+    gap, se = s["streaming_gap_minade_1"], s["streaming_gap_se_minade_1"]
+    note = (f"streaming gap in minADE_1: {gap:+.3f} ± {se:.3f} m (paired, standard error over clips); "
+            f"fine-tuning gains {s['ft_gain_minade_1']:+.3f} ± {s['ft_gain_se_minade_1']:.3f} m, "
+            + (f"{s['recovered_fraction_minade_1']:.2f} of the gap" if gap > 2.0 * se
+               else "but the gap is within 2 standard errors: nothing to recover"))  # fmt: skip
     Console().print(table)
     Console().print(note)
     (out / "eval_table.md").write_text("\n".join(md) + f"\n\n{note}\n")

@@ -6,5 +6,5 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      streaming_ft.optimizer.lr: 1e-4,2e-4,5e-4
+      streaming_ft.optimizer.lr: 1e-5,2e-5,1e-4
       streaming_ft.rollout: "[3,5],[5,9]"
