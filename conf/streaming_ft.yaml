@@ -28,7 +28,7 @@ data:
   batch_size: 8
 
 trainer:
-  max_steps: 300
+  max_steps: 240  # from an empty cache, base build + this job stay under 10 minutes on 2 cores
   gradient_clip_val: 1.0
 
 streaming_ft:
