@@ -998,7 +998,6 @@ def _scene_state(
         f["light_brake_firm"] = b_req > cfg.driver.comfort_decel
         f["light_far"] = b_req < 0.5 * cfg.driver.comfort_decel
         if st == GREEN:
-            # it turned green while we were stopping for it (or we stand near it): we move off now
             # it starts the ego when the history shows the ego slow ("low" speed) near it; "it turned
             # green within the last 3 s" was invisible in 0.3 s of frames and split the same scene
             # between the light's sentence and the lead car's
