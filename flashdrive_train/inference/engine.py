@@ -17,7 +17,7 @@ are timed with a device synchronisation at both ends, so on a GPU they are wall-
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,9 +30,10 @@ from ..model.checkpoint import load_base
 from ..model.drafter import Drafter, load_drafter
 from ..model.kv_cache import KVCache
 from ..model.text import fuse_projections
-from ..model.vla import AlpamayoVLA, action_positions
+from ..model.vla import AlpamayoVLA
 from .adaptive import AdaptiveSteps
 from .decode import Decoded, decode_after_prefill
+from .predict import sample_trajectories
 from .speculative import SpecStats, speculative_decode, tapped
 from .streaming import StreamingLayout, StreamingState
 
@@ -209,13 +210,11 @@ class Engine:
         return dec, None
 
     def _act(self, dec: Decoded, batch, noise: Tensor) -> Tensor:
-        m = self.model
-        pos = action_positions(dec.cache.positions, dec.traj_future_start, m.n_waypoints)
-        xyz = []
-        for k in range(noise.shape[0]):
-            # only the first trajectory is timed: the paper's "latency with 1 trajectory"
-            with self._stage("action") if k == 0 else nullcontext():
-                actions = m.sample_actions(dec.cache, pos, dec.visible, num_steps=self.num_steps,
-                                           noise=noise[k : k + 1].to(self.device), reuse=self.reuse)  # fmt: skip
-                xyz.append(m.action_space.action_to_traj(actions, batch.hist_xyz, batch.hist_rot)[0][0])
-        return torch.stack(xyz)
+        noise = noise[None].to(self.device)  # [1, K, 64, 2]: the clip is a batch of one
+
+        def draw(nz: Tensor) -> Tensor:
+            return sample_trajectories(self.model, dec, batch.hist_xyz, batch.hist_rot, nz, self.num_steps, self.reuse)[0]
+
+        with self._stage("action"):  # only the first trajectory is timed: the paper's "latency with 1 trajectory"
+            first = draw(noise[:, :1])
+        return torch.cat([first, draw(noise[:, 1:])]) if noise.shape[1] > 1 else first

@@ -23,6 +23,7 @@ from rich.table import Table
 from ..data.batch import BatchBuilder
 from ..inference.adaptive import AdaptiveSteps, propose_reuse, velocity_stats
 from ..inference.decode import decode_coc
+from ..inference.predict import sample_trajectories
 from ..metrics import ade
 from ..model.checkpoint import load_base
 from ..model.vla import action_positions
@@ -54,8 +55,8 @@ def measure(model, builder: BatchBuilder, windows, num_steps: int, num_samples: 
             full.append(model.action_space.action_to_traj(a, batch.hist_xyz, batch.hist_rot)[0])
             for name, reuse in (schedules or {}).items():
                 flags = AdaptiveSteps(num_steps, tuple(reuse)).schedule()
-                a = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise, reuse=flags)
-                sched_xyz[name].append(model.action_space.action_to_traj(a, batch.hist_xyz, batch.hist_rot)[0])
+                xyz = sample_trajectories(model, dec, batch.hist_xyz, batch.hist_rot, noise[:, None], num_steps, flags)
+                sched_xyz[name].append(xyz[:, 0])
     return torch.cat(vel), torch.cat(full), {k: torch.cat(v) for k, v in sched_xyz.items()}
 
 
