@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tokenizers import Tokenizer
 
-from flashdrive_train.data.batch import BatchBuilder
+from flashdrive_train.data.batch import IGNORE, BatchBuilder
 from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.data.samplers import eval_windows
 from flashdrive_train.inference.predict import predict
@@ -28,12 +28,17 @@ from flashdrive_train.metrics import token_accuracy
 from flashdrive_train.model import load_vla
 
 
-def coc_ce(model, builder, windows) -> float:
+def coc_ce(model, builder, windows) -> tuple[float, float]:
+    """Teacher-forced CoC cross-entropy and next-token argmax accuracy over the CoC span."""
     batch = builder(windows)
     with torch.no_grad():
         logits = model.vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw,
                            attention_mask=batch.attention_mask).logits  # fmt: skip
-    return float(assistant_ce(logits, batch)[0])
+    labels = batch.labels[:, 1:]
+    pos = torch.arange(1, batch.labels.shape[1])[None]
+    coc = (labels != IGNORE) & (pos <= batch.traj_future_start[:, None])
+    hit = (logits[:, :-1].argmax(-1) == labels)[coc].float().mean()
+    return float(assistant_ce(logits, batch)[0]), float(hit)
 
 
 def main() -> None:
@@ -53,10 +58,14 @@ def main() -> None:
 
     sample = windows[:48]
     perm = np.random.default_rng(0).permutation(len(sample))
-    print("teacher-forced CoC cross-entropy (nats/token):")
-    print(f"  real frames     {coc_ce(model, builder, sample):.3f}")
-    print(f"  black frames    {coc_ce(model, builder, [dataclasses.replace(w, frames=np.zeros_like(w.frames)) for w in sample]):.3f}")
-    print(f"  shuffled frames {coc_ce(model, builder, [dataclasses.replace(w, frames=sample[j].frames) for w, j in zip(sample, perm)]):.3f}")
+    print("teacher-forced CoC cross-entropy (nats/token) and next-token argmax accuracy:")
+    for name, ws in (
+        ("real frames    ", sample),
+        ("black frames   ", [dataclasses.replace(w, frames=np.zeros_like(w.frames)) for w in sample]),
+        ("shuffled frames", [dataclasses.replace(w, frames=sample[j].frames) for w, j in zip(sample, perm)]),
+    ):
+        ce, acc = coc_ce(model, builder, ws)
+        print(f"  {name} {ce:.3f}  acc {acc:.3f}")
 
     by_template: dict[str, list[float]] = defaultdict(list)
     for i in range(0, len(windows), 16):
@@ -64,7 +73,8 @@ def main() -> None:
         for gen, ref in zip(p.coc, p.reference_coc):
             by_template[" ".join(tok.decode(ref).split()[:5])].append(token_accuracy([gen], [ref]))
     total = sum(map(len, by_template.values()))
-    print(f"greedy CoC accuracy by template ({total} held-out windows):")
+    overall = np.mean([a for accs in by_template.values() for a in accs])
+    print(f"greedy CoC accuracy by template ({total} {args.split} windows; all: {overall:.3f}):")
     for key, accs in sorted(by_template.items(), key=lambda kv: -len(kv[1])):
         print(f"  {len(accs) / total:5.2f} of windows  acc {np.mean(accs):.2f}  {key} …")
 

@@ -46,10 +46,12 @@ from flashdrive_train.data.windows import WindowSpec, valid_t0_indices
 
 # Bump whenever generated clips change for the same seed and config (simulation, rendering or the
 # CoC grammar): prepared datasets fingerprint it, so a stale cache is never reused.
-WORLD_VERSION = 6  # 4: larger light discs and brake lamps; 5: CoC subtypes substitute words instead of inserting them;
+WORLD_VERSION = 7  # 4: larger light discs and brake lamps; 5: CoC subtypes substitute words instead of inserting them;
 # 6: the CoC's family decisions follow visible cues (every drawn lead car is mentioned, a green light
 # "starts" the ego when its history shows it slow, curves outrank a steadily followed car, every curve
-# is mentioned, signal heads show only within the mention range, pedestrians are at least 3 px wide)
+# is mentioned, signal heads show only within the mention range, pedestrians are at least 3 px wide);
+# 7: only cars in the ego's lane brake at random (lit lamps in other lanes were read as "the car ahead is
+# braking"), a green light is "queued" behind any car within 45 m, highway curves 1/400..1/200
 
 __all__ = [
     "WORLD_VERSION",
@@ -108,7 +110,7 @@ DEFAULT_SCENARIOS: tuple[ScenarioSpec, ...] = (
     ScenarioSpec(
         name="highway", weight=0.20, speed_limit=(20.0, 24.0), num_lanes=3, light_spacing=None,
         crossing_spacing=None, crosswalk_at_light_prob=0.0, traffic_gap=(30.0, 100.0),
-        straight_length=(60.0, 220.0), curve_length=(80.0, 200.0), curve_curvature=(1 / 600, 1 / 250),
+        straight_length=(60.0, 220.0), curve_length=(80.0, 200.0), curve_curvature=(1 / 400, 1 / 200),
         props="trees",
     ),
 )  # fmt: skip
@@ -160,6 +162,10 @@ class TrafficConfig:
     pull_away_prob: float = 0.25
     pull_away_accel: tuple[float, float] = (1.5, 2.8)
     pull_away_factor: tuple[float, float] = (1.15, 1.4)
+    # random speed events for cars outside the ego's starting lane too; off: they cruise (and brake only
+    # for their own leads), because a lit lamp one lane over is 1-2 px from the lead's in a 64 px frame
+    # and the model read it as "the car ahead is braking"
+    other_lane_events: bool = False
     slow_factor: tuple[float, float] = (0.6, 0.85)  # the remaining events: a gentle slow-down
     slow_decel: tuple[float, float] = (0.8, 1.8)
     # short signal cycles, so a 20 s clip sees several changes
@@ -200,7 +206,7 @@ class SyntheticWorldConfig:
     light_start_m: float = 60.0  # a green light this close starts a slow ego
     just_changed_s: float = 0.35  # a colour change counts as "just" while the oldest frame still shows it
     curve_preview_m: tuple[float, float] = (5.0, 80.0)
-    # below every scenario's curve curvature (highway: 1/600 and up), so a curve is mentioned whenever
+    # below every scenario's curve curvature (highway: 1/400 and up), so a curve is mentioned whenever
     # one lies within the preview; at 1/350 gentle highway curves fell on both sides of the cut
     curve_mention_curvature: float = 1 / 700
     driver: DriverConfig = field(default_factory=DriverConfig)
@@ -611,9 +617,10 @@ def _build_world(rng: np.random.Generator, cfg: SyntheticWorldConfig, n_steps: i
     v_des, b_free, a_free = np.empty((n_steps, n)), np.empty((n_steps, n)), np.empty((n_steps, n))
     v_des[:, 0], b_free[:, 0], a_free[:, 0] = limit, dcfg.comfort_decel, dcfg.max_free_accel
     for j in range(1, n):
-        v_des[:, j], b_free[:, j], a_free[:, j] = _make_schedule(
-            rng, n_steps, dt, cruise[j], tcfg, dcfg, v_cap
-        )
+        if lane_of[j] == ego_lane or tcfg.other_lane_events:
+            v_des[:, j], b_free[:, j], a_free[:, j] = _make_schedule(rng, n_steps, dt, cruise[j], tcfg, dcfg, v_cap)
+        else:
+            v_des[:, j], b_free[:, j], a_free[:, j] = cruise[j], dcfg.comfort_decel, dcfg.max_free_accel
     colour = _CAR_PALETTE[rng.integers(len(_CAR_PALETTE), size=n)]
     static = _static_objects(rng, road, sc, lights)
     return _World(
@@ -989,7 +996,8 @@ def _scene_state(
         f["light"] = ("green", "yellow", "red")[st]
         f["light_near"] = dist < cfg.near_m
         f["light_just_changed"] = raw["lsince"] < cfg.just_changed_s
-        f["queued"] = lead_here and raw["lead_gap"] < min(dist, cfg.queue_mention_m)
+        # behind its line for a stop; for a green any close car ahead: past the line or not looks the same
+        f["queued"] = lead_here and raw["lead_gap"] < (cfg.queue_mention_m if st == GREEN else min(dist, cfg.queue_mention_m))
         # deceleration a stop needs (behind the queued car: about one car length and gap earlier)
         stop_at = (
             dist - cfg.driver.stop_margin_m - (cfg.traffic.car_size_m[0] + cfg.driver.min_gap_m) * f["queued"]
