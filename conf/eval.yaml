@@ -34,6 +34,10 @@ eval:
   max_clips: 4
   steps: 20  # consecutive windows per clip
   warmup: 4  # steps per clip run but not scored
+  # whole clips (the first ones) each row runs unscored before scoring: torch.compile recompiles for a
+  # path first taken late in a clip; on the tiny speculative row one such 3 s step (clip 0, step 12)
+  # was 80% of its mean decode time and read as a 0.1-0.6x "speed-up"
+  warmup_clips: 1
   num_samples: 6
   max_new_tokens: 24  # the longest tiny-world CoC is 20 words (Alpamayo: 128)
 

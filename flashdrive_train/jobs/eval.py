@@ -2,8 +2,10 @@
 
 Every row runs the same clips step by step through the engine (batch 1, as a car would), with the
 same flow-matching noise per (clip, step), so rows differ only by their switches. The first
-``eval.warmup`` steps of every clip are run but not scored (compilation and the first full prefill
-happen there). Latency is per stage, mean over scored steps, of the first trajectory only (the
+``eval.warmup`` steps of every clip are run but not scored (the first full prefill happens there),
+and each row first runs ``eval.warmup_clips`` whole clips unscored, so that compilation happens
+there too: a path first taken late in a clip (a longer CoC, a fully accepted draft block) would
+otherwise recompile inside a scored step. Latency is per stage, mean over scored steps, of the first trajectory only (the
 paper's "latency with 1 trajectory"); the other samples are drawn untimed for minADE_6. Rows with
 ``streaming`` use the ``streaming_ft`` expert, as in the paper. On CPU the table reports latency as
 speedups against the baseline row of the same run; milliseconds only on a GPU.
@@ -40,8 +42,12 @@ def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
     )  # fmt: skip
 
 
-def score_row(engine: Engine, clips, noise: torch.Tensor, warmup: int) -> dict[str, Any]:
+def score_row(engine: Engine, clips, noise: torch.Tensor, warmup: int, warmup_clips: int = 0) -> dict[str, Any]:
     builder, switches = engine.builder, engine.switches
+    for c, windows in enumerate(clips[:warmup_clips]):  # run, not scored: compiles every path they take
+        engine.reset()
+        for k, w in enumerate(windows):
+            engine.step(w, noise[c, k])
     lat = {s: [] for s in STAGES}
     tokens, m1, mk, coc, refs, ids, accepted = 0, [], [], [], [], [], []
     for c, windows in enumerate(clips):
@@ -159,7 +165,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         log.info("eval: row %s (%s)", name, sw.label())
         engine = Engine.load(base_dir, sw, ecfg, streaming_ft=ft_dir if sw.streaming else None,
                              drafter=drafter_dir if sw.speculative else None, device=device)  # fmt: skip
-        rows[name] = score_row(engine, clips, noise, ev["warmup"])
+        rows[name] = score_row(engine, clips, noise, ev["warmup"], ev["warmup_clips"])
     add_speedups(rows, next(iter(rows)))
     result = {
         "rows": rows,
