@@ -12,6 +12,7 @@ from flashdrive_train.data.synthetic import (
     RED,
     YELLOW,
     SyntheticWorldConfig,
+    _build_world,
     coc_at,
     generate_clip,
     render_trace,
@@ -299,3 +300,38 @@ def test_world_is_not_too_easy(traces):
     assert ade.mean() > 3.0 and np.mean(ade > 5.0) > 0.3
     assert np.mean(eventful) > 0.6
     assert np.mean(newest) > 0.02  # the newest frame alone carries a change often enough
+
+
+def test_only_the_ego_lanes_cars_brake_at_random():
+    """World v7: cars outside the ego's starting lane keep their cruise speed (their lit lamps, a pixel
+    from the lead's, read as "the car ahead is braking"); the ego lane's cars keep their random events,
+    and the switch brings the others' back."""
+    dt = 1.0 / CFG.hz
+    varied = {False: 0, True: 0}
+    for seed in range(8):
+        for events in (False, True):
+            cfg = SyntheticWorldConfig(traffic={"other_lane_events": events})
+            w = _build_world(np.random.default_rng(seed), cfg, 200, dt)
+            other = np.flatnonzero(w.car_lane[1:] != w.car_lane[0]) + 1
+            changes = (np.ptp(w.v_des[:, other], axis=0) > 0) | (np.ptp(w.b_free[:, other], axis=0) > 0)
+            if not events:
+                assert not changes.any(), f"seed {seed}: a car outside the ego's lane changed its schedule"
+            varied[events] += int(changes.sum())
+            same = np.flatnonzero(w.car_lane[1:] == w.car_lane[0]) + 1
+            if len(same):
+                assert (np.ptp(w.v_des[:, same], axis=0) > 0).any(), f"seed {seed}: the ego lane's cars never vary"
+    assert varied[True] > 0
+
+
+def test_a_green_light_is_queued_behind_any_close_car(traces):
+    """World v7: at a mentioned green light, a lead car within the queue range makes it "queued" whether
+    or not the car is past the stop line (64 px frames cannot show which), and only then."""
+    seen = 0
+    for tr in traces:
+        for i, st in enumerate(tr.states):
+            if st.light != "green":
+                continue
+            close = st.lead != "none" and tr.lead_gap[i] < CFG.queue_mention_m
+            assert st.queued == close, f"seed {tr.seed} step {i}: queued={st.queued}, lead gap {tr.lead_gap[i]:.1f} m"
+            seen += close and tr.lead_gap[i] > tr.light_dist[i]  # the car is past the line
+    assert seen > 0  # the case the rule is for occurs

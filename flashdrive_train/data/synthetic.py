@@ -162,12 +162,12 @@ class TrafficConfig:
     pull_away_prob: float = 0.25
     pull_away_accel: tuple[float, float] = (1.5, 2.8)
     pull_away_factor: tuple[float, float] = (1.15, 1.4)
+    slow_factor: tuple[float, float] = (0.6, 0.85)  # the remaining events: a gentle slow-down
+    slow_decel: tuple[float, float] = (0.8, 1.8)
     # random speed events for cars outside the ego's starting lane too; off: they cruise (and brake only
     # for their own leads), because a lit lamp one lane over is 1-2 px from the lead's in a 64 px frame
     # and the model read it as "the car ahead is braking"
     other_lane_events: bool = False
-    slow_factor: tuple[float, float] = (0.6, 0.85)  # the remaining events: a gentle slow-down
-    slow_decel: tuple[float, float] = (0.8, 1.8)
     # short signal cycles, so a 20 s clip sees several changes
     green_s: tuple[float, float] = (4.0, 9.0)
     yellow_s: float = 2.5
