@@ -36,8 +36,8 @@ streaming_ft:
   decode: {temperature: 0.0, top_p: 0.98, max_new_tokens: 24}  # the frozen VLM's CoC at the last step
   # 2e-5 on the tiny base (3 layers, world v6): streaming_ft minADE_1 -0.018 m against the base
   # expert on the same streamed windows; 2e-4 moved it +0.108 m (worse), with no streaming gap to close.
-  # World v7 (gap ~+0.1 m): 2e-5 gains -0.001 +- 0.128 m (12 clips x 10), 1e-4 -0.010 +- 0.204 m and
-  # 2e-5 x 1000 steps -0.036 +- 0.170 m (16 clips x 20): within noise either way
+  # World v7, 160 clips no job trained on: no streaming gap (-0.034 +- 0.028 m), and 2e-5 x 240 steps
+  # gains +0.138 +- 0.029 m minADE_1 over the base expert on the streaming cache
   optimizer: {lr: 2.0e-5, weight_decay: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8}
   warmup: 20  # steps of linear warm-up, then cosine to 0.1x
 
