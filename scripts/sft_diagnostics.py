@@ -19,11 +19,11 @@ import numpy as np
 import torch
 from tokenizers import Tokenizer
 
-from flashdrive_train.data.batch import IGNORE, BatchBuilder
+from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.data.samplers import eval_windows
 from flashdrive_train.inference.predict import predict
-from flashdrive_train.jobs.sft import assistant_ce
+from flashdrive_train.jobs.sft import assistant_ce, assistant_targets
 from flashdrive_train.metrics import token_accuracy
 from flashdrive_train.model import load_vla
 
@@ -34,9 +34,7 @@ def coc_ce(model, builder, windows) -> tuple[float, float]:
     with torch.no_grad():
         logits = model.vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw,
                            attention_mask=batch.attention_mask).logits  # fmt: skip
-    labels = batch.labels[:, 1:]
-    pos = torch.arange(1, batch.labels.shape[1])[None]
-    coc = (labels != IGNORE) & (pos <= batch.traj_future_start[:, None])
+    labels, coc, _ = assistant_targets(batch)
     hit = (logits[:, :-1].argmax(-1) == labels)[coc].float().mean()
     return float(assistant_ce(logits, batch)[0]), float(hit)
 

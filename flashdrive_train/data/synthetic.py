@@ -997,7 +997,8 @@ def _scene_state(
         f["light_near"] = dist < cfg.near_m
         f["light_just_changed"] = raw["lsince"] < cfg.just_changed_s
         # behind its line for a stop; for a green any close car ahead: past the line or not looks the same
-        f["queued"] = lead_here and raw["lead_gap"] < (cfg.queue_mention_m if st == GREEN else min(dist, cfg.queue_mention_m))
+        queue_m = cfg.queue_mention_m if st == GREEN else min(dist, cfg.queue_mention_m)
+        f["queued"] = lead_here and raw["lead_gap"] < queue_m
         # deceleration a stop needs (behind the queued car: about one car length and gap earlier)
         stop_at = (
             dist - cfg.driver.stop_margin_m - (cfg.traffic.car_size_m[0] + cfg.driver.min_gap_m) * f["queued"]

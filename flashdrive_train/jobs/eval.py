@@ -5,10 +5,10 @@ same flow-matching noise per (clip, step), so rows differ only by their switches
 ``eval.warmup`` steps of every clip are run but not scored (the first full prefill happens there),
 and each row first runs ``eval.warmup_clips`` whole clips unscored, so that compilation happens
 there too: a path first taken late in a clip (a longer CoC, a fully accepted draft block) would
-otherwise recompile inside a scored step. Latency is per stage, mean over scored steps, of the first trajectory only (the
-paper's "latency with 1 trajectory"); the other samples are drawn untimed for minADE_6. Rows with
-``streaming`` use the ``streaming_ft`` expert, as in the paper. On CPU the table reports latency as
-speedups against the baseline row of the same run; milliseconds only on a GPU.
+otherwise recompile inside a scored step. Latency is per stage, mean over scored steps, of the first
+trajectory only (the paper's "latency with 1 trajectory"); the other samples are drawn untimed for
+minADE_6. Rows with ``streaming`` use the ``streaming_ft`` expert, as in the paper. On CPU the table
+reports latency as speedups against the baseline row of the same run; milliseconds only on a GPU.
 """
 
 from __future__ import annotations

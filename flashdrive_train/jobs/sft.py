@@ -59,15 +59,21 @@ def vlm_cache(model: AlpamayoVLA, batch: VLABatch) -> tuple[KVCache, torch.Tenso
     return cache, pos, batch.prefix_visible[:, :T]
 
 
+def assistant_targets(batch: VLABatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Next-token labels [B, T-1] (for logits[:, :-1]) and the masks of the CoC span (through
+    <|traj_future_start|>) and of the discrete future path after it."""
+    labels = batch.labels[:, 1:]
+    pos = torch.arange(1, batch.labels.shape[1], device=labels.device)[None]
+    supervised = labels != IGNORE
+    coc = supervised & (pos <= batch.traj_future_start[:, None])
+    return labels, coc, supervised & ~coc
+
+
 def assistant_ce(logits: torch.Tensor, batch: VLABatch) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Next-token cross-entropy over the CoC span (through <|traj_future_start|>) and, when present,
     over the discrete future path after it."""
-    labels = batch.labels[:, 1:]
-    pos = torch.arange(1, batch.labels.shape[1], device=labels.device)[None]
+    labels, coc, fut = assistant_targets(batch)
     per_tok = F.cross_entropy(logits[:, :-1].transpose(1, 2).float(), labels, ignore_index=IGNORE, reduction="none")
-    supervised = labels != IGNORE
-    coc = supervised & (pos <= batch.traj_future_start[:, None])
-    fut = supervised & ~coc
     ce_coc = per_tok[coc].mean()
     return ce_coc, (per_tok[fut].mean() if bool(fut.any()) else None)
 
