@@ -68,9 +68,9 @@ def _task(cfg: Any) -> Any:
     metric = cfg.get("optimized_metric")  # a dotted path into the result, for Optuna-style sweepers
     if not (metric and isinstance(result, dict)):
         return result
-    from .sweep import _get
+    from .report import value_at
 
-    return _get(result, metric)
+    return value_at(result, metric)
 
 
 def _hydra_argv(job: str, overrides: list[str]) -> list[str]:

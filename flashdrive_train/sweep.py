@@ -16,15 +16,9 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from .report import RESULT, Table, value_at, write_json
+
 log = logging.getLogger(__name__)
-
-
-def _get(d: Any, path: str) -> Any:
-    for part in path.split("."):
-        if not isinstance(d, dict) or part not in d:
-            return None
-        d = d[part]
-    return d
 
 
 def _fmt(v: Any) -> str:
@@ -40,10 +34,10 @@ def summarize(sweep_dir: Path, metrics: list[str]) -> dict[str, Any]:
     rows, swept = [], []
     for job in jobs:
         overrides = dict(o.split("=", 1) for o in OmegaConf.load(job / ".hydra" / "overrides.yaml") if "=" in o)
-        result_path = job / "result.json"
+        result_path = job / RESULT
         result = json.loads(result_path.read_text()) if result_path.is_file() else None
         rows.append({"job": job.name, "overrides": overrides,
-                     "metrics": {m: _get(result, m) for m in metrics} if result else None})  # fmt: skip
+                     "metrics": {m: value_at(result, m) for m in metrics} if result else None})  # fmt: skip
         swept += [k for k in overrides if k not in swept]
     # a key is "swept" if its value differs between jobs; the rest is the sweep's common setting
     swept = [k for k in swept if len({r["overrides"].get(k) for r in rows}) > 1] or swept
@@ -52,12 +46,12 @@ def summarize(sweep_dir: Path, metrics: list[str]) -> dict[str, Any]:
 
 def markdown(summary: dict[str, Any]) -> str:
     cols = ["job", *summary["swept"], *summary["metrics"]]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    table = Table("sweep summary", cols, left=len(cols))
     for r in summary["rows"]:
         cells = [r["job"], *(r["overrides"].get(k, "-") for k in summary["swept"])]
         cells += [_fmt(r["metrics"][m]) for m in summary["metrics"]] if r["metrics"] else ["failed"] * len(summary["metrics"])
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        table.add_row(*cells)
+    return table.markdown() + "\n"
 
 
 class SweepSummary(Callback):
@@ -69,5 +63,5 @@ class SweepSummary(Callback):
         summary = summarize(sweep_dir, metrics)
         md = markdown(summary)
         (sweep_dir / "summary.md").write_text(md)
-        (sweep_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        write_json(sweep_dir / "summary.json", summary)
         print(f"\nsweep summary ({sweep_dir / 'summary.md'}):\n{md}", flush=True)

@@ -1,8 +1,8 @@
-import torch
-
-from flashdrive_train.jobs.sft import constant_velocity
 import math
 
+import torch
+
+from flashdrive_train.inference.baselines import constant_velocity
 from flashdrive_train.metrics import ade, mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
 
 

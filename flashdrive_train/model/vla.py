@@ -26,6 +26,10 @@ from .text import TextModel
 from .tokens import TokenIds
 from .vlm import VLM
 
+# the action head: the expert and its in/out projections, what reads the VLM's KV cache; the parts the
+# expert-only stages train and export (sft's stage 2, streaming_ft), by their Alpamayo names
+EXPERT_PARTS = ("expert", "action_in_proj", "action_out_proj")
+
 
 def action_positions(prefix_positions: torch.Tensor, traj_future_start: torch.Tensor, n: int) -> torch.Tensor:
     """Positions of n action tokens: ``<|traj_future_start|>``'s (text) position + 1 + arange(n).
