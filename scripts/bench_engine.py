@@ -28,6 +28,7 @@ from bench_streaming import clip_windows
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
+from flashdrive_train.inference.scoring import add_speedups, score_row
 from flashdrive_train.jobs import sft
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.presets import load_preset
@@ -80,28 +81,8 @@ def run_row(args, switches: Switches, clips, noise) -> dict:
         del plain
     engine = make_engine(args, switches, cfg)
     cot_end = engine.model.token_ids["cot_end"]
-    lat = {s: [] for s in STAGES}
-    tokens, accepted = 0, []
-    for c, clip in enumerate(clips):
-        engine.reset()
-        for k, w in enumerate(clip):
-            if refs is not None:
-                engine.drafter.follow(refs[c][k], cot_end)
-            out = engine.step(w, noise[c, k])
-            if k < args.warmup:
-                continue
-            for s in STAGES:
-                lat[s].append(out.latency[s])
-            tokens += out.decoded_tokens
-            if out.spec is not None:
-                accepted += out.spec.accepted
-    med = {s: statistics.median(v) for s, v in lat.items()}
-    med["total"] = sum(med[s] for s in STAGES)
-    return {
-        "latency_s": med,
-        "decode_tokens_per_s": tokens / sum(lat["decode"]),
-        "tau": sum(a + 1 for a in accepted) / len(accepted) if accepted else None,
-    }
+    follow = (lambda c, k: engine.drafter.follow(refs[c][k], cot_end)) if refs is not None else None
+    return score_row(engine, clips, noise, args.warmup, latency=statistics.median, before_step=follow)
 
 
 def main() -> None:
@@ -137,7 +118,7 @@ def main() -> None:
         r = results[name]
         print(f"{name:>15}: " + "  ".join(f"{s} {r['latency_s'][s] * 1e3:8.1f} ms" for s in [*STAGES, "total"])
               + (f"  tau {r['tau']:.2f}" if r["tau"] else ""), flush=True)  # fmt: skip
-    base = results[names[0]]["latency_s"]
+    add_speedups(results, names[0])
     print(f"\n{args.model} on {args.device} ({'ms, ' if gpu else ''}speedup vs '{names[0]}'; median of "
           f"{args.clips * (args.steps - args.warmup)} steps after {args.warmup} warm-up steps per clip, 1 trajectory)")  # fmt: skip
     header = f"{'row':>15} " + " ".join(f"{s:>16}" for s in [*STAGES, "total"]) + f" {'tok/s':>8} {'tau':>5}"
@@ -145,9 +126,9 @@ def main() -> None:
     for name, r in results.items():
         cells = []
         for s in [*STAGES, "total"]:
-            x = base[s] / r["latency_s"][s]
+            x = r["speedup"][s]
             cells.append(f"{r['latency_s'][s] * 1e3:7.1f} ms {x:5.2f}x" if gpu else f"{x:15.2f}x")
-        tps = r["decode_tokens_per_s"] / results[names[0]]["decode_tokens_per_s"]
+        tps = r["speedup"]["decode_tokens_per_s"]
         print(f"{name:>15} " + " ".join(f"{c:>16}" for c in cells) + f" {tps:7.2f}x {r['tau'] or 0:5.2f}")
     if args.json:
         with open(args.json, "w") as f:

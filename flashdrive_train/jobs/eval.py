@@ -20,13 +20,12 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig
-from rich.console import Console
-from rich.table import Table
 
 from ..inference.adaptive import AdaptiveSteps
 from ..inference.engine import STAGES, Engine, EngineConfig, Switches
-from ..metrics import mean_of_clip_means, min_ade, token_accuracy
+from ..inference.scoring import add_speedups, score_row
 from ..model.checkpoint import vla_config_from_alpamayo
+from ..report import RESULT, Table, save_figure, show, subplots, write_json, write_markdown
 from .base import resolve_base, resolve_job_export
 from .common import start, to_plain
 from .training import build_datamodule, ensure_prepared
@@ -42,53 +41,6 @@ def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
     )  # fmt: skip
 
 
-def score_row(engine: Engine, clips, noise: torch.Tensor, warmup: int, warmup_clips: int = 0) -> dict[str, Any]:
-    builder, switches = engine.builder, engine.switches
-    for c, windows in enumerate(clips[:warmup_clips]):  # run, not scored: compiles every path they take
-        engine.reset()
-        for k, w in enumerate(windows):
-            engine.step(w, noise[c, k])
-    lat = {s: [] for s in STAGES}
-    tokens, m1, mk, coc, refs, ids, accepted = 0, [], [], [], [], [], []
-    for c, windows in enumerate(clips):
-        engine.reset()
-        for k, w in enumerate(windows):
-            out = engine.step(w, noise[c, k])
-            if k < warmup:
-                continue
-            for s in STAGES:
-                lat[s].append(out.latency[s])
-            tokens += out.decoded_tokens
-            best, first = min_ade(out.xyz[None], torch.from_numpy(w.fut_xyz)[None].to(out.xyz))
-            m1.append(float(first[0]))
-            mk.append(float(best[0]))
-            coc.append(out.coc)
-            refs.append(builder.coc_ids(w.coc))
-            ids.append(w.clip_id)
-            if out.spec is not None:
-                accepted += out.spec.accepted
-    mean = {s: sum(v) / len(v) for s, v in lat.items()}
-    mean["total"] = sum(mean[s] for s in STAGES)
-    k = noise.shape[2]
-    return {
-        "switches": {s: getattr(switches, s) for s in Switches.__dataclass_fields__},
-        "latency_s": mean,
-        "decode_tokens_per_s": tokens / sum(lat["decode"]),
-        "minade_1": mean_of_clip_means(m1, ids),
-        f"minade_{k}": mean_of_clip_means(mk, ids),
-        "coc_token_accuracy": token_accuracy(coc, refs),
-        "tau": sum(a + 1 for a in accepted) / len(accepted) if accepted else None,
-        "windows": len(ids),
-    }
-
-
-def add_speedups(rows: dict[str, dict[str, Any]], baseline: str) -> None:
-    ref = rows[baseline]["latency_s"]
-    for r in rows.values():
-        r["speedup"] = {s: ref[s] / r["latency_s"][s] for s in ref}
-        r["speedup"]["decode_tokens_per_s"] = r["decode_tokens_per_s"] / rows[baseline]["decode_tokens_per_s"]
-
-
 def report(result: dict[str, Any], out: Path) -> None:
     rows, meta = result["rows"], result["meta"]
     gpu, k = meta["device"].startswith("cuda"), meta["num_samples"]
@@ -102,33 +54,23 @@ def report(result: dict[str, Any], out: Path) -> None:
     unit = "ms (speedup)" if gpu else "speedup vs baseline"
     title = (f"eval: {meta['windows']} held-out windows of {meta['clips']} clips, latency {unit} per stage "
              f"(1 trajectory, {meta['warmup']} warm-up steps per clip excluded); minADE: mean of per-clip means")  # fmt: skip
-    table = Table(title=title)
-    table.add_column("row")
-    for c in cols:
-        table.add_column(c, justify="right")
-    md = [f"{title}\n", "| row | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    table = Table(title, ["row", *cols])
     for name, r in rows.items():
         tps = f"{r['decode_tokens_per_s']:.0f}" if gpu else f"{r['speedup']['decode_tokens_per_s']:.2f}x"
         vals = [lat(r, s) for s in stages] + [tps, f"{r['minade_1']:.3f}", f"{r[f'minade_{k}']:.3f}",
                                                f"{r['coc_token_accuracy']:.3f}", "-" if r["tau"] is None else f"{r['tau']:.2f}"]  # fmt: skip
         table.add_row(name, *vals)
-        md.append(f"| {name} | " + " | ".join(vals) + " |")
-    Console(width=max(Console().width, 150)).print(table)  # a narrow terminal would truncate the figures
-    (out / "eval_table.md").write_text("\n".join(md) + "\n")
-    (out / "eval_table.json").write_text(json.dumps(result, indent=2))
+    show(table, min_width=150)  # a narrow terminal would truncate the figures
+    write_markdown(out / "eval_table.md", title, table.markdown())
+    write_json(out / "eval_table.json", result)
     latency_chart(rows, gpu, out / "latency.png")
 
 
 def latency_chart(rows: dict[str, dict[str, Any]], gpu: bool, path: Path) -> None:
     """Stacked per-stage latency per row: milliseconds on a GPU, fractions of the baseline total on CPU."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = list(rows)
     base_total = rows[names[0]]["latency_s"]["total"]
-    fig, ax = plt.subplots(figsize=(8, 0.5 * len(names) + 1.5))
+    fig, ax = subplots(figsize=(8, 0.5 * len(names) + 1.5))
     left = [0.0] * len(names)
     for s in STAGES:
         vals = [rows[n]["latency_s"][s] * (1e3 if gpu else 1 / base_total) for n in names]
@@ -137,9 +79,7 @@ def latency_chart(rows: dict[str, dict[str, Any]], gpu: bool, path: Path) -> Non
     ax.invert_yaxis()
     ax.set_xlabel("latency per step (ms)" if gpu else f"latency per step, fraction of '{names[0]}' total (CPU)")
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
@@ -179,5 +119,5 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         },  # fmt: skip
     }
     report(result, out)
-    (out / "result.json").write_text(json.dumps(result, indent=2))
+    write_json(out / RESULT, result)
     return result

@@ -10,15 +10,12 @@ trajectory from the same noise, with the expert calls it saves.
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import DictConfig
-from rich.console import Console
-from rich.table import Table
 
 from ..data.batch import BatchBuilder
 from ..inference.adaptive import AdaptiveSteps, propose_reuse, velocity_stats
@@ -27,6 +24,7 @@ from ..inference.predict import sample_trajectories
 from ..metrics import ade
 from ..model.checkpoint import load_base
 from ..model.vla import action_positions
+from ..report import RESULT, Table, save_figure, show, subplots, write_json
 from .base import resolve_base
 from .common import start, to_plain
 from .training import build_datamodule, ensure_prepared
@@ -61,13 +59,8 @@ def measure(model, builder: BatchBuilder, windows, num_steps: int, num_samples: 
 
 
 def plot(stats: dict[str, torch.Tensor], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     steps = [f"{i}->{i + 1}" for i in range(len(stats["cosine"]))]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, (a, b) = subplots(1, 2, figsize=(10, 3.6))
     a.plot(steps, stats["cosine"].tolist(), marker="o")
     a.set_title("cos(v_i, v_i+1)")
     b.plot(steps, (100 * stats["rel_diff"]).tolist(), marker="o", color="tab:red")
@@ -75,9 +68,7 @@ def plot(stats: dict[str, torch.Tensor], path: Path) -> None:
     for ax in (a, b):
         ax.set_xlabel("Euler step")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
@@ -107,19 +98,19 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "schedules": rows, "data_fingerprint": prep["fingerprint"],
     }  # fmt: skip
     plot(stats, out / "velocity_similarity.png")
-    table = Table(title=f"velocity similarity over {len(windows)} held-out windows x {ev['num_samples']} draws, {n} Euler steps")
-    for c in ("step", "cos(v_i, v_i+1)", "rel diff %"):
-        table.add_column(c, justify="right")
-    for i, (c, r) in enumerate(zip(result["cosine"], result["rel_diff"])):
-        table.add_row(f"{i}->{i + 1}", f"{c:.4f}", f"{100 * r:.2f}")
-    sched = Table(title="proposed schedules (ADE to the all-steps trajectory, same noise; mean over draws)")
-    for c in ("schedule", "reused steps", "expert calls", "ADE (m)"):
-        sched.add_column(c, justify="right")
-    for name, r in rows.items():
-        sched.add_row(name, str(r["reuse"]), str(r["expert_calls"]), f"{r['ade_to_all_steps']:.4f}")
-    console = Console()
-    console.print(table)
-    console.print(sched)
-    (out / "velocity_similarity.json").write_text(json.dumps(result, indent=2))
-    (out / "result.json").write_text(json.dumps(result, indent=2))
+    report(result, out)
+    write_json(out / RESULT, result)
     return result
+
+
+def report(result: dict[str, Any], out: Path) -> None:
+    draws = f"{result['windows']} held-out windows x {result['samples']} draws, {result['num_steps']} Euler steps"
+    table = Table(f"velocity similarity over {draws}", ["step", "cos(v_i, v_i+1)", "rel diff %"], left=0)
+    for i, (c, r) in enumerate(zip(result["cosine"], result["rel_diff"], strict=True)):
+        table.add_row(f"{i}->{i + 1}", f"{c:.4f}", f"{100 * r:.2f}")
+    title = "proposed schedules (ADE to the all-steps trajectory, same noise; mean over draws)"
+    sched = Table(title, ["schedule", "reused steps", "expert calls", "ADE (m)"], left=0)
+    for name, r in result["schedules"].items():
+        sched.add_row(name, str(r["reuse"]), str(r["expert_calls"]), f"{r['ade_to_all_steps']:.4f}")
+    show(table, sched)
+    write_json(out / "velocity_similarity.json", result)

@@ -1,0 +1,84 @@
+"""One engine configuration scored over held-out clips: per-stage latency, decode throughput, minADE,
+CoC token accuracy and τ; and the speed-ups of a set of such rows against a baseline row. The
+``eval`` job's table and ``scripts/bench_engine.py`` are both built from these."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+from ..data.windows import Window
+from ..metrics import mean_of_clip_means, min_ade, token_accuracy
+from .engine import STAGES, Engine, Switches
+
+
+def mean(values: Sequence[float]) -> float:
+    return sum(values) / len(values)
+
+
+def score_row(
+    engine: Engine,
+    clips: Sequence[Sequence[Window]],
+    noise: torch.Tensor,
+    warmup: int,
+    warmup_clips: int = 0,
+    *,
+    latency: Callable[[Sequence[float]], float] = mean,
+    before_step: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Run every clip step by step with ``noise[clip, step]``, scoring the steps after the first
+    ``warmup`` of each; ``warmup_clips`` whole clips run unscored first, so that compilation happens
+    there. ``latency`` aggregates each stage's seconds over the scored steps (the mean; benchmarks may
+    take the median); ``before_step(clip, step)`` runs before each step (e.g. to feed an oracle
+    drafter the continuation of that step)."""
+    builder, switches = engine.builder, engine.switches
+    for c, windows in enumerate(clips[:warmup_clips]):  # run, not scored: compiles every path they take
+        engine.reset()
+        for k, w in enumerate(windows):
+            if before_step is not None:
+                before_step(c, k)
+            engine.step(w, noise[c, k])
+    lat = {s: [] for s in STAGES}
+    tokens, m1, mk, coc, refs, ids, accepted = 0, [], [], [], [], [], []
+    for c, windows in enumerate(clips):
+        engine.reset()
+        for k, w in enumerate(windows):
+            if before_step is not None:
+                before_step(c, k)
+            out = engine.step(w, noise[c, k])
+            if k < warmup:
+                continue
+            for s in STAGES:
+                lat[s].append(out.latency[s])
+            tokens += out.decoded_tokens
+            best, first = min_ade(out.xyz[None], torch.from_numpy(w.fut_xyz)[None].to(out.xyz))
+            m1.append(float(first[0]))
+            mk.append(float(best[0]))
+            coc.append(out.coc)
+            refs.append(builder.coc_ids(w.coc))
+            ids.append(w.clip_id)
+            if out.spec is not None:
+                accepted += out.spec.accepted
+    agg = {s: latency(v) for s, v in lat.items()}
+    agg["total"] = sum(agg[s] for s in STAGES)
+    k = noise.shape[2]
+    return {
+        "switches": {s: getattr(switches, s) for s in Switches.__dataclass_fields__},
+        "latency_s": agg,
+        "decode_tokens_per_s": tokens / sum(lat["decode"]),
+        "minade_1": mean_of_clip_means(m1, ids),
+        f"minade_{k}": mean_of_clip_means(mk, ids),
+        "coc_token_accuracy": token_accuracy(coc, refs),
+        "tau": sum(a + 1 for a in accepted) / len(accepted) if accepted else None,
+        "windows": len(ids),
+    }
+
+
+def add_speedups(rows: dict[str, dict[str, Any]], baseline: str) -> None:
+    """Each row's ``speedup`` per stage (and in decode tokens/s) against the ``baseline`` row."""
+    ref = rows[baseline]["latency_s"]
+    for r in rows.values():
+        r["speedup"] = {s: ref[s] / r["latency_s"][s] for s in ref}
+        r["speedup"]["decode_tokens_per_s"] = r["decode_tokens_per_s"] / rows[baseline]["decode_tokens_per_s"]
