@@ -12,7 +12,6 @@ frozen target on held-out windows; the best checkpoint is the one with the highe
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import logging
 import time
@@ -25,15 +24,12 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig
-from rich.console import Console
-from rich.table import Table
 from torch.utils.data import DataLoader
 
 from ..data.batch import IGNORE, BatchBuilder
 from ..data.datamodule import DrivingDataModule
 from ..data.hidden_cache import HiddenStateCache
 from ..data.windows import Window
-from ..export import write_export
 from ..inference.decode import decode_after_prefill
 from ..inference.speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode, tapped
 from ..inference.streaming import StreamingLayout, StreamingState
@@ -41,9 +37,11 @@ from ..model.checkpoint import load_base
 from ..model.drafter import Drafter, drafter_config_for, save_drafter
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
+from ..report import Table, save_figure, show, subplots, write_json
 from .base import resolve_base
 from .common import start, to_plain
-from .training import build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, run_steps, warmup_cosine
+from .runner import fit_evaluate_export
+from .training import build_datamodule, build_trainer, ensure_prepared, param_groups, run_steps, warmup_cosine
 
 log = logging.getLogger(__name__)
 
@@ -279,13 +277,8 @@ def summarize(pairs: list[tuple[SpecStats, SpecStats]], block: int) -> dict[str,
 
 
 def save_histogram(summary: dict[str, Any], block: int, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     k = np.arange(block)
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, ax = subplots(1, 2, figsize=(10, 3.6))
     h, c = np.array(summary["accepted_histogram"]), np.array(summary["ceiling_histogram"])
     ax[0].bar(k - 0.2, h / max(1, h.sum()), 0.4, label=f"drafter (τ {summary['tau']:.2f})")
     ax[0].bar(k + 0.2, c / max(1, c.sum()), 0.4, label=f"perfect drafter (τ {summary['tau_ceiling']:.2f})")
@@ -293,9 +286,7 @@ def save_histogram(summary: dict[str, Any], block: int, path: Path) -> None:
     ax[0].legend()
     ax[1].plot(range(1, block), summary["acceptance_by_position"], marker="o")
     ax[1].set(xlabel="block position k", ylabel="P(accepted)", ylim=(0, 1.02), title="per-position acceptance")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 class _Windows(torch.utils.data.Dataset):
@@ -310,7 +301,7 @@ class _Windows(torch.utils.data.Dataset):
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
-    out = start(cfg)
+    start(cfg)
     L.seed_everything(cfg.seed, workers=True)
     block = int(cfg.block)
     base_dir = resolve_base(cfg)
@@ -342,11 +333,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "data": prep["fingerprint"],
         })  # fmt: skip
         log.info("drafter: offline cache %s (%d samples already captured)", module.hidden_cache.dir, len(module.hidden_cache))
-    try:
-        trainer.fit(module, train_dataloaders=_train_loader(dm, trainer), val_dataloaders=val_loader,
-                    ckpt_path=cfg.get("ckpt_path"), weights_only=True)  # fmt: skip
-        if not trainer.is_global_zero:  # rank 0 alone evaluates, reports and exports
-            return {"step": trainer.global_step, "global_rank": trainer.global_rank}
+
+    def held_out() -> dict[str, Any]:
         if best.best_model_path:
             module.load_state_dict(torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"])
             log.info("drafter: best τ checkpoint %s", best.best_model_path)
@@ -354,19 +342,14 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         summary = summarize(pairs, block)
         summary.update(block=block, decode_seconds_plain=t_plain, decode_seconds_speculative=t_spec,
                        decode_speedup=t_plain / t_spec, paper_tau_block8=5.6)  # fmt: skip
-        save_histogram(summary, block, out / "acceptance.png")
-        _report(summary, out)
-        result = {**summary, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
-        result["export"] = str(write_export(
-            out, lambda d: save_drafter(drafter, d), train_config=cfg,
-            metadata={"job": "drafter", "step": trainer.global_step, "parent_checkpoint": str(base_dir),
-                      "data_fingerprint": prep["fingerprint"], "block_size": block,
-                      "context_len": drafter.cfg.context_len, "eval": summary},
-        ))  # fmt: skip
-    finally:
-        finish_loggers(trainer)
-    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
-    return result
+        return summary
+
+    loaders = {"train_dataloaders": _train_loader(dm, trainer), "val_dataloaders": val_loader}
+    return fit_evaluate_export(
+        cfg, trainer, module, loaders, job="drafter", evaluate=held_out, report=report,
+        write_model=lambda d: save_drafter(drafter, d), parent=base_dir, data_fingerprint=prep["fingerprint"],
+        metadata={"block_size": block, "context_len": drafter.cfg.context_len},
+    )
 
 
 def _metadata_or_none(path: Path) -> dict | None:
@@ -380,10 +363,10 @@ def _train_loader(dm: DrivingDataModule, trainer: L.Trainer) -> DataLoader:
     return dm.train_dataloader()
 
 
-def _report(s: dict[str, Any], out: Path) -> None:
-    t = Table(title=f"drafter block {s['block']}: closed-loop on {s['windows']} held-out windows ({s['rounds']} rounds)")
-    t.add_column("metric")
-    t.add_column("value", justify="right")
+def report(s: dict[str, Any], out: Path) -> None:
+    save_histogram(s, s["block"], out / "acceptance.png")
+    windows = f"{s['windows']} held-out windows ({s['rounds']} rounds)"
+    t = Table(f"drafter block {s['block']}: closed-loop on {windows}", ["metric", "value"])
     t.add_row("τ (accepted + 1 per verify)", f"{s['tau']:.2f}")
     t.add_row("τ ceiling (perfect drafter, same CoCs)", f"{s['tau_ceiling']:.2f}")
     t.add_row("τ / ceiling", f"{s['tau_ratio']:.2f}")
@@ -391,5 +374,5 @@ def _report(s: dict[str, Any], out: Path) -> None:
     t.add_row("acceptance by position", " ".join(f"{a:.2f}" for a in s["acceptance_by_position"]))
     t.add_row("decode speed-up vs greedy (CPU ratio)", f"{s['decode_speedup']:.2f}x")
     t.add_row("windows whose speculative CoC equals plain greedy", f"{s['lossless_fraction']:.2f}")
-    Console().print(t)
-    (out / "drafter_eval.json").write_text(json.dumps(s, indent=2))
+    show(t)
+    write_json(out / "drafter_eval.json", s)

@@ -9,7 +9,6 @@ flow-matching loss over the VLM's KV cache of the prompt through ``<|traj_future
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -18,33 +17,29 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 from omegaconf import DictConfig
-from rich.console import Console
-from rich.table import Table
 
 from ..data.batch import IGNORE, BatchBuilder, VLABatch
 from ..data.synthetic import COC_WORDS
-from ..export import write_export
+from ..inference.baselines import constant_velocity
 from ..inference.predict import predict
 from ..metrics import ade, mean_of_clip_means, min_ade, token_accuracy
 from ..model.checkpoint import save_vla
 from ..model.kv_cache import KVCache
 from ..model.tokens import add_alpamayo_tokens, prompt_words, word_tokenizer
-from ..model.vla import AlpamayoVLA, action_positions
+from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
+from ..report import Table, show
 from .common import start, to_plain, vla_config
+from .runner import fit_evaluate_export
 from .training import (
     build_datamodule,
     build_trainer,
     ensure_prepared,
-    finish_loggers,
     param_groups,
     step_generator,
     warmup_cosine,
 )
 
 log = logging.getLogger(__name__)
-
-
-EXPERT_PARTS = ("expert", "action_in_proj", "action_out_proj")  # what stage 2 (and streaming_ft) trains
 
 
 def vlm_cache(model: AlpamayoVLA, batch: VLABatch) -> tuple[KVCache, torch.Tensor, torch.Tensor]:
@@ -137,13 +132,6 @@ class SFTModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
-def constant_velocity(hist_xyz: torch.Tensor, n: int) -> torch.Tensor:
-    """The baseline: extrapolate the velocity of the last history step [B, 16, 3] over n future steps."""
-    v = hist_xyz[:, -1] - hist_xyz[:, -2]  # per 0.1 s, ego frame at t0
-    k = torch.arange(1, n + 1, dtype=v.dtype, device=v.device)
-    return hist_xyz[:, -1:, :] + k[None, :, None] * v[:, None, :]
-
-
 @torch.no_grad()
 def evaluate(model: AlpamayoVLA, builder: BatchBuilder, windows, eval_cfg: dict[str, Any], seed: int) -> dict[str, float]:
     """minADE_1 / minADE_6 at 6.4 s (mean of per-clip means), the constant-velocity baseline on the
@@ -180,7 +168,7 @@ def build_tokenizer(model_cfg):
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
-    out = start(cfg)
+    start(cfg)
     L.seed_everything(cfg.seed, workers=True)
     model_cfg = vla_config(cfg)
     prepared_dir, prep = ensure_prepared(cfg, model_cfg)
@@ -192,37 +180,27 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     trainer = build_trainer(cfg)
     total = trainer.max_steps if trainer.max_steps > 0 else 1
     module = SFTModule(model, sft, total, cfg.seed)
-    try:
-        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
-        if not trainer.is_global_zero:  # rank 0 alone evaluates, reports and exports
-            return {"step": trainer.global_step, "global_rank": trainer.global_rank}
+
+    def held_out() -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
         windows = dm.eval_windows(eval_cfg["max_windows_per_clip"])[: eval_cfg.get("max_windows")]
-        metrics = evaluate(model, builder, windows, eval_cfg, cfg.seed)
-        result = {**metrics, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
-        _report(result, out)
-        result["export"] = str(
-            write_export(
-                out,
-                lambda d: (save_vla(model, d), tokenizer.save(str(d / "tokenizer.json"))),
-                train_config=cfg,
-                metadata={"job": "sft", "step": trainer.global_step, "parent_checkpoint": None,
-                          "data_fingerprint": prep["fingerprint"], "eval": metrics},
-            )  # fmt: skip
-        )
-    finally:
-        finish_loggers(trainer)
-    (out / "result.json").write_text(json.dumps(result, indent=2))
-    return result
+        return evaluate(model, builder, windows, eval_cfg, cfg.seed)
+
+    def write(d: Path) -> None:
+        save_vla(model, d)
+        tokenizer.save(str(d / "tokenizer.json"))
+
+    return fit_evaluate_export(
+        cfg, trainer, module, {"datamodule": dm}, job="sft", evaluate=held_out, report=report,
+        write_model=write, parent=None, data_fingerprint=prep["fingerprint"],
+    )
 
 
-def _report(result: dict[str, Any], out: Path) -> None:
-    table = Table(title="sft: held-out evaluation (mean of per-clip means)")
-    table.add_column("metric")
-    table.add_column("value", justify="right")
-    keys = [k for k in result if k.startswith("minade_")] + ["cv_ade", "coc_token_accuracy", "windows", "clips"]
-    for k in keys:  # minADE_K follows eval.num_samples
-        if k in result:
-            v = result[k]
+def report(metrics: dict[str, Any], out: Path) -> None:
+    table = Table("sft: held-out evaluation (mean of per-clip means)", ["metric", "value"])
+    minade = [k for k in metrics if k.startswith("minade_")]  # minADE_K follows eval.num_samples
+    for k in [*minade, "cv_ade", "coc_token_accuracy", "windows", "clips"]:
+        if k in metrics:
+            v = metrics[k]
             table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
-    Console().print(table)
+    show(table)

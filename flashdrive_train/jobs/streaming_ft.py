@@ -19,24 +19,28 @@ from typing import Any, Sequence
 import lightning as L
 import torch
 from omegaconf import DictConfig
-from rich.console import Console
-from rich.table import Table
 
 from ..data.batch import BatchBuilder, VLABatch
 from ..data.windows import Window
-from ..export import write_export
 from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
 from ..inference.streaming import StreamingLayout, StreamingState
 from ..metrics import mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
 from ..model.checkpoint import alpamayo_config, load_base
 from ..model.loading import write_safetensors_dir
-from ..model.vla import AlpamayoVLA, action_positions
+from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
+from ..report import Table, show, write_json, write_markdown
 from .base import resolve_base
 from .common import start, to_plain
-from .sft import EXPERT_PARTS
+from .runner import fit_evaluate_export
 from .training import (
-    build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, step_generator, run_steps, warmup_cosine,
+    build_datamodule,
+    build_trainer,
+    ensure_prepared,
+    param_groups,
+    run_steps,
+    step_generator,
+    warmup_cosine,
 )
 
 log = logging.getLogger(__name__)
@@ -184,34 +188,26 @@ def evaluate_streaming(
 
 
 def report(result: dict[str, Any], out: Path, k: int) -> None:
-    cols = ["minade_1", f"minade_{k}", "coc_token_accuracy"]
-    table = Table(title=f"streaming_ft: held-out, {result['summary']['windows']} windows of "
-                        f"{result['summary']['clips']} clips (mean of per-clip means)")  # fmt: skip
-    table.add_column("setting")
-    for c in cols:
-        table.add_column(c, justify="right")
-    md = ["| setting | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
-    for s in SETTINGS:
-        vals = [f"{result[s][c]:.3f}" for c in cols]
-        table.add_row(s, *vals)
-        md.append(f"| {s} | " + " | ".join(vals) + " |")
-    s = result["summary"]
+    s, cols = result["summary"], ["minade_1", f"minade_{k}", "coc_token_accuracy"]
+    title = f"streaming_ft: held-out, {s['windows']} windows of {s['clips']} clips (mean of per-clip means)"
+    table = Table(title, ["setting", *cols])
+    for setting in SETTINGS:
+        table.add_row(setting, *(f"{result[setting][c]:.3f}" for c in cols))
     gap, se = s["streaming_gap_minade_1"], s["streaming_gap_se_minade_1"]
     note = (f"streaming gap in minADE_1: {gap:+.3f} ± {se:.3f} m (paired, standard error over clips); "
             f"fine-tuning gains {s['ft_gain_minade_1']:+.3f} ± {s['ft_gain_se_minade_1']:.3f} m, "
             + (f"{s['recovered_fraction_minade_1']:.2f} of the gap" if gap > 2.0 * se
                else "but the gap is within 2 standard errors: nothing to recover"))  # fmt: skip
-    Console().print(table)
-    Console().print(note)
-    (out / "eval_table.md").write_text("\n".join(md) + f"\n\n{note}\n")
-    (out / "eval_table.json").write_text(json.dumps(result, indent=2))
+    show(table, note)
+    write_markdown(out / "eval_table.md", table.markdown(), note)
+    write_json(out / "eval_table.json", result)
 
 
 # ---------------------------------------------------------------------------------------------
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
-    out = start(cfg)
+    start(cfg)
     L.seed_everything(cfg.seed, workers=True)
     base_dir = resolve_base(cfg)
     model, tokenizer = load_base(base_dir)
@@ -223,30 +219,20 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     trainer = build_trainer(cfg)
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
     module = StreamingFTModule(model, sft, total, cfg.seed)
-    try:
-        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
-        if not trainer.is_global_zero:  # rank 0 alone evaluates, reports and exports
-            return {"step": trainer.global_step, "global_rank": trainer.global_rank}
+
+    def held_out() -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
         base, _ = load_base(base_dir)
-        metrics = evaluate_streaming(
+        return evaluate_streaming(
             base, model, builder, dm.held_out_clips(eval_cfg["steps"], eval_cfg.get("max_clips")), eval_cfg, cfg.seed
         )
-        report(metrics, out, eval_cfg["num_samples"])
-        result = {**metrics, "step": trainer.global_step, "data_fingerprint": prep["fingerprint"]}
 
-        def write(d: Path) -> None:
-            write_safetensors_dir(trained_state(model), d)  # the project's one safetensors writer
-            (d / "config.json").write_text(json.dumps(alpamayo_config(model.cfg, torch.float32), indent=2))
+    def write(d: Path) -> None:
+        write_safetensors_dir(trained_state(model), d)  # the project's one safetensors writer
+        (d / "config.json").write_text(json.dumps(alpamayo_config(model.cfg, torch.float32), indent=2))
 
-        result["export"] = str(
-            write_export(
-                out, write, train_config=cfg,
-                metadata={"job": "streaming_ft", "step": trainer.global_step, "parent_checkpoint": str(base_dir),
-                          "data_fingerprint": prep["fingerprint"], "overlays": list(TRAINED), "eval": metrics},
-            )  # fmt: skip
-        )
-    finally:
-        finish_loggers(trainer)
-    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
-    return result
+    return fit_evaluate_export(
+        cfg, trainer, module, {"datamodule": dm}, job="streaming_ft", evaluate=held_out,
+        report=lambda metrics, out: report(metrics, out, cfg.eval.num_samples), write_model=write,
+        parent=base_dir, data_fingerprint=prep["fingerprint"], metadata={"overlays": list(TRAINED)},
+    )

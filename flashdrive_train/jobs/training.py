@@ -63,17 +63,6 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
     )
 
 
-def finish_loggers(trainer: L.Trainer | None) -> None:
-    """Close wandb runs so the next job of a multirun starts its own."""
-    try:
-        import wandb
-
-        if wandb.run is not None:
-            wandb.finish()
-    except ImportError:
-        pass
-
-
 # no weight decay on biases and norm gains (RMSNorm, q/k-norm, LayerNorm): decaying a gain towards 0
 # fights the scale the norm exists to set (the FlashDrive authors' list also missed q/k-norm)
 NO_DECAY = ("bias", "norm")

@@ -1,0 +1,72 @@
+"""The ending every training job shares, written once (as the lightning-hydra-template's
+``task_wrapper`` is): fit; then rank 0 alone evaluates, reports and exports; the loggers are closed
+however the run ends; ``result.json`` comes last. A job's ``run(cfg)`` gives only what differs.
+
+Faults pass through untouched: a SIGTERM leaves ``sigterm.ckpt`` and a non-finite loss
+``last-good.ckpt`` (``jobs.callbacks``) and raise out of ``fit``, so neither reaches the export,
+which is written atomically (``flashdrive_train.export``) and only after a finished fit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+from omegaconf import DictConfig
+
+from ..export import write_export
+from ..report import RESULT, write_json
+
+
+def finish_loggers() -> None:
+    """Close wandb runs so the next job of a multirun starts its own."""
+    try:
+        import wandb
+
+        if wandb.run is not None:
+            wandb.finish()
+    except ImportError:
+        pass
+
+
+def fit_evaluate_export(
+    cfg: DictConfig,
+    trainer: L.Trainer,
+    module: L.LightningModule,
+    data: dict[str, Any],
+    *,
+    job: str,
+    evaluate: Callable[[], dict[str, Any]],
+    report: Callable[[dict[str, Any], Path], None],
+    write_model: Callable[[Path], None],
+    parent: Path | None,
+    data_fingerprint: str,
+    metadata: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """``trainer.fit(module, **data)`` (resuming from ``cfg.ckpt_path``); on rank 0 then
+    ``evaluate()`` -> metrics, ``report(metrics, run_dir)``, the export (``write_model(folder)`` plus
+    ``metadata.json``: job, step, parent checkpoint, data fingerprint, ``metadata``, the metrics) and
+    ``result.json`` (the metrics, step, data fingerprint, export). Other ranks return their step."""
+    out = Path(cfg.paths.output_dir)
+    try:
+        trainer.fit(module, **data, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
+        if not trainer.is_global_zero:  # rank 0 alone evaluates, reports and exports
+            return {"step": trainer.global_step, "global_rank": trainer.global_rank}
+        metrics = evaluate()
+        report(metrics, out)
+        result = {**metrics, "step": trainer.global_step, "data_fingerprint": data_fingerprint}
+        meta = {
+            "job": job,
+            "step": trainer.global_step,
+            "parent_checkpoint": None if parent is None else str(parent),
+            "data_fingerprint": data_fingerprint,
+            **(metadata or {}),
+            "eval": metrics,
+        }
+        result["export"] = str(write_export(out, write_model, train_config=cfg, metadata=meta))
+    finally:
+        finish_loggers()
+    write_json(out / RESULT, result)
+    return result
