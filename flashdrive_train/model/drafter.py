@@ -1,11 +1,12 @@
 """The DFlash block-diffusion drafter (z-lab DFlash; FlashDrive reference note B).
 
-Qwen3-style layers whose queries come only from the block's token embeddings ([anchor, MASK, ...]);
-in every layer the keys and values are the fused target context (the tapped target layers' hidden
-states of the last ``context_len`` tokens, concatenated, through ``fc`` and ``hidden_norm``) followed
-by the block itself, with no causal mask. The drafter has no embeddings or head of its own: it reads
-the frozen target's ``embed_tokens`` and ``lm_head``; the MASK token's embedding (id = target vocab
-size, as the authors append it) lives here, initialised to the mean target embedding.
+The text model's decoder layers (``text.DecoderLayer``, Qwen3-style), whose queries come only from the
+block's token embeddings ([anchor, MASK, ...]); in every layer the keys and values are the fused target
+context (the tapped target layers' hidden states of the last ``context_len`` tokens, concatenated,
+through ``fc`` and ``hidden_norm``) followed by the block itself, with no causal mask. The drafter has
+no embeddings or head of its own: it reads the frozen target's ``embed_tokens`` and ``lm_head``; the
+MASK token's embedding (id = target vocab size, as the authors append it) lives here, initialised to the
+mean target embedding.
 
 Tensor names equal z-lab's ``DFlashDraftModel`` (``layers.N.*``, ``fc``, ``hidden_norm``, ``norm``), so
 the export loads into the ``dflash`` package's model class.
@@ -17,12 +18,11 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import TextConfig
-from .rope import MRoPE, apply_rope
-from .text import RMSNorm, TextMLP
+from .rope import MRoPE
+from .text import Attend, DecoderLayer, RMSNorm
 
 
 def spread_layers(num_target_layers: int, num_taps: int) -> list[int]:
@@ -77,57 +77,19 @@ class DrafterConfig:
         )  # fmt: skip
 
 
-class DrafterAttention(nn.Module):
-    def __init__(self, cfg: DrafterConfig) -> None:
-        super().__init__()
-        self.n_heads, self.n_kv, self.head_dim = cfg.num_attention_heads, cfg.num_key_value_heads, cfg.head_dim
-        h = cfg.hidden_size
-        self.q_proj = nn.Linear(h, self.n_heads * self.head_dim, bias=False)
-        self.k_proj = nn.Linear(h, self.n_kv * self.head_dim, bias=False)
-        self.v_proj = nn.Linear(h, self.n_kv * self.head_dim, bias=False)
-        self.o_proj = nn.Linear(self.n_heads * self.head_dim, h, bias=False)
-        self.q_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
-        self.k_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
-
-    def forward(self, x: Tensor, ctx: Tensor, cos: Tensor, sin: Tensor, key_mask: Tensor | None) -> Tensor:
-        B, Q, _ = x.shape
-        kv_in = torch.cat([ctx, x], 1)  # context first, then the block
-        S = kv_in.shape[1]
-        q = self.q_norm(self.q_proj(x).view(B, Q, -1, self.head_dim)).transpose(1, 2)
-        k = self.k_norm(self.k_proj(kv_in).view(B, S, -1, self.head_dim)).transpose(1, 2)
-        v = self.v_proj(kv_in).view(B, S, -1, self.head_dim).transpose(1, 2)
-        q, k = apply_rope(q, cos[:, -Q:], sin[:, -Q:]), apply_rope(k, cos, sin)
-        rep = self.n_heads // self.n_kv
-        k, v = k.repeat_interleave(rep, 1), v.repeat_interleave(rep, 1)
-        mask = None if key_mask is None else key_mask[:, None, None, :]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # non-causal: the block sees itself
-        return self.o_proj(y.transpose(1, 2).reshape(B, Q, -1))
-
-
-class DrafterLayer(nn.Module):
-    def __init__(self, cfg: DrafterConfig) -> None:
-        super().__init__()
-        self.self_attn = DrafterAttention(cfg)
-        self.mlp = TextMLP(cfg.text_config())
-        self.input_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
-        self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
-
-    def forward(self, x: Tensor, ctx: Tensor, cos: Tensor, sin: Tensor, key_mask: Tensor | None) -> Tensor:
-        x = x + self.self_attn(self.input_layernorm(x), ctx, cos, sin, key_mask)
-        return x + self.mlp(self.post_attention_layernorm(x))
-
-
 class Drafter(nn.Module):
     """``forward(block_embeds [B, blk, H], target_hidden [B, C, taps*H]) -> hidden [B, blk, H]``."""
 
     def __init__(self, cfg: DrafterConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.layers = nn.ModuleList(DrafterLayer(cfg) for _ in range(cfg.num_hidden_layers))
+        # the target's decoder layers, attending over the context as well (``Attend.over_context``)
+        text = cfg.text_config()
+        self.layers = nn.ModuleList(DecoderLayer(text, i) for i in range(cfg.num_hidden_layers))
         self.norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
         self.fc = nn.Linear(len(cfg.target_layer_ids) * cfg.hidden_size, cfg.hidden_size, bias=False)
         self.hidden_norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
-        self.rotary = MRoPE(cfg.text_config())
+        self.rotary = MRoPE(text)
         self.mask_embedding = nn.Parameter(torch.zeros(cfg.hidden_size))
 
     def init_mask_embedding(self, target_embeddings: Tensor) -> None:
@@ -162,9 +124,10 @@ class Drafter(nn.Module):
         key_mask = None
         if context_mask is not None:
             key_mask = torch.cat([context_mask.bool(), torch.ones(B, Q, dtype=torch.bool, device=ctx.device)], 1)
+        a = Attend.over_context(ctx, cos, sin, key_mask)  # non-causal: the block sees all of itself
         h = block_embeds
         for layer in self.layers:
-            h = layer(h, ctx, cos, sin, key_mask)
+            h = layer(h, a)
         return self.norm(h)
 
 

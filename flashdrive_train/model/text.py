@@ -2,7 +2,8 @@
 
 The same module is the VLM's language model and (built with ``with_embeddings=False`` from the
 expert's config, fed ``inputs_embeds``) the action expert, which reads the VLM's per-layer cache
-through ``cache=vlm_cache, write_cache=False`` without modifying it.
+through ``cache=vlm_cache, write_cache=False`` without modifying it. The DFlash drafter's layers are
+the same ``DecoderLayer`` too, attending over an extra context (``Attend.over_context``).
 """
 
 from __future__ import annotations
@@ -45,19 +46,36 @@ def causal_mask(q_slots: Tensor, kv_len: int, key_padding: Tensor | None = None)
 
 
 @dataclass
-class _Attend:
-    """What every layer needs from one forward, computed once in ``TextModel.forward``."""
+class Attend:
+    """What every layer needs from one forward, computed once in ``TextModel.forward`` (or, for the
+    drafter, by ``over_context``)."""
 
     cos: Tensor  # rotation of the new tokens [B, T, D]
     sin: Tensor
-    kv_cos: Tensor | None  # rotation of all keys read, for a pre-RoPE cache
+    kv_cos: Tensor | None  # rotation of all keys read, for a pre-RoPE cache or a context
     kv_sin: Tensor | None
-    mask: Tensor | None  # bool [B|1, 1, T, S]; None = plain causal (is_causal) or see everything
+    mask: Tensor | None  # bool [B|1, 1, T|1, S]; None = plain causal (is_causal) or see everything
     row_ok: Tensor | None  # [B|1, 1, T, 1]: False where the given mask allowed no key at all
     is_causal: bool
     cache: KVCache | None
     cache_index: Tensor | None
     write_cache: bool
+    # [B, C, hidden]: states whose keys/values (projected by each layer) come before the new tokens'
+    # and which ask no queries (DFlash's fused target context); not combined with a cache
+    context: Tensor | None = None
+
+    @classmethod
+    def over_context(
+        cls, context: Tensor, cos: Tensor, sin: Tensor, key_mask: Tensor | None = None
+    ) -> Attend:
+        """T new tokens attending, with no causal mask, over the C ``context`` entries and themselves.
+
+        cos/sin [B, C + T, D] rotate the keys (context first); the queries take the last T. key_mask
+        [B, C + T] bool, True = may attend; every query must be allowed at least one key.
+        """
+        C = context.shape[1]
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        return cls(cos[:, C:], sin[:, C:], cos, sin, mask, None, False, None, None, False, context)
 
 
 class TextAttention(nn.Module):
@@ -84,20 +102,28 @@ class TextAttention(nn.Module):
         self.qkv_split = [p.out_features for p in parts]
         del self.q_proj, self.k_proj, self.v_proj
 
-    def _qkv(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _qkv(self, x: Tensor, context: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """Queries of ``x`` [B, T, hidden]; keys and values of ``context`` (if any) followed by ``x``."""
+        kv_in = x if context is None else torch.cat([context, x], 1)
         if hasattr(self, "qkv_proj"):
-            return self.qkv_proj(x).split(self.qkv_split, -1)
-        return self.q_proj(x), self.k_proj(x), self.v_proj(x)
+            q, k, v = self.qkv_proj(kv_in).split(self.qkv_split, -1)
+            # still one matmul with a context: its rows' queries are computed and dropped (at the
+            # drafter's few rows the matmul is bound by reading the weight, not by the rows)
+            return (q if context is None else q[:, context.shape[1] :]), k, v
+        return self.q_proj(x), self.k_proj(kv_in), self.v_proj(kv_in)
 
-    def forward(self, x: Tensor, a: _Attend) -> Tensor:
+    def forward(self, x: Tensor, a: Attend) -> Tensor:
         B, T, _ = x.shape
-        q, k, v = self._qkv(x)
+        q, k, v = self._qkv(x, a.context)
+        S = k.shape[1]  # T, or C + T with a context
         q = self.q_norm(q.view(B, T, -1, self.head_dim)).transpose(1, 2)
-        k = self.k_norm(k.view(B, T, -1, self.head_dim)).transpose(1, 2)
-        v = v.view(B, T, -1, self.head_dim).transpose(1, 2)
+        k = self.k_norm(k.view(B, S, -1, self.head_dim)).transpose(1, 2)
+        v = v.view(B, S, -1, self.head_dim).transpose(1, 2)
         q = apply_rope(q, a.cos, a.sin)
         cache = a.cache
-        if cache is None or not cache.pre_rope:
+        if a.context is not None:
+            k = apply_rope(k, a.kv_cos, a.kv_sin)  # the context's keys sit at their own positions
+        elif cache is None or not cache.pre_rope:
             k = apply_rope(k, a.cos, a.sin)
         if cache is not None:
             if a.write_cache:
@@ -156,7 +182,7 @@ def _concat_linear(parts: tuple[nn.Linear, ...]) -> nn.Linear:
 
 
 def fuse_projections(model: nn.Module) -> int:
-    """Fuse QKV and gate/up in every text decoder layer of ``model`` (the VLM and the expert alike);
+    """Fuse QKV and gate/up in every text decoder layer of ``model`` (VLM, expert and drafter alike);
     returns the number of modules fused. The paper's kernel fusion; the outputs equal the unfused ones
     up to floating-point summation order."""
     mods = [m for m in model.modules() if isinstance(m, (TextAttention, TextMLP))]
@@ -173,7 +199,7 @@ class DecoderLayer(nn.Module):
         self.input_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
         self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
 
-    def forward(self, x: Tensor, a: _Attend) -> Tensor:
+    def forward(self, x: Tensor, a: Attend) -> Tensor:
         x = x + self.self_attn(self.input_layernorm(x), a)
         return x + self.mlp(self.post_attention_layernorm(x))
 
@@ -267,7 +293,7 @@ class TextModel(nn.Module):
                 )
             row_ok = mask.any(-1, keepdim=True)
             mask = mask | ~row_ok  # an all-False row would make some SDPA kernels return NaN
-        a = _Attend(cos, sin, kv_cos, kv_sin, mask, row_ok, is_causal, cache, cache_index, write_cache)
+        a = Attend(cos, sin, kv_cos, kv_sin, mask, row_ok, is_causal, cache, cache_index, write_cache)
 
         h = inputs_embeds
         hidden = [h] if output_hidden_states else None
