@@ -12,6 +12,7 @@ from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.init import init_weights
+from flashdrive_train.model.text import fuse_projections
 
 from test_streaming import builder_for, clip_windows, make_model
 
@@ -66,12 +67,38 @@ def test_speculative_and_fused_equal_the_plain_engine(world, streaming, switch, 
 
 
 def test_fusion_is_one_matmul_per_group(world):
-    model = copy.deepcopy(world[0])
-    Engine(model, world[1], Switches(fused=True))
+    model, drafter = copy.deepcopy(world[0]), copy.deepcopy(world[2])
+    Engine(model, world[1], Switches(speculative=True, fused=True), drafter=drafter)
     layer = model.vlm.model.language_model.layers[0]
     assert hasattr(layer.self_attn, "qkv_proj") and not hasattr(layer.self_attn, "q_proj")
     assert hasattr(layer.mlp, "gate_up_proj") and not hasattr(layer.mlp, "up_proj")
     assert hasattr(model.expert.layers[0].mlp, "gate_up_proj")
+    assert_fused_drafter(drafter)
+
+
+def assert_fused_drafter(drafter: Drafter) -> None:
+    for layer in drafter.layers:  # the text model's layers: fused the same way
+        assert hasattr(layer.self_attn, "qkv_proj") and hasattr(layer.mlp, "gate_up_proj")
+        assert not any(hasattr(layer.self_attn, f"{p}_proj") for p in "qkv")
+        assert not any(hasattr(layer.mlp, f"{p}_proj") for p in ("gate", "up"))
+
+
+def test_fused_drafter_equals_unfused(world):
+    """The fused QKV projects queries from the block only and keys/values from [context, block]."""
+    drafter = world[2]
+    fused = copy.deepcopy(drafter)
+    assert fuse_projections(fused) == 2 * drafter.cfg.num_hidden_layers  # one attention, one MLP per layer
+    assert_fused_drafter(fused)
+    g = torch.Generator().manual_seed(4)
+    cfg = drafter.cfg
+    hidden = torch.randn(2, cfg.context_len, len(cfg.target_layer_ids) * cfg.hidden_size, generator=g)
+    block = torch.randn(2, cfg.block_size, cfg.hidden_size, generator=g)
+    keep = torch.ones(2, cfg.context_len, dtype=torch.bool)
+    keep[0, :3] = False  # padding before the CoC start
+    with torch.no_grad():
+        for mask in (None, keep):
+            want = drafter(block, hidden, mask)
+            torch.testing.assert_close(fused(block, hidden, mask), want, atol=1e-6, rtol=1e-6)
 
 
 def test_compiled_equals_eager(world):
