@@ -53,11 +53,13 @@ class DrafterConfig:
     def __post_init__(self) -> None:
         if not self.target_layer_ids:  # every layer of a target too shallow to spread num_taps over
             n = self.num_target_layers
-            self.target_layer_ids = list(range(n)) if n <= self.num_taps + 3 else spread_layers(n, self.num_taps)
+            shallow = n <= self.num_taps + 3
+            self.target_layer_ids = list(range(n)) if shallow else spread_layers(n, self.num_taps)
         self.target_layer_ids = [int(i) for i in self.target_layer_ids]
         bad = [i for i in self.target_layer_ids if not 0 <= i < self.num_target_layers]
         if bad:
-            raise ValueError(f"drafter: target_layer_ids {bad} outside the target's {self.num_target_layers} layers")
+            n = self.num_target_layers
+            raise ValueError(f"drafter: target_layer_ids {bad} outside the target's {n} layers")
         if self.block_size < 2:
             raise ValueError(f"drafter: block_size must be >= 2, got {self.block_size}")
 
@@ -70,10 +72,11 @@ class DrafterConfig:
         half = self.head_dim // 2
         sections = (half - 2 * (half // 3), half // 3, half // 3)
         return TextConfig(
-            vocab_size=self.vocab_size, hidden_size=self.hidden_size, intermediate_size=self.intermediate_size,
-            num_hidden_layers=self.num_hidden_layers, num_attention_heads=self.num_attention_heads,
-            num_key_value_heads=self.num_key_value_heads, head_dim=self.head_dim, rms_norm_eps=self.rms_norm_eps,
-            rope_theta=self.rope_theta, mrope_section=sections,
+            vocab_size=self.vocab_size, hidden_size=self.hidden_size,
+            intermediate_size=self.intermediate_size, num_hidden_layers=self.num_hidden_layers,
+            num_attention_heads=self.num_attention_heads, num_key_value_heads=self.num_key_value_heads,
+            head_dim=self.head_dim, rms_norm_eps=self.rms_norm_eps, rope_theta=self.rope_theta,
+            mrope_section=sections,
         )  # fmt: skip
 
 
@@ -114,7 +117,9 @@ class Drafter(nn.Module):
         """[B, blk-1] greedy draft tokens after ``anchor`` [B]."""
         return greedy(self.logits(embed_tokens, lm_head, anchor, context), banned)
 
-    def forward(self, block_embeds: Tensor, target_hidden: Tensor, context_mask: Tensor | None = None) -> Tensor:
+    def forward(
+        self, block_embeds: Tensor, target_hidden: Tensor, context_mask: Tensor | None = None
+    ) -> Tensor:
         """context_mask [B, C] bool: which context entries are real (False: padding before the CoC start)."""
         B, Q, _ = block_embeds.shape
         C = target_hidden.shape[1]
@@ -123,7 +128,8 @@ class Drafter(nn.Module):
         cos, sin = self.rotary(pos.expand(3, B, -1))
         key_mask = None
         if context_mask is not None:
-            key_mask = torch.cat([context_mask.bool(), torch.ones(B, Q, dtype=torch.bool, device=ctx.device)], 1)
+            block_keys = torch.ones(B, Q, dtype=torch.bool, device=ctx.device)
+            key_mask = torch.cat([context_mask.bool(), block_keys], 1)
         a = Attend.over_context(ctx, cos, sin, key_mask)  # non-causal: the block sees all of itself
         h = block_embeds
         for layer in self.layers:
@@ -143,7 +149,8 @@ def drafter_config_for(target_text: TextConfig, **overrides) -> DrafterConfig:
     """A drafter sized like the target's layers (DFlash's choice), with ``overrides`` on top."""
     base = dict(
         hidden_size=target_text.hidden_size, intermediate_size=target_text.intermediate_size,
-        num_attention_heads=target_text.num_attention_heads, num_key_value_heads=target_text.num_key_value_heads,
+        num_attention_heads=target_text.num_attention_heads,
+        num_key_value_heads=target_text.num_key_value_heads,
         head_dim=target_text.head_dim, vocab_size=target_text.vocab_size,
         num_target_layers=target_text.num_hidden_layers, rms_norm_eps=target_text.rms_norm_eps,
     )  # fmt: skip
@@ -219,7 +226,8 @@ def save_drafter(drafter: Drafter, path) -> None:
     path.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous() for k, v in drafter.state_dict().items() if k != "mask_embedding"}
     save_file(state, str(path / "model.safetensors"), metadata={"format": "pt"})
-    save_file({"mask_embedding": drafter.mask_embedding.detach().contiguous()}, str(path / MASK_EMBEDDING_FILE))
+    mask = {"mask_embedding": drafter.mask_embedding.detach().contiguous()}
+    save_file(mask, str(path / MASK_EMBEDDING_FILE))
     (path / "config.json").write_text(json.dumps(dflash_config(drafter.cfg), indent=2))
 
 
@@ -233,7 +241,8 @@ def load_drafter(path, device: str | torch.device = "cpu") -> Drafter:
     from .loading import load_state_dict_strict
 
     path = Path(path)
-    cfg = drafter_config_from_dflash(json.loads((path / "config.json").read_text()), str(path / "config.json"))
+    config = path / "config.json"
+    cfg = drafter_config_from_dflash(json.loads(config.read_text()), str(config))
     drafter = Drafter(cfg).to(device)
     state = load_file(str(path / "model.safetensors"), device=str(device))
     mask = path / MASK_EMBEDDING_FILE

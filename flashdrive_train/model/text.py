@@ -82,7 +82,8 @@ class TextAttention(nn.Module):
     def __init__(self, cfg: TextConfig, layer_idx: int) -> None:
         super().__init__()
         self.layer_idx = layer_idx
-        self.n_heads, self.n_kv, self.head_dim = cfg.num_attention_heads, cfg.num_key_value_heads, cfg.head_dim
+        self.n_heads, self.n_kv = cfg.num_attention_heads, cfg.num_key_value_heads
+        self.head_dim = cfg.head_dim
         bias = cfg.attention_bias
         self.q_proj = nn.Linear(cfg.hidden_size, self.n_heads * self.head_dim, bias=bias)
         self.k_proj = nn.Linear(cfg.hidden_size, self.n_kv * self.head_dim, bias=bias)
@@ -133,7 +134,8 @@ class TextAttention(nn.Module):
             if cache.pre_rope:
                 k = apply_rope(k, a.kv_cos, a.kv_sin)
         if a.mask is None:
-            y = F.scaled_dot_product_attention(q, k, v, is_causal=a.is_causal, enable_gqa=self.n_kv != self.n_heads)
+            gqa = self.n_kv != self.n_heads
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=a.is_causal, enable_gqa=gqa)
         else:
             # SDPA kernels with a mask do not all support enable_gqa; expand the KV heads instead
             rep = self.n_heads // self.n_kv
@@ -173,7 +175,8 @@ def _concat_linear(parts: tuple[nn.Linear, ...]) -> nn.Linear:
     """One Linear whose output is the concatenation of ``parts``' outputs (same input, dtype, device)."""
     w = parts[0].weight
     bias = parts[0].bias is not None
-    fused = nn.Linear(w.shape[1], sum(p.out_features for p in parts), bias=bias, device=w.device, dtype=w.dtype)
+    out = sum(p.out_features for p in parts)
+    fused = nn.Linear(w.shape[1], out, bias=bias, device=w.device, dtype=w.dtype)
     fused.weight.copy_(torch.cat([p.weight for p in parts]))
     if bias:
         fused.bias.copy_(torch.cat([p.bias for p in parts]))
@@ -260,7 +263,10 @@ class TextModel(nn.Module):
             raise ValueError("cache_index (slots to write) needs a cache and write_cache=True")
 
         if position_ids is None:
-            start = cache.positions.amax(dim=(0, 2)) + 1 if cached else torch.zeros(B, dtype=torch.long, device=dev)
+            if cached:
+                start = cache.positions.amax(dim=(0, 2)) + 1
+            else:
+                start = torch.zeros(B, dtype=torch.long, device=dev)
             position_ids = (start[:, None] + torch.arange(T, device=dev)).expand(3, B, T)
         cos, sin = self.rotary_emb(position_ids)
 
