@@ -13,7 +13,7 @@ import argparse
 import numpy as np
 import torch
 
-from flashdrive_train.data.synthetic import SyntheticWorldConfig, simulate
+from flashdrive_train.data.world import SyntheticWorldConfig, simulate
 from flashdrive_train.data.windows import WindowSpec, cut_window, valid_t0_indices
 from flashdrive_train.model.action_space import UnicycleAccelCurvatureActionSpace
 from flashdrive_train.model.presets import load_preset

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flashdrive_train.data.synthetic import SyntheticWorldConfig, WorldTrace, render_trace, simulate
+from flashdrive_train.data.world import SyntheticWorldConfig, WorldTrace, render_trace, simulate
 
 EVENTS = {"light": "light_change", "brake": "lead_brake_onset", "pedestrian": "pedestrian_start"}
 

@@ -50,7 +50,7 @@ def test_tiny_base_built_once_and_cached(tmp_path, caplog):
 def test_cache_tag_follows_the_recipe(monkeypatch):
     """A cached build is keyed by what shapes it: the composed job config (not its paths), the world
     version and the parent export; so a changed default rebuilds instead of reusing a stale base."""
-    from flashdrive_train.data import synthetic
+    from flashdrive_train.data import world
     from flashdrive_train.jobs.base import _recipe_tag
 
     def tag(*overrides, parent=None):
@@ -61,5 +61,5 @@ def test_cache_tag_follows_the_recipe(monkeypatch):
     assert tag("paths.cache_dir=/elsewhere") == plain
     assert tag("sft.stage1.lr=1e-3") != plain and tag("debug=fdr") != plain
     assert tag(parent="/a") != tag(parent="/b")
-    monkeypatch.setattr(synthetic, "WORLD_VERSION", synthetic.WORLD_VERSION + 1)
+    monkeypatch.setattr(world, "WORLD_VERSION", world.WORLD_VERSION + 1)
     assert tag() != plain

@@ -135,11 +135,11 @@ def test_missing_root_is_clear():
 
 
 def test_world_version_is_part_of_the_fingerprint(monkeypatch):
-    from flashdrive_train.data import synthetic
+    from flashdrive_train.data import world
     from flashdrive_train.data.sources import SyntheticSource
 
     before = SyntheticSource(2, 0).describe()
-    monkeypatch.setattr(synthetic, "WORLD_VERSION", synthetic.WORLD_VERSION + 1)
+    monkeypatch.setattr(world, "WORLD_VERSION", world.WORLD_VERSION + 1)
     assert SyntheticSource(2, 0).describe() != before
 
 

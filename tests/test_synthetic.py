@@ -6,13 +6,11 @@ import numpy as np
 import pytest
 
 from flashdrive_train.data.clip import Clip
-from flashdrive_train.data.coc_grammar import COC_WORDS, TEMPLATES, SceneState, coc_template, coc_text
-from flashdrive_train.data.render import BRAKE_LAMP, LIGHT_COLOURS
-from flashdrive_train.data.synthetic import (
-    RED,
-    YELLOW,
-    SyntheticWorldConfig,
-    _build_world,
+from flashdrive_train.data.world import LightState, SyntheticWorldConfig
+from flashdrive_train.data.world.build import build_world
+from flashdrive_train.data.world.coc_grammar import COC_WORDS, TEMPLATES, SceneState, coc_template, coc_text
+from flashdrive_train.data.world.render import BRAKE_LAMP, LIGHT_COLOURS
+from flashdrive_train.data.world.trace import (
     coc_at,
     generate_clip,
     render_trace,
@@ -184,13 +182,13 @@ def test_newest_frame_shows_light_change_and_brake_lamps(traces):
     """At a light change / brake-lamp onset at t0 the cue is in frame t0 and not in frame t0-0.1 s."""
     found = {"light": False, "brake": False}
     for tr in traces:
-        lights = np.flatnonzero(tr.events["light_change"] & (tr.light_dist < 50.0) & (tr.light_colour == RED))
+        lights = np.flatnonzero(tr.events["light_change"] & (tr.light_dist < 50.0) & (tr.light_colour == LightState.RED))
         brakes = np.flatnonzero(tr.events["lead_brake_onset"] & (tr.lead_gap < 25.0))
         if not found["light"] and len(lights):
             i = int(lights[0])
             fr = render_trace(tr, CFG, np.array([i - 1, i]))["camera_front_tele_30fov"]
-            assert _colour_pixels(fr[1], LIGHT_COLOURS[RED]) > _colour_pixels(fr[0], LIGHT_COLOURS[RED])
-            assert _colour_pixels(fr[0], LIGHT_COLOURS[YELLOW]) > _colour_pixels(fr[1], LIGHT_COLOURS[YELLOW])
+            assert _colour_pixels(fr[1], LIGHT_COLOURS[LightState.RED]) > _colour_pixels(fr[0], LIGHT_COLOURS[LightState.RED])
+            assert _colour_pixels(fr[0], LIGHT_COLOURS[LightState.YELLOW]) > _colour_pixels(fr[1], LIGHT_COLOURS[LightState.YELLOW])
             found["light"] = True
         if not found["brake"] and len(brakes):
             i = int(brakes[0])
@@ -223,7 +221,7 @@ def test_coc_words_length_and_vocabulary(traces):
 
 
 def test_coc_is_deterministic_in_the_state():
-    st = SceneState(speed="moderate", light="red", light_action="stop", light_near=True)
+    st = SceneState(speed="moderate", light=LightState.RED, light_action="stop", light_near=True)
     assert coc_text(st) == coc_text(SceneState(**st.__dict__))
     assert "red" in coc_text(st) and "stop" in coc_text(st)
     assert "braking" in coc_text(SceneState(lead="braking"))
@@ -250,7 +248,7 @@ def test_stop_cues_mention_the_cause_and_precede_deceleration(traces):
                 continue
             key = coc_template(st)[0]
             if key in stop_keys:
-                assert st.light in text
+                assert st.light.word in text
                 light_ok.append(slowed)
             if key.startswith("lead_braking"):
                 assert "braking" in text and "brake lights" in text
@@ -311,7 +309,7 @@ def test_only_the_ego_lanes_cars_brake_at_random():
     for seed in range(8):
         for events in (False, True):
             cfg = SyntheticWorldConfig(traffic={"other_lane_events": events})
-            w = _build_world(np.random.default_rng(seed), cfg, 200, dt)
+            w = build_world(np.random.default_rng(seed), cfg, 200, dt)
             other = np.flatnonzero(w.car_lane[1:] != w.car_lane[0]) + 1
             changes = (np.ptp(w.v_des[:, other], axis=0) > 0) | (np.ptp(w.b_free[:, other], axis=0) > 0)
             if not events:
@@ -329,7 +327,7 @@ def test_a_green_light_is_queued_behind_any_close_car(traces):
     seen = 0
     for tr in traces:
         for i, st in enumerate(tr.states):
-            if st.light != "green":
+            if st.light != LightState.GREEN:
                 continue
             close = st.lead != "none" and tr.lead_gap[i] < CFG.queue_mention_m
             assert st.queued == close, f"seed {tr.seed} step {i}: queued={st.queued}, lead gap {tr.lead_gap[i]:.1f} m"

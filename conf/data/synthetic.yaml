@@ -1,4 +1,4 @@
-# The procedural driving world (flashdrive_train.data.synthetic), deterministic by seed.
+# The procedural driving world (flashdrive_train.data.world), deterministic by seed.
 source: synthetic
 # 192 clips, shared by every job (one prepare). At 64 (58 for training) sft's stage 1 memorised its
 # clips: train CoC CE 0.04 against 0.23 held out, greedy CoC 0.8 on training windows and 0.4 on

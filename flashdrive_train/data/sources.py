@@ -15,7 +15,7 @@ class SyntheticSource:
     """``spec``: the window shape the clips are prepared for; only frames such windows read are rendered."""
 
     def __init__(self, num_clips: int, seed: int, world: Mapping[str, Any] | None = None, spec: WindowSpec | None = None):
-        from .synthetic import SyntheticWorldConfig
+        from .world import SyntheticWorldConfig
 
         self.world = SyntheticWorldConfig(**dict(world or {}))
         self.seeds = {f"synth-{seed + i:06d}": seed + i for i in range(num_clips)}
@@ -25,12 +25,12 @@ class SyntheticSource:
         return list(self.seeds)
 
     def load(self, clip_id: str) -> Clip:
-        from .synthetic import generate_clip
+        from .world import generate_clip
 
         return generate_clip(self.seeds[clip_id], self.world, self.spec)
 
     def describe(self) -> dict[str, Any]:
-        from .synthetic import WORLD_VERSION
+        from .world import WORLD_VERSION
 
         return {"source": "synthetic", "version": WORLD_VERSION, "world": dataclasses.asdict(self.world),
                 "seeds": list(self.seeds.values()), "rendered_for": self.spec and dataclasses.asdict(self.spec)}  # fmt: skip

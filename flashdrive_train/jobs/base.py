@@ -36,7 +36,7 @@ def _recipe_tag(job_cfg: DictConfig, parent: Path | None) -> str:
     """A short hash of everything that shapes a cached build: the job's composed config (paths aside),
     the synthetic world's version and the parent export, so a changed default or world rebuilds the
     cache instead of silently reusing a stale one (and a debug build never stands in for the real one)."""
-    from ..data.synthetic import WORLD_VERSION
+    from ..data.world import WORLD_VERSION
 
     recipe = OmegaConf.to_container(job_cfg, resolve=False)
     recipe.pop("paths", None)

@@ -22,7 +22,7 @@ from rich.console import Console
 from rich.table import Table
 
 from ..data.batch import IGNORE, BatchBuilder, VLABatch
-from ..data.synthetic import COC_WORDS
+from ..data.world import COC_WORDS
 from ..export import write_export
 from ..inference.predict import predict
 from ..metrics import ade, mean_of_clip_means, min_ade, token_accuracy

@@ -1,4 +1,4 @@
-"""Road geometry and a small vectorised pinhole renderer for the synthetic driving world.
+"""A small vectorised pinhole renderer for the synthetic driving world.
 
 The world is flat (z = 0). Every camera sits at the ego position at ``camera_height_m`` with zero
 pitch and roll, so ground pixels are a fixed set of rays per camera: each frame only moves them by
@@ -15,6 +15,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from .lights import LightState
+from .road import RoadGeometry
 
 # ---------------------------------------------------------------------------------------------
 # cameras and render settings
@@ -56,10 +59,8 @@ class RenderConfig:
     grass_checker_contrast: float = 12.0
     light_radius_m: float = 0.35
     # The light colour and brake lamps must stay readable at 64x64, and not only to the vision tower:
-    # the decoder has to single the cue out among the image tokens. At a 2.4 px radius (2 px lamps)
-    # a cue covered ~7% of a 16x16 px image token, and the CoC ignored which window it was reading
-    # (shuffling frames between windows did not raise its loss); at 4 px (3 px lamps) it covers
-    # about a fifth of the token, like a high-resolution camera's view of the head.
+    # the decoder has to single the cue out among the image tokens. At 4 px (3 px lamps) a cue covers
+    # about a fifth of a 16x16 px image token, like a high-resolution camera's view of the head.
     min_light_radius_px: float = 4.0
     brake_lamp_size_m: float = 0.35
     min_brake_lamp_px: float = 3.0
@@ -76,9 +77,9 @@ GRASS = np.array([92.0, 118.0, 68.0])
 ASPHALT = np.array([82.0, 82.0, 88.0])
 MARKING = np.array([236.0, 236.0, 236.0])
 LIGHT_COLOURS = {
-    0: np.array([40.0, 235.0, 90.0]),  # green
-    1: np.array([250.0, 205.0, 15.0]),  # yellow
-    2: np.array([245.0, 25.0, 25.0]),  # red
+    LightState.GREEN: np.array([40.0, 235.0, 90.0]),
+    LightState.YELLOW: np.array([250.0, 205.0, 15.0]),
+    LightState.RED: np.array([245.0, 25.0, 25.0]),
 }
 BRAKE_LAMP = np.array([255.0, 30.0, 30.0])
 WINDOW_SHADE = 0.45
@@ -88,112 +89,13 @@ KIND_PLAIN, KIND_CAR, KIND_SIGNAL, KIND_PEDESTRIAN = 0, 1, 2, 3
 
 
 # ---------------------------------------------------------------------------------------------
-# road geometry
-
-
-@dataclass
-class RoadGeometry:
-    """A centreline sampled every ``ds`` metres from ``s0``, its lanes and the markings across it.
-
-    Lane k's centre is at d = k * lane_width (lane 0 is the rightmost); d grows to the left.
-    """
-
-    s0: float
-    ds: float
-    xy: np.ndarray  # [K, 2]
-    heading: np.ndarray  # [K]
-    curvature: np.ndarray  # [K]
-    num_lanes: int
-    lane_width: float
-    stop_lines: np.ndarray  # [n] s of each stop line
-    crosswalks: np.ndarray  # [n] s where each crosswalk starts
-
-    @property
-    def s(self) -> np.ndarray:
-        return self.s0 + self.ds * np.arange(len(self.heading))
-
-    @property
-    def right_edge(self) -> float:
-        return -0.5 * self.lane_width
-
-    @property
-    def left_edge(self) -> float:
-        return (self.num_lanes - 0.5) * self.lane_width
-
-    def lane_center(self, lane: np.ndarray | int) -> np.ndarray | float:
-        return np.asarray(lane) * self.lane_width
-
-    def sample(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Centreline (xy [..., 2], heading, curvature) at arc lengths s (linear interpolation)."""
-        s = np.asarray(s, dtype=np.float64)
-        grid = self.s
-        x = np.interp(s, grid, self.xy[:, 0])
-        y = np.interp(s, grid, self.xy[:, 1])
-        return np.stack([x, y], axis=-1), np.interp(s, grid, self.heading), np.interp(s, grid, self.curvature)
-
-    def to_xy(self, s: np.ndarray | float, d: np.ndarray | float) -> np.ndarray:
-        c, th, _ = self.sample(s)
-        d = np.asarray(d, dtype=np.float64)
-        return c + d[..., None] * np.stack([-np.sin(th), np.cos(th)], axis=-1)
-
-    def _frame_table(self) -> np.ndarray:
-        """[K, 4] (x, y, cos heading, sin heading) per sample, built once."""
-        table = getattr(self, "_table", None)
-        if table is None:
-            table = np.concatenate(
-                [self.xy, np.cos(self.heading)[:, None], np.sin(self.heading)[:, None]], -1
-            )
-            self._table = table
-        return table
-
-    def _lerp_frame(self, s: np.ndarray) -> np.ndarray:
-        """Centreline (x, y, cos, sin) at s [P] -> [P, 4]; a uniform-grid lookup, cheaper than np.interp."""
-        table = self._frame_table()
-        f = np.clip((s - self.s0) / self.ds, 0.0, len(table) - 1.000001)
-        i = f.astype(np.int64)
-        w = (f - i)[:, None]
-        return table[i] * (1.0 - w) + table[i + 1] * w
-
-    def project(
-        self,
-        pts: np.ndarray,
-        s_centre: float,
-        back: float = 40.0,
-        ahead: float = 230.0,
-        coarse_ds: float = 6.0,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """World points [P, 2] -> (s, d) on the road, searched near ``s_centre``.
-
-        A coarse nearest-sample search picks the right branch of the curve, two Newton steps refine
-        it (the centreline's curvature radius is far larger than the search spacing).
-        """
-        grid = np.arange(s_centre - back, s_centre + ahead, coarse_ds)
-        centre = pts.mean(0)
-        c = self._lerp_frame(grid)[:, :2] - centre  # centred, so float32 keeps its precision
-        p = (pts - centre).astype(np.float32)
-        # argmin_k |p - c_k|^2 = argmin_k (|c_k|^2 - 2 p.c_k), as two outer products (a BLAS matmul
-        # this small only pays thread start-up, and fights other processes for the cores)
-        c2 = (-2.0 * c).astype(np.float32)
-        score = np.multiply.outer(p[:, 0], c2[:, 0])
-        score += np.multiply.outer(p[:, 1], c2[:, 1])
-        score += (c * c).sum(-1).astype(np.float32)[None, :]
-        s = grid[np.argmin(score, axis=1)]
-        for _ in range(2):
-            f = self._lerp_frame(s)
-            s = s + (pts[:, 0] - f[:, 0]) * f[:, 2] + (pts[:, 1] - f[:, 1]) * f[:, 3]
-        f = self._lerp_frame(s)
-        d = -(pts[:, 0] - f[:, 0]) * f[:, 3] + (pts[:, 1] - f[:, 1]) * f[:, 2]
-        return s, d
-
-
-# ---------------------------------------------------------------------------------------------
 # objects
 
 
 @dataclass
 class FrameObjects:
-    """The boxes in view at one instant (world frame). ``state``: brake lamps on (cars), light
-    colour 0/1/2 (signals), unused otherwise."""
+    """The boxes in view at one instant (world frame). ``state``: brake lamps on (cars), the
+    ``LightState`` (signals), unused otherwise."""
 
     xy: np.ndarray  # [n, 2] box centre on the ground
     z0: np.ndarray  # [n] bottom height
@@ -431,7 +333,11 @@ def _draw_objects(
             zc = max(depth[i], rcfg.near_m)
             rad = max(rcfg.light_radius_m * cam.fx / zc, rcfg.min_light_radius_px)
             fill_disc(
-                img, 0.5 * (u0[r] + u1[r]), 0.5 * (v0[r] + v1[r]), rad, LIGHT_COLOURS[int(obj.state[i])]
+                img,
+                0.5 * (u0[r] + u1[r]),
+                0.5 * (v0[r] + v1[r]),
+                rad,
+                LIGHT_COLOURS[LightState(obj.state[i])],
             )
 
 

@@ -14,6 +14,8 @@ import itertools
 import re
 from dataclasses import dataclass
 
+from .lights import LightState
+
 # ---------------------------------------------------------------------------------------------
 # state
 
@@ -25,7 +27,7 @@ class SceneState:
     speed: str = "moderate"  # "stopped" | "slow" | "moderate" | "high"
     speed_up: bool = False  # below the speed the road allows, nothing ahead holds the ego back
     # traffic light the ego is approaching ("none" if none within mention range)
-    light: str = "none"  # "none" | "green" | "yellow" | "red"
+    light: LightState | None = None
     light_near: bool = False
     light_action: str = "none"  # "stop" | "go" | "wait" | "start" | "none"
     light_just_changed: bool = False  # the colour changed within the last few frames
@@ -52,7 +54,7 @@ class SceneState:
 # slot fillers, so COC_WORDS can list everything the grammar emits
 SPEED_WORDS = {"slow": "low", "moderate": "moderate", "high": "high", "stopped": "low"}
 SIDES = ("left", "right")
-COLOURS = ("green", "yellow", "red")
+COLOURS = tuple(state.word for state in LightState)
 
 # templates: {slot} names are filled from SLOTS below
 # Each family's sentences open the same way, category first ("a pedestrian", "the traffic light ahead
@@ -64,45 +66,89 @@ TEMPLATES: dict[str, str] = {
     # inserted ones ("... red and near so" / "... red and close so"), so a wrong subtype costs its own
     # words and the sentence stays aligned after it (exact-token accuracy compares position by position).
     # pedestrians: "a pedestrian <5 words with the side> so ..."
-    "ped_yield_moving": "a pedestrian is crossing from the {side} further ahead so slow down and yield until it has crossed",
-    "ped_yield_near": "a pedestrian is crossing from the {side} close ahead so brake hard and stop until it has crossed",
-    "ped_yield_stopped": "a pedestrian is crossing from the {side} in front so stay stopped and wait until it has crossed",
-    "ped_cleared": "a pedestrian has crossed from the {side} and cleared so keep going with care at {speed} speed",
-    "ped_waiting": "a pedestrian is waiting to cross from the {side} so keep going with care at {speed} speed",
+    "ped_yield_moving": (
+        "a pedestrian is crossing from the {side} further ahead so slow down and yield until it has crossed"
+    ),
+    "ped_yield_near": (
+        "a pedestrian is crossing from the {side} close ahead so brake hard and stop until it has crossed"
+    ),
+    "ped_yield_stopped": (
+        "a pedestrian is crossing from the {side} in front so stay stopped and wait until it has crossed"
+    ),
+    "ped_cleared": (
+        "a pedestrian has crossed from the {side} and cleared so keep going with care at {speed} speed"
+    ),
+    "ped_waiting": (
+        "a pedestrian is waiting to cross from the {side} so keep going with care at {speed} speed"
+    ),
     # traffic lights: "the traffic light ahead is {colour} and <one word> so ..."
-    "light_prepare": "the traffic light ahead is {colour} and far so ease off and prepare to stop at the line",
-    "light_stop": "the traffic light ahead is {colour} and near so slow down and stop before the stop line",
-    "light_stop_near": "the traffic light ahead is {colour} and close so brake hard and stop before the stop line",
-    "light_just_red": "the traffic light ahead is red and changed so keep braking and stop before the stop line",
-    "light_yellow_stop": "the traffic light ahead is yellow and early so brake {firmness} and stop at the line",
-    "light_yellow_go": "the traffic light ahead is yellow and late so keep going through the intersection",
-    "light_red_go": "the traffic light ahead is red and reached so keep going through the intersection",
-    "light_wait": "the traffic light ahead is red and waiting so stay behind the line and wait for green",
-    "light_queue_prepare": "the traffic light ahead is {colour} and queued so ease off and prepare to stop behind the car",
-    "light_queue_moving": "the traffic light ahead is {colour} and queued so slow down and stop behind the car",
-    "light_queue_wait": "the traffic light ahead is red and queued so stay stopped and keep the gap",
-    "light_start": "the traffic light ahead is green and changed so accelerate and drive through the intersection",
-    "light_start_queue": "the traffic light ahead is green and queued so accelerate and follow the car ahead",
-    "light_green": "the traffic light ahead is green and steady so keep going through the intersection at {speed} speed",
+    "light_prepare": (
+        "the traffic light ahead is {colour} and far so ease off and prepare to stop at the line"
+    ),
+    "light_stop": ("the traffic light ahead is {colour} and near so slow down and stop before the stop line"),
+    "light_stop_near": (
+        "the traffic light ahead is {colour} and close so brake hard and stop before the stop line"
+    ),
+    "light_just_red": (
+        "the traffic light ahead is red and changed so keep braking and stop before the stop line"
+    ),
+    "light_yellow_stop": (
+        "the traffic light ahead is yellow and early so brake {firmness} and stop at the line"
+    ),
+    "light_yellow_go": ("the traffic light ahead is yellow and late so keep going through the intersection"),
+    "light_red_go": ("the traffic light ahead is red and reached so keep going through the intersection"),
+    "light_wait": ("the traffic light ahead is red and waiting so stay behind the line and wait for green"),
+    "light_queue_prepare": (
+        "the traffic light ahead is {colour} and queued so ease off and prepare to stop behind the car"
+    ),
+    "light_queue_moving": (
+        "the traffic light ahead is {colour} and queued so slow down and stop behind the car"
+    ),
+    "light_queue_wait": ("the traffic light ahead is red and queued so stay stopped and keep the gap"),
+    "light_start": (
+        "the traffic light ahead is green and changed so accelerate and drive through the intersection"
+    ),
+    "light_start_queue": (
+        "the traffic light ahead is green and queued so accelerate and follow the car ahead"
+    ),
+    "light_green": (
+        "the traffic light ahead is green and steady so keep going through the intersection at {speed} speed"
+    ),
     # lead car: "the car ahead <6 words> so ..."; near or not, stopped ego or not change the action only
-    "lead_braking": "the car ahead is braking with brake lights on so slow down and keep a safe gap",
-    "lead_braking_near": "the car ahead is braking with brake lights on so brake firmly and keep a safe gap",
-    "lead_stopped": "the car ahead has stopped with brake lights on so slow down and stop behind it at a safe gap",
-    "lead_stopped_wait": "the car ahead has stopped with brake lights on so stay stopped behind it until it moves off",
-    "lead_pulling_away": "the car ahead is pulling away and speeding up so speed up and follow it at a safe gap",
-    "lead_following": "the car ahead is driving in our lane steadily so follow it at {speed} speed and keep a safe gap",
+    "lead_braking": ("the car ahead is braking with brake lights on so slow down and keep a safe gap"),
+    "lead_braking_near": (
+        "the car ahead is braking with brake lights on so brake firmly and keep a safe gap"
+    ),
+    "lead_stopped": (
+        "the car ahead has stopped with brake lights on so slow down and stop behind it at a safe gap"
+    ),
+    "lead_stopped_wait": (
+        "the car ahead has stopped with brake lights on so stay stopped behind it until it moves off"
+    ),
+    "lead_pulling_away": (
+        "the car ahead is pulling away and speeding up so speed up and follow it at a safe gap"
+    ),
+    "lead_following": (
+        "the car ahead is driving in our lane steadily so follow it at {speed} speed and keep a safe gap"
+    ),
     # lane changes: "the {side} lane <4 words> so ..."
-    "lane_pass_start": "the {side} lane is clear to pass so change to the {side} lane to pass the slow car",
-    "lane_pass_progress": "the {side} lane change is under way so keep steering {side} and hold speed to pass",
-    "lane_back_start": "the {side} lane is clear again so move back into the {side} lane and keep {speed} speed",
-    "lane_back_progress": "the {side} lane change is under way so keep steering {side} and hold {speed} speed",
+    "lane_pass_start": ("the {side} lane is clear to pass so change to the {side} lane to pass the slow car"),
+    "lane_pass_progress": (
+        "the {side} lane change is under way so keep steering {side} and hold speed to pass"
+    ),
+    "lane_back_start": (
+        "the {side} lane is clear again so move back into the {side} lane and keep {speed} speed"
+    ),
+    "lane_back_progress": (
+        "the {side} lane change is under way so keep steering {side} and hold {speed} speed"
+    ),
     # road shape and nothing in the way: "the road <3 words> so ..."
-    "curve_slow": "the road curves {side} ahead so slow down a little and steer {side} to stay in the lane",
-    "curve_keep": "the road curves {side} ahead so steer {side} and keep {speed} speed in the lane",
-    "curve_in": "the road curves {side} here so keep steering {side} and hold {speed} speed in the lane",
-    "clear_speed_up": "the road ahead is clear so speed up smoothly and keep the lane",
-    "clear_pull_away": "the road ahead is clear so pull away and speed up smoothly in the lane",
-    "clear_cruise": "the road ahead is clear so keep the lane and hold {speed} speed",
+    "curve_slow": ("the road curves {side} ahead so slow down a little and steer {side} to stay in the lane"),
+    "curve_keep": ("the road curves {side} ahead so steer {side} and keep {speed} speed in the lane"),
+    "curve_in": ("the road curves {side} here so keep steering {side} and hold {speed} speed in the lane"),
+    "clear_speed_up": ("the road ahead is clear so speed up smoothly and keep the lane"),
+    "clear_pull_away": ("the road ahead is clear so pull away and speed up smoothly in the lane"),
+    "clear_cruise": ("the road ahead is clear so keep the lane and hold {speed} speed"),
 }
 
 SLOTS: dict[str, tuple[str, ...]] = {
@@ -142,23 +188,25 @@ def coc_template(st: SceneState) -> tuple[str, dict[str, str]]:
             return "ped_yield_stopped", {"side": st.pedestrian_side}
         key = "ped_yield_near" if st.pedestrian_near else "ped_yield_moving"
         return key, {"side": st.pedestrian_side}
-    if st.light in ("yellow", "red") and st.light_action in ("stop", "wait"):
+    not_green = st.light in (LightState.YELLOW, LightState.RED)
+    if not_green and st.light_action in ("stop", "wait"):
+        colour = {"colour": st.light.word}
         if st.queued:
             if stopped:
                 return "light_queue_wait", {}
-            return ("light_queue_prepare" if st.light_far else "light_queue_moving"), {"colour": st.light}
+            return ("light_queue_prepare" if st.light_far else "light_queue_moving"), colour
         if st.light_action == "wait":
             return "light_wait", {}
-        if st.light == "yellow":
+        if st.light == LightState.YELLOW:
             return "light_yellow_stop", {"firmness": "firmly" if st.light_brake_firm else "gently"}
         if st.light_far:
-            return "light_prepare", {"colour": st.light}
+            return "light_prepare", colour
         if st.light_just_changed:
             return "light_just_red", {}
-        return ("light_stop_near" if st.light_near else "light_stop"), {"colour": st.light}
-    if st.light in ("yellow", "red") and st.light_action == "go":
-        return ("light_yellow_go" if st.light == "yellow" else "light_red_go"), {}
-    if st.light == "green" and st.light_action == "start":
+        return ("light_stop_near" if st.light_near else "light_stop"), colour
+    if not_green and st.light_action == "go":
+        return ("light_yellow_go" if st.light == LightState.YELLOW else "light_red_go"), {}
+    if st.light == LightState.GREEN and st.light_action == "start":
         return ("light_start_queue" if st.queued else "light_start"), {}
     if st.lead == "braking":
         return ("lead_braking_near" if st.lead_near else "lead_braking"), {}
@@ -180,7 +228,7 @@ def coc_template(st: SceneState) -> tuple[str, dict[str, str]]:
         return "ped_cleared", {"side": st.pedestrian_side, "speed": speed}
     if st.pedestrian == "waiting":
         return "ped_waiting", {"side": st.pedestrian_side, "speed": speed}
-    if st.light == "green":
+    if st.light == LightState.GREEN:
         return "light_green", {"speed": speed}
     if stopped:
         return "clear_pull_away", {}

@@ -1,0 +1,220 @@
+"""What the ego observes at each pose, the discretised scene state (and so the CoC) it implies, and
+the observable events that start at a pose."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .build import Pedestrians
+from .coc_grammar import SceneState
+from .config import HIGH_SPEED, SLOW_SPEED, STOPPED_SPEED, SyntheticWorldConfig
+from .lights import LightState
+from .road import RoadGeometry
+
+if TYPE_CHECKING:
+    from .drivers import LaneChange
+
+# Events count only within these ranges of the ego (m): a light change, a lead's brake lamps, a
+# pedestrian stepping out.
+LIGHT_EVENT_M = 100.0
+LEAD_EVENT_M = 50.0
+PEDESTRIAN_EVENT_M = 80.0
+PEDESTRIAN_WAITING_M = 40.0  # a waiting pedestrian is mentioned this close
+CROSSWALK_BEHIND_M = -1.0  # a crosswalk stays "ahead" until the front bumper is this far past it
+
+EVENT_NAMES = (
+    "light_change",
+    "lead_brake_onset",
+    "lead_brake_release",
+    "lead_pull_away",
+    "pedestrian_start",
+    "lane_change_start",
+)
+
+
+@dataclass(frozen=True)
+class LeadView:
+    """The car ahead in the ego's lane(s)."""
+
+    index: int  # car index (0 is the ego, so per-car trace arrays hold it at index - 1)
+    gap: float  # bumper to bumper, m
+    speed: float
+    accel: float
+    braking: bool  # brake lamps lit
+
+
+@dataclass(frozen=True)
+class LightView:
+    """The next stop line ahead of the ego and its signal."""
+
+    index: int
+    dist: float  # ego front bumper to the stop line, m
+    state: LightState
+    since: float  # seconds since its last change
+    stopping: bool  # the ego decided to stop for this yellow/red phase
+
+
+@dataclass(frozen=True)
+class CrosswalksView:
+    """Every crosswalk of the clip, seen from the ego ([p] arrays)."""
+
+    dist: np.ndarray  # ego front bumper to the near edge of the crosswalk
+    conflict: np.ndarray  # its pedestrian is crossing the ego's path
+    walking: np.ndarray
+    on_road: np.ndarray
+    waiting: np.ndarray  # still at the kerb, and the ego is close enough for it to show
+    started: np.ndarray  # when it stepped out (inf: not yet)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the ego observes at time t: it becomes the step's SceneState and its event flags."""
+
+    t: float
+    speed: float
+    allowed_speed: float  # what the road and the ego's desired speed allow here
+    lane_change: LaneChange | None
+    lead: LeadView | None
+    light: LightView | None  # None: no signals, or none ahead
+    crosswalks: CrosswalksView | None  # None: the clip has no crosswalks
+
+
+def speed_class(v: float) -> str:
+    if v < STOPPED_SPEED:
+        return "stopped"
+    return "slow" if v < SLOW_SPEED else "moderate" if v < HIGH_SPEED else "high"
+
+
+def scene_state(
+    obs: Observation,
+    s: float,
+    road: RoadGeometry,
+    v_allow: np.ndarray,
+    peds: Pedestrians,
+    cfg: SyntheticWorldConfig,
+) -> SceneState:
+    """The discretised scene at one pose (``s``: the ego's arc length, ``v_allow``: the speed the
+    curves allow per road sample)."""
+    v = obs.speed
+    f: dict = {"speed": speed_class(v)}
+    lead = obs.lead
+    lead_here = lead is not None and lead.gap < cfg.lead_mention_m
+    light = obs.light
+    if light is not None and light.dist < cfg.light_mention_m:
+        st, dist = light.state, light.dist
+        f["light"] = st
+        f["light_near"] = dist < cfg.near_m
+        f["light_just_changed"] = light.since < cfg.just_changed_s
+        # behind its line for a stop; for a green any close car ahead: past the line or not looks the same
+        queue_m = cfg.queue_mention_m if st == LightState.GREEN else min(dist, cfg.queue_mention_m)
+        f["queued"] = lead_here and lead.gap < queue_m
+        # deceleration a stop needs (behind the queued car: about one car length and gap earlier)
+        stop_at = (
+            dist - cfg.driver.stop_margin_m - (cfg.traffic.car_size_m[0] + cfg.driver.min_gap_m) * f["queued"]
+        )
+        b_req = v * v / (2.0 * max(stop_at, 0.05))
+        f["light_brake_firm"] = b_req > cfg.driver.comfort_decel
+        f["light_far"] = b_req < 0.5 * cfg.driver.comfort_decel
+        if st == LightState.GREEN:
+            # it starts the ego when the history shows the ego slow ("low" speed) near it: the moment
+            # it turned green is not visible in a few frames
+            starting = v < SLOW_SPEED and dist < cfg.light_start_m
+            f["light_action"] = "start" if starting else "go"
+        elif light.stopping:
+            f["light_action"] = "wait" if v < STOPPED_SPEED else "stop"
+        else:
+            f["light_action"] = "go"
+    if lead_here:
+        gap, lv = lead.gap, lead.speed
+        f["lead_near"] = gap < cfg.near_m
+        if lead.braking and lv >= STOPPED_SPEED:
+            f["lead"] = "braking"
+        elif lv < STOPPED_SPEED:
+            f["lead"] = "stopped"
+        elif lead.accel > 0.3 and lv > v + 0.5:  # accelerating and already opening the gap
+            f["lead"] = "pulling_away"
+        elif v - lv > 1.5:
+            f["lead"] = "closing"
+        else:
+            f["lead"] = "following"
+    # pedestrian: the nearest crosswalk ahead with someone at it
+    cw = obs.crosswalks
+    if cw is not None:
+        cd = cw.dist
+        near = (cd > CROSSWALK_BEHIND_M) & (cd < cfg.pedestrian_mention_m)
+        for c in np.flatnonzero(near)[np.argsort(cd[near])]:
+            side = "right" if peds.direction[c] > 0 else "left"
+            if cw.conflict[c]:
+                f.update(
+                    pedestrian="crossing", pedestrian_side=side, pedestrian_near=bool(cd[c] < cfg.near_m)
+                )
+            elif cw.walking[c] and cw.on_road[c]:
+                f.update(pedestrian="cleared", pedestrian_side=side)
+            elif cw.waiting[c] and cd[c] < PEDESTRIAN_WAITING_M:
+                f.update(pedestrian="waiting", pedestrian_side=side)
+            else:
+                continue
+            break
+    # road shape
+    lo, hi = cfg.curve_preview_m
+    ks = np.interp(s + np.arange(lo, hi, 2.5), road.s, road.curvature)
+    kmax = ks[np.argmax(np.abs(ks))]
+    k_here = float(np.interp(s, road.s, road.curvature))
+    thr = cfg.curve_mention_curvature
+    if abs(k_here) > thr:
+        f.update(curve="left" if k_here > 0 else "right", in_curve=True)
+    elif abs(kmax) > thr:
+        v_ahead = np.interp(s + np.arange(0.0, hi, 2.5), road.s, v_allow).min()
+        f.update(curve="left" if kmax > 0 else "right", curve_slow=bool(v_ahead < v - 1.0))
+    lc = obs.lane_change
+    if lc is not None:
+        f.update(
+            lane_change="left" if lc.lane_to > lc.lane_from else "right",
+            lane_change_started=obs.t - lc.t0 < 1.0,
+            lane_change_pass=bool(lc.passing),
+        )
+    f["speed_up"] = v < obs.allowed_speed - 2.0
+    return SceneState(**f)
+
+
+def detect_events(
+    observed: list[Observation], car_brake: np.ndarray, states: list[SceneState]
+) -> dict[str, np.ndarray]:
+    """Per pose: which observable events start at that step (compared with the step before)."""
+    m = len(observed)
+    ev = {k: np.zeros(m, dtype=bool) for k in EVENT_NAMES}
+    for i in range(1, m):
+        r, p = observed[i], observed[i - 1]
+        if (
+            r.light is not None
+            and p.light is not None
+            and r.light.index == p.light.index
+            and r.light.state != p.light.state
+            and r.light.dist < LIGHT_EVENT_M
+        ):
+            ev["light_change"][i] = True
+        if (
+            r.lead is not None
+            and p.lead is not None
+            and r.lead.index == p.lead.index
+            and r.lead.gap < LEAD_EVENT_M
+        ):
+            j = r.lead.index
+            if car_brake[i, j - 1] and not car_brake[i - 1, j - 1]:
+                ev["lead_brake_onset"][i] = True
+            if car_brake[i - 1, j - 1] and not car_brake[i, j - 1] and r.lead.speed > STOPPED_SPEED:
+                ev["lead_brake_release"][i] = True
+            if states[i].lead == "pulling_away" and states[i - 1].lead != "pulling_away":
+                ev["lead_pull_away"][i] = True
+        if r.crosswalks is not None:
+            cw, before = r.crosswalks, p.crosswalks
+            near = (cw.dist > CROSSWALK_BEHIND_M) & (cw.dist < PEDESTRIAN_EVENT_M)
+            if np.any(near & np.isfinite(cw.started) & ~np.isfinite(before.started)):
+                ev["pedestrian_start"][i] = True
+        lc, lc_before = r.lane_change, p.lane_change
+        if lc is not None and (lc_before is None or lc_before.t0 != lc.t0):
+            ev["lane_change_start"][i] = True
+    return ev
