@@ -19,7 +19,7 @@ frame is the ego frame of the first pose.
 
 Modules: ``config`` (the knobs), ``road`` (centreline and lanes), ``lights`` (``LightState``, signal
 timing), ``build`` (a clip's world drawn from its seed), ``drivers`` (driver model and step loop),
-``scene`` (observations, scene states, events), ``coc_grammar`` (scene state -> CoC text),
+``observation`` (what the ego observes per pose), ``scene`` (scene states, events), ``coc_grammar`` (scene state -> CoC text),
 ``render`` (the pinhole renderer), ``trace`` (simulate, render, ``generate_clip``).
 """
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import DriverConfig, ScenarioSpec, SyntheticWorldConfig, TrafficConfig
+from .config import CROSSWALK_SETBACK_M, DriverConfig, ScenarioSpec, SyntheticWorldConfig, TrafficConfig
 from .lights import Signals
 from .render import KIND_PLAIN, KIND_SIGNAL, FrameObjects
 from .road import RoadGeometry, curvature_profile, positions_along, speed_allowed
@@ -197,7 +197,11 @@ def build_world(rng: np.random.Generator, cfg: SyntheticWorldConfig, n_steps: in
     )
 
     # crosswalks: (s, signal index or -1 for mid-block)
-    cw = [(sl + 1.0, i) for i, sl in enumerate(light_s) if rng.random() < sc.crosswalk_at_light_prob]
+    cw = [
+        (sl + CROSSWALK_SETBACK_M, i)
+        for i, sl in enumerate(light_s)
+        if rng.random() < sc.crosswalk_at_light_prob
+    ]
     if sc.crossing_spacing is not None:
         mid = positions_along(rng, 40.0, reach + 300.0, sc.crossing_spacing)
         cw += [(m, -1) for m in mid if np.all(np.abs(m - light_s) > 25.0)]

@@ -26,7 +26,7 @@ class SceneState:
 
     speed: str = "moderate"  # "stopped" | "slow" | "moderate" | "high"
     speed_up: bool = False  # below the speed the road allows, nothing ahead holds the ego back
-    # traffic light the ego is approaching ("none" if none within mention range)
+    # traffic light the ego is approaching (None if none within mention range)
     light: LightState | None = None
     light_near: bool = False
     light_action: str = "none"  # "stop" | "go" | "wait" | "start" | "none"

@@ -14,6 +14,12 @@ STOPPED_SPEED = 0.5
 SLOW_SPEED = 7.0
 HIGH_SPEED = 15.0
 
+# A signal's stop line lies this far before its crosswalk, and cars yield to a crossing pedestrian
+# this far before any crosswalk; a crosswalk counts as ahead until the front bumper is
+# CROSSWALK_PASSED_M past that point.
+CROSSWALK_SETBACK_M = 1.0
+CROSSWALK_PASSED_M = -1.0
+
 
 @dataclass
 class ScenarioSpec:

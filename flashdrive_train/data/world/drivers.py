@@ -16,10 +16,11 @@ from enum import IntEnum
 import numpy as np
 
 from .build import World
-from .config import STOPPED_SPEED, DriverConfig, SyntheticWorldConfig
+from .config import CROSSWALK_PASSED_M, CROSSWALK_SETBACK_M, STOPPED_SPEED, DriverConfig, SyntheticWorldConfig
 from .lights import LightState
-from .scene import CrosswalksView, LeadView, LightView, Observation
+from .observation import CrosswalksView, LeadView, LightView, Observation
 
+MIN_STOP_GAP_M = 0.05  # floor on the distance left to stop in, so the deceleration stays finite
 # A waiting pedestrian shows (and is mentioned) from this far before the distance that triggers it.
 PEDESTRIAN_SHOWS_M = 20.0
 
@@ -40,6 +41,12 @@ def idm(v: np.ndarray, gap: np.ndarray, v_obs: np.ndarray, d: DriverConfig) -> n
     return d.max_free_accel * (1.0 - (s_star / np.maximum(gap, 0.1)) ** 2)
 
 
+def stop_decel(v: np.ndarray, dist: np.ndarray, lag: np.ndarray, d: DriverConfig) -> np.ndarray:
+    """Deceleration that stops a car at speed v ``dist`` metres ahead less the stop margin, when its
+    command takes effect ``lag`` seconds late."""
+    return v * v / (2.0 * np.maximum(dist - d.stop_margin_m - v * lag, MIN_STOP_GAP_M))
+
+
 def stop_accel(v: np.ndarray, dist: np.ndarray, lag: np.ndarray, d: DriverConfig) -> np.ndarray:
     """Acceleration to stop ``dist`` metres ahead (less the stop margin) the way drivers do: no
     constraint while the needed deceleration b is small, then braking that blends in between
@@ -47,7 +54,7 @@ def stop_accel(v: np.ndarray, dist: np.ndarray, lag: np.ndarray, d: DriverConfig
     late hard braking), and holding once at the stop point. ``lag`` (s) is how late the command
     takes effect (reaction delay, jerk ramp): the distance covered meanwhile is not available."""
     g = np.maximum(dist - d.stop_margin_m - v * lag, 0.0)
-    b = v * v / (2.0 * np.maximum(g, 0.05))
+    b = stop_decel(v, dist, lag, d)
     x = b / d.comfort_decel
     a = np.where(
         x >= 1.0,
@@ -123,7 +130,7 @@ class Simulation:
         v = self.v
         for c in np.flatnonzero(waiting):  # gap acceptance: step out only if every car can stop gently
             dist = p.s[c] - self.front
-            b_need = v**2 / (2.0 * np.maximum(dist - self.d.stop_margin_m - v * self.lag, 0.05))
+            b_need = stop_decel(v, dist, self.lag, self.d)
             close = (dist > -self.length) & (v > STOPPED_SPEED)
             if not np.any(close & ((dist < tc.pedestrian_min_gap_m) | (b_need > tc.pedestrian_accept_decel))):
                 p.started[c] = t
@@ -176,7 +183,7 @@ class Simulation:
         # decide once per yellow/red phase: stop if it needs no more than the limit, else go through
         need = visible & (st != LightState.GREEN) & (self.decision[rows, li] == StopDecision.UNDECIDED)
         if need.any():
-            b_req = v**2 / (2.0 * np.maximum(self.ldist - d.stop_margin_m - v * self.lag, 0.05))
+            b_req = stop_decel(v, self.ldist, self.lag, d)
             ok = np.where(st == LightState.YELLOW, b_req <= d.yellow_stop_decel, b_req <= d.red_stop_decel)
             self.decision[rows[need], li[need]] = np.where(ok[need], StopDecision.STOP, StopDecision.GO)
         stopping = visible & (st != LightState.GREEN) & (self.decision[rows, li] == StopDecision.STOP)
@@ -197,9 +204,9 @@ class Simulation:
         self.on_road = (self.ped_d > road.right_edge - margin - 0.1) & (
             self.ped_d < road.left_edge + margin + 0.1
         )
-        cdist = p.s[None, :] - 1.0 - self.front[:, None]
-        b_req = v[:, None] ** 2 / (2.0 * np.maximum(cdist - d.stop_margin_m - (v * self.lag)[:, None], 0.05))
-        self.ped_conflict = (self.walking & self.on_road)[None, :] & not_passed & (cdist > -1.0)
+        cdist = p.s[None, :] - CROSSWALK_SETBACK_M - self.front[:, None]
+        b_req = stop_decel(v[:, None], cdist, self.lag[:, None], d)
+        self.ped_conflict = (self.walking & self.on_road)[None, :] & not_passed & (cdist > CROSSWALK_PASSED_M)
         yielding = self.ped_conflict & (b_req <= -d.accel_bounds[0])  # too late to stop: go
         return np.where(yielding, stop_accel(v[:, None], cdist, self.lag[:, None], d), np.inf).min(1)
 
@@ -279,7 +286,7 @@ class Simulation:
         if self.npx:
             p = self.w.peds
             crosswalks = CrosswalksView(
-                dist=p.s - 1.0 - self.front[0],
+                dist=p.s - CROSSWALK_SETBACK_M - self.front[0],
                 conflict=self.ped_conflict[0].copy(),
                 walking=self.walking.copy(),
                 on_road=self.on_road.copy(),

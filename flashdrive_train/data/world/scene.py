@@ -1,21 +1,17 @@
-"""What the ego observes at each pose, the discretised scene state (and so the CoC) it implies, and
-the observable events that start at a pose."""
+"""The discretised scene state (and so the CoC) an observation implies, and the observable events
+that start at a pose."""
 
 from __future__ import annotations
-
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .build import Pedestrians
 from .coc_grammar import SceneState
-from .config import HIGH_SPEED, SLOW_SPEED, STOPPED_SPEED, SyntheticWorldConfig
+from .config import CROSSWALK_PASSED_M, HIGH_SPEED, SLOW_SPEED, STOPPED_SPEED, SyntheticWorldConfig
+from .drivers import MIN_STOP_GAP_M
 from .lights import LightState
+from .observation import Observation
 from .road import RoadGeometry
-
-if TYPE_CHECKING:
-    from .drivers import LaneChange
 
 # Events count only within these ranges of the ego (m): a light change, a lead's brake lamps, a
 # pedestrian stepping out.
@@ -23,7 +19,6 @@ LIGHT_EVENT_M = 100.0
 LEAD_EVENT_M = 50.0
 PEDESTRIAN_EVENT_M = 80.0
 PEDESTRIAN_WAITING_M = 40.0  # a waiting pedestrian is mentioned this close
-CROSSWALK_BEHIND_M = -1.0  # a crosswalk stays "ahead" until the front bumper is this far past it
 
 EVENT_NAMES = (
     "light_change",
@@ -33,53 +28,6 @@ EVENT_NAMES = (
     "pedestrian_start",
     "lane_change_start",
 )
-
-
-@dataclass(frozen=True)
-class LeadView:
-    """The car ahead in the ego's lane(s)."""
-
-    index: int  # car index (0 is the ego, so per-car trace arrays hold it at index - 1)
-    gap: float  # bumper to bumper, m
-    speed: float
-    accel: float
-    braking: bool  # brake lamps lit
-
-
-@dataclass(frozen=True)
-class LightView:
-    """The next stop line ahead of the ego and its signal."""
-
-    index: int
-    dist: float  # ego front bumper to the stop line, m
-    state: LightState
-    since: float  # seconds since its last change
-    stopping: bool  # the ego decided to stop for this yellow/red phase
-
-
-@dataclass(frozen=True)
-class CrosswalksView:
-    """Every crosswalk of the clip, seen from the ego ([p] arrays)."""
-
-    dist: np.ndarray  # ego front bumper to the near edge of the crosswalk
-    conflict: np.ndarray  # its pedestrian is crossing the ego's path
-    walking: np.ndarray
-    on_road: np.ndarray
-    waiting: np.ndarray  # still at the kerb, and the ego is close enough for it to show
-    started: np.ndarray  # when it stepped out (inf: not yet)
-
-
-@dataclass(frozen=True)
-class Observation:
-    """What the ego observes at time t: it becomes the step's SceneState and its event flags."""
-
-    t: float
-    speed: float
-    allowed_speed: float  # what the road and the ego's desired speed allow here
-    lane_change: LaneChange | None
-    lead: LeadView | None
-    light: LightView | None  # None: no signals, or none ahead
-    crosswalks: CrosswalksView | None  # None: the clip has no crosswalks
 
 
 def speed_class(v: float) -> str:
@@ -115,7 +63,7 @@ def scene_state(
         stop_at = (
             dist - cfg.driver.stop_margin_m - (cfg.traffic.car_size_m[0] + cfg.driver.min_gap_m) * f["queued"]
         )
-        b_req = v * v / (2.0 * max(stop_at, 0.05))
+        b_req = v * v / (2.0 * max(stop_at, MIN_STOP_GAP_M))
         f["light_brake_firm"] = b_req > cfg.driver.comfort_decel
         f["light_far"] = b_req < 0.5 * cfg.driver.comfort_decel
         if st == LightState.GREEN:
@@ -144,7 +92,7 @@ def scene_state(
     cw = obs.crosswalks
     if cw is not None:
         cd = cw.dist
-        near = (cd > CROSSWALK_BEHIND_M) & (cd < cfg.pedestrian_mention_m)
+        near = (cd > CROSSWALK_PASSED_M) & (cd < cfg.pedestrian_mention_m)
         for c in np.flatnonzero(near)[np.argsort(cd[near])]:
             side = "right" if peds.direction[c] > 0 else "left"
             if cw.conflict[c]:
@@ -211,7 +159,7 @@ def detect_events(
                 ev["lead_pull_away"][i] = True
         if r.crosswalks is not None:
             cw, before = r.crosswalks, p.crosswalks
-            near = (cw.dist > CROSSWALK_BEHIND_M) & (cw.dist < PEDESTRIAN_EVENT_M)
+            near = (cw.dist > CROSSWALK_PASSED_M) & (cw.dist < PEDESTRIAN_EVENT_M)
             if np.any(near & np.isfinite(cw.started) & ~np.isfinite(before.started)):
                 ev["pedestrian_start"][i] = True
         lc, lc_before = r.lane_change, p.lane_change
