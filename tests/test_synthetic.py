@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 
 from flashdrive_train.data.clip import Clip
+from flashdrive_train.data.windows import WindowSpec, valid_t0_indices
 from flashdrive_train.data.world import LightState, SyntheticWorldConfig
 from flashdrive_train.data.world.build import build_world
 from flashdrive_train.data.world.coc_grammar import COC_WORDS, TEMPLATES, SceneState, coc_template, coc_text
@@ -17,7 +20,6 @@ from flashdrive_train.data.world.trace import (
     scene_state_at,
     simulate,
 )
-from flashdrive_train.data.windows import WindowSpec, valid_t0_indices
 
 CFG = SyntheticWorldConfig()
 HISTORY, FUTURE = 16, 64  # a window: 16 history poses (t0-1.5 s ... t0), 64 future (t0+0.1 ... t0+6.4 s)
@@ -182,13 +184,16 @@ def test_newest_frame_shows_light_change_and_brake_lamps(traces):
     """At a light change / brake-lamp onset at t0 the cue is in frame t0 and not in frame t0-0.1 s."""
     found = {"light": False, "brake": False}
     for tr in traces:
-        lights = np.flatnonzero(tr.events["light_change"] & (tr.light_dist < 50.0) & (tr.light_colour == LightState.RED))
+        lights = np.flatnonzero(
+            tr.events["light_change"] & (tr.light_dist < 50.0) & (tr.light_colour == LightState.RED)
+        )
         brakes = np.flatnonzero(tr.events["lead_brake_onset"] & (tr.lead_gap < 25.0))
         if not found["light"] and len(lights):
             i = int(lights[0])
             fr = render_trace(tr, CFG, np.array([i - 1, i]))["camera_front_tele_30fov"]
-            assert _colour_pixels(fr[1], LIGHT_COLOURS[LightState.RED]) > _colour_pixels(fr[0], LIGHT_COLOURS[LightState.RED])
-            assert _colour_pixels(fr[0], LIGHT_COLOURS[LightState.YELLOW]) > _colour_pixels(fr[1], LIGHT_COLOURS[LightState.YELLOW])
+            red, yellow = LIGHT_COLOURS[LightState.RED], LIGHT_COLOURS[LightState.YELLOW]
+            assert _colour_pixels(fr[1], red) > _colour_pixels(fr[0], red)
+            assert _colour_pixels(fr[0], yellow) > _colour_pixels(fr[1], yellow)
             found["light"] = True
         if not found["brake"] and len(brakes):
             i = int(brakes[0])
@@ -209,7 +214,7 @@ def test_coc_words_length_and_vocabulary(traces):
     vocab = set(COC_WORDS)
     lengths, keys = [], set()
     for tr in traces:
-        for st, text in zip(tr.states, tr.coc):
+        for st, text in zip(tr.states, tr.coc, strict=True):
             assert text == coc_text(st)
             words = text.split()
             assert set(words) <= vocab, text
@@ -255,7 +260,7 @@ def test_stop_cues_mention_the_cause_and_precede_deceleration(traces):
                 lead_ok.append(slowed)
     assert len(light_ok) >= 30 and len(lead_ok) >= 100
     # lights 0.93: an ego already slow (4 m/s) and 40 m from a yellow's line coasts and brakes after
-    # the 4 s horizon (seed 1); it was 0.95 before the ego eased off for brake lamps up to 120 m
+    # the 4 s horizon (seed 1)
     assert np.mean(light_ok) >= 0.93 and np.mean(lead_ok) >= 0.95
 
 
@@ -301,9 +306,9 @@ def test_world_is_not_too_easy(traces):
 
 
 def test_only_the_ego_lanes_cars_brake_at_random():
-    """World v7: cars outside the ego's starting lane keep their cruise speed (their lit lamps, a pixel
-    from the lead's, read as "the car ahead is braking"); the ego lane's cars keep their random events,
-    and the switch brings the others' back."""
+    """Cars outside the ego's starting lane keep their cruise speed (at 64 px their lit lamps are a
+    pixel from the lead's); the ego lane's cars keep their random events, and the switch brings the
+    others' back."""
     dt = 1.0 / CFG.hz
     varied = {False: 0, True: 0}
     for seed in range(8):
@@ -317,12 +322,14 @@ def test_only_the_ego_lanes_cars_brake_at_random():
             varied[events] += int(changes.sum())
             same = np.flatnonzero(w.car_lane[1:] == w.car_lane[0]) + 1
             if len(same):
-                assert (np.ptp(w.v_des[:, same], axis=0) > 0).any(), f"seed {seed}: the ego lane's cars never vary"
+                assert (np.ptp(w.v_des[:, same], axis=0) > 0).any(), (
+                    f"seed {seed}: the ego lane's cars never vary"
+                )
     assert varied[True] > 0
 
 
 def test_a_green_light_is_queued_behind_any_close_car(traces):
-    """World v7: at a mentioned green light, a lead car within the queue range makes it "queued" whether
+    """At a mentioned green light, a lead car within the queue range makes it "queued" whether
     or not the car is past the stop line (64 px frames cannot show which), and only then."""
     seen = 0
     for tr in traces:
@@ -330,6 +337,49 @@ def test_a_green_light_is_queued_behind_any_close_car(traces):
             if st.light != LightState.GREEN:
                 continue
             close = st.lead != "none" and tr.lead_gap[i] < CFG.queue_mention_m
-            assert st.queued == close, f"seed {tr.seed} step {i}: queued={st.queued}, lead gap {tr.lead_gap[i]:.1f} m"
+            assert st.queued == close, (
+                f"seed {tr.seed} step {i}: queued={st.queued}, lead gap {tr.lead_gap[i]:.1f} m"
+            )
             seen += close and tr.lead_gap[i] > tr.light_dist[i]  # the car is past the line
     assert seen > 0  # the case the rule is for occurs
+
+
+# seed -> (scenario, sha256 prefix of the clip's CoC sentences, the steps each event starts at
+# (EVENT_NAMES order, ";" between kinds), last pose xy in m)
+WORLD_GOLDEN = {
+    0: (
+        "arterial",
+        "d3ed378b9ecae421",
+        "74,129,175,200;4,49,82,120,189;34,72,100,142,196;160;;",
+        (119.660, 45.768),
+    ),
+    2: ("urban", "fe7906ce4aa859b0", "23,70;32,65,69,124,131,165;5,130,141,190;80,144;83;", (69.802, 44.981)),
+    4: ("highway", "f253de125e4b4266", ";;;;;1", (373.372, -165.979)),
+}
+
+
+def test_world_output_is_pinned_to_its_version():
+    """The world for a seed is what WORLD_VERSION says: a change to the simulation or the grammar that
+    moves these goldens must bump WORLD_VERSION (prepared datasets are keyed by it) and update both."""
+    from flashdrive_train.data.world import WORLD_VERSION
+    from flashdrive_train.data.world.scene import EVENT_NAMES
+
+    assert WORLD_VERSION == 7
+    for seed, (scenario, coc_sha, events, last_xy) in WORLD_GOLDEN.items():
+        tr = simulate(seed, CFG)
+        assert tr.scenario == scenario
+        assert hashlib.sha256("\n".join(tr.coc).encode()).hexdigest()[:16] == coc_sha, f"seed {seed}"
+        steps = ";".join(",".join(map(str, np.flatnonzero(tr.events[k]))) for k in EVENT_NAMES)
+        assert steps == events, f"seed {seed}"
+        np.testing.assert_allclose(tr.xyz[-1, :2], last_xy, atol=2e-3)
+
+
+def test_one_light_encoding():
+    """World, renderer and grammar share LightState: every state has a colour and a CoC word."""
+    from flashdrive_train.data.world.coc_grammar import SLOTS
+
+    assert set(LIGHT_COLOURS) == set(LightState)
+    assert SLOTS["colour"] == ("green", "yellow", "red")
+    assert [s.word for s in LightState] == list(SLOTS["colour"])
+    st = SceneState(speed="moderate", light=LightState.YELLOW, light_action="go")
+    assert coc_text(st) == "the traffic light ahead is yellow and late so keep going through the intersection"

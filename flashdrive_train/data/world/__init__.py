@@ -19,8 +19,9 @@ frame is the ego frame of the first pose.
 
 Modules: ``config`` (the knobs), ``road`` (centreline and lanes), ``lights`` (``LightState``, signal
 timing), ``build`` (a clip's world drawn from its seed), ``drivers`` (driver model and step loop),
-``observation`` (what the ego observes per pose), ``scene`` (scene states, events), ``coc_grammar`` (scene state -> CoC text),
-``render`` (the pinhole renderer), ``trace`` (simulate, render, ``generate_clip``).
+``observation`` (what the ego observes per pose), ``scene`` (scene states, events), ``coc_grammar``
+(scene state -> CoC text), ``render`` (the pinhole renderer), ``trace`` (simulate, render,
+``generate_clip``).
 """
 
 from __future__ import annotations
