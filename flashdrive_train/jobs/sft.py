@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from omegaconf import DictConfig
 
 from ..data.batch import IGNORE, BatchBuilder, VLABatch
-from ..data.synthetic import COC_WORDS
+from ..data.world import COC_WORDS
 from ..inference.baselines import constant_velocity
 from ..inference.predict import predict
 from ..metrics import ade, mean_of_clip_means, min_ade, token_accuracy
