@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from rich.console import Console
-from rich.table import Table
 
 from ..model.config import VLAConfig
 from ..model.vla import AlpamayoVLA
+from ..report import Table, show, write_json
 
 # Components in Alpamayo's checkpoint layout, most specific prefix first.
 COMPONENTS: tuple[tuple[str, str], ...] = (
@@ -44,13 +42,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     with torch.device(cfg.device):
         model = AlpamayoVLA(vla_cfg)
     counts = count_parameters(model)
-    table = Table(title=f"{cfg.model.get('model_type')} ({cfg.device})")
-    table.add_column("component")
-    table.add_column("parameters", justify="right")
+    table = Table(f"{cfg.model.get('model_type')} ({cfg.device})", ["component", "parameters"])
     for name, n in counts.items():
         table.add_row(name, f"{n:,}")
-    Console().print(table)
+    show(table)
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "model_summary.json").write_text(json.dumps(counts, indent=2))
+    write_json(out / "model_summary.json", counts)
     return counts

@@ -5,12 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 from omegaconf import DictConfig
-from rich.console import Console
-from rich.table import Table
 
 from ..data.prepare import prepare
 from ..data.sources import make_source
 from ..data.windows import WindowSpec
+from ..report import Table, show
 from .common import start, to_plain, vla_config
 
 
@@ -21,9 +20,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     source = make_source(data, model_cfg.window.cameras, WindowSpec.from_config(model_cfg.window))
     summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"],
                       num_workers=data.get("prepare_workers", 0))  # fmt: skip
-    table = Table(title=f"prepared {data['prepared_dir']}")
-    table.add_column("")
-    table.add_column("", justify="right")
+    table = Table(f"prepared {data['prepared_dir']}", ["", ""])
     table.add_row("clips kept", str(summary.kept))
     for reason, n in sorted(summary.skipped.items()):
         table.add_row(f"skipped: {reason}", str(n))
@@ -32,5 +29,5 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     if summary.reused_parts:
         table.add_row("parts reused", str(summary.reused_parts))
     table.add_row("fingerprint", summary.fingerprint)
-    Console().print(table)
+    show(table)
     return summary.to_dict()
