@@ -24,7 +24,7 @@ import torch
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.windows import Window
-from flashdrive_train.inference.streaming import StreamingLayout, StreamingState
+from flashdrive_train.inference.streaming import StreamingState
 from flashdrive_train.jobs import sft, streaming_ft
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import load_preset
@@ -71,31 +71,27 @@ def timed(fn, reps: int) -> float:
 @torch.no_grad()
 def bench_step(preset: str, batch: int, reps: int) -> dict[str, float]:
     model, builder = build(preset)
-    layout = StreamingLayout.from_prompt(builder.generation_layout())
     clips = [clip_windows(model, 2, seed=s) for s in range(batch)]
-    full = builder([c[1] for c in clips], with_coc=False)
-    new = builder([c[1] for c in clips], with_coc=False, newest_frames_only=True)
-    vlm = model.vlm
-    full_images = vlm.encode_images(full.pixel_values, full.image_grid_thw)
-    new_images = vlm.encode_images(new.pixel_values, new.image_grid_thw)
+    state = StreamingState(model)
+    state.step(state.batch(builder, [c[0] for c in clips]))  # the clips' first windows: a full prefill
+    full = builder([c[1] for c in clips], with_coc=False)  # window 1 recomputed in full ...
+    new = state.batch(builder, [c[1] for c in clips])  # ... and as a streaming step
+    full_images, new_images = state.encode(full), state.encode(new)
 
     def full_prefill():
-        vlm(full.input_ids, image_grid_thw=full.image_grid_thw, images=full_images,
-            cache=KVCache(model.cfg.vlm.text.num_hidden_layers), logits_to_keep=1)  # fmt: skip
-
-    state = StreamingState(model)
-    state.step(builder([c[0] for c in clips], with_coc=False), layout)
+        model.vlm(full.input_ids, image_grid_thw=full.image_grid_thw, images=full_images,
+                  cache=KVCache(model.cfg.vlm.text.num_hidden_layers), logits_to_keep=1)  # fmt: skip
 
     def stream_prefill():  # every call is a genuine step: shift, then recompute the new slots
-        state.prefill(new, layout, new_images)
+        state.prefill(new, new_images)
 
     r = {
-        "encode_full": timed(lambda: vlm.encode_images(full.pixel_values, full.image_grid_thw), reps),
-        "encode_stream": timed(lambda: vlm.encode_images(new.pixel_values, new.image_grid_thw), reps),
+        "encode_full": timed(lambda: state.encode(full), reps),
+        "encode_stream": timed(lambda: state.encode(new), reps),
         "prefill_full": timed(full_prefill, reps),
         "prefill_stream": timed(stream_prefill, reps),
         "tokens_full": full.input_ids.shape[1],
-        "tokens_stream": len(layout.step_slots()),
+        "tokens_stream": len(state.layout.step_slots()),
     }
     return r
 

@@ -58,13 +58,11 @@ def builder_for(model: AlpamayoVLA) -> BatchBuilder:
 
 def run_stream(model, builder, windows_per_clip: list[list[Window]]):
     """Stream B clips in lockstep; yields (step, streaming logits, full-recompute logits)."""
-    layout = StreamingLayout.from_prompt(builder.generation_layout())
     state = StreamingState(model)
     for k in range(len(windows_per_clip[0])):
         ws = [clip[k] for clip in windows_per_clip]
         full = builder(ws, with_coc=False)
-        batch = full if k == 0 else builder(ws, with_coc=False, newest_frames_only=True)
-        logits = state.step(batch, layout)
+        logits = state.step(state.batch(builder, ws))
         with torch.no_grad():
             ref = model.vlm(full.input_ids, full.pixel_values, full.image_grid_thw, logits_to_keep=1).logits[:, -1]
         yield k, logits, ref, state
@@ -74,7 +72,10 @@ def test_layout_slots():
     model = make_model()
     b = builder_for(model)
     prompt = b.generation_layout()
-    lay = StreamingLayout.from_prompt(prompt)
+    lay = StreamingLayout.from_ids(prompt.input_ids, model.cfg)
+    # the frames read back from the ids are the prompt builder's image spans plus their delimiters
+    assert [[(s + 1, e - 1) for s, e in view] for view in lay.frames] == prompt.image_spans
+    assert lay.tail == (prompt.image_spans[-1][-1][1] + 1, prompt.cot_start + 1)
     ids = torch.tensor(prompt.input_ids)
     vs, ve = model.cfg.vlm.vision_start_token_id, model.cfg.vlm.vision_end_token_id
     for view in lay.frames:
@@ -90,7 +91,7 @@ def test_layout_slots():
 def test_mask_matches_an_independent_reference():
     """Built here region by region from DESIGN §5's rule, not from slot order."""
     model = make_model()
-    lay = StreamingLayout.from_prompt(builder_for(model).generation_layout())
+    lay = StreamingLayout.from_ids(builder_for(model).generation_layout().input_ids, model.cfg)
     slots = lay.step_slots()
     P = lay.length
     system_end = lay.frames[0][0][0]
@@ -172,13 +173,13 @@ def test_decode_after_streaming_sees_only_the_prompt_and_its_own_tokens():
     model = make_model(layers=2)
     b = builder_for(model)
     clip = clip_windows(model, 2)
-    lay = StreamingLayout.from_prompt(b.generation_layout())
     outs = []
     for first_tokens in (3, 9):
         state = StreamingState(model)
-        d1 = state.decode(state.step(b([clip[0]], with_coc=False), lay), max_new_tokens=first_tokens)
+        d1 = state.decode(state.step(state.batch(b, [clip[0]])), max_new_tokens=first_tokens)
+        lay = state.layout
         assert d1.cache.length > lay.length and state.cache.length == lay.length  # decoding reads a rotated copy
-        logits = state.step(b([clip[1]], with_coc=False, newest_frames_only=True), lay)
+        logits = state.step(state.batch(b, [clip[1]]))
         assert state.cache.length == lay.length
         d2 = state.decode(logits, max_new_tokens=8)
         outs.append((d2.coc, logits))
@@ -193,7 +194,7 @@ def test_streaming_decode_matches_full_decode_on_the_first_step():
     full = b(ws, with_coc=False)
     ref = decode_coc(model, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, max_new_tokens=6)
     state = StreamingState(model)
-    dec = state.decode(state.step(full, StreamingLayout.from_prompt(b.generation_layout())), max_new_tokens=6)
+    dec = state.decode(state.step(full), max_new_tokens=6)
     assert dec.coc == ref.coc
     assert torch.equal(dec.traj_future_start, ref.traj_future_start)
 
@@ -201,9 +202,28 @@ def test_streaming_decode_matches_full_decode_on_the_first_step():
 def test_layout_mismatch_is_an_error():
     model = make_model(layers=1)
     b = builder_for(model)
-    lay = StreamingLayout.from_prompt(b.generation_layout())
     state = StreamingState(model)
-    state.step(b(clip_windows(model, 1), with_coc=False), lay)
-    other = dataclasses.replace(lay, tail=(lay.tail[0], lay.tail[1] + 1))
+    state.step(state.batch(b, clip_windows(model, 1)))
+    new = state.batch(b, clip_windows(model, 1))
+    longer = torch.cat([new.input_ids[:, :1], new.input_ids], 1)  # a prompt of one more token
+    other = dataclasses.replace(new, input_ids=longer)
     with pytest.raises(ValueError, match="layout"):
-        state.step(b(clip_windows(model, 1), with_coc=False, newest_frames_only=True), other)
+        state.step(other)
+
+
+def test_a_batch_of_the_wrong_kind_is_an_error():
+    """The first step needs every frame, a later one each view's newest frame only: ``batch`` builds the
+    right one, and a mix-up fails clearly instead of deep in the decoder."""
+    model = make_model(layers=1)
+    b = builder_for(model)
+    ws = clip_windows(model, 2)
+    state = StreamingState(model)
+    with pytest.raises(ValueError, match=r"holds 4 images, expected 16 \(every frame"):
+        state.step(b([ws[0]], with_coc=False, newest_frames_only=True))
+    assert state.steps == 0 and state.batch(b, [ws[0]]).image_grid_thw.shape[0] == VIEWS * FRAMES
+    state.step(state.batch(b, [ws[0]]))
+    assert state.batch(b, [ws[1]]).image_grid_thw.shape[0] == VIEWS
+    with pytest.raises(ValueError, match=r"holds 16 images, expected 4 \(the newest frame"):
+        state.step(b([ws[1]], with_coc=False))
+    state.reset()
+    assert state.layout is None and state.batch(b, [ws[1]]).image_grid_thw.shape[0] == VIEWS * FRAMES

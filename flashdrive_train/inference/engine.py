@@ -35,7 +35,7 @@ from .adaptive import AdaptiveSteps
 from .decode import Decoded, decode_after_prefill
 from .predict import sample_trajectories
 from .speculative import SpecStats, speculative_decode, tapped
-from .streaming import StreamingLayout, StreamingState
+from .streaming import StreamingState
 
 STAGES = ("encode", "prefill", "decode", "action")
 SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile")
@@ -120,7 +120,6 @@ class Engine:
                 fuse_projections(self.drafter)
         if switches.compile:
             self._compile()
-        self.layout = StreamingLayout.from_prompt(builder.generation_layout())
         self.state = StreamingState(model) if switches.streaming else None
         self.latency: dict[str, float] = {}
 
@@ -178,14 +177,16 @@ class Engine:
     def step(self, window: Window, noise: Tensor, generator: torch.Generator | None = None) -> StepOutput:
         """One window of the current clip; ``noise`` [K, 64, 2] the flow-matching draws."""
         self.latency = {}
-        streaming_step = self.state is not None and self.state.steps > 0
-        batch = self.builder([window], with_coc=False, newest_frames_only=streaming_step).to(self.device)
+        if self.state is not None:  # the clip's first window in full, each view's newest frame after
+            batch = self.state.batch(self.builder, [window]).to(self.device)
+        else:
+            batch = self.builder([window], with_coc=False).to(self.device)
         spec = self.switches.speculative
         with self._stage("encode"):
             images = self.model.vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
         with self._stage("prefill"):
             if self.state is not None:
-                out = self.state.prefill(batch, self.layout, images, output_hidden_states=spec)
+                out = self.state.prefill(batch, images, output_hidden_states=spec)
                 logits, hidden = (out[0], out[1]) if spec else (out, None)
                 cache = self.state.read_cache()  # rotated once; the streaming cache stays pre-RoPE
             else:

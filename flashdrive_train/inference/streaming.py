@@ -6,27 +6,33 @@ slots are fixed: slot s always holds the token at prompt index s and keeps the 3
 the first window's full prompt gave it. Keys are cached before RoPE and rotated at their slot's
 position when read, so a frame whose KV moves one frame-slot left takes the position of its new slot.
 
-Each step after the first:
+The state owns its call protocol: one ``step`` per window. The first step of a clip is a full
+prefill (every frame) and fixes the clip's ``StreamingLayout``, read from that window's prompt; each
+step after it:
   1. drop the previous step's CoC tokens (slots >= prompt length),
   2. move every view's frames 1-3 into the slots of frames 0-2 (all layers),
   3. encode only the newest frame of each view and run it, plus the history/text tail, through the
      decoder at their own slots under the streaming mask, overwriting those slots.
-Older frames keep KV computed in older contexts: exact in layer 0, stale deeper (what streaming_ft
-trains the expert to tolerate).
+``StreamingState.batch`` (or ``window_batch`` where the batches are built ahead, in a collate) builds
+the batch each step takes. Older frames keep KV computed in older contexts: exact in layer 0, stale
+deeper (what streaming_ft trains the expert to tolerate).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from ..data.batch import VLABatch
+from ..data.batch import BatchBuilder, VLABatch
+from ..data.windows import Window
+from ..model.config import VLAConfig
 from ..model.kv_cache import KVCache
 from ..model.rope import apply_rope
 from ..model.text import causal_mask
-from ..model.tokens import PromptLayout
+from ..model.tokens import TokenIds
 from ..model.vla import AlpamayoVLA
 from .decode import Decoded, decode_after_prefill
 
@@ -43,12 +49,27 @@ class StreamingLayout:
     tail: tuple[int, int]
 
     @classmethod
-    def from_prompt(cls, layout: PromptLayout) -> "StreamingLayout":
-        frames = tuple(tuple((s - 1, e + 1) for s, e in view) for view in layout.image_spans)
+    def from_ids(cls, ids: Sequence[int], cfg: VLAConfig) -> StreamingLayout:
+        """The layout of a generation prompt, read from its token ids: each ``<|vision_start|>`` ..
+        ``<|vision_end|>`` is one frame, view-major and oldest first (``PromptBuilder``'s order)."""
+        ids = list(ids)
+        cot_start = TokenIds.from_config(cfg.tokens)["cot_start"]
+        if not ids or ids[-1] != cot_start:
+            raise ValueError("streaming: a window's prompt must end at <|cot_start|> (built with_coc=False)")
+        vs, ve = cfg.vlm.vision_start_token_id, cfg.vlm.vision_end_token_id
+        starts = [i for i, t in enumerate(ids) if t == vs]
+        ends = [i + 1 for i, t in enumerate(ids) if t == ve]
+        views = len(cfg.window.cameras)
+        if not starts or len(starts) != len(ends) or len(starts) % views:
+            raise ValueError(f"streaming: the prompt has {len(starts)} <|vision_start|> and {len(ends)} "
+                             f"<|vision_end|>, expected the same number of frames for each of {views} views")
+        spans = list(zip(starts, ends, strict=True))
+        per_view = len(spans) // views
+        frames = tuple(tuple(spans[v * per_view : (v + 1) * per_view]) for v in range(views))
         sizes = {e - s for view in frames for s, e in view}
         if len(sizes) != 1:
             raise ValueError(f"streaming needs equal-sized frames, got sizes {sorted(sizes)}")
-        return cls(frames, (frames[-1][-1][1], layout.cot_start + 1))
+        return cls(frames, (frames[-1][-1][1], len(ids)))
 
     @property
     def length(self) -> int:
@@ -81,54 +102,81 @@ def streaming_mask(layout: StreamingLayout, q_slots: Tensor) -> Tensor:
     return causal_mask(q_slots, layout.length)
 
 
+def window_batch(builder: BatchBuilder, windows: Sequence[Window], *, first: bool) -> VLABatch:
+    """The batch a streaming step takes, one window per clip: every frame for the clip's first window
+    (a full prefill), each view's newest frame after; the prompt ids always describe the whole window."""
+    return builder(windows, with_coc=False, newest_frames_only=not first)
+
+
 class StreamingState:
-    """The streaming cache of a batch of clips. ``step`` takes one window per clip, in clip order."""
+    """The streaming cache of a batch of clips (one window per clip per ``step``, in clip order)."""
 
     def __init__(self, model: AlpamayoVLA) -> None:
         self.model = model
         self.cache: KVCache | None = None
-        self.layout: StreamingLayout | None = None
+        self.layout: StreamingLayout | None = None  # fixed by a clip's first step
         self.steps = 0
 
     def reset(self) -> None:
+        """Start new clips: the next step is a full prefill again."""
         self.cache, self.layout, self.steps = None, None, 0
 
-    @torch.no_grad()
-    def step(self, batch: VLABatch, layout: StreamingLayout, output_hidden_states: bool = False):
-        """Prefill one window per clip; returns the logits [B, V] at ``<|cot_start|>``.
+    def batch(self, builder: BatchBuilder, windows: Sequence[Window]) -> VLABatch:
+        """The batch the next ``step`` takes for ``windows`` (see ``window_batch``)."""
+        return window_batch(builder, windows, first=self.steps == 0)
 
-        The first step is a full prefill of ``batch`` (all frames); later steps want ``batch`` built
-        with only each view's newest frame (``BatchBuilder(..., newest_frames_only=True)``).
-        ``output_hidden_states``: also return the decoder's hidden states of the slots this step
-        computed and those slots, ``(logits, hidden_states, slots)``.
+    @torch.no_grad()
+    def step(self, batch: VLABatch, output_hidden_states: bool = False):
+        """One window per clip; returns the logits [B, V] at ``<|cot_start|>``.
+
+        The first step is a full prefill of ``batch`` (all frames); later steps take each view's newest
+        frame only: build ``batch`` with ``self.batch``. ``output_hidden_states``: also return the
+        decoder's hidden states of the slots this step computed and those slots, ``(logits,
+        hidden_states, slots)``.
         """
-        return self.prefill(batch, layout, self.encode(batch), output_hidden_states)
+        return self.prefill(batch, self.encode(batch), output_hidden_states)
 
     @torch.no_grad()
     def encode(self, batch: VLABatch) -> tuple[Tensor, list[Tensor]]:
         """The vision tower over the batch's frames (all of them first, the newest ones after)."""
         return self.model.vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
 
+    def _check(self, batch: VLABatch) -> None:
+        """A batch of the wrong kind would otherwise fail deep in the decoder, or not at all."""
+        B, P = batch.input_ids.shape
+        w = self.model.cfg.window
+        first = self.steps == 0
+        images = B * len(w.cameras) * (w.num_frames if first else 1)
+        if batch.image_grid_thw.shape[0] != images:
+            want = "every frame" if first else "the newest frame of each view"
+            got = batch.image_grid_thw.shape[0]
+            raise ValueError(f"streaming step {self.steps}: the batch holds {got} images, expected {images} "
+                             f"({want} of {B} windows); build it with StreamingState.batch")
+        if not first and P != self.layout.length:
+            raise ValueError(f"streaming step {self.steps}: the window's prompt has {P} tokens, but the "
+                             f"layout of the clip's first window has {self.layout.length}")
+
     @torch.no_grad()
     def prefill(
-        self, batch: VLABatch, layout: StreamingLayout, images: tuple[Tensor, list[Tensor]], output_hidden_states: bool = False
+        self, batch: VLABatch, images: tuple[Tensor, list[Tensor]], output_hidden_states: bool = False
     ):
-        """``step`` after the vision tower (benchmarks time the two apart)."""
+        """``step`` after the vision tower (benchmarks time ``encode`` and this apart)."""
         vlm = self.model.vlm
+        self._check(batch)
         if self.cache is None:
-            if batch.input_ids.shape[1] != layout.length:
-                raise ValueError(f"first streaming step: prompt has {batch.input_ids.shape[1]} tokens, layout {layout.length}")
+            layouts = {StreamingLayout.from_ids(row, self.model.cfg) for row in batch.input_ids.tolist()}
+            if len(layouts) != 1:
+                raise ValueError("first streaming step: the clips' prompts differ in layout; one is needed")
+            self.layout = layouts.pop()
             self.cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers, pre_rope=True)
-            self.layout = layout
             out = vlm(batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images, cache=self.cache,
                       logits_to_keep=1, output_hidden_states=output_hidden_states)  # fmt: skip
             self.steps = 1
             if output_hidden_states:
-                return out.logits[:, -1], out.hidden_states, torch.arange(layout.length, device=batch.input_ids.device)
+                slots = torch.arange(self.layout.length, device=batch.input_ids.device)
+                return out.logits[:, -1], out.hidden_states, slots
             return out.logits[:, -1]
-        if layout != self.layout:
-            raise ValueError("streaming step: the window's prompt layout differs from the clip's first window")
-        cache = self.cache
+        layout, cache = self.layout, self.cache
         cache.crop(layout.length)  # the previous step's CoC: never read again
         cache.move(*(s.to(batch.input_ids.device) for s in layout.shift()))
         slots = layout.step_slots().to(batch.input_ids.device)

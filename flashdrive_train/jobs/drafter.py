@@ -36,7 +36,7 @@ from ..data.windows import Window
 from ..export import write_export
 from ..inference.decode import decode_after_prefill
 from ..inference.speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode, tapped
-from ..inference.streaming import StreamingLayout, StreamingState
+from ..inference.streaming import StreamingState
 from ..model.checkpoint import load_base
 from ..model.drafter import Drafter, drafter_config_for, save_drafter
 from ..model.kv_cache import KVCache
@@ -93,15 +93,14 @@ def capture_streaming(target: AlpamayoVLA, builder: BatchBuilder, rollouts: Sequ
     """``capture`` for the last window of each rollout under the streaming state (the earlier windows
     streamed first), as the drafter is served. Only the prompt positions the last step recomputed
     (newest frames, history/text tail) have features; the context never reaches further back."""
-    layout = StreamingLayout.from_prompt(builder.generation_layout())
     state = StreamingState(target)
     n = len(rollouts[0])
     for k in range(n):
-        batch = builder([r[k] for r in rollouts], with_coc=False, newest_frames_only=k > 0)
-        res = state.step(batch, layout, output_hidden_states=k == n - 1)
+        batch = state.batch(builder, [r[k] for r in rollouts])
+        res = state.step(batch, output_hidden_states=k == n - 1)
     logits, hidden, slots = res
     feats = tapped(hidden, layer_ids)
-    prompt_feats = feats.new_zeros(feats.shape[0], layout.length, feats.shape[-1])
+    prompt_feats = feats.new_zeros(feats.shape[0], state.layout.length, feats.shape[-1])
     prompt_feats[:, slots] = feats
     return _with_coc(target, builder, batch.input_ids, prompt_feats, logits, state.read_cache(), layer_ids, max_new_tokens)
 

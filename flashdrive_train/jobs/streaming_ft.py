@@ -27,7 +27,7 @@ from ..data.windows import Window
 from ..export import write_export
 from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
-from ..inference.streaming import StreamingLayout, StreamingState
+from ..inference.streaming import StreamingState, window_batch
 from ..metrics import mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
 from ..model.checkpoint import alpamayo_config, load_base
 from ..model.loading import write_safetensors_dir
@@ -46,31 +46,26 @@ TRAINED = EXPERT_PARTS
 
 @dataclass
 class Rollout:
-    """One batch of rollout samples: per step the windows of every sample (step 0 with all frames,
-    later steps with each view's newest frame only)."""
+    """One batch of rollout samples: per step the windows of every sample, as ``StreamingState.step``
+    takes them (step 0 with all frames, later steps with each view's newest frame only)."""
 
     steps: list[VLABatch]
-    layout: StreamingLayout
 
     @property
     def L(self) -> int:
         return len(self.steps)
 
     def to(self, device: torch.device | str) -> "Rollout":  # Lightning moves batches through .to()
-        return Rollout([b.to(device) for b in self.steps], self.layout)
+        return Rollout([b.to(device) for b in self.steps])
 
 
 class RolloutCollate:
     def __init__(self, builder: BatchBuilder):
         self.builder = builder
-        self.layout = StreamingLayout.from_prompt(builder.generation_layout())
 
     def __call__(self, samples: Sequence[list[Window]]) -> Rollout:
         n = len(samples[0])
-        steps = [
-            self.builder([s[k] for s in samples], with_coc=False, newest_frames_only=k > 0) for k in range(n)
-        ]
-        return Rollout(steps, self.layout)
+        return Rollout([window_batch(self.builder, [s[k] for s in samples], first=k == 0) for k in range(n)])
 
 
 def trained_state(model: AlpamayoVLA) -> dict[str, torch.Tensor]:
@@ -82,9 +77,8 @@ def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: dict[str, Any]
     Returns the decoded streaming cache of the last window (no autograd graph anywhere)."""
     state = StreamingState(model)
     with torch.no_grad():
-        for batch in rollout.steps[:-1]:
-            state.step(batch, rollout.layout)
-        logits = state.step(rollout.steps[-1], rollout.layout)
+        for batch in rollout.steps:
+            logits = state.step(batch)
         return state.decode(logits, generator=generator, **decode)
 
 
@@ -136,7 +130,6 @@ def evaluate_streaming(
     three see the same noise per (window, sample); the two streaming settings share the CoC."""
     base.eval()
     tuned.eval()
-    layout = StreamingLayout.from_prompt(builder.generation_layout())
     state = StreamingState(base)  # the VLM is frozen: base and tuned share its weights
     k_samples, num_steps = eval_cfg["num_samples"], eval_cfg.get("num_steps")
     dec_kw = {"max_new_tokens": eval_cfg["max_new_tokens"]}
@@ -145,10 +138,10 @@ def evaluate_streaming(
     clip_ids, refs = [], []
     for k in range(len(clips[0])):
         ws = [c[k] for c in clips]
-        full = builder(ws, with_coc=False)
-        logits = state.step(full if k == 0 else builder(ws, with_coc=False, newest_frames_only=True), layout)
+        logits = state.step(state.batch(builder, ws))
         if k < eval_cfg["warmup"] or (k - eval_cfg["warmup"]) % eval_cfg["every"]:
             continue
+        full = builder(ws, with_coc=False)  # the full recompute's input, and the windows' poses
         noise = torch.randn(len(ws), k_samples, base.n_waypoints, 2, generator=g)
         stream = state.decode(logits, **dec_kw)
         recompute = decode_coc(base, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, **dec_kw)
