@@ -6,6 +6,8 @@ import math
 import torch
 
 from flashdrive_train.data.batch import IGNORE
+from flashdrive_train.inference.capture import capture, capture_streaming
+from flashdrive_train.inference.closed_loop import closed_loop
 from flashdrive_train.inference.speculative import tapped
 from flashdrive_train.jobs import drafter as job
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
@@ -34,7 +36,7 @@ def test_capture_equals_one_full_forward():
     model = make_model(layers=2)
     b = builder_for(model)
     ws = [clip_windows(model, 1, seed=s)[0] for s in (0, 1)]
-    ids, feats, first, ends = job.capture(model, b, ws, [0, 1], max_new_tokens=6)
+    ids, feats, first, ends = capture(model, b, ws, [0, 1], max_new_tokens=6)
     with torch.no_grad():
         full = b(ws, with_coc=False)
         out = model.vlm(ids, full.pixel_values, full.image_grid_thw, attention_mask=ids != b.pad_id, output_hidden_states=True)
@@ -53,8 +55,8 @@ def test_streaming_capture_is_exact_with_one_layer_and_stale_with_two():
         b = builder_for(model)
         rollouts = [clip_windows(model, 3, seed=s) for s in (0, 1)]
         taps = list(range(layers))
-        ids_f, feats_f, first, ends_f = job.capture(model, b, [r[-1] for r in rollouts], taps, max_new_tokens=6)
-        ids_s, feats_s, first_s, ends_s = job.capture_streaming(model, b, rollouts, taps, max_new_tokens=6)
+        ids_f, feats_f, first, ends_f = capture(model, b, [r[-1] for r in rollouts], taps, max_new_tokens=6)
+        ids_s, feats_s, first_s, ends_s = capture_streaming(model, b, rollouts, taps, max_new_tokens=6)
         assert first == first_s
         if layers == 1:
             assert torch.equal(ids_f, ids_s) and ends_f == ends_s  # the same CoC
@@ -82,7 +84,7 @@ def test_overfit_one_clip_reaches_full_block_acceptance():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    (stats, ceiling), = job.closed_loop(target, drafter, b, [window], max_new_tokens=16)[0]
+    (stats, ceiling), = closed_loop(target, drafter, b, [window], max_new_tokens=16)[0]
     assert ceiling.tau > 3.0  # the CoC is long enough to fill blocks
     assert stats.accepted == ceiling.accepted  # every round as long as a perfect drafter's
 

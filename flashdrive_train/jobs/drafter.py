@@ -6,7 +6,9 @@ tapped layers' hidden states are captured (online: nothing is written to disk). 
 anchor: context = the tapped states of the ``context_len`` tokens before it, block input = [anchor,
 MASK x (B-1)], labels = the next B-1 tokens (through ``<|cot_end|>``), cross-entropy weighted
 exp(-(k-1)/gamma) over block positions k >= 1. Validation drafts and verifies closed-loop against the
-frozen target on held-out windows; the best checkpoint is the one with the highest τ.
+frozen target on held-out windows; the best checkpoint is the one with the highest τ. Capture and the
+closed loop are inference (``inference/capture.py``, ``inference/closed_loop.py``); this module is the
+LightningModule and the job.
 """
 
 from __future__ import annotations
@@ -15,7 +17,6 @@ import dataclasses
 
 import json
 import logging
-import time
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -34,12 +35,11 @@ from ..data.datamodule import DrivingDataModule
 from ..data.hidden_cache import HiddenStateCache
 from ..data.windows import Window
 from ..export import write_export
-from ..inference.decode import decode_after_prefill
-from ..inference.speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode, tapped
-from ..inference.streaming import StreamingState
+from ..inference.capture import capture, capture_streaming
+from ..inference.closed_loop import closed_loop, summarize
+from ..inference.speculative import SpecStats
 from ..model.checkpoint import load_base
 from ..model.drafter import Drafter, drafter_config_for, save_drafter
-from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
 from .base import resolve_base
 from .common import start, to_plain
@@ -68,63 +68,6 @@ def make_blocks(ids: torch.Tensor, feats: torch.Tensor, first: int, last: int, b
         n = min(block - 1, last - a)
         labels[i, :n] = ids[a + 1 : a + 1 + n]
     return ids[anchors], ctx, labels
-
-
-@torch.no_grad()
-def capture(target: AlpamayoVLA, builder: BatchBuilder, windows: Sequence[Window], layer_ids, max_new_tokens: int):
-    """The target's greedy CoC per window and the tapped hidden states over prompt + CoC + cot_end,
-    under a full prefill.
-
-    One prefill serves both: its hidden states cover the prompt, the cache (cut back to the prompt)
-    then takes the teacher-forced CoC + ``<|cot_end|>`` in one forward for the rest (exact: the KV of
-    a cached prefix equal the full forward's). Returns (ids [B, T], feats [B, T, F], first CoC index,
-    cot_end index per row)."""
-    gen = builder(windows, with_coc=False)
-    cache = KVCache(target.cfg.vlm.text.num_hidden_layers)
-    out = target.vlm(gen.input_ids, gen.pixel_values, gen.image_grid_thw, attention_mask=gen.attention_mask,
-                     cache=cache, output_hidden_states=True)  # fmt: skip
-    return _with_coc(target, builder, gen.input_ids, tapped(out.hidden_states, layer_ids), out.logits[:, -1], cache,
-                     layer_ids, max_new_tokens)  # fmt: skip
-
-
-@torch.no_grad()
-def capture_streaming(target: AlpamayoVLA, builder: BatchBuilder, rollouts: Sequence[Sequence[Window]], layer_ids,
-                      max_new_tokens: int):  # fmt: skip
-    """``capture`` for the last window of each rollout under the streaming state (the earlier windows
-    streamed first), as the drafter is served. Only the prompt positions the last step recomputed
-    (newest frames, history/text tail) have features; the context never reaches further back."""
-    state = StreamingState(target)
-    n = len(rollouts[0])
-    for k in range(n):
-        batch = state.batch(builder, [r[k] for r in rollouts])
-        res = state.step(batch, output_hidden_states=k == n - 1)
-    logits, hidden, slots = res
-    feats = tapped(hidden, layer_ids)
-    prompt_feats = feats.new_zeros(feats.shape[0], state.layout.length, feats.shape[-1])
-    prompt_feats[:, slots] = feats
-    return _with_coc(target, builder, batch.input_ids, prompt_feats, logits, state.read_cache(), layer_ids, max_new_tokens)
-
-
-def _with_coc(target, builder, prompt_ids, prompt_feats, logits, cache, layer_ids, max_new_tokens):
-    """Decode the CoC greedily after a prefill, then run it (+ ``<|cot_end|>``) back through the
-    prompt's cache for its hidden states."""
-    B, P = prompt_ids.shape
-    mask = torch.ones(B, P, dtype=torch.bool, device=prompt_ids.device)
-    dec = decode_after_prefill(target, logits, cache, mask, max_new_tokens=max_new_tokens)
-    cache.crop(P)
-    cot_end = target.token_ids["cot_end"]
-    rows = [c + [cot_end] for c in dec.coc]
-    T = max(map(len, rows))
-    coc = torch.full((B, T), builder.pad_id, dtype=torch.long)
-    mask = torch.zeros(B, P + T, dtype=torch.bool)
-    mask[:, :P] = True
-    for r, row in enumerate(rows):
-        coc[r, : len(row)] = torch.tensor(row)
-        mask[r, P : P + len(row)] = True
-    tail = target.vlm(coc, attention_mask=mask, cache=cache, output_hidden_states=True)
-    feats = torch.cat([prompt_feats, tapped(tail.hidden_states, layer_ids)], 1)
-    ends = [P + len(row) - 1 for row in rows]  # <|cot_end|>
-    return torch.cat([prompt_ids, coc], 1), feats, P, ends
 
 
 class DrafterModule(L.LightningModule):
@@ -228,53 +171,6 @@ class DrafterModule(L.LightningModule):
         n = run_steps(self, self.total_steps)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 0, n, o["warmup"]))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
-
-
-@torch.no_grad()
-def closed_loop(target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, windows: Sequence[Window],
-                max_new_tokens: int):  # fmt: skip
-    """Per window: speculative decoding with ``drafter`` and with a perfect drafter (the ceiling),
-    both checked against plain greedy decoding. Returns ([(stats, ceiling)], seconds plain, seconds spec)."""
-    drafter.eval()
-    out, t_plain, t_spec = [], 0.0, 0.0
-    for w in windows:
-        full = builder([w], with_coc=False)
-        logits, ctx, cache = prefill_with_context(target, drafter, full)
-        prompt_len = cache.length
-        t = time.perf_counter()
-        ref = _plain_after(target, logits, cache, max_new_tokens)
-        t_plain += time.perf_counter() - t
-        cache.crop(prompt_len)
-        t = time.perf_counter()
-        dec, stats = speculative_decode(target, drafter, logits, ctx, cache, max_new_tokens=max_new_tokens)
-        t_spec += time.perf_counter() - t
-        if dec.coc != ref.coc:  # exact in exact arithmetic; fp32 near-ties can flip an argmax
-            log.warning("drafter: speculative CoC of %s@%d differs from plain greedy (a near-tie?)", w.clip_id, w.t0_us)
-        stats.lossless = dec.coc == ref.coc
-        cache.crop(prompt_len)
-        perfect = ReferenceDrafter(drafter.cfg, ref.coc[0] + [target.token_ids["cot_end"]], cache, prompt_len)
-        _, ceiling = speculative_decode(target, perfect, logits, ctx, cache, max_new_tokens=max_new_tokens)
-        out.append((stats, ceiling))
-    drafter.train()
-    return out, t_plain, t_spec
-
-
-def _plain_after(target, logits, cache, max_new_tokens):
-    mask = torch.ones(1, cache.length, dtype=torch.bool, device=logits.device)
-    return decode_after_prefill(target, logits, cache, mask, max_new_tokens=max_new_tokens)
-
-
-def summarize(pairs: list[tuple[SpecStats, SpecStats]], block: int) -> dict[str, Any]:
-    acc = [a for s, _ in pairs for a in s.accepted]
-    ceil = [a for _, c in pairs for a in c.accepted]
-    tau = float(np.mean([a + 1 for a in acc])) if acc else float("nan")
-    tau_c = float(np.mean([a + 1 for a in ceil])) if ceil else float("nan")
-    per_pos = [float(np.mean([a >= k for a in acc])) for k in range(1, block)]  # P(draft k accepted)
-    lossless = float(np.mean([getattr(s, "lossless", True) for s, _ in pairs]))
-    return {"tau": tau, "tau_ceiling": tau_c, "tau_ratio": tau / tau_c, "acceptance_by_position": per_pos,
-            "lossless_fraction": lossless,
-            "rounds": len(acc), "windows": len(pairs), "accepted_histogram": np.bincount(acc, minlength=block).tolist(),
-            "ceiling_histogram": np.bincount(ceil, minlength=block).tolist()}  # fmt: skip
 
 
 def save_histogram(summary: dict[str, Any], block: int, path: Path) -> None:

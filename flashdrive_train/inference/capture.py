@@ -1,0 +1,86 @@
+"""Hidden-state capture from a frozen target: its greedy CoC per window and the tapped decoder layers'
+hidden states over prompt + CoC + ``<|cot_end|>``, the features a DFlash drafter learns from.
+
+Either under a full prefill of the window (``capture``) or under the streaming state, the earlier
+windows of a rollout streamed first (``capture_streaming``), as the drafter is served.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from ..data.batch import BatchBuilder
+from ..data.windows import Window
+from ..model.kv_cache import KVCache
+from ..model.vla import AlpamayoVLA
+from .decode import decode_after_prefill
+from .speculative import tapped
+from .streaming import StreamingState
+
+# ids [B, T], feats [B, T, F], the first CoC index, the <|cot_end|> index per row
+Captured = tuple[Tensor, Tensor, int, list[int]]
+
+
+@torch.no_grad()
+def capture(target: AlpamayoVLA, builder: BatchBuilder, windows: Sequence[Window], layer_ids: Sequence[int],
+            max_new_tokens: int) -> Captured:  # fmt: skip
+    """The target's greedy CoC per window and the tapped hidden states over prompt + CoC + cot_end,
+    under a full prefill.
+
+    One prefill serves both: its hidden states cover the prompt, the cache (cut back to the prompt)
+    then takes the teacher-forced CoC + ``<|cot_end|>`` in one forward for the rest (exact: the KV of
+    a cached prefix equal the full forward's). Returns (ids [B, T], feats [B, T, F], first CoC index,
+    cot_end index per row)."""
+    gen = builder(windows, with_coc=False)
+    cache = KVCache(target.cfg.vlm.text.num_hidden_layers)
+    out = target.vlm(gen.input_ids, gen.pixel_values, gen.image_grid_thw, attention_mask=gen.attention_mask,
+                     cache=cache, output_hidden_states=True)  # fmt: skip
+    return _decode_and_capture(target, builder, gen.input_ids, tapped(out.hidden_states, layer_ids),
+                               out.logits[:, -1], cache, layer_ids, max_new_tokens)  # fmt: skip
+
+
+@torch.no_grad()
+def capture_streaming(target: AlpamayoVLA, builder: BatchBuilder, rollouts: Sequence[Sequence[Window]],
+                      layer_ids: Sequence[int], max_new_tokens: int) -> Captured:  # fmt: skip
+    """``capture`` for the last window of each rollout under the streaming state (the earlier windows
+    streamed first), as the drafter is served. Only the prompt positions the last step recomputed
+    (newest frames, history/text tail) have features; the context never reaches further back."""
+    state = StreamingState(target)
+    n = len(rollouts[0])
+    for k in range(n):
+        batch = state.batch(builder, [r[k] for r in rollouts])
+        res = state.step(batch, output_hidden_states=k == n - 1)
+    logits, hidden, slots = res
+    feats = tapped(hidden, layer_ids)
+    prompt_feats = feats.new_zeros(feats.shape[0], state.layout.length, feats.shape[-1])
+    prompt_feats[:, slots] = feats
+    return _decode_and_capture(target, builder, batch.input_ids, prompt_feats, logits, state.read_cache(),
+                               layer_ids, max_new_tokens)  # fmt: skip
+
+
+def _decode_and_capture(
+    target: AlpamayoVLA, builder: BatchBuilder, prompt_ids: Tensor, prompt_feats: Tensor, logits: Tensor,
+    cache: KVCache, layer_ids: Sequence[int], max_new_tokens: int,
+) -> Captured:  # fmt: skip
+    """Decode the CoC greedily after a prefill, then run it (+ ``<|cot_end|>``) back through the
+    prompt's cache for its hidden states."""
+    B, P = prompt_ids.shape
+    mask = torch.ones(B, P, dtype=torch.bool, device=prompt_ids.device)
+    dec = decode_after_prefill(target, logits, cache, mask, max_new_tokens=max_new_tokens)
+    cache.crop(P)
+    cot_end = target.token_ids["cot_end"]
+    rows = [c + [cot_end] for c in dec.coc]
+    T = max(map(len, rows))
+    coc = torch.full((B, T), builder.pad_id, dtype=torch.long)
+    mask = torch.zeros(B, P + T, dtype=torch.bool)
+    mask[:, :P] = True
+    for r, row in enumerate(rows):
+        coc[r, : len(row)] = torch.tensor(row)
+        mask[r, P : P + len(row)] = True
+    tail = target.vlm(coc, attention_mask=mask, cache=cache, output_hidden_states=True)
+    feats = torch.cat([prompt_feats, tapped(tail.hidden_states, layer_ids)], 1)
+    ends = [P + len(row) - 1 for row in rows]  # <|cot_end|>
+    return torch.cat([prompt_ids, coc], 1), feats, P, ends

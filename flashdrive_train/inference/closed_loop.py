@@ -1,0 +1,68 @@
+"""Closed-loop drafting: draft and verify against the frozen target on held-out windows (reference
+note B), as the drafter is measured: τ, its ceiling under the perfect drafter, and whether the
+speculative CoC equals plain greedy decoding."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data.batch import BatchBuilder
+from ..data.windows import Window
+from ..model.drafter import Drafter
+from ..model.vla import AlpamayoVLA
+from .decode import decode_after_prefill
+from .speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode
+
+log = logging.getLogger(__name__)
+
+
+@torch.no_grad()
+def closed_loop(target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, windows: Sequence[Window],
+                max_new_tokens: int) -> tuple[list[tuple[SpecStats, SpecStats]], float, float]:  # fmt: skip
+    """Per window: speculative decoding with ``drafter`` and with a perfect drafter (the ceiling),
+    both checked against plain greedy decoding. Returns ([(stats, ceiling)], seconds plain, seconds spec)."""
+    drafter.eval()
+    out, t_plain, t_spec = [], 0.0, 0.0
+    for w in windows:
+        full = builder([w], with_coc=False)
+        logits, ctx, cache = prefill_with_context(target, drafter, full)
+        prompt_len = cache.length
+        t = time.perf_counter()
+        mask = torch.ones(1, prompt_len, dtype=torch.bool, device=logits.device)
+        ref = decode_after_prefill(target, logits, cache, mask, max_new_tokens=max_new_tokens)
+        t_plain += time.perf_counter() - t
+        cache.crop(prompt_len)
+        t = time.perf_counter()
+        dec, stats = speculative_decode(target, drafter, logits, ctx, cache, max_new_tokens=max_new_tokens)
+        t_spec += time.perf_counter() - t
+        if dec.coc != ref.coc:  # exact in exact arithmetic; fp32 near-ties can flip an argmax
+            log.warning("drafter: speculative CoC of %s@%d differs from plain greedy (a near-tie?)",
+                        w.clip_id, w.t0_us)
+        stats.lossless = dec.coc == ref.coc
+        cache.crop(prompt_len)
+        perfect = ReferenceDrafter(drafter.cfg, ref.coc[0] + [target.token_ids["cot_end"]], cache, prompt_len)
+        _, ceiling = speculative_decode(target, perfect, logits, ctx, cache, max_new_tokens=max_new_tokens)
+        out.append((stats, ceiling))
+    drafter.train()
+    return out, t_plain, t_spec
+
+
+def summarize(pairs: list[tuple[SpecStats, SpecStats]], block: int) -> dict[str, Any]:
+    """The closed loop's figures over windows: τ of the drafter and of the perfect drafter on the same
+    CoCs, acceptance by block position, the acceptance histograms, and the lossless fraction."""
+    acc = [a for s, _ in pairs for a in s.accepted]
+    ceil = [a for _, c in pairs for a in c.accepted]
+    tau = float(np.mean([a + 1 for a in acc])) if acc else float("nan")
+    tau_c = float(np.mean([a + 1 for a in ceil])) if ceil else float("nan")
+    per_pos = [float(np.mean([a >= k for a in acc])) for k in range(1, block)]  # P(draft k accepted)
+    lossless = float(np.mean([getattr(s, "lossless", True) for s, _ in pairs]))
+    return {"tau": tau, "tau_ceiling": tau_c, "tau_ratio": tau / tau_c, "acceptance_by_position": per_pos,
+            "lossless_fraction": lossless,
+            "rounds": len(acc), "windows": len(pairs), "accepted_histogram": np.bincount(acc, minlength=block).tolist(),
+            "ceiling_histogram": np.bincount(ceil, minlength=block).tolist()}  # fmt: skip
