@@ -1,10 +1,11 @@
 """The engine's rows (conf/eval.yaml) on random weights: per-stage latency against the baseline row.
 
 Random weights are enough for stage latencies, except that a random drafter is never accepted; so the
-speculative rows use an oracle drafter that runs the real drafter forward every round (its cost is
-paid) but proposes the target's own greedy continuation, recorded in an untimed pass of the same row
-without speculation. Its τ is therefore the ceiling for the block size, and the decode figure the best
-case; the tiny stand-in's `eval` job gives the τ a trained drafter reaches.
+speculative rows use the reference drafter (``inference.speculative.ReferenceDrafter``) with a real
+drafter's forward run every round (its cost is paid), proposing the target's own greedy continuation,
+recorded in an untimed pass of the same row without speculation. Its τ is therefore the ceiling for
+the block size, and the decode figure the best case; the tiny stand-in's `eval` job gives the τ a
+trained drafter reaches.
 
 Every row runs the same clip(s) with the same noise; the first --warmup steps of each clip are run
 but not timed (compilation, the first full prefill). CPU figures are ratios; milliseconds only mean
@@ -28,6 +29,7 @@ from bench_streaming import clip_windows
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
+from flashdrive_train.inference.speculative import ReferenceDrafter, SpecStats
 from flashdrive_train.jobs import sft
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.presets import load_preset
@@ -44,34 +46,22 @@ def build(preset: str, device: str = "cpu", dtype: torch.dtype = torch.float32):
     return model, BatchBuilder(model, sft.build_tokenizer(model.cfg))
 
 
-class OracleDrafter(Drafter):
-    """A real drafter forward per round, proposing a known continuation (see the module docstring)."""
-
-    def follow(self, reference: list[int], cot_end: int) -> None:
-        self.ref, self.done = list(reference) + [cot_end], 1  # the first token comes from the prefill
-
-    def propose(self, embed_tokens, lm_head, anchor, context, banned=None):
-        super().propose(embed_tokens, lm_head, anchor, context, banned)  # the drafting cost
-        b = self.cfg.block_size
-        nxt = (self.ref + self.ref[-1:] * b)[self.done : self.done + b - 1]
-        self.done += b
-        return torch.tensor([nxt], device=anchor.device)
-
-
 def make_engine(args, switches: Switches, cfg: EngineConfig):
     model, builder = build(args.model, args.device, args.dtype)
     drafter = None
     if switches.speculative:
         torch.manual_seed(1)
-        drafter = OracleDrafter(drafter_config_for(model.cfg.vlm.text, block_size=args.block)).to(args.device, args.dtype)
-        drafter.init_mask_embedding(model.vlm.model.language_model.embed_tokens.weight)
+        real = Drafter(drafter_config_for(model.cfg.vlm.text, block_size=args.block))
+        real = real.to(args.device, args.dtype)
+        real.init_mask_embedding(model.vlm.model.language_model.embed_tokens.weight)
+        drafter = ReferenceDrafter(real.cfg, drafter=real)
     return Engine(model, builder, switches, cfg, drafter)
 
 
 def run_row(args, switches: Switches, clips, noise) -> dict:
     cfg = EngineConfig(max_new_tokens=args.max_new_tokens, adaptive=AdaptiveSteps(*args.adaptive))
     refs = None
-    if switches.speculative:  # the target's greedy CoC under the same switches, for the oracle drafter
+    if switches.speculative:  # the target's greedy CoC under the same switches, for the reference drafter
         plain = make_engine(args, Switches(**{**vars(switches), "speculative": False, "compile": False}), cfg)
         refs = []
         for c, clip in enumerate(clips):
@@ -81,7 +71,7 @@ def run_row(args, switches: Switches, clips, noise) -> dict:
     engine = make_engine(args, switches, cfg)
     cot_end = engine.model.token_ids["cot_end"]
     lat = {s: [] for s in STAGES}
-    tokens, accepted = 0, []
+    tokens, specs = 0, []
     for c, clip in enumerate(clips):
         engine.reset()
         for k, w in enumerate(clip):
@@ -94,13 +84,14 @@ def run_row(args, switches: Switches, clips, noise) -> dict:
                 lat[s].append(out.latency[s])
             tokens += out.decoded_tokens
             if out.spec is not None:
-                accepted += out.spec.accepted
+                specs.append(out.spec)
     med = {s: statistics.median(v) for s, v in lat.items()}
     med["total"] = sum(med[s] for s in STAGES)
+    spec = SpecStats.pooled(specs)
     return {
         "latency_s": med,
         "decode_tokens_per_s": tokens / sum(lat["decode"]),
-        "tau": sum(a + 1 for a in accepted) / len(accepted) if accepted else None,
+        "tau": spec.tau if spec.rounds else None,
     }
 
 

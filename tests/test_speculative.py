@@ -6,7 +6,9 @@ import pytest
 import torch
 
 from flashdrive_train.inference.decode import decode_coc
-from flashdrive_train.inference.speculative import ReferenceDrafter, prefill_with_context, speculative_decode
+from flashdrive_train.inference.speculative import (
+    ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode,
+)
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 
 from test_streaming import builder_for, clip_windows, make_model
@@ -15,17 +17,23 @@ MAX_NEW = 20
 
 
 class OracleDrafter(ReferenceDrafter):
-    """The perfect drafter, with a wrong token at block position ``wrong_at`` (None: never)."""
+    """The perfect drafter, with a wrong token at block position ``wrong_at`` (None: never); it checks
+    that the reference drafter's own count of committed tokens agrees with the cache."""
 
     def __init__(self, cfg, reference: list[int], cache, prompt_len: int, wrong_at: int | None, vocab: int):
-        super().__init__(cfg, reference, cache, prompt_len)
-        self.wrong_at = wrong_at
+        super().__init__(cfg)
+        self.follow(reference[:-1], reference[-1])
+        self.cache, self.prompt_len, self.wrong_at = cache, prompt_len, wrong_at
 
     def propose(self, embed, head, anchor, ctx, banned):
         assert self.ref[self.cache.length - self.prompt_len] == int(anchor[0])
-        nxt = super().propose(embed, head, anchor, ctx, banned)
+        return super().propose(embed, head, anchor, ctx, banned)
+
+    def draft(self, done):
+        assert done == self.cache.length - self.prompt_len + 1  # the cached tokens and the anchor
+        nxt = super().draft(done)
         if self.wrong_at is not None:
-            nxt[0, self.wrong_at] = (nxt[0, self.wrong_at] + 1) % 200
+            nxt[self.wrong_at] = (nxt[self.wrong_at] + 1) % 200
         return nxt
 
 
@@ -97,3 +105,15 @@ def test_context_slides_by_the_verified_positions(wrong_at):
     for r in range(3):  # round r sees the 8 newest cached tokens
         end = P + r * per_round
         torch.testing.assert_close(seen[r], feats[:, end - 8 : end], rtol=0, atol=1e-4)
+
+
+def test_spec_stats_golden():
+    """τ, acceptance by position and the histogram of block-4 rounds, pooled over two decodes."""
+    s = SpecStats.pooled([SpecStats([3, 0]), SpecStats([1, 3], lossless=False)])
+    assert s.accepted == [3, 0, 1, 3] and s.rounds == 4 and not s.lossless
+    assert s.tau == (4 + 1 + 2 + 4) / 4
+    assert s.acceptance_by_position(4) == [3 / 4, 2 / 4, 2 / 4]
+    assert s.histogram(4) == [1, 1, 0, 2]
+    empty = SpecStats()
+    assert empty.tau != empty.tau and all(a != a for a in empty.acceptance_by_position(4))  # NaN: no rounds
+    assert empty.histogram(3) == [0, 0, 0]

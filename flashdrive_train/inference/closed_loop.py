@@ -28,6 +28,8 @@ def closed_loop(target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, wi
     """Per window: speculative decoding with ``drafter`` and with a perfect drafter (the ceiling),
     both checked against plain greedy decoding. Returns ([(stats, ceiling)], seconds plain, seconds spec)."""
     drafter.eval()
+    perfect = ReferenceDrafter(drafter.cfg)
+    cot_end = target.token_ids["cot_end"]
     out, t_plain, t_spec = [], 0.0, 0.0
     for w in windows:
         full = builder([w], with_coc=False)
@@ -46,7 +48,7 @@ def closed_loop(target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, wi
                         w.clip_id, w.t0_us)
         stats.lossless = dec.coc == ref.coc
         cache.crop(prompt_len)
-        perfect = ReferenceDrafter(drafter.cfg, ref.coc[0] + [target.token_ids["cot_end"]], cache, prompt_len)
+        perfect.follow(ref.coc[0], cot_end)
         _, ceiling = speculative_decode(target, perfect, logits, ctx, cache, max_new_tokens=max_new_tokens)
         out.append((stats, ceiling))
     drafter.train()
@@ -56,13 +58,10 @@ def closed_loop(target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, wi
 def summarize(pairs: list[tuple[SpecStats, SpecStats]], block: int) -> dict[str, Any]:
     """The closed loop's figures over windows: τ of the drafter and of the perfect drafter on the same
     CoCs, acceptance by block position, the acceptance histograms, and the lossless fraction."""
-    acc = [a for s, _ in pairs for a in s.accepted]
-    ceil = [a for _, c in pairs for a in c.accepted]
-    tau = float(np.mean([a + 1 for a in acc])) if acc else float("nan")
-    tau_c = float(np.mean([a + 1 for a in ceil])) if ceil else float("nan")
-    per_pos = [float(np.mean([a >= k for a in acc])) for k in range(1, block)]  # P(draft k accepted)
-    lossless = float(np.mean([getattr(s, "lossless", True) for s, _ in pairs]))
-    return {"tau": tau, "tau_ceiling": tau_c, "tau_ratio": tau / tau_c, "acceptance_by_position": per_pos,
-            "lossless_fraction": lossless,
-            "rounds": len(acc), "windows": len(pairs), "accepted_histogram": np.bincount(acc, minlength=block).tolist(),
-            "ceiling_histogram": np.bincount(ceil, minlength=block).tolist()}  # fmt: skip
+    drafted = SpecStats.pooled(s for s, _ in pairs)
+    ceiling = SpecStats.pooled(c for _, c in pairs)
+    return {"tau": drafted.tau, "tau_ceiling": ceiling.tau, "tau_ratio": drafted.tau / ceiling.tau,
+            "acceptance_by_position": drafted.acceptance_by_position(block),
+            "lossless_fraction": float(np.mean([s.lossless for s, _ in pairs])),
+            "rounds": drafted.rounds, "windows": len(pairs), "accepted_histogram": drafted.histogram(block),
+            "ceiling_histogram": ceiling.histogram(block)}  # fmt: skip

@@ -10,12 +10,13 @@ stop rules (``<|cot_end|>``, ``max_new_tokens``) are those of ``decode_after_pre
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-from ..model.drafter import Drafter, greedy
+from ..model.drafter import Drafter, DrafterConfig, greedy
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
 from .decode import Decoded
@@ -23,8 +24,17 @@ from .decode import Decoded
 
 @dataclass
 class SpecStats:
+    """Draft acceptance of one speculative decode, or of many pooled: every statistic of speculative
+    decoding (τ, acceptance per block position, the histogram) is computed here."""
+
     accepted: list[int] = field(default_factory=list)  # drafts accepted per round (0..B-1)
     lossless: bool = True  # set by callers that compare against plain greedy decoding
+
+    @classmethod
+    def pooled(cls, stats: Iterable[SpecStats]) -> SpecStats:
+        """The rounds of several decodes as one (lossless only if every one was)."""
+        stats = list(stats)
+        return cls([a for s in stats for a in s.accepted], all(s.lossless for s in stats))
 
     @property
     def rounds(self) -> int:
@@ -32,8 +42,21 @@ class SpecStats:
 
     @property
     def tau(self) -> float:
-        """Mean tokens committed per target verify (accepted drafts + the bonus)."""
-        return sum(a + 1 for a in self.accepted) / max(1, len(self.accepted))
+        """Mean tokens committed per target verify (accepted drafts + the bonus); NaN without rounds."""
+        return sum(a + 1 for a in self.accepted) / self.rounds if self.rounds else float("nan")
+
+    def acceptance_by_position(self, block: int) -> list[float]:
+        """P(the draft at block position k is accepted), k = 1..block-1: a draft counts only with every
+        draft before it accepted. NaN without rounds."""
+        n = self.rounds
+        return [sum(a >= k for a in self.accepted) / n if n else float("nan") for k in range(1, block)]
+
+    def histogram(self, block: int) -> list[int]:
+        """Rounds by the number of drafts accepted, 0..block-1."""
+        counts = [0] * block
+        for a in self.accepted:
+            counts[a] += 1
+        return counts
 
 
 def tapped(hidden_states: tuple[Tensor, ...], layer_ids: list[int]) -> Tensor:
@@ -103,15 +126,54 @@ def prefill_with_context(model: AlpamayoVLA, drafter: Drafter, batch, cache: KVC
     return out.logits[:, -1], ctx, cache
 
 
-class ReferenceDrafter:
-    """A perfect drafter for one known continuation: it proposes the reference tokens that follow
-    what is committed (read from the cache length). Speculative decoding with it gives the ceiling
-    τ of a CoC: full blocks, except those cut short at the end of the text."""
+class ReferenceDrafter(nn.Module):
+    """The perfect drafter of a known continuation: each round it proposes the reference tokens after
+    those committed, so speculative decoding with it gives the ceiling τ of a CoC (full blocks, except
+    those cut short at the end of the text). The one reference drafter of the drafter job's closed loop,
+    the tests and the engine benchmark.
 
-    def __init__(self, cfg, reference: list[int], cache: KVCache, prompt_len: int):
-        self.cfg, self.ref, self.cache, self.prompt_len = cfg, list(reference), cache, prompt_len
+    ``follow(coc, cot_end)`` sets the continuation before each decode: the target's own greedy CoC.
+    The target then keeps exactly the drafts that match the reference, so the drafter tracks what is
+    committed from its own proposals and needs no view of the cache. With ``drafter``, each round also
+    runs that drafter's forward (its tokens discarded): a benchmark pays a real drafter's cost. Were the
+    target to decode other than the reference (a near-tie under other arithmetic), the proposals would
+    only be accepted less.
+    """
+
+    def __init__(self, cfg: DrafterConfig, drafter: Drafter | None = None) -> None:
+        super().__init__()
+        self.cfg, self.drafter = cfg, drafter
+        self.follow([], 0)
+
+    def follow(self, coc: list[int], cot_end: int) -> None:
+        """A new decode whose greedy CoC is ``coc``: the reference is ``coc`` + ``<|cot_end|>``."""
+        self.ref = [*coc, cot_end]
+        self.done = 1  # committed tokens: the first comes from the prefill's logits
+        self._last: list[int] | None = None
+
+    def reference(self, done: int) -> list[int]:
+        """The block-size - 1 reference tokens after ``done`` committed ones; past the end anything
+        (here the last token repeated): nothing is accepted past ``<|cot_end|>``."""
+        b = self.cfg.block_size
+        return (self.ref + self.ref[-1:] * b)[done : done + b - 1]
+
+    def draft(self, done: int) -> list[int]:
+        """The drafts proposed after ``done`` committed tokens: the reference (tests override this to
+        make a drafter err)."""
+        return self.reference(done)
 
     def propose(self, embed, head, anchor: Tensor, ctx: Tensor, banned: Tensor | None = None) -> Tensor:
-        done = self.cache.length - self.prompt_len + 1  # committed: the cached tokens and the anchor
-        pad = self.ref[-1:] * self.cfg.block_size  # past the end: anything (never accepted past cot_end)
-        return torch.tensor([(self.ref + pad)[done : done + self.cfg.block_size - 1]], device=anchor.device)
+        if self.drafter is not None:
+            self.drafter.propose(embed, head, anchor, ctx, banned)  # the drafting cost only
+        if self._last is not None:  # the last round kept the drafts matching the reference, then the bonus
+            ref = self.reference(self.done)
+            pairs = enumerate(zip(self._last, ref, strict=True))
+            accepted = next((i for i, (d, r) in pairs if d != r), len(self._last))
+            self.done += accepted + 1
+        self._last = self.draft(self.done)
+        return torch.tensor([self._last], device=anchor.device)
+
+    def compile(self, *args, **kwargs) -> None:
+        """This module has no forward of its own: compiling it compiles the drafter whose cost it pays."""
+        if self.drafter is not None:
+            self.drafter.compile(*args, **kwargs)

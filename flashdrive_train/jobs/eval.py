@@ -25,6 +25,7 @@ from rich.table import Table
 
 from ..inference.adaptive import AdaptiveSteps
 from ..inference.engine import STAGES, Engine, EngineConfig, Switches
+from ..inference.speculative import SpecStats
 from ..metrics import mean_of_clip_means, min_ade, token_accuracy
 from ..model.checkpoint import vla_config_from_alpamayo
 from .base import resolve_base, resolve_job_export
@@ -49,7 +50,7 @@ def score_row(engine: Engine, clips, noise: torch.Tensor, warmup: int, warmup_cl
         for k, w in enumerate(windows):
             engine.step(w, noise[c, k])
     lat = {s: [] for s in STAGES}
-    tokens, m1, mk, coc, refs, ids, accepted = 0, [], [], [], [], [], []
+    tokens, m1, mk, coc, refs, ids, specs = 0, [], [], [], [], [], []
     for c, windows in enumerate(clips):
         engine.reset()
         for k, w in enumerate(windows):
@@ -66,10 +67,11 @@ def score_row(engine: Engine, clips, noise: torch.Tensor, warmup: int, warmup_cl
             refs.append(builder.coc_ids(w.coc))
             ids.append(w.clip_id)
             if out.spec is not None:
-                accepted += out.spec.accepted
+                specs.append(out.spec)
     mean = {s: sum(v) / len(v) for s, v in lat.items()}
     mean["total"] = sum(mean[s] for s in STAGES)
     k = noise.shape[2]
+    spec = SpecStats.pooled(specs)
     return {
         "switches": {s: getattr(switches, s) for s in Switches.__dataclass_fields__},
         "latency_s": mean,
@@ -77,7 +79,7 @@ def score_row(engine: Engine, clips, noise: torch.Tensor, warmup: int, warmup_cl
         "minade_1": mean_of_clip_means(m1, ids),
         f"minade_{k}": mean_of_clip_means(mk, ids),
         "coc_token_accuracy": token_accuracy(coc, refs),
-        "tau": sum(a + 1 for a in accepted) / len(accepted) if accepted else None,
+        "tau": spec.tau if spec.rounds else None,
         "windows": len(ids),
     }
 
