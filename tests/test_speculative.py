@@ -117,3 +117,17 @@ def test_spec_stats_golden():
     empty = SpecStats()
     assert empty.tau != empty.tau and all(a != a for a in empty.acceptance_by_position(4))  # NaN: no rounds
     assert empty.histogram(3) == [0, 0, 0]
+
+
+def test_reference_drafter_always_proposes_a_full_block():
+    """A target that strays from the reference can decode past its end: the drafts stay a full block of
+    ids (an empty one would reach the target's embedding as a float tensor)."""
+    cfg = drafter_config_for(make_model(layers=1).cfg.vlm.text, block_size=4)
+    d = ReferenceDrafter(cfg)
+    d.follow([5, 6], 9)
+    assert d.reference(1) == [6, 9, 9] and d.reference(2) == [9, 9, 9] and d.reference(40) == [9, 9, 9]
+    anchor = torch.tensor([5])
+    assert d.propose(None, None, anchor, None).tolist() == [[6, 9, 9]]  # done = 1
+    for _ in range(20):  # every round fully "accepted": the count runs far past the reference
+        out = d.propose(None, None, anchor, None)
+    assert d.done == 1 + 20 * 4 and out.dtype == torch.long and out.tolist() == [[9, 9, 9]]

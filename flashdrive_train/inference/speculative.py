@@ -153,9 +153,10 @@ class ReferenceDrafter(nn.Module):
 
     def reference(self, done: int) -> list[int]:
         """The block-size - 1 reference tokens after ``done`` committed ones; past the end anything
-        (here the last token repeated): nothing is accepted past ``<|cot_end|>``."""
-        b = self.cfg.block_size
-        return (self.ref + self.ref[-1:] * b)[done : done + b - 1]
+        (here the last token repeated): nothing is accepted past ``<|cot_end|>``. Always a full block,
+        even when a target that strayed from the reference has decoded past its end."""
+        last = len(self.ref) - 1
+        return [self.ref[min(i, last)] for i in range(done, done + self.cfg.block_size - 1)]
 
     def draft(self, done: int) -> list[int]:
         """The drafts proposed after ``done`` committed tokens: the reference (tests override this to
