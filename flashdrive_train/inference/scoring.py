@@ -12,6 +12,7 @@ import torch
 from ..data.windows import Window
 from ..metrics import mean_of_clip_means, min_ade, token_accuracy
 from .engine import STAGES, Engine, Switches
+from .speculative import SpecStats
 
 
 def mean(values: Sequence[float]) -> float:
@@ -41,7 +42,7 @@ def score_row(
                 before_step(c, k)
             engine.step(w, noise[c, k])
     lat = {s: [] for s in STAGES}
-    tokens, m1, mk, coc, refs, ids, accepted = 0, [], [], [], [], [], []
+    tokens, m1, mk, coc, refs, ids, specs = 0, [], [], [], [], [], []
     for c, windows in enumerate(clips):
         engine.reset()
         for k, w in enumerate(windows):
@@ -60,10 +61,11 @@ def score_row(
             refs.append(builder.coc_ids(w.coc))
             ids.append(w.clip_id)
             if out.spec is not None:
-                accepted += out.spec.accepted
+                specs.append(out.spec)
     agg = {s: latency(v) for s, v in lat.items()}
     agg["total"] = sum(agg[s] for s in STAGES)
     k = noise.shape[2]
+    spec = SpecStats.pooled(specs)
     return {
         "switches": {s: getattr(switches, s) for s in Switches.__dataclass_fields__},
         "latency_s": agg,
@@ -71,7 +73,7 @@ def score_row(
         "minade_1": mean_of_clip_means(m1, ids),
         f"minade_{k}": mean_of_clip_means(mk, ids),
         "coc_token_accuracy": token_accuracy(coc, refs),
-        "tau": sum(a + 1 for a in accepted) / len(accepted) if accepted else None,
+        "tau": spec.tau if spec.rounds else None,
         "windows": len(ids),
     }
 
