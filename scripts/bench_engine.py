@@ -28,9 +28,9 @@ from bench_streaming import clip_windows
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
-from flashdrive_train.jobs import sft
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.presets import load_preset
+from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR
 
@@ -41,7 +41,7 @@ def build(preset: str, device: str = "cpu", dtype: torch.dtype = torch.float32):
     with torch.device(device):
         model = AlpamayoVLA(load_preset(preset))
     model = model.to(dtype).eval()
-    return model, BatchBuilder(model, sft.build_tokenizer(model.cfg))
+    return model, BatchBuilder(model, build_tiny_tokenizer(model.cfg))
 
 
 class OracleDrafter(Drafter):

@@ -25,9 +25,10 @@ import torch
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.windows import Window
 from flashdrive_train.inference.streaming import StreamingLayout, StreamingState
-from flashdrive_train.jobs import sft, streaming_ft
+from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import load_preset
+from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 
 
@@ -55,7 +56,7 @@ def clip_windows(model: AlpamayoVLA, n: int, seed: int = 0) -> list[Window]:
 def build(preset: str, seed: int = 0) -> tuple[AlpamayoVLA, BatchBuilder]:
     torch.manual_seed(seed)
     model = AlpamayoVLA(load_preset(preset)).eval()
-    return model, BatchBuilder(model, sft.build_tokenizer(model.cfg))
+    return model, BatchBuilder(model, build_tiny_tokenizer(model.cfg))
 
 
 def timed(fn, reps: int) -> float:

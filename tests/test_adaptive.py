@@ -49,14 +49,14 @@ def test_velocity_job_plots_and_scores_its_proposals(tmp_path):
     from flashdrive_train.paths import CONF_DIR
     from test_streaming_ft import compose_ft
 
-    from flashdrive_train.jobs import sft
     from flashdrive_train.jobs.common import vla_config
     from flashdrive_train.model import save_vla
+    from flashdrive_train.model.tokenizer import build_tiny_tokenizer
     from flashdrive_train.model.vla import AlpamayoVLA
 
     model_cfg = vla_config(compose_ft(tmp_path))
     save_vla(AlpamayoVLA(model_cfg), tmp_path / "base")
-    sft.build_tokenizer(model_cfg).save(str(tmp_path / "base" / "tokenizer.json"))
+    build_tiny_tokenizer(model_cfg).save(str(tmp_path / "base" / "tokenizer.json"))
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose("velocity", overrides=[
             f"base={tmp_path / 'base'}", f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/run",

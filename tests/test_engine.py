@@ -132,14 +132,14 @@ def test_bad_engine_settings_are_named(world):
 
 
 def test_engine_loads_base_overlay_and_drafter_exports(world, tmp_path):
-    from flashdrive_train.jobs import sft
     from flashdrive_train.model import save_vla
     from flashdrive_train.model.drafter import save_drafter
     from flashdrive_train.model.loading import write_safetensors_dir
+    from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 
     model, _, drafter, windows, noise = world
     save_vla(model, tmp_path / "base")
-    sft.build_tokenizer(model.cfg).save(str(tmp_path / "base" / "tokenizer.json"))
+    build_tiny_tokenizer(model.cfg).save(str(tmp_path / "base" / "tokenizer.json"))
     tuned = copy.deepcopy(model)
     torch.nn.init.normal_(tuned.action_out_proj.weight)
     write_safetensors_dir({k: v for k, v in tuned.state_dict().items() if k.startswith("action_out_proj.")}, tmp_path / "ft")

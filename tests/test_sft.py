@@ -13,6 +13,7 @@ from flashdrive_train.jobs.common import vla_config
 from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import load_vla
+from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR
 
@@ -57,7 +58,7 @@ def test_stages_learn_and_stage2_freezes_vlm(prepared):
     tmp, cfg, model_cfg, path = prepared
     torch.manual_seed(0)
     model = AlpamayoVLA(model_cfg)
-    builder = BatchBuilder(model, sft.build_tokenizer(model_cfg), future_tokens=True)
+    builder = BatchBuilder(model, build_tiny_tokenizer(model_cfg), future_tokens=True)
     dm = DrivingDataModule(path, model_cfg, lambda items: builder([w[0] for w in items]), batch_size=2,
                            val_fraction=0.0, per_clip_cap=2)  # fmt: skip
     total = 24

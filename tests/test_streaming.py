@@ -14,7 +14,7 @@ from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import load_preset
 from flashdrive_train.model.rope import apply_rope
-from flashdrive_train.model.tokens import add_alpamayo_tokens, prompt_words, word_tokenizer
+from flashdrive_train.model.tokenizer import add_alpamayo_tokens, prompt_words, word_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 
 VIEWS, FRAMES = 4, 4
@@ -52,7 +52,7 @@ def clip_windows(model: AlpamayoVLA, n: int, seed: int = 0) -> list[Window]:
 
 
 def builder_for(model: AlpamayoVLA) -> BatchBuilder:
-    tok = add_alpamayo_tokens(word_tokenizer(prompt_words(), model.cfg.tokens.base_vocab_size), model.cfg.tokens)
+    tok = add_alpamayo_tokens(word_tokenizer(prompt_words(), model.cfg.tokens.base_vocab_size), model.cfg)
     return BatchBuilder(model, tok)
 
 

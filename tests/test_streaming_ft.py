@@ -10,12 +10,13 @@ from hydra import compose, initialize_config_dir
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.datamodule import DrivingDataModule
-from flashdrive_train.jobs import sft, streaming_ft
+from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.jobs.common import vla_config
 from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import load_vla, save_vla
 from flashdrive_train.model.checkpoint import load_base
 from flashdrive_train.model.loading import CheckpointMismatchError, read_safetensors_dir
+from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR
 
@@ -48,7 +49,7 @@ def setup(tmp_path_factory):
     torch.manual_seed(0)
     base = tmp / "base"
     save_vla(AlpamayoVLA(model_cfg), base)
-    sft.build_tokenizer(model_cfg).save(str(base / "tokenizer.json"))
+    build_tiny_tokenizer(model_cfg).save(str(base / "tokenizer.json"))
     return tmp, path, base
 
 

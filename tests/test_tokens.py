@@ -1,14 +1,8 @@
 import pytest
 
 from flashdrive_train.model.presets import load_preset, preset_names
-from flashdrive_train.model.tokens import (
-    QWEN_SPECIALS,
-    PromptBuilder,
-    TokenIds,
-    add_alpamayo_tokens,
-    prompt_words,
-    word_tokenizer,
-)
+from flashdrive_train.model.tokenizer import add_alpamayo_tokens, prompt_words, word_tokenizer
+from flashdrive_train.model.tokens import QWEN_SPECIALS, PromptBuilder, TokenIds
 
 
 def test_real_ids_match_alpamayo():
@@ -34,7 +28,7 @@ def test_every_preset_vocab_matches_scheme(name):
 
 def _tiny_builder():
     cfg = load_preset("tiny")
-    tok = add_alpamayo_tokens(word_tokenizer(prompt_words() + ["slow", "down"], cfg.tokens.base_vocab_size), cfg.tokens)
+    tok = add_alpamayo_tokens(word_tokenizer(prompt_words() + ["slow", "down"], cfg.tokens.base_vocab_size), cfg)
     return cfg, tok, PromptBuilder(tok, cfg)
 
 
@@ -56,7 +50,7 @@ def test_tiny_tokenizer_realises_scheme():
 def test_scheme_checks_base_vocab():
     cfg = load_preset("tiny")
     with pytest.raises(ValueError, match="base_vocab_size=256"):
-        add_alpamayo_tokens(word_tokenizer(["a"], 200), cfg.tokens)
+        add_alpamayo_tokens(word_tokenizer(["a"], 200), cfg)
 
 
 def test_prompt_layout_view_major():
@@ -95,3 +89,227 @@ def test_prompt_for_generation_stops_at_cot_start():
     assert lay.cot_span is None and lay.traj_future_start == -1 and lay.cot_start == len(lay.input_ids) - 1
     with pytest.raises(ValueError, match="expected 48"):
         builder.build(tokens_per_image=16, history_ids=hist[:47])
+
+
+# ---- the tokenizer as Alpamayo builds it --------------------------------------------------------
+
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+
+from flashdrive_train.data.synthetic import COC_WORDS  # noqa: E402
+from flashdrive_train.model.tokenizer import (  # noqa: E402
+    TokenizerError,
+    build_tiny_tokenizer,
+    load_alpamayo_tokenizer,
+    write_tiny_backbone_tokenizer,
+)
+from flashdrive_train.model.tokens import special_token_names  # noqa: E402
+
+transformers = pytest.importorskip("transformers")  # the peer: NVIDIA's own calls, offline
+
+
+def _backbone(tmp_path, cfg):
+    return write_tiny_backbone_tokenizer(tmp_path / "backbone", COC_WORDS, cfg.tokens.base_vocab_size)
+
+
+def _nvidia_tokenizer(backbone, cfg):
+    """The tokenizer exactly as NVIDIA's ReasoningVLA._build_tokenizer builds it (base_model.py), through
+    transformers: the backbone's tokenizer, add_tokens(<i*>), add_tokens(SPECIAL_TOKENS, special_tokens=True)."""
+    tok = transformers.AutoTokenizer.from_pretrained(str(backbone))
+    tok.add_tokens([f"<i{v}>" for v in range(cfg.tokens.traj_vocab_size)])
+    tok.add_tokens(special_token_names(cfg.model_type), special_tokens=True)
+    return tok
+
+
+@pytest.mark.parametrize("model_type", ["alpamayo_r1", "alpamayo1_5"])
+def test_tokenizer_ids_equal_nvidias_build(tmp_path, model_type):
+    cfg = dataclasses.replace(load_preset("tiny"), model_type=model_type)
+    backbone = _backbone(tmp_path, cfg)
+    ours = load_alpamayo_tokenizer(backbone, cfg)
+    peer = _nvidia_tokenizer(backbone, cfg)
+    assert ours.get_vocab_size() == len(peer) == cfg.vlm.text.vocab_size
+    assert ours.get_vocab(with_added_tokens=True) == peer.get_vocab()
+    ids = TokenIds.from_config(cfg.tokens)
+    assert peer.convert_tokens_to_ids("<i0>") == ids.traj_token_start
+    assert peer.convert_tokens_to_ids("<|cot_start|>") == ids["cot_start"]
+    assert peer.convert_tokens_to_ids("<|route_start|>") == ids["route_start"]
+
+
+def test_release_names_differ_ids_do_not():
+    r1, r15 = special_token_names("alpamayo_r1"), special_token_names("alpamayo1_5")
+    assert len(r1) == len(r15) == 29 and r1[3] == "<|image_pre_tkn|>" and r15[3] == "<|_padding_0|>"
+    assert r1[18:22] == ["<|vectorized_wm|>", "<|vectorized_wm_start|>", "<|vectorized_wm_end|>", "<|vectorized_wm_pre_tkn|>"]
+    assert r15[18:22] == [f"<|_padding_{k}|>" for k in (5, 6, 7, 8)]
+    same = [a for a, b in zip(r1, r15) if a == b]
+    assert "<|cot_start|>" in same and "<|route_start|>" in same and len(same) == 29 - 9
+
+
+def test_tiny_tokenizer_is_built_from_its_backbone_folder(tmp_path):
+    cfg = load_preset("tiny")
+    tok = build_tiny_tokenizer(cfg, tmp_path / "bb")
+    for name in ("tokenizer.json", "tokenizer_config.json", "chat_template.json"):
+        assert (tmp_path / "bb" / name).is_file()
+    assert json.loads((tmp_path / "bb" / "tokenizer_config.json").read_text())["chat_template"]
+    assert tok.get_vocab_size() == cfg.vlm.text.vocab_size
+    assert build_tiny_tokenizer(cfg).get_vocab() == tok.get_vocab()  # a temporary folder gives the same
+
+
+def test_an_export_tokenizer_is_checked_not_extended(tmp_path):
+    cfg = load_preset("tiny")
+    build_tiny_tokenizer(cfg).save(str(tmp_path / "tokenizer.json"))
+    assert load_alpamayo_tokenizer(tmp_path, cfg).get_vocab_size() == cfg.vlm.text.vocab_size
+    bigger = dataclasses.replace(cfg, tokens=dataclasses.replace(cfg.tokens, base_vocab_size=257))
+    with pytest.raises(TokenizerError, match=r"<i0> at id 256, the checkpoint expects 257"):
+        load_alpamayo_tokenizer(tmp_path, bigger)
+
+
+def test_no_tokenizer_anywhere_names_folders_and_option(tmp_path):
+    a, b = tmp_path / "release", tmp_path / "hf_cache"
+    with pytest.raises(TokenizerError) as e:
+        load_alpamayo_tokenizer([a, b], load_preset("tiny"), option="backbone")
+    msg = str(e.value)
+    assert str(a) in msg and str(b) in msg and "backbone=<folder>" in msg and "vlm_name_or_path" in msg
+
+
+def test_wrong_backbone_size_names_i0_and_ids(tmp_path):
+    cfg = load_preset("tiny")
+    backbone = write_tiny_backbone_tokenizer(tmp_path, COC_WORDS, 300)
+    with pytest.raises(TokenizerError, match=r"tokenizer.json: .*<i0> would get id 300.*base_vocab_size=256"):
+        load_alpamayo_tokenizer(backbone, cfg)
+
+
+def test_backbone_without_image_pad_shifts_ids_and_fails(tmp_path):
+    """A backbone lacking Qwen's <|image_pad|>: NVIDIA's add_tokens would add it, shifting every later
+    special; the check names the first token off and both ids."""
+    cfg = load_preset("tiny")
+    backbone = _backbone(tmp_path, cfg)
+    data = json.loads((backbone / "tokenizer.json").read_text())
+    vocab = data["model"]["vocab"]
+    vocab["<|image_padx|>"] = vocab.pop("<|image_pad|>")
+    data["added_tokens"] = [t for t in data["added_tokens"] if t["content"] != "<|image_pad|>"]
+    (backbone / "tokenizer.json").write_text(json.dumps(data))
+    ids = TokenIds.from_config(cfg.tokens)
+    want = ids["vectorized_wm"]  # the first special after <|image_pad|> in NVIDIA's order
+    with pytest.raises(TokenizerError, match=rf"<\|vectorized_wm\|> at id {want + 1}, the checkpoint expects {want}"):
+        load_alpamayo_tokenizer(backbone, cfg)
+
+
+# ---- prompts token-identical to Alpamayo's -----------------------------------------------------
+
+SYSTEM = "You are a driving assistant that generates safe and accurate actions."
+ASK = "output the chain-of-thought reasoning of the driving process, then output the future trajectory."
+NAV = "Turn left onto Main Street in 40m"
+
+
+def _message(n_views, n_frames, camera_indices=None, nav_text=None):
+    """The message list NVIDIA's helper.create_message returns (alpamayo_r1 and alpamayo1_5 helper.py),
+    built here from its documented layout: images view-major (1.5: "<name>: " before a camera's first
+    frame and "frame k " before each), then 48 history placeholders, the optional route span and the
+    instruction; the assistant turn holds only <|cot_start|>."""
+    names = {0: "Front left camera", 1: "Front camera", 2: "Front right camera", 6: "Front telephoto camera"}
+    images = []
+    for v in range(n_views):
+        for f in range(n_frames):
+            if camera_indices is not None:
+                if f == 0:
+                    images.append({"type": "text", "text": f"{names[camera_indices[v]]}: "})
+                images.append({"type": "text", "text": f"frame {f} "})
+            images.append({"type": "image", "image": None})
+    route = f"<|route_start|>{nav_text}<|route_end|>" if nav_text is not None else ""
+    user = f"<|traj_history_start|>{'<|traj_history|>' * 48}<|traj_history_end|>{route}{ASK}"
+    return [
+        {"role": "system", "content": [{"type": "text", "text": SYSTEM}]},
+        {"role": "user", "content": images + [{"type": "text", "text": user}]},
+        {"role": "assistant", "content": [{"type": "text", "text": "<|cot_start|>"}]},
+    ]
+
+
+def _peer_ids(peer, backbone, messages, tokens_per_image, history):
+    """What NVIDIA's inference feeds the model: the processor's apply_chat_template(...,
+    continue_final_message=True), each <|image_pad|> expanded to the image's token count (as
+    Qwen3VLProcessor does), then fuse_traj_tokens writing the history ids over <|traj_history|>."""
+    template = json.loads((backbone / "chat_template.json").read_text())["chat_template"]
+    text = peer.apply_chat_template(messages, chat_template=template, tokenize=False,
+                                    add_generation_prompt=False, continue_final_message=True)  # fmt: skip
+    ids = peer(text.replace("<|image_pad|>", "<|image_pad|>" * tokens_per_image))["input_ids"]
+    hist_pad, it = peer.convert_tokens_to_ids("<|traj_history|>"), iter(history)
+    return text, [next(it) if i == hist_pad else i for i in ids]
+
+
+def _prompt_case(tmp_path, model_type):
+    cfg = dataclasses.replace(load_preset("tiny"), model_type=model_type)
+    backbone = tmp_path / "bb"
+    tok = build_tiny_tokenizer(cfg, backbone)
+    hist = [TokenIds.from_config(cfg.tokens).hist_token_start + (7 * i) % 200 for i in range(48)]
+    return cfg, backbone, tok, _nvidia_tokenizer(backbone, cfg), hist
+
+
+def test_r1_prompt_is_create_message_through_qwen3_vl_chatml(tmp_path):
+    cfg, backbone, tok, peer, hist = _prompt_case(tmp_path, "alpamayo_r1")
+    text, want = _peer_ids(peer, backbone, _message(4, 4), 4, hist)
+    # the rendered string, derived by hand from helper.py and the template: "<|im_end|>\n" closes each
+    # turn, "<|im_start|>role\n" opens it, and the assistant turn stays open after <|cot_start|>
+    assert text == (
+        f"<|im_start|>system\n{SYSTEM}<|im_end|>\n<|im_start|>user\n"
+        + "<|vision_start|><|image_pad|><|vision_end|>" * 16
+        + "<|traj_history_start|>" + "<|traj_history|>" * 48 + f"<|traj_history_end|>{ASK}<|im_end|>\n"
+        + "<|im_start|>assistant\n<|cot_start|>"
+    )  # fmt: skip
+    lay = PromptBuilder(tok, cfg).build(tokens_per_image=4, history_ids=hist)
+    assert lay.input_ids == want
+    nl = tok.token_to_id("\n")
+    im_end = cfg.tokens.im_end_token_id
+    assert [i for i, t in enumerate(lay.input_ids) if t == im_end] == [i - 1 for i, t in enumerate(lay.input_ids) if t == nl and lay.input_ids[i - 1] == im_end]
+    assert lay.input_ids[-4:] == [cfg.tokens.im_start_token_id, tok.token_to_id("assistant"), nl, lay.input_ids[lay.cot_start]]
+    assert all(s == e for view in lay.label_spans for s, e in view) and lay.route_span is None
+
+
+def test_r1_teacher_forced_prompt_extends_the_generation_prompt(tmp_path):
+    cfg, _, tok, _, hist = _prompt_case(tmp_path, "alpamayo_r1")
+    b = PromptBuilder(tok, cfg)
+    gen = b.build(tokens_per_image=4, history_ids=hist)
+    coc = b.encode_text(COC_WORDS[0] + " " + COC_WORDS[1])
+    tf = b.build(tokens_per_image=4, history_ids=hist, coc_ids=coc)
+    ids = TokenIds.from_config(cfg.tokens)
+    assert tf.input_ids == gen.input_ids + coc + [ids["cot_end"], ids["traj_future_start"]]
+
+
+@pytest.mark.parametrize("nav", [None, NAV])
+def test_alpamayo1_5_prompt_labels_and_nav_text(tmp_path, nav):
+    cfg, backbone, tok, peer, hist = _prompt_case(tmp_path, "alpamayo1_5")
+    cams = [0, 1, 2, 6]  # the dataset's camera indices of the recipe's 4 cameras, sorted
+    text, want = _peer_ids(peer, backbone, _message(4, 4, cams, nav), 4, hist)
+    views = ["Front left camera", "Front camera", "Front right camera", "Front telephoto camera"]
+    image = "<|vision_start|><|image_pad|><|vision_end|>"
+    route = f"<|route_start|>{nav}<|route_end|>" if nav else ""
+    assert text == (
+        f"<|im_start|>system\n{SYSTEM}<|im_end|>\n<|im_start|>user\n"
+        + "".join(f"{name}: " + "".join(f"frame {k} {image}" for k in range(4)) for name in views)
+        + "<|traj_history_start|>" + "<|traj_history|>" * 48 + f"<|traj_history_end|>{route}{ASK}<|im_end|>\n"
+        + "<|im_start|>assistant\n<|cot_start|>"
+    )  # fmt: skip
+    lay = PromptBuilder(tok, cfg).build(tokens_per_image=4, history_ids=hist, nav_text=nav or "")
+    assert lay.input_ids == want
+    # labels: where they sit, what they hold, and they never touch a frame
+    for v, view in enumerate(lay.label_spans):
+        for f, (s, e) in enumerate(view):
+            label = (f"{views[v]}: " if f == 0 else "") + f"frame {f} "
+            assert lay.input_ids[s:e] == tok.encode(label, add_special_tokens=False).ids
+            assert e == lay.image_spans[v][f][0] - 1  # right before the frame's <|vision_start|>
+    ids = TokenIds.from_config(cfg.tokens)
+    if nav:
+        rs, re_ = lay.route_span
+        assert lay.input_ids[rs] == ids["route_start"] and lay.input_ids[re_ - 1] == ids["route_end"]
+        assert rs == lay.history_span[1] + 1  # right after <|traj_history_end|>
+    else:
+        assert lay.route_span is None and ids["route_start"] not in lay.input_ids
+
+
+def test_labels_follow_the_windows_cameras(tmp_path):
+    cfg, _, tok, _, hist = _prompt_case(tmp_path, "alpamayo1_5")
+    b = PromptBuilder(tok, cfg)
+    lay = b.build(4, hist, cameras=["camera_front_wide_120fov", "camera_rear_tele_30fov"], num_views=2)
+    s, e = lay.label_spans[1][0]
+    assert lay.input_ids[s:e] == b.encode_text("Rear camera: frame 0 ")
+    with pytest.raises(ValueError, match="camera name per view"):
+        b.build(4, hist, cameras=["camera_front_wide_120fov"], num_views=2)

@@ -7,7 +7,8 @@ from flashdrive_train.model.image_processing import preprocess_images
 from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import load_preset
-from flashdrive_train.model.tokens import PromptBuilder, add_alpamayo_tokens, prompt_words, word_tokenizer
+from flashdrive_train.model.tokenizer import add_alpamayo_tokens, prompt_words, word_tokenizer
+from flashdrive_train.model.tokens import PromptBuilder
 from flashdrive_train.model.vla import AlpamayoVLA, action_positions, expert_attention_mask
 
 
@@ -23,7 +24,7 @@ def tiny_inputs(model: AlpamayoVLA, batch: int = 2, seed: int = 0):
     """A full teacher-forced prompt for each sample: 16 random frames, a history, a short CoC."""
     cfg = model.cfg
     g = torch.Generator().manual_seed(seed)
-    tok = add_alpamayo_tokens(word_tokenizer(prompt_words() + ["stop", "go", "left"], cfg.tokens.base_vocab_size), cfg.tokens)
+    tok = add_alpamayo_tokens(word_tokenizer(prompt_words() + ["stop", "go", "left"], cfg.tokens.base_vocab_size), cfg)
     builder = PromptBuilder(tok, cfg)
     n_img = len(cfg.window.cameras) * cfg.window.num_frames
     frames = torch.randint(0, 256, (batch * n_img, cfg.window.image_height, cfg.window.image_width, 3), generator=g)

@@ -108,7 +108,8 @@ class BatchBuilder:
         seqs, labels, tfs = [], [], []
         for b, w in enumerate(windows):
             coc = None if not with_coc else coc_override[b] if coc_override is not None else self.coc_ids(w.coc)
-            lay: PromptLayout = self.prompts.build(per_image, hist_ids[b].tolist(), coc_ids=coc)
+            lay: PromptLayout = self.prompts.build(per_image, hist_ids[b].tolist(), coc_ids=coc,
+                                                   cameras=w.cameras, nav_text=w.nav_text)  # fmt: skip
             ids = list(lay.input_ids)
             lab = [IGNORE] * len(ids)
             for t in range(lay.cot_start + 1, len(ids)):  # CoC, <|cot_end|>, <|traj_future_start|>

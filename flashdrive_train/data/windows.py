@@ -71,6 +71,9 @@ class Window:
     fut_xyz: np.ndarray  # float32 [num_future_steps, 3]
     fut_rot: np.ndarray  # float32 [num_future_steps, 3, 3]
     coc: str  # chain-of-causation text at t0, "" where none
+    # Alpamayo 1.5's navigation instruction at t0 (its prompt's <|route_start|>...<|route_end|>), "" where
+    # the source has none (neither PhysicalAI-AV nor the synthetic world provides one today)
+    nav_text: str = ""
 
 
 def valid_t0_indices(num_poses: int, spec: WindowSpec) -> range:
@@ -158,4 +161,5 @@ def cut_window(row: Mapping[str, Any], i0: int, spec: WindowSpec) -> Window:
         fut_xyz=xyz_ego[fut].astype(np.float32),
         fut_rot=rot_ego[fut].astype(np.float32),
         coc=str(row["coc"][i0]),
+        nav_text=str(row["nav_text"][i0]) if "nav_text" in row else "",
     )

@@ -22,13 +22,12 @@ from rich.console import Console
 from rich.table import Table
 
 from ..data.batch import IGNORE, BatchBuilder, VLABatch
-from ..data.synthetic import COC_WORDS
 from ..export import write_export
 from ..inference.predict import predict
 from ..metrics import ade, mean_of_clip_means, min_ade, token_accuracy
 from ..model.checkpoint import save_vla
 from ..model.kv_cache import KVCache
-from ..model.tokens import add_alpamayo_tokens, prompt_words, word_tokenizer
+from ..model.tokenizer import build_tiny_tokenizer
 from ..model.vla import AlpamayoVLA, action_positions
 from .common import start, to_plain, vla_config
 from .training import (
@@ -175,16 +174,13 @@ def evaluate(model: AlpamayoVLA, builder: BatchBuilder, windows, eval_cfg: dict[
     }
 
 
-def build_tokenizer(model_cfg):
-    return add_alpamayo_tokens(word_tokenizer(prompt_words() + COC_WORDS, model_cfg.tokens.base_vocab_size), model_cfg.tokens)
-
-
 def run(cfg: DictConfig) -> dict[str, Any]:
     out = start(cfg)
     L.seed_everything(cfg.seed, workers=True)
     model_cfg = vla_config(cfg)
     prepared_dir, prep = ensure_prepared(cfg, model_cfg)
-    tokenizer = build_tokenizer(model_cfg)
+    # the tiny backbone's tokenizer folder, then Alpamayo's tokens: the way a real backbone's are added
+    tokenizer = build_tiny_tokenizer(model_cfg, out / "backbone")
     model = AlpamayoVLA(model_cfg)
     sft = to_plain(cfg.sft)
     builder = BatchBuilder(model, tokenizer, future_tokens=sft["future_tokens"])

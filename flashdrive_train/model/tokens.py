@@ -1,20 +1,24 @@
-"""Alpamayo's token id scheme, the tokenizer that realises it, and the prompt builder.
+"""Alpamayo's token id scheme and the prompt builder (the tokenizer itself: ``tokenizer.py``).
 
 Ids (Alpamayo ``base_model.py``; checked against the real 8B figures in ``tests/test_tokens.py``):
 the text tokenizer's vocabulary, then ``traj_vocab_size`` ``<i*>`` tokens (future bins first, then
 history bins), then Alpamayo's ``<|key|>`` specials in the order below, skipping ``<|image_pad|>``,
 which Qwen already has.
+
+The prompt is NVIDIA's ``helper.create_message`` rendered by Qwen3-VL's ChatML template with
+``continue_final_message=True`` (``tests/test_tokens.py`` renders it with transformers as the peer).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
-from tokenizers import AddedToken, Tokenizer, models, pre_tokenizers
+from tokenizers import Tokenizer
 
 from .config import TokenConfig, VLAConfig
 
+# NVIDIA's SPECIAL_TOKENS_KEYS (alpamayo_r1 models/base_model.py), in order
 SPECIAL_KEYS: tuple[str, ...] = (
     "prompt_start", "prompt_end",
     "image_start", "image_pre_tkn", "image_end",
@@ -24,11 +28,20 @@ SPECIAL_KEYS: tuple[str, ...] = (
     "traj_future_start", "traj_future_pre_tkn", "traj_future_end",
     "traj_history", "traj_future",
     "image_pad",
-    "vectorized_wm_0", "vectorized_wm_1", "vectorized_wm_2", "vectorized_wm_3",
+    "vectorized_wm", "vectorized_wm_start", "vectorized_wm_end", "vectorized_wm_pre_tkn",
     "route_start", "route_pad", "route_end",
     "question_start", "question_end",
     "answer_start", "answer_end",
 )  # fmt: skip
+
+# Alpamayo 1.5 renames the slots it does not use to ``_padding_k`` (alpamayo1_5 models/base_model.py);
+# the ids stay, only the token strings differ.
+ALPAMAYO1_5_RENAMES: dict[str, str] = {
+    "image_pre_tkn": "_padding_0", "traj_history_pre_tkn": "_padding_1",
+    "meta_action_start": "_padding_2", "meta_action_end": "_padding_3", "traj_future_pre_tkn": "_padding_4",
+    "vectorized_wm": "_padding_5", "vectorized_wm_start": "_padding_6", "vectorized_wm_end": "_padding_7",
+    "vectorized_wm_pre_tkn": "_padding_8",
+}  # fmt: skip
 
 # Qwen's own specials that the prompt uses; they live inside the base vocabulary.
 QWEN_SPECIALS: tuple[str, ...] = (
@@ -39,9 +52,40 @@ QWEN_SPECIALS: tuple[str, ...] = (
 SYSTEM_PROMPT = "You are a driving assistant that generates safe and accurate actions."
 INSTRUCTION = "output the chain-of-thought reasoning of the driving process, then output the future trajectory."
 
+# Alpamayo 1.5 (alpamayo1_5 helper.py CAMERA_DISPLAY_NAMES) labels each camera by the dataset's camera
+# index (load_physical_aiavdataset.py camera_name_to_index); an unknown index reads "Camera {i}".
+CAMERA_INDEX: dict[str, int] = {
+    "camera_cross_left_120fov": 0, "camera_front_wide_120fov": 1, "camera_cross_right_120fov": 2,
+    "camera_rear_left_70fov": 3, "camera_rear_tele_30fov": 4, "camera_rear_right_70fov": 5,
+    "camera_front_tele_30fov": 6,
+}  # fmt: skip
+CAMERA_DISPLAY_NAMES: dict[int, str] = {
+    0: "Front left camera", 1: "Front camera", 2: "Front right camera", 3: "Rear left camera",
+    4: "Rear camera", 5: "Rear right camera", 6: "Front telephoto camera",
+}  # fmt: skip
+
+# Models whose prompts label cameras and frames (1.5's helper, given the dataset's camera_indices)
+LABELLED_MODEL_TYPES = frozenset({"alpamayo1_5"})
+
 
 def special(key: str) -> str:
     return f"<|{key}|>"
+
+
+def special_token_names(model_type: str) -> list[str]:
+    """Alpamayo's ``<|key|>`` token strings in NVIDIA's order, as ``model_type``'s release names them."""
+    renames = ALPAMAYO1_5_RENAMES if model_type == "alpamayo1_5" else {}
+    return [special(renames.get(k, k)) for k in SPECIAL_KEYS]
+
+
+def camera_label(camera: str) -> str:
+    """``"Front left camera: "``: the text before a camera's first frame in Alpamayo 1.5's prompt."""
+    idx = CAMERA_INDEX.get(camera.lower(), 0)  # NVIDIA: camera_name_to_index.get(cam_name, 0)
+    return f"{CAMERA_DISPLAY_NAMES.get(idx, f'Camera {idx}')}: "
+
+
+def frame_label(k: int) -> str:
+    return f"frame {k} "
 
 
 @dataclass(frozen=True)
@@ -56,7 +100,7 @@ class TokenIds:
     vocab_size: int = 0
 
     @classmethod
-    def from_config(cls, cfg: TokenConfig) -> "TokenIds":
+    def from_config(cls, cfg: TokenConfig) -> TokenIds:
         start = cfg.base_vocab_size
         after_traj = start + cfg.traj_vocab_size
         specials, k = {}, 0
@@ -83,64 +127,17 @@ class TokenIds:
         return range(self.traj_token_start, self.vocab_size - len(self.specials))
 
 
-def add_alpamayo_tokens(tok: Tokenizer, cfg: TokenConfig) -> Tokenizer:
-    """Add ``<i*>`` and Alpamayo's specials to a base tokenizer, as Alpamayo's build does.
-
-    The base tokenizer must hold exactly ``cfg.base_vocab_size`` entries, so that the new ids land
-    where the formulas say; the result is checked, not assumed.
-    """
-    base = tok.get_vocab_size(with_added_tokens=True)
-    if base != cfg.base_vocab_size:
-        raise ValueError(
-            f"tokenizer has {base} entries but tokens.base_vocab_size={cfg.base_vocab_size}; "
-            "the <i*> block must start right after the text vocabulary"
-        )
-    tok.add_tokens([AddedToken(f"<i{i}>", special=True) for i in range(cfg.traj_vocab_size)])
-    new = [special(k) for k in SPECIAL_KEYS if k != "image_pad"]
-    tok.add_special_tokens([AddedToken(s, special=True) for s in new])
-    ids = TokenIds.from_config(cfg)
-    for key, want in ids.specials.items():
-        got = tok.token_to_id(special(key))
-        if got != want:
-            raise ValueError(f"tokenizer put {special(key)} at id {got}, the scheme expects {want}")
-    return tok
-
-
-def word_tokenizer(words: Sequence[str], base_vocab_size: int) -> Tokenizer:
-    """A word-level text tokenizer for the tiny stand-in, with Qwen's specials at the front.
-
-    Unused ids up to ``base_vocab_size`` are reserved fillers, so adding words later keeps every
-    later id (and the model's shapes) unchanged.
-    """
-    vocab: dict[str, int] = {}
-    for w in (*QWEN_SPECIALS, "<|unk|>", *words):
-        vocab.setdefault(w, len(vocab))
-    if len(vocab) > base_vocab_size:
-        raise ValueError(f"{len(vocab)} words do not fit tokens.base_vocab_size={base_vocab_size}")
-    for i in range(len(vocab), base_vocab_size):
-        vocab[f"<|reserved_{i}|>"] = i
-    tok = Tokenizer(models.WordLevel(vocab, unk_token="<|unk|>"))
-    tok.pre_tokenizer = pre_tokenizers.Whitespace()
-    tok.add_special_tokens([AddedToken(s, special=True) for s in QWEN_SPECIALS])
-    return tok
-
-
-def prompt_words() -> list[str]:
-    """Words of the fixed prompt text, lower-cased and split as the Whitespace pre-tokenizer does."""
-    pre = pre_tokenizers.Whitespace()
-    words: list[str] = ["system", "user", "assistant"]
-    for text in (SYSTEM_PROMPT, INSTRUCTION):
-        words += [w for w, _ in pre.pre_tokenize_str(text)]
-    return list(dict.fromkeys(words))
-
-
 @dataclass
 class PromptLayout:
     """A built prompt: ids plus where each part sits (streaming and the expert index by these spans).
 
     ``image_spans[v][f]`` is the (start, end) of view v, frame f's image-pad tokens (end exclusive),
-    frames oldest first. ``traj_future_start`` is the index of ``<|traj_future_start|>``, or -1 when
-    the prompt stops at ``<|cot_start|>`` for generation.
+    frames oldest first. ``label_spans[v][f]`` is the text right before that frame's
+    ``<|vision_start|>`` (Alpamayo 1.5: ``"Front camera: frame 0 "``, ``"frame 1 "``, ...); it is empty
+    (start == end) in an unlabelled prompt. A label's text depends only on its slot, never on the window.
+    ``route_span`` covers ``<|route_start|>`` … ``<|route_end|>`` (None without navigation text).
+    ``traj_future_start`` is the index of ``<|traj_future_start|>``, or -1 when the prompt stops at
+    ``<|cot_start|>`` for generation.
     """
 
     input_ids: list[int]
@@ -149,22 +146,65 @@ class PromptLayout:
     cot_start: int
     cot_span: tuple[int, int] | None
     traj_future_start: int
+    label_spans: list[list[tuple[int, int]]] = field(default_factory=list)
+    route_span: tuple[int, int] | None = None
+
+
+class _Ids:
+    """Ids built left to right with text runs encoded whole, as a tokenizer sees the rendered string:
+    it splits out special tokens first and encodes the text between two of them as one piece, so two
+    adjacent content items ("user\n" and a camera label) must be encoded together, not apart."""
+
+    def __init__(self, tok: Tokenizer):
+        self.tok, self.ids, self.text, self.marks = tok, [], "", []
+
+    def add_text(self, text: str) -> None:
+        self.text += text
+
+    def mark(self) -> list[int]:
+        """A placeholder filled with the token index where the text added next begins."""
+        m = [-1]
+        self.marks.append((len(self.text), m))
+        return m
+
+    def add_ids(self, ids: Sequence[int]) -> int:
+        """Append ids after the pending text; returns the index of the first."""
+        self.flush()
+        self.ids += ids
+        return len(self.ids) - len(ids)
+
+    def flush(self) -> None:
+        if self.text:
+            enc = self.tok.encode(self.text, add_special_tokens=False)
+            for char, m in self.marks:
+                starts = [i for i, (s, _) in enumerate(enc.offsets) if s >= char]
+                m[0] = len(self.ids) + (starts[0] if starts else len(enc.ids))
+                if starts and enc.offsets[starts[0]][0] != char and char < len(self.text):
+                    raise ValueError(f"the tokenizer merges text across a label boundary in {self.text!r}")
+            self.ids += enc.ids
+        else:
+            for _, m in self.marks:
+                m[0] = len(self.ids)
+        self.text, self.marks = "", []
 
 
 class PromptBuilder:
-    """Alpamayo's chat layout: 4 cameras x 4 frames view-major, history tokens, instruction, CoC.
+    """Alpamayo's prompt: NVIDIA's ``helper.create_message`` through Qwen3-VL's ChatML template with
+    ``continue_final_message=True``.
 
-    ``<|im_start|>system`` prompt ``<|im_end|>``, ``<|im_start|>user`` then for each view its frames
-    oldest first as ``<|vision_start|>`` + image pads + ``<|vision_end|>``, then
-    ``<|traj_history_start|>`` + 48 history ids + ``<|traj_history_end|>`` and the instruction,
-    ``<|im_end|>``, ``<|im_start|>assistant`` ``<|cot_start|>`` CoC ``<|cot_end|>``
-    ``<|traj_future_start|>``.
+    ``<|im_start|>system\n`` prompt ``<|im_end|>\n<|im_start|>user\n``, then for each view its frames
+    oldest first, each ``<|vision_start|>`` + image pads + ``<|vision_end|>`` (Alpamayo 1.5: the camera's
+    display name before its first frame and ``frame k `` before each), then ``<|traj_history_start|>``
+    + 48 history ids + ``<|traj_history_end|>``, the optional ``<|route_start|>`` navigation text
+    ``<|route_end|>``, the instruction, ``<|im_end|>\n<|im_start|>assistant\n<|cot_start|>``, left open;
+    teacher forcing continues with the CoC, ``<|cot_end|>``, ``<|traj_future_start|>``.
     """
 
     def __init__(self, tokenizer: Tokenizer, cfg: VLAConfig):
         self.tok = tokenizer
         self.cfg = cfg
         self.ids = TokenIds.from_config(cfg.tokens)
+        self.labelled = cfg.model_type in LABELLED_MODEL_TYPES
         self.vision_start = cfg.vlm.vision_start_token_id
         self.vision_end = cfg.vlm.vision_end_token_id
         self.image_pad = cfg.vlm.image_token_id
@@ -180,9 +220,6 @@ class PromptBuilder:
             got = tokenizer.token_to_id(name)
             if got != want:
                 raise ValueError(f"tokenizer has {name} at id {got}, the model config expects {want}")
-        self._system = self._text(f"system\n{SYSTEM_PROMPT}")
-        self._instruction = self._text(INSTRUCTION)
-        self._assistant = self._text("assistant\n")
 
     def _text(self, text: str) -> list[int]:
         return self.tok.encode(text, add_special_tokens=False).ids
@@ -197,39 +234,63 @@ class PromptBuilder:
         coc_ids: Sequence[int] | None = None,
         num_views: int | None = None,
         num_frames: int | None = None,
+        *,
+        cameras: Sequence[str] | None = None,
+        nav_text: str = "",
     ) -> PromptLayout:
         """Build one prompt. ``history_ids`` are token ids (already offset into the history bins).
 
         With ``coc_ids`` the prompt is complete through ``<|traj_future_start|>`` (teacher forcing);
-        without, it ends at ``<|cot_start|>`` for the VLM to generate the reasoning.
+        without, it ends at ``<|cot_start|>`` for the VLM to generate the reasoning. ``cameras`` (the
+        window's, default the config's) name the labels; ``nav_text`` ("" for none) is the route span.
         """
-        num_views = len(self.cfg.window.cameras) if num_views is None else num_views
+        cameras = tuple(self.cfg.window.cameras if cameras is None else cameras)
+        num_views = len(cameras) if num_views is None else num_views
         num_frames = self.cfg.window.num_frames if num_frames is None else num_frames
+        if self.labelled and len(cameras) < num_views:
+            raise ValueError(f"a labelled prompt needs a camera name per view: {num_views} views, cameras {cameras}")
         want_hist = 3 * self.cfg.window.num_history_steps
         if len(history_ids) != want_hist:
             raise ValueError(f"history_ids has {len(history_ids)} tokens, expected {want_hist}")
-        ids: list[int] = [self.im_start, *self._system, self.im_end, self.im_start, *self._text("user\n")]
+        b = _Ids(self.tok)
+        b.add_ids([self.im_start])
+        b.add_text(f"system\n{SYSTEM_PROMPT}")
+        b.add_ids([self.im_end])
+        b.add_text("\n")
+        b.add_ids([self.im_start])
+        b.add_text("user\n")
         spans: list[list[tuple[int, int]]] = []
-        for _ in range(num_views):
-            view = []
-            for _ in range(num_frames):
-                ids.append(self.vision_start)
-                view.append((len(ids), len(ids) + tokens_per_image))
-                ids += [self.image_pad] * tokens_per_image
-                ids.append(self.vision_end)
+        marks: list[list[tuple[list[int], int]]] = []
+        for v in range(num_views):
+            view, view_marks = [], []
+            for f in range(num_frames):
+                m = b.mark()
+                if self.labelled:
+                    b.add_text((camera_label(cameras[v]) if f == 0 else "") + frame_label(f))
+                vs = b.add_ids([self.vision_start])
+                view_marks.append((m, vs))
+                view.append((vs + 1, vs + 1 + tokens_per_image))
+                b.add_ids([self.image_pad] * tokens_per_image + [self.vision_end])
             spans.append(view)
-        ids.append(self.ids["traj_history_start"])
-        history_span = (len(ids), len(ids) + len(history_ids))
-        ids += list(history_ids)
-        ids.append(self.ids["traj_history_end"])
-        ids += [*self._instruction, self.im_end, self.im_start, *self._assistant]
-        cot_start = len(ids)
-        ids.append(self.ids["cot_start"])
+            marks.append(view_marks)
+        labels = [[(m[0], vs) for m, vs in view] for view in marks]
+        hs = b.add_ids([self.ids["traj_history_start"], *history_ids, self.ids["traj_history_end"]]) + 1
+        history_span = (hs, hs + len(history_ids))
+        route_span = None
+        if nav_text:  # NVIDIA: f"<|route_start|>{nav_text}<|route_end|>" before the instruction
+            rs = b.add_ids([self.ids["route_start"]])
+            b.add_text(nav_text)
+            route_span = (rs, b.add_ids([self.ids["route_end"]]) + 1)
+        b.add_text(INSTRUCTION)
+        b.add_ids([self.im_end])
+        b.add_text("\n")
+        b.add_ids([self.im_start])
+        b.add_text("assistant\n")
+        cot_start = b.add_ids([self.ids["cot_start"]])
         cot_span, tfs = None, -1
         if coc_ids is not None:
-            cot_span = (len(ids), len(ids) + len(coc_ids))
-            ids += list(coc_ids)
-            ids.append(self.ids["cot_end"])
-            tfs = len(ids)
-            ids.append(self.ids["traj_future_start"])
-        return PromptLayout(ids, spans, history_span, cot_start, cot_span, tfs)
+            c = b.add_ids(list(coc_ids))
+            cot_span = (c, c + len(coc_ids))
+            b.add_ids([self.ids["cot_end"]])
+            tfs = b.add_ids([self.ids["traj_future_start"]])
+        return PromptLayout(b.ids, spans, history_span, cot_start, cot_span, tfs, labels, route_span)
