@@ -63,3 +63,8 @@ def test_cache_tag_follows_the_recipe(monkeypatch):
     assert tag(parent="/a") != tag(parent="/b")
     monkeypatch.setattr(synthetic, "WORLD_VERSION", synthetic.WORLD_VERSION + 1)
     assert tag() != plain
+    world = tag()
+    from flashdrive_train.model import tokens
+
+    monkeypatch.setattr(tokens, "PROMPT_FORMAT_VERSION", tokens.PROMPT_FORMAT_VERSION + 1)
+    assert tag() != world  # a new prompt format rebuilds the tiny base its prompts trained

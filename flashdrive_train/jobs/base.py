@@ -34,13 +34,16 @@ def _compose(job: str, overrides: list[str]) -> DictConfig:
 
 def _recipe_tag(job_cfg: DictConfig, parent: Path | None) -> str:
     """A short hash of everything that shapes a cached build: the job's composed config (paths aside),
-    the synthetic world's version and the parent export, so a changed default or world rebuilds the
-    cache instead of silently reusing a stale one (and a debug build never stands in for the real one)."""
+    the synthetic world's version, the prompt format and the parent export, so a changed default, world or
+    prompt rebuilds the cache instead of silently reusing a stale one (and a debug build never stands in
+    for the real one)."""
     from ..data.synthetic import WORLD_VERSION
+    from ..model.tokens import PROMPT_FORMAT_VERSION
 
     recipe = OmegaConf.to_container(job_cfg, resolve=False)
     recipe.pop("paths", None)
-    key = json.dumps({"recipe": recipe, "world": WORLD_VERSION, "parent": str(parent)}, sort_keys=True, default=str)
+    key = json.dumps({"recipe": recipe, "world": WORLD_VERSION, "prompt": PROMPT_FORMAT_VERSION,
+                      "parent": str(parent)}, sort_keys=True, default=str)  # fmt: skip
     return hashlib.sha1(key.encode()).hexdigest()[:8]
 
 

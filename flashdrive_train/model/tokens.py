@@ -64,6 +64,11 @@ CAMERA_DISPLAY_NAMES: dict[int, str] = {
     4: "Rear camera", 5: "Rear right camera", 6: "Front telephoto camera",
 }  # fmt: skip
 
+# The prompt's token layout and the tiny tokenizer's vocabulary, versioned: a cached build trained on
+# another version's prompts is rebuilt, not reused (jobs/base.py _recipe_tag). 2: Qwen's ChatML newlines,
+# 1.5's labels and route span, the tiny backbone's newline token and label words.
+PROMPT_FORMAT_VERSION = 2
+
 # Models whose prompts label cameras and frames (1.5's helper, given the dataset's camera_indices)
 LABELLED_MODEL_TYPES = frozenset({"alpamayo1_5"})
 
