@@ -313,3 +313,13 @@ def test_labels_follow_the_windows_cameras(tmp_path):
     assert lay.input_ids[s:e] == b.encode_text("Rear camera: frame 0 ")
     with pytest.raises(ValueError, match="camera name per view"):
         b.build(4, hist, cameras=["camera_front_wide_120fov"], num_views=2)
+
+
+def test_guidance_over_nav_text_is_one_clear_error():
+    """Classifier-free guidance (1.5's second, unguided cache without the route span) is not built:
+    asking for it fails at config time, naming the setting, rather than sampling unguided silently."""
+    from flashdrive_train.model.config import DiffusionConfig, VLAConfig
+
+    with pytest.raises(ValueError, match=r"use_classifier_free_guidance=true \(inference_guidance_weight=1.5\).*unsupported"):
+        VLAConfig(diffusion={"use_classifier_free_guidance": True, "inference_guidance_weight": 1.5})
+    assert DiffusionConfig(inference_guidance_weight=1.5).use_classifier_free_guidance is False

@@ -256,6 +256,19 @@ class DiffusionConfig:
     beta_alpha: float = 1.5
     beta_beta: float = 1.0
     t_max: float = 0.999
+    # Alpamayo 1.5's classifier-free guidance over the navigation text (diffusion/base.py, flow_matching.py)
+    use_classifier_free_guidance: bool = False
+    inference_guidance_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.use_classifier_free_guidance:
+            raise ValueError(
+                "diffusion.use_classifier_free_guidance=true (inference_guidance_weight="
+                f"{self.inference_guidance_weight}): classifier-free guidance is unsupported. Alpamayo 1.5 "
+                "samples it with a second, unguided KV cache of the prompt without its "
+                "<|route_start|>...<|route_end|> span (sample_trajectories_from_data_with_vlm_rollout_cfg_nav); "
+                "this engine builds none. Set it false: navigation text still conditions the prompt."
+            )
 
 
 @dataclass
