@@ -20,8 +20,9 @@ from flashdrive_train.model.vla import AlpamayoVLA
 VIEWS, FRAMES = 4, 4
 
 
-def make_model(layers: int = 2, seed: int = 0) -> AlpamayoVLA:
-    cfg = load_preset("tiny")
+def make_model(layers: int = 2, seed: int = 0, model_type: str = "alpamayo_r1") -> AlpamayoVLA:
+    """``model_type="alpamayo1_5"``: prompts carry 1.5's camera names and ``frame k `` labels."""
+    cfg = dataclasses.replace(load_preset("tiny"), model_type=model_type)
     text = dataclasses.replace(cfg.vlm.text, num_hidden_layers=layers)
     vision = dataclasses.replace(cfg.vlm.vision, deepstack_visual_indexes=[0] if layers > 1 else [])
     cfg = dataclasses.replace(cfg, vlm=dataclasses.replace(cfg.vlm, text=text, vision=vision))
@@ -207,3 +208,44 @@ def test_layout_mismatch_is_an_error():
     other = dataclasses.replace(lay, tail=(lay.tail[0], lay.tail[1] + 1))
     with pytest.raises(ValueError, match="layout"):
         state.step(b(clip_windows(model, 1), with_coc=False, newest_frames_only=True), other)
+
+
+# ---- Alpamayo 1.5's labelled layout: labels keep their slots and their cached KV ----------------
+
+LABELLED = "alpamayo1_5"
+
+
+def test_labelled_layout_moves_frames_and_keeps_labels():
+    model = make_model(model_type=LABELLED)
+    prompt = builder_for(model).generation_layout()
+    lay = StreamingLayout.from_prompt(prompt)
+    labels = {t for view in prompt.label_spans for s, e in view for t in range(s, e)}
+    assert all(e > s for view in prompt.label_spans for s, e in view)  # every frame is labelled
+    src, dst = lay.shift()
+    assert not labels & set(src.tolist()) and not labels & set(dst.tolist())
+    for v, view in enumerate(lay.frames):
+        for f, (s, e) in enumerate(view):
+            assert prompt.label_spans[v][f][1] == s  # the label ends where the frame's <|vision_start|> is
+    stride = lay.frames[0][1][0] - lay.frames[0][0][0]  # a frame plus the next frame's label
+    assert stride > lay.frames[0][0][1] - lay.frames[0][0][0]
+    assert torch.equal(src - dst, torch.full_like(src, stride))
+    assert not labels & set(lay.step_slots().tolist())  # a step recomputes frames and the tail only
+
+
+def test_labelled_first_step_equals_full_prefill():
+    model = make_model(layers=2, model_type=LABELLED)
+    clips = [clip_windows(model, 1, seed=s) for s in (0, 1)]
+    k, logits, ref, _ = next(run_stream(model, builder_for(model), clips))
+    assert torch.equal(logits, ref)
+
+
+def test_labelled_one_layer_streaming_equals_full_recompute():
+    """Labels keep their cached KV across steps; in layer 0 that KV is the label's own (same text, same
+    slot, same position), so with one layer streaming stays exact with labels present."""
+    model = make_model(layers=1, model_type=LABELLED)
+    clips = [clip_windows(model, 5, seed=s) for s in (0, 1)]
+    steps = 0
+    for k, logits, ref, _ in run_stream(model, builder_for(model), clips):
+        torch.testing.assert_close(logits, ref, rtol=0, atol=2e-5)
+        steps += 1
+    assert steps == 5

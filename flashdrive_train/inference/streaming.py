@@ -60,9 +60,11 @@ class StreamingLayout:
         return len(self.frames[0])
 
     def shift(self) -> tuple[Tensor, Tensor]:
-        """(src, dst) slots: every view's frames 1..F-1 onto frames 0..F-2."""
-        src = [torch.arange(view[1][0], view[-1][1]) for view in self.frames]
-        dst = [torch.arange(view[0][0], view[-2][1]) for view in self.frames]
+        """(src, dst) slots: every view's frames 1..F-1 onto frames 0..F-2, frame span by frame span, so
+        the text between frames (Alpamayo 1.5's ``frame k `` labels) keeps its slots and its cached KV:
+        a label's text belongs to its slot, never to a frame (the authors' ``kv_shift_mode="vision_only"``)."""
+        src = [torch.arange(*f) for view in self.frames for f in view[1:]]
+        dst = [torch.arange(*f) for view in self.frames for f in view[:-1]]
         return torch.cat(src), torch.cat(dst)
 
     def step_slots(self) -> Tensor:
