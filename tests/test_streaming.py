@@ -224,7 +224,7 @@ def test_labelled_layout_moves_frames_and_keeps_labels():
     src, dst = lay.shift()
     assert not labels & set(src.tolist()) and not labels & set(dst.tolist())
     for v, view in enumerate(lay.frames):
-        for f, (s, e) in enumerate(view):
+        for f, (s, _) in enumerate(view):
             assert prompt.label_spans[v][f][1] == s  # the label ends where the frame's <|vision_start|> is
     stride = lay.frames[0][1][0] - lay.frames[0][0][0]  # a frame plus the next frame's label
     assert stride > lay.frames[0][0][1] - lay.frames[0][0][0]
@@ -245,7 +245,7 @@ def test_labelled_one_layer_streaming_equals_full_recompute():
     model = make_model(layers=1, model_type=LABELLED)
     clips = [clip_windows(model, 5, seed=s) for s in (0, 1)]
     steps = 0
-    for k, logits, ref, _ in run_stream(model, builder_for(model), clips):
+    for _, logits, ref, _ in run_stream(model, builder_for(model), clips):
         torch.testing.assert_close(logits, ref, rtol=0, atol=2e-5)
         steps += 1
     assert steps == 5

@@ -114,7 +114,8 @@ def _backbone(tmp_path, cfg):
 
 def _nvidia_tokenizer(backbone, cfg):
     """The tokenizer exactly as NVIDIA's ReasoningVLA._build_tokenizer builds it (base_model.py), through
-    transformers: the backbone's tokenizer, add_tokens(<i*>), add_tokens(SPECIAL_TOKENS, special_tokens=True)."""
+    transformers: the backbone's tokenizer, add_tokens(<i*>), then
+    add_tokens(SPECIAL_TOKENS, special_tokens=True)."""
     tok = transformers.AutoTokenizer.from_pretrained(str(backbone))
     tok.add_tokens([f"<i{v}>" for v in range(cfg.tokens.traj_vocab_size)])
     tok.add_tokens(special_token_names(cfg.model_type), special_tokens=True)
@@ -138,9 +139,9 @@ def test_tokenizer_ids_equal_nvidias_build(tmp_path, model_type):
 def test_release_names_differ_ids_do_not():
     r1, r15 = special_token_names("alpamayo_r1"), special_token_names("alpamayo1_5")
     assert len(r1) == len(r15) == 29 and r1[3] == "<|image_pre_tkn|>" and r15[3] == "<|_padding_0|>"
-    assert r1[18:22] == ["<|vectorized_wm|>", "<|vectorized_wm_start|>", "<|vectorized_wm_end|>", "<|vectorized_wm_pre_tkn|>"]
+    assert r1[18:22] == [f"<|vectorized_wm{s}|>" for s in ("", "_start", "_end", "_pre_tkn")]
     assert r15[18:22] == [f"<|_padding_{k}|>" for k in (5, 6, 7, 8)]
-    same = [a for a, b in zip(r1, r15) if a == b]
+    same = [a for a, b in zip(r1, r15, strict=True) if a == b]
     assert "<|cot_start|>" in same and "<|route_start|>" in same and len(same) == 29 - 9
 
 
@@ -190,7 +191,8 @@ def test_backbone_without_image_pad_shifts_ids_and_fails(tmp_path):
     (backbone / "tokenizer.json").write_text(json.dumps(data))
     ids = TokenIds.from_config(cfg.tokens)
     want = ids["vectorized_wm"]  # the first special after <|image_pad|> in NVIDIA's order
-    with pytest.raises(TokenizerError, match=rf"<\|vectorized_wm\|> at id {want + 1}, the checkpoint expects {want}"):
+    msg = rf"<\|vectorized_wm\|> at id {want + 1}, the checkpoint expects {want}"
+    with pytest.raises(TokenizerError, match=msg):
         load_alpamayo_tokenizer(backbone, cfg)
 
 
@@ -259,8 +261,9 @@ def test_r1_prompt_is_create_message_through_qwen3_vl_chatml(tmp_path):
     assert lay.input_ids == want
     nl = tok.token_to_id("\n")
     im_end = cfg.tokens.im_end_token_id
-    assert [i for i, t in enumerate(lay.input_ids) if t == im_end] == [i - 1 for i, t in enumerate(lay.input_ids) if t == nl and lay.input_ids[i - 1] == im_end]
-    assert lay.input_ids[-4:] == [cfg.tokens.im_start_token_id, tok.token_to_id("assistant"), nl, lay.input_ids[lay.cot_start]]
+    x = lay.input_ids
+    assert [i + 1 for i, t in enumerate(x) if t == im_end] == [i for i, t in enumerate(x) if t == nl and x[i - 1] == im_end]
+    assert x[-4:] == [cfg.tokens.im_start_token_id, tok.token_to_id("assistant"), nl, x[lay.cot_start]]
     assert all(s == e for view in lay.label_spans for s, e in view) and lay.route_span is None
 
 
@@ -320,6 +323,7 @@ def test_guidance_over_nav_text_is_one_clear_error():
     asking for it fails at config time, naming the setting, rather than sampling unguided silently."""
     from flashdrive_train.model.config import DiffusionConfig, VLAConfig
 
-    with pytest.raises(ValueError, match=r"use_classifier_free_guidance=true \(inference_guidance_weight=1.5\).*unsupported"):
+    msg = r"use_classifier_free_guidance=true \(inference_guidance_weight=1.5\).*unsupported"
+    with pytest.raises(ValueError, match=msg):
         VLAConfig(diffusion={"use_classifier_free_guidance": True, "inference_guidance_weight": 1.5})
     assert DiffusionConfig(inference_guidance_weight=1.5).use_classifier_free_guidance is False

@@ -27,6 +27,7 @@ from .tokens import (
     QWEN_SPECIALS,
     SYSTEM_PROMPT,
     TokenIds,
+    frame_label,
     special_token_names,
 )
 
@@ -51,7 +52,8 @@ def add_alpamayo_tokens(tok: Tokenizer, cfg: VLAConfig) -> Tokenizer:
             "wrong backbone tokenizer for this checkpoint"
         )
     # NVIDIA: tokenizer.add_tokens(discrete_tokens) -- plain (not special) added tokens
-    tok.add_tokens([AddedToken(f"<i{i}>", special=False, normalized=True) for i in range(tcfg.traj_vocab_size)])
+    bins = range(tcfg.traj_vocab_size)
+    tok.add_tokens([AddedToken(f"<i{i}>", special=False, normalized=True) for i in bins])
     # NVIDIA: tokenizer.add_tokens(SPECIAL_TOKENS, special_tokens=True), which skips tokens already present
     vocab = tok.get_vocab(with_added_tokens=True)
     new = [s for s in special_token_names(cfg.model_type) if s not in vocab]
@@ -64,7 +66,7 @@ def check_alpamayo_ids(tok: Tokenizer, cfg: VLAConfig) -> None:
     """Every Alpamayo id where the checkpoint has it; raises naming the token, its id and the expected id."""
     ids = TokenIds.from_config(cfg.tokens)
     want = {f"<i{i}>": ids.traj_token_start + i for i in range(cfg.tokens.traj_vocab_size)}
-    want.update({name: ids[k] for k, name in zip(ids.specials, _names_by_key(cfg.model_type))})
+    want.update({name: ids[k] for k, name in zip(ids.specials, _names_by_key(cfg.model_type), strict=True)})
     for name, expected in want.items():
         got = tok.token_to_id(name)
         if got != expected:
@@ -74,7 +76,9 @@ def check_alpamayo_ids(tok: Tokenizer, cfg: VLAConfig) -> None:
             )
     size = tok.get_vocab_size(with_added_tokens=True)
     if size != cfg.vlm.text.vocab_size:
-        raise TokenizerError(f"tokenizer has {size} entries, the checkpoint's vocab_size is {cfg.vlm.text.vocab_size}")
+        raise TokenizerError(
+            f"tokenizer has {size} entries, the checkpoint's vocab_size is {cfg.vlm.text.vocab_size}"
+        )
 
 
 def _names_by_key(model_type: str) -> list[str]:
@@ -95,7 +99,8 @@ def load_alpamayo_tokenizer(
     (this project's exports write the built tokenizer) is checked as it is. With none in any folder, one
     error names every folder looked in and ``option``, the setting that points at a backbone folder.
     """
-    dirs = [Path(backbone_dirs)] if isinstance(backbone_dirs, str | Path) else [Path(d) for d in backbone_dirs]
+    one = isinstance(backbone_dirs, str | Path)
+    dirs = [Path(backbone_dirs)] if one else [Path(d) for d in backbone_dirs]
     for d in dirs:
         path = d / TOKENIZER_FILE
         if path.is_file():
@@ -147,8 +152,8 @@ def word_tokenizer(words: Sequence[str], base_vocab_size: int) -> Tokenizer:
 def prompt_words() -> list[str]:
     """Every word of Alpamayo's fixed prompt text (chat roles, system prompt, instruction, 1.5's camera
     names and frame labels), split as the tiny tokenizer splits."""
-    texts = ["system\nuser\nassistant\n", SYSTEM_PROMPT, INSTRUCTION, *CAMERA_DISPLAY_NAMES.values(), "Camera"]
-    texts += [f"frame {k} " for k in range(10)]
+    texts = ["system\nuser\nassistant\n", SYSTEM_PROMPT, INSTRUCTION, *CAMERA_DISPLAY_NAMES.values()]
+    texts += ["Camera", *(frame_label(k) for k in range(10))]
     words = [w for t in texts for w, _ in _TINY_PRE_TOKENIZER.pre_tokenize_str(t)]
     return list(dict.fromkeys(words))
 
@@ -186,8 +191,8 @@ def build_tiny_tokenizer(cfg: VLAConfig, backbone_dir: str | Path | None = None)
     holding the synthetic world's words, plus Alpamayo's tokens, exactly as a real backbone gets them."""
     from ..data.synthetic import COC_WORDS  # the world's vocabulary; model/ otherwise needs no data/
 
+    size = cfg.tokens.base_vocab_size
     if backbone_dir is not None:
-        return load_alpamayo_tokenizer(write_tiny_backbone_tokenizer(backbone_dir, COC_WORDS,
-                                                                     cfg.tokens.base_vocab_size), cfg)  # fmt: skip
+        return load_alpamayo_tokenizer(write_tiny_backbone_tokenizer(backbone_dir, COC_WORDS, size), cfg)
     with tempfile.TemporaryDirectory() as tmp:
-        return load_alpamayo_tokenizer(write_tiny_backbone_tokenizer(tmp, COC_WORDS, cfg.tokens.base_vocab_size), cfg)
+        return load_alpamayo_tokenizer(write_tiny_backbone_tokenizer(tmp, COC_WORDS, size), cfg)

@@ -50,7 +50,9 @@ QWEN_SPECIALS: tuple[str, ...] = (
 )  # fmt: skip
 
 SYSTEM_PROMPT = "You are a driving assistant that generates safe and accurate actions."
-INSTRUCTION = "output the chain-of-thought reasoning of the driving process, then output the future trajectory."
+INSTRUCTION = (
+    "output the chain-of-thought reasoning of the driving process, then output the future trajectory."
+)
 
 # Alpamayo 1.5 (alpamayo1_5 helper.py CAMERA_DISPLAY_NAMES) labels each camera by the dataset's camera
 # index (load_physical_aiavdataset.py camera_name_to_index); an unknown index reads "Camera {i}".
@@ -253,7 +255,9 @@ class PromptBuilder:
         num_views = len(cameras) if num_views is None else num_views
         num_frames = self.cfg.window.num_frames if num_frames is None else num_frames
         if self.labelled and len(cameras) < num_views:
-            raise ValueError(f"a labelled prompt needs a camera name per view: {num_views} views, cameras {cameras}")
+            raise ValueError(
+                f"a labelled prompt needs a camera name per view: {num_views} views, cameras {cameras}"
+            )
         want_hist = 3 * self.cfg.window.num_history_steps
         if len(history_ids) != want_hist:
             raise ValueError(f"history_ids has {len(history_ids)} tokens, expected {want_hist}")
