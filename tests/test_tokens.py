@@ -148,6 +148,9 @@ def test_release_names_differ_ids_do_not():
 def test_tiny_tokenizer_is_built_from_its_backbone_folder(tmp_path):
     cfg = load_preset("tiny")
     tok = build_tiny_tokenizer(cfg, tmp_path / "bb")
+    assert write_tiny_backbone_tokenizer(tmp_path / "defaults") == tmp_path / "defaults"  # realckpt's fixture
+    read = lambda d: (tmp_path / d / "tokenizer.json").read_text()  # noqa: E731
+    assert read("defaults") == read("bb")
     for name in ("tokenizer.json", "tokenizer_config.json", "chat_template.json"):
         assert (tmp_path / "bb" / name).is_file()
     assert json.loads((tmp_path / "bb" / "tokenizer_config.json").read_text())["chat_template"]
@@ -262,7 +265,8 @@ def test_r1_prompt_is_create_message_through_qwen3_vl_chatml(tmp_path):
     nl = tok.token_to_id("\n")
     im_end = cfg.tokens.im_end_token_id
     x = lay.input_ids
-    assert [i + 1 for i, t in enumerate(x) if t == im_end] == [i for i, t in enumerate(x) if t == nl and x[i - 1] == im_end]
+    after_im_end = [i for i, t in enumerate(x) if t == nl and x[i - 1] == im_end]
+    assert [i + 1 for i, t in enumerate(x) if t == im_end] == after_im_end  # every turn closes "<|im_end|>\n"
     assert x[-4:] == [cfg.tokens.im_start_token_id, tok.token_to_id("assistant"), nl, x[lay.cot_start]]
     assert all(s == e for view in lay.label_spans for s, e in view) and lay.route_span is None
 
@@ -316,6 +320,8 @@ def test_labels_follow_the_windows_cameras(tmp_path):
     assert lay.input_ids[s:e] == b.encode_text("Rear camera: frame 0 ")
     with pytest.raises(ValueError, match="camera name per view"):
         b.build(4, hist, cameras=["camera_front_wide_120fov"], num_views=2)
+    with pytest.raises(ValueError, match="'camera_roof' has no PhysicalAI-AV camera index"):
+        b.build(4, hist, cameras=["camera_roof"], num_views=1)
 
 
 def test_guidance_over_nav_text_is_one_clear_error():

@@ -158,9 +158,23 @@ def prompt_words() -> list[str]:
     return list(dict.fromkeys(words))
 
 
-def write_tiny_backbone_tokenizer(out_dir: str | Path, words: Sequence[str], base_vocab_size: int) -> Path:
+def write_tiny_backbone_tokenizer(
+    out_dir: str | Path, words: Sequence[str] | None = None, base_vocab_size: int | None = None
+) -> Path:
     """Write a tiny Qwen-like backbone tokenizer folder in the Hugging Face layout: ``tokenizer.json``,
-    ``tokenizer_config.json`` and Qwen3-VL's ChatML ``chat_template.json``. Returns the folder."""
+    ``tokenizer_config.json`` and Qwen3-VL's ChatML ``chat_template.json``; returns the folder.
+
+    Its text vocabulary is the prompt's words plus ``words`` (default: the synthetic world's CoC words),
+    padded to ``base_vocab_size`` entries (default: the tiny preset's ``tokens.base_vocab_size``).
+    """
+    if words is None:
+        from ..data.synthetic import COC_WORDS  # the world's vocabulary; model/ otherwise needs no data/
+
+        words = COC_WORDS
+    if base_vocab_size is None:
+        from .presets import load_preset
+
+        base_vocab_size = load_preset("tiny").tokens.base_vocab_size
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tok = word_tokenizer([*prompt_words(), *words], base_vocab_size)
@@ -189,10 +203,8 @@ def write_tiny_backbone_tokenizer(out_dir: str | Path, words: Sequence[str], bas
 def build_tiny_tokenizer(cfg: VLAConfig, backbone_dir: str | Path | None = None) -> Tokenizer:
     """The tiny stand-in's tokenizer: a tiny backbone folder (in ``backbone_dir``, else a temporary one)
     holding the synthetic world's words, plus Alpamayo's tokens, exactly as a real backbone gets them."""
-    from ..data.synthetic import COC_WORDS  # the world's vocabulary; model/ otherwise needs no data/
-
     size = cfg.tokens.base_vocab_size
     if backbone_dir is not None:
-        return load_alpamayo_tokenizer(write_tiny_backbone_tokenizer(backbone_dir, COC_WORDS, size), cfg)
+        return load_alpamayo_tokenizer(write_tiny_backbone_tokenizer(backbone_dir, None, size), cfg)
     with tempfile.TemporaryDirectory() as tmp:
-        return load_alpamayo_tokenizer(write_tiny_backbone_tokenizer(tmp, COC_WORDS, size), cfg)
+        return load_alpamayo_tokenizer(write_tiny_backbone_tokenizer(tmp, None, size), cfg)

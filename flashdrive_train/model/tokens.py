@@ -86,9 +86,15 @@ def special_token_names(model_type: str) -> list[str]:
 
 
 def camera_label(camera: str) -> str:
-    """``"Front left camera: "``: the text before a camera's first frame in Alpamayo 1.5's prompt."""
-    idx = CAMERA_INDEX.get(camera.lower(), 0)  # NVIDIA: camera_name_to_index.get(cam_name, 0)
-    return f"{CAMERA_DISPLAY_NAMES.get(idx, f'Camera {idx}')}: "
+    """``"Front left camera: "``: the text before a camera's first frame in Alpamayo 1.5's prompt.
+
+    NVIDIA's loader falls back to index 0 for a name it does not know, which would label the camera
+    "Front left camera" silently; here an unknown name is an error."""
+    idx = CAMERA_INDEX.get(camera.lower())
+    if idx is None:
+        known = sorted(CAMERA_INDEX)
+        raise ValueError(f"camera {camera!r} has no PhysicalAI-AV camera index; known: {known}")
+    return f"{CAMERA_DISPLAY_NAMES[idx]}: "
 
 
 def frame_label(k: int) -> str:
