@@ -32,7 +32,7 @@ from .tokens import (
 )
 
 TOKENIZER_FILE = "tokenizer.json"
-CHAT_TEMPLATE = Path(__file__).with_name("qwen3_vl_chat_template.jinja")
+CHAT_TEMPLATE = Path(__file__).with_name("chatml_template.jinja")  # ours: ChatML as Qwen3-VL renders it
 
 
 class TokenizerError(ValueError):
@@ -162,7 +162,8 @@ def write_tiny_backbone_tokenizer(
     out_dir: str | Path, words: Sequence[str] | None = None, base_vocab_size: int | None = None
 ) -> Path:
     """Write a tiny Qwen-like backbone tokenizer folder in the Hugging Face layout: ``tokenizer.json``,
-    ``tokenizer_config.json`` and Qwen3-VL's ChatML ``chat_template.json``; returns the folder.
+    ``tokenizer_config.json`` and ``chat_template.json`` (the project's ChatML template, in Qwen3-VL's
+    format); returns the folder.
 
     Its text vocabulary is the prompt's words plus ``words`` (default: the synthetic world's CoC words),
     padded to ``base_vocab_size`` entries (default: the tiny preset's ``tokens.base_vocab_size``).
