@@ -19,13 +19,12 @@ import torch.nn.functional as F
 from omegaconf import DictConfig
 
 from ..data.batch import IGNORE, BatchBuilder, VLABatch
-from ..data.world import COC_WORDS
 from ..inference.baselines import constant_velocity
 from ..inference.predict import predict
 from ..metrics import ade, mean_of_clip_means, min_ade, token_accuracy
 from ..model.checkpoint import save_vla
 from ..model.kv_cache import KVCache
-from ..model.tokens import add_alpamayo_tokens, prompt_words, word_tokenizer
+from ..model.tokenizer import build_tiny_tokenizer
 from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
 from ..report import Table, show
 from .common import start, to_plain, vla_config
@@ -163,16 +162,13 @@ def evaluate(model: AlpamayoVLA, builder: BatchBuilder, windows, eval_cfg: dict[
     }
 
 
-def build_tokenizer(model_cfg):
-    return add_alpamayo_tokens(word_tokenizer(prompt_words() + COC_WORDS, model_cfg.tokens.base_vocab_size), model_cfg.tokens)
-
-
 def run(cfg: DictConfig) -> dict[str, Any]:
-    start(cfg)
+    out = start(cfg)
     L.seed_everything(cfg.seed, workers=True)
     model_cfg = vla_config(cfg)
     prepared_dir, prep = ensure_prepared(cfg, model_cfg)
-    tokenizer = build_tokenizer(model_cfg)
+    # the tiny backbone's tokenizer folder, then Alpamayo's tokens: the way a real backbone's are added
+    tokenizer = build_tiny_tokenizer(model_cfg, out / "backbone")
     model = AlpamayoVLA(model_cfg)
     sft = to_plain(cfg.sft)
     builder = BatchBuilder(model, tokenizer, future_tokens=sft["future_tokens"])
