@@ -32,11 +32,11 @@ def world():
     return model, builder_for(model), drafter, windows, noise
 
 
-def run(world, switches: Switches, cfg: EngineConfig | None = None, steps: int = STEPS):
+def run(world, switches: Switches, cfg: EngineConfig | None = None, steps: int = STEPS, dtype=torch.float32):
     model, builder, drafter, windows, noise = world
     cfg = cfg or EngineConfig(max_new_tokens=MAX_NEW)
-    engine = Engine(copy.deepcopy(model), builder, switches, cfg, copy.deepcopy(drafter))
-    return [engine.step(w, noise[i]) for i, w in enumerate(windows[:steps])]
+    engine = Engine(copy.deepcopy(model).to(dtype), builder, switches, cfg, copy.deepcopy(drafter).to(dtype))
+    return [engine.step(w, noise[i].to(dtype)) for i, w in enumerate(windows[:steps])]
 
 
 COMBOS = [dict(zip(("streaming", "speculative", "adaptive_steps", "fused"), bits)) for bits in itertools.product([False, True], repeat=4)]
@@ -52,14 +52,17 @@ def test_every_switch_combination_runs(world, combo):
         assert (out.spec is not None) == combo["speculative"]
 
 
-# The same CoC token for token as the plain engine, and the same trajectories within rounding. The
-# speculative verify forward runs blocks, not single tokens: its KV round differently, and the unicycle
-# integration over 6.4 s turns that into millimetres (1 cm + 0.1% allowed); fusion only reorders sums.
+# The same CoC token for token as the plain engine, and the same trajectories. In fp32 the speculative
+# verify forward (blocks, not single tokens) rounds the CoC's KV differently and ten Euler steps plus the
+# 6.4 s unicycle integration amplify that to centimetres, seed by seed; in fp64 rounding is out of the
+# way and both switches must reproduce the plain engine to 1e-9 m.
 @pytest.mark.parametrize("streaming", [False, True])
-@pytest.mark.parametrize("switch,atol,rtol", [("speculative", 1e-2, 1e-3), ("fused", 1e-4, 1e-4)])
-def test_speculative_and_fused_equal_the_plain_engine(world, streaming, switch, atol, rtol):
-    plain = run(world, Switches(streaming=streaming))
-    other = run(world, Switches(streaming=streaming, **{switch: True}))
+@pytest.mark.parametrize("switch", ["speculative", "fused"])
+def test_speculative_and_fused_equal_the_plain_engine(world, streaming, switch):
+    torch.set_default_dtype(torch.float64)  # the autouse fixture restores it
+    plain = run(world, Switches(streaming=streaming), dtype=torch.float64)
+    other = run(world, Switches(streaming=streaming, **{switch: True}), dtype=torch.float64)
+    atol = rtol = 1e-9
     for a, b in zip(plain, other):
         assert a.coc == b.coc
         torch.testing.assert_close(b.xyz, a.xyz, atol=atol, rtol=rtol)
