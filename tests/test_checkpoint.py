@@ -19,6 +19,7 @@ from flashdrive_train.model.loading import CheckpointMismatchError
 from flashdrive_train.model.presets import load_preset, preset_names
 from flashdrive_train.model.vla import action_positions
 
+from helpers.release import backbone_of, chat_token_lookup
 from test_vla import tiny_inputs, tiny_vla
 
 
@@ -77,7 +78,9 @@ def test_bf16_checkpoint_loads(tmp_path, tiny):
 def test_config_roundtrip(name):
     cfg = load_preset(name)
     d = json.loads(json.dumps(alpamayo_config(cfg)))
-    assert vla_config_from_alpamayo(d) == cfg
+    # the 8B presets name their backbone (its folder gives the shapes and the chat-token ids)
+    named = {} if "vlm_config" in d else {"backbone": backbone_of(cfg), "token_to_id": chat_token_lookup(cfg)}
+    assert vla_config_from_alpamayo(d, **named) == cfg
     assert ("vlm_config" in d) == (name in ("tiny", "small"))  # the 8B backbone is named, not inlined
 
 
@@ -94,8 +97,9 @@ def test_real_style_config_parses_to_the_8b_shapes():
                                "num_enc_layers": 2, "num_fourier_feats": 20, "max_freq": 100},
         "diffusion_cfg": {"_target_": "x.FlowMatching", "int_method": "euler", "x_dims": "???"},
     }  # fmt: skip
-    cfg = vla_config_from_alpamayo(d)
-    assert cfg == load_preset("alpamayo_r1")
+    real = load_preset("alpamayo_r1")  # its backbone folder: Qwen3-VL-8B's config.json and tokenizer
+    cfg = vla_config_from_alpamayo(d, backbone=backbone_of(real), token_to_id=chat_token_lookup(real))
+    assert cfg == real
     assert cfg.expert_text.num_hidden_layers == 36 and cfg.expert_text.num_key_value_heads == 8
 
 

@@ -34,6 +34,7 @@ expert:
   intermediate_size: 8256
   num_attention_heads: 16
   head_dim: 128
+  dtype: bfloat16  # the release's expert_cfg.dtype: keep_same_dtype rounds the action head's buffers to it
 action_in_proj:
   hidden_size: 512
   num_enc_layers: 2

@@ -1,16 +1,19 @@
 """Alpamayo checkpoint directories: ``config.json`` + (sharded) safetensors, read and written.
 
-A real Alpamayo-R1 / 1.5 ``config.json`` names its backbone by hub id (``vlm_name_or_path``) and
-carries the expert / action-head settings under ``*_cfg`` keys. It is parsed here directly, never
-through Alpamayo's config class (which calls the network). Checkpoints this project writes use the
-same keys plus ``vlm_config`` (the transformers Qwen3-VL dict of a backbone that is not the 8B one)
-and ``flashdrive_window`` (the sample window the model was trained for).
+A released Alpamayo-R1 / 1.5 ``config.json`` (what NVIDIA's ``save_pretrained`` writes) names its
+backbone by hub id (``vlm_name_or_path``) and carries the expert / action-head settings under
+``*_cfg`` keys; the backbone's shapes, tokenizer and image processor come from that backbone's folder
+(``model/backbone.py``). It is parsed here directly, never through Alpamayo's config class (which
+calls the network). Checkpoints this project writes use the same keys plus ``vlm_config`` (the
+transformers Qwen3-VL dict of their backbone, so they need no backbone folder),
+``im_start_token_id``/``im_end_token_id`` and ``flashdrive_window`` (the sample window).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -26,11 +29,15 @@ from .config import (
     VLMConfig,
     WindowConfig,
 )
+from .backbone import Backbone, read_backbone, resolve_backbone
 from .loading import (
     CheckpointMismatchError,
-    load_state_dict_strict,
+    check_shapes,
+    load_into_meta,
+    materialize_meta_buffers,
     read_config_json,
     read_safetensors_dir,
+    stored_tensors,
     write_safetensors_dir,
 )
 from .presets import load_preset
@@ -66,6 +73,8 @@ def alpamayo_config(cfg: VLAConfig, dtype: torch.dtype = torch.float32) -> dict[
         "architectures": [_ARCH[cfg.model_type]],
         "model_type": cfg.model_type,
         "dtype": str(dtype).removeprefix("torch."),
+        "model_dtype": str(dtype).removeprefix("torch."),
+        "keep_same_dtype": True,
         "vlm_backend": "qwenvl3",
         "vlm_name_or_path": _REAL_BACKBONE,
         "vocab_size": cfg.vlm.text.vocab_size,
@@ -76,7 +85,7 @@ def alpamayo_config(cfg: VLAConfig, dtype: torch.dtype = torch.float32) -> dict[
         "add_special_tokens": True,
         "min_pixels": cfg.image.min_pixels,
         "max_pixels": cfg.image.max_pixels,
-        "expert_cfg": dataclasses.asdict(cfg.expert),
+        "expert_cfg": cfg.expert.to_alpamayo(),
         "expert_non_causal_attention": cfg.expert_non_causal_attention,
         "action_in_proj_cfg": {
             "_target_": f"{pkg}.models.action_in_proj.PerWaypointActionInProjV2",
@@ -112,21 +121,121 @@ def alpamayo_config(cfg: VLAConfig, dtype: torch.dtype = torch.float32) -> dict[
     return out
 
 
-def vla_config_from_alpamayo(d: dict[str, Any], source: str = "config.json") -> VLAConfig:
-    """Parse an Alpamayo ``config.json`` dict; what it does not say comes from the model_type's preset."""
+TokenLookup = Callable[[str], "int | None"]
+# Alpamayo's ``traj_token_ids`` keys (base_model.py TRAJ_TOKEN) -> the special each names
+_TRAJ_TOKEN_IDS = {
+    "history": "traj_history", "future": "traj_future",
+    "history_start": "traj_history_start", "future_start": "traj_future_start",
+    "history_end": "traj_history_end", "future_end": "traj_future_end",
+}  # fmt: skip
+
+
+def _chat_ids(d: dict[str, Any], source: str, token_to_id: TokenLookup | None) -> dict[str, int]:
+    """``<|im_start|>``/``<|im_end|>`` ids: from the tokenizer when given (a release folder stores
+    none), else from the ids this project's own checkpoints store."""
+    names = {"im_start_token_id": "<|im_start|>", "im_end_token_id": "<|im_end|>"}
+    if token_to_id is not None:
+        out = {}
+        for field_name, token in names.items():
+            got = token_to_id(token)
+            if got is None:
+                raise ValueError(f"{source}: the backbone's tokenizer has no {token} (Qwen's chat token)")
+            out[field_name] = int(got)
+        return out
+    if all(k in d for k in names):
+        return {k: int(d[k]) for k in names}
+    raise ValueError(
+        f"{source}: the ids of <|im_start|>/<|im_end|> come from the backbone's tokenizer, and none was "
+        "given (read_vla_config reads them from the backbone folder's tokenizer.json)"
+    )
+
+
+def _image_config(base: ImageProcessorConfig, d: dict[str, Any], proc: dict[str, Any] | None,
+                  vlm: VLMConfig, source: str) -> ImageProcessorConfig:  # fmt: skip
+    """Pixels budget from config.json (NVIDIA passes min/max_pixels to the processor); mean/std from
+    the backbone's ``preprocessor_config.json``, whose patch geometry must match the vision tower."""
+    image = dataclasses.replace(base, **_fields(ImageProcessorConfig, d.get("flashdrive_image", {})))
+    if proc is not None:
+        want = {"patch_size": vlm.vision.patch_size, "temporal_patch_size": vlm.vision.temporal_patch_size,
+                "merge_size": vlm.vision.spatial_merge_size}  # fmt: skip
+        for key, value in want.items():
+            if key in proc and proc[key] != value:
+                raise ValueError(f"{source}: preprocessor_config.json {key}={proc[key]} but the vision config has {value}")
+        image = dataclasses.replace(
+            image,
+            image_mean=tuple(proc.get("image_mean", image.image_mean)),
+            image_std=tuple(proc.get("image_std", image.image_std)),
+        )
+    return dataclasses.replace(image, min_pixels=d.get("min_pixels", image.min_pixels),
+                               max_pixels=d.get("max_pixels", image.max_pixels))  # fmt: skip
+
+
+def _diffusion_fields(d: dict[str, Any]) -> dict[str, Any]:
+    out = _fields(DiffusionConfig, d)
+    if "train_timestep_sampler" in d:  # NVIDIA's name (R1 flow_matching.py); ours is t_sampler
+        out.setdefault("t_sampler", d["train_timestep_sampler"])
+    return out
+
+
+def _check_token_fields(cfg: VLAConfig, d: dict[str, Any], source: str) -> None:
+    """config.json's own vocab and trajectory-token ids must be the ones the id scheme gives."""
+    from .tokens import TokenIds
+
+    ids = TokenIds.from_config(cfg.tokens)
+    if "vocab_size" in d and d["vocab_size"] != ids.vocab_size:
+        raise ValueError(
+            f"{source}: vocab_size={d['vocab_size']} but traj_token_start_idx={cfg.tokens.base_vocab_size} + "
+            f"traj_vocab_size={cfg.tokens.traj_vocab_size} + {len(ids.specials)} special tokens = {ids.vocab_size}"
+        )
+    for key, special in _TRAJ_TOKEN_IDS.items():
+        got = (d.get("traj_token_ids") or {}).get(key)
+        if got is not None and got != ids[special]:
+            raise ValueError(f"{source}: traj_token_ids.{key}={got} but the token scheme puts <|{special}|> at {ids[special]}")
+    for key, want in (("tokens_per_history_traj", 3 * cfg.window.num_history_steps),
+                      ("tokens_per_future_traj", 2 * cfg.action_space.n_waypoints)):  # fmt: skip
+        if key in d and d[key] != want:
+            raise ValueError(f"{source}: {key}={d[key]} but this model's window gives {want}")
+
+
+def vla_config_from_alpamayo(
+    d: dict[str, Any],
+    source: str = "config.json",
+    *,
+    backbone: Backbone | None = None,
+    token_to_id: TokenLookup | None = None,
+) -> VLAConfig:
+    """Parse an Alpamayo ``config.json`` dict.
+
+    The backbone's shapes come from ``d["vlm_config"]`` (this project's checkpoints) or, for a release
+    config (no ``vlm_config``), from ``backbone`` (its folder's config.json and preprocessor config),
+    with the text vocabulary resized to ``vocab_size`` as NVIDIA does. ``expert_cfg`` applies key by
+    key on top of the VLM's text config. ``token_to_id`` (the backbone tokenizer's lookup) gives the
+    chat-token ids. What config.json does not say comes from the model_type's preset.
+    """
     model_type = d.get("model_type")
     if model_type not in _ARCH:
         raise ValueError(
             f"{source}: model_type={model_type!r} is not an Alpamayo checkpoint; expected one of {sorted(_ARCH)}"
         )
     base = load_preset(model_type)
+    if d.get("vlm_backend", "qwenvl3") != "qwenvl3":
+        raise ValueError(f"{source}: vlm_backend={d.get('vlm_backend')!r}; only 'qwenvl3' (Qwen3-VL) is supported")
+    proc = None
     if "vlm_config" in d:
         vlm = VLMConfig.from_hf(d["vlm_config"])
-    elif d.get("vlm_backend", "qwenvl3") == "qwenvl3":
-        vlm = base.vlm  # the Qwen3-VL-8B backbone every released Alpamayo uses
-        vlm = dataclasses.replace(vlm, text=dataclasses.replace(vlm.text, vocab_size=d.get("vocab_size", vlm.text.vocab_size)))
+    elif backbone is not None:
+        try:
+            vlm = VLMConfig.from_hf(backbone.config)
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"{backbone.path / 'config.json'}: not a usable Qwen3-VL config ({err!s})") from None
+        proc = backbone.image_processor
     else:
-        raise ValueError(f"{source}: vlm_backend={d.get('vlm_backend')!r}; only 'qwenvl3' (Qwen3-VL) is supported")
+        raise ValueError(
+            f"{source}: names its backbone by vlm_name_or_path={d.get('vlm_name_or_path')!r} and inlines no "
+            "vlm_config; the backbone folder is needed for its shapes (read_vla_config resolves it)"
+        )
+    if "vocab_size" in d:  # NVIDIA: vlm_config.text_config.vocab_size = config.vocab_size
+        vlm = dataclasses.replace(vlm, text=dataclasses.replace(vlm.text, vocab_size=d["vocab_size"]))
     hist = d.get("hist_traj_tokenizer_cfg", {})
     fut = d.get("traj_tokenizer_cfg", {})
     tokens = dataclasses.replace(
@@ -138,15 +247,12 @@ def vla_config_from_alpamayo(d: dict[str, Any], source: str = "config.json") -> 
         future_action_bound=float(fut.get("dims_max", [base.tokens.future_action_bound])[0]),
         history_delta_min=tuple(hist.get("ego_xyz_min", base.tokens.history_delta_min)),
         history_delta_max=tuple(hist.get("ego_xyz_max", base.tokens.history_delta_max)),
-        im_start_token_id=d.get("im_start_token_id", base.tokens.im_start_token_id),
-        im_end_token_id=d.get("im_end_token_id", base.tokens.im_end_token_id),
+        **_chat_ids(d, source, token_to_id),
     )
-    image = dataclasses.replace(base.image, **_fields(ImageProcessorConfig, d.get("flashdrive_image", {})))
-    image = dataclasses.replace(image, min_pixels=d.get("min_pixels", image.min_pixels), max_pixels=d.get("max_pixels", image.max_pixels))
-    return VLAConfig(
+    cfg = VLAConfig(
         model_type=model_type,
         vlm=vlm,
-        expert=ExpertConfig(**{**dataclasses.asdict(base.expert), **_fields(ExpertConfig, d.get("expert_cfg", {}))}),
+        expert=ExpertConfig.from_alpamayo(d.get("expert_cfg") or {}, vlm.text, source),
         expert_non_causal_attention=d.get("expert_non_causal_attention", True),
         action_in_proj=ActionInProjConfig(
             **{**dataclasses.asdict(base.action_in_proj), **_fields(ActionInProjConfig, d.get("action_in_proj_cfg", {}))}
@@ -154,13 +260,38 @@ def vla_config_from_alpamayo(d: dict[str, Any], source: str = "config.json") -> 
         action_space=ActionSpaceConfig(
             **{**dataclasses.asdict(base.action_space), **_fields(ActionSpaceConfig, d.get("action_space_cfg", {}))}
         ),
-        diffusion=DiffusionConfig(
-            **{**dataclasses.asdict(base.diffusion), **_fields(DiffusionConfig, d.get("diffusion_cfg", {}))}
-        ),
+        diffusion=DiffusionConfig(**{**dataclasses.asdict(base.diffusion), **_diffusion_fields(d.get("diffusion_cfg", {}))}),
         tokens=tokens,
-        image=image,
+        image=_image_config(base.image, d, proc, vlm, source),
         window=WindowConfig(**{**dataclasses.asdict(base.window), **_fields(WindowConfig, d.get("flashdrive_window", {}))}),
     )
+    _check_token_fields(cfg, d, source)
+    return cfg
+
+
+def read_backbone_for(path: str | Path, d: dict[str, Any] | None = None, *,
+                      backbone: str | Path | None = None) -> Backbone | None:  # fmt: skip
+    """The backbone folder a checkpoint directory needs: None for this project's checkpoints (they
+    inline ``vlm_config``), else ``vlm_name_or_path`` resolved locally (``resolve_backbone``)."""
+    path = Path(path)
+    d = read_config_json(path) if d is None else d
+    if "vlm_config" in d:
+        return None
+    return read_backbone(resolve_backbone(d.get("vlm_name_or_path"), backbone=backbone, source=str(path / "config.json")))
+
+
+def read_vla_config(path: str | Path, *, backbone: str | Path | None = None,
+                    token_to_id: TokenLookup | None = None) -> VLAConfig:  # fmt: skip
+    """The VLAConfig of a checkpoint directory, its backbone resolved locally when it names one.
+
+    ``token_to_id`` overrides the chat-token lookup (default: the backbone folder's tokenizer.json).
+    """
+    path = Path(path)
+    d = read_config_json(path)
+    found = read_backbone_for(path, d, backbone=backbone)
+    if token_to_id is None and found is not None:
+        token_to_id = found.token_to_id()
+    return vla_config_from_alpamayo(d, str(path / "config.json"), backbone=found, token_to_id=token_to_id)
 
 
 def save_vla(
@@ -204,52 +335,154 @@ def overlay_vla(model: AlpamayoVLA, path: str | Path) -> list[str]:
     return sorted(state)
 
 
+def _torch_dtype(name: str | torch.dtype | None, default: torch.dtype = torch.float32) -> torch.dtype:
+    if name is None:
+        return default
+    if isinstance(name, torch.dtype):
+        return name
+    value = getattr(torch, str(name).removeprefix("torch."), None)
+    if not isinstance(value, torch.dtype):
+        raise ValueError(f"dtype={name!r} is not a torch dtype")
+    return value
+
+
+def keep_same_dtype_of(d: dict[str, Any]) -> torch.dtype | None:
+    """The dtype Alpamayo's build gives the action head's buffers, or None when it keeps fp32.
+
+    NVIDIA (``alpamayo_r1.py`` / ``alpamayo1_5.py``): with ``keep_same_dtype`` (default True) the
+    action modules are cast ``.to(self.expert.dtype)``; the expert is built from the VLM text config
+    (dtype ``model_dtype``, default bfloat16) with ``expert_cfg`` applied (its ``dtype`` wins).
+    """
+    if not d.get("keep_same_dtype", True):
+        return None
+    expert_cfg = d.get("expert_cfg") or {}
+    return _torch_dtype(expert_cfg.get("dtype") or d.get("model_dtype") or "bfloat16")
+
+
 def load_vla(
     path: str | Path,
     *,
     overlay: str | Path | None = None,
-    dtype: torch.dtype | None = None,
+    dtype: torch.dtype | str | None = None,
     device: str | torch.device = "cpu",
+    backbone: str | Path | None = None,
+    token_to_id: TokenLookup | None = None,
+    keep_fp32: Iterable[str] = (),
+    cfg: VLAConfig | None = None,
 ) -> AlpamayoVLA:
-    """Read an Alpamayo checkpoint directory (real or tiny) into the VLA, strictly by name and shape,
-    then copy ``overlay``'s tensors over it (a partial export such as streaming_ft's).
+    """Read an Alpamayo checkpoint directory (released or this project's) into the VLA, strictly by
+    name and shape, then copy ``overlay``'s tensors over it (a partial export such as streaming_ft's).
 
-    Buffers that Alpamayo 1.5 omits are rebuilt from the config when absent; every other missing,
-    unexpected or mis-shaped tensor is an error naming it.
+    The model is built on the meta device and every checkpoint name and shape is checked against it
+    from the safetensors headers before any weight is allocated; then each tensor is read from its
+    shard straight into its final dtype (``dtype``, default float32; the top-level modules named in
+    ``keep_fp32``, e.g. the trained ones, stay float32 as master weights), so a bfloat16 load never
+    materialises float32 copies of the frozen parts. Buffers that Alpamayo 1.5 omits are rebuilt
+    from the config and, under ``keep_same_dtype``, the Fourier frequencies are rounded to the
+    expert's dtype as Alpamayo's build does (``keep_same_dtype_of``). ``backbone``/``token_to_id``:
+    see ``read_vla_config``; ``cfg`` skips re-parsing when the caller already has it.
     """
     path = Path(path)
-    cfg = vla_config_from_alpamayo(read_config_json(path), source=str(path / "config.json"))
+    d = read_config_json(path)
+    source = str(path)
+    if cfg is None:
+        cfg = read_vla_config(path, backbone=backbone, token_to_id=token_to_id)
+    run_dtype = _torch_dtype(dtype)
+    fp32 = tuple(keep_fp32)
+
+    def dtype_for(name: str) -> torch.dtype:
+        return torch.float32 if name.split(".", 1)[0] in fp32 else run_dtype
+
     with torch.device("meta"):
         model = AlpamayoVLA(cfg)
-    if dtype is not None:
-        model = model.to(dtype=dtype)  # still on meta: allocate straight in the target dtype
-    model = model.to_empty(device=device)
-    model.vlm.tie_weights()  # to_empty unties shared parameters
-    model.reset_buffers()
-    state = read_safetensors_dir(path, device=device)
-    if not any(k.startswith("vlm.") for k in state) and (path / "metadata.json").is_file():
+    stored = stored_tensors(path)
+    if not any(k.startswith("vlm.") for k in stored) and (path / "metadata.json").is_file():
         parent = json.loads((path / "metadata.json").read_text()).get("parent_checkpoint")
         raise CheckpointMismatchError(
-            f"{path} holds only {sorted({k.split('.')[0] for k in state})} tensors (a partial export): "
+            f"{path} holds only {sorted({k.split('.')[0] for k in stored})} tensors (a partial export): "
             f"load_vla(<base>, overlay='{path}') with its base, e.g. {parent}"
         )
-    load_state_dict_strict(model, state, source=str(path), allow_missing=ALPAMAYO_1_5_OMITTED)
+    check_shapes(model, {k: v.shape for k, v in stored.items()}, source=source, allow_missing=ALPAMAYO_1_5_OMITTED)
+    load_into_meta(model, stored, dtype_for=dtype_for, device=device)
+    model.vlm.tie_weights()
+    rebuilt = materialize_meta_buffers(model, dtype_for=dtype_for, device=device)
+    if rebuilt:
+        _rebuild_buffers(model, rebuilt, keep_same_dtype_of(d))
     if overlay is not None:
         overlay_vla(model, overlay)
     return model
 
 
-def load_tokenizer(base_dir: str | Path):
-    """The tokenizer a base was trained with (``tokenizer.json`` beside its weights)."""
+@torch.no_grad()
+def _rebuild_buffers(model: AlpamayoVLA, names: list[str], round_to: torch.dtype | None) -> None:
+    """Refill the omitted buffers from the config (computed in fp32), then round the Fourier
+    frequencies through ``round_to`` (Alpamayo's ``keep_same_dtype`` cast of action_in_proj)."""
+    unknown = sorted(set(names) - set(ALPAMAYO_1_5_OMITTED))
+    if unknown:
+        raise RuntimeError(f"buffers with no rebuild rule: {unknown}")
+    buffers = dict(model.named_buffers())
+    kept = {n: buffers[n].clone() for n in ALPAMAYO_1_5_OMITTED if n not in names}  # loaded: keep them
+    model.reset_buffers()
+    for n, value in kept.items():
+        buffers[n].copy_(value)
+    if round_to is None:
+        return
+    for name in names:
+        if name.startswith("action_in_proj."):
+            buf = buffers[name]
+            buf.copy_(buf.to(round_to))
+
+
+def backbone_tokenizer(backbone: Backbone, cfg: VLAConfig):
+    """The backbone's tokenizer with Alpamayo's tokens added (the release folder has none).
+
+    The one place the release path builds its tokenizer: the tokenizer/prompt work (model/tokens.py)
+    swaps in NVIDIA's added-token order here.
+    """
+    from tokenizers import Tokenizer
+
+    from .tokens import add_alpamayo_tokens
+
+    return add_alpamayo_tokens(Tokenizer.from_file(str(backbone.path / "tokenizer.json")), cfg.tokens)
+
+
+def load_tokenizer(base_dir: str | Path, *, backbone: Backbone | None = None, cfg: VLAConfig | None = None):
+    """The tokenizer of a base: ``tokenizer.json`` beside its weights (this project's checkpoints),
+    else the backbone folder's tokenizer with Alpamayo's tokens added (a release folder)."""
     from tokenizers import Tokenizer
 
     path = Path(base_dir) / "tokenizer.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"base={base_dir}: {path.name} is missing (the tokenizer the base was trained with)")
-    return Tokenizer.from_file(str(path))
+    if path.is_file():
+        return Tokenizer.from_file(str(path))
+    if backbone is not None and (backbone.path / "tokenizer.json").is_file() and cfg is not None:
+        return backbone_tokenizer(backbone, cfg)
+    looked = [str(path)] + ([str(backbone.path / "tokenizer.json")] if backbone is not None else [])
+    raise FileNotFoundError(
+        f"base={base_dir}: no tokenizer; looked in {', '.join(looked)}. A release checkpoint takes it from "
+        "its backbone folder: set backbone=<folder> (a Hugging Face-layout Qwen3-VL folder with tokenizer.json)"
+    )
 
 
-def load_base(base_dir: str | Path, overlay: str | Path | None = None):
-    """(model, tokenizer) of a base checkpoint directory, optionally overlaid (``load_vla``)."""
-    tokenizer = load_tokenizer(base_dir)  # first: a missing tokenizer fails before any weights load
-    return load_vla(base_dir, overlay=overlay), tokenizer
+def load_base(
+    base_dir: str | Path,
+    overlay: str | Path | None = None,
+    *,
+    backbone: str | Path | None = None,
+    dtype: torch.dtype | str | None = None,
+    keep_fp32: Iterable[str] = (),
+):
+    """(model, tokenizer) of a base checkpoint directory, optionally overlaid (``load_vla``).
+
+    Config, backbone and tokenizer are resolved and checked first, so a bad base fails before any
+    weight is read; ``backbone``, ``dtype`` and ``keep_fp32`` as in ``load_vla``.
+    """
+    base_dir = Path(base_dir)
+    d = read_config_json(base_dir)
+    found = read_backbone_for(base_dir, d, backbone=backbone)
+    cfg = vla_config_from_alpamayo(
+        d, str(base_dir / "config.json"), backbone=found,
+        token_to_id=None if found is None else found.token_to_id(),
+    )  # fmt: skip
+    tokenizer = load_tokenizer(base_dir, backbone=found, cfg=cfg)
+    model = load_vla(base_dir, overlay=overlay, dtype=dtype, keep_fp32=keep_fp32, cfg=cfg)
+    return model, tokenizer

@@ -42,6 +42,39 @@ class TextConfig:
                 f"num_key_value_heads={self.num_key_value_heads}"
             )
 
+    @classmethod
+    def from_hf(cls, t: dict[str, Any]) -> TextConfig:
+        """Parse a transformers Qwen3-VL ``text_config`` dict, old (``rope_theta`` + ``rope_scaling``)
+        or new (``rope_parameters``) rope keys; a top-level ``rope_theta`` wins over a nested one."""
+        rope = t.get("rope_parameters") or t.get("rope_scaling") or {}
+        return cls(
+            vocab_size=t["vocab_size"],
+            hidden_size=t["hidden_size"],
+            intermediate_size=t["intermediate_size"],
+            num_hidden_layers=t["num_hidden_layers"],
+            num_attention_heads=t["num_attention_heads"],
+            num_key_value_heads=t.get("num_key_value_heads") or t["num_attention_heads"],
+            head_dim=t.get("head_dim") or t["hidden_size"] // t["num_attention_heads"],
+            rms_norm_eps=t.get("rms_norm_eps", 1e-6),
+            rope_theta=t.get("rope_theta", rope.get("rope_theta", 5_000_000.0)),
+            mrope_section=tuple(t.get("mrope_section", rope.get("mrope_section", (24, 20, 20)))),
+            max_position_embeddings=t.get("max_position_embeddings", 262144),
+            attention_bias=t.get("attention_bias", False),
+            hidden_act=t.get("hidden_act", "silu"),
+        )
+
+    def to_hf(self) -> dict[str, Any]:
+        """The transformers ``text_config`` dict (new-style ``rope_parameters``)."""
+        t = dataclasses.asdict(self)
+        rope_theta, mrope = t.pop("rope_theta"), list(t.pop("mrope_section"))
+        t["rope_parameters"] = {
+            "rope_type": "default",
+            "rope_theta": rope_theta,
+            "mrope_section": mrope,
+            "mrope_interleaved": True,
+        }
+        return t
+
 
 @dataclass
 class VisionConfig:
@@ -112,23 +145,7 @@ class VLMConfig:
     @classmethod
     def from_hf(cls, d: dict[str, Any]) -> "VLMConfig":
         """Parse a transformers ``Qwen3VLConfig`` dict (``config.json``), old or new rope keys."""
-        t = dict(d["text_config"])
-        rope = t.get("rope_parameters") or t.get("rope_scaling") or {}
-        text = TextConfig(
-            vocab_size=t["vocab_size"],
-            hidden_size=t["hidden_size"],
-            intermediate_size=t["intermediate_size"],
-            num_hidden_layers=t["num_hidden_layers"],
-            num_attention_heads=t["num_attention_heads"],
-            num_key_value_heads=t.get("num_key_value_heads") or t["num_attention_heads"],
-            head_dim=t.get("head_dim") or t["hidden_size"] // t["num_attention_heads"],
-            rms_norm_eps=t.get("rms_norm_eps", 1e-6),
-            rope_theta=rope.get("rope_theta", t.get("rope_theta", 5_000_000.0)),
-            mrope_section=tuple(rope.get("mrope_section", (24, 20, 20))),
-            max_position_embeddings=t.get("max_position_embeddings", 262144),
-            attention_bias=t.get("attention_bias", False),
-            hidden_act=t.get("hidden_act", "silu"),
-        )
+        text = TextConfig.from_hf(dict(d["text_config"]))
         v = dict(d["vision_config"])
         vision = VisionConfig(
             depth=v["depth"],
@@ -156,14 +173,7 @@ class VLMConfig:
 
     def to_hf(self) -> dict[str, Any]:
         """The transformers ``Qwen3VLConfig`` dict for these shapes (for parity tests and export)."""
-        t = dataclasses.asdict(self.text)
-        rope_theta, mrope = t.pop("rope_theta"), list(t.pop("mrope_section"))
-        t["rope_parameters"] = {
-            "rope_type": "default",
-            "rope_theta": rope_theta,
-            "mrope_section": mrope,
-            "mrope_interleaved": True,
-        }
+        t = self.text.to_hf()
         v = dataclasses.asdict(self.vision)
         v["deepstack_visual_indexes"] = list(v["deepstack_visual_indexes"])
         return {
@@ -179,18 +189,42 @@ class VLMConfig:
         }
 
 
+# Text-config keys an ``expert_cfg`` may carry that do not change the expert's computation here:
+# dtypes and attention kernels are run settings, the rest are HF bookkeeping.
+EXPERT_CFG_RUN_KEYS: frozenset[str] = frozenset({
+    "dtype", "torch_dtype", "attn_implementation", "_attn_implementation", "_attn_implementation_internal",
+    "initializer_range", "use_cache", "bos_token_id", "eos_token_id", "pad_token_id", "model_type",
+    "tie_word_embeddings", "transformers_version", "architectures", "output_attentions",
+    "output_hidden_states", "return_dict", "attention_dropout", "vocab_size",
+})  # fmt: skip
+# The expert reads the VLM's layer-i KV cache, so these must stay the VLM's.
+EXPERT_SHARED_KEYS: tuple[str, ...] = ("num_hidden_layers", "num_key_value_heads", "head_dim")
+
+
 @dataclass
 class ExpertConfig:
     """Overrides applied to the text config to build the action expert (Alpamayo's ``expert_cfg``).
 
-    Layer count, KV heads and head_dim are inherited from the VLM so that expert layer i can attend
-    over the VLM's layer-i KV cache.
+    As in Alpamayo (``alpamayo_r1.py``: ``setattr(expert_config, key, value)`` for every key), every
+    key applies: the four widths below, and any other text-config field in ``overrides`` (e.g.
+    ``rms_norm_eps``, ``rope_theta``). Layer count, KV heads and head_dim must stay the VLM's so that
+    expert layer i can attend over the VLM's layer-i KV cache. ``dtype`` is the expert's dtype in
+    Alpamayo's build (``expert_cfg.dtype``); under ``keep_same_dtype`` the action head's rebuilt
+    buffers are rounded to it.
     """
 
     hidden_size: int = 2048
     intermediate_size: int = 8256
     num_attention_heads: int = 16
     head_dim: int = 128
+    overrides: dict[str, Any] = field(default_factory=dict)
+    dtype: str | None = None
+
+    def __post_init__(self) -> None:
+        names = {f.name for f in dataclasses.fields(TextConfig)}
+        bad = sorted(set(self.overrides) - names)
+        if bad:
+            raise ValueError(f"expert overrides {bad} are not text-config fields; expected some of {sorted(names)}")
 
     def text_config(self, vlm_text: TextConfig) -> TextConfig:
         if self.head_dim != vlm_text.head_dim:
@@ -198,12 +232,68 @@ class ExpertConfig:
                 f"expert_cfg.head_dim={self.head_dim} must equal the VLM's head_dim={vlm_text.head_dim} "
                 "(the expert reads the VLM's per-layer KV cache)"
             )
+        for key in EXPERT_SHARED_KEYS:
+            if key in self.overrides and self.overrides[key] != getattr(vlm_text, key):
+                raise ValueError(
+                    f"expert_cfg.{key}={self.overrides[key]} must equal the VLM's {key}="
+                    f"{getattr(vlm_text, key)} (the expert reads the VLM's per-layer KV cache)"
+                )
         return dataclasses.replace(
             vlm_text,
+            **self.overrides,
             hidden_size=self.hidden_size,
             intermediate_size=self.intermediate_size,
             num_attention_heads=self.num_attention_heads,
         )
+
+    @classmethod
+    def from_alpamayo(cls, expert_cfg: dict[str, Any], vlm_text: TextConfig, source: str) -> ExpertConfig:
+        """An ``expert_cfg`` dict applied on top of the VLM's text config, key by key as Alpamayo does.
+
+        A key that is neither a text-config field nor a run setting (``EXPERT_CFG_RUN_KEYS``) is an
+        error naming it: silently dropping it could build a different expert than Alpamayo's.
+        """
+        base_hf = vlm_text.to_hf()
+        understood = set(base_hf) | {f.name for f in dataclasses.fields(TextConfig)} | {"rope_scaling"}
+        unknown = sorted(set(expert_cfg) - understood - EXPERT_CFG_RUN_KEYS)
+        if unknown:
+            raise ValueError(
+                f"{source}: expert_cfg has keys {unknown} that this project cannot apply to the expert; "
+                f"it understands {sorted(understood)} (and ignores run settings {sorted(EXPERT_CFG_RUN_KEYS)})"
+            )
+        if expert_cfg.get("attention_dropout", 0.0):
+            raise ValueError(f"{source}: expert_cfg.attention_dropout={expert_cfg['attention_dropout']}; only 0 is supported")
+        merged = {**base_hf, **{k: v for k, v in expert_cfg.items() if k in understood}}
+        if ("rope_scaling" in expert_cfg or "rope_parameters" in expert_cfg) and "rope_theta" not in expert_cfg:
+            nested = expert_cfg.get("rope_parameters") or expert_cfg.get("rope_scaling") or {}
+            merged["rope_theta"] = nested.get("rope_theta", vlm_text.rope_theta)
+        merged.setdefault("rope_theta", vlm_text.rope_theta)
+        try:
+            text = TextConfig.from_hf(merged)
+        except ValueError as err:
+            raise ValueError(f"{source}: expert_cfg: {err}") from None
+        widths = ("hidden_size", "intermediate_size", "num_attention_heads", "head_dim")
+        overrides = {
+            f.name: getattr(text, f.name)
+            for f in dataclasses.fields(TextConfig)
+            if f.name not in widths and f.name != "vocab_size" and getattr(text, f.name) != getattr(vlm_text, f.name)
+        }
+        dtype = expert_cfg.get("dtype", expert_cfg.get("torch_dtype"))
+        return cls(**{w: getattr(text, w) for w in widths}, overrides=overrides,
+                   dtype=None if dtype is None else str(dtype).removeprefix("torch."))  # fmt: skip
+
+    def to_alpamayo(self) -> dict[str, Any]:
+        """The ``expert_cfg`` dict (text-config key names)."""
+        out: dict[str, Any] = {
+            "head_dim": self.head_dim,
+            "hidden_size": self.hidden_size,
+            "intermediate_size": self.intermediate_size,
+            "num_attention_heads": self.num_attention_heads,
+            **{k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()},
+        }
+        if self.dtype is not None:
+            out["dtype"] = self.dtype
+        return out
 
 
 @dataclass
@@ -317,8 +407,13 @@ class VLAConfig:
     tokens: TokenConfig = field(default_factory=TokenConfig)
     image: ImageProcessorConfig = field(default_factory=ImageProcessorConfig)
     window: WindowConfig = field(default_factory=WindowConfig)
+    # The run's dtype for the frozen parts (``model.dtype``): "float32" or "bfloat16". A run setting,
+    # never read from a checkpoint; trainable parts keep fp32 master weights either way.
+    dtype: str = "float32"
 
     def __post_init__(self) -> None:
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"model.dtype={self.dtype!r}; expected 'float32' or 'bfloat16'")
         for name, cls in (
             ("vlm", VLMConfig),
             ("expert", ExpertConfig),

@@ -7,7 +7,8 @@ match the module name for name and shape for shape is an error that lists every 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,31 @@ def safetensors_files(path: str | Path) -> dict[Path, list[str] | None]:
     if (path / SINGLE_FILE).is_file():
         return {path / SINGLE_FILE: None}
     raise FileNotFoundError(f"no weights in {path}: neither {INDEX_FILE} nor {SINGLE_FILE}")
+
+
+@dataclass(frozen=True)
+class StoredTensor:
+    """One tensor of a checkpoint directory as its file's header describes it (no data read)."""
+
+    file: Path
+    shape: tuple[int, ...]
+    dtype: str  # safetensors' name: "BF16", "F32", ...
+
+
+def stored_tensors(path: str | Path) -> dict[str, StoredTensor]:
+    """Name -> (file, shape, dtype) of every tensor in a checkpoint directory, read from the headers
+    only, so a wrong checkpoint is reported before any weight is allocated or read."""
+    out: dict[str, StoredTensor] = {}
+    for file, keys in safetensors_files(path).items():
+        with safe_open(str(file), framework="pt") as f:
+            stored = set(f.keys())
+            if keys is not None and not set(keys) <= stored:
+                absent = sorted(set(keys) - stored)
+                raise CheckpointMismatchError(f"{file}: the index assigns it tensors it lacks: {', '.join(absent)}")
+            for key in keys if keys is not None else sorted(stored):
+                sl = f.get_slice(key)
+                out[key] = StoredTensor(file, tuple(sl.get_shape()), sl.get_dtype())
+    return out
 
 
 def read_safetensors_dir(path: str | Path, device: str | torch.device = "cpu") -> dict[str, Tensor]:
@@ -114,14 +140,24 @@ def load_state_dict_strict(
     ``allow_missing``: keys the checkpoint may lack (e.g. buffers rebuilt from the config); the module
     keeps its current values for them. Nothing else is ever skipped.
     """
+    check_shapes(module, {k: tuple(v.shape) for k, v in state.items()}, source=source, allow_missing=allow_missing)
+    module.load_state_dict(state, strict=False)  # keys and shapes checked above; copy_ casts dtypes
+
+
+def check_shapes(
+    module: nn.Module, shapes: Mapping[str, Sequence[int]], *, source: str, allow_missing: Iterable[str] = ()
+) -> None:
+    """Raise one ``CheckpointMismatchError`` naming ``source`` and every missing key, unexpected key
+    and mis-shaped tensor (both shapes) of a checkpoint's ``shapes`` against ``module`` (which may be
+    on the meta device: only names and shapes are compared)."""
     expected = module.state_dict()
     allowed = set(allow_missing)
-    missing = [k for k in expected if k not in state and k not in allowed]
-    unexpected = [k for k in state if k not in expected]
+    missing = [k for k in expected if k not in shapes and k not in allowed]
+    unexpected = [k for k in shapes if k not in expected]
     wrong = [
-        f"{k}: checkpoint {list(v.shape)} vs model {list(expected[k].shape)}"
-        for k, v in state.items()
-        if k in expected and v.shape != expected[k].shape
+        f"{k}: checkpoint {list(v)} vs model {list(expected[k].shape)}"
+        for k, v in shapes.items()
+        if k in expected and tuple(v) != tuple(expected[k].shape)
     ]
     if missing or unexpected or wrong:
         lines = [f"{source}: checkpoint does not match {type(module).__name__}"]
@@ -130,7 +166,50 @@ def load_state_dict_strict(
                 lines.append(f"  {title} ({len(items)}):")
                 lines += [f"    {item}" for item in items]
         raise CheckpointMismatchError("\n".join(lines))
-    module.load_state_dict(state, strict=False)  # keys and shapes checked above; copy_ casts dtypes
+
+
+def load_into_meta(
+    module: nn.Module,
+    stored: Mapping[str, StoredTensor],
+    *,
+    dtype_for: Callable[[str], torch.dtype],
+    device: str | torch.device = "cpu",
+) -> None:
+    """Fill a module built on the meta device with a checkpoint's tensors, one tensor at a time.
+
+    Each tensor is read from its shard (``safe_open``, one file open at a time) and converted straight
+    to ``dtype_for(name)`` on ``device`` (floating tensors; others keep their dtype), then assigned as
+    the module's parameter or buffer (``load_state_dict(assign=True)``, so no second copy is made and
+    a bf16 tensor loaded as bf16 is never widened). Names and shapes must have been checked
+    (``check_shapes``); tensors the checkpoint lacks stay on the meta device for the caller.
+    """
+    by_file: dict[Path, list[str]] = {}
+    for key, spec in stored.items():
+        by_file.setdefault(spec.file, []).append(key)
+    state: dict[str, Tensor] = {}
+    for file, keys in by_file.items():
+        with safe_open(str(file), framework="pt", device=str(device)) as f:
+            for key in keys:
+                t = f.get_tensor(key)
+                state[key] = t.to(dtype_for(key)) if t.is_floating_point() else t
+    module.load_state_dict(state, strict=False, assign=True)
+
+
+def materialize_meta_buffers(module: nn.Module, *, dtype_for: Callable[[str], torch.dtype],
+                             device: str | torch.device = "cpu") -> list[str]:  # fmt: skip
+    """Replace every buffer still on the meta device with an uninitialised one (for the caller to
+    rebuild); returns their names. A parameter still on meta is a bug and raises."""
+    left = [n for n, p in module.named_parameters() if p.is_meta]
+    if left:
+        raise RuntimeError(f"parameters left unloaded: {left[:5]}")
+    names = []
+    for name, buf in list(module.named_buffers()):
+        if buf.is_meta:
+            owner, _, leaf = name.rpartition(".")
+            sub = module.get_submodule(owner) if owner else module
+            sub._buffers[leaf] = torch.empty(buf.shape, dtype=dtype_for(name), device=device)
+            names.append(name)
+    return names
 
 
 def load_vlm(
@@ -142,9 +221,12 @@ def load_vlm(
     cfg = VLMConfig.from_hf(read_config_json(path))
     with torch.device("meta"):
         model = VLM(cfg)
-    # allocate straight in the target dtype; the VLM has no buffers that to_empty would lose
-    model = model.to(dtype=dtype).to_empty(device=device)
-    model.tie_weights()
+    stored = stored_tensors(path)
     tied = {"lm_head.weight"} if cfg.tie_word_embeddings else set()
-    load_state_dict_strict(model, read_safetensors_dir(path), source=str(path), allow_missing=tied)
+    check_shapes(model, {k: v.shape for k, v in stored.items()}, source=str(path), allow_missing=tied)
+    if cfg.tie_word_embeddings:
+        stored = {k: v for k, v in stored.items() if k != "lm_head.weight"}
+    load_into_meta(model, stored, dtype_for=lambda _: dtype, device=device)
+    model.tie_weights()
+    materialize_meta_buffers(model, dtype_for=lambda _: dtype, device=device)  # the VLM has none
     return model.eval()

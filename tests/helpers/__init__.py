@@ -1,0 +1,1 @@
+"""Fixture builders imported by tests (not test modules)."""
