@@ -291,7 +291,17 @@ def read_vla_config(path: str | Path, *, backbone: str | Path | None = None,
     found = read_backbone_for(path, d, backbone=backbone)
     if token_to_id is None and found is not None:
         token_to_id = found.token_to_id()
+        if token_to_id is None:
+            raise _no_tokenizer(path, found)
     return vla_config_from_alpamayo(d, str(path / "config.json"), backbone=found, token_to_id=token_to_id)
+
+
+def _no_tokenizer(base_dir: Path, backbone: Backbone | None) -> FileNotFoundError:
+    looked = [str(base_dir / "tokenizer.json")] + ([str(backbone.path / "tokenizer.json")] if backbone else [])
+    return FileNotFoundError(
+        f"base={base_dir}: no tokenizer; looked in {', '.join(looked)}. A release checkpoint takes it from "
+        "its backbone folder: set backbone=<folder> (a Hugging Face-layout Qwen3-VL folder with tokenizer.json)"
+    )
 
 
 def save_vla(
@@ -456,11 +466,7 @@ def load_tokenizer(base_dir: str | Path, *, backbone: Backbone | None = None, cf
         return Tokenizer.from_file(str(path))
     if backbone is not None and (backbone.path / "tokenizer.json").is_file() and cfg is not None:
         return backbone_tokenizer(backbone, cfg)
-    looked = [str(path)] + ([str(backbone.path / "tokenizer.json")] if backbone is not None else [])
-    raise FileNotFoundError(
-        f"base={base_dir}: no tokenizer; looked in {', '.join(looked)}. A release checkpoint takes it from "
-        "its backbone folder: set backbone=<folder> (a Hugging Face-layout Qwen3-VL folder with tokenizer.json)"
-    )
+    raise _no_tokenizer(Path(base_dir), backbone)
 
 
 def load_base(
@@ -479,10 +485,10 @@ def load_base(
     base_dir = Path(base_dir)
     d = read_config_json(base_dir)
     found = read_backbone_for(base_dir, d, backbone=backbone)
-    cfg = vla_config_from_alpamayo(
-        d, str(base_dir / "config.json"), backbone=found,
-        token_to_id=None if found is None else found.token_to_id(),
-    )  # fmt: skip
+    lookup = None if found is None else found.token_to_id()
+    if found is not None and lookup is None and not (base_dir / "tokenizer.json").is_file():
+        raise _no_tokenizer(base_dir, found)  # before any weight is read
+    cfg = vla_config_from_alpamayo(d, str(base_dir / "config.json"), backbone=found, token_to_id=lookup)
     tokenizer = load_tokenizer(base_dir, backbone=found, cfg=cfg)
     model = load_vla(base_dir, overlay=overlay, dtype=dtype, keep_fp32=keep_fp32, cfg=cfg)
     return model, tokenizer
