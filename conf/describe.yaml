@@ -6,6 +6,7 @@ defaults:
   - model: tiny
   - _self_
 
-job: describe
+job: describe  # or streaming_ft / drafter: also print that job's per-GPU memory estimate
+recipe: null  # with job=…: the recipe to estimate (<job>/<name>); null = <job>/<model_type> if it exists
 # "meta" builds shapes only, so the real 10B presets describe in a second on a laptop.
 device: meta

@@ -20,6 +20,7 @@ seed: 0
 summary_metrics: [tau, tau_ceiling, tau_ratio, decode_speedup]  # a sweep's summary table columns
 ckpt_path: null
 base: null  # the target checkpoint dir; null = the tiny base (built by sft the first time)
+backbone: null  # a release base's backbone folder; null = its vlm_name_or_path as a folder or in the HF cache
 base_sft_overrides: []
 block: 8  # the block size: the drafter, its training blocks and the export all read this one key
 

@@ -16,6 +16,7 @@ seed: 0
 summary_metrics: [rows.baseline.minade_1, rows.all.minade_1, rows.all.speedup.total]
 device: auto  # auto: cuda when available
 base: null  # checkpoint dir; null = the tiny base (built by sft the first time)
+backbone: null  # a release base's backbone folder; null = its vlm_name_or_path as a folder or in the HF cache
 streaming_ft: null  # a streaming_ft export, overlaid on base in the streaming rows; null = the tiny one (built once)
 drafter: null  # a drafter export for the speculative rows; null = the tiny one (built once)
 base_sft_overrides: []

@@ -12,6 +12,7 @@ defaults:
 job: velocity
 seed: 0
 base: null  # checkpoint dir; null = the tiny base (built by sft the first time)
+backbone: null  # a release base's backbone folder; null = its vlm_name_or_path as a folder or in the HF cache
 base_sft_overrides: []
 
 data:

@@ -64,7 +64,10 @@ def job_table() -> str:
 
 
 def _task(cfg: Any) -> Any:
-    result = importlib.import_module(JOBS[cfg.job].module).run(cfg)
+    from hydra.core.hydra_config import HydraConfig
+
+    # the job is the config's name, not cfg.job: ``describe job=streaming_ft`` estimates that job
+    result = importlib.import_module(JOBS[HydraConfig.get().job.config_name].module).run(cfg)
     metric = cfg.get("optimized_metric")  # a dotted path into the result, for Optuna-style sweepers
     if not (metric and isinstance(result, dict)):
         return result

@@ -1,5 +1,7 @@
 # CPU benchmark size: large enough that per-stage time ratios mean something (~25M parameters),
 # small enough to run a clip on 2 cores. 128x128 frames -> 64 image tokens per frame.
+# the frozen parts' dtype for a run (float32 | bfloat16); trained parts keep fp32 master weights
+dtype: float32
 model_type: alpamayo_r1
 vlm:
   text:

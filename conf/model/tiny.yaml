@@ -1,5 +1,7 @@
 # The tiny stand-in: Alpamayo's architecture at ~1.05M parameters, for tests and the embedded default.
 # 64x64 frames, patch 8, merge 4 -> 4 image tokens per frame; 3 text layers with one DeepStack tap.
+# the frozen parts' dtype for a run (float32 | bfloat16); trained parts keep fp32 master weights
+dtype: float32
 model_type: alpamayo_r1
 vlm:
   text:

@@ -134,10 +134,12 @@ class Engine:
         streaming_ft: str | Path | None = None,
         drafter: str | Path | None = None,
         device: str | torch.device = "cpu",
+        backbone: str | Path | None = None,
+        dtype: str | torch.dtype | None = None,
     ) -> "Engine":
         """An engine over a base checkpoint directory (with its ``tokenizer.json``), a ``streaming_ft``
         export overlaid on its expert, and a ``drafter`` export for speculative decoding."""
-        model, tokenizer = load_base(base, overlay=streaming_ft)
+        model, tokenizer = load_base(base, overlay=streaming_ft, backbone=backbone, dtype=dtype)
         model = model.to(device)
         d = None
         if drafter is not None:

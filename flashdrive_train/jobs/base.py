@@ -77,12 +77,19 @@ def resolve_base(cfg: DictConfig) -> Path:
             )
         return path
     tiny = load_preset("tiny")
-    if dataclasses.replace(vla_config(cfg), diffusion=tiny.diffusion) != tiny:  # step counts may differ
+    if dataclasses.replace(vla_config(cfg), diffusion=tiny.diffusion, dtype=tiny.dtype) != tiny:  # steps, dtype may differ
         raise ValueError(
             f"base is required for model_type={cfg.model.model_type} with this preset: point base=… at a local "
             "checkpoint directory (the embedded default exists for model=tiny only)"
         )
     return _cached_build(cfg, "sft", "tiny_base", list(to_plain(cfg.get("base_sft_overrides")) or []))
+
+
+def base_options(cfg: DictConfig) -> dict:
+    """``load_base`` keywords from a job's config: ``backbone`` (the folder of the backbone a release
+    base names by ``vlm_name_or_path``; unset: that id as a local folder or in the Hugging Face cache)
+    and ``model.dtype`` (the frozen parts' dtype)."""
+    return {"backbone": cfg.get("backbone"), "dtype": cfg.model.get("dtype", "float32")}
 
 
 def resolve_job_export(cfg: DictConfig, job: str) -> Path:

@@ -1,4 +1,9 @@
-"""``describe``: a model preset's components and parameter counts, without allocating weights."""
+"""``describe``: a model preset's components and parameter counts, without allocating weights.
+
+With ``job=streaming_ft`` or ``job=drafter`` it also prints that job's per-GPU memory estimate for a
+recipe's batch and rollout (``model/memory.py``): by default the real-run recipe named after the
+model (``experiment=<job>/<model_type>``, e.g. streaming_ft/alpamayo1_5), else ``recipe=<job>/<name>``.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +17,9 @@ from rich.console import Console
 from rich.table import Table
 
 from ..model.config import VLAConfig
+from ..model.memory import MemoryEstimate, estimate_drafter, estimate_streaming_ft, max_batch_that_fits
 from ..model.vla import AlpamayoVLA
+from ..paths import CONF_DIR, RECIPES_DIR
 
 # Components in Alpamayo's checkpoint layout, most specific prefix first.
 COMPONENTS: tuple[tuple[str, str], ...] = (
@@ -39,6 +46,78 @@ def count_parameters(model: torch.nn.Module) -> dict[str, int]:
     return counts
 
 
+ESTIMATED_JOBS = ("streaming_ft", "drafter")
+
+
+def compose_recipe(job: str, recipe: str | None, model_type: str) -> DictConfig:
+    """The job's config under ``recipe`` (default ``<job>/<model_type>`` when that recipe exists)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    name = recipe or f"{job}/{model_type}"
+    if not (RECIPES_DIR / "experiment" / f"{name}.yaml").is_file():
+        if recipe:
+            raise FileNotFoundError(f"recipe={recipe}: no recipes/experiment/{recipe}.yaml")
+        name = None
+    overrides = [f"hydra.searchpath=[file://{RECIPES_DIR}]"] + ([f"experiment={name}"] if name else [])
+    if GlobalHydra.instance().is_initialized():
+        return compose(job, overrides=overrides)
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose(job, overrides=overrides)
+
+
+def memory_estimate(model: AlpamayoVLA, vla_cfg: VLAConfig, job: str, recipe: str | None) -> tuple[MemoryEstimate, dict]:
+    """The job's per-GPU estimate at the recipe's batch, and the largest batch that fits each plan."""
+    import dataclasses
+
+    rc = compose_recipe(job, recipe, vla_cfg.model_type)
+    vla_cfg = dataclasses.replace(vla_cfg, dtype=str(rc.model.get("dtype", vla_cfg.dtype)))
+    batch = int(rc.data.batch_size)
+    if job == "streaming_ft":
+        from .streaming_ft import TRAINED
+
+        sf = rc.streaming_ft
+
+        def at(b: int) -> MemoryEstimate:
+            return estimate_streaming_ft(model, vla_cfg, batch=b, rollout_max=int(sf.rollout[1]),
+                                         coc_tokens=int(sf.decode.max_new_tokens), trained=tuple(TRAINED))  # fmt: skip
+    else:
+        from ..model.drafter import Drafter, drafter_config_for
+
+        dc = rc.drafter
+        with torch.device("meta"):
+            drafter = Drafter(drafter_config_for(
+                vla_cfg.vlm.text, block_size=int(rc.block), num_hidden_layers=int(dc.num_hidden_layers),
+                context_len=int(dc.context_len), target_layer_ids=list(dc.target_layer_ids or []),
+            ))  # fmt: skip
+
+        def at(b: int) -> MemoryEstimate:
+            return estimate_drafter(model, drafter, vla_cfg, batch=b, block=int(rc.block),
+                                    coc_tokens=int(dc.decode.max_new_tokens), streaming=dc.context == "streaming")  # fmt: skip
+    est = at(batch)
+    fits = {p.name: max_batch_that_fits(at, est.budget_gib, i) for i, p in enumerate(est.plans)}
+    return est, {"recipe": recipe or f"{job}/{vla_cfg.model_type}", "precision": str(rc.trainer.get("precision")),
+                 "max_batch": fits}  # fmt: skip
+
+
+def print_estimate(est: MemoryEstimate, info: dict) -> None:
+    table = Table(title=f"{est.job} per-GPU memory (GiB), batch {est.batch} per GPU, recipe {info['recipe']}")
+    table.add_column("component")
+    for plan in est.plans:
+        table.add_column(plan.name, justify="right")
+    names = list(dict.fromkeys(k for p in est.plans for k in p.parts))
+    for name in names:
+        table.add_row(name, *(f"{p.parts[name]:.1f}" if name in p.parts else "-" for p in est.plans))
+    table.add_row("total", *(f"{p.total:.1f}" for p in est.plans))
+    table.add_row(f"fits {est.budget_gib:.1f} GiB (80 GB)?", *("yes" if est.fits(p) else "no" for p in est.plans))
+    table.add_row("largest batch that fits", *(str(info["max_batch"][p.name]) for p in est.plans))
+    console = Console()
+    console.print(table)
+    for note in est.notes:
+        console.print(f"  {note}")
+    console.print("  an estimate of the large tensors only; leave a few GB for the CUDA context and fragmentation")
+
+
 def run(cfg: DictConfig) -> dict[str, Any]:
     vla_cfg = VLAConfig(**OmegaConf.to_container(cfg.model, resolve=True))
     with torch.device(cfg.device):
@@ -53,4 +132,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "model_summary.json").write_text(json.dumps(counts, indent=2))
+    if cfg.job in ESTIMATED_JOBS:
+        est, info = memory_estimate(model, vla_cfg, cfg.job, cfg.get("recipe"))
+        print_estimate(est, info)
+        summary = {"job": est.job, "batch": est.batch, "seq_len": est.seq_len, **info,
+                   "plans": {p.name: {"total_gib": p.total, "fits": est.fits(p), **p.parts} for p in est.plans}}  # fmt: skip
+        (out / "memory_estimate.json").write_text(json.dumps(summary, indent=2))
+        return {**counts, "memory": summary}
+    elif cfg.job != "describe":
+        raise ValueError(f"describe: job={cfg.job!r}; a memory estimate exists for {list(ESTIMATED_JOBS)}")
     return counts

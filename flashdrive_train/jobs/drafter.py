@@ -41,7 +41,7 @@ from ..model.checkpoint import load_base
 from ..model.drafter import Drafter, drafter_config_for, save_drafter
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
-from .base import resolve_base
+from .base import base_options, resolve_base
 from .common import start, to_plain
 from .training import build_datamodule, build_trainer, ensure_prepared, finish_loggers, param_groups, run_steps, warmup_cosine
 
@@ -314,7 +314,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     L.seed_everything(cfg.seed, workers=True)
     block = int(cfg.block)
     base_dir = resolve_base(cfg)
-    target, tokenizer = load_base(base_dir)
+    target, tokenizer = load_base(base_dir, **base_options(cfg))
     prepared_dir, prep = ensure_prepared(cfg, target.cfg)
     dcfg = to_plain(cfg.drafter)
     drafter = Drafter(drafter_config_for(

@@ -26,8 +26,8 @@ from rich.table import Table
 from ..inference.adaptive import AdaptiveSteps
 from ..inference.engine import STAGES, Engine, EngineConfig, Switches
 from ..metrics import mean_of_clip_means, min_ade, token_accuracy
-from ..model.checkpoint import vla_config_from_alpamayo
-from .base import resolve_base, resolve_job_export
+from ..model.checkpoint import read_vla_config
+from .base import base_options, resolve_base, resolve_job_export
 from .common import start, to_plain
 from .training import build_datamodule, ensure_prepared
 
@@ -150,7 +150,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     base_dir = resolve_base(cfg)
     ft_dir = resolve_job_export(cfg, "streaming_ft") if any(s.streaming for s in rows_cfg.values()) else None
     drafter_dir = resolve_job_export(cfg, "drafter") if any(s.speculative for s in rows_cfg.values()) else None
-    model_cfg = vla_config_from_alpamayo(json.loads((base_dir / "config.json").read_text()), str(base_dir / "config.json"))
+    model_cfg = read_vla_config(base_dir, backbone=cfg.get("backbone"))
     prepared_dir, prep = ensure_prepared(cfg, model_cfg)
     ev = to_plain(cfg.eval)
     dm = build_datamodule(cfg, prepared_dir, model_cfg, collate=None)
@@ -164,7 +164,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     for name, sw in rows_cfg.items():
         log.info("eval: row %s (%s)", name, sw.label())
         engine = Engine.load(base_dir, sw, ecfg, streaming_ft=ft_dir if sw.streaming else None,
-                             drafter=drafter_dir if sw.speculative else None, device=device)  # fmt: skip
+                             drafter=drafter_dir if sw.speculative else None, device=device,
+                             **base_options(cfg))  # fmt: skip
         rows[name] = score_row(engine, clips, noise, ev["warmup"], ev["warmup_clips"])
     add_speedups(rows, next(iter(rows)))
     result = {

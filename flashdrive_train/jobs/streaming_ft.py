@@ -32,7 +32,7 @@ from ..metrics import mean_of_clip_means, min_ade, paired_clip_difference, token
 from ..model.checkpoint import alpamayo_config, load_base
 from ..model.loading import write_safetensors_dir
 from ..model.vla import AlpamayoVLA, action_positions
-from .base import resolve_base
+from .base import base_options, resolve_base
 from .common import start, to_plain
 from .sft import EXPERT_PARTS
 from .training import (
@@ -214,7 +214,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     out = start(cfg)
     L.seed_everything(cfg.seed, workers=True)
     base_dir = resolve_base(cfg)
-    model, tokenizer = load_base(base_dir)
+    model, tokenizer = load_base(base_dir, **base_options(cfg), keep_fp32=TRAINED)  # fp32 masters
     log.info("streaming_ft: base %s", base_dir)
     prepared_dir, prep = ensure_prepared(cfg, model.cfg)
     sft = to_plain(cfg.streaming_ft)
@@ -228,7 +228,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         if not trainer.is_global_zero:  # rank 0 alone evaluates, reports and exports
             return {"step": trainer.global_step, "global_rank": trainer.global_rank}
         eval_cfg = to_plain(cfg.eval)
-        base, _ = load_base(base_dir)
+        base, _ = load_base(base_dir, **base_options(cfg))
         metrics = evaluate_streaming(
             base, model, builder, dm.held_out_clips(eval_cfg["steps"], eval_cfg.get("max_clips")), eval_cfg, cfg.seed
         )

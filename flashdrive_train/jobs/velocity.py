@@ -27,7 +27,7 @@ from ..inference.predict import sample_trajectories
 from ..metrics import ade
 from ..model.checkpoint import load_base
 from ..model.vla import action_positions
-from .base import resolve_base
+from .base import base_options, resolve_base
 from .common import start, to_plain
 from .training import build_datamodule, ensure_prepared
 
@@ -83,7 +83,7 @@ def plot(stats: dict[str, torch.Tensor], path: Path) -> None:
 def run(cfg: DictConfig) -> dict[str, Any]:
     out = start(cfg)
     base_dir = resolve_base(cfg)
-    model, tokenizer = load_base(base_dir)
+    model, tokenizer = load_base(base_dir, **base_options(cfg))
     model.eval()
     prepared_dir, prep = ensure_prepared(cfg, model.cfg)
     v, ev = to_plain(cfg.velocity), to_plain(cfg.eval)

@@ -3,6 +3,9 @@
 # L 5..17, AdamW lr 1e-5 (wd 1e-4, none on biases/norms), cosine after 1000 warm-up steps, grad clip
 # 1.0, 5 epochs, batch 32 (reference note A: v1.5 config). Needs a local checkpoint and dataset:
 #   python -m flashdrive_train streaming_ft experiment=streaming_ft/alpamayo1_5 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
+# Per GPU (`describe model=alpamayo1_5 job=streaming_ft`): ~104 GiB at batch 32 under DDP, over an 80 GB
+# GPU; ~60 GiB with FSDP of the frozen VLM over 8 GPUs + activation checkpointing of the expert, which
+# the jobs do not implement yet. Under DDP: data.batch_size<=11 (trainer.accumulate_grad_batches=3).
 defaults:
   - streaming_ft/paper
   - override /model: alpamayo1_5
@@ -12,6 +15,8 @@ defaults:
 required:  # the job refuses to start without these
   base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
   data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
+model:
+  dtype: bfloat16  # frozen parts loaded straight into bf16; trained parts keep fp32 masters
 data:
   batch_size: 32
 trainer:

@@ -2,6 +2,9 @@
 # The same fine-tune for Alpamayo-R1-10B: the authors' v1 config differs only in batch 16 (reference
 # note A); rollout L 5..17, AdamW lr 1e-5, cosine after 1000 warm-up steps, 5 epochs.
 #   python -m flashdrive_train streaming_ft experiment=streaming_ft/alpamayo_r1 base=/ckpt/Alpamayo-R1-10B data.root=/data/PhysicalAI-AV
+# Per GPU (`describe model=alpamayo_r1 job=streaming_ft`): ~81 GiB at batch 16 under DDP, over an 80 GB
+# GPU; ~71 GiB with activation checkpointing of the expert (not implemented yet). Under DDP:
+# data.batch_size<=11 (trainer.accumulate_grad_batches=2 for 16 per GPU).
 defaults:
   - streaming_ft/paper
   - override /model: alpamayo_r1
@@ -11,6 +14,8 @@ defaults:
 required:  # the job refuses to start without these
   base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
   data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
+model:
+  dtype: bfloat16  # frozen parts loaded straight into bf16; trained parts keep fp32 masters
 data:
   batch_size: 16
 trainer:
