@@ -18,10 +18,9 @@ import sys
 from dataclasses import replace
 
 import pytest
+from helpers.release import write_release
 
 from flashdrive_train.model.presets import load_preset
-
-from helpers.release import write_release
 
 SCRIPT = r"""
 import json, sys
@@ -60,7 +59,8 @@ def _medium_cfg():
     """The tiny preset widened to ~55M parameters (text and expert), so sizes stand above noise."""
     tiny = load_preset("tiny")
     text = replace(tiny.vlm.text, hidden_size=512, intermediate_size=2048, num_hidden_layers=6,
-                   num_attention_heads=8, num_key_value_heads=2, head_dim=64, mrope_section=(12, 10, 10))  # fmt: skip
+                   num_attention_heads=8, num_key_value_heads=2, head_dim=64,
+                   mrope_section=(12, 10, 10))  # fmt: skip
     vision = replace(tiny.vlm.vision, out_hidden_size=512)
     expert = replace(tiny.expert, hidden_size=512, intermediate_size=2048, num_attention_heads=8, head_dim=64)
     return replace(tiny, vlm=replace(tiny.vlm, text=text, vision=vision), expert=expert)

@@ -44,7 +44,9 @@ def test_sizes_by_hand():
     assert ddp.parts["gradients + AdamW moments"] * GIB == n_train * 12
     assert ddp.parts["frozen weights"] * GIB == n_frozen * 2
     assert ddp.parts["rollout KV caches"] * GIB == 4 * 3284 * 147456
-    fp32 = estimate_streaming_ft(model, cfg, batch=4, rollout_max=17, coc_tokens=256, trained=TRAINED).plans[0]
+    fp32 = estimate_streaming_ft(model, cfg, batch=4, rollout_max=17, coc_tokens=256, trained=TRAINED).plans[
+        0
+    ]
     assert fp32.parts["frozen weights"] == 2 * ddp.parts["frozen weights"]
     # FSDP shards the frozen part, activation checkpointing shrinks the activations
     assert est.plans[2].parts["frozen weights"] < ddp.parts["frozen weights"] / 4
@@ -66,7 +68,8 @@ def test_largest_batch_is_the_boundary():
 
 def test_describe_prints_the_recipes_estimate(tmp_path, capsys):
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose("describe", overrides=["model=alpamayo1_5", "job=streaming_ft", f"paths.output_dir={tmp_path}",
+        cfg = compose("describe", overrides=["model=alpamayo1_5", "job=streaming_ft",
+                                              f"paths.output_dir={tmp_path}",
                                               f"paths.root_dir={tmp_path}"])  # fmt: skip
     out = describe.run(cfg)
     text = capsys.readouterr().out
@@ -76,6 +79,7 @@ def test_describe_prints_the_recipes_estimate(tmp_path, capsys):
     assert out["memory"]["plans"]["DDP"]["fits"] is False  # the paper's batch does not fit plain DDP
     assert saved["max_batch"]["DDP"] > 0
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose("describe", overrides=["model=alpamayo1_5", "job=drafter", f"paths.output_dir={tmp_path}",
+        cfg = compose("describe", overrides=["model=alpamayo1_5", "job=drafter",
+                                              f"paths.output_dir={tmp_path}",
                                               f"paths.root_dir={tmp_path}"])  # fmt: skip
     assert describe.run(cfg)["memory"]["batch"] == 64

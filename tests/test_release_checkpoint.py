@@ -8,7 +8,9 @@ import math
 
 import pytest
 import torch
+from helpers.release import OMITTED_IN_1_5, install_in_hf_cache, release_config_for, write_release
 from safetensors import safe_open
+from test_vla import tiny_inputs
 
 from flashdrive_train.model import checkpoint as ckpt_mod
 from flashdrive_train.model.backbone import BackboneNotFoundError
@@ -16,9 +18,6 @@ from flashdrive_train.model.checkpoint import load_base, load_vla, read_vla_conf
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.loading import CheckpointMismatchError
 from flashdrive_train.model.vla import action_positions
-
-from helpers.release import OMITTED_IN_1_5, install_in_hf_cache, release_config_for, write_release
-from test_vla import tiny_inputs
 
 TYPES = ["alpamayo_r1", "alpamayo1_5"]
 
@@ -77,14 +76,16 @@ def test_fp32_load_equals_the_written_weights_and_buffers_as_keep_same_dtype_giv
     if not r1:  # rebuilt: frequencies rounded to the expert's bf16 (keep_same_dtype), statistics exact
         f = model.cfg.action_in_proj.num_fourier_feats // 2
         freqs = torch.logspace(0, math.log10(model.cfg.action_in_proj.max_freq), f)[None]
-        assert torch.equal(got["action_in_proj.timestep_fourier_encoder.freqs"], freqs.to(torch.bfloat16).float())
+        assert torch.equal(
+            got["action_in_proj.timestep_fourier_encoder.freqs"], freqs.to(torch.bfloat16).float()
+        )
         assert not torch.equal(freqs.to(torch.bfloat16).float(), freqs)  # the rounding is visible
         assert got["action_space.accel_std"].item() == torch.tensor(model.cfg.action_space.accel_std).item()
     # and the same model as the written one with its weights rounded the same way
     ref = type(release.model)(release.model.cfg).eval()
     ref.load_state_dict({k: v for k, v in got.items()})
     inputs = tiny_inputs(ref, batch=2, seed=4)
-    for w, g in zip(_outputs(ref, inputs), _outputs(model, inputs)):
+    for w, g in zip(_outputs(ref, inputs), _outputs(model, inputs), strict=True):
         assert torch.equal(w, g)
 
 
@@ -127,15 +128,19 @@ def test_chat_ids_come_from_the_tokenizer(release):
 
     tok = Tokenizer.from_file(str(release.backbone / "tokenizer.json"))
     cfg = read_vla_config(release.checkpoint, backbone=release.backbone)
-    assert (cfg.tokens.im_start_token_id, cfg.tokens.im_end_token_id) == (tok.token_to_id("<|im_start|>"),
-                                                                          tok.token_to_id("<|im_end|>"))
+    assert (cfg.tokens.im_start_token_id, cfg.tokens.im_end_token_id) == (
+        tok.token_to_id("<|im_start|>"),
+        tok.token_to_id("<|im_end|>"),
+    )
     moved = {"<|im_start|>": 11, "<|im_end|>": 12}.get  # a tokenizer that puts them elsewhere
     cfg = read_vla_config(release.checkpoint, backbone=release.backbone, token_to_id=moved)
     assert (cfg.tokens.im_start_token_id, cfg.tokens.im_end_token_id) == (11, 12)
 
 
 def test_every_expert_cfg_key_applies(tmp_path):
-    fx = write_release(tmp_path, expert_extra={"rms_norm_eps": 1e-5, "rope_theta": 1234.0, "initializer_range": 0.1})
+    fx = write_release(
+        tmp_path, expert_extra={"rms_norm_eps": 1e-5, "rope_theta": 1234.0, "initializer_range": 0.1}
+    )
     cfg = read_vla_config(fx.checkpoint, backbone=fx.backbone)
     assert cfg.expert_text.rms_norm_eps == 1e-5 and cfg.expert_text.rope_theta == 1234.0
     assert cfg.vlm.text.rms_norm_eps == 1e-6 and cfg.vlm.text.rope_theta == 10000.0  # the VLM keeps its own
@@ -195,7 +200,9 @@ def test_backbone_that_is_not_qwen3_vl(fresh, no_weights_read):
 
 def test_missing_shard_named(fresh, no_weights_read):
     (fresh.checkpoint / "model-00002-of-00003.safetensors").unlink()
-    with pytest.raises(FileNotFoundError, match=r"model\.safetensors\.index\.json names shards.*model-00002-of-00003"):
+    with pytest.raises(
+        FileNotFoundError, match=r"model\.safetensors\.index\.json names shards.*model-00002-of-00003"
+    ):
         load_vla(fresh.checkpoint, backbone=fresh.backbone)
 
 
@@ -213,9 +220,15 @@ def test_load_base_on_a_release_folder(fresh):
                            keep_fp32=("expert", "action_in_proj", "action_out_proj"))  # fmt: skip
     ids = model.token_ids
     assert tok.get_vocab_size() == model.cfg.vlm.text.vocab_size == fresh.config["vocab_size"]
-    assert tok.token_to_id("<|traj_future_start|>") == ids["traj_future_start"] == fresh.config["traj_token_ids"]["future_start"]
+    assert (
+        tok.token_to_id("<|traj_future_start|>")
+        == ids["traj_future_start"]
+        == fresh.config["traj_token_ids"]["future_start"]
+    )
     assert tok.token_to_id("<i0>") == fresh.config["traj_token_start_idx"]
-    assert model.vlm.lm_head.weight.dtype == torch.bfloat16 and model.expert.norm.weight.dtype == torch.float32
+    assert (
+        model.vlm.lm_head.weight.dtype == torch.bfloat16 and model.expert.norm.weight.dtype == torch.float32
+    )
 
 
 def test_load_base_without_a_tokenizer_anywhere(fresh, tmp_path, no_weights_read):

@@ -12,13 +12,12 @@ import json
 
 import pytest
 import torch
+from helpers.release import write_release
 from safetensors.torch import load_file
+from test_vlm_parity import build_inputs
 from transformers import AutoModel, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
 from flashdrive_train.model.checkpoint import load_vla
-
-from helpers.release import write_release
-from test_vlm_parity import build_inputs
 
 ATOL = 1e-4
 # a key beyond the four widths, large enough that ignoring it would show (the VLM keeps 1e-6)
@@ -45,15 +44,17 @@ def built(request, tmp_path_factory):
     vlm_config.text_config.vocab_size = d["vocab_size"]
     vlm_config.vocab_size = d["vocab_size"]
     vlm = Qwen3VLForConditionalGeneration(vlm_config).float().eval()
-    vlm.load_state_dict({k.removeprefix("vlm."): v for k, v in state.items() if k.startswith("vlm.")}, strict=True)
+    vlm.load_state_dict(
+        {k.removeprefix("vlm."): v for k, v in state.items() if k.startswith("vlm.")}, strict=True
+    )
     expert_config = copy.deepcopy(vlm.config.text_config)
     for key, value in d["expert_cfg"].items():
         setattr(expert_config, key, value)
     expert = AutoModel.from_config(expert_config)
     del expert.embed_tokens
     expert = expert.float().eval()
-    expert.load_state_dict({k.removeprefix("expert."): v for k, v in state.items() if k.startswith("expert.")},
-                           strict=True)  # fmt: skip
+    expert_state = {k.removeprefix("expert."): v for k, v in state.items() if k.startswith("expert.")}
+    expert.load_state_dict(expert_state, strict=True)
     ours = load_vla(fx.checkpoint, backbone=fx.backbone).eval()
     return vlm, expert, ours
 

@@ -66,7 +66,9 @@ def compose_recipe(job: str, recipe: str | None, model_type: str) -> DictConfig:
         return compose(job, overrides=overrides)
 
 
-def memory_estimate(model: AlpamayoVLA, vla_cfg: VLAConfig, job: str, recipe: str | None) -> tuple[MemoryEstimate, dict]:
+def memory_estimate(
+    model: AlpamayoVLA, vla_cfg: VLAConfig, job: str, recipe: str | None
+) -> tuple[MemoryEstimate, dict]:
     """The job's per-GPU estimate at the recipe's batch, and the largest batch that fits each plan."""
     import dataclasses
 
@@ -80,7 +82,8 @@ def memory_estimate(model: AlpamayoVLA, vla_cfg: VLAConfig, job: str, recipe: st
 
         def at(b: int) -> MemoryEstimate:
             return estimate_streaming_ft(model, vla_cfg, batch=b, rollout_max=int(sf.rollout[1]),
-                                         coc_tokens=int(sf.decode.max_new_tokens), trained=tuple(TRAINED))  # fmt: skip
+                                         coc_tokens=int(sf.decode.max_new_tokens),
+                                         trained=tuple(TRAINED))  # fmt: skip
     else:
         from ..model.drafter import Drafter, drafter_config_for
 
@@ -93,11 +96,13 @@ def memory_estimate(model: AlpamayoVLA, vla_cfg: VLAConfig, job: str, recipe: st
 
         def at(b: int) -> MemoryEstimate:
             return estimate_drafter(model, drafter, vla_cfg, batch=b, block=int(rc.block),
-                                    coc_tokens=int(dc.decode.max_new_tokens), streaming=dc.context == "streaming")  # fmt: skip
+                                    coc_tokens=int(dc.decode.max_new_tokens),
+                                    streaming=dc.context == "streaming")  # fmt: skip
+
     est = at(batch)
     fits = {p.name: max_batch_that_fits(at, est.budget_gib, i) for i, p in enumerate(est.plans)}
-    return est, {"recipe": recipe or f"{job}/{vla_cfg.model_type}", "precision": str(rc.trainer.get("precision")),
-                 "max_batch": fits}  # fmt: skip
+    return est, {"recipe": recipe or f"{job}/{vla_cfg.model_type}",
+                 "precision": str(rc.trainer.get("precision")), "max_batch": fits}  # fmt: skip
 
 
 def print_estimate(est: MemoryEstimate, info: dict) -> None:
@@ -109,13 +114,17 @@ def print_estimate(est: MemoryEstimate, info: dict) -> None:
     for name in names:
         table.add_row(name, *(f"{p.parts[name]:.1f}" if name in p.parts else "-" for p in est.plans))
     table.add_row("total", *(f"{p.total:.1f}" for p in est.plans))
-    table.add_row(f"fits {est.budget_gib:.1f} GiB (80 GB)?", *("yes" if est.fits(p) else "no" for p in est.plans))
+    table.add_row(
+        f"fits {est.budget_gib:.1f} GiB (80 GB)?", *("yes" if est.fits(p) else "no" for p in est.plans)
+    )
     table.add_row("largest batch that fits", *(str(info["max_batch"][p.name]) for p in est.plans))
     console = Console()
     console.print(table)
     for note in est.notes:
         console.print(f"  {note}")
-    console.print("  an estimate of the large tensors only; leave a few GB for the CUDA context and fragmentation")
+    console.print(
+        "  an estimate of the large tensors only; leave a few GB for the CUDA context and fragmentation"
+    )
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
@@ -136,7 +145,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         est, info = memory_estimate(model, vla_cfg, cfg.job, cfg.get("recipe"))
         print_estimate(est, info)
         summary = {"job": est.job, "batch": est.batch, "seq_len": est.seq_len, **info,
-                   "plans": {p.name: {"total_gib": p.total, "fits": est.fits(p), **p.parts} for p in est.plans}}  # fmt: skip
+                   "plans": {p.name: {"total_gib": p.total, "fits": est.fits(p), **p.parts}
+                             for p in est.plans}}  # fmt: skip
         (out / "memory_estimate.json").write_text(json.dumps(summary, indent=2))
         return {**counts, "memory": summary}
     elif cfg.job != "describe":

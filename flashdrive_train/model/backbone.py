@@ -26,7 +26,7 @@ class BackboneNotFoundError(FileNotFoundError):
 
 @dataclass(frozen=True)
 class Backbone:
-    """A Hugging Face-layout Qwen3-VL folder: ``config.json``, tokenizer files, ``preprocessor_config.json``."""
+    """A Hugging Face-layout Qwen3-VL folder: config.json, tokenizer files, preprocessor_config.json."""
 
     path: Path
     config: dict[str, Any]
@@ -88,8 +88,9 @@ def resolve_backbone(name_or_path: str | None, *, backbone: str | Path | None = 
         looked.append(f"the Hugging Face cache {_hf_cache_dir()}")
     raise BackboneNotFoundError(
         f"{source}: vlm_name_or_path={name_or_path!r} names the backbone whose config.json, tokenizer and "
-        f"image processor the model is built from, and it was not found; looked in: {'; '.join(looked) or 'nowhere'}. "
-        f"Set {BACKBONE_OPTION}=<folder> (a Hugging Face-layout copy of {name_or_path or 'the backbone'}), or put it "
+        f"image processor the model is built from, and it was not found; looked in: "
+        f"{'; '.join(looked) or 'nowhere'}. Set {BACKBONE_OPTION}=<folder> (a Hugging Face-layout copy of "
+        f"{name_or_path or 'the backbone'}), or put it "
         f"in the Hugging Face cache (`huggingface-cli download {name_or_path}` on a machine with network); "
         "nothing is downloaded here"
     )
@@ -107,11 +108,14 @@ def read_backbone(path: str | Path) -> Backbone:
         raise ValueError(f"{file}: not valid JSON ({err})") from None
     if config.get("model_type") != "qwen3_vl":
         raise ValueError(
-            f"{file}: model_type={config.get('model_type')!r}; Alpamayo's backbone is Qwen3-VL (expected 'qwen3_vl')"
+            f"{file}: model_type={config.get('model_type')!r}; Alpamayo's backbone is Qwen3-VL "
+            "(expected 'qwen3_vl')"
         )
     for key in ("text_config", "vision_config"):
         if not isinstance(config.get(key), dict):
-            raise ValueError(f"{file}: no {key} (a transformers Qwen3VLConfig has text_config and vision_config)")
+            raise ValueError(
+                f"{file}: no {key} (a transformers Qwen3VLConfig has text_config and vision_config)"
+            )
     proc_file = path / PREPROCESSOR_FILE
     image_processor = json.loads(proc_file.read_text()) if proc_file.is_file() else None
     return Backbone(path, config, image_processor)

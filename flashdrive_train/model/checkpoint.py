@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from .backbone import Backbone, read_backbone, resolve_backbone
 from .config import (
     ActionInProjConfig,
     ActionSpaceConfig,
@@ -29,7 +30,6 @@ from .config import (
     VLMConfig,
     WindowConfig,
 )
-from .backbone import Backbone, read_backbone, resolve_backbone
 from .loading import (
     CheckpointMismatchError,
     check_shapes,
@@ -96,7 +96,10 @@ def alpamayo_config(cfg: VLAConfig, dtype: torch.dtype = torch.float32) -> dict[
             "_target_": f"{pkg}.action_space.UnicycleAccelCurvatureActionSpace",
             **dataclasses.asdict(cfg.action_space),
         },
-        "diffusion_cfg": {"_target_": f"{pkg}.diffusion.flow_matching.FlowMatching", **dataclasses.asdict(cfg.diffusion)},
+        "diffusion_cfg": {
+            "_target_": f"{pkg}.diffusion.flow_matching.FlowMatching",
+            **dataclasses.asdict(cfg.diffusion),
+        },
         "hist_traj_tokenizer_cfg": {
             "_target_": f"{pkg}.models.delta_tokenizer.DeltaTrajectoryTokenizer",
             "num_bins": t.num_history_bins,
@@ -160,7 +163,9 @@ def _image_config(base: ImageProcessorConfig, d: dict[str, Any], proc: dict[str,
                 "merge_size": vlm.vision.spatial_merge_size}  # fmt: skip
         for key, value in want.items():
             if key in proc and proc[key] != value:
-                raise ValueError(f"{source}: preprocessor_config.json {key}={proc[key]} but the vision config has {value}")
+                raise ValueError(
+                    f"{source}: preprocessor_config.json {key}={proc[key]} but the vision config has {value}"
+                )
         image = dataclasses.replace(
             image,
             image_mean=tuple(proc.get("image_mean", image.image_mean)),
@@ -185,12 +190,16 @@ def _check_token_fields(cfg: VLAConfig, d: dict[str, Any], source: str) -> None:
     if "vocab_size" in d and d["vocab_size"] != ids.vocab_size:
         raise ValueError(
             f"{source}: vocab_size={d['vocab_size']} but traj_token_start_idx={cfg.tokens.base_vocab_size} + "
-            f"traj_vocab_size={cfg.tokens.traj_vocab_size} + {len(ids.specials)} special tokens = {ids.vocab_size}"
+            f"traj_vocab_size={cfg.tokens.traj_vocab_size} + {len(ids.specials)} special tokens = "
+            f"{ids.vocab_size}"
         )
     for key, special in _TRAJ_TOKEN_IDS.items():
         got = (d.get("traj_token_ids") or {}).get(key)
         if got is not None and got != ids[special]:
-            raise ValueError(f"{source}: traj_token_ids.{key}={got} but the token scheme puts <|{special}|> at {ids[special]}")
+            raise ValueError(
+                f"{source}: traj_token_ids.{key}={got} but the token scheme puts <|{special}|> at "
+                f"{ids[special]}"
+            )
     for key, want in (("tokens_per_history_traj", 3 * cfg.window.num_history_steps),
                       ("tokens_per_future_traj", 2 * cfg.action_space.n_waypoints)):  # fmt: skip
         if key in d and d[key] != want:
@@ -215,11 +224,14 @@ def vla_config_from_alpamayo(
     model_type = d.get("model_type")
     if model_type not in _ARCH:
         raise ValueError(
-            f"{source}: model_type={model_type!r} is not an Alpamayo checkpoint; expected one of {sorted(_ARCH)}"
+            f"{source}: model_type={model_type!r} is not an Alpamayo checkpoint; expected one of "
+            f"{sorted(_ARCH)}"
         )
     base = load_preset(model_type)
     if d.get("vlm_backend", "qwenvl3") != "qwenvl3":
-        raise ValueError(f"{source}: vlm_backend={d.get('vlm_backend')!r}; only 'qwenvl3' (Qwen3-VL) is supported")
+        raise ValueError(
+            f"{source}: vlm_backend={d.get('vlm_backend')!r}; only 'qwenvl3' (Qwen3-VL) is supported"
+        )
     proc = None
     if "vlm_config" in d:
         vlm = VLMConfig.from_hf(d["vlm_config"])
@@ -227,7 +239,9 @@ def vla_config_from_alpamayo(
         try:
             vlm = VLMConfig.from_hf(backbone.config)
         except (KeyError, ValueError) as err:
-            raise ValueError(f"{backbone.path / 'config.json'}: not a usable Qwen3-VL config ({err!s})") from None
+            raise ValueError(
+                f"{backbone.path / 'config.json'}: not a usable Qwen3-VL config ({err!s})"
+            ) from None
         proc = backbone.image_processor
     else:
         raise ValueError(
@@ -255,15 +269,25 @@ def vla_config_from_alpamayo(
         expert=ExpertConfig.from_alpamayo(d.get("expert_cfg") or {}, vlm.text, source),
         expert_non_causal_attention=d.get("expert_non_causal_attention", True),
         action_in_proj=ActionInProjConfig(
-            **{**dataclasses.asdict(base.action_in_proj), **_fields(ActionInProjConfig, d.get("action_in_proj_cfg", {}))}
+            **{
+                **dataclasses.asdict(base.action_in_proj),
+                **_fields(ActionInProjConfig, d.get("action_in_proj_cfg", {})),
+            }
         ),
         action_space=ActionSpaceConfig(
-            **{**dataclasses.asdict(base.action_space), **_fields(ActionSpaceConfig, d.get("action_space_cfg", {}))}
+            **{
+                **dataclasses.asdict(base.action_space),
+                **_fields(ActionSpaceConfig, d.get("action_space_cfg", {})),
+            }
         ),
-        diffusion=DiffusionConfig(**{**dataclasses.asdict(base.diffusion), **_diffusion_fields(d.get("diffusion_cfg", {}))}),
+        diffusion=DiffusionConfig(
+            **{**dataclasses.asdict(base.diffusion), **_diffusion_fields(d.get("diffusion_cfg", {}))}
+        ),
         tokens=tokens,
         image=_image_config(base.image, d, proc, vlm, source),
-        window=WindowConfig(**{**dataclasses.asdict(base.window), **_fields(WindowConfig, d.get("flashdrive_window", {}))}),
+        window=WindowConfig(
+            **{**dataclasses.asdict(base.window), **_fields(WindowConfig, d.get("flashdrive_window", {}))}
+        ),
     )
     _check_token_fields(cfg, d, source)
     return cfg
@@ -277,7 +301,9 @@ def read_backbone_for(path: str | Path, d: dict[str, Any] | None = None, *,
     d = read_config_json(path) if d is None else d
     if "vlm_config" in d:
         return None
-    return read_backbone(resolve_backbone(d.get("vlm_name_or_path"), backbone=backbone, source=str(path / "config.json")))
+    return read_backbone(
+        resolve_backbone(d.get("vlm_name_or_path"), backbone=backbone, source=str(path / "config.json"))
+    )
 
 
 def read_vla_config(path: str | Path, *, backbone: str | Path | None = None,
@@ -297,10 +323,13 @@ def read_vla_config(path: str | Path, *, backbone: str | Path | None = None,
 
 
 def _no_tokenizer(base_dir: Path, backbone: Backbone | None) -> FileNotFoundError:
-    looked = [str(base_dir / "tokenizer.json")] + ([str(backbone.path / "tokenizer.json")] if backbone else [])
+    looked = [str(base_dir / "tokenizer.json")] + (
+        [str(backbone.path / "tokenizer.json")] if backbone else []
+    )
     return FileNotFoundError(
         f"base={base_dir}: no tokenizer; looked in {', '.join(looked)}. A release checkpoint takes it from "
-        "its backbone folder: set backbone=<folder> (a Hugging Face-layout Qwen3-VL folder with tokenizer.json)"
+        "its backbone folder: set backbone=<folder> (a Hugging Face-layout Qwen3-VL folder with "
+        "tokenizer.json)"
     )
 
 
@@ -336,7 +365,11 @@ def overlay_vla(model: AlpamayoVLA, path: str | Path) -> list[str]:
     bad = [k for k in state if k not in own]
     if bad:
         raise CheckpointMismatchError(f"{path}: overlay tensors the model does not have: {bad[:5]}")
-    shapes = [f"{k}: {tuple(v.shape)} vs model {tuple(own[k].shape)}" for k, v in state.items() if v.shape != own[k].shape]
+    shapes = [
+        f"{k}: {tuple(v.shape)} vs model {tuple(own[k].shape)}"
+        for k, v in state.items()
+        if v.shape != own[k].shape
+    ]
     if shapes:
         raise CheckpointMismatchError(f"{path}: overlay shapes differ: {shapes[:5]}")
     with torch.no_grad():
@@ -412,7 +445,9 @@ def load_vla(
             f"{path} holds only {sorted({k.split('.')[0] for k in stored})} tensors (a partial export): "
             f"load_vla(<base>, overlay='{path}') with its base, e.g. {parent}"
         )
-    check_shapes(model, {k: v.shape for k, v in stored.items()}, source=source, allow_missing=ALPAMAYO_1_5_OMITTED)
+    check_shapes(
+        model, {k: v.shape for k, v in stored.items()}, source=source, allow_missing=ALPAMAYO_1_5_OMITTED
+    )
     load_into_meta(model, stored, dtype_for=dtype_for, device=device)
     model.vlm.tie_weights()
     rebuilt = materialize_meta_buffers(model, dtype_for=dtype_for, device=device)

@@ -143,7 +143,7 @@ class VLMConfig:
             )
 
     @classmethod
-    def from_hf(cls, d: dict[str, Any]) -> "VLMConfig":
+    def from_hf(cls, d: dict[str, Any]) -> VLMConfig:
         """Parse a transformers ``Qwen3VLConfig`` dict (``config.json``), old or new rope keys."""
         text = TextConfig.from_hf(dict(d["text_config"]))
         v = dict(d["vision_config"])
@@ -224,7 +224,9 @@ class ExpertConfig:
         names = {f.name for f in dataclasses.fields(TextConfig)}
         bad = sorted(set(self.overrides) - names)
         if bad:
-            raise ValueError(f"expert overrides {bad} are not text-config fields; expected some of {sorted(names)}")
+            raise ValueError(
+                f"expert overrides {bad} are not text-config fields; expected some of {sorted(names)}"
+            )
 
     def text_config(self, vlm_text: TextConfig) -> TextConfig:
         if self.head_dim != vlm_text.head_dim:
@@ -259,12 +261,17 @@ class ExpertConfig:
         if unknown:
             raise ValueError(
                 f"{source}: expert_cfg has keys {unknown} that this project cannot apply to the expert; "
-                f"it understands {sorted(understood)} (and ignores run settings {sorted(EXPERT_CFG_RUN_KEYS)})"
+                f"it understands {sorted(understood)} "
+                f"(and ignores run settings {sorted(EXPERT_CFG_RUN_KEYS)})"
             )
         if expert_cfg.get("attention_dropout", 0.0):
-            raise ValueError(f"{source}: expert_cfg.attention_dropout={expert_cfg['attention_dropout']}; only 0 is supported")
+            raise ValueError(
+                f"{source}: expert_cfg.attention_dropout={expert_cfg['attention_dropout']}; "
+                "only 0 is supported"
+            )
         merged = {**base_hf, **{k: v for k, v in expert_cfg.items() if k in understood}}
-        if ("rope_scaling" in expert_cfg or "rope_parameters" in expert_cfg) and "rope_theta" not in expert_cfg:
+        nested_rope = "rope_scaling" in expert_cfg or "rope_parameters" in expert_cfg
+        if nested_rope and "rope_theta" not in expert_cfg:
             nested = expert_cfg.get("rope_parameters") or expert_cfg.get("rope_scaling") or {}
             merged["rope_theta"] = nested.get("rope_theta", vlm_text.rope_theta)
         merged.setdefault("rope_theta", vlm_text.rope_theta)
@@ -276,7 +283,7 @@ class ExpertConfig:
         overrides = {
             f.name: getattr(text, f.name)
             for f in dataclasses.fields(TextConfig)
-            if f.name not in widths and f.name != "vocab_size" and getattr(text, f.name) != getattr(vlm_text, f.name)
+            if f.name not in (*widths, "vocab_size") and getattr(text, f.name) != getattr(vlm_text, f.name)
         }
         dtype = expert_cfg.get("dtype", expert_cfg.get("torch_dtype"))
         return cls(**{w: getattr(text, w) for w in widths}, overrides=overrides,

@@ -73,7 +73,9 @@ def stored_tensors(path: str | Path) -> dict[str, StoredTensor]:
             stored = set(f.keys())
             if keys is not None and not set(keys) <= stored:
                 absent = sorted(set(keys) - stored)
-                raise CheckpointMismatchError(f"{file}: the index assigns it tensors it lacks: {', '.join(absent)}")
+                raise CheckpointMismatchError(
+                    f"{file}: the index assigns it tensors it lacks: {', '.join(absent)}"
+                )
             for key in keys if keys is not None else sorted(stored):
                 sl = f.get_slice(key)
                 out[key] = StoredTensor(file, tuple(sl.get_shape()), sl.get_dtype())
@@ -88,7 +90,9 @@ def read_safetensors_dir(path: str | Path, device: str | torch.device = "cpu") -
             stored = set(f.keys())
             if keys is not None and not set(keys) <= stored:
                 absent = sorted(set(keys) - stored)
-                raise CheckpointMismatchError(f"{file}: the index assigns it tensors it lacks: {', '.join(absent)}")
+                raise CheckpointMismatchError(
+                    f"{file}: the index assigns it tensors it lacks: {', '.join(absent)}"
+                )
             for key in keys if keys is not None else sorted(stored):
                 state[key] = f.get_tensor(key)
     return state
@@ -127,7 +131,9 @@ def write_safetensors_dir(
         files.append(path / name)
         weight_map.update(dict.fromkeys(shard, name))
     total = sum(v.numel() * v.element_size() for v in tensors.values())
-    (path / INDEX_FILE).write_text(json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}, indent=2))
+    (path / INDEX_FILE).write_text(
+        json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}, indent=2)
+    )
     return files
 
 
@@ -140,7 +146,9 @@ def load_state_dict_strict(
     ``allow_missing``: keys the checkpoint may lack (e.g. buffers rebuilt from the config); the module
     keeps its current values for them. Nothing else is ever skipped.
     """
-    check_shapes(module, {k: tuple(v.shape) for k, v in state.items()}, source=source, allow_missing=allow_missing)
+    check_shapes(
+        module, {k: tuple(v.shape) for k, v in state.items()}, source=source, allow_missing=allow_missing
+    )
     module.load_state_dict(state, strict=False)  # keys and shapes checked above; copy_ casts dtypes
 
 

@@ -44,7 +44,9 @@ def _bytes(dtype: str) -> int:
 def prompt_tokens(cfg: VLAConfig, coc_tokens: int) -> int:
     """Tokens of one window's prompt through ``<|traj_future_start|>`` with ``coc_tokens`` of CoC."""
     w = cfg.window
-    per_image = num_image_tokens(w.image_height, w.image_width, cfg.image, cfg.vlm.vision) + 2  # + vision start/end
+    per_image = (
+        num_image_tokens(w.image_height, w.image_width, cfg.image, cfg.vlm.vision) + 2
+    )  # + vision start/end
     history = 3 * w.num_history_steps + 2
     return len(w.cameras) * w.num_frames * per_image + history + PROMPT_TEXT_TOKENS + coc_tokens + 2
 
@@ -106,7 +108,8 @@ def _largest_layer_params(model: torch.nn.Module) -> int:
 
 
 def estimate_streaming_ft(model: torch.nn.Module, cfg: VLAConfig, *, batch: int, rollout_max: int,
-                          coc_tokens: int, trained: tuple[str, ...], world: int = 8) -> MemoryEstimate:  # fmt: skip
+                          coc_tokens: int, trained: tuple[str, ...],
+                          world: int = 8) -> MemoryEstimate:  # fmt: skip
     """streaming_ft: frozen VLM, trained expert and projections; the batch's rollout caches."""
     n_train = sum(p.numel() for n, p in model.named_parameters() if n.split(".", 1)[0] in trained)
     n_frozen = sum(p.numel() for n, p in model.named_parameters() if n.split(".", 1)[0] not in trained)
@@ -130,7 +133,8 @@ def estimate_streaming_ft(model: torch.nn.Module, cfg: VLAConfig, *, batch: int,
     plans = _plans(common, n_frozen * frozen_b / GIB, _largest_layer_params(model) * frozen_b / GIB, world,
                    expert_saved + concat_kv, ckpt_inputs + one_layer, n_train * 4 / GIB)  # fmt: skip
     notes = [
-        f"prompt {s} tokens per window (images, history, {PROMPT_TEXT_TOKENS} text tokens, {coc_tokens} CoC); "
+        f"prompt {s} tokens per window (images, history, {PROMPT_TEXT_TOKENS} text tokens, "
+        f"{coc_tokens} CoC); "
         f"rollout length L<={rollout_max} reuses one cache per sample, so L sets time, not memory",
         f"frozen parts in {cfg.dtype}; trained parts ({', '.join(trained)}) {n_train / 1e9:.2f}B parameters",
         PLAN_LEGEND,
@@ -139,7 +143,8 @@ def estimate_streaming_ft(model: torch.nn.Module, cfg: VLAConfig, *, batch: int,
 
 
 def estimate_drafter(model: torch.nn.Module, drafter: torch.nn.Module, cfg: VLAConfig, *, batch: int,
-                     block: int, coc_tokens: int, streaming: bool, world: int = 8) -> MemoryEstimate:  # fmt: skip
+                     block: int, coc_tokens: int, streaming: bool,
+                     world: int = 8) -> MemoryEstimate:  # fmt: skip
     """drafter: the frozen target whole, the trained drafter; every CoC token of the batch anchors a block."""
     n_train = sum(p.numel() for p in drafter.parameters())
     n_frozen = sum(p.numel() for p in model.parameters())
@@ -151,7 +156,14 @@ def estimate_drafter(model: torch.nn.Module, drafter: torch.nn.Module, cfg: VLAC
     capture = batch * s * kv_bytes_per_token(t, cfg.dtype) / GIB  # full prefill or the streaming state's
     feats = anchors * dcfg.context_len * len(dcfg.target_layer_ids or [0]) * t.hidden_size * act_b / GIB
     layer = TextConfig(**{**t.__dict__, "num_hidden_layers": dcfg.num_hidden_layers})
-    drafter_act = anchors * (block + dcfg.context_len) * dcfg.num_hidden_layers * _layer_activation_elems(layer) * act_b / GIB
+    drafter_act = (
+        anchors
+        * (block + dcfg.context_len)
+        * dcfg.num_hidden_layers
+        * _layer_activation_elems(layer)
+        * act_b
+        / GIB
+    )
     logits = anchors * block * t.vocab_size * (2 + 4) * 2 / GIB  # bf16 + fp32 copy, each with its gradient
     common = {
         "trained weights (fp32 masters)": n_train * 4 / GIB,
@@ -159,14 +171,20 @@ def estimate_drafter(model: torch.nn.Module, drafter: torch.nn.Module, cfg: VLAC
         "target capture KV caches": capture,
         "captured context features": feats,
         "drafter logits over all blocks": logits,
-        "frozen target step (one layer)": batch * s * (2 * t.intermediate_size + 4 * t.hidden_size) * act_b / GIB,
+        "frozen target step (one layer)": batch
+        * s
+        * (2 * t.intermediate_size + 4 * t.hidden_size)
+        * act_b
+        / GIB,
     }
     ckpt = anchors * (block + dcfg.context_len) * dcfg.num_hidden_layers * layer.hidden_size * act_b / GIB
     plans = _plans(common, n_frozen * frozen_b / GIB, _largest_layer_params(model) * frozen_b / GIB, world,
                    drafter_act, ckpt + drafter_act / dcfg.num_hidden_layers, n_train * 4 / GIB)  # fmt: skip
     notes = [
-        f"prompt {s} tokens per window; {anchors} anchors per step ({batch} windows x {coc_tokens} CoC tokens), "
-        f"block {block}, context {dcfg.context_len}" + (", contexts captured under streaming" if streaming else "")
+        f"prompt {s} tokens per window; {anchors} anchors per step ({batch} windows x {coc_tokens} CoC "
+        "tokens), "
+        f"block {block}, context {dcfg.context_len}"
+        + (", contexts captured under streaming" if streaming else "")
         + "; every CoC token up to decode.max_new_tokens counted as an anchor (an upper bound)",
         f"the whole target is resident in {cfg.dtype}; the drafter has {n_train / 1e9:.2f}B parameters",
         PLAN_LEGEND,

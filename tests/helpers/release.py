@@ -96,9 +96,10 @@ def _qwen3_vl_config(cfg: VLAConfig) -> dict:
             "max_position_embeddings": t.max_position_embeddings,
             "num_attention_heads": t.num_attention_heads, "num_hidden_layers": t.num_hidden_layers,
             "num_key_value_heads": t.num_key_value_heads, "rms_norm_eps": t.rms_norm_eps,
-            "rope_scaling": {"mrope_interleaved": True, "mrope_section": list(t.mrope_section), "rope_type": "default"},
+            "rope_scaling": {"mrope_interleaved": True, "mrope_section": list(t.mrope_section),
+                             "rope_type": "default"},
             "rope_theta": t.rope_theta, "use_cache": True,
-            "vocab_size": cfg.tokens.base_vocab_size,  # the backbone's own vocabulary, before Alpamayo's tokens
+            "vocab_size": cfg.tokens.base_vocab_size,  # the backbone's own, before Alpamayo's tokens
         },
         "vision_config": {
             "model_type": "qwen3_vl", "deepstack_visual_indexes": list(v.deepstack_visual_indexes),
@@ -117,7 +118,8 @@ def _preprocessor_config(cfg: VLAConfig) -> dict:
         "image_processor_type": "Qwen2VLImageProcessorFast", "processor_class": "Qwen3VLProcessor",
         "do_resize": True, "do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True,
         "image_mean": list(cfg.image.image_mean), "image_std": list(cfg.image.image_std),
-        "patch_size": v.patch_size, "temporal_patch_size": v.temporal_patch_size, "merge_size": v.spatial_merge_size,
+        "patch_size": v.patch_size, "temporal_patch_size": v.temporal_patch_size,
+        "merge_size": v.spatial_merge_size,
         "size": {"shortest_edge": cfg.image.min_pixels, "longest_edge": cfg.image.max_pixels},
     }  # fmt: skip
 
@@ -153,14 +155,17 @@ def _release_config(cfg: VLAConfig, hub_id: str, expert_extra: dict) -> dict:
         "vocab_size": max(ids.values()) + 1,
         "traj_token_start_idx": t.base_vocab_size,
         "traj_token_ids": {k: ids[v] for k, v in TRAJ_TOKEN.items()},
-        "expert_cfg": {"head_dim": e.head_dim, "hidden_size": e.hidden_size, "intermediate_size": e.intermediate_size,
+        "expert_cfg": {"head_dim": e.head_dim, "hidden_size": e.hidden_size,
+                       "intermediate_size": e.intermediate_size,
                        "num_attention_heads": e.num_attention_heads, "dtype": "bfloat16", **expert_extra},
         "expert_non_causal_attention": True,
         "keep_same_dtype": True,
         "action_in_proj_cfg": {
             "_target_": f"{pkg}.models.action_in_proj.PerWaypointActionInProjV2",
-            "hidden_size": cfg.action_in_proj.hidden_size, "num_enc_layers": cfg.action_in_proj.num_enc_layers,
-            "num_fourier_feats": cfg.action_in_proj.num_fourier_feats, "max_freq": cfg.action_in_proj.max_freq,
+            "hidden_size": cfg.action_in_proj.hidden_size,
+            "num_enc_layers": cfg.action_in_proj.num_enc_layers,
+            "num_fourier_feats": cfg.action_in_proj.num_fourier_feats,
+            "max_freq": cfg.action_in_proj.max_freq,
         },
         "action_out_proj_cfg": {"_target_": "torch.nn.Linear"},
         "action_space_cfg": action_space_cfg,
@@ -213,7 +218,8 @@ def write_backbone(folder: Path, cfg: VLAConfig) -> Path:
     tok = backbone_text_tokenizer(cfg)
     tok.save(str(folder / "tokenizer.json"))
     (folder / "tokenizer_config.json").write_text(json.dumps({
-        "tokenizer_class": "PreTrainedTokenizerFast", "model_max_length": cfg.vlm.text.max_position_embeddings,
+        "tokenizer_class": "PreTrainedTokenizerFast",
+        "model_max_length": cfg.vlm.text.max_position_embeddings,
         "bos_token": None, "eos_token": "<|im_end|>", "pad_token": "<|endoftext|>", "unk_token": "<|unk|>",
     }, indent=2))  # fmt: skip
     return folder
@@ -259,7 +265,9 @@ def write_release(
     return ReleaseFixture(ckpt, backbone, hub_id, model, d)
 
 
-def install_in_hf_cache(backbone: Path, cache_dir: str | Path, repo_id: str, revision: str = "0" * 40) -> Path:
+def install_in_hf_cache(
+    backbone: Path, cache_dir: str | Path, repo_id: str, revision: str = "0" * 40
+) -> Path:
     """Lay ``backbone`` out as the Hugging Face hub cache does (``models--org--name/snapshots/<rev>``,
     ``refs/main``), as ``huggingface-cli download`` would have left it."""
     repo = Path(cache_dir) / ("models--" + repo_id.replace("/", "--"))
