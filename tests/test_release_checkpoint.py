@@ -241,3 +241,20 @@ def test_release_config_is_not_our_writer(fresh):
     # the fixture must stay independent of alpamayo_config (the project's own writer)
     ours = ckpt_mod.alpamayo_config(release_config_for("alpamayo1_5"))
     assert "vlm_config" in ours and "vlm_config" not in fresh.config
+
+
+def test_image_processor_that_disagrees_with_the_vision_tower(fresh, no_weights_read):
+    proc = json.loads((fresh.backbone / "preprocessor_config.json").read_text())
+    proc["patch_size"] = 14
+    (fresh.backbone / "preprocessor_config.json").write_text(json.dumps(proc))
+    msg = r"Qwen3-VL-tiny/preprocessor_config\.json: patch_size=14 but the backbone"
+    with pytest.raises(ValueError, match=msg):
+        load_vla(fresh.checkpoint, backbone=fresh.backbone)
+
+
+def test_image_statistics_come_from_the_backbone(fresh):
+    proc = json.loads((fresh.backbone / "preprocessor_config.json").read_text())
+    proc["image_mean"], proc["image_std"] = [0.4, 0.45, 0.5], [0.2, 0.25, 0.3]
+    (fresh.backbone / "preprocessor_config.json").write_text(json.dumps(proc))
+    cfg = read_vla_config(fresh.checkpoint, backbone=fresh.backbone)
+    assert cfg.image.image_mean == (0.4, 0.45, 0.5) and cfg.image.image_std == (0.2, 0.25, 0.3)

@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from .backbone import Backbone, read_backbone, resolve_backbone
+from .backbone import PREPROCESSOR_FILE, Backbone, read_backbone, resolve_backbone
 from .config import (
     ActionInProjConfig,
     ActionSpaceConfig,
@@ -154,7 +154,7 @@ def _chat_ids(d: dict[str, Any], source: str, token_to_id: TokenLookup | None) -
 
 
 def _image_config(base: ImageProcessorConfig, d: dict[str, Any], proc: dict[str, Any] | None,
-                  vlm: VLMConfig, source: str) -> ImageProcessorConfig:  # fmt: skip
+                  vlm: VLMConfig, proc_source: str) -> ImageProcessorConfig:  # fmt: skip
     """Pixels budget from config.json (NVIDIA passes min/max_pixels to the processor); mean/std from
     the backbone's ``preprocessor_config.json``, whose patch geometry must match the vision tower."""
     image = dataclasses.replace(base, **_fields(ImageProcessorConfig, d.get("flashdrive_image", {})))
@@ -163,9 +163,8 @@ def _image_config(base: ImageProcessorConfig, d: dict[str, Any], proc: dict[str,
                 "merge_size": vlm.vision.spatial_merge_size}  # fmt: skip
         for key, value in want.items():
             if key in proc and proc[key] != value:
-                raise ValueError(
-                    f"{source}: preprocessor_config.json {key}={proc[key]} but the vision config has {value}"
-                )
+                have = f"the backbone's vision config has {value}"
+                raise ValueError(f"{proc_source}: {key}={proc[key]} but {have}")
         image = dataclasses.replace(
             image,
             image_mean=tuple(proc.get("image_mean", image.image_mean)),
@@ -284,7 +283,9 @@ def vla_config_from_alpamayo(
             **{**dataclasses.asdict(base.diffusion), **_diffusion_fields(d.get("diffusion_cfg", {}))}
         ),
         tokens=tokens,
-        image=_image_config(base.image, d, proc, vlm, source),
+        image=_image_config(
+            base.image, d, proc, vlm, "" if backbone is None else str(backbone.path / PREPROCESSOR_FILE)
+        ),
         window=WindowConfig(
             **{**dataclasses.asdict(base.window), **_fields(WindowConfig, d.get("flashdrive_window", {}))}
         ),
