@@ -258,3 +258,11 @@ def test_image_statistics_come_from_the_backbone(fresh):
     (fresh.backbone / "preprocessor_config.json").write_text(json.dumps(proc))
     cfg = read_vla_config(fresh.checkpoint, backbone=fresh.backbone)
     assert cfg.image.image_mean == (0.4, 0.45, 0.5) and cfg.image.image_std == (0.2, 0.25, 0.3)
+
+
+def test_vlm_name_or_path_may_be_a_local_folder(fresh, tmp_path, monkeypatch):
+    from huggingface_hub import constants
+
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "empty-hub"))
+    _edit(fresh.checkpoint, vlm_name_or_path=str(fresh.backbone))  # NVIDIA's from_pretrained takes a path too
+    assert read_vla_config(fresh.checkpoint) == read_vla_config(fresh.checkpoint, backbone=fresh.backbone)
