@@ -4,9 +4,10 @@
 # gamma 3, AdamW (wd 0.01) at 3e-4 per GPU (2.4e-3 on their 8), 10% warm-up then cosine, clip 1.0,
 # batch 64 per GPU, 15 epochs. Block 16: experiment=drafter/alpamayo1_5_b16.
 #   python -m flashdrive_train drafter experiment=drafter/alpamayo1_5 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
-# Per GPU (`describe model=alpamayo1_5 job=drafter`): ~395 GiB at 64 windows, as every CoC token
+# Per GPU (`describe model=alpamayo1_5 job=drafter`): ~445 GiB at 64 windows, as every CoC token
 # (up to 256 per window) anchors a block and their logits alone take ~228 GiB; no plan fits 80 GB.
-# Under DDP: data.batch_size<=7 windows (the authors' 64 likely counts blocks, not windows).
+# Under DDP: data.batch_size<=3 windows (the authors' 64 likely counts blocks, not windows). The
+# target stays fp32 (model.dtype=bfloat16 fails the closed-loop eval: the drafter does not cast).
 defaults:
   - override /model: alpamayo1_5
   - override /data: physical_ai_av
@@ -16,8 +17,6 @@ required:  # the job refuses to start without these
   base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
   data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
 block: 8
-model:
-  dtype: bfloat16  # frozen parts loaded straight into bf16; trained parts keep fp32 masters
 data:
   batch_size: 64
 trainer:

@@ -3,8 +3,8 @@
 # the settings of experiment=drafter/alpamayo1_5, reference note B): 2 draft layers, tapped target
 # layers [24, 30, 31, 32, 34], context 8, gamma 3, AdamW 3e-4 per GPU, batch 64 per GPU, 15 epochs.
 #   python -m flashdrive_train drafter experiment=drafter/alpamayo1_5_b16 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
-# Per GPU (`describe model=alpamayo1_5 job=drafter recipe=drafter/alpamayo1_5_b16`): ~667 GiB at 64
-# windows (block-16 logits of every CoC anchor); no plan fits 80 GB. Under DDP: data.batch_size<=4.
+# Per GPU (`describe model=alpamayo1_5 job=drafter recipe=drafter/alpamayo1_5_b16`): ~717 GiB at 64
+# windows (block-16 logits of every CoC anchor); no plan fits 80 GB. Under DDP: data.batch_size<=2.
 defaults:
   - override /model: alpamayo1_5
   - override /data: physical_ai_av
@@ -14,8 +14,6 @@ required:  # the job refuses to start without these
   base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
   data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
 block: 16
-model:
-  dtype: bfloat16  # frozen parts loaded straight into bf16; trained parts keep fp32 masters
 data:
   batch_size: 64
 trainer:

@@ -4,8 +4,8 @@
 # [24, 30, 31, 32, 34], context 8, prefix-weighted CE with gamma 3, AdamW (wd 0.01) at 3e-4 per GPU
 # (2.4e-3 on their 8), 10% warm-up then cosine, clip 1.0, batch 64 per GPU, 15 epochs.
 #   python -m flashdrive_train drafter experiment=drafter/alpamayo_r1 base=/ckpt/Alpamayo-R1-10B data.root=/data/PhysicalAI-AV
-# Per GPU (`describe model=alpamayo_r1 job=drafter`): ~395 GiB at 64 windows (logits of every CoC
-# anchor's block ~228 GiB); no plan fits 80 GB. Under DDP: data.batch_size<=7 windows.
+# Per GPU (`describe model=alpamayo_r1 job=drafter`): ~445 GiB at 64 windows (logits of every CoC
+# anchor's block ~228 GiB); no plan fits 80 GB. Under DDP: data.batch_size<=3 windows.
 defaults:
   - override /model: alpamayo_r1
   - override /data: physical_ai_av
@@ -15,8 +15,6 @@ required:  # the job refuses to start without these
   base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
   data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
 block: 8
-model:
-  dtype: bfloat16  # frozen parts loaded straight into bf16; trained parts keep fp32 masters
 data:
   batch_size: 64
 trainer:
