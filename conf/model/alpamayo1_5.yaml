@@ -1,5 +1,7 @@
 # Alpamayo 1.5-10B shapes: the same backbone, expert wiring and action head as R1 (alpamayo_arch.md §7);
 # its checkpoints omit the Fourier-frequency and action-statistics buffers, which load_vla rebuilds.
+# the frozen parts' dtype for a run (float32 | bfloat16); trained parts keep fp32 master weights
+dtype: float32
 model_type: alpamayo1_5
 vlm:
   text:
@@ -34,6 +36,7 @@ expert:
   intermediate_size: 8256
   num_attention_heads: 16
   head_dim: 128
+  dtype: bfloat16  # the release's expert_cfg.dtype: keep_same_dtype rounds the action head's buffers to it
 action_in_proj:
   hidden_size: 512
   num_enc_layers: 2

@@ -30,7 +30,7 @@ from ..model.checkpoint import alpamayo_config, load_base
 from ..model.loading import write_safetensors_dir
 from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
 from ..report import Table, show, write_json, write_markdown
-from .base import resolve_base
+from .base import base_options, resolve_base
 from .common import start, to_plain
 from .runner import fit_evaluate_export
 from .training import (
@@ -203,7 +203,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     start(cfg)
     L.seed_everything(cfg.seed, workers=True)
     base_dir = resolve_base(cfg)
-    model, tokenizer = load_base(base_dir)
+    model, tokenizer = load_base(base_dir, **base_options(cfg), keep_fp32=TRAINED)  # fp32 masters
     log.info("streaming_ft: base %s", base_dir)
     prepared_dir, prep = ensure_prepared(cfg, model.cfg)
     sft = to_plain(cfg.streaming_ft)
@@ -215,7 +215,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
     def held_out() -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
-        base, _ = load_base(base_dir)
+        base, _ = load_base(base_dir, **base_options(cfg))
         return evaluate_streaming(
             base, model, builder, dm.held_out_clips(eval_cfg["steps"], eval_cfg.get("max_clips")), eval_cfg, cfg.seed
         )
