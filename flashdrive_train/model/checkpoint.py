@@ -479,30 +479,13 @@ def _rebuild_buffers(model: AlpamayoVLA, names: list[str], round_to: torch.dtype
             buf.copy_(buf.to(round_to))
 
 
-def backbone_tokenizer(backbone: Backbone, cfg: VLAConfig):
-    """The backbone's tokenizer with Alpamayo's tokens added (the release folder has none).
+def load_tokenizer(base_dir: str | Path, cfg: VLAConfig, *, backbone: Backbone | None = None):
+    """The tokenizer of a base: ``tokenizer.json`` beside its weights (this project's checkpoints, ids
+    checked), else the backbone folder's with Alpamayo's tokens added as NVIDIA adds them (a release
+    folder has none); ``model.tokenizer.load_alpamayo_tokenizer`` does both."""
+    from .tokenizer import load_alpamayo_tokenizer
 
-    The one place the release path builds its tokenizer: the tokenizer/prompt work (model/tokens.py)
-    swaps in NVIDIA's added-token order here.
-    """
-    from tokenizers import Tokenizer
-
-    from .tokens import add_alpamayo_tokens
-
-    return add_alpamayo_tokens(Tokenizer.from_file(str(backbone.path / "tokenizer.json")), cfg.tokens)
-
-
-def load_tokenizer(base_dir: str | Path, *, backbone: Backbone | None = None, cfg: VLAConfig | None = None):
-    """The tokenizer of a base: ``tokenizer.json`` beside its weights (this project's checkpoints),
-    else the backbone folder's tokenizer with Alpamayo's tokens added (a release folder)."""
-    from tokenizers import Tokenizer
-
-    path = Path(base_dir) / "tokenizer.json"
-    if path.is_file():
-        return Tokenizer.from_file(str(path))
-    if backbone is not None and (backbone.path / "tokenizer.json").is_file() and cfg is not None:
-        return backbone_tokenizer(backbone, cfg)
-    raise _no_tokenizer(Path(base_dir), backbone)
+    return load_alpamayo_tokenizer([Path(base_dir), *([backbone.path] if backbone else [])], cfg)
 
 
 def load_base(
@@ -525,6 +508,6 @@ def load_base(
     if found is not None and lookup is None and not (base_dir / "tokenizer.json").is_file():
         raise _no_tokenizer(base_dir, found)  # before any weight is read
     cfg = vla_config_from_alpamayo(d, str(base_dir / "config.json"), backbone=found, token_to_id=lookup)
-    tokenizer = load_tokenizer(base_dir, backbone=found, cfg=cfg)
+    tokenizer = load_tokenizer(base_dir, cfg, backbone=found)
     model = load_vla(base_dir, overlay=overlay, dtype=dtype, keep_fp32=keep_fp32, cfg=cfg)
     return model, tokenizer

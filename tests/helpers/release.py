@@ -26,6 +26,7 @@ from safetensors.torch import save_file
 
 from flashdrive_train.model.config import VLAConfig
 from flashdrive_train.model.presets import load_preset
+from flashdrive_train.model.tokenizer import write_tiny_backbone_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 
 HUB_ID = "flashdrive-fixtures/Qwen3-VL-tiny-Instruct"  # a hub-style id no hub serves
@@ -49,15 +50,6 @@ OMITTED_IN_1_5 = (
 )  # fmt: skip
 _PKG = {"alpamayo_r1": "alpamayo_r1", "alpamayo1_5": "alpamayo1_5"}
 _ARCH = {"alpamayo_r1": "AlpamayoR1", "alpamayo1_5": "Alpamayo1_5"}
-
-
-def backbone_text_tokenizer(cfg: VLAConfig):
-    """The backbone's own (text) tokenizer: the project's tiny word tokenizer without Alpamayo's
-    tokens, which NVIDIA's build adds. The one place the fixture takes it from."""
-    from flashdrive_train.data.synthetic import COC_WORDS
-    from flashdrive_train.model.tokens import prompt_words, word_tokenizer
-
-    return word_tokenizer(prompt_words() + COC_WORDS, cfg.tokens.base_vocab_size)
 
 
 @dataclass
@@ -215,13 +207,7 @@ def write_backbone(folder: Path, cfg: VLAConfig) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "config.json").write_text(json.dumps(_qwen3_vl_config(cfg), indent=2))
     (folder / "preprocessor_config.json").write_text(json.dumps(_preprocessor_config(cfg), indent=2))
-    tok = backbone_text_tokenizer(cfg)
-    tok.save(str(folder / "tokenizer.json"))
-    (folder / "tokenizer_config.json").write_text(json.dumps({
-        "tokenizer_class": "PreTrainedTokenizerFast",
-        "model_max_length": cfg.vlm.text.max_position_embeddings,
-        "bos_token": None, "eos_token": "<|im_end|>", "pad_token": "<|endoftext|>", "unk_token": "<|unk|>",
-    }, indent=2))  # fmt: skip
+    write_tiny_backbone_tokenizer(folder, base_vocab_size=cfg.tokens.base_vocab_size)
     return folder
 
 
