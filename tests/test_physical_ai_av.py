@@ -1,5 +1,6 @@
-"""PhysicalAI-AV layout round trip: fake clips -> write_dataset -> NVIDIA's devkit -> read_clip.
+"""PhysicalAI-AV layout round trip: fake clips -> physical_ai_av_writer -> NVIDIA's devkit -> read_clip.
 
+The fixtures carry the real rig's seven cameras; the reader is asked for the four Alpamayo reads.
 Codec tolerance (H.264 crf 18, yuv420p, on smooth content): mean abs error < 3 levels, max < 30.
 """
 
@@ -10,14 +11,15 @@ import socket
 import zipfile
 from pathlib import Path
 
+import av
 import numpy as np
 import pandas as pd
 import pytest
-
-import av
-from scipy.spatial.transform import Rotation
+from pai_fixture import faststart, member, replace_member, smooth_clip, truncate_video
 
 from flashdrive_train.data import physical_ai_av as pai
+from flashdrive_train.data import physical_ai_av_writer as writer
+from flashdrive_train.data.cameras import CAMERAS, camera_indices
 from flashdrive_train.data.clip import Clip
 
 FOUR = (
@@ -26,35 +28,11 @@ FOUR = (
     "camera_cross_right_120fov",
     "camera_front_tele_30fov",
 )
-RATES = {"camera_front_wide_120fov": 30}  # the others at 10 Hz: mixed rates, like a real rig and ours
 MEAN_TOL, MAX_TOL = 3.0, 30
 
 
-def fake_clip(clip_id: str, seconds: float = 4.0, cameras=FOUR, seed: int = 0) -> Clip:
-    """Smooth moving sinusoids per camera (distinct phase per camera and frame), poses on an arc."""
-    h = w = 64
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    frames, stamps = {}, {}
-    for k, cam in enumerate(cameras):
-        hz = RATES.get(cam, 10)
-        n = int(seconds * hz) + 1
-        stamps[cam] = (1_000 + k * 700 + np.arange(n) * (1_000_000 // hz)).astype(np.int64)  # off the grid
-        phase = 0.3 * np.arange(n)[:, None, None] + k + seed
-        frames[cam] = np.stack(
-            [
-                128 + 60 * np.sin(0.10 * xx + phase),
-                128 + 60 * np.cos(0.08 * yy - 0.7 * phase),
-                128 + 50 * np.sin(0.05 * (xx + yy) + 0.5 * phase),
-            ],
-            axis=-1,
-        ).astype(np.uint8)
-    pose_ts = np.arange(0, int(seconds * 1e6) + 1, 50_000, dtype=np.int64)  # 20 Hz
-    s = pose_ts / 1e6
-    heading = 8.0 * s / 40.0  # 8 m/s on a 40 m radius
-    xyz = np.stack([40 * np.sin(heading), 40 * (1 - np.cos(heading)), 0.02 * s], axis=-1)
-    quat = Rotation.from_euler("z", heading[:, None]).as_quat()
-    coc = {1_700_000: f"{clip_id}: slow down for the crossing pedestrian"}
-    return Clip(clip_id, frames, stamps, pose_ts, xyz, quat, coc)
+def fake_clip(clip_id: str, seconds: float = 4.0, cameras=CAMERAS, seed: int = 0) -> Clip:
+    return smooth_clip(clip_id, seconds, cameras, seed)
 
 
 @pytest.fixture(autouse=True)
@@ -71,20 +49,18 @@ def no_network(monkeypatch):
 def dataset(tmp_path_factory) -> tuple[Path, dict[str, Clip]]:
     clips = {c.clip_id: c for c in (fake_clip(f"synthetic-{i:03d}", seed=i) for i in range(3))}
     root = tmp_path_factory.mktemp("pai") / "dataset"
-    pai.write_dataset(clips.values(), root, clips_per_chunk=2)
+    writer.write_dataset(clips.values(), root, clips_per_chunk=2)
     return root, clips
 
 
-def _member(root: Path, rel: str, name: str) -> bytes:
-    with zipfile.ZipFile(root / rel) as zf:
-        return zf.read(name)
+_member = member
 
 
 def test_layout_matches_the_dataset(dataset):
     root, clips = dataset
-    uid = pai.dataset_clip_uuid("synthetic-002")
+    uid = writer.dataset_clip_uuid("synthetic-002")
     assert uid == "9f6d9c35-27ca-5352-af44-e6a7258e9fb1"  # uuid5, fixed: stored datasets depend on it
-    assert pai.dataset_clip_uuid(uid) == uid  # real clip ids stay as they are
+    assert writer.dataset_clip_uuid(uid) == uid  # real clip ids stay as they are
     for rel in (
         "features.csv",
         "clip_index.parquet",
@@ -175,7 +151,7 @@ def test_frames_are_the_latest_at_or_before_each_time(dataset):
 def test_devkit_reads_calibration(dataset):
     root, _ = dataset
     ds = pai.open_dataset(root)
-    uid = pai.dataset_clip_uuid("synthetic-000")
+    uid = writer.dataset_clip_uuid("synthetic-000")
     lens = ds.get_clip_feature(uid, "camera_intrinsics").camera_models["camera_front_wide_120fov"]
     edge = lens.ray2pixel(np.array([np.sin(np.pi / 3), 0.0, np.cos(np.pi / 3)]))  # 60 deg right
     np.testing.assert_allclose(edge, [64, 32], atol=1e-3)
@@ -184,36 +160,14 @@ def test_devkit_reads_calibration(dataset):
     assert ds.get_clip_feature(uid, "vehicle_dimensions").wheelbase > 2
 
 
-def _replace_member(archive: Path, name: str, data: bytes) -> None:
-    with zipfile.ZipFile(archive) as zf:
-        members = {n: zf.read(n) for n in zf.namelist()}
-    members[name] = data
-    with zipfile.ZipFile(archive, "w") as zf:
-        for n, d in members.items():
-            zf.writestr(n, d)
-
-
-def _faststart(mp4: bytes, scratch: Path) -> bytes:
-    """The same stream with the index (moov) first, as streamable mp4s have it."""
-    with (
-        av.open(io.BytesIO(mp4)) as src,
-        av.open(str(scratch), "w", format="mp4", options={"movflags": "faststart"}) as dst,
-    ):
-        stream = dst.add_stream_from_template(src.streams.video[0])
-        for packet in src.demux(src.streams.video[0]):
-            if packet.dts is not None:
-                packet.stream = stream
-                dst.mux(packet)
-    moved = scratch.read_bytes()
-    assert moved.find(b"moov") < moved.find(b"mdat")
-    return moved
+_replace_member, _faststart = replace_member, faststart
 
 
 @pytest.fixture(scope="module")
 def bad_dataset(tmp_path_factory) -> Path:
     """One clip per chunk, each broken in its own way. A truncated mp4 with its index last does
     not open; one with its index first opens and fails while decoding."""
-    partial = fake_clip("partial", 2.0, cameras=FOUR[:3])
+    partial = fake_clip("partial", 2.0, cameras=[c for c in CAMERAS if c != FOUR[3]])
     nan_xyz, nan_quat = fake_clip("nan-xyz", 2.0), fake_clip("nan-quat", 2.0)
     nan_xyz.xyz[7, 1] = np.nan
     nan_quat.quat[3] = np.inf
@@ -227,14 +181,11 @@ def bad_dataset(tmp_path_factory) -> Path:
     ]
     scratch = tmp_path_factory.mktemp("pai_bad")
     root = scratch / "dataset"
-    pai.write_dataset(clips, root, clips_per_chunk=1)
-    cam, uid = "camera_front_wide_120fov", pai.dataset_clip_uuid("truncated")
-    archive = root / f"camera/{cam}/{cam}.chunk_0003.zip"
-    mp4 = _member(root, archive.relative_to(root).as_posix(), f"{uid}.{cam}.mp4")
-    _replace_member(archive, f"{uid}.{cam}.mp4", mp4[: len(mp4) // 2])
+    writer.write_dataset(clips, root, clips_per_chunk=1)
+    truncate_video(root, "truncated", "camera_front_wide_120fov", 3)
     cam = "camera_cross_left_120fov"
     (root / f"camera/{cam}/{cam}.chunk_0004.zip").unlink()
-    cam, uid = "camera_cross_right_120fov", pai.dataset_clip_uuid("cut-stream")
+    cam, uid = "camera_cross_right_120fov", writer.dataset_clip_uuid("cut-stream")
     archive = root / f"camera/{cam}/{cam}.chunk_0005.zip"
     moved = _faststart(
         _member(root, archive.relative_to(root).as_posix(), f"{uid}.{cam}.mp4"), scratch / "faststart.mp4"
@@ -275,7 +226,7 @@ def test_hugging_face_cache_layout(tmp_path):
     revision = "0123456789abcdef0123456789abcdef01234567"
     repo = tmp_path / "hub" / pai.REPO_FOLDER
     snapshot = repo / "snapshots" / revision
-    pai.write_dataset([fake_clip("cached", 2.0)], snapshot)
+    writer.write_dataset([fake_clip("cached", 2.0)], snapshot)
     (repo / "refs").mkdir()
     (repo / "refs" / "main").write_text(revision)
     for root in (tmp_path, tmp_path / "hub", repo, snapshot):
@@ -285,3 +236,69 @@ def test_hugging_face_cache_layout(tmp_path):
     assert pai.read_clip(repo, "cached", FOUR).clip_id == "cached"
     with pytest.raises(FileNotFoundError):
         pai.resolve_root(tmp_path / "nowhere")
+
+
+def test_all_seven_cameras_written_of_which_four_are_read(dataset):
+    root, clips = dataset
+    features = pd.read_csv(root / "features.csv")
+    assert list(features["feature"][features["directory"] == "camera"]) == list(CAMERAS)
+    assert len(CAMERAS) == 7 and "camera_rear_tele_30fov" in CAMERAS
+    presence = pd.read_parquet(root / "metadata" / "feature_presence.parquet")
+    assert presence[list(CAMERAS)].to_numpy().all()
+    uid = writer.dataset_clip_uuid("synthetic-000")
+    for cam in CAMERAS:
+        with zipfile.ZipFile(root / f"camera/{cam}/{cam}.chunk_0000.zip") as zf:
+            assert f"{uid}.{cam}.mp4" in zf.namelist(), cam
+    ds = pai.open_dataset(root)
+    assert set(CAMERAS) <= ds.features.CAMERA.ALL
+    rear = ds.get_clip_feature(uid, "camera_rear_tele_30fov")  # the devkit reads the ones we do not use
+    np.testing.assert_array_equal(rear.timestamps, clips["synthetic-000"].frame_timestamps["camera_rear_tele_30fov"])
+    rear.close()
+    assert pai.read_clip(root, "synthetic-000", FOUR).cameras == FOUR
+
+
+def test_camera_indices_are_nvidias():
+    # NVlabs/alpamayo1.5 load_physical_aiavdataset.py camera_name_to_index
+    assert camera_indices(FOUR) == (0, 1, 2, 6)
+    assert camera_indices(CAMERAS) == tuple(range(7))
+    with pytest.raises(ValueError, match="not PhysicalAI-AV cameras.*camera_front_wide_120fov"):
+        camera_indices(["camera_front_wide_120fov", "cam_a"])
+
+
+def test_writer_refuses_cameras_the_dataset_does_not_have(tmp_path):
+    clip = fake_clip("odd", 2.0, cameras=("camera_front_wide_120fov", "camera_roof_360fov"))
+    with pytest.raises(ValueError, match="camera_roof_360fov"):
+        writer.write_dataset([clip], tmp_path / "ds")
+
+
+def test_a_dataset_without_the_models_cameras_is_refused_naming_the_file(tmp_path):
+    from flashdrive_train.data.sources import PhysicalAIAVSource
+
+    no_tele = [c for c in CAMERAS if c != "camera_front_tele_30fov"]
+    root = tmp_path / "no_tele"
+    writer.write_dataset([fake_clip(f"c{i}", 2.0, cameras=no_tele, seed=i) for i in range(2)], root)
+    with pytest.raises(ValueError, match=r"feature_presence\.parquet.*camera_front_tele_30fov"):
+        PhysicalAIAVSource(root, FOUR)
+    PhysicalAIAVSource(root, FOUR[:3])  # the cameras it has are fine
+    features = pd.read_csv(root / "features.csv")
+    features[features["feature"] != "camera_front_tele_30fov"].to_csv(root / "features.csv", index=False)
+    with pytest.raises(ValueError, match=r"features\.csv: no feature \['camera_front_tele_30fov'\]"):
+        pai.check_cameras(root, FOUR)
+
+
+def test_unknown_clip_ids_are_refused(dataset):
+    from flashdrive_train.data.sources import PhysicalAIAVSource
+
+    root, _ = dataset
+    with pytest.raises(ValueError, match=r"data\.clip_ids: \['nope'\] not in .*clip_index\.parquet"):
+        PhysicalAIAVSource(root, FOUR, clip_ids=["synthetic-000", "nope"])
+    uid = writer.dataset_clip_uuid("synthetic-001")
+    assert PhysicalAIAVSource(root, FOUR, clip_ids=[uid, "synthetic-000"]).clip_ids() == [uid, "synthetic-000"]
+
+
+def test_stand_in_cache_is_private(dataset):
+    root, _ = dataset
+    cache_dir, revision = pai._devkit_location(root.resolve())
+    assert cache_dir.stat().st_mode & 0o777 == 0o700 and cache_dir.parent == Path(pai.tempfile.gettempdir())
+    link = cache_dir / pai.REPO_FOLDER / "snapshots" / revision
+    assert link.is_symlink() and link.resolve() == root.resolve()

@@ -1,0 +1,30 @@
+"""PhysicalAI-AV's seven cameras and the index NVIDIA's code gives each.
+
+The index is what Alpamayo's loader puts in ``camera_indices`` (NVlabs/alpamayo1.5
+``load_physical_aiavdataset.py``, ``camera_name_to_index``); it orders the views of a window and is
+what Alpamayo 1.5's prompt turns into a camera display name (``helper.CAMERA_DISPLAY_NAMES``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+# In index order: CAMERAS[i] has index i.
+CAMERAS: tuple[str, ...] = (
+    "camera_cross_left_120fov",
+    "camera_front_wide_120fov",
+    "camera_cross_right_120fov",
+    "camera_rear_left_70fov",
+    "camera_rear_tele_30fov",
+    "camera_rear_right_70fov",
+    "camera_front_tele_30fov",
+)
+CAMERA_INDEX: dict[str, int] = {name: i for i, name in enumerate(CAMERAS)}
+
+
+def camera_indices(names: Sequence[str]) -> tuple[int, ...]:
+    """The dataset camera index of each name; an unknown name is an error listing the seven."""
+    unknown = [n for n in names if n not in CAMERA_INDEX]
+    if unknown:
+        raise ValueError(f"cameras {unknown} are not PhysicalAI-AV cameras; expected names from {list(CAMERAS)}")
+    return tuple(CAMERA_INDEX[n] for n in names)
