@@ -24,7 +24,6 @@ base_sft_overrides: []
 block: 8  # the block size: the drafter, its training blocks and the export all read this one key
 
 data:
-  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
   batch_size: 8  # windows per step; every CoC token of each is an anchor
 
 trainer:

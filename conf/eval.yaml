@@ -22,9 +22,6 @@ base_sft_overrides: []
 streaming_ft_overrides: ${base_sft_overrides}  # overrides of the cached streaming_ft / drafter builds
 drafter_overrides: ${base_sft_overrides}
 
-data:
-  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
-
 engine:
   num_steps: null  # plain Euler steps; null = model.diffusion.num_inference_steps (Alpamayo: 10)
   adaptive: {num_steps: 8, reuse: [3, 4, 5, 6]}  # the paper's schedule: steps 3-6 reuse step 2's velocity

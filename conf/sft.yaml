@@ -17,10 +17,6 @@ seed: 0
 summary_metrics: [minade_1, minade_6, cv_ade, coc_token_accuracy]  # a sweep's summary table columns
 ckpt_path: null  # resume from a Lightning .ckpt (e.g. <run dir>/checkpoints/last.ckpt)
 
-data:
-  # reused across runs: prepare skips the work when an identical prepare already ran here
-  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
-
 trainer:
   max_steps: 2400
 

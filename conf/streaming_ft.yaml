@@ -24,7 +24,6 @@ base: null  # checkpoint dir to start from (config.json + safetensors + tokenize
 base_sft_overrides: []  # sft overrides used to build the tiny base (cached per distinct list)
 
 data:
-  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
   batch_size: 8
 
 trainer:

@@ -14,9 +14,6 @@ seed: 0
 base: null  # checkpoint dir; null = the tiny base (built by sft the first time)
 base_sft_overrides: []
 
-data:
-  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
-
 velocity:
   num_steps: 8  # the paper's adaptive grid
   tolerances: [0.02, 0.05, 0.1]  # mean ||v_j - v_anchor|| / ||v_anchor|| a reused step may cost

@@ -125,7 +125,7 @@ def test_base_jobs_fast_dev_run_build_a_debug_base(tmp_path, job):
 
 def test_prepare_physical_ai_av_from_cli(tmp_path):
     """The documented command on a local copy in the dataset's own layout (written by this repo)."""
-    from flashdrive_train.data.physical_ai_av import write_dataset
+    from flashdrive_train.data.physical_ai_av_writer import write_dataset
     from flashdrive_train.data.synthetic import SyntheticWorldConfig, generate_clip
 
     world = SyntheticWorldConfig(duration_s=9.0)

@@ -1,14 +1,29 @@
 """prepare: clips -> one dataset row per kept clip; bad clips counted by reason; resumable parts."""
 
+import dataclasses
 import json
+import multiprocessing as mp
+import os
+import pickle
+import signal
+import traceback
 
+import datasets
 import numpy as np
 import pytest
+from pai_fixture import smooth_clip, truncate_video
 
-from flashdrive_train.data import physical_ai_av as pai
+from flashdrive_train.data import physical_ai_av_writer as writer
+from flashdrive_train.data.cameras import CAMERAS
 from flashdrive_train.data.clip import Clip, ClipError
-from flashdrive_train.data.prepare import PreparedClips, load_prepared, prepare
-from flashdrive_train.data.sources import PhysicalAIAVSource, make_source
+from flashdrive_train.data.prepare import (
+    PrepareSettings,
+    PreparedClips,
+    load_prepared,
+    prepare,
+    prepare_configured,
+)
+from flashdrive_train.data.sources import PhysicalAIAVSource, SyntheticSource, make_source
 from flashdrive_train.data.windows import WindowSpec, cut_window
 from flashdrive_train.model.presets import load_preset
 
@@ -117,7 +132,7 @@ def test_physical_ai_av_end_to_end(tmp_path):
     for c in written:  # smooth frames, so the codec error stays small
         for cam in CAMS:
             c.frames[cam] = np.broadcast_to(np.linspace(0, 255, 64, dtype=np.uint8)[None, None, :, None], (90, 64, 64, 3)).copy()
-    pai.write_dataset(written, tmp_path / "pav")
+    writer.write_dataset(written, tmp_path / "pav")
     src = make_source({"source": "physical_ai_av", "root": str(tmp_path / "pav")}, CAMS)
     assert isinstance(src, PhysicalAIAVSource) and src.clip_ids() == ["pav0", "pav1"]
     s = prepare(src, tmp_path / "prep", CFG, progress=False)
@@ -162,3 +177,216 @@ def test_concurrent_prepares_of_one_folder_share_the_work(tmp_path):
         t.join()
     assert results[0].fingerprint == results[1].fingerprint and results[0].kept == 4
     assert sorted(len(s.loads) for s in sources) == [0, 4]  # exactly one of them did the work
+
+
+# ---------------------------------------------------------------- workers and bad clips
+
+
+def within(seconds: float, fn, *args):
+    """``fn(*args)`` in a forked child (its own process group) that must finish within ``seconds``:
+    a hang fails the test and is killed, workers included, instead of hanging the suite."""
+    ctx = mp.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+
+    def child():
+        os.setpgrp()
+        try:
+            send.send(("ok", fn(*args)))
+        except BaseException as err:
+            send.send(("error", f"{type(err).__name__}: {err}\n{traceback.format_exc()}"))
+
+    proc = ctx.Process(target=child)
+    proc.start()
+    send.close()
+    ready = recv.poll(seconds)
+    if not ready:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.join()
+        pytest.fail(f"did not finish within {seconds} s: a hang")
+    kind, value = recv.recv()
+    proc.join()
+    return kind, value
+
+
+def test_clip_error_pickles_whole():
+    err = ClipError("c7", ClipError.CORRUPT_VIDEO, "camera_front_wide_120fov: InvalidDataError")
+    back = pickle.loads(pickle.dumps(err))
+    assert (back.clip_id, back.reason, back.detail, str(back)) == (err.clip_id, err.reason, err.detail, str(err))
+
+
+class DyingSource(PhysicalAIAVSource):
+    """A decoder that crashes: loading ``dies`` kills its process, as a segfault or the OOM killer would."""
+
+    def load(self, clip_id):
+        if clip_id == "dies":
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super().load(clip_id)
+
+
+@pytest.fixture(scope="module")
+def bad_pav(tmp_path_factory):
+    """A PhysicalAI-AV copy with all 7 cameras: 2 good clips and one of each bad kind."""
+    root = tmp_path_factory.mktemp("bad_pav") / "pav"
+    no_tele = [c for c in CAMERAS if c != "camera_front_tele_30fov"]
+    clips = [
+        smooth_clip("good-0", 9.0, seed=0),
+        smooth_clip("short", 5.0, seed=1),  # 50 poses; a window needs 80
+        smooth_clip("no-camera", 9.0, cameras=no_tele, seed=2),
+        smooth_clip("corrupt", 9.0, seed=3),
+        smooth_clip("dies", 9.0, seed=4),
+        smooth_clip("good-1", 9.0, seed=5),
+    ]
+    writer.write_dataset(clips, root, clips_per_chunk=1)
+    truncate_video(root, "corrupt", "camera_cross_right_120fov", 3)
+    return root
+
+
+def _prepare_bad(root, out, workers, strict=False):
+    src = DyingSource(root, CAMS)
+    return prepare(src, out, CFG, part_size=3, progress=False, num_workers=workers, strict=strict).to_dict()
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+def test_workers_skip_every_bad_clip_kind_and_a_dying_worker(bad_pav, tmp_path, workers):
+    kind, s = within(120, _prepare_bad, bad_pav, tmp_path / "prep", workers)
+    assert kind == "ok", s
+    assert s["kept"] == 2
+    assert s["skipped_clips"] == {"short": "too_short", "no-camera": "missing_camera", "corrupt": "corrupt_video",
+                                  "dies": "worker_died"}  # fmt: skip
+    clips = PreparedClips(*load_prepared(tmp_path / "prep", cameras=CAMS))
+    assert clips.clip_ids == ["good-0", "good-1"]
+
+
+def test_strict_names_the_clip_whose_worker_died(bad_pav, tmp_path):
+    src = DyingSource(bad_pav, CAMS, clip_ids=["good-0", "dies"])
+    kind, msg = within(120, lambda: prepare(src, tmp_path / "p", CFG, strict=True, progress=False, num_workers=2))
+    assert kind == "error" and "clip dies: worker_died: the process loading it was killed by signal SIGKILL" in msg
+
+
+def test_an_unexpected_error_in_a_worker_stops_naming_the_clip(tmp_path):
+    clips = {f"c{i}": fake_clip(f"c{i}", seed=i) for i in range(3)}
+    kind, msg = within(60, lambda: prepare(FakeSource(clips, fail_at="c1"), tmp_path, CFG, progress=False,
+                                           num_workers=2))  # fmt: skip
+    assert kind == "error" and "RuntimeError: killed" in msg and "while loading clip c1" in msg
+
+
+# ---------------------------------------------------------------- the folder: keyed, checked, never deleting others' files
+
+
+def test_prepare_deletes_nothing_it_did_not_write(tmp_path):
+    """Issue 20 item 1: a user's file in dataset/ (or anywhere in the folder) stops prepare, untouched."""
+    for rel in ("dataset/important.txt", "parts/important.txt", "parts/part-00000/mine.bin"):
+        out = tmp_path / rel.replace("/", "_")
+        (out / rel).parent.mkdir(parents=True)
+        (out / rel).write_text("x")
+        with pytest.raises(FileExistsError, match=f"did not write.*{rel.rsplit('/', 1)[-1]}"):
+            prepare(FakeSource({"c0": fake_clip("c0")}), out, CFG, progress=False)
+        assert (out / rel).read_text() == "x"
+        assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == [rel]
+    # files beside the ones prepare writes stay; a finished prepare leaves only its own besides them
+    out = tmp_path / "clean"
+    out.mkdir()
+    (out / "notes.txt").write_text("x")
+    prepare(FakeSource({"c0": fake_clip("c0")}), out, CFG, part_size=1, progress=False)
+    assert sorted(p.name for p in out.iterdir()) == [".prepare.lock", "dataset", "notes.txt", "settings.json",
+                                                     "summary.json"]  # fmt: skip
+    assert (out / "notes.txt").read_text() == "x"
+
+
+def test_a_folder_of_other_settings_is_refused_untouched(tmp_path):
+    prepare(FakeSource({"c0": fake_clip("c0")}), tmp_path, CFG, progress=False)
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")}
+    with pytest.raises(FileExistsError, match=r"other settings.*settings\.json"):
+        prepare(FakeSource({"c1": fake_clip("c1")}), tmp_path, CFG, progress=False)
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before
+
+
+def _world(**kw):
+    return SyntheticSource(2, 0, kw, None)
+
+
+def test_the_folder_key_names_every_setting_that_shapes_the_data(bad_pav):
+    """Issue 20 item 2: data.world (and every other setting) is in the key; the same settings meet."""
+    key = lambda src, cfg=CFG: PrepareSettings.of(src, cfg).default_dir("/c").name  # noqa: E731
+    base = key(_world(duration_s=10.0))
+    assert base == key(_world(duration_s=10.0)) and base.startswith("synthetic-")
+    assert base != key(_world(duration_s=20.0))
+    assert base != key(SyntheticSource(3, 0, {"duration_s": 10.0}))
+    assert base != key(SyntheticSource(2, 1, {"duration_s": 10.0}))
+    for window in ({"image_width": 128}, {"num_frames": 2}, {"cameras": tuple(CAMS[:3])}):
+        other = dataclasses.replace(CFG, window=dataclasses.replace(CFG.window, **window))
+        assert base != key(_world(duration_s=10.0), other), window
+    pav = key(PhysicalAIAVSource(bad_pav, CAMS))
+    assert pav.startswith("physical_ai_av-") and pav == key(PhysicalAIAVSource(bad_pav, CAMS))
+    assert pav != key(PhysicalAIAVSource(bad_pav, CAMS, max_clips=2))
+    assert pav != key(PhysicalAIAVSource(bad_pav, CAMS, clip_ids=["good-1", "good-0"]))
+    assert pav != key(PhysicalAIAVSource(bad_pav, CAMS[:3]))
+
+
+def test_prepare_then_a_job_prepares_once(tmp_path, monkeypatch):
+    """The prepare job and every training job call prepare_configured: the second finds the folder."""
+    data = {"source": "synthetic", "num_clips": 2, "seed": 0, "world": {"duration_s": 10.0}, "prepared_dir": None,
+            "prepared_root": str(tmp_path / "prepared"), "prepare_workers": 0}  # fmt: skip
+    path, first = prepare_configured(data, CFG, progress=False)
+    assert path.parent == tmp_path / "prepared" and first.kept == 2
+    monkeypatch.setattr(SyntheticSource, "load", lambda self, clip_id: pytest.fail("prepared twice"))
+    again, second = prepare_configured(data, CFG, progress=False)
+    assert again == path and second.fingerprint == first.fingerprint
+    json_settings = json.loads((path / "settings.json").read_text())
+    assert json_settings["source"]["world"]["duration_s"] == 10.0 and json_settings["fingerprint"] in path.name
+
+
+def test_load_checks_the_recorded_fingerprint_and_content(tmp_path):
+    prepare(FakeSource({"c0": fake_clip("c0"), "c1": fake_clip("c1", seed=1)}), tmp_path, CFG, progress=False)
+    ds, summary = load_prepared(tmp_path, cameras=CAMS, config_fingerprint=summary_of(tmp_path)["config_fingerprint"])
+    PreparedClips(ds, summary)  # intact
+    with pytest.raises(ValueError, match="config_fingerprint"):
+        load_prepared(tmp_path, config_fingerprint="0" * 16)
+    # every pose shifted by +500 m inside the arrow file, its manifest left alone
+    final = tmp_path / "dataset"
+    shifted = ds.map(lambda r: {"xyz": (np.asarray(r["xyz"]) + 500.0).tolist()}, features=ds.features)
+    shifted.save_to_disk(str(tmp_path / "shifted"))
+    (final / "data-00000-of-00001.arrow").write_bytes((tmp_path / "shifted" / "data-00000-of-00001.arrow").read_bytes())
+    ds, summary = load_prepared(tmp_path, cameras=CAMS)
+    with pytest.raises(ValueError, match="content checksum"):
+        PreparedClips(ds, summary)
+    # a dataset replaced under its summary
+    meta = json.loads((final / "flashdrive_part.json").read_text())
+    (final / "flashdrive_part.json").write_text(json.dumps({**meta, "fingerprint": "f" * 16}))
+    with pytest.raises(ValueError, match="was replaced or damaged"):
+        load_prepared(tmp_path)
+
+
+def summary_of(path):
+    return json.loads((path / "summary.json").read_text())
+
+
+def test_prepared_frames_that_do_not_decode_name_the_clip(tmp_path):
+    prepare(FakeSource({"c0": fake_clip("c0")}), tmp_path, CFG, progress=False)
+    ds = datasets.load_from_disk(str(tmp_path / "dataset"))
+    row = PreparedClips(ds).row(0)
+    row["frames"].pngs = [{"bytes": b"garbage", "path": None}] * len(row["frames"].pngs)
+    with pytest.raises(ValueError, match="prepared clip c0: frame 3 of camera 0 does not decode"):
+        row["frames"][3:4]
+
+
+def test_cli_prepare_with_default_workers_on_bad_clips(bad_pav, tmp_path):
+    """Issue 15's repro: `prepare data=physical_ai_av` with its default prepare_workers: 2 on a copy
+    with bad clips finished instead of hanging, keeping the good ones, in the folder jobs look in."""
+    from test_cli import cli
+
+    r = cli("prepare", "data=physical_ai_av", f"data.root={bad_pav}", f"paths.cache_dir={tmp_path}/cache",
+            f"hydra.run.dir={tmp_path}/run", timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    (folder,) = (tmp_path / "cache" / "prepared").iterdir()
+    assert folder.name.startswith("physical_ai_av-")
+    summary = summary_of(folder)
+    assert summary["kept"] == 3 and summary["skipped"] == {"too_short": 1, "missing_camera": 1, "corrupt_video": 1}
+    assert "clip corrupt: corrupt_video" in r.stderr + r.stdout
+
+
+def test_a_dataset_too_short_for_the_window_fails_naming_the_source_and_the_window(tmp_path):
+    root = tmp_path / "short"
+    writer.write_dataset([smooth_clip(f"s{i}", 5.0, seed=i) for i in range(2)], root)
+    with pytest.raises(ValueError, match=rf"kept no clip of 2 from .*{root}.*too_short.*model\.window.*needs 80 poses"):
+        prepare(PhysicalAIAVSource(root, CAMS), tmp_path / "prep", CFG, progress=False)

@@ -2,16 +2,23 @@
 multirun ends with a summary table of its jobs."""
 
 import json
+from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import OmegaConf, open_dict
+from pai_fixture import smooth_clip
+from test_cli import cli
 
-from flashdrive_train.cli import recipes
+from flashdrive_train.cli import JOBS, recipes
+from flashdrive_train.data import physical_ai_av_writer
+from flashdrive_train.data.prepare import PrepareSettings
+from flashdrive_train.data.sources import make_source
+from flashdrive_train.data.windows import WindowSpec
+from flashdrive_train.model.config import VLAConfig
 from flashdrive_train.paths import CONF_DIR, RECIPES_DIR
 from flashdrive_train.sweep import markdown, summarize
-
-from test_cli import cli
 
 
 def composed(job, *overrides):
@@ -44,6 +51,93 @@ def test_every_listed_recipe_composes():
             continue  # needs the optional sweeper plugin
         composed(job, override)
         assert summary, override
+
+
+def _missing_keys(cfg) -> list[str]:
+    """Dotted keys of every ``???`` value (outside hydra's own node)."""
+    found = []
+
+    def walk(node, prefix):
+        for key in node.keys() if OmegaConf.is_dict(node) else []:
+            path = f"{prefix}{key}"
+            if OmegaConf.is_missing(node, key):
+                found.append(path)
+            else:
+                child = node._get_node(key)
+                if OmegaConf.is_dict(child) and not child._is_interpolation():
+                    walk(child, path + ".")
+
+    walk(cfg, "")
+    return [k for k in found if not k.startswith("hydra.")]
+
+
+def resolved(job: str, *overrides: str, out: Path, fixtures: dict[str, str]) -> dict:
+    """The config a job resolves in ``start()``: composed as the CLI composes it, every ``required:``
+    key and ``???`` value set from ``fixtures``, hydra's runtime dirs set, then fully resolved."""
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        base = [f"hydra.searchpath=[file://{RECIPES_DIR}]", f"hydra.runtime.output_dir={out}", *overrides]
+        cfg = compose(job, overrides=base, return_hydra_config=True)
+        need = sorted(set(_missing_keys(cfg)) | set((cfg.get("required") or {}).keys()))
+        unknown = [k for k in need if k not in fixtures]
+        assert not unknown, f"{job} {overrides}: no fixture for {unknown}"
+        cfg = compose(job, overrides=[*base, *(f"{k}={fixtures[k]}" for k in need)], return_hydra_config=True)
+        HydraConfig.instance().set_config(cfg)
+        with open_dict(cfg):
+            del cfg["hydra"]
+        return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+
+
+@pytest.fixture(scope="module")
+def fixtures(tmp_path_factory) -> dict[str, str]:
+    """What real-run recipes require: a checkpoint folder (only its path is resolved here) and a
+    PhysicalAI-AV copy with the rig's 7 cameras."""
+    root = tmp_path_factory.mktemp("recipes")
+    (root / "ckpt").mkdir()
+    physical_ai_av_writer.write_dataset([smooth_clip("c0", 2.0)], root / "pav")
+    return {"base": str(root / "ckpt"), "data.root": str(root / "pav"), "paths.cache_dir": str(root / "cache")}
+
+
+def _cases():
+    with_data = [job for job in JOBS if "  - data:" in (CONF_DIR / f"{job}.yaml").read_text()]
+    out = [(job, "") for job in JOBS] + [(job, "data=physical_ai_av") for job in with_data]
+    out += [(job, override) for job, override, _ in recipes() if "optuna" not in override]  # optuna: optional plugin
+    return out
+
+
+@pytest.mark.parametrize("job,override", _cases())
+def test_every_job_and_recipe_resolves(job, override, fixtures, tmp_path):
+    """Composing is not enough: `streaming_ft experiment=streaming_ft/alpamayo1_5` composed and then
+    failed at resolution (data.prepared_dir interpolated data.num_clips, which PhysicalAI-AV lacks)."""
+    cfg = resolved(job, *filter(None, [override, f"paths.cache_dir={fixtures['paths.cache_dir']}"]), out=tmp_path,
+                   fixtures=fixtures)  # fmt: skip
+    assert cfg["job"] == job
+    if "data" in cfg:
+        assert cfg["data"]["prepared_root"] == f"{fixtures['paths.cache_dir']}/prepared"
+
+
+def _prepared_folder(cfg: dict) -> Path:
+    model_cfg = VLAConfig(**cfg["model"])
+    source = make_source(cfg["data"], model_cfg.window.cameras, WindowSpec.from_config(model_cfg.window))
+    data = cfg["data"]
+    return Path(data["prepared_dir"]) if data["prepared_dir"] else PrepareSettings.of(source, model_cfg).default_dir(
+        data["prepared_root"])  # fmt: skip
+
+
+@pytest.mark.parametrize("job,recipe", [
+    ("streaming_ft", "experiment=streaming_ft/alpamayo1_5"), ("drafter", "experiment=drafter/alpamayo1_5"),
+    ("streaming_ft", "experiment=streaming_ft/alpamayo_r1"), ("eval", "model=alpamayo1_5"),
+])  # fmt: skip
+def test_prepare_and_the_real_run_jobs_meet_in_one_folder(job, recipe, fixtures, tmp_path):
+    """`prepare` with the recipe's model and data, then the job: one folder, prepared once."""
+    model = "alpamayo_r1" if "r1" in recipe else "alpamayo1_5"
+    common = [f"data.root={fixtures['data.root']}", f"paths.cache_dir={fixtures['paths.cache_dir']}"]
+    prep = resolved("prepare", f"model={model}", "data=physical_ai_av", *common, out=tmp_path / "p", fixtures=fixtures)
+    other = ["data=physical_ai_av"] if job == "eval" else []
+    run = resolved(job, recipe, *other, *common, out=tmp_path / "j", fixtures=fixtures)
+    assert _prepared_folder(prep) == _prepared_folder(run)
+    assert _prepared_folder(prep).parent == Path(fixtures["paths.cache_dir"]) / "prepared"
+    tiny = resolved("prepare", "data=physical_ai_av", *common, out=tmp_path / "t", fixtures=fixtures)
+    assert _prepared_folder(tiny) != _prepared_folder(prep)  # another image size: another folder
 
 
 def test_real_run_recipe_refuses_to_start_without_base_and_data(tmp_path):

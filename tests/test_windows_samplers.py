@@ -55,6 +55,17 @@ def test_window_spec_from_config():
     )  # fmt: skip
 
 
+def test_windows_carry_each_views_camera_name_and_dataset_index():
+    row = _row()
+    row["cameras"] = np.array(load_preset("tiny").window.cameras, dtype=object)
+    w = cut_window(row, 20, SPEC)
+    assert w.cameras == ("camera_cross_left_120fov", "camera_front_wide_120fov", "camera_cross_right_120fov",
+                         "camera_front_tele_30fov")  # fmt: skip
+    assert w.camera_indices == (0, 1, 2, 6)  # NVIDIA's camera_indices, what Alpamayo 1.5 names in its prompt
+    with pytest.raises(ValueError, match="cam_a"):
+        cut_window(_row(), 20, SPEC).camera_indices
+
+
 def test_valid_t0_indices():
     assert valid_t0_indices(80, SPEC) == range(15, 16)  # 15 before, t0, 64 after
     assert len(valid_t0_indices(79, SPEC)) == 0

@@ -5,7 +5,12 @@ source: physical_ai_av
 root: ???
 clip_ids: null  # a list of clip UUIDs; null = every valid clip in clip_index.parquet
 max_clips: null
-prepared_dir: ${paths.output_dir}/prepared
+# Prepared once per distinct setting, shared by `prepare` and every job: null = the folder
+# <prepared_root>/<source>-<fingerprint of every setting that shapes the data> (source settings, clip
+# ids, cameras, image size, window shape). A folder set here must be new, empty or prepared for the
+# same settings; prepare refuses any other and deletes nothing it did not write.
+prepared_dir: null
+prepared_root: ${paths.cache_dir}/prepared
 part_size: 16
 prepare_workers: 2  # processes that load and encode clips
 strict: false

@@ -5,8 +5,13 @@ source: synthetic
 # held-out ones. At 192 stage 1's windows are under half an epoch and the held-out split has 19 clips.
 num_clips: 192
 seed: 0  # clip i is generated from seed + i
-world: {}  # SyntheticWorldConfig overrides, e.g. data.world.duration_s=10
-prepared_dir: ${paths.output_dir}/prepared
+world: {}  # SyntheticWorldConfig overrides, added with +: e.g. +data.world.duration_s=10
+# Prepared once per distinct setting, shared by `prepare` and every job: null = the folder
+# <prepared_root>/<source>-<fingerprint of every setting that shapes the data> (source settings, clip
+# ids, cameras, image size, window shape). A folder set here must be new, empty or prepared for the
+# same settings; prepare refuses any other and deletes nothing it did not write.
+prepared_dir: null
+prepared_root: ${paths.cache_dir}/prepared
 part_size: 16  # clips per resumable part
 prepare_workers: 2  # processes that load and encode clips
 strict: false  # true: a bad clip is an error naming it, instead of a counted skip

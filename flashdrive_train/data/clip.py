@@ -7,6 +7,7 @@ are cut later by the samplers. Timestamps are int64 microseconds, as in Physical
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -44,7 +45,24 @@ class ClipError(Exception):
     BAD_EGOMOTION = "bad_egomotion"
     OUT_OF_RANGE = "out_of_range"
     TOO_SHORT = "too_short"  # fewer poses than one window needs
+    WORKER_DIED = "worker_died"  # the process loading it died (a signal, a crash in a decoder)
 
     def __init__(self, clip_id: str, reason: str, detail: str = "") -> None:
         self.clip_id, self.reason, self.detail = clip_id, reason, detail
         super().__init__(f"clip {clip_id}: {reason}" + (f": {detail}" if detail else ""))
+
+    def __reduce__(self) -> tuple:
+        # Exception pickles as cls(*self.args), i.e. with the message alone; prepare's worker
+        # processes send ClipErrors back to the parent, which must rebuild them whole.
+        return type(self), (self.clip_id, self.reason, self.detail)
+
+
+class ClipSource(Protocol):
+    """Where clips come from; ``describe`` is what the prepared fingerprint hashes (with the clip ids),
+    so it must name every setting of the source that changes what ``load`` returns."""
+
+    def clip_ids(self) -> list[str]: ...
+
+    def load(self, clip_id: str) -> Clip: ...
+
+    def describe(self) -> dict[str, Any]: ...

@@ -96,7 +96,7 @@ class DrivingDataModule(L.LightningDataModule):
         if self.dataset is not None:
             return
         ds, self.summary = load_prepared(self.prepared_dir, cameras=self.model_cfg.window.cameras)
-        clips = PreparedClips(ds)
+        clips = PreparedClips(ds, self.summary)  # checks the content against summary.json
         self.dataset = RolloutDataset(clips, self.spec)
         self.train_idx, self.val_idx = held_out_split(clips.clip_ids, self.val_fraction, self.seed)
 

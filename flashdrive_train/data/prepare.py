@@ -8,16 +8,22 @@ or killed prepare keeps every finished part and a re-run resumes from there.
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import hashlib
 import io
 import json
-import shutil
+import multiprocessing as mp
+import re
+import signal
 import time
 from collections import Counter
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Protocol, Sequence
+from typing import Any
 
 import datasets
 import numpy as np
@@ -26,10 +32,13 @@ from PIL import Image
 
 from ..model.config import VLAConfig
 from ..model.image_processing import resized_size, resize_frames
-from .clip import Clip, ClipError
+from .clip import Clip, ClipError, ClipSource
+from .sources import make_source
 from .windows import WindowSpec, valid_t0_indices
 
-FORMAT_VERSION = 1  # bump when the row layout changes: invalidates every prepared fingerprint
+# bump when the row layout or what a folder records changes: invalidates every prepared fingerprint
+# (2: settings.json, the window spec in every fingerprint, a content checksum in summary.json)
+FORMAT_VERSION = 2
 
 
 def features(num_cameras: int) -> datasets.Features:
@@ -46,16 +55,6 @@ def features(num_cameras: int) -> datasets.Features:
             "coc": datasets.Sequence(datasets.Value("string")),
         }
     )
-
-
-class ClipSource(Protocol):
-    """Where clips come from; ``describe`` is what the fingerprint hashes."""
-
-    def clip_ids(self) -> list[str]: ...
-
-    def load(self, clip_id: str) -> Clip: ...
-
-    def describe(self) -> dict[str, Any]: ...
 
 
 def _png(frame: np.ndarray) -> bytes:
@@ -116,6 +115,8 @@ class PrepareSummary:
     bytes_on_disk: int = 0
     seconds: float = 0.0
     reused_parts: int = 0
+    config_fingerprint: str = ""  # of the settings that shaped the data (settings.json)
+    content_checksum: str = ""  # of the clips' poses, timestamps, cameras and CoC texts, checked on load
 
     def to_dict(self) -> dict[str, Any]:
         return self.__dict__.copy()
@@ -129,15 +130,97 @@ def _dir_bytes(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
+@dataclass(frozen=True)
+class PrepareSettings:
+    """Everything that shapes a prepared folder: the source (its own settings and the clip ids), the
+    cameras and image size frames are stored at, and the window shape (which clips are too short;
+    which frames the synthetic world renders). ``fingerprint`` names the folder and is checked on reuse."""
+
+    source: dict[str, Any]
+    clip_ids: tuple[str, ...]
+    cameras: tuple[str, ...]
+    size: tuple[int, int]
+    window: dict[str, int]
+
+    @classmethod
+    def of(cls, source: ClipSource, model_cfg: VLAConfig) -> PrepareSettings:
+        win = model_cfg.window
+        size = resized_size(win.image_height, win.image_width, model_cfg.image, model_cfg.vlm.vision)
+        spec = WindowSpec.from_config(win)
+        return cls(source.describe(), tuple(source.clip_ids()), tuple(win.cameras), tuple(size),
+                   dataclasses.asdict(spec))  # fmt: skip
+
+    @property
+    def spec(self) -> WindowSpec:
+        return WindowSpec(**self.window)
+
+    def to_dict(self) -> dict[str, Any]:
+        """What settings.json records: the clip ids by count and hash (the real dataset has 300k)."""
+        ids = {"count": len(self.clip_ids), "sha256": _hash(list(self.clip_ids))}
+        return {"format": FORMAT_VERSION, "source": self.source, "clip_ids": ids, "cameras": list(self.cameras),
+                "size": list(self.size), "window": self.window}  # fmt: skip
+
+    @property
+    def fingerprint(self) -> str:
+        return _hash(self.to_dict())
+
+    def default_dir(self, root: str | Path) -> Path:
+        """``root/<source>-<fingerprint>``: jobs and ``prepare`` with the same settings meet here."""
+        return Path(root) / f"{self.source.get('source', 'clips')}-{self.fingerprint}"
+
+
+# What prepare writes in its folder. It deletes nothing else: a user's file where prepare would write
+# (dataset/, parts/) stops it before it writes anything; other files beside those are left alone.
+_PART = re.compile(r"(\.tmp-)?part-\d{5}")
+_DATASET_FILES = re.compile(r"(data-\d{5}-of-\d{5}\.arrow|dataset_info\.json|state\.json|flashdrive_part\.json)")
+
+
+def _foreign(out: Path) -> list[Path]:
+    """Files and folders where prepare writes (and later replaces) that prepare did not write."""
+    if out.exists() and not out.is_dir():
+        return [out]
+    found = []
+    for name in ("dataset", ".tmp-dataset"):
+        if (out / name).exists():
+            found += _foreign_in_dataset(out / name)
+    if (out / "parts").exists():
+        if not (out / "parts").is_dir():
+            return [*found, out / "parts"]
+        for part in sorted((out / "parts").iterdir()):
+            found += _foreign_in_dataset(part) if _PART.fullmatch(part.name) else [part]
+    return found
+
+
+def _foreign_in_dataset(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        return [folder]
+    return [f for f in sorted(folder.iterdir()) if not (_DATASET_FILES.fullmatch(f.name) and f.is_file())]
+
+
+def _remove_ours(folder: Path) -> None:
+    """Delete a dataset folder prepare wrote, file by file: only names it writes, then the (now empty)
+    folder; anything else in it makes this fail instead of going with it."""
+    if not folder.exists():
+        return
+    for f in folder.iterdir():
+        if _DATASET_FILES.fullmatch(f.name) and f.is_file():
+            f.unlink()
+    try:
+        folder.rmdir()
+    except OSError as err:
+        raise FileExistsError(f"{folder} holds files prepare did not write ({sorted(p.name for p in folder.iterdir())}); "
+                              "it deletes only its own: move them away") from err  # fmt: skip
+
+
 def _atomic_save(ds: datasets.Dataset | None, dest: Path, extra: dict[str, Any]) -> None:
     """Save (a part with no kept clip saves only its manifest) to a temporary folder, then rename."""
     tmp = dest.with_name(f".tmp-{dest.name}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    _remove_ours(tmp)
     if ds is not None:
         ds.save_to_disk(str(tmp))
     tmp.mkdir(parents=True, exist_ok=True)
     (tmp / "flashdrive_part.json").write_text(json.dumps(extra, indent=2))
-    shutil.rmtree(dest, ignore_errors=True)
+    _remove_ours(dest)
     tmp.rename(dest)
 
 
@@ -150,31 +233,87 @@ def prepare(
     strict: bool = False,
     progress: bool = True,
     num_workers: int = 0,
+    settings: PrepareSettings | None = None,
 ) -> PrepareSummary:
-    """Prepare every clip of ``source`` into ``out_dir/dataset``; reuse what an identical run left."""
+    """Prepare every clip of ``source`` into ``out_dir/dataset``; reuse what an identical run left.
+
+    ``out_dir`` must be new, empty or a folder prepare wrote for the same settings (its
+    settings.json): anything else is refused before a file is written, and nothing prepare did not
+    write is ever deleted. ``settings``: ``PrepareSettings.of(source, model_cfg)`` when the caller has it.
+    """
     out = Path(out_dir)
-    cameras = list(model_cfg.window.cameras)
-    size = resized_size(model_cfg.window.image_height, model_cfg.window.image_width, model_cfg.image, model_cfg.vlm.vision)
-    spec = WindowSpec.from_config(model_cfg.window)
-    ids = source.clip_ids()
-    config_fp = _hash({"v": FORMAT_VERSION, "source": source.describe(), "cameras": cameras, "size": size, "ids": ids})
+    settings = settings or PrepareSettings.of(source, model_cfg)
+    config_fp = settings.fingerprint
     final = out / "dataset"
     summary_path = out / "summary.json"
+    _check_folder(out, config_fp)  # before anything is written
     out.mkdir(parents=True, exist_ok=True)
     # one prepare per folder at a time: two jobs started together (a sweep, sft + streaming_ft) wait
     # for the first, then reuse its result instead of racing on the same parts
     with open(out / ".prepare.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
+        _check_folder(out, config_fp)  # what the prepare we waited for left
         if final.is_dir() and summary_path.is_file():
             prev = json.loads(summary_path.read_text())
-            if prev.get("config_fingerprint") == config_fp:
-                return PrepareSummary(**{k: v for k, v in prev.items() if k != "config_fingerprint"})
-        return _prepare_locked(source, out, ids, cameras, size, spec, config_fp, part_size, strict, progress, num_workers)
+            if prev.get("config_fingerprint") == config_fp and _dataset_fingerprint(final) == prev.get("fingerprint"):
+                return PrepareSummary(**prev)
+        settings_path = out / "settings.json"
+        if not settings_path.is_file():
+            settings_path.write_text(json.dumps({**settings.to_dict(), "fingerprint": config_fp}, indent=2))
+        return _prepare_locked(source, out, settings, part_size, strict, progress, num_workers)
 
 
-def _prepare_locked(source, out, ids, cameras, size, spec, config_fp, part_size, strict, progress, num_workers):
+def prepare_configured(
+    data_cfg: Mapping[str, Any], model_cfg: VLAConfig, *, progress: bool = True
+) -> tuple[Path, PrepareSummary]:
+    """``cfg.data`` prepared for ``model_cfg``: what the ``prepare`` job and every training job run,
+    so that ``prepare`` and then a job with the same settings prepare once. The folder is
+    ``data.prepared_dir`` when set, else ``data.prepared_root/<source>-<fingerprint>``. Bad input
+    (no ``data.root``, a dataset without the model's cameras, an unknown clip id, a folder holding
+    other files) fails here, before anything is written."""
+    spec = WindowSpec.from_config(model_cfg.window)
+    source = make_source(data_cfg, model_cfg.window.cameras, spec)
+    settings = PrepareSettings.of(source, model_cfg)
+    if data_cfg.get("prepared_dir"):
+        out = Path(data_cfg["prepared_dir"])
+    elif data_cfg.get("prepared_root"):
+        out = settings.default_dir(data_cfg["prepared_root"])
+    else:
+        raise ValueError("data.prepared_dir and data.prepared_root are both unset: set one (conf/data/*.yaml sets "
+                         "prepared_root: ${paths.cache_dir}/prepared)")  # fmt: skip
+    summary = prepare(source, out, model_cfg, part_size=data_cfg.get("part_size", 16), strict=data_cfg.get("strict", False),
+                      progress=progress, num_workers=data_cfg.get("prepare_workers", 0), settings=settings)  # fmt: skip
+    return out, summary
+
+
+def _check_folder(out: Path, config_fp: str) -> None:
+    foreign = _foreign(out)
+    if foreign:
+        names = ", ".join(str(p) for p in foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise FileExistsError(f"prepare: {out} holds files prepare did not write ({names}); it deletes only what it "
+                              "wrote, so point data.prepared_dir at a new or empty folder")  # fmt: skip
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    settings_path = out / "settings.json"
+    recorded = json.loads(settings_path.read_text()).get("fingerprint") if settings_path.is_file() else None
+    if recorded is None and not any((out / n).exists() for n in ("dataset", "parts", "summary.json")):
+        return  # only a lock left by a prepare that stopped before writing
+    if recorded != config_fp:
+        raise FileExistsError(
+            f"prepare: {out} holds data prepared with other settings ({settings_path}: fingerprint {recorded}, these "
+            f"settings: {config_fp}); leave data.prepared_dir unset (each setting gets its own folder) or pick another"
+        )
+
+
+def _dataset_fingerprint(final: Path) -> str | None:
+    meta = final / "flashdrive_part.json"
+    return json.loads(meta.read_text()).get("fingerprint") if meta.is_file() else None
+
+
+def _prepare_locked(source, out, settings, part_size, strict, progress, num_workers) -> PrepareSummary:
     final = out / "dataset"
     summary_path = out / "summary.json"
+    ids, cameras, size, spec, config_fp = list(settings.clip_ids), settings.cameras, settings.size, settings.spec, settings.fingerprint
 
     datasets.disable_progress_bars()  # ours is the one bar over clips
     t_start = time.perf_counter()
@@ -201,6 +340,7 @@ def _prepare_locked(source, out, ids, cameras, size, spec, config_fp, part_size,
                     if strict:
                         raise ClipError(result.clip_id, result.reason, f"{result.detail} (data.strict=true)") from result
                     part_skipped[clip_id] = result.reason
+                    _report_skip(result, progress)
                 else:
                     rows.append(result)
                 advance(1)
@@ -211,12 +351,21 @@ def _prepare_locked(source, out, ids, cameras, size, spec, config_fp, part_size,
 
     parts = [p for p in part_paths if json.loads((p / "flashdrive_part.json").read_text())["kept"]]
     if not parts:
-        raise ValueError(f"prepare kept no clip of {len(ids)}; skipped: {dict(Counter(skipped.values()))}")
+        counts = dict(Counter(skipped.values()))
+        hint = (f"; a window of model.window (num_frames={spec.num_frames}, num_history_steps={spec.num_history_steps}, "
+                f"num_future_steps={spec.num_future_steps}) needs {spec.min_poses} poses "
+                f"({spec.min_poses * spec.step_us / 1e6:.1f} s) per clip" if ClipError.TOO_SHORT in counts else "")  # fmt: skip
+        raise ValueError(f"prepare kept no clip of {len(ids)} from {settings.source}; skipped: {counts}{hint}")
     merged = datasets.concatenate_datasets([datasets.load_from_disk(str(p)) for p in parts])
     kept_ids = list(merged["clip_id"])
     fingerprint = _hash({"config": config_fp, "kept": kept_ids})
+    checksum = content_checksum(_read_meta(merged))
     _atomic_save(merged, final, {"fingerprint": fingerprint})
-    shutil.rmtree(parts_dir, ignore_errors=True)  # everything now lives in the final dataset
+    del merged  # its arrow files are the parts', removed next
+    for p in part_paths:  # everything now lives in the final dataset
+        _remove_ours(p)
+    if not any(parts_dir.iterdir()):
+        parts_dir.rmdir()
     summary = PrepareSummary(
         fingerprint=fingerprint,
         kept=len(kept_ids),
@@ -225,29 +374,119 @@ def _prepare_locked(source, out, ids, cameras, size, spec, config_fp, part_size,
         bytes_on_disk=_dir_bytes(final),
         seconds=time.perf_counter() - t_start,
         reused_parts=reused,
+        config_fingerprint=config_fp,
+        content_checksum=checksum,
     )
-    summary_path.write_text(json.dumps({**summary.to_dict(), "config_fingerprint": config_fp}, indent=2))
+    tmp = summary_path.with_name(".tmp-summary.json")
+    tmp.write_text(json.dumps(summary.to_dict(), indent=2))
+    tmp.rename(summary_path)
     return summary
 
 
-def _load_row(args: tuple) -> Any:
-    source, clip_id, cameras, size, spec = args
+def _report_skip(err: ClipError, progress: bool) -> None:
+    if progress:
+        from rich.console import Console
+
+        Console(stderr=True).print(f"[yellow]skipped[/yellow] {err}", highlight=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading clips, in worker processes when asked. Workers come from a forkserver, never a fork of
+# this process: a fork inherits whatever threads hold (a video decoder that ran here left
+# swscale's slice threads behind, and the forked child waited on them forever). The source is
+# pickled once per worker (its initializer), not per clip; a worker's ClipError comes back as a
+# result, any other exception stops the prepare naming the clip, and a worker that dies never
+# hangs it (`_rows`).
+
+_SOURCE: ClipSource | None = None
+
+
+def _set_source(source: ClipSource) -> None:
+    global _SOURCE
+    _SOURCE = source
+
+
+def _load_row(source: ClipSource | None, clip_id: str, cameras, size, spec) -> dict[str, Any] | ClipError:
     try:
-        return clip_to_row(source.load(clip_id), cameras, size, spec)
+        return clip_to_row((source or _SOURCE).load(clip_id), cameras, size, spec)
     except ClipError as err:
         return err
+    except Exception as err:
+        err.add_note(f"prepare: while loading clip {clip_id}")
+        raise
 
 
-def _rows(source: ClipSource, ids: Sequence[str], cameras, size, spec, num_workers: int):
-    """(clip_id, row or ClipError) in order; loading and encoding in ``num_workers`` processes."""
-    jobs = [(source, clip_id, cameras, size, spec) for clip_id in ids]
+def _rows(
+    source: ClipSource, ids: Sequence[str], cameras, size, spec, num_workers: int
+) -> Iterator[tuple[str, dict[str, Any] | ClipError]]:
+    """(clip_id, row or ClipError) in order; loading and encoding in ``num_workers`` processes.
+
+    A worker that dies (killed by a signal, a segfault in a video decoder, the OOM killer) breaks the
+    pool; every clip not finished by then is retried alone in a fresh process, and one that kills
+    that process too is reported as a ``worker_died`` ClipError (skipped, or an error with strict)."""
     if num_workers <= 1:
-        yield from zip(ids, map(_load_row, jobs))
+        for clip_id in ids:
+            yield clip_id, _load_row(source, clip_id, cameras, size, spec)
         return
-    import multiprocessing as mp
+    ctx = _worker_context()
+    retry: list[str] = []
+    pool = ProcessPoolExecutor(num_workers, mp_context=ctx, initializer=_set_source, initargs=(source,))
+    try:
+        futures = [pool.submit(_load_row, None, clip_id, cameras, size, spec) for clip_id in ids]
+        for clip_id, future in zip(ids, futures, strict=True):
+            if not retry:
+                try:
+                    yield clip_id, future.result()
+                    continue
+                except BrokenProcessPool:
+                    pass
+            retry.append(clip_id)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    for clip_id in retry:
+        yield clip_id, _load_alone(ctx, source, clip_id, cameras, size, spec)
 
-    with mp.get_context("fork").Pool(num_workers) as pool:  # rendering is numpy: fork is safe and cheap
-        yield from zip(ids, pool.imap(_load_row, jobs))
+
+def _worker_context() -> mp.context.BaseContext:
+    ctx = mp.get_context("forkserver")
+    # the server imports these once; each worker forks from it with them loaded
+    ctx.set_forkserver_preload([__name__, "flashdrive_train.data.sources", "flashdrive_train.data.physical_ai_av"])
+    return ctx
+
+
+def _send_row(conn, *job) -> None:
+    try:
+        conn.send(("row", _load_row(*job)))
+    except BaseException as err:  # noqa: BLE001 - handed to the parent, which raises it
+        conn.send(("error", err))
+    finally:
+        conn.close()
+
+
+def _load_alone(ctx, source: ClipSource, clip_id: str, cameras, size, spec) -> dict[str, Any] | ClipError:
+    """One clip in its own process: its result, or a ClipError saying how the process died."""
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_send_row, args=(send, source, clip_id, cameras, size, spec), daemon=True)
+    proc.start()
+    send.close()
+    try:
+        kind, value = recv.recv()
+    except EOFError:  # the process ended without sending: it died
+        proc.join()
+        return ClipError(clip_id, ClipError.WORKER_DIED, f"the process loading it {_exit_text(proc.exitcode)}")
+    finally:
+        recv.close()
+    proc.join()
+    if kind == "error":
+        raise value
+    return value
+
+
+def _exit_text(code: int | None) -> str:
+    if code is not None and code < 0:
+        with_name = signal.Signals(-code).name if -code in signal.Signals._value2member_map_ else str(-code)
+        return f"was killed by signal {with_name}"
+    return f"exited with code {code}"
 
 
 class _progress:
@@ -272,14 +511,30 @@ class _progress:
         return False
 
 
-def load_prepared(path: str | Path, cameras: Iterable[str] | None = None) -> tuple[datasets.Dataset, dict[str, Any]]:
-    """Open ``path/dataset`` with its summary; checks the cameras a model needs are there."""
+def load_prepared(
+    path: str | Path, cameras: Iterable[str] | None = None, config_fingerprint: str | None = None
+) -> tuple[datasets.Dataset, dict[str, Any]]:
+    """Open ``path/dataset`` with its summary. Checks that the dataset is the one the summary records
+    (and, given ``config_fingerprint``, prepared for those settings) and has the cameras a model needs;
+    ``PreparedClips(ds, summary)`` then checks the content against the summary's checksum."""
     path = Path(path)
     final = path / "dataset"
-    if not final.is_dir() or not (path / "summary.json").is_file():
+    summary_path = path / "summary.json"
+    if not final.is_dir() or not summary_path.is_file():
         raise FileNotFoundError(f"no prepared dataset at {path} (expected {final} and summary.json); run prepare")
-    ds = datasets.load_from_disk(str(final))
-    summary = json.loads((path / "summary.json").read_text())
+    summary = json.loads(summary_path.read_text())
+    if config_fingerprint is not None and summary.get("config_fingerprint") != config_fingerprint:
+        raise ValueError(f"{summary_path}: config_fingerprint {summary.get('config_fingerprint')} is not the one "
+                         f"of these settings ({config_fingerprint}); prepare them into their own folder")  # fmt: skip
+    recorded = _dataset_fingerprint(final)
+    if recorded != summary.get("fingerprint"):
+        raise ValueError(f"{final / 'flashdrive_part.json'}: fingerprint {recorded} is not the {summary.get('fingerprint')} "
+                         f"of {summary_path}: the dataset was replaced or damaged; delete {path} and prepare again")  # fmt: skip
+    try:
+        ds = datasets.load_from_disk(str(final))
+    except Exception as err:
+        raise ValueError(f"{final}: the prepared dataset does not load ({type(err).__name__}: {err}); "
+                         f"delete {path} and prepare again") from err  # fmt: skip
     if cameras is not None and len(ds):
         have = list(ds[0]["cameras"])
         if have != list(cameras):
@@ -290,45 +545,73 @@ def load_prepared(path: str | Path, cameras: Iterable[str] | None = None) -> tup
 class ClipFrames:
     """A clip's stored PNGs, decoded only for the time steps sliced: ``frames[a:b]`` -> [b-a, n_cam, H, W, 3]."""
 
-    def __init__(self, pngs: Sequence[Any], num_cameras: int):
-        self.pngs, self.n_cam = pngs, num_cameras
+    def __init__(self, pngs: Sequence[Any], num_cameras: int, clip_id: str = ""):
+        self.pngs, self.n_cam, self.clip_id = pngs, num_cameras, clip_id
 
     def __len__(self) -> int:
         return len(self.pngs) // self.n_cam
 
     def __getitem__(self, index: slice) -> np.ndarray:
         steps = range(len(self))[index]
-        return np.stack(
-            [np.stack([decode_png(self._bytes(i * self.n_cam + c)) for c in range(self.n_cam)]) for i in steps]
-        )
+        return np.stack([np.stack([self._decode(i * self.n_cam + c) for c in range(self.n_cam)]) for i in steps])
 
-    def _bytes(self, k: int) -> bytes:
+    def _decode(self, k: int) -> np.ndarray:
         item = self.pngs[k]
-        return item["bytes"] if isinstance(item, dict) else item
+        try:
+            return decode_png(item["bytes"] if isinstance(item, dict) else item)
+        except Exception as err:  # PIL's errors name no clip
+            raise ValueError(f"prepared clip {self.clip_id}: frame {k // self.n_cam} of camera {k % self.n_cam} does not "
+                             f"decode ({type(err).__name__}: {err}); the prepared dataset is damaged") from err  # fmt: skip
+
+
+_META = ("clip_id", "cameras", "pose_timestamps", "xyz", "quat", "coc", "frame_timestamps")
+
+
+def _read_meta(ds: datasets.Dataset) -> list[dict[str, Any]]:
+    return [
+        {
+            "clip_id": r["clip_id"],
+            "cameras": list(r["cameras"]),
+            "pose_timestamps": np.asarray(r["pose_timestamps"], np.int64),
+            "frame_timestamps": np.asarray(r["frame_timestamps"], np.int64),
+            "xyz": np.asarray(r["xyz"], np.float64),
+            "quat": np.asarray(r["quat"], np.float64),
+            "coc": list(r["coc"]),
+        }
+        for r in ds.select_columns(list(_META))
+    ]
+
+
+def content_checksum(rows: Sequence[Mapping[str, Any]]) -> str:
+    """sha256 of every clip's id, cameras, timestamps, poses and CoC texts (not the frames: hashing
+    them would read the whole dataset on every start; a damaged frame fails its decode, by name)."""
+    h = hashlib.sha256()
+    for r in rows:
+        h.update(json.dumps([r["clip_id"], list(r["cameras"]), list(r["coc"])]).encode())
+        for key in ("pose_timestamps", "frame_timestamps", "xyz", "quat"):
+            a = np.ascontiguousarray(r[key])
+            h.update(f"{key}{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+    return h.hexdigest()[:16]
 
 
 class PreparedClips:
     """Random access to prepared clips for samplers and DataModules; never mutates the dataset.
 
-    Poses, timestamps and CoC texts of every clip are read once (they are small); frames stay in the
-    Arrow table and are decoded per window.
+    Poses, timestamps and CoC texts of every clip are read once (they are small) and, given the
+    folder's ``summary``, checked against its content checksum; frames stay in the Arrow table and are
+    decoded per window.
     """
 
-    def __init__(self, ds: datasets.Dataset):
+    def __init__(self, ds: datasets.Dataset, summary: Mapping[str, Any] | None = None):
         self.ds = ds
-        meta = ds.select_columns(["clip_id", "cameras", "pose_timestamps", "xyz", "quat", "coc", "frame_timestamps"])
-        self._rows = [
-            {
-                "clip_id": r["clip_id"],
-                "cameras": list(r["cameras"]),
-                "pose_timestamps": np.asarray(r["pose_timestamps"], np.int64),
-                "frame_timestamps": np.asarray(r["frame_timestamps"], np.int64),
-                "xyz": np.asarray(r["xyz"], np.float64),
-                "quat": np.asarray(r["quat"], np.float64),
-                "coc": list(r["coc"]),
-            }
-            for r in meta
-        ]
+        self._rows = _read_meta(ds)
+        if summary is not None:
+            want, got = summary.get("content_checksum"), content_checksum(self._rows)
+            if want != got:
+                raise ValueError(f"prepared dataset {_where(ds)}: content checksum {got} is not the {want} its "
+                                 "summary.json recorded (poses, timestamps or CoC texts changed since prepare); "
+                                 "delete the folder and prepare again")  # fmt: skip
         self._frames = ds.select_columns(["frames"])
 
     def __len__(self) -> int:
@@ -344,5 +627,10 @@ class PreparedClips:
 
     def row(self, i: int) -> dict[str, Any]:
         r = dict(self._rows[i])
-        r["frames"] = ClipFrames(self._frames[i]["frames"], len(r["cameras"]))
+        r["frames"] = ClipFrames(self._frames[i]["frames"], len(r["cameras"]), r["clip_id"])
         return r
+
+
+def _where(ds: datasets.Dataset) -> str:
+    files = [f.get("filename", "") for f in ds.cache_files]
+    return str(Path(files[0]).parent) if files and files[0] else "(in memory)"

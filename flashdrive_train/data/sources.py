@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
-from .clip import Clip
-from .prepare import ClipSource
+from .clip import Clip, ClipSource
 from .windows import WindowSpec
 
 
 class SyntheticSource:
     """``spec``: the window shape the clips are prepared for; only frames such windows read are rendered."""
 
-    def __init__(self, num_clips: int, seed: int, world: Mapping[str, Any] | None = None, spec: WindowSpec | None = None):
+    def __init__(
+        self, num_clips: int, seed: int, world: Mapping[str, Any] | None = None, spec: WindowSpec | None = None
+    ):
         from .synthetic import SyntheticWorldConfig
 
         self.world = SyntheticWorldConfig(**dict(world or {}))
@@ -32,19 +34,38 @@ class SyntheticSource:
     def describe(self) -> dict[str, Any]:
         from .synthetic import WORLD_VERSION
 
-        return {"source": "synthetic", "version": WORLD_VERSION, "world": dataclasses.asdict(self.world),
-                "seeds": list(self.seeds.values()), "rendered_for": self.spec and dataclasses.asdict(self.spec)}  # fmt: skip
+        return {
+            "source": "synthetic",
+            "version": WORLD_VERSION,
+            "world": dataclasses.asdict(self.world),  # every data.world setting, defaults included
+            "seeds": list(self.seeds.values()),
+            "rendered_for": self.spec and dataclasses.asdict(self.spec),
+        }
 
 
 class PhysicalAIAVSource:
-    def __init__(self, root: str | Path, cameras: Sequence[str], clip_ids: Sequence[str] | None = None,
-                 max_clips: int | None = None):
+    """Clips of a local PhysicalAI-AV copy; refuses, on construction, a copy without ``cameras`` or
+    an id in ``clip_ids`` that its clip_index does not hold."""
+
+    def __init__(
+        self, root: str | Path, cameras: Sequence[str], clip_ids: Sequence[str] | None = None,
+        max_clips: int | None = None,
+    ):  # fmt: skip
         from . import physical_ai_av as pai
 
         self.root = pai.resolve_root(root)
         self.cameras = list(cameras)
-        ids = list(clip_ids) if clip_ids else pai.list_clips(self.root)
+        listed = pai.list_clips(self.root, valid_only=False)
+        if clip_ids:
+            unknown = sorted(set(clip_ids) - set(listed) - set(pai.list_clip_uuids(self.root)))
+            if unknown:
+                raise ValueError(f"data.clip_ids: {unknown[:5]}{' …' if len(unknown) > 5 else ''} not in "
+                                 f"{self.root / 'clip_index.parquet'}")  # fmt: skip
+            ids = list(clip_ids)
+        else:
+            ids = pai.list_clips(self.root)
         self.ids = ids[:max_clips] if max_clips else ids
+        pai.check_cameras(self.root, self.cameras, self.ids)
 
     def clip_ids(self) -> list[str]:
         return self.ids
@@ -55,7 +76,11 @@ class PhysicalAIAVSource:
         return read_clip(self.root, clip_id, self.cameras)
 
     def describe(self) -> dict[str, Any]:
-        return {"source": "physical_ai_av", "root": str(self.root), "cameras": self.cameras}
+        from .physical_ai_av import GRID_US
+
+        # the clip ids (data.clip_ids / max_clips) are fingerprinted beside this, by PrepareSettings
+        return {"source": "physical_ai_av", "root": str(self.root.resolve()), "cameras": self.cameras,
+                "grid_us": GRID_US}  # fmt: skip
 
 
 def make_source(data_cfg: Mapping[str, Any], cameras: Sequence[str], spec: WindowSpec | None = None) -> ClipSource:
@@ -67,7 +92,8 @@ def make_source(data_cfg: Mapping[str, Any], cameras: Sequence[str], spec: Windo
         root = data_cfg.get("root")
         if not root or not Path(root).exists():
             raise FileNotFoundError(
-                f"data.root={root!r}: point it at a local PhysicalAI-AV copy, e.g. data.root=/datasets/PhysicalAI-AV"
+                f"data.root={root!r}: point it at a local PhysicalAI-AV copy, "
+                "e.g. data.root=/datasets/PhysicalAI-AV"
             )
         return PhysicalAIAVSource(root, cameras, data_cfg.get("clip_ids"), data_cfg.get("max_clips"))
     raise ValueError(f"data.source={kind!r}; expected 'synthetic' or 'physical_ai_av'")

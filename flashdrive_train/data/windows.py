@@ -20,6 +20,8 @@ import numpy as np
 
 from flashdrive_train.model.config import WindowConfig
 
+from .cameras import camera_indices
+
 
 @dataclass(frozen=True)
 class WindowSpec:
@@ -71,6 +73,12 @@ class Window:
     fut_xyz: np.ndarray  # float32 [num_future_steps, 3]
     fut_rot: np.ndarray  # float32 [num_future_steps, 3, 3]
     coc: str  # chain-of-causation text at t0, "" where none
+
+    @property
+    def camera_indices(self) -> tuple[int, ...]:
+        """Each view's PhysicalAI-AV camera index, as NVIDIA's loader gives ``camera_indices``: what
+        Alpamayo 1.5's prompt turns into the camera's display name. Unknown names are an error."""
+        return camera_indices(self.cameras)
 
 
 def valid_t0_indices(num_poses: int, spec: WindowSpec) -> range:

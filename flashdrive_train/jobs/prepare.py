@@ -1,4 +1,5 @@
-"""``prepare``: clips from ``data.source`` -> a Hugging Face dataset at ``data.prepared_dir``."""
+"""``prepare``: clips from ``data.source`` -> a Hugging Face dataset in the folder every job with the
+same data and model settings reads (``data.prepared_dir``, or one keyed by those settings)."""
 
 from __future__ import annotations
 
@@ -8,20 +9,15 @@ from omegaconf import DictConfig
 from rich.console import Console
 from rich.table import Table
 
-from ..data.prepare import prepare
-from ..data.sources import make_source
-from ..data.windows import WindowSpec
+from ..data.prepare import prepare_configured
 from .common import start, to_plain, vla_config
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
     start(cfg)
     model_cfg = vla_config(cfg)
-    data = to_plain(cfg.data)
-    source = make_source(data, model_cfg.window.cameras, WindowSpec.from_config(model_cfg.window))
-    summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"],
-                      num_workers=data.get("prepare_workers", 0))  # fmt: skip
-    table = Table(title=f"prepared {data['prepared_dir']}")
+    path, summary = prepare_configured(to_plain(cfg.data), model_cfg)
+    table = Table(title=f"prepared {path}")
     table.add_column("")
     table.add_column("", justify="right")
     table.add_row("clips kept", str(summary.kept))
@@ -33,4 +29,4 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         table.add_row("parts reused", str(summary.reused_parts))
     table.add_row("fingerprint", summary.fingerprint)
     Console().print(table)
-    return summary.to_dict()
+    return {**summary.to_dict(), "prepared_dir": str(path)}

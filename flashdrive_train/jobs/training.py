@@ -13,9 +13,7 @@ from lightning.pytorch.callbacks import LearningRateMonitor
 from omegaconf import DictConfig
 
 from ..data.datamodule import DrivingDataModule
-from ..data.prepare import prepare
-from ..data.sources import make_source
-from ..data.windows import WindowSpec
+from ..data.prepare import prepare_configured
 from ..model.config import VLAConfig
 from .common import to_plain
 
@@ -23,12 +21,9 @@ log = logging.getLogger(__name__)
 
 
 def ensure_prepared(cfg: DictConfig, model_cfg: VLAConfig) -> tuple[Path, dict[str, Any]]:
-    """Prepare ``cfg.data`` into ``data.prepared_dir`` unless an identical prepare already did."""
-    data = to_plain(cfg.data)
-    source = make_source(data, model_cfg.window.cameras, WindowSpec.from_config(model_cfg.window))
-    summary = prepare(source, data["prepared_dir"], model_cfg, part_size=data["part_size"], strict=data["strict"],
-                      num_workers=data.get("prepare_workers", 0))  # fmt: skip
-    return Path(data["prepared_dir"]), summary.to_dict()
+    """Prepare ``cfg.data`` into its folder unless an identical prepare already did (``prepare_configured``)."""
+    path, summary = prepare_configured(to_plain(cfg.data), model_cfg)
+    return path, summary.to_dict()
 
 
 def build_datamodule(
