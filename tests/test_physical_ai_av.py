@@ -252,7 +252,8 @@ def test_all_seven_cameras_written_of_which_four_are_read(dataset):
     ds = pai.open_dataset(root)
     assert set(CAMERAS) <= ds.features.CAMERA.ALL
     rear = ds.get_clip_feature(uid, "camera_rear_tele_30fov")  # the devkit reads the ones we do not use
-    np.testing.assert_array_equal(rear.timestamps, clips["synthetic-000"].frame_timestamps["camera_rear_tele_30fov"])
+    written = clips["synthetic-000"].frame_timestamps["camera_rear_tele_30fov"]
+    np.testing.assert_array_equal(rear.timestamps, written)
     rear.close()
     assert pai.read_clip(root, "synthetic-000", FOUR).cameras == FOUR
 
@@ -293,7 +294,8 @@ def test_unknown_clip_ids_are_refused(dataset):
     with pytest.raises(ValueError, match=r"data\.clip_ids: \['nope'\] not in .*clip_index\.parquet"):
         PhysicalAIAVSource(root, FOUR, clip_ids=["synthetic-000", "nope"])
     uid = writer.dataset_clip_uuid("synthetic-001")
-    assert PhysicalAIAVSource(root, FOUR, clip_ids=[uid, "synthetic-000"]).clip_ids() == [uid, "synthetic-000"]
+    mixed = [uid, "synthetic-000"]  # the dataset's UUID or our id
+    assert PhysicalAIAVSource(root, FOUR, clip_ids=mixed).clip_ids() == mixed
 
 
 def test_stand_in_cache_is_private(dataset):

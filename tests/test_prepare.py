@@ -17,8 +17,8 @@ from flashdrive_train.data import physical_ai_av_writer as writer
 from flashdrive_train.data.cameras import CAMERAS
 from flashdrive_train.data.clip import Clip, ClipError
 from flashdrive_train.data.prepare import (
-    PrepareSettings,
     PreparedClips,
+    PrepareSettings,
     load_prepared,
     prepare,
     prepare_configured,
@@ -211,7 +211,8 @@ def within(seconds: float, fn, *args):
 def test_clip_error_pickles_whole():
     err = ClipError("c7", ClipError.CORRUPT_VIDEO, "camera_front_wide_120fov: InvalidDataError")
     back = pickle.loads(pickle.dumps(err))
-    assert (back.clip_id, back.reason, back.detail, str(back)) == (err.clip_id, err.reason, err.detail, str(err))
+    fields = lambda e: (e.clip_id, e.reason, e.detail, str(e))  # noqa: E731
+    assert fields(back) == fields(err)
 
 
 class DyingSource(PhysicalAIAVSource):
@@ -251,16 +252,23 @@ def test_workers_skip_every_bad_clip_kind_and_a_dying_worker(bad_pav, tmp_path, 
     kind, s = within(120, _prepare_bad, bad_pav, tmp_path / "prep", workers)
     assert kind == "ok", s
     assert s["kept"] == 2
-    assert s["skipped_clips"] == {"short": "too_short", "no-camera": "missing_camera", "corrupt": "corrupt_video",
-                                  "dies": "worker_died"}  # fmt: skip
+    assert s["skipped_clips"] == {
+        "short": "too_short",
+        "no-camera": "missing_camera",
+        "corrupt": "corrupt_video",
+        "dies": "worker_died",
+    }
     clips = PreparedClips(*load_prepared(tmp_path / "prep", cameras=CAMS))
     assert clips.clip_ids == ["good-0", "good-1"]
 
 
 def test_strict_names_the_clip_whose_worker_died(bad_pav, tmp_path):
     src = DyingSource(bad_pav, CAMS, clip_ids=["good-0", "dies"])
-    kind, msg = within(120, lambda: prepare(src, tmp_path / "p", CFG, strict=True, progress=False, num_workers=2))
-    assert kind == "error" and "clip dies: worker_died: the process loading it was killed by signal SIGKILL" in msg
+    kind, msg = within(
+        120, lambda: prepare(src, tmp_path / "p", CFG, strict=True, progress=False, num_workers=2)
+    )
+    assert kind == "error"
+    assert "clip dies: worker_died: the process loading it was killed by signal SIGKILL" in msg
 
 
 def test_an_unexpected_error_in_a_worker_stops_naming_the_clip(tmp_path):
@@ -270,7 +278,7 @@ def test_an_unexpected_error_in_a_worker_stops_naming_the_clip(tmp_path):
     assert kind == "error" and "RuntimeError: killed" in msg and "while loading clip c1" in msg
 
 
-# ---------------------------------------------------------------- the folder: keyed, checked, never deleting others' files
+# ---------------------------------------------------------------- the folder: keyed, checked, deleting only its own
 
 
 def test_prepare_deletes_nothing_it_did_not_write(tmp_path):
@@ -325,20 +333,29 @@ def test_the_folder_key_names_every_setting_that_shapes_the_data(bad_pav):
 
 def test_prepare_then_a_job_prepares_once(tmp_path, monkeypatch):
     """The prepare job and every training job call prepare_configured: the second finds the folder."""
-    data = {"source": "synthetic", "num_clips": 2, "seed": 0, "world": {"duration_s": 10.0}, "prepared_dir": None,
-            "prepared_root": str(tmp_path / "prepared"), "prepare_workers": 0}  # fmt: skip
+    data = {
+        "source": "synthetic",
+        "num_clips": 2,
+        "seed": 0,
+        "world": {"duration_s": 10.0},
+        "prepared_dir": None,
+        "prepared_root": str(tmp_path / "prepared"),
+        "prepare_workers": 0,
+    }
     path, first = prepare_configured(data, CFG, progress=False)
     assert path.parent == tmp_path / "prepared" and first.kept == 2
     monkeypatch.setattr(SyntheticSource, "load", lambda self, clip_id: pytest.fail("prepared twice"))
     again, second = prepare_configured(data, CFG, progress=False)
     assert again == path and second.fingerprint == first.fingerprint
     json_settings = json.loads((path / "settings.json").read_text())
-    assert json_settings["source"]["world"]["duration_s"] == 10.0 and json_settings["fingerprint"] in path.name
+    assert json_settings["source"]["world"]["duration_s"] == 10.0
+    assert json_settings["fingerprint"] in path.name
 
 
 def test_load_checks_the_recorded_fingerprint_and_content(tmp_path):
     prepare(FakeSource({"c0": fake_clip("c0"), "c1": fake_clip("c1", seed=1)}), tmp_path, CFG, progress=False)
-    ds, summary = load_prepared(tmp_path, cameras=CAMS, config_fingerprint=summary_of(tmp_path)["config_fingerprint"])
+    want = summary_of(tmp_path)["config_fingerprint"]
+    ds, summary = load_prepared(tmp_path, cameras=CAMS, config_fingerprint=want)
     PreparedClips(ds, summary)  # intact
     with pytest.raises(ValueError, match="config_fingerprint"):
         load_prepared(tmp_path, config_fingerprint="0" * 16)
@@ -346,7 +363,8 @@ def test_load_checks_the_recorded_fingerprint_and_content(tmp_path):
     final = tmp_path / "dataset"
     shifted = ds.map(lambda r: {"xyz": (np.asarray(r["xyz"]) + 500.0).tolist()}, features=ds.features)
     shifted.save_to_disk(str(tmp_path / "shifted"))
-    (final / "data-00000-of-00001.arrow").write_bytes((tmp_path / "shifted" / "data-00000-of-00001.arrow").read_bytes())
+    arrow = "data-00000-of-00001.arrow"
+    (final / arrow).write_bytes((tmp_path / "shifted" / arrow).read_bytes())
     ds, summary = load_prepared(tmp_path, cameras=CAMS)
     with pytest.raises(ValueError, match="content checksum"):
         PreparedClips(ds, summary)
@@ -381,12 +399,14 @@ def test_cli_prepare_with_default_workers_on_bad_clips(bad_pav, tmp_path):
     (folder,) = (tmp_path / "cache" / "prepared").iterdir()
     assert folder.name.startswith("physical_ai_av-")
     summary = summary_of(folder)
-    assert summary["kept"] == 3 and summary["skipped"] == {"too_short": 1, "missing_camera": 1, "corrupt_video": 1}
+    assert summary["kept"] == 3
+    assert summary["skipped"] == {"too_short": 1, "missing_camera": 1, "corrupt_video": 1}
     assert "clip corrupt: corrupt_video" in r.stderr + r.stdout
 
 
 def test_a_dataset_too_short_for_the_window_fails_naming_the_source_and_the_window(tmp_path):
     root = tmp_path / "short"
     writer.write_dataset([smooth_clip(f"s{i}", 5.0, seed=i) for i in range(2)], root)
-    with pytest.raises(ValueError, match=rf"kept no clip of 2 from .*{root}.*too_short.*model\.window.*needs 80 poses"):
+    want = rf"kept no clip of 2 from .*{root}.*too_short.*model\.window.*needs 80 poses"
+    with pytest.raises(ValueError, match=want):
         prepare(PhysicalAIAVSource(root, CAMS), tmp_path / "prep", CFG, progress=False)

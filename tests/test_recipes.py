@@ -94,13 +94,18 @@ def fixtures(tmp_path_factory) -> dict[str, str]:
     root = tmp_path_factory.mktemp("recipes")
     (root / "ckpt").mkdir()
     physical_ai_av_writer.write_dataset([smooth_clip("c0", 2.0)], root / "pav")
-    return {"base": str(root / "ckpt"), "data.root": str(root / "pav"), "paths.cache_dir": str(root / "cache")}
+    return {
+        "base": str(root / "ckpt"),
+        "data.root": str(root / "pav"),
+        "paths.cache_dir": str(root / "cache"),
+    }
 
 
 def _cases():
     with_data = [job for job in JOBS if "  - data:" in (CONF_DIR / f"{job}.yaml").read_text()]
     out = [(job, "") for job in JOBS] + [(job, "data=physical_ai_av") for job in with_data]
-    out += [(job, override) for job, override, _ in recipes() if "optuna" not in override]  # optuna: optional plugin
+    # the optuna sweep needs the optional sweeper plugin
+    out += [(job, override) for job, override, _ in recipes() if "optuna" not in override]
     return out
 
 
@@ -108,8 +113,8 @@ def _cases():
 def test_every_job_and_recipe_resolves(job, override, fixtures, tmp_path):
     """Composing is not enough: `streaming_ft experiment=streaming_ft/alpamayo1_5` composed and then
     failed at resolution (data.prepared_dir interpolated data.num_clips, which PhysicalAI-AV lacks)."""
-    cfg = resolved(job, *filter(None, [override, f"paths.cache_dir={fixtures['paths.cache_dir']}"]), out=tmp_path,
-                   fixtures=fixtures)  # fmt: skip
+    overrides = [override, f"paths.cache_dir={fixtures['paths.cache_dir']}"]
+    cfg = resolved(job, *filter(None, overrides), out=tmp_path, fixtures=fixtures)
     assert cfg["job"] == job
     if "data" in cfg:
         assert cfg["data"]["prepared_root"] == f"{fixtures['paths.cache_dir']}/prepared"
@@ -119,8 +124,9 @@ def _prepared_folder(cfg: dict) -> Path:
     model_cfg = VLAConfig(**cfg["model"])
     source = make_source(cfg["data"], model_cfg.window.cameras, WindowSpec.from_config(model_cfg.window))
     data = cfg["data"]
-    return Path(data["prepared_dir"]) if data["prepared_dir"] else PrepareSettings.of(source, model_cfg).default_dir(
-        data["prepared_root"])  # fmt: skip
+    if data["prepared_dir"]:
+        return Path(data["prepared_dir"])
+    return PrepareSettings.of(source, model_cfg).default_dir(data["prepared_root"])
 
 
 @pytest.mark.parametrize("job,recipe", [
@@ -131,7 +137,9 @@ def test_prepare_and_the_real_run_jobs_meet_in_one_folder(job, recipe, fixtures,
     """`prepare` with the recipe's model and data, then the job: one folder, prepared once."""
     model = "alpamayo_r1" if "r1" in recipe else "alpamayo1_5"
     common = [f"data.root={fixtures['data.root']}", f"paths.cache_dir={fixtures['paths.cache_dir']}"]
-    prep = resolved("prepare", f"model={model}", "data=physical_ai_av", *common, out=tmp_path / "p", fixtures=fixtures)
+    prep = resolved(
+        "prepare", f"model={model}", "data=physical_ai_av", *common, out=tmp_path / "p", fixtures=fixtures
+    )
     other = ["data=physical_ai_av"] if job == "eval" else []
     run = resolved(job, recipe, *other, *common, out=tmp_path / "j", fixtures=fixtures)
     assert _prepared_folder(prep) == _prepared_folder(run)

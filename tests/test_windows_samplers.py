@@ -62,8 +62,9 @@ def test_windows_carry_each_views_camera_name_and_dataset_index():
     assert w.cameras == ("camera_cross_left_120fov", "camera_front_wide_120fov", "camera_cross_right_120fov",
                          "camera_front_tele_30fov")  # fmt: skip
     assert w.camera_indices == (0, 1, 2, 6)  # NVIDIA's camera_indices, what Alpamayo 1.5 names in its prompt
+    unknown = cut_window(_row(), 20, SPEC)
     with pytest.raises(ValueError, match="cam_a"):
-        cut_window(_row(), 20, SPEC).camera_indices
+        _ = unknown.camera_indices
 
 
 def test_valid_t0_indices():

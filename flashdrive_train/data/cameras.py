@@ -26,5 +26,7 @@ def camera_indices(names: Sequence[str]) -> tuple[int, ...]:
     """The dataset camera index of each name; an unknown name is an error listing the seven."""
     unknown = [n for n in names if n not in CAMERA_INDEX]
     if unknown:
-        raise ValueError(f"cameras {unknown} are not PhysicalAI-AV cameras; expected names from {list(CAMERAS)}")
+        raise ValueError(
+            f"cameras {unknown} are not PhysicalAI-AV cameras; expected names from {list(CAMERAS)}"
+        )
     return tuple(CAMERA_INDEX[n] for n in names)

@@ -21,7 +21,7 @@ class Clip:
     frame_timestamps: dict[str, np.ndarray]
     pose_timestamps: np.ndarray  # int64 [M] µs
     xyz: np.ndarray  # float64 [M, 3], metres, world frame (x forward at the start, y left, z up)
-    quat: np.ndarray  # float64 [M, 4], (qx, qy, qz, qw) world-from-ego rotation, as egomotion parquets store it
+    quat: np.ndarray  # float64 [M, 4], (qx, qy, qz, qw) world-from-ego, as egomotion parquets store it
     # chain-of-causation text per t0 (µs); empty when the source has none
     coc: dict[int, str] = field(default_factory=dict)
 

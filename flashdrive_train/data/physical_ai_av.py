@@ -113,7 +113,9 @@ def _stand_in_cache() -> Path:
         pid = os.getpid()
         if pid not in _STAND_IN:
             _STAND_IN[pid] = Path(tempfile.mkdtemp(prefix="flashdrive_train_pai_"))
-            atexit.register(shutil.rmtree, _STAND_IN[pid], True)  # holds only symlinks: rmtree never follows them
+            atexit.register(
+                shutil.rmtree, _STAND_IN[pid], True
+            )  # holds only symlinks: rmtree never follows them
         return _STAND_IN[pid]
 
 
@@ -148,16 +150,22 @@ def check_cameras(root: str | Path, cameras: Sequence[str], clip_ids: Sequence[s
     absent = [c for c in cameras if c not in ds.features.ALL]
     if absent:
         listed = sorted(getattr(getattr(ds.features, "CAMERA", None), "ALL", ()))
-        raise ValueError(f"{snapshot / 'features.csv'}: no feature {absent} (model.window.cameras needs {list(cameras)}; "
-                         f"the dataset has {listed})")  # fmt: skip
+        raise ValueError(
+            f"{snapshot / 'features.csv'}: no feature {absent} (model.window.cameras needs {list(cameras)}; "
+            f"the dataset has {listed})"
+        )
     present = ds.feature_presence
     if clip_ids is not None:
         uuids = [u for u in (_find_uuid(ds.clip_index, c) for c in clip_ids) if u is not None]
         present = present.loc[present.index.intersection(uuids)]
-    never = [c for c in cameras if c in present.columns and len(present) and not present[c].astype(bool).any()]
+    never = [
+        c for c in cameras if c in present.columns and len(present) and not present[c].astype(bool).any()
+    ]
     if never:
-        raise ValueError(f"{snapshot / 'metadata' / 'feature_presence.parquet'}: column(s) {never} false for every "
-                         f"selected clip (model.window.cameras needs {list(cameras)})")  # fmt: skip
+        raise ValueError(
+            f"{snapshot / 'metadata' / 'feature_presence.parquet'}: column(s) {never} false for every "
+            f"selected clip (model.window.cameras needs {list(cameras)})"
+        )
 
 
 def list_clips(root: str | Path, *, valid_only: bool = True) -> list[str]:

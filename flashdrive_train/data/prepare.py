@@ -31,7 +31,7 @@ import torch
 from PIL import Image
 
 from ..model.config import VLAConfig
-from ..model.image_processing import resized_size, resize_frames
+from ..model.image_processing import resize_frames, resized_size
 from .clip import Clip, ClipError, ClipSource
 from .sources import make_source
 from .windows import WindowSpec, valid_t0_indices
@@ -74,7 +74,9 @@ def _on_grid(frames: np.ndarray, frame_ts: np.ndarray, grid: np.ndarray) -> tupl
     return frames[idx], frame_ts[idx]
 
 
-def clip_to_row(clip: Clip, cameras: Sequence[str], size: tuple[int, int], spec: WindowSpec) -> dict[str, Any]:
+def clip_to_row(
+    clip: Clip, cameras: Sequence[str], size: tuple[int, int], spec: WindowSpec
+) -> dict[str, Any]:
     """Validate a clip and turn it into a dataset row; raises ClipError with a countable reason."""
     missing = [c for c in cameras if c not in clip.frames]
     if missing:
@@ -83,11 +85,15 @@ def clip_to_row(clip: Clip, cameras: Sequence[str], size: tuple[int, int], spec:
         raise ClipError(clip.clip_id, ClipError.NON_FINITE_POSES, "xyz or quaternion holds NaN/inf")
     grid = np.asarray(clip.pose_timestamps, np.int64)
     if len(valid_t0_indices(len(grid), spec)) == 0:
-        raise ClipError(clip.clip_id, ClipError.TOO_SHORT, f"{len(grid)} poses; one window needs {spec.min_poses}")
+        raise ClipError(
+            clip.clip_id, ClipError.TOO_SHORT, f"{len(grid)} poses; one window needs {spec.min_poses}"
+        )
     h, w = size
     per_cam, per_cam_ts = [], []
     for cam in cameras:
-        frames, ts = _on_grid(np.asarray(clip.frames[cam]), np.asarray(clip.frame_timestamps[cam], np.int64), grid)
+        frames, ts = _on_grid(
+            np.asarray(clip.frames[cam]), np.asarray(clip.frame_timestamps[cam], np.int64), grid
+        )
         if frames.shape[1:3] != (h, w):
             x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
             frames = resize_frames(x, h, w, quantize=True).to(torch.uint8).permute(0, 2, 3, 1).numpy()
@@ -147,8 +153,13 @@ class PrepareSettings:
         win = model_cfg.window
         size = resized_size(win.image_height, win.image_width, model_cfg.image, model_cfg.vlm.vision)
         spec = WindowSpec.from_config(win)
-        return cls(source.describe(), tuple(source.clip_ids()), tuple(win.cameras), tuple(size),
-                   dataclasses.asdict(spec))  # fmt: skip
+        return cls(
+            source.describe(),
+            tuple(source.clip_ids()),
+            tuple(win.cameras),
+            tuple(size),
+            dataclasses.asdict(spec),
+        )
 
     @property
     def spec(self) -> WindowSpec:
@@ -157,8 +168,14 @@ class PrepareSettings:
     def to_dict(self) -> dict[str, Any]:
         """What settings.json records: the clip ids by count and hash (the real dataset has 300k)."""
         ids = {"count": len(self.clip_ids), "sha256": _hash(list(self.clip_ids))}
-        return {"format": FORMAT_VERSION, "source": self.source, "clip_ids": ids, "cameras": list(self.cameras),
-                "size": list(self.size), "window": self.window}  # fmt: skip
+        return {
+            "format": FORMAT_VERSION,
+            "source": self.source,
+            "clip_ids": ids,
+            "cameras": list(self.cameras),
+            "size": list(self.size),
+            "window": self.window,
+        }
 
     @property
     def fingerprint(self) -> str:
@@ -172,7 +189,9 @@ class PrepareSettings:
 # What prepare writes in its folder. It deletes nothing else: a user's file where prepare would write
 # (dataset/, parts/) stops it before it writes anything; other files beside those are left alone.
 _PART = re.compile(r"(\.tmp-)?part-\d{5}")
-_DATASET_FILES = re.compile(r"(data-\d{5}-of-\d{5}\.arrow|dataset_info\.json|state\.json|flashdrive_part\.json)")
+_DATASET_FILES = re.compile(
+    r"(data-\d{5}-of-\d{5}\.arrow|dataset_info\.json|state\.json|flashdrive_part\.json)"
+)
 
 
 def _foreign(out: Path) -> list[Path]:
@@ -208,8 +227,10 @@ def _remove_ours(folder: Path) -> None:
     try:
         folder.rmdir()
     except OSError as err:
-        raise FileExistsError(f"{folder} holds files prepare did not write ({sorted(p.name for p in folder.iterdir())}); "
-                              "it deletes only its own: move them away") from err  # fmt: skip
+        raise FileExistsError(
+            f"{folder} holds files prepare did not write ({sorted(p.name for p in folder.iterdir())}); "
+            "it deletes only its own: move them away"
+        ) from err
 
 
 def _atomic_save(ds: datasets.Dataset | None, dest: Path, extra: dict[str, Any]) -> None:
@@ -255,7 +276,9 @@ def prepare(
         _check_folder(out, config_fp)  # what the prepare we waited for left
         if final.is_dir() and summary_path.is_file():
             prev = json.loads(summary_path.read_text())
-            if prev.get("config_fingerprint") == config_fp and _dataset_fingerprint(final) == prev.get("fingerprint"):
+            if prev.get("config_fingerprint") == config_fp and _dataset_fingerprint(final) == prev.get(
+                "fingerprint"
+            ):
                 return PrepareSummary(**prev)
         settings_path = out / "settings.json"
         if not settings_path.is_file():
@@ -279,19 +302,33 @@ def prepare_configured(
     elif data_cfg.get("prepared_root"):
         out = settings.default_dir(data_cfg["prepared_root"])
     else:
-        raise ValueError("data.prepared_dir and data.prepared_root are both unset: set one (conf/data/*.yaml sets "
-                         "prepared_root: ${paths.cache_dir}/prepared)")  # fmt: skip
-    summary = prepare(source, out, model_cfg, part_size=data_cfg.get("part_size", 16), strict=data_cfg.get("strict", False),
-                      progress=progress, num_workers=data_cfg.get("prepare_workers", 0), settings=settings)  # fmt: skip
+        raise ValueError(
+            "data.prepared_dir and data.prepared_root are both unset: set one (conf/data/*.yaml sets "
+            "prepared_root: ${paths.cache_dir}/prepared)"
+        )
+    summary = prepare(
+        source,
+        out,
+        model_cfg,
+        part_size=data_cfg.get("part_size", 16),
+        strict=data_cfg.get("strict", False),
+        progress=progress,
+        num_workers=data_cfg.get("prepare_workers", 0),
+        settings=settings,
+    )
     return out, summary
 
 
 def _check_folder(out: Path, config_fp: str) -> None:
     foreign = _foreign(out)
     if foreign:
-        names = ", ".join(str(p) for p in foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        raise FileExistsError(f"prepare: {out} holds files prepare did not write ({names}); it deletes only what it "
-                              "wrote, so point data.prepared_dir at a new or empty folder")  # fmt: skip
+        names = ", ".join(str(p) for p in foreign[:5]) + (
+            f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
+        )
+        raise FileExistsError(
+            f"prepare: {out} holds files prepare did not write ({names}); it deletes only what it "
+            "wrote, so point data.prepared_dir at a new or empty folder"
+        )
     if not out.is_dir() or not any(out.iterdir()):
         return
     settings_path = out / "settings.json"
@@ -300,8 +337,9 @@ def _check_folder(out: Path, config_fp: str) -> None:
         return  # only a lock left by a prepare that stopped before writing
     if recorded != config_fp:
         raise FileExistsError(
-            f"prepare: {out} holds data prepared with other settings ({settings_path}: fingerprint {recorded}, these "
-            f"settings: {config_fp}); leave data.prepared_dir unset (each setting gets its own folder) or pick another"
+            f"prepare: {out} holds data prepared with other settings ({settings_path}: fingerprint "
+            f"{recorded}, these settings: {config_fp}); leave data.prepared_dir unset (each setting gets "
+            "its own folder) or pick another"
         )
 
 
@@ -313,7 +351,13 @@ def _dataset_fingerprint(final: Path) -> str | None:
 def _prepare_locked(source, out, settings, part_size, strict, progress, num_workers) -> PrepareSummary:
     final = out / "dataset"
     summary_path = out / "summary.json"
-    ids, cameras, size, spec, config_fp = list(settings.clip_ids), settings.cameras, settings.size, settings.spec, settings.fingerprint
+    ids, cameras, size, spec, config_fp = (
+        list(settings.clip_ids),
+        settings.cameras,
+        settings.size,
+        settings.spec,
+        settings.fingerprint,
+    )
 
     datasets.disable_progress_bars()  # ours is the one bar over clips
     t_start = time.perf_counter()
@@ -338,7 +382,9 @@ def _prepare_locked(source, out, settings, part_size, strict, progress, num_work
             for clip_id, result in _rows(source, chunk, cameras, size, spec, num_workers):
                 if isinstance(result, ClipError):
                     if strict:
-                        raise ClipError(result.clip_id, result.reason, f"{result.detail} (data.strict=true)") from result
+                        raise ClipError(
+                            result.clip_id, result.reason, f"{result.detail} (data.strict=true)"
+                        ) from result
                     part_skipped[clip_id] = result.reason
                     _report_skip(result, progress)
                 else:
@@ -352,10 +398,17 @@ def _prepare_locked(source, out, settings, part_size, strict, progress, num_work
     parts = [p for p in part_paths if json.loads((p / "flashdrive_part.json").read_text())["kept"]]
     if not parts:
         counts = dict(Counter(skipped.values()))
-        hint = (f"; a window of model.window (num_frames={spec.num_frames}, num_history_steps={spec.num_history_steps}, "
-                f"num_future_steps={spec.num_future_steps}) needs {spec.min_poses} poses "
-                f"({spec.min_poses * spec.step_us / 1e6:.1f} s) per clip" if ClipError.TOO_SHORT in counts else "")  # fmt: skip
-        raise ValueError(f"prepare kept no clip of {len(ids)} from {settings.source}; skipped: {counts}{hint}")
+        hint = (
+            f"; a window of model.window (num_frames={spec.num_frames}, "
+            f"num_history_steps={spec.num_history_steps}, "
+            f"num_future_steps={spec.num_future_steps}) needs {spec.min_poses} poses "
+            f"({spec.min_poses * spec.step_us / 1e6:.1f} s) per clip"
+            if ClipError.TOO_SHORT in counts
+            else ""
+        )
+        raise ValueError(
+            f"prepare kept no clip of {len(ids)} from {settings.source}; skipped: {counts}{hint}"
+        )
     merged = datasets.concatenate_datasets([datasets.load_from_disk(str(p)) for p in parts])
     kept_ids = list(merged["clip_id"])
     fingerprint = _hash({"config": config_fp, "kept": kept_ids})
@@ -450,7 +503,9 @@ def _rows(
 def _worker_context() -> mp.context.BaseContext:
     ctx = mp.get_context("forkserver")
     # the server imports these once; each worker forks from it with them loaded
-    ctx.set_forkserver_preload([__name__, "flashdrive_train.data.sources", "flashdrive_train.data.physical_ai_av"])
+    ctx.set_forkserver_preload(
+        [__name__, "flashdrive_train.data.sources", "flashdrive_train.data.physical_ai_av"]
+    )
     return ctx
 
 
@@ -473,7 +528,9 @@ def _load_alone(ctx, source: ClipSource, clip_id: str, cameras, size, spec) -> d
         kind, value = recv.recv()
     except EOFError:  # the process ended without sending: it died
         proc.join()
-        return ClipError(clip_id, ClipError.WORKER_DIED, f"the process loading it {_exit_text(proc.exitcode)}")
+        return ClipError(
+            clip_id, ClipError.WORKER_DIED, f"the process loading it {_exit_text(proc.exitcode)}"
+        )
     finally:
         recv.close()
     proc.join()
@@ -500,7 +557,12 @@ class _progress:
             return lambda n: None
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-        self.bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+        self.bar = Progress(
+            "[progress.description]{task.description}",
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeRemainingColumn(),
+        )
         self.bar.__enter__()
         task = self.bar.add_task("prepare clips", total=self.total)
         return lambda n: self.bar.advance(task, n)
@@ -521,29 +583,40 @@ def load_prepared(
     final = path / "dataset"
     summary_path = path / "summary.json"
     if not final.is_dir() or not summary_path.is_file():
-        raise FileNotFoundError(f"no prepared dataset at {path} (expected {final} and summary.json); run prepare")
+        raise FileNotFoundError(
+            f"no prepared dataset at {path} (expected {final} and summary.json); run prepare"
+        )
     summary = json.loads(summary_path.read_text())
     if config_fingerprint is not None and summary.get("config_fingerprint") != config_fingerprint:
-        raise ValueError(f"{summary_path}: config_fingerprint {summary.get('config_fingerprint')} is not the one "
-                         f"of these settings ({config_fingerprint}); prepare them into their own folder")  # fmt: skip
+        raise ValueError(
+            f"{summary_path}: config_fingerprint {summary.get('config_fingerprint')} is not the one "
+            f"of these settings ({config_fingerprint}); prepare them into their own folder"
+        )
     recorded = _dataset_fingerprint(final)
     if recorded != summary.get("fingerprint"):
-        raise ValueError(f"{final / 'flashdrive_part.json'}: fingerprint {recorded} is not the {summary.get('fingerprint')} "
-                         f"of {summary_path}: the dataset was replaced or damaged; delete {path} and prepare again")  # fmt: skip
+        raise ValueError(
+            f"{final / 'flashdrive_part.json'}: fingerprint {recorded} is not the "
+            f"{summary.get('fingerprint')} "
+            f"of {summary_path}: the dataset was replaced or damaged; delete {path} and prepare again"
+        )
     try:
         ds = datasets.load_from_disk(str(final))
     except Exception as err:
-        raise ValueError(f"{final}: the prepared dataset does not load ({type(err).__name__}: {err}); "
-                         f"delete {path} and prepare again") from err  # fmt: skip
+        raise ValueError(
+            f"{final}: the prepared dataset does not load ({type(err).__name__}: {err}); "
+            f"delete {path} and prepare again"
+        ) from err
     if cameras is not None and len(ds):
         have = list(ds[0]["cameras"])
         if have != list(cameras):
-            raise ValueError(f"prepared dataset {final} has cameras {have}; the model expects {list(cameras)}")
+            raise ValueError(
+                f"prepared dataset {final} has cameras {have}; the model expects {list(cameras)}"
+            )
     return ds, summary
 
 
 class ClipFrames:
-    """A clip's stored PNGs, decoded only for the time steps sliced: ``frames[a:b]`` -> [b-a, n_cam, H, W, 3]."""
+    """A clip's stored PNGs, decoded only for the steps sliced: ``frames[a:b]`` -> [b-a, n_cam, H, W, 3]."""
 
     def __init__(self, pngs: Sequence[Any], num_cameras: int, clip_id: str = ""):
         self.pngs, self.n_cam, self.clip_id = pngs, num_cameras, clip_id
@@ -553,15 +626,19 @@ class ClipFrames:
 
     def __getitem__(self, index: slice) -> np.ndarray:
         steps = range(len(self))[index]
-        return np.stack([np.stack([self._decode(i * self.n_cam + c) for c in range(self.n_cam)]) for i in steps])
+        return np.stack(
+            [np.stack([self._decode(i * self.n_cam + c) for c in range(self.n_cam)]) for i in steps]
+        )
 
     def _decode(self, k: int) -> np.ndarray:
         item = self.pngs[k]
         try:
             return decode_png(item["bytes"] if isinstance(item, dict) else item)
         except Exception as err:  # PIL's errors name no clip
-            raise ValueError(f"prepared clip {self.clip_id}: frame {k // self.n_cam} of camera {k % self.n_cam} does not "
-                             f"decode ({type(err).__name__}: {err}); the prepared dataset is damaged") from err  # fmt: skip
+            raise ValueError(
+                f"prepared clip {self.clip_id}: frame {k // self.n_cam} of camera {k % self.n_cam} does not "
+                f"decode ({type(err).__name__}: {err}); the prepared dataset is damaged"
+            ) from err
 
 
 _META = ("clip_id", "cameras", "pose_timestamps", "xyz", "quat", "coc", "frame_timestamps")
@@ -609,9 +686,11 @@ class PreparedClips:
         if summary is not None:
             want, got = summary.get("content_checksum"), content_checksum(self._rows)
             if want != got:
-                raise ValueError(f"prepared dataset {_where(ds)}: content checksum {got} is not the {want} its "
-                                 "summary.json recorded (poses, timestamps or CoC texts changed since prepare); "
-                                 "delete the folder and prepare again")  # fmt: skip
+                raise ValueError(
+                    f"prepared dataset {_where(ds)}: content checksum {got} is not the {want} its "
+                    "summary.json recorded (poses, timestamps or CoC texts changed since prepare); "
+                    "delete the folder and prepare again"
+                )
         self._frames = ds.select_columns(["frames"])
 
     def __len__(self) -> int:

@@ -15,7 +15,11 @@ class SyntheticSource:
     """``spec``: the window shape the clips are prepared for; only frames such windows read are rendered."""
 
     def __init__(
-        self, num_clips: int, seed: int, world: Mapping[str, Any] | None = None, spec: WindowSpec | None = None
+        self,
+        num_clips: int,
+        seed: int,
+        world: Mapping[str, Any] | None = None,
+        spec: WindowSpec | None = None,
     ):
         from .synthetic import SyntheticWorldConfig
 
@@ -48,9 +52,12 @@ class PhysicalAIAVSource:
     an id in ``clip_ids`` that its clip_index does not hold."""
 
     def __init__(
-        self, root: str | Path, cameras: Sequence[str], clip_ids: Sequence[str] | None = None,
+        self,
+        root: str | Path,
+        cameras: Sequence[str],
+        clip_ids: Sequence[str] | None = None,
         max_clips: int | None = None,
-    ):  # fmt: skip
+    ):
         from . import physical_ai_av as pai
 
         self.root = pai.resolve_root(root)
@@ -59,8 +66,10 @@ class PhysicalAIAVSource:
         if clip_ids:
             unknown = sorted(set(clip_ids) - set(listed) - set(pai.list_clip_uuids(self.root)))
             if unknown:
-                raise ValueError(f"data.clip_ids: {unknown[:5]}{' …' if len(unknown) > 5 else ''} not in "
-                                 f"{self.root / 'clip_index.parquet'}")  # fmt: skip
+                raise ValueError(
+                    f"data.clip_ids: {unknown[:5]}{' …' if len(unknown) > 5 else ''} not in "
+                    f"{self.root / 'clip_index.parquet'}"
+                )
             ids = list(clip_ids)
         else:
             ids = pai.list_clips(self.root)
@@ -79,11 +88,17 @@ class PhysicalAIAVSource:
         from .physical_ai_av import GRID_US
 
         # the clip ids (data.clip_ids / max_clips) are fingerprinted beside this, by PrepareSettings
-        return {"source": "physical_ai_av", "root": str(self.root.resolve()), "cameras": self.cameras,
-                "grid_us": GRID_US}  # fmt: skip
+        return {
+            "source": "physical_ai_av",
+            "root": str(self.root.resolve()),
+            "cameras": self.cameras,
+            "grid_us": GRID_US,
+        }
 
 
-def make_source(data_cfg: Mapping[str, Any], cameras: Sequence[str], spec: WindowSpec | None = None) -> ClipSource:
+def make_source(
+    data_cfg: Mapping[str, Any], cameras: Sequence[str], spec: WindowSpec | None = None
+) -> ClipSource:
     """``spec``: the windows the clips are prepared for (the synthetic world renders only their frames)."""
     kind = data_cfg.get("source")
     if kind == "synthetic":

@@ -37,7 +37,7 @@ class WindowSpec:
             raise ValueError(f"window spec: every field must be >= 1, got {self}")
 
     @classmethod
-    def from_config(cls, window_cfg: WindowConfig, step_us: int = 100_000) -> "WindowSpec":
+    def from_config(cls, window_cfg: WindowConfig, step_us: int = 100_000) -> WindowSpec:
         # WindowConfig has no rate: the 10 Hz grid is the dataset's, shared by every preset.
         return cls(
             num_frames=window_cfg.num_frames,

@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 
 def ensure_prepared(cfg: DictConfig, model_cfg: VLAConfig) -> tuple[Path, dict[str, Any]]:
-    """Prepare ``cfg.data`` into its folder unless an identical prepare already did (``prepare_configured``)."""
+    """Prepare ``cfg.data`` unless an identical prepare already did (``data.prepare.prepare_configured``)."""
     path, summary = prepare_configured(to_plain(cfg.data), model_cfg)
     return path, summary.to_dict()
 
