@@ -1,5 +1,6 @@
-# prepare: clips from data=<source> -> a Hugging Face dataset at data.prepared_dir, one row per clip,
-# frames at the model's resolution stored once per clip.
+# prepare: clips from data=<source> -> a Hugging Face dataset, one row per clip, frames at the model's
+# resolution stored once per clip, in the folder every job with the same data and model settings
+# reads (conf/data/*.yaml: prepared_dir / prepared_root). Pass the job's model= to prepare for it.
 defaults:
   - paths: default
   - hydra: default

@@ -3,6 +3,9 @@
 # layers, block 8, tapped target layers [24, 30, 31, 32, 34] of 36, context 8, prefix-weighted CE with
 # gamma 3, AdamW (wd 0.01) at 3e-4 per GPU (2.4e-3 on their 8), 10% warm-up then cosine, clip 1.0,
 # batch 64 per GPU, 15 epochs. Block 16: experiment=drafter/alpamayo1_5_b16.
+# The job prepares the data on first use; to prepare ahead (the job then finds the same folder):
+#   python -m flashdrive_train prepare model=alpamayo1_5 data=physical_ai_av data.root=/data/PhysicalAI-AV
+# then:
 #   python -m flashdrive_train drafter experiment=drafter/alpamayo1_5 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
 defaults:
   - override /model: alpamayo1_5

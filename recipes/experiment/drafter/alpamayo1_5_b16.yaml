@@ -2,6 +2,9 @@
 # The authors' block-16 DFlash drafter for Alpamayo 1.5-10B (their `Alpamayo1_5-DFlash-B16`; otherwise
 # the settings of experiment=drafter/alpamayo1_5, reference note B): 2 draft layers, tapped target
 # layers [24, 30, 31, 32, 34], context 8, gamma 3, AdamW 3e-4 per GPU, batch 64 per GPU, 15 epochs.
+# The job prepares the data on first use; to prepare ahead (the job then finds the same folder):
+#   python -m flashdrive_train prepare model=alpamayo1_5 data=physical_ai_av data.root=/data/PhysicalAI-AV
+# then:
 #   python -m flashdrive_train drafter experiment=drafter/alpamayo1_5_b16 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
 defaults:
   - override /model: alpamayo1_5

@@ -3,6 +3,9 @@
 # note B; the R1 backbone has the same 36 layers): 2 draft layers, block 8, tapped target layers
 # [24, 30, 31, 32, 34], context 8, prefix-weighted CE with gamma 3, AdamW (wd 0.01) at 3e-4 per GPU
 # (2.4e-3 on their 8), 10% warm-up then cosine, clip 1.0, batch 64 per GPU, 15 epochs.
+# The job prepares the data on first use; to prepare ahead (the job then finds the same folder):
+#   python -m flashdrive_train prepare model=alpamayo_r1 data=physical_ai_av data.root=/data/PhysicalAI-AV
+# then:
 #   python -m flashdrive_train drafter experiment=drafter/alpamayo_r1 base=/ckpt/Alpamayo-R1-10B data.root=/data/PhysicalAI-AV
 defaults:
   - override /model: alpamayo_r1

@@ -1,6 +1,9 @@
 # @package _global_
 # The same fine-tune for Alpamayo-R1-10B: the authors' v1 config differs only in batch 16 (reference
 # note A); rollout L 5..17, AdamW lr 1e-5, cosine after 1000 warm-up steps, 5 epochs.
+# The job prepares the data on first use; to prepare ahead (the job then finds the same folder):
+#   python -m flashdrive_train prepare model=alpamayo_r1 data=physical_ai_av data.root=/data/PhysicalAI-AV
+# then:
 #   python -m flashdrive_train streaming_ft experiment=streaming_ft/alpamayo_r1 base=/ckpt/Alpamayo-R1-10B data.root=/data/PhysicalAI-AV
 defaults:
   - streaming_ft/paper
