@@ -410,3 +410,43 @@ def test_a_dataset_too_short_for_the_window_fails_naming_the_source_and_the_wind
     want = rf"kept no clip of 2 from .*{root}.*too_short.*model\.window.*needs 80 poses"
     with pytest.raises(ValueError, match=want):
         prepare(PhysicalAIAVSource(root, CAMS), tmp_path / "prep", CFG, progress=False)
+
+
+class TwoArgError(Exception):
+    """An exception pickle cannot rebuild (ClipError was one): the parent's unpickling fails."""
+
+    def __init__(self, what, why):
+        super().__init__(f"{what}: {why}")
+
+
+class RaisingSource(FakeSource):
+    def load(self, clip_id):
+        if clip_id == "c1":
+            raise TwoArgError(clip_id, "decoder state")
+        return super().load(clip_id)
+
+
+def test_a_worker_error_that_does_not_unpickle_stops_naming_the_clip(tmp_path):
+    clips = {f"c{i}": fake_clip(f"c{i}", seed=i) for i in range(3)}
+    kind, msg = within(60, lambda: prepare(RaisingSource(clips), tmp_path, CFG, progress=False, num_workers=2))
+    assert kind == "error" and "clip c1: its loader's result does not unpickle" in msg
+
+
+class FlakySource(PhysicalAIAVSource):
+    """A worker killed once (the OOM killer, say) while loading ``good-1``: the retry keeps it."""
+
+    marker: str = ""
+
+    def load(self, clip_id):
+        if clip_id == "good-1" and not os.path.exists(self.marker):
+            open(self.marker, "w").close()
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super().load(clip_id)
+
+
+def test_a_clip_whose_worker_died_once_is_retried_and_kept(bad_pav, tmp_path):
+    src = FlakySource(bad_pav, CAMS, clip_ids=["good-0", "good-1"])
+    src.marker = str(tmp_path / "died-once")
+    kind, s = within(120, lambda: prepare(src, tmp_path / "p", CFG, progress=False, num_workers=2).to_dict())
+    assert kind == "ok", s
+    assert os.path.exists(src.marker) and s["kept"] == 2 and s["skipped"] == {}

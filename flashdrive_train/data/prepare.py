@@ -8,19 +8,19 @@ or killed prepare keeps every finished part and a re-run resumes from there.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import fcntl
 import hashlib
 import io
 import json
 import multiprocessing as mp
+import multiprocessing.connection
 import re
 import signal
 import time
 from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -446,22 +446,18 @@ def _report_skip(err: ClipError, progress: bool) -> None:
 # ----------------------------------------------------------------------------------------------
 # Loading clips, in worker processes when asked. Workers come from a forkserver, never a fork of
 # this process: a fork inherits whatever threads hold (a video decoder that ran here left
-# swscale's slice threads behind, and the forked child waited on them forever). The source is
-# pickled once per worker (its initializer), not per clip; a worker's ClipError comes back as a
-# result, any other exception stops the prepare naming the clip, and a worker that dies never
-# hangs it (`_rows`).
+# swscale's slice threads behind, and the forked child waited on them forever). Each worker gets
+# the source once, then clip ids over its own pipe, one at a time, so the parent always knows which
+# clip a worker holds: a worker that dies (a signal, a segfault in a decoder, the OOM killer) is
+# seen on its sentinel and its clip is known. (concurrent.futures' pool cannot say which clip
+# broke it, and on Python 3.11 a result that does not unpickle left its shutdown joining forever.)
 
-_SOURCE: ClipSource | None = None
-
-
-def _set_source(source: ClipSource) -> None:
-    global _SOURCE
-    _SOURCE = source
+_ATTEMPTS = 2  # a clip whose worker dies is tried once more in a fresh worker, then skipped
 
 
-def _load_row(source: ClipSource | None, clip_id: str, cameras, size, spec) -> dict[str, Any] | ClipError:
+def _load_row(source: ClipSource, clip_id: str, cameras, size, spec) -> dict[str, Any] | ClipError:
     try:
-        return clip_to_row((source or _SOURCE).load(clip_id), cameras, size, spec)
+        return clip_to_row(source.load(clip_id), cameras, size, spec)
     except ClipError as err:
         return err
     except Exception as err:
@@ -469,35 +465,103 @@ def _load_row(source: ClipSource | None, clip_id: str, cameras, size, spec) -> d
         raise
 
 
+def _worker(conn, source: ClipSource, cameras, size, spec) -> None:
+    """A worker's loop: a clip id in, ("row", row or ClipError) or ("error", exception) out; None or
+    the parent's end closing stops it."""
+    while True:
+        try:
+            clip_id = conn.recv()
+        except EOFError:
+            return
+        if clip_id is None:
+            return
+        try:
+            reply = ("row", _load_row(source, clip_id, cameras, size, spec))
+        except Exception as err:
+            reply = ("error", err)
+        try:
+            conn.send(reply)
+        except Exception as err:  # it does not pickle: send what it said
+            what = f"clip {clip_id}: {type(reply[1]).__name__}: {reply[1]} (not picklable: {err!r})"
+            conn.send(("error", RuntimeError(what)))
+
+
 def _rows(
     source: ClipSource, ids: Sequence[str], cameras, size, spec, num_workers: int
 ) -> Iterator[tuple[str, dict[str, Any] | ClipError]]:
     """(clip_id, row or ClipError) in order; loading and encoding in ``num_workers`` processes.
 
-    A worker that dies (killed by a signal, a segfault in a video decoder, the OOM killer) breaks the
-    pool; every clip not finished by then is retried alone in a fresh process, and one that kills
-    that process too is reported as a ``worker_died`` ClipError (skipped, or an error with strict)."""
+    A clip whose worker dies is tried again in a fresh worker; if that one dies too, the clip is a
+    ``worker_died`` ClipError (skipped, or an error with strict). Any other exception in a worker
+    stops the prepare, naming the clip; so does a result that cannot be read back."""
     if num_workers <= 1:
         for clip_id in ids:
             yield clip_id, _load_row(source, clip_id, cameras, size, spec)
         return
     ctx = _worker_context()
-    retry: list[str] = []
-    pool = ProcessPoolExecutor(num_workers, mp_context=ctx, initializer=_set_source, initargs=(source,))
+    pending, results, attempts = list(ids), {}, dict.fromkeys(ids, 0)
+    idle: list[tuple[Any, Any]] = []
+    busy: dict[Any, tuple[Any, str]] = {}  # parent end of the pipe -> (process, the clip it holds)
+
+    def start():
+        mine, theirs = ctx.Pipe()
+        proc = ctx.Process(target=_worker, args=(theirs, source, cameras, size, spec), daemon=True)
+        proc.start()
+        theirs.close()
+        idle.append((mine, proc))
+
     try:
-        futures = [pool.submit(_load_row, None, clip_id, cameras, size, spec) for clip_id in ids]
-        for clip_id, future in zip(ids, futures, strict=True):
-            if not retry:
-                try:
-                    yield clip_id, future.result()
+        for _ in range(min(num_workers, len(ids))):
+            start()
+        done = 0
+        while done < len(ids):
+            while idle and pending:
+                conn, proc = idle.pop()
+                clip_id = pending.pop(0)
+                attempts[clip_id] += 1
+                conn.send(clip_id)
+                busy[conn] = (proc, clip_id)
+            ready = set(multiprocessing.connection.wait([*busy, *(p.sentinel for p, _ in busy.values())]))
+            for conn, (proc, clip_id) in list(busy.items()):
+                if conn not in ready and proc.sentinel not in ready:
                     continue
-                except BrokenProcessPool:
-                    pass
-            retry.append(clip_id)
+                del busy[conn]
+                try:
+                    kind, value = conn.recv()  # a worker that sent its result, then died, still counts
+                except EOFError:  # it died holding this clip
+                    conn.close()
+                    proc.join()
+                    if attempts[clip_id] < _ATTEMPTS:
+                        pending.insert(0, clip_id)
+                    else:
+                        how = f"the process loading it {_exit_text(proc.exitcode)}"
+                        results[clip_id] = ClipError(clip_id, ClipError.WORKER_DIED, how)
+                    start()
+                    continue
+                except Exception as err:
+                    what = f"prepare: clip {clip_id}: its loader's result does not unpickle: {err!r}"
+                    raise RuntimeError(what) from err
+                if kind == "error":
+                    raise value
+                results[clip_id] = value
+                idle.append((conn, proc))
+            while done < len(ids) and ids[done] in results:
+                yield ids[done], results.pop(ids[done])
+                done += 1
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-    for clip_id in retry:
-        yield clip_id, _load_alone(ctx, source, clip_id, cameras, size, spec)
+        _stop([*idle, *((c, p) for c, (p, _) in busy.items())])
+
+
+def _stop(workers: Sequence[tuple[Any, Any]]) -> None:
+    for conn, _ in workers:
+        with contextlib.suppress(OSError):
+            conn.send(None)
+        conn.close()
+    for _, proc in workers:
+        proc.join(timeout=10)
+        if proc.is_alive():  # still loading (the prepare stopped early): it is only ever ours to end
+            proc.kill()
+            proc.join()
 
 
 def _worker_context() -> mp.context.BaseContext:
@@ -507,36 +571,6 @@ def _worker_context() -> mp.context.BaseContext:
         [__name__, "flashdrive_train.data.sources", "flashdrive_train.data.physical_ai_av"]
     )
     return ctx
-
-
-def _send_row(conn, *job) -> None:
-    try:
-        conn.send(("row", _load_row(*job)))
-    except BaseException as err:  # noqa: BLE001 - handed to the parent, which raises it
-        conn.send(("error", err))
-    finally:
-        conn.close()
-
-
-def _load_alone(ctx, source: ClipSource, clip_id: str, cameras, size, spec) -> dict[str, Any] | ClipError:
-    """One clip in its own process: its result, or a ClipError saying how the process died."""
-    recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_send_row, args=(send, source, clip_id, cameras, size, spec), daemon=True)
-    proc.start()
-    send.close()
-    try:
-        kind, value = recv.recv()
-    except EOFError:  # the process ended without sending: it died
-        proc.join()
-        return ClipError(
-            clip_id, ClipError.WORKER_DIED, f"the process loading it {_exit_text(proc.exitcode)}"
-        )
-    finally:
-        recv.close()
-    proc.join()
-    if kind == "error":
-        raise value
-    return value
 
 
 def _exit_text(code: int | None) -> str:
