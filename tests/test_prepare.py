@@ -16,6 +16,7 @@ from pai_fixture import smooth_clip, truncate_video
 from flashdrive_train.data import physical_ai_av_writer as writer
 from flashdrive_train.data.cameras import CAMERAS
 from flashdrive_train.data.clip import Clip, ClipError
+from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.data.prepare import (
     PreparedClips,
     PrepareSettings,
@@ -278,7 +279,7 @@ def test_an_unexpected_error_in_a_worker_stops_naming_the_clip(tmp_path):
     assert kind == "error" and "RuntimeError: killed" in msg and "while loading clip c1" in msg
 
 
-# ---------------------------------------------------------------- the folder: keyed, checked, deleting only its own
+# ---------------------------------------------------------------- the folder: keyed, checked, only its own deleted
 
 
 def test_prepare_deletes_nothing_it_did_not_write(tmp_path):
@@ -368,6 +369,8 @@ def test_load_checks_the_recorded_fingerprint_and_content(tmp_path):
     ds, summary = load_prepared(tmp_path, cameras=CAMS)
     with pytest.raises(ValueError, match="content checksum"):
         PreparedClips(ds, summary)
+    with pytest.raises(ValueError, match="content checksum"):  # what every job's DataModule does
+        DrivingDataModule(tmp_path, CFG, None, batch_size=1).setup()
     # a dataset replaced under its summary
     meta = json.loads((final / "flashdrive_part.json").read_text())
     (final / "flashdrive_part.json").write_text(json.dumps({**meta, "fingerprint": "f" * 16}))
@@ -428,7 +431,8 @@ class RaisingSource(FakeSource):
 
 def test_a_worker_error_that_does_not_unpickle_stops_naming_the_clip(tmp_path):
     clips = {f"c{i}": fake_clip(f"c{i}", seed=i) for i in range(3)}
-    kind, msg = within(60, lambda: prepare(RaisingSource(clips), tmp_path, CFG, progress=False, num_workers=2))
+    src = RaisingSource(clips)
+    kind, msg = within(60, lambda: prepare(src, tmp_path, CFG, progress=False, num_workers=2))
     assert kind == "error" and "clip c1: its loader's result does not unpickle" in msg
 
 
