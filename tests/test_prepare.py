@@ -279,7 +279,7 @@ def test_an_unexpected_error_in_a_worker_stops_naming_the_clip(tmp_path):
     assert kind == "error" and "RuntimeError: killed" in msg and "while loading clip c1" in msg
 
 
-# ---------------------------------------------------------------- the folder: keyed, checked, never others' files
+# ------------------------------------------------------ the folder: keyed, checked, never others' files
 
 
 def test_prepare_deletes_nothing_it_did_not_write(tmp_path):
