@@ -25,7 +25,6 @@ backbone: null  # a release base's backbone folder; null = its vlm_name_or_path 
 base_sft_overrides: []  # sft overrides used to build the tiny base (cached per distinct list)
 
 data:
-  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
   batch_size: 8
 
 trainer:

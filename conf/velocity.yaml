@@ -15,9 +15,6 @@ base: null  # checkpoint dir; null = the tiny base (built by sft the first time)
 backbone: null  # a release base's backbone folder; null = its vlm_name_or_path as a folder or in the HF cache
 base_sft_overrides: []
 
-data:
-  prepared_dir: ${paths.cache_dir}/prepared/${data.source}-n${data.num_clips}-s${data.seed}
-
 velocity:
   num_steps: 8  # the paper's adaptive grid
   tolerances: [0.02, 0.05, 0.1]  # mean ||v_j - v_anchor|| / ||v_anchor|| a reused step may cost

@@ -7,6 +7,7 @@ are cut later by the samplers. Timestamps are int64 microseconds, as in Physical
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -20,7 +21,7 @@ class Clip:
     frame_timestamps: dict[str, np.ndarray]
     pose_timestamps: np.ndarray  # int64 [M] µs
     xyz: np.ndarray  # float64 [M, 3], metres, world frame (x forward at the start, y left, z up)
-    quat: np.ndarray  # float64 [M, 4], (qx, qy, qz, qw) world-from-ego rotation, as egomotion parquets store it
+    quat: np.ndarray  # float64 [M, 4], (qx, qy, qz, qw) world-from-ego, as egomotion parquets store it
     # chain-of-causation text per t0 (µs); empty when the source has none
     coc: dict[int, str] = field(default_factory=dict)
 
@@ -44,7 +45,24 @@ class ClipError(Exception):
     BAD_EGOMOTION = "bad_egomotion"
     OUT_OF_RANGE = "out_of_range"
     TOO_SHORT = "too_short"  # fewer poses than one window needs
+    WORKER_DIED = "worker_died"  # the process loading it died (a signal, a crash in a decoder)
 
     def __init__(self, clip_id: str, reason: str, detail: str = "") -> None:
         self.clip_id, self.reason, self.detail = clip_id, reason, detail
         super().__init__(f"clip {clip_id}: {reason}" + (f": {detail}" if detail else ""))
+
+    def __reduce__(self) -> tuple:
+        # Exception pickles as cls(*self.args), i.e. with the message alone; prepare's worker
+        # processes send ClipErrors back to the parent, which must rebuild them whole.
+        return type(self), (self.clip_id, self.reason, self.detail)
+
+
+class ClipSource(Protocol):
+    """Where clips come from; ``describe`` is what the prepared fingerprint hashes (with the clip ids),
+    so it must name every setting of the source that changes what ``load`` returns."""
+
+    def clip_ids(self) -> list[str]: ...
+
+    def load(self, clip_id: str) -> Clip: ...
+
+    def describe(self) -> dict[str, Any]: ...

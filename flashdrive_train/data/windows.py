@@ -20,6 +20,8 @@ import numpy as np
 
 from flashdrive_train.model.config import WindowConfig
 
+from ..model.cameras import camera_indices
+
 
 @dataclass(frozen=True)
 class WindowSpec:
@@ -35,7 +37,7 @@ class WindowSpec:
             raise ValueError(f"window spec: every field must be >= 1, got {self}")
 
     @classmethod
-    def from_config(cls, window_cfg: WindowConfig, step_us: int = 100_000) -> "WindowSpec":
+    def from_config(cls, window_cfg: WindowConfig, step_us: int = 100_000) -> WindowSpec:
         # WindowConfig has no rate: the 10 Hz grid is the dataset's, shared by every preset.
         return cls(
             num_frames=window_cfg.num_frames,
@@ -74,6 +76,12 @@ class Window:
     # Alpamayo 1.5's navigation instruction at t0 (its prompt's <|route_start|>...<|route_end|>), "" where
     # the source has none (neither PhysicalAI-AV nor the synthetic world provides one today)
     nav_text: str = ""
+
+    @property
+    def camera_indices(self) -> tuple[int, ...]:
+        """Each view's PhysicalAI-AV camera index, as NVIDIA's loader gives ``camera_indices``: what
+        Alpamayo 1.5's prompt turns into the camera's display name. Unknown names are an error."""
+        return camera_indices(self.cameras)
 
 
 def valid_t0_indices(num_poses: int, spec: WindowSpec) -> range:

@@ -20,9 +20,9 @@ from pathlib import Path
 
 from tokenizers import AddedToken, Regex, Tokenizer, models, pre_tokenizers
 
+from .cameras import CAMERA_DISPLAY_NAMES
 from .config import VLAConfig
 from .tokens import (
-    CAMERA_DISPLAY_NAMES,
     INSTRUCTION,
     QWEN_SPECIALS,
     SYSTEM_PROMPT,

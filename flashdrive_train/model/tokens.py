@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 from tokenizers import Tokenizer
 
+from .cameras import camera_label
 from .config import TokenConfig, VLAConfig
 
 # NVIDIA's SPECIAL_TOKENS_KEYS (alpamayo_r1 models/base_model.py), in order
@@ -54,18 +55,6 @@ INSTRUCTION = (
     "output the chain-of-thought reasoning of the driving process, then output the future trajectory."
 )
 
-# Alpamayo 1.5 (alpamayo1_5 helper.py CAMERA_DISPLAY_NAMES) labels each camera by the dataset's camera
-# index (load_physical_aiavdataset.py camera_name_to_index); an unknown index reads "Camera {i}".
-CAMERA_INDEX: dict[str, int] = {
-    "camera_cross_left_120fov": 0, "camera_front_wide_120fov": 1, "camera_cross_right_120fov": 2,
-    "camera_rear_left_70fov": 3, "camera_rear_tele_30fov": 4, "camera_rear_right_70fov": 5,
-    "camera_front_tele_30fov": 6,
-}  # fmt: skip
-CAMERA_DISPLAY_NAMES: dict[int, str] = {
-    0: "Front left camera", 1: "Front camera", 2: "Front right camera", 3: "Rear left camera",
-    4: "Rear camera", 5: "Rear right camera", 6: "Front telephoto camera",
-}  # fmt: skip
-
 # The prompt's token layout and the tiny tokenizer's vocabulary, versioned: a cached build trained on
 # another version's prompts is rebuilt, not reused (jobs/base.py _recipe_tag). 2: Qwen's ChatML newlines,
 # 1.5's labels and route span, the tiny backbone's newline token and label words.
@@ -83,18 +72,6 @@ def special_token_names(model_type: str) -> list[str]:
     """Alpamayo's ``<|key|>`` token strings in NVIDIA's order, as ``model_type``'s release names them."""
     renames = ALPAMAYO1_5_RENAMES if model_type == "alpamayo1_5" else {}
     return [special(renames.get(k, k)) for k in SPECIAL_KEYS]
-
-
-def camera_label(camera: str) -> str:
-    """``"Front left camera: "``: the text before a camera's first frame in Alpamayo 1.5's prompt.
-
-    NVIDIA's loader falls back to index 0 for a name it does not know, which would label the camera
-    "Front left camera" silently; here an unknown name is an error."""
-    idx = CAMERA_INDEX.get(camera.lower())
-    if idx is None:
-        known = sorted(CAMERA_INDEX)
-        raise ValueError(f"camera {camera!r} has no PhysicalAI-AV camera index; known: {known}")
-    return f"{CAMERA_DISPLAY_NAMES[idx]}: "
 
 
 def frame_label(k: int) -> str:
