@@ -23,13 +23,31 @@ class Job:
 
 # Only jobs that work are listed; each has a primary config conf/<name>.yaml.
 JOBS: dict[str, Job] = {
-    "prepare": Job("flashdrive_train.jobs.prepare", "clips (synthetic world or PhysicalAI-AV) -> a prepared HF dataset"),
-    "sft": Job("flashdrive_train.jobs.sft", "train the tiny stand-in Alpamayo: VLM CE, then expert flow matching"),
-    "streaming_ft": Job("flashdrive_train.jobs.streaming_ft", "fine-tune the action expert on the streaming KV cache (rollouts)"),
-    "drafter": Job("flashdrive_train.jobs.drafter", "train a DFlash drafter on the frozen target's hidden states (block=8|16)"),
-    "eval": Job("flashdrive_train.jobs.eval", "the paper's Table 1: per-stage latency and minADE per engine configuration"),
-    "velocity": Job("flashdrive_train.jobs.velocity", "velocity similarity across flow-matching steps -> PNG and a proposed reuse schedule"),
-    "describe": Job("flashdrive_train.jobs.describe", "build a model preset and print its modules and parameter counts"),
+    "prepare": Job(
+        "flashdrive_train.jobs.prepare", "clips (synthetic world or PhysicalAI-AV) -> a prepared HF dataset"
+    ),
+    "sft": Job(
+        "flashdrive_train.jobs.sft", "train the tiny stand-in Alpamayo: VLM CE, then expert flow matching"
+    ),
+    "streaming_ft": Job(
+        "flashdrive_train.jobs.streaming_ft",
+        "fine-tune the action expert on the streaming KV cache (rollouts)",
+    ),
+    "drafter": Job(
+        "flashdrive_train.jobs.drafter",
+        "train a DFlash drafter on the frozen target's hidden states (block=8|16)",
+    ),
+    "eval": Job(
+        "flashdrive_train.jobs.eval",
+        "the paper's Table 1: per-stage latency and minADE per engine configuration",
+    ),
+    "velocity": Job(
+        "flashdrive_train.jobs.velocity",
+        "velocity similarity across flow-matching steps -> PNG and a proposed reuse schedule",
+    ),
+    "describe": Job(
+        "flashdrive_train.jobs.describe", "build a model preset and print its modules and parameter counts"
+    ),
 }
 
 
@@ -43,8 +61,10 @@ def recipe_summary(path) -> str:
 
 def recipes() -> list[tuple[str, str, str]]:
     """(job, override, summary) for every recipe: experiment=<job>/<name> and sweep=<name>."""
-    out = [(p.parent.name, f"experiment={p.parent.name}/{p.stem}", recipe_summary(p))
-           for p in sorted((RECIPES_DIR / "experiment").glob("*/*.yaml"))]  # fmt: skip
+    out = [
+        (p.parent.name, f"experiment={p.parent.name}/{p.stem}", recipe_summary(p))
+        for p in sorted((RECIPES_DIR / "experiment").glob("*/*.yaml"))
+    ]
     for p in sorted((RECIPES_DIR / "sweep").glob("*.yaml")):  # named <job>_<what>
         job = max((j for j in JOBS if p.stem.startswith(j + "_")), key=len, default="?")
         out.append((job, f"sweep={p.stem}", recipe_summary(p)))
@@ -118,7 +138,11 @@ def check_overrides(job: str, overrides: list[str]) -> None:
         valid = sorted(str(k) for k in node.keys())
         where = f"'{parent}'" if parent else "the top level"
         close = difflib.get_close_matches(leaf, valid, n=3)
-        hint = f" Did you mean {', '.join(repr(f'{parent}.{c}' if parent else c) for c in close)}?" if close else ""
+        hint = (
+            f" Did you mean {', '.join(repr(f'{parent}.{c}' if parent else c) for c in close)}?"
+            if close
+            else ""
+        )
         raise SystemExit(
             f"flashdrive_train {job}: unknown config key '{key}'.{hint}\n"
             f"Valid keys at {where}: {', '.join(valid)}\n"
@@ -138,7 +162,9 @@ def main(argv: list[str] | None = None) -> int:
         if job not in JOBS:
             close = difflib.get_close_matches(job, JOBS, n=1)
             hint = f" Did you mean '{close[0]}'?" if close else ""
-            print(f"flashdrive_train: unknown job '{job}'.{hint} Valid jobs: {', '.join(JOBS)}", file=sys.stderr)
+            print(
+                f"flashdrive_train: unknown job '{job}'.{hint} Valid jobs: {', '.join(JOBS)}", file=sys.stderr
+            )
             return 2
         if not any(o.startswith("-") for o in overrides):  # --cfg/--help/-m go to Hydra untouched
             check_overrides(job, overrides)

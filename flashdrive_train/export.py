@@ -12,8 +12,9 @@ import os
 import shutil
 import subprocess
 import uuid
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from omegaconf import OmegaConf
 
@@ -48,7 +49,11 @@ def write_export(
     tmp.mkdir()
     try:
         write_model(tmp)
-        cfg = OmegaConf.to_container(train_config, resolve=True) if OmegaConf.is_config(train_config) else train_config
+        cfg = (
+            OmegaConf.to_container(train_config, resolve=True)
+            if OmegaConf.is_config(train_config)
+            else train_config
+        )
         (tmp / "train_config.yaml").write_text(OmegaConf.to_yaml(cfg))
         meta = {"git_revision": git_revision(), **metadata}
         (tmp / "metadata.json").write_text(json.dumps(meta, indent=2, default=str))
@@ -56,7 +61,9 @@ def write_export(
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
         final = exports / f"step-{step:07d}"
-        if final.exists():  # a second export at this step (a resumed run): never delete what the link may show
+        if (
+            final.exists()
+        ):  # a second export at this step (a resumed run): never delete what the link may show
             final = exports / f"step-{step:07d}-{uuid.uuid4().hex[:8]}"
         tmp.rename(final)
     except BaseException:

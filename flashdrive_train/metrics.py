@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -23,17 +23,19 @@ def min_ade(pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.T
 def mean_of_clip_means(values: Sequence[float], clip_ids: Sequence[str]) -> float:
     """Average per clip first, then over clips, so long clips do not dominate (how we report)."""
     by_clip: dict[str, list[float]] = defaultdict(list)
-    for v, c in zip(values, clip_ids):
+    for v, c in zip(values, clip_ids, strict=True):
         by_clip[c].append(float(v))
     return float(np.mean([np.mean(v) for v in by_clip.values()])) if by_clip else float("nan")
 
 
-def paired_clip_difference(a: Sequence[float], b: Sequence[float], clip_ids: Sequence[str]) -> tuple[float, float]:
+def paired_clip_difference(
+    a: Sequence[float], b: Sequence[float], clip_ids: Sequence[str]
+) -> tuple[float, float]:
     """Mean of per-clip means of ``a - b`` (paired rows: same windows, same noise) and its standard
     error over clips (clips, not windows, are the independent units). The mean equals
     ``mean_of_clip_means(a) - mean_of_clip_means(b)``."""
     by_clip: dict[str, list[float]] = defaultdict(list)
-    for x, y, c in zip(a, b, clip_ids):
+    for x, y, c in zip(a, b, clip_ids, strict=True):
         by_clip[c].append(float(x) - float(y))
     d = np.array([np.mean(v) for v in by_clip.values()])
     if len(d) == 0:
@@ -45,7 +47,7 @@ def token_accuracy(pred: Sequence[Sequence[int]], ref: Sequence[Sequence[int]]) 
     """Exact-token accuracy of generated against reference CoC: position-wise matches over reference
     tokens (a missing or extra token counts against it), pooled over rows."""
     hits = total = 0
-    for p, r in zip(pred, ref):
-        hits += sum(int(a == b) for a, b in zip(p, r))
+    for p, r in zip(pred, ref, strict=True):
+        hits += sum(int(a == b) for a, b in zip(p, r, strict=False))
         total += max(len(r), len(p))
     return hits / total if total else float("nan")

@@ -29,15 +29,24 @@ def _fmt(v: Any) -> str:
 
 def summarize(sweep_dir: Path, metrics: list[str]) -> dict[str, Any]:
     """Rows (one per job dir holding ``.hydra/overrides.yaml``), ordered by job number."""
-    jobs = sorted((p for p in sweep_dir.iterdir() if (p / ".hydra" / "overrides.yaml").is_file()),
-                  key=lambda p: (not p.name.isdigit(), int(p.name) if p.name.isdigit() else p.name))  # fmt: skip
+    jobs = sorted(
+        (p for p in sweep_dir.iterdir() if (p / ".hydra" / "overrides.yaml").is_file()),
+        key=lambda p: (not p.name.isdigit(), int(p.name) if p.name.isdigit() else p.name),
+    )
     rows, swept = [], []
     for job in jobs:
-        overrides = dict(o.split("=", 1) for o in OmegaConf.load(job / ".hydra" / "overrides.yaml") if "=" in o)
+        overrides = dict(
+            o.split("=", 1) for o in OmegaConf.load(job / ".hydra" / "overrides.yaml") if "=" in o
+        )
         result_path = job / RESULT
         result = json.loads(result_path.read_text()) if result_path.is_file() else None
-        rows.append({"job": job.name, "overrides": overrides,
-                     "metrics": {m: value_at(result, m) for m in metrics} if result else None})  # fmt: skip
+        rows.append(
+            {
+                "job": job.name,
+                "overrides": overrides,
+                "metrics": {m: value_at(result, m) for m in metrics} if result else None,
+            }
+        )
         swept += [k for k in overrides if k not in swept]
     # a key is "swept" if its value differs between jobs; the rest is the sweep's common setting
     swept = [k for k in swept if len({r["overrides"].get(k) for r in rows}) > 1] or swept
@@ -49,7 +58,11 @@ def markdown(summary: dict[str, Any]) -> str:
     table = Table("sweep summary", cols, left=len(cols))
     for r in summary["rows"]:
         cells = [r["job"], *(r["overrides"].get(k, "-") for k in summary["swept"])]
-        cells += [_fmt(r["metrics"][m]) for m in summary["metrics"]] if r["metrics"] else ["failed"] * len(summary["metrics"])
+        cells += (
+            [_fmt(r["metrics"][m]) for m in summary["metrics"]]
+            if r["metrics"]
+            else ["failed"] * len(summary["metrics"])
+        )
         table.add_row(*cells)
     return table.markdown() + "\n"
 

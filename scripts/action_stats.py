@@ -13,8 +13,8 @@ import argparse
 import numpy as np
 import torch
 
-from flashdrive_train.data.world import SyntheticWorldConfig, simulate
 from flashdrive_train.data.windows import WindowSpec, cut_window, valid_t0_indices
+from flashdrive_train.data.world import SyntheticWorldConfig, simulate
 from flashdrive_train.model.action_space import UnicycleAccelCurvatureActionSpace
 from flashdrive_train.model.presets import load_preset
 
@@ -32,9 +32,16 @@ def main() -> None:
     for seed in range(args.seed, args.seed + args.clips):
         trace = simulate(seed, SyntheticWorldConfig())  # poses only: no rendering needed
         n = len(trace.t_us)
-        row = {"clip_id": str(seed), "cameras": ["c"], "pose_timestamps": trace.t_us,
-               "xyz": trace.xyz, "quat": trace.quat, "coc": [""] * n,
-               "frames": np.zeros((n, 1, 1, 1, 3), np.uint8), "frame_timestamps": trace.t_us[:, None]}  # fmt: skip
+        row = {
+            "clip_id": str(seed),
+            "cameras": ["c"],
+            "pose_timestamps": trace.t_us,
+            "xyz": trace.xyz,
+            "quat": trace.quat,
+            "coc": [""] * n,
+            "frames": np.zeros((n, 1, 1, 1, 3), np.uint8),
+            "frame_timestamps": trace.t_us[:, None],
+        }
         for i0 in valid_t0_indices(n, spec)[:: args.stride]:
             w = cut_window(row, i0, spec)
             for k in parts:
@@ -46,7 +53,10 @@ def main() -> None:
     print(f"{len(action)} windows of {args.clips} clips")
     print(f"accel_mean: {accel.mean():.4f}  accel_std: {accel.std():.4f}")
     print(f"curvature_mean: {kappa.mean():.6f}  curvature_std: {kappa.std():.6f}")
-    print(f"normalised std under preset '{args.model}': accel {action[..., 0].std():.3f}, curvature {action[..., 1].std():.3f}")
+    print(
+        f"normalised std under preset '{args.model}': accel {action[..., 0].std():.3f}, "
+        f"curvature {action[..., 1].std():.3f}"
+    )
 
 
 if __name__ == "__main__":

@@ -23,9 +23,9 @@ import json
 import statistics
 
 import torch
+from bench_streaming import clip_windows
 from omegaconf import OmegaConf
 
-from bench_streaming import clip_windows
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
@@ -85,7 +85,9 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=3, help="untimed steps per clip")
     p.add_argument("--max-new-tokens", type=int, default=32)
     p.add_argument("--block", type=int, default=8)
-    p.add_argument("--adaptive", type=int, nargs="+", default=[8, 3, 4, 5, 6], help="num_steps then reused steps")
+    p.add_argument(
+        "--adaptive", type=int, nargs="+", default=[8, 3, 4, 5, 6], help="num_steps then reused steps"
+    )
     p.add_argument("--rows", nargs="*", default=None, help="rows of conf/eval.yaml (default: all)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json", default=None, help="also write the results here")
@@ -98,7 +100,9 @@ def main() -> None:
     names = args.rows or list(rows_cfg)
     model, _ = build(args.model, "meta")  # shapes only: the clips need the window config
     clips = [clip_windows(model, args.steps, seed=s) for s in range(args.clips)]
-    noise = torch.randn(args.clips, args.steps, 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(0))
+    noise = torch.randn(
+        args.clips, args.steps, 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(0)
+    )
     del model
     gpu = args.device.startswith("cuda")
     results = {}
@@ -106,11 +110,18 @@ def main() -> None:
         sw = Switches.parse(rows_cfg[name] or {})
         results[name] = run_row(args, sw, clips, noise)
         r = results[name]
-        print(f"{name:>15}: " + "  ".join(f"{s} {r['latency_s'][s] * 1e3:8.1f} ms" for s in [*STAGES, "total"])
-              + (f"  tau {r['tau']:.2f}" if r["tau"] else ""), flush=True)  # fmt: skip
+        print(
+            f"{name:>15}: "
+            + "  ".join(f"{s} {r['latency_s'][s] * 1e3:8.1f} ms" for s in [*STAGES, "total"])
+            + (f"  tau {r['tau']:.2f}" if r["tau"] else ""),
+            flush=True,
+        )
     add_speedups(results, names[0])
-    print(f"\n{args.model} on {args.device} ({'ms, ' if gpu else ''}speedup vs '{names[0]}'; median of "
-          f"{args.clips * (args.steps - args.warmup)} steps after {args.warmup} warm-up steps per clip, 1 trajectory)")  # fmt: skip
+    print(
+        f"\n{args.model} on {args.device} ({'ms, ' if gpu else ''}speedup vs '{names[0]}'; median of "
+        f"{args.clips * (args.steps - args.warmup)} steps after {args.warmup} warm-up steps per clip, "
+        "1 trajectory)"
+    )
     header = f"{'row':>15} " + " ".join(f"{s:>16}" for s in [*STAGES, "total"]) + f" {'tok/s':>8} {'tau':>5}"
     print(header)
     for name, r in results.items():

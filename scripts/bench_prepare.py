@@ -46,15 +46,25 @@ def main() -> None:
         seconds = time.perf_counter() - t
         clips = PreparedClips(load_prepared(tmp)[0])
         spec = WindowSpec.from_config(cfg.window)
-        tokens_per_image = num_image_tokens(cfg.window.image_height, cfg.window.image_width, cfg.image, cfg.vlm.vision)
+        tokens_per_image = num_image_tokens(
+            cfg.window.image_height, cfg.window.image_width, cfg.image, cfg.vlm.vision
+        )
         prompt_tokens = 16 * (tokens_per_image + 2) + 50 + 40  # images, history block, text (approx.)
         w = cut_window(clips.row(0), valid_t0_indices(clips.num_poses[0], spec)[0], spec)
         authors = AUTHORS_WINDOWS * per_window_bytes(w, cfg, prompt_tokens)
     ours = summary.bytes_on_disk / summary.kept
-    print(f"model={args.model} clips={summary.kept} frames={cfg.window.image_height}x{cfg.window.image_width}")
-    print(f"prepare throughput: {summary.kept / seconds:.2f} clips/s ({seconds:.1f} s total, workers={args.workers})")
+    print(
+        f"model={args.model} clips={summary.kept} frames={cfg.window.image_height}x{cfg.window.image_width}"
+    )
+    print(
+        f"prepare throughput: {summary.kept / seconds:.2f} clips/s "
+        f"({seconds:.1f} s total, workers={args.workers})"
+    )
     print(f"stored per clip: {ours / 1e6:.2f} MB (frames once, PNG)")
-    print(f"authors' per-window layout per clip: {authors / 1e6:.1f} MB ({AUTHORS_WINDOWS} windows, float32 pixel_values)")
+    print(
+        f"authors' per-window layout per clip: {authors / 1e6:.1f} MB "
+        f"({AUTHORS_WINDOWS} windows, float32 pixel_values)"
+    )
     print(f"ratio authors/ours: {authors / ours:.0f}x")
 
 

@@ -44,12 +44,22 @@ def clip_windows(model: AlpamayoVLA, n: int, seed: int = 0) -> list[Window]:
         hist = np.cumsum(rng.uniform(0.5, 1.5, (w.num_history_steps, 3)), 0).astype(np.float32) - 16.0
         hist[:, 2] = 0.0
         fut = np.cumsum(np.ones((w.num_future_steps, 3), np.float32), 0)
-        out.append(Window(
-            clip_id=f"bench{seed}", t0_us=100_000 * k, cameras=tuple(w.cameras), frames=video[:, k : k + frames],
-            frame_timestamps=np.zeros((views, frames), np.int64), hist_timestamps=np.zeros(w.num_history_steps, np.int64),
-            hist_xyz=hist, hist_rot=eye(w.num_history_steps), fut_timestamps=np.zeros(w.num_future_steps, np.int64),
-            fut_xyz=fut, fut_rot=eye(w.num_future_steps), coc="",
-        ))  # fmt: skip
+        out.append(
+            Window(
+                clip_id=f"bench{seed}",
+                t0_us=100_000 * k,
+                cameras=tuple(w.cameras),
+                frames=video[:, k : k + frames],
+                frame_timestamps=np.zeros((views, frames), np.int64),
+                hist_timestamps=np.zeros(w.num_history_steps, np.int64),
+                hist_xyz=hist,
+                hist_rot=eye(w.num_history_steps),
+                fut_timestamps=np.zeros(w.num_future_steps, np.int64),
+                fut_xyz=fut,
+                fut_rot=eye(w.num_future_steps),
+                coc="",
+            )
+        )
     return out
 
 
@@ -80,8 +90,13 @@ def bench_step(preset: str, batch: int, reps: int) -> dict[str, float]:
     full_images, new_images = state.encode(full), state.encode(new)
 
     def full_prefill():
-        model.vlm(full.input_ids, image_grid_thw=full.image_grid_thw, images=full_images,
-                  cache=KVCache(model.cfg.vlm.text.num_hidden_layers), logits_to_keep=1)  # fmt: skip
+        model.vlm(
+            full.input_ids,
+            image_grid_thw=full.image_grid_thw,
+            images=full_images,
+            cache=KVCache(model.cfg.vlm.text.num_hidden_layers),
+            logits_to_keep=1,
+        )
 
     def stream_prefill():  # every call is a genuine step: shift, then recompute the new slots
         state.prefill(new, new_images)
@@ -142,8 +157,11 @@ def main() -> None:
     if not args.skip_memory:
         mem = bench_memory(args.model, args.batch)
         a, b = mem[5], mem[17]
-        print(f"  streaming_ft step peak RSS above baseline: L=5 {a / 2**20:.1f} MiB, L=17 {b / 2**20:.1f} MiB, "
-              f"ratio {b / max(a, 1):.2f}")  # fmt: skip
+        print(
+            f"  streaming_ft step peak RSS above baseline: L=5 {a / 2**20:.1f} MiB, "
+            f"L=17 {b / 2**20:.1f} MiB, "
+            f"ratio {b / max(a, 1):.2f}"
+        )
 
 
 if __name__ == "__main__":

@@ -32,8 +32,9 @@ def coc_ce(model, builder, windows) -> tuple[float, float]:
     """Teacher-forced CoC cross-entropy and next-token argmax accuracy over the CoC span."""
     batch = builder(windows)
     with torch.no_grad():
-        logits = model.vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw,
-                           attention_mask=batch.attention_mask).logits  # fmt: skip
+        logits = model.vlm(
+            batch.input_ids, batch.pixel_values, batch.image_grid_thw, attention_mask=batch.attention_mask
+        ).logits
     labels, coc, _ = assistant_targets(batch)
     hit = (logits[:, :-1].argmax(-1) == labels)[coc].float().mean()
     return float(assistant_ce(logits, batch)[0]), float(hit)
@@ -51,7 +52,13 @@ def main() -> None:
     builder = BatchBuilder(model, tok)
     dm = DrivingDataModule(args.prepared_dir, model.cfg, None, batch_size=8, val_fraction=0.1, seed=0)
     dm.setup()
-    keys = eval_windows(dm.dataset.clips.num_poses, dm.spec, stride=2, max_per_clip=40, clip_indices=dm.val_idx if args.split == "val" else dm.train_idx)
+    keys = eval_windows(
+        dm.dataset.clips.num_poses,
+        dm.spec,
+        stride=2,
+        max_per_clip=40,
+        clip_indices=dm.val_idx if args.split == "val" else dm.train_idx,
+    )
     windows = [dm.dataset.window(c, i0) for c, i0 in keys][: args.windows]
 
     sample = windows[:48]
@@ -60,7 +67,10 @@ def main() -> None:
     for name, ws in (
         ("real frames    ", sample),
         ("black frames   ", [dataclasses.replace(w, frames=np.zeros_like(w.frames)) for w in sample]),
-        ("shuffled frames", [dataclasses.replace(w, frames=sample[j].frames) for w, j in zip(sample, perm)]),
+        (
+            "shuffled frames",
+            [dataclasses.replace(w, frames=sample[j].frames) for w, j in zip(sample, perm, strict=True)],
+        ),
     ):
         ce, acc = coc_ce(model, builder, ws)
         print(f"  {name} {ce:.3f}  acc {acc:.3f}")
@@ -68,7 +78,7 @@ def main() -> None:
     by_template: dict[str, list[float]] = defaultdict(list)
     for i in range(0, len(windows), 16):
         p = predict(model, builder, windows[i : i + 16], num_samples=1, max_new_tokens=24)
-        for gen, ref in zip(p.coc, p.reference_coc):
+        for gen, ref in zip(p.coc, p.reference_coc, strict=False):
             by_template[" ".join(tok.decode(ref).split()[:5])].append(token_accuracy([gen], [ref]))
     total = sum(map(len, by_template.values()))
     overall = np.mean([a for accs in by_template.values() for a in accs])

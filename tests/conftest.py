@@ -1,10 +1,18 @@
 import os
 
-import pytest
-import torch
-
+# before anything imports huggingface_hub or wandb
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
+
+import pytest  # noqa: E402
+import torch
+from helpers.jobs import compose_ft
+
+from flashdrive_train.jobs.common import vla_config
+from flashdrive_train.jobs.training import ensure_prepared
+from flashdrive_train.model import save_vla
+from flashdrive_train.model.tokenizer import build_tiny_tokenizer
+from flashdrive_train.model.vla import AlpamayoVLA
 
 
 @pytest.fixture(autouse=True)
@@ -13,3 +21,17 @@ def _deterministic():
     dtype = torch.get_default_dtype()
     yield
     torch.set_default_dtype(dtype)
+
+
+@pytest.fixture(scope="module")
+def ft_setup(tmp_path_factory):
+    """Prepared clips and an (untrained) tiny base checkpoint with its tokenizer."""
+    tmp = tmp_path_factory.mktemp("streaming_ft")
+    cfg = compose_ft(tmp)
+    model_cfg = vla_config(cfg)
+    path, _ = ensure_prepared(cfg, model_cfg)
+    torch.manual_seed(0)
+    base = tmp / "base"
+    save_vla(AlpamayoVLA(model_cfg), base)
+    build_tiny_tokenizer(model_cfg).save(str(base / "tokenizer.json"))
+    return tmp, path, base

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from flashdrive_train.model.action_proj import FourierEncoder, PerWaypointActionInProj
-from flashdrive_train.model.text import RMSNorm
 from flashdrive_train.model.action_space import UnicycleAccelCurvatureActionSpace, yaw_to_rot
 from flashdrive_train.model.config import (
     ActionInProjConfig,
@@ -19,6 +18,7 @@ from flashdrive_train.model.config import (
 )
 from flashdrive_train.model.flow_matching import FlowMatching
 from flashdrive_train.model.history_tokenizer import DeltaTrajectoryTokenizer
+from flashdrive_train.model.text import RMSNorm
 
 DT = 0.1
 
@@ -27,13 +27,12 @@ DT = 0.1
 # action space
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def simulate_case(case: str):
     return simulate_unicycle(*CASES[case])
 
 
-def simulate_unicycle(accel_fn, kappa_fn, v_start: float, n_hist: int = 16, n_fut: int = 64,
-                      sub: int = 100):
+def simulate_unicycle(accel_fn, kappa_fn, v_start: float, n_hist: int = 16, n_fut: int = 64, sub: int = 100):
     """Ground-truth poses of a continuous unicycle (midpoint rule at dt/sub), in the t0 frame.
 
     Time runs from -(n_hist-1)·dt (speed v_start) to n_fut·dt; t0 is the last history pose.
@@ -104,7 +103,7 @@ def test_traj_action_traj_roundtrip(space, case):
 
 def test_roundtrip_batched_equals_single(space):
     items = [simulate_case(c) for c in sorted(CASES)]
-    hx, hr, fx, fr = (torch.stack(parts) for parts in zip(*items))
+    hx, hr, fx, fr = (torch.stack(parts) for parts in zip(*items, strict=True))
     batched = space.traj_to_action(fx, fr, hx, hr)
     for i, (h_xyz, h_rot, f_xyz, f_rot) in enumerate(items):
         single = space.traj_to_action(f_xyz[None], f_rot[None], h_xyz[None], h_rot[None])
@@ -264,8 +263,9 @@ def test_fourier_features_golden():
     torch.testing.assert_close(enc.freqs, torch.tensor([[1.0, 100.0]]))
     r2 = math.sqrt(2.0)
     # f=1: sin(π/2), cos(π/2); f=100: sin(50π), cos(50π)
-    torch.testing.assert_close(enc(torch.tensor([0.25])), torch.tensor([[r2, 0.0, 0.0, r2]]),
-                               rtol=0, atol=1e-5)
+    torch.testing.assert_close(
+        enc(torch.tensor([0.25])), torch.tensor([[r2, 0.0, 0.0, r2]]), rtol=0, atol=1e-5
+    )
     enc20 = FourierEncoder(20, max_freq=100.0)
     assert enc20.freqs.shape == (1, 10)
     torch.testing.assert_close(enc20.freqs[0], torch.tensor([10 ** (2 * k / 9) for k in range(10)]))
@@ -280,14 +280,20 @@ def test_fourier_features_golden():
 def test_action_in_proj_names_exactly_alpamayo():
     proj = PerWaypointActionInProj(ActionInProjConfig(), out_dim=2048)
     expected = {
-        "sinus.0.freqs", "sinus.1.freqs", "timestep_fourier_encoder.freqs",
-        "encoder.trunk.0.weight", "encoder.trunk.0.bias",
+        "sinus.0.freqs",
+        "sinus.1.freqs",
+        "timestep_fourier_encoder.freqs",
+        "encoder.trunk.0.weight",
+        "encoder.trunk.0.bias",
         "encoder.trunk.2.weight",
-        "encoder.trunk.3.weight", "encoder.trunk.3.bias",
+        "encoder.trunk.3.weight",
+        "encoder.trunk.3.bias",
         "encoder.trunk.5.weight",
-        "encoder.trunk.6.weight", "encoder.trunk.6.bias",
-        "norm.weight", "norm.bias",
-    }  # fmt: skip
+        "encoder.trunk.6.weight",
+        "encoder.trunk.6.bias",
+        "norm.weight",
+        "norm.bias",
+    }
     state = proj.state_dict()
     assert set(state) == expected
     assert state["encoder.trunk.0.weight"].shape == (512, 60)
@@ -345,8 +351,9 @@ def test_history_tokenizer_golden_ids():
     expected = torch.tensor([[6, 5, 4, 7, 4, 5, 10, 0, 5]])
     assert torch.equal(tok.encode(hist), expected)
     assert torch.equal(tok.encode(hist, offset=100), expected + 100)
-    torch.testing.assert_close(tok.decode(expected + 100, offset=100)[:, :2],
-                               torch.tensor([[[0.2, 0.0, -0.4], [0.6, -0.2, -0.4]]]))
+    torch.testing.assert_close(
+        tok.decode(expected + 100, offset=100)[:, :2], torch.tensor([[[0.2, 0.0, -0.4], [0.6, -0.2, -0.4]]])
+    )
 
 
 def test_history_tokenizer_roundtrip_in_range():

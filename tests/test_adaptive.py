@@ -35,7 +35,14 @@ def test_propose_reuse_walks_from_the_last_computed_step():
     assert propose_reuse(rel, 0.05) == [2, 3]  # step 4 is 0.08 from its anchor (step 1): computed
     assert propose_reuse(rel, 0.1) == [2, 3, 4]
     assert propose_reuse(rel, 0.0) == []
-    assert AdaptiveSteps(6, tuple(propose_reuse(rel, 0.1))).schedule() == [False, False, True, True, True, False]
+    assert AdaptiveSteps(6, tuple(propose_reuse(rel, 0.1))).schedule() == [
+        False,
+        False,
+        True,
+        True,
+        True,
+        False,
+    ]
 
 
 def test_velocity_job_plots_and_scores_its_proposals(tmp_path):
@@ -43,30 +50,44 @@ def test_velocity_job_plots_and_scores_its_proposals(tmp_path):
     the all-steps trajectory from the same noise (no reuse: exactly 0 m)."""
     import json
 
+    from helpers.jobs import compose_ft
     from hydra import compose, initialize_config_dir
 
     from flashdrive_train.jobs import velocity
-    from flashdrive_train.paths import CONF_DIR
-    from test_streaming_ft import compose_ft
-
     from flashdrive_train.jobs.common import vla_config
     from flashdrive_train.model import save_vla
     from flashdrive_train.model.tokenizer import build_tiny_tokenizer
     from flashdrive_train.model.vla import AlpamayoVLA
+    from flashdrive_train.paths import CONF_DIR
 
     model_cfg = vla_config(compose_ft(tmp_path))
     save_vla(AlpamayoVLA(model_cfg), tmp_path / "base")
     build_tiny_tokenizer(model_cfg).save(str(tmp_path / "base" / "tokenizer.json"))
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose("velocity", overrides=[
-            f"base={tmp_path / 'base'}", f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/run",
-            f"paths.cache_dir={tmp_path}/cache", "data.num_clips=3", "+data.world.duration_s=10",
-            "eval.max_windows=3", "eval.num_samples=2", "eval.max_new_tokens=4", "velocity.tolerances=[0.0,1e9]"])  # fmt: skip
+        cfg = compose(
+            "velocity",
+            overrides=[
+                f"base={tmp_path / 'base'}",
+                f"paths.root_dir={tmp_path}",
+                f"paths.output_dir={tmp_path}/run",
+                f"paths.cache_dir={tmp_path}/cache",
+                "data.num_clips=3",
+                "+data.world.duration_s=10",
+                "eval.max_windows=3",
+                "eval.num_samples=2",
+                "eval.max_new_tokens=4",
+                "velocity.tolerances=[0.0,1e9]",
+            ],
+        )
     result = velocity.run(cfg)
     assert len(result["cosine"]) == 7 and all(-1 <= c <= 1 for c in result["cosine"])
     s = result["schedules"]
     assert s["tol 0"]["reuse"] == [] and s["tol 0"]["ade_to_all_steps"] == 0.0
     assert s["tol 1e+09"]["reuse"] == list(range(1, 8)) and s["tol 1e+09"]["expert_calls"] == 1
-    assert s["paper"]["reuse"] == [3, 4, 5, 6] and s["paper"]["expert_calls"] == 4 and s["paper"]["ade_to_all_steps"] > 0
+    assert (
+        s["paper"]["reuse"] == [3, 4, 5, 6]
+        and s["paper"]["expert_calls"] == 4
+        and s["paper"]["ade_to_all_steps"] > 0
+    )
     assert (tmp_path / "run" / "velocity_similarity.png").stat().st_size > 0
     assert json.loads((tmp_path / "run" / "velocity_similarity.json").read_text())["num_steps"] == 8

@@ -48,8 +48,9 @@ def test_action_positions_continue_after_traj_future_start():
     # text text <vs> 4 image tokens (grid 1x4x4, merge 2 -> 2x2) <ve> text <tfs> <one generated token>
     T, VS, IMG, VE, TFS = 7, 1, 2, 3, 4
     ids = torch.tensor([[T, T, VS, IMG, IMG, IMG, IMG, VE, T, TFS, T]])
-    pos, _ = get_rope_index(ids, torch.tensor([[1, 4, 4]]), image_token_id=IMG, vision_start_token_id=VS,
-                            spatial_merge_size=2)  # fmt: skip
+    pos, _ = get_rope_index(
+        ids, torch.tensor([[1, 4, 4]]), image_token_id=IMG, vision_start_token_id=VS, spatial_merge_size=2
+    )
     # by hand: text 0, 1, 2; image at 3 + (t, h, w); text resumes at 3 + max(1, 2, 2) = 5
     assert pos[:, 0, :10].tolist() == [
         [0, 1, 2, 3, 3, 3, 3, 5, 6, 7],

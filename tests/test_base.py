@@ -14,8 +14,15 @@ from flashdrive_train.paths import CONF_DIR
 
 def job_cfg(tmp_path, *overrides, **extra):
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose("describe", overrides=[f"paths.cache_dir={tmp_path}/cache", f"paths.output_dir={tmp_path}/run",
-                                              f"paths.root_dir={tmp_path}", *overrides])  # fmt: skip
+        cfg = compose(
+            "describe",
+            overrides=[
+                f"paths.cache_dir={tmp_path}/cache",
+                f"paths.output_dir={tmp_path}/run",
+                f"paths.root_dir={tmp_path}",
+                *overrides,
+            ],
+        )
     with open_dict(cfg):
         cfg.base = extra.get("base")
         cfg.base_sft_overrides = extra.get("base_sft_overrides", [])

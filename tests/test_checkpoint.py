@@ -5,6 +5,8 @@ import json
 
 import pytest
 import torch
+from helpers.models import tiny_inputs, tiny_vla
+from helpers.release import backbone_of, chat_token_lookup
 from safetensors.torch import load_file, save_file
 
 from flashdrive_train.model.checkpoint import (
@@ -18,9 +20,6 @@ from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.loading import CheckpointMismatchError
 from flashdrive_train.model.presets import load_preset, preset_names
 from flashdrive_train.model.vla import action_positions
-
-from helpers.release import backbone_of, chat_token_lookup
-from test_vla import tiny_inputs, tiny_vla
 
 
 def outputs(model, inputs):
@@ -59,7 +58,7 @@ def test_sharded_roundtrip_identical(tmp_path, tiny, omit):
     for k, v in model.state_dict().items():
         assert torch.equal(v, loaded.state_dict()[k]), k
     want, got = outputs(model, inputs), outputs(loaded.eval(), inputs)
-    for w, g in zip(want, got):
+    for w, g in zip(want, got, strict=True):
         assert torch.equal(w, g)
 
 
@@ -87,16 +86,34 @@ def test_config_roundtrip(name):
 def test_real_style_config_parses_to_the_8b_shapes():
     # The keys a released Alpamayo-R1 config.json carries (alpamayo_arch.md §5), none of ours.
     d = {
-        "architectures": ["AlpamayoR1"], "model_type": "alpamayo_r1", "dtype": "bfloat16",
-        "vlm_name_or_path": "nvidia/Cosmos-Reason2-8B", "vlm_backend": "qwenvl3", "vocab_size": 155697,
-        "traj_vocab_size": 4000, "traj_token_start_idx": 151669, "tokens_per_history_traj": 48,
-        "tokens_per_future_traj": 128, "min_pixels": 163840, "max_pixels": 196608,
-        "expert_cfg": {"head_dim": 128, "hidden_size": 2048, "intermediate_size": 8256,
-                       "num_attention_heads": 16, "dtype": "bfloat16"},
-        "action_in_proj_cfg": {"_target_": "x.PerWaypointActionInProjV2", "hidden_size": 512,
-                               "num_enc_layers": 2, "num_fourier_feats": 20, "max_freq": 100},
+        "architectures": ["AlpamayoR1"],
+        "model_type": "alpamayo_r1",
+        "dtype": "bfloat16",
+        "vlm_name_or_path": "nvidia/Cosmos-Reason2-8B",
+        "vlm_backend": "qwenvl3",
+        "vocab_size": 155697,
+        "traj_vocab_size": 4000,
+        "traj_token_start_idx": 151669,
+        "tokens_per_history_traj": 48,
+        "tokens_per_future_traj": 128,
+        "min_pixels": 163840,
+        "max_pixels": 196608,
+        "expert_cfg": {
+            "head_dim": 128,
+            "hidden_size": 2048,
+            "intermediate_size": 8256,
+            "num_attention_heads": 16,
+            "dtype": "bfloat16",
+        },
+        "action_in_proj_cfg": {
+            "_target_": "x.PerWaypointActionInProjV2",
+            "hidden_size": 512,
+            "num_enc_layers": 2,
+            "num_fourier_feats": 20,
+            "max_freq": 100,
+        },
         "diffusion_cfg": {"_target_": "x.FlowMatching", "int_method": "euler", "x_dims": "???"},
-    }  # fmt: skip
+    }
     real = load_preset("alpamayo_r1")  # its backbone folder: Qwen3-VL-8B's config.json and tokenizer
     cfg = vla_config_from_alpamayo(d, backbone=backbone_of(real), token_to_id=chat_token_lookup(real))
     assert cfg == real
@@ -143,4 +160,4 @@ def test_expert_must_share_head_dim():
     cfg = load_preset("tiny")
     bad = dataclasses.replace(cfg, expert=dataclasses.replace(cfg.expert, head_dim=8))
     with pytest.raises(ValueError, match="head_dim"):
-        bad.expert_text
+        _ = bad.expert_text

@@ -1,21 +1,12 @@
 """The CLI as a user runs it: subprocesses of ``python -m flashdrive_train``."""
 
 import json
-import os
-import subprocess
 
 import pytest
-import sys
+from helpers.cli import cli
 
 from flashdrive_train.cli import JOBS
 from flashdrive_train.paths import RECIPES_DIR
-
-
-def cli(*args, cwd=None, env=None, timeout=180):
-    return subprocess.run(
-        [sys.executable, "-m", "flashdrive_train", *args], capture_output=True, text=True, cwd=cwd, timeout=timeout,
-        env=None if env is None else {**os.environ, **env},
-    )
 
 
 def test_no_job_prints_table():
@@ -73,9 +64,12 @@ def test_ddp_relaunch_argv(tmp_path):
     """Lightning re-runs ``python -m flashdrive_train`` with sys.argv[1:] (already rewritten) plus
     hydra.run.dir; the job must still be found."""
     r = cli(
-        "--config-name=describe", f"--config-dir={RECIPES_DIR}", "model=tiny",
-        f"hydra.run.dir={tmp_path}", "hydra.output_subdir=null",
-    )  # fmt: skip
+        "--config-name=describe",
+        f"--config-dir={RECIPES_DIR}",
+        "model=tiny",
+        f"hydra.run.dir={tmp_path}",
+        "hydra.output_subdir=null",
+    )
     assert r.returncode == 0, r.stderr
     counts = json.loads((tmp_path / "model_summary.json").read_text())
     # the tiny stand-in is about a million parameters (~1.05M with 3 text layers; its 4x4 merger is
@@ -130,8 +124,14 @@ def test_prepare_physical_ai_av_from_cli(tmp_path):
 
     world = SyntheticWorldConfig(duration_s=9.0)
     write_dataset([generate_clip(s, world) for s in (1, 2)], tmp_path / "pav")
-    r = cli("prepare", "data=physical_ai_av", f"data.root={tmp_path / 'pav'}", "data.prepare_workers=0",
-            f"data.prepared_dir={tmp_path / 'prep'}", f"hydra.run.dir={tmp_path / 'run'}")  # fmt: skip
+    r = cli(
+        "prepare",
+        "data=physical_ai_av",
+        f"data.root={tmp_path / 'pav'}",
+        "data.prepare_workers=0",
+        f"data.prepared_dir={tmp_path / 'prep'}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads((tmp_path / "prep" / "summary.json").read_text())
     assert summary["kept"] == 2 and summary["skipped"] == {}
@@ -141,9 +141,19 @@ def test_prepare_physical_ai_av_from_cli(tmp_path):
 
 def test_wandb_offline(tmp_path):
     # not debug=fdr: Lightning's fast_dev_run swaps every logger for a dummy
-    r = cli("sft", "logger=wandb", "trainer.max_steps=2", "data.num_clips=3", "+data.world.duration_s=10",
-            "eval.max_windows=2", "eval.num_samples=1", "eval.max_new_tokens=4",
-            f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run", env={"WANDB_MODE": "offline"})  # fmt: skip
+    r = cli(
+        "sft",
+        "logger=wandb",
+        "trainer.max_steps=2",
+        "data.num_clips=3",
+        "+data.world.duration_s=10",
+        "eval.max_windows=2",
+        "eval.num_samples=1",
+        "eval.max_new_tokens=4",
+        f"paths.cache_dir={tmp_path}/cache",
+        f"hydra.run.dir={tmp_path}/run",
+        env={"WANDB_MODE": "offline"},
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
@@ -153,22 +163,41 @@ def test_eval_fast_dev_run_builds_its_exports_and_writes_the_table(tmp_path):
     """eval debug=fdr: the debug base, streaming_ft and drafter exports are built once and cached, every
     row of the paper's ablation is scored on the same windows, and the table lands as JSON, md and PNG."""
     env_dirs = [f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run"]
-    eager = [f"rows.{r}.compile=false" for r in ("system", "streaming", "speculative", "adaptive_steps", "all")]
+    eager = [
+        f"rows.{r}.compile=false" for r in ("system", "streaming", "speculative", "adaptive_steps", "all")
+    ]
     r = cli("eval", "debug=fdr", *eager, *env_dirs, timeout=420)  # compilation is tested in test_engine
     assert r.returncode == 0, r.stderr[-3000:]
     log = r.stderr + r.stdout
-    assert "building it with `streaming_ft` debug=fdr" in log and "building it with `drafter` debug=fdr" in log
+    assert (
+        "building it with `streaming_ft` debug=fdr" in log and "building it with `drafter` debug=fdr" in log
+    )
     run = tmp_path / "run"
     table = json.loads((run / "eval_table.json").read_text())
     rows = table["rows"]
     assert list(rows) == ["baseline", "system", "streaming", "speculative", "adaptive_steps", "all"]
-    assert {row["windows"] for row in rows.values()} == {table["meta"]["windows"]} and table["meta"]["windows"] > 0
+    assert {row["windows"] for row in rows.values()} == {table["meta"]["windows"]} and table["meta"][
+        "windows"
+    ] > 0
     assert all(v == 1.0 for v in rows["baseline"]["speedup"].values())
     assert rows["speculative"]["tau"] >= 1.0 and rows["baseline"]["tau"] is None
     assert rows["streaming"]["switches"]["streaming"] and not rows["system"]["switches"]["streaming"]
-    assert (run / "latency.png").stat().st_size > 0 and "| speculative |" in (run / "eval_table.md").read_text()
-    drop = ["~rows.system", "~rows.speculative", "~rows.adaptive_steps", "~rows.all", "rows.streaming.compile=false"]
-    again = cli("eval", "debug=fdr", *drop, f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run2")
+    assert (run / "latency.png").stat().st_size > 0 and "| speculative |" in (
+        run / "eval_table.md"
+    ).read_text()
+    drop = [
+        "~rows.system",
+        "~rows.speculative",
+        "~rows.adaptive_steps",
+        "~rows.all",
+        "rows.streaming.compile=false",
+    ]
+    again = cli(
+        "eval", "debug=fdr", *drop, f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run2"
+    )
     assert again.returncode == 0, again.stderr[-3000:]
     assert "building it" not in again.stderr + again.stdout  # the cached exports are reused
-    assert list(json.loads((tmp_path / "run2" / "eval_table.json").read_text())["rows"]) == ["baseline", "streaming"]
+    assert list(json.loads((tmp_path / "run2" / "eval_table.json").read_text())["rows"]) == [
+        "baseline",
+        "streaming",
+    ]

@@ -9,38 +9,76 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers.cli import cli
 
 from flashdrive_train.model import load_vla
 from flashdrive_train.model.drafter import load_drafter
 
-from test_cli import cli
-from test_streaming_ft import setup  # noqa: F401  (the module fixture)
-
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("job,launcher", [("streaming_ft", "lightning"), ("drafter", "lightning"), ("streaming_ft", "torchrun")])
-def test_two_rank_ddp(setup, job, launcher):  # noqa: F811
-    """launcher: Lightning spawning the second rank itself, or scripts/launch.sh starting both with torchrun."""
-    tmp, _, base = setup
+@pytest.mark.parametrize(
+    "job,launcher", [("streaming_ft", "lightning"), ("drafter", "lightning"), ("streaming_ft", "torchrun")]
+)
+def test_two_rank_ddp(ft_setup, job, launcher):
+    """launcher: Lightning spawning the second rank itself, or scripts/launch.sh starting both with
+    torchrun."""
+    tmp, _, base = ft_setup
     run, seen = tmp / f"ddp_{job}_{launcher}", tmp / f"seen_{job}_{launcher}"
-    common = [f"base={base}", f"paths.root_dir={tmp}", f"paths.cache_dir={tmp}/cache",
-              "logger=none", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2",
-              "trainer.max_steps=2", "trainer.accelerator=cpu", f"data.record_samples={seen}"]  # fmt: skip
+    common = [
+        f"base={base}",
+        f"paths.root_dir={tmp}",
+        f"paths.cache_dir={tmp}/cache",
+        "logger=none",
+        "data.num_clips=3",
+        "+data.world.duration_s=10",
+        "data.batch_size=2",
+        "trainer.max_steps=2",
+        "trainer.accelerator=cpu",
+        f"data.record_samples={seen}",
+    ]
     extra = {
-        "streaming_ft": ["streaming_ft.rollout=[3,4]", "streaming_ft.decode.max_new_tokens=4", "eval.steps=5",
-                         "eval.warmup=2", "eval.num_samples=2", "eval.max_new_tokens=4", "eval.max_clips=1"],
-        "drafter": ["block=4", "trainer.val_check_interval=2", "drafter.decode.max_new_tokens=6", "eval.max_windows=2",
-                    "eval.windows_per_clip=2", "eval.max_new_tokens=6"],
-    }[job]  # fmt: skip
+        "streaming_ft": [
+            "streaming_ft.rollout=[3,4]",
+            "streaming_ft.decode.max_new_tokens=4",
+            "eval.steps=5",
+            "eval.warmup=2",
+            "eval.num_samples=2",
+            "eval.max_new_tokens=4",
+            "eval.max_clips=1",
+        ],
+        "drafter": [
+            "block=4",
+            "trainer.val_check_interval=2",
+            "drafter.decode.max_new_tokens=6",
+            "eval.max_windows=2",
+            "eval.windows_per_clip=2",
+            "eval.max_new_tokens=6",
+        ],
+    }[job]
     if launcher == "lightning":
-        r = cli(job, *common, *extra, f"hydra.run.dir={run}", "trainer.devices=2", "trainer.strategy=ddp", timeout=600)
+        r = cli(
+            job,
+            *common,
+            *extra,
+            f"hydra.run.dir={run}",
+            "trainer.devices=2",
+            "trainer.strategy=ddp",
+            timeout=600,
+        )
     else:
-        r = subprocess.run(["bash", str(REPO / "scripts" / "launch.sh"), "torchrun", "2", job, *common, *extra],
-                           capture_output=True, text=True, timeout=600, env={**os.environ, "RUN_DIR": str(run),
-                                                                             "PYTHON": sys.executable})  # fmt: skip
+        r = subprocess.run(
+            ["bash", str(REPO / "scripts" / "launch.sh"), "torchrun", "2", job, *common, *extra],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            env={**os.environ, "RUN_DIR": str(run), "PYTHON": sys.executable},
+        )
     assert r.returncode == 0, r.stderr[-4000:]
-    ranks = [[tuple(s) for line in (seen / f"rank{k}.jsonl").read_text().splitlines() for s in json.loads(line)] for k in (0, 1)]
+    ranks = [
+        [tuple(s) for line in (seen / f"rank{k}.jsonl").read_text().splitlines() for s in json.loads(line)]
+        for k in (0, 1)
+    ]
     assert all(len(rk) == 2 * 2 for rk in ranks)  # 2 steps x batch 2 per rank
     assert not set(ranks[0]) & set(ranks[1]), ranks  # disjoint samples
     assert (run / "config.yaml").is_file()

@@ -4,6 +4,7 @@ one-clip overfit gate (full-block acceptance closed-loop against the frozen targ
 import math
 
 import torch
+from helpers.models import builder_for, clip_windows, make_model
 
 from flashdrive_train.data.batch import IGNORE
 from flashdrive_train.inference.capture import capture, capture_streaming
@@ -12,15 +13,19 @@ from flashdrive_train.inference.speculative import tapped
 from flashdrive_train.jobs import drafter as job
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 
-from test_streaming import builder_for, clip_windows, make_model
-
 
 def test_blocks_context_and_labels_line_up():
     ids = torch.arange(100, 120)
     feats = torch.arange(20, dtype=torch.float32)[:, None].expand(20, 2)  # feature of token t = t
     anchor, ctx, labels = job.make_blocks(ids, feats, first=10, last=15, block=4, context_len=3)
     assert anchor.tolist() == [110, 111, 112, 113, 114]  # every CoC token, not <|cot_end|> (15)
-    assert ctx[:, :, 0].tolist() == [[7, 8, 9], [8, 9, 10], [9, 10, 11], [10, 11, 12], [11, 12, 13]]  # strictly before
+    assert ctx[:, :, 0].tolist() == [
+        [7, 8, 9],
+        [8, 9, 10],
+        [9, 10, 11],
+        [10, 11, 12],
+        [11, 12, 13],
+    ]  # strictly before
     assert labels.tolist()[0] == [111, 112, 113]  # position 0 (the anchor itself) is not a label
     assert labels.tolist()[-1] == [115, IGNORE, IGNORE]  # cut at <|cot_end|>
     assert labels.tolist()[-2] == [114, 115, IGNORE]
@@ -39,7 +44,13 @@ def test_capture_equals_one_full_forward():
     ids, feats, first, ends = capture(model, b, ws, [0, 1], max_new_tokens=6)
     with torch.no_grad():
         full = b(ws, with_coc=False)
-        out = model.vlm(ids, full.pixel_values, full.image_grid_thw, attention_mask=ids != b.pad_id, output_hidden_states=True)
+        out = model.vlm(
+            ids,
+            full.pixel_values,
+            full.image_grid_thw,
+            attention_mask=ids != b.pad_id,
+            output_hidden_states=True,
+        )
     ref = tapped(out.hidden_states, [0, 1])
     for r, end in enumerate(ends):
         assert int(ids[r, end]) == model.token_ids["cot_end"]
@@ -61,7 +72,9 @@ def test_streaming_capture_is_exact_with_one_layer_and_stale_with_two():
         if layers == 1:
             assert torch.equal(ids_f, ids_s) and ends_f == ends_s  # the same CoC
             for r, end in enumerate(ends_f):  # every position a context can reach
-                torch.testing.assert_close(feats_s[r, first - 8 : end + 1], feats_f[r, first - 8 : end + 1], rtol=0, atol=1e-4)
+                torch.testing.assert_close(
+                    feats_s[r, first - 8 : end + 1], feats_f[r, first - 8 : end + 1], rtol=0, atol=1e-4
+                )
         else:
             n = min(feats_f.shape[1], feats_s.shape[1])
             diffs.append(float((feats_s[:, first - 8 : n] - feats_f[:, first - 8 : n]).abs().max()))
@@ -75,8 +88,14 @@ def test_overfit_one_clip_reaches_full_block_acceptance():
     torch.manual_seed(0)
     drafter = Drafter(drafter_config_for(target.cfg.vlm.text, block_size=4, num_hidden_layers=1))
     drafter.init_mask_embedding(target.vlm.model.language_model.embed_tokens.weight)
-    module = job.DrafterModule(target, drafter, b, {"optimizer": {"lr": 1e-2, "weight_decay": 0.0, "warmup": 1}},
-                               total_steps=1, max_new_tokens=16)  # fmt: skip
+    module = job.DrafterModule(
+        target,
+        drafter,
+        b,
+        {"optimizer": {"lr": 1e-2, "weight_decay": 0.0, "warmup": 1}},
+        total_steps=1,
+        max_new_tokens=16,
+    )
     anchor, ctx, labels = module.blocks([[window]])
     opt = torch.optim.Adam(drafter.parameters(), lr=1e-2)
     for _ in range(150):
@@ -84,7 +103,7 @@ def test_overfit_one_clip_reaches_full_block_acceptance():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    (stats, ceiling), = closed_loop(target, drafter, b, [window], max_new_tokens=16)[0]
+    ((stats, ceiling),) = closed_loop(target, drafter, b, [window], max_new_tokens=16)[0]
     assert ceiling.tau > 3.0  # the CoC is long enough to fill blocks
     assert stats.accepted == ceiling.accepted  # every round as long as a perfect drafter's
 
@@ -96,8 +115,14 @@ def test_offline_cache_reuses_captured_blocks(tmp_path):
     b = builder_for(target)
     samples = [[w] for w in clip_windows(target, 3, seed=4)]
     settings = {"target": "t", "taps": [0, 1]}
-    module = job.DrafterModule(target, Drafter(drafter_config_for(target.cfg.vlm.text, block_size=4)), b,
-                               {"optimizer": {}}, total_steps=1, max_new_tokens=6)  # fmt: skip
+    module = job.DrafterModule(
+        target,
+        Drafter(drafter_config_for(target.cfg.vlm.text, block_size=4)),
+        b,
+        {"optimizer": {}},
+        total_steps=1,
+        max_new_tokens=6,
+    )
     module.hidden_cache = HiddenStateCache(tmp_path, settings)
     fresh = module.blocks(samples)
     module.hidden_cache.flush()
@@ -105,6 +130,6 @@ def test_offline_cache_reuses_captured_blocks(tmp_path):
     again.hidden_cache = HiddenStateCache(tmp_path, settings)
     assert len(again.hidden_cache) == 3
     again._capture = lambda s: (_ for _ in ()).throw(AssertionError("captured although cached"))
-    for x, y in zip(fresh, again.blocks(samples)):
+    for x, y in zip(fresh, again.blocks(samples), strict=True):
         assert torch.equal(x, y)
     assert len(HiddenStateCache(tmp_path, {**settings, "taps": [1]})) == 0  # other settings: other folder

@@ -7,14 +7,13 @@ import itertools
 
 import pytest
 import torch
+from helpers.models import builder_for, clip_windows, make_model
 
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.text import fuse_projections
-
-from test_streaming import builder_for, clip_windows, make_model
 
 STEPS, K, MAX_NEW = 3, 2, 12
 
@@ -39,7 +38,10 @@ def run(world, switches: Switches, cfg: EngineConfig | None = None, steps: int =
     return [engine.step(w, noise[i].to(dtype)) for i, w in enumerate(windows[:steps])]
 
 
-COMBOS = [dict(zip(("streaming", "speculative", "adaptive_steps", "fused"), bits)) for bits in itertools.product([False, True], repeat=4)]
+COMBOS = [
+    dict(zip(("streaming", "speculative", "adaptive_steps", "fused"), bits, strict=True))
+    for bits in itertools.product([False, True], repeat=4)
+]
 
 
 @pytest.mark.parametrize("combo", COMBOS, ids=lambda c: Switches(**c).label())
@@ -63,7 +65,7 @@ def test_speculative_and_fused_equal_the_plain_engine(world, streaming, switch):
     plain = run(world, Switches(streaming=streaming), dtype=torch.float64)
     other = run(world, Switches(streaming=streaming, **{switch: True}), dtype=torch.float64)
     atol = rtol = 1e-9
-    for a, b in zip(plain, other):
+    for a, b in zip(plain, other, strict=True):
         assert a.coc == b.coc
         torch.testing.assert_close(b.xyz, a.xyz, atol=atol, rtol=rtol)
         assert (b.spec is not None and b.spec.rounds >= 1) == (switch == "speculative")
@@ -108,7 +110,7 @@ def test_compiled_equals_eager(world):
     sw = dict(streaming=True, adaptive_steps=True, fused=True)
     eager = run(world, Switches(**sw))
     compiled = run(world, Switches(**sw, compile=True))
-    for a, b in zip(eager, compiled):
+    for a, b in zip(eager, compiled, strict=True):
         assert a.coc == b.coc
         torch.testing.assert_close(b.xyz, a.xyz, atol=1e-3, rtol=1e-3)
 
@@ -118,7 +120,7 @@ def test_adaptive_steps_without_reuse_is_plain_euler(world):
     plain = run(world, Switches())
     cfg = EngineConfig(max_new_tokens=MAX_NEW, adaptive=AdaptiveSteps(num_steps=n, reuse=()))
     adaptive = run(world, Switches(adaptive_steps=True), cfg)
-    for a, b in zip(plain, adaptive):
+    for a, b in zip(plain, adaptive, strict=True):
         assert a.coc == b.coc and torch.equal(a.xyz, b.xyz)
 
 
@@ -138,8 +140,14 @@ def test_adaptive_steps_reuse_the_cached_velocity(world):
     from flashdrive_train.model.vla import action_positions
 
     batch = builder([windows[0]], with_coc=False)
-    dec = decode_coc(model, batch.input_ids, batch.attention_mask, batch.pixel_values, batch.image_grid_thw,
-                     max_new_tokens=MAX_NEW)  # fmt: skip
+    dec = decode_coc(
+        model,
+        batch.input_ids,
+        batch.attention_mask,
+        batch.pixel_values,
+        batch.image_grid_thw,
+        max_new_tokens=MAX_NEW,
+    )
     pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
     x, grid = noise[0, :1].clone(), torch.linspace(0, 1, 9)
     with torch.no_grad():
@@ -172,10 +180,17 @@ def test_engine_loads_base_overlay_and_drafter_exports(world, tmp_path):
     build_tiny_tokenizer(model.cfg).save(str(tmp_path / "base" / "tokenizer.json"))
     tuned = copy.deepcopy(model)
     torch.nn.init.normal_(tuned.action_out_proj.weight)
-    write_safetensors_dir({k: v for k, v in tuned.state_dict().items() if k.startswith("action_out_proj.")}, tmp_path / "ft")
+    write_safetensors_dir(
+        {k: v for k, v in tuned.state_dict().items() if k.startswith("action_out_proj.")}, tmp_path / "ft"
+    )
     save_drafter(drafter, tmp_path / "dft")
-    engine = Engine.load(tmp_path / "base", Switches(speculative=True), EngineConfig(max_new_tokens=MAX_NEW),
-                         streaming_ft=tmp_path / "ft", drafter=tmp_path / "dft")  # fmt: skip
+    engine = Engine.load(
+        tmp_path / "base",
+        Switches(speculative=True),
+        EngineConfig(max_new_tokens=MAX_NEW),
+        streaming_ft=tmp_path / "ft",
+        drafter=tmp_path / "dft",
+    )
     assert torch.equal(engine.model.action_out_proj.weight, tuned.action_out_proj.weight)
     assert engine.step(windows[0], noise[0, :1]).spec.rounds >= 1
     other = Drafter(drafter_config_for(dataclasses.replace(model.cfg.vlm.text, hidden_size=32), block_size=4))

@@ -58,10 +58,10 @@ def test_sigkill_mid_export_leaves_the_previous_export_loadable(tmp_path):
     import time
 
     import torch
+    from helpers.models import make_model
 
     from flashdrive_train.model import load_vla
     from flashdrive_train.model.loading import write_safetensors_dir
-    from test_streaming import make_model
 
     model = make_model(layers=1)
     from flashdrive_train.model.checkpoint import alpamayo_config
@@ -72,7 +72,11 @@ def test_sigkill_mid_export_leaves_the_previous_export_loadable(tmp_path):
 
     write_export(tmp_path, write, train_config={}, metadata={"step": 1})
     started = tmp_path / "started"
-    child = subprocess.Popen([sys.executable, "-c", f"""
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            f"""
 import time, pathlib
 from flashdrive_train.export import write_export
 def write(d):
@@ -80,7 +84,9 @@ def write(d):
     pathlib.Path({str(started)!r}).touch()
     time.sleep(60)
 write_export({str(tmp_path)!r}, write, train_config={{}}, metadata={{"step": 2}})
-"""])
+""",
+        ]
+    )
     for _ in range(600):
         if started.exists():
             break
@@ -88,7 +94,9 @@ write_export({str(tmp_path)!r}, write, train_config={{}}, metadata={{"step": 2}}
     assert started.exists()
     os.kill(child.pid, signal.SIGKILL)
     child.wait()
-    assert [p.name.startswith(".tmp-") for p in (tmp_path / "exports").iterdir()].count(True) == 1  # the corpse
+    assert [p.name.startswith(".tmp-") for p in (tmp_path / "exports").iterdir()].count(
+        True
+    ) == 1  # the corpse
     reloaded = load_vla(tmp_path / "export")
     assert read_metadata(tmp_path / "export")["step"] == 1
     for k, v in model.state_dict().items():

@@ -58,17 +58,29 @@ print(json.dumps({"before": before, "peak": peak, "held": held}))
 def _medium_cfg():
     """The tiny preset widened to ~55M parameters (text and expert), so sizes stand above noise."""
     tiny = load_preset("tiny")
-    text = replace(tiny.vlm.text, hidden_size=512, intermediate_size=2048, num_hidden_layers=6,
-                   num_attention_heads=8, num_key_value_heads=2, head_dim=64,
-                   mrope_section=(12, 10, 10))  # fmt: skip
+    text = replace(
+        tiny.vlm.text,
+        hidden_size=512,
+        intermediate_size=2048,
+        num_hidden_layers=6,
+        num_attention_heads=8,
+        num_key_value_heads=2,
+        head_dim=64,
+        mrope_section=(12, 10, 10),
+    )
     vision = replace(tiny.vlm.vision, out_hidden_size=512)
     expert = replace(tiny.expert, hidden_size=512, intermediate_size=2048, num_attention_heads=8, head_dim=64)
     return replace(tiny, vlm=replace(tiny.vlm, text=text, vision=vision), expert=expert)
 
 
 def _measure(fx, dtype):
-    out = subprocess.run([sys.executable, "-c", SCRIPT, str(fx.checkpoint), str(fx.backbone), dtype],
-                         capture_output=True, text=True, check=True, timeout=300)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(fx.checkpoint), str(fx.backbone), dtype],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

@@ -54,7 +54,11 @@ def test_each_problem_alone_is_an_error(problem):
         state["stray"] = torch.zeros(1)
     else:
         state["norm.weight"] = torch.zeros(4)
-    expected = {"missing": "stats", "unexpected": "stray", "shape": r"norm.weight: checkpoint \[4\] vs model \[3\]"}
+    expected = {
+        "missing": "stats",
+        "unexpected": "stray",
+        "shape": r"norm.weight: checkpoint \[4\] vs model \[3\]",
+    }
     with pytest.raises(CheckpointMismatchError, match=expected[problem]):
         load_state_dict_strict(model, state, source="ckpt")
 
@@ -88,18 +92,38 @@ def test_sharded_round_trip_and_missing_files(tmp_path):
 
 def test_index_naming_a_tensor_its_shard_lacks(tmp_path):
     save_file({"a": torch.zeros(1)}, str(tmp_path / "s1.safetensors"))
-    (tmp_path / "model.safetensors.index.json").write_text(json.dumps({"weight_map": {"a": "s1.safetensors",
-                                                                                       "b": "s1.safetensors"}}))
+    (tmp_path / "model.safetensors.index.json").write_text(
+        json.dumps({"weight_map": {"a": "s1.safetensors", "b": "s1.safetensors"}})
+    )
     with pytest.raises(CheckpointMismatchError, match="s1.safetensors.*b"):
         read_safetensors_dir(tmp_path)
 
 
 TINY = VLMConfig(
-    text=TextConfig(vocab_size=64, hidden_size=32, intermediate_size=48, num_hidden_layers=1, num_attention_heads=2,
-                    num_key_value_heads=1, head_dim=16, mrope_section=(4, 2, 2)),
-    vision=VisionConfig(depth=1, hidden_size=16, intermediate_size=16, num_heads=1, patch_size=4,
-                        out_hidden_size=32, num_position_embeddings=4, deepstack_visual_indexes=(0,)),
-    image_token_id=60, video_token_id=61, vision_start_token_id=62, vision_end_token_id=63,
+    text=TextConfig(
+        vocab_size=64,
+        hidden_size=32,
+        intermediate_size=48,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        head_dim=16,
+        mrope_section=(4, 2, 2),
+    ),
+    vision=VisionConfig(
+        depth=1,
+        hidden_size=16,
+        intermediate_size=16,
+        num_heads=1,
+        patch_size=4,
+        out_hidden_size=32,
+        num_position_embeddings=4,
+        deepstack_visual_indexes=(0,),
+    ),
+    image_token_id=60,
+    video_token_id=61,
+    vision_start_token_id=62,
+    vision_end_token_id=63,
 )
 
 

@@ -68,9 +68,15 @@ def test_largest_batch_is_the_boundary():
 
 def test_describe_prints_the_recipes_estimate(tmp_path, capsys):
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose("describe", overrides=["model=alpamayo1_5", "job=streaming_ft",
-                                              f"paths.output_dir={tmp_path}",
-                                              f"paths.root_dir={tmp_path}"])  # fmt: skip
+        cfg = compose(
+            "describe",
+            overrides=[
+                "model=alpamayo1_5",
+                "job=streaming_ft",
+                f"paths.output_dir={tmp_path}",
+                f"paths.root_dir={tmp_path}",
+            ],
+        )
     out = describe.run(cfg)
     text = capsys.readouterr().out
     assert "per-GPU memory" in text and "largest batch that fits" in text
@@ -79,7 +85,13 @@ def test_describe_prints_the_recipes_estimate(tmp_path, capsys):
     assert out["memory"]["plans"]["DDP"]["fits"] is False  # the paper's batch does not fit plain DDP
     assert saved["max_batch"]["DDP"] > 0
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose("describe", overrides=["model=alpamayo1_5", "job=drafter",
-                                              f"paths.output_dir={tmp_path}",
-                                              f"paths.root_dir={tmp_path}"])  # fmt: skip
+        cfg = compose(
+            "describe",
+            overrides=[
+                "model=alpamayo1_5",
+                "job=drafter",
+                f"paths.output_dir={tmp_path}",
+                f"paths.root_dir={tmp_path}",
+            ],
+        )
     assert describe.run(cfg)["memory"]["batch"] == 64

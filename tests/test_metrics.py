@@ -27,7 +27,9 @@ def test_paired_clip_difference_is_the_clip_mean_gap_with_its_standard_error():
     a, b = [3.0, 5.0, 2.0, 2.0, 10.0], [1.0, 1.0, 1.0, 1.0, 4.0]
     clips = ["x", "x", "y", "y", "z"]
     mean, se = paired_clip_difference(a, b, clips)  # per-clip gaps: x 3, y 1, z 6
-    assert math.isclose(mean, 10 / 3) and math.isclose(mean, mean_of_clip_means(a, clips) - mean_of_clip_means(b, clips))
+    assert math.isclose(mean, 10 / 3) and math.isclose(
+        mean, mean_of_clip_means(a, clips) - mean_of_clip_means(b, clips)
+    )
     assert math.isclose(se, math.sqrt(((3 - 10 / 3) ** 2 + (1 - 10 / 3) ** 2 + (6 - 10 / 3) ** 2) / 2 / 3))
     assert math.isnan(paired_clip_difference([1.0], [0.0], ["x"])[1])  # one clip: no spread to measure
 

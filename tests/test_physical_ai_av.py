@@ -15,12 +15,12 @@ import av
 import numpy as np
 import pandas as pd
 import pytest
-from pai_fixture import faststart, member, replace_member, smooth_clip, truncate_video
+from helpers.pai import faststart, member, replace_member, smooth_clip, truncate_video
 
 from flashdrive_train.data import physical_ai_av as pai
 from flashdrive_train.data import physical_ai_av_writer as writer
-from flashdrive_train.model.cameras import CAMERAS, camera_indices
 from flashdrive_train.data.clip import Clip
+from flashdrive_train.model.cameras import CAMERAS, camera_indices
 
 FOUR = (
     "camera_cross_left_120fov",

@@ -11,10 +11,9 @@ import traceback
 import datasets
 import numpy as np
 import pytest
-from pai_fixture import smooth_clip, truncate_video
+from helpers.pai import smooth_clip, truncate_video
 
 from flashdrive_train.data import physical_ai_av_writer as writer
-from flashdrive_train.model.cameras import CAMERAS
 from flashdrive_train.data.clip import Clip, ClipError
 from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.data.prepare import (
@@ -26,6 +25,7 @@ from flashdrive_train.data.prepare import (
 )
 from flashdrive_train.data.sources import PhysicalAIAVSource, SyntheticSource, make_source
 from flashdrive_train.data.windows import WindowSpec, cut_window
+from flashdrive_train.model.cameras import CAMERAS
 from flashdrive_train.model.presets import load_preset
 
 CFG = load_preset("tiny")
@@ -69,7 +69,12 @@ def bad_clips():
     del no_cam.frames[CAMS[2]]
     nan = fake_clip("nan")
     nan.xyz[50, 0] = np.nan
-    return {"short": short, "no-cam": no_cam, "nan": nan, "corrupt": ClipError("corrupt", ClipError.CORRUPT_VIDEO, "x")}
+    return {
+        "short": short,
+        "no-cam": no_cam,
+        "nan": nan,
+        "corrupt": ClipError("corrupt", ClipError.CORRUPT_VIDEO, "x"),
+    }
 
 
 def test_rows_and_skip_reasons(tmp_path):
@@ -132,7 +137,9 @@ def test_physical_ai_av_end_to_end(tmp_path):
     written = [fake_clip(f"pav{i}", seed=i) for i in range(2)]
     for c in written:  # smooth frames, so the codec error stays small
         for cam in CAMS:
-            c.frames[cam] = np.broadcast_to(np.linspace(0, 255, 64, dtype=np.uint8)[None, None, :, None], (90, 64, 64, 3)).copy()
+            c.frames[cam] = np.broadcast_to(
+                np.linspace(0, 255, 64, dtype=np.uint8)[None, None, :, None], (90, 64, 64, 3)
+            ).copy()
     writer.write_dataset(written, tmp_path / "pav")
     src = make_source({"source": "physical_ai_av", "root": str(tmp_path / "pav")}, CAMS)
     assert isinstance(src, PhysicalAIAVSource) and src.clip_ids() == ["pav0", "pav1"]
@@ -274,8 +281,9 @@ def test_strict_names_the_clip_whose_worker_died(bad_pav, tmp_path):
 
 def test_an_unexpected_error_in_a_worker_stops_naming_the_clip(tmp_path):
     clips = {f"c{i}": fake_clip(f"c{i}", seed=i) for i in range(3)}
-    kind, msg = within(60, lambda: prepare(FakeSource(clips, fail_at="c1"), tmp_path, CFG, progress=False,
-                                           num_workers=2))  # fmt: skip
+    kind, msg = within(
+        60, lambda: prepare(FakeSource(clips, fail_at="c1"), tmp_path, CFG, progress=False, num_workers=2)
+    )
     assert kind == "error" and "RuntimeError: killed" in msg and "while loading clip c1" in msg
 
 
@@ -297,8 +305,13 @@ def test_prepare_deletes_nothing_it_did_not_write(tmp_path):
     out.mkdir()
     (out / "notes.txt").write_text("x")
     prepare(FakeSource({"c0": fake_clip("c0")}), out, CFG, part_size=1, progress=False)
-    assert sorted(p.name for p in out.iterdir()) == [".prepare.lock", "dataset", "notes.txt", "settings.json",
-                                                     "summary.json"]  # fmt: skip
+    assert sorted(p.name for p in out.iterdir()) == [
+        ".prepare.lock",
+        "dataset",
+        "notes.txt",
+        "settings.json",
+        "summary.json",
+    ]
     assert (out / "notes.txt").read_text() == "x"
 
 
@@ -394,10 +407,16 @@ def test_prepared_frames_that_do_not_decode_name_the_clip(tmp_path):
 def test_cli_prepare_with_default_workers_on_bad_clips(bad_pav, tmp_path):
     """Issue 15's repro: `prepare data=physical_ai_av` with its default prepare_workers: 2 on a copy
     with bad clips finished instead of hanging, keeping the good ones, in the folder jobs look in."""
-    from test_cli import cli
+    from helpers.cli import cli
 
-    r = cli("prepare", "data=physical_ai_av", f"data.root={bad_pav}", f"paths.cache_dir={tmp_path}/cache",
-            f"hydra.run.dir={tmp_path}/run", timeout=300)  # fmt: skip
+    r = cli(
+        "prepare",
+        "data=physical_ai_av",
+        f"data.root={bad_pav}",
+        f"paths.cache_dir={tmp_path}/cache",
+        f"hydra.run.dir={tmp_path}/run",
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     (folder,) = (tmp_path / "cache" / "prepared").iterdir()
     assert folder.name.startswith("physical_ai_av-")

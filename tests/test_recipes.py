@@ -5,11 +5,11 @@ import json
 from pathlib import Path
 
 import pytest
+from helpers.cli import cli
+from helpers.pai import smooth_clip
 from hydra import compose, initialize_config_dir
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf, open_dict
-from pai_fixture import smooth_clip
-from test_cli import cli
 
 from flashdrive_train.cli import JOBS, recipes
 from flashdrive_train.data import physical_ai_av_writer
@@ -26,18 +26,44 @@ def composed(job, *overrides):
         return compose(job, overrides=[f"hydra.searchpath=[file://{RECIPES_DIR}]", *overrides])
 
 
-@pytest.mark.parametrize("job,recipe,model,batch,extra", [
-    ("streaming_ft", "streaming_ft/alpamayo1_5", "alpamayo1_5", 32, {"streaming_ft.rollout": [5, 17], "streaming_ft.optimizer.lr": 1e-5,
-                                                                    "streaming_ft.warmup": 1000, "trainer.max_epochs": 5}),
-    ("streaming_ft", "streaming_ft/alpamayo_r1", "alpamayo_r1", 16, {"streaming_ft.rollout": [5, 17], "trainer.max_epochs": 5}),
-    ("drafter", "drafter/alpamayo1_5", "alpamayo1_5", 64, {"block": 8, "drafter.num_hidden_layers": 2,
-                                                            "drafter.target_layer_ids": [24, 30, 31, 32, 34]}),
-    ("drafter", "drafter/alpamayo1_5_b16", "alpamayo1_5", 64, {"block": 16}),
-    ("drafter", "drafter/alpamayo_r1", "alpamayo_r1", 64, {"block": 8}),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "job,recipe,model,batch,extra",
+    [
+        (
+            "streaming_ft",
+            "streaming_ft/alpamayo1_5",
+            "alpamayo1_5",
+            32,
+            {
+                "streaming_ft.rollout": [5, 17],
+                "streaming_ft.optimizer.lr": 1e-5,
+                "streaming_ft.warmup": 1000,
+                "trainer.max_epochs": 5,
+            },
+        ),
+        (
+            "streaming_ft",
+            "streaming_ft/alpamayo_r1",
+            "alpamayo_r1",
+            16,
+            {"streaming_ft.rollout": [5, 17], "trainer.max_epochs": 5},
+        ),
+        (
+            "drafter",
+            "drafter/alpamayo1_5",
+            "alpamayo1_5",
+            64,
+            {"block": 8, "drafter.num_hidden_layers": 2, "drafter.target_layer_ids": [24, 30, 31, 32, 34]},
+        ),
+        ("drafter", "drafter/alpamayo1_5_b16", "alpamayo1_5", 64, {"block": 16}),
+        ("drafter", "drafter/alpamayo_r1", "alpamayo_r1", 64, {"block": 8}),
+    ],
+)
 def test_paper_recipes_compose_with_the_papers_settings(job, recipe, model, batch, extra):
     cfg = composed(job, f"experiment={recipe}")
-    assert cfg.model.model_type == model and cfg.data.source == "physical_ai_av" and cfg.data.batch_size == batch
+    assert (
+        cfg.model.model_type == model and cfg.data.source == "physical_ai_av" and cfg.data.batch_size == batch
+    )
     for key, want in extra.items():
         assert OmegaConf.to_container(OmegaConf.create({"v": OmegaConf.select(cfg, key)}))["v"] == want, key
     assert set(cfg.required) == {"base", "data.root"}
@@ -129,10 +155,15 @@ def _prepared_folder(cfg: dict) -> Path:
     return PrepareSettings.of(source, model_cfg).default_dir(data["prepared_root"])
 
 
-@pytest.mark.parametrize("job,recipe", [
-    ("streaming_ft", "experiment=streaming_ft/alpamayo1_5"), ("drafter", "experiment=drafter/alpamayo1_5"),
-    ("streaming_ft", "experiment=streaming_ft/alpamayo_r1"), ("eval", "model=alpamayo1_5"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "job,recipe",
+    [
+        ("streaming_ft", "experiment=streaming_ft/alpamayo1_5"),
+        ("drafter", "experiment=drafter/alpamayo1_5"),
+        ("streaming_ft", "experiment=streaming_ft/alpamayo_r1"),
+        ("eval", "model=alpamayo1_5"),
+    ],
+)
 def test_prepare_and_the_real_run_jobs_meet_in_one_folder(job, recipe, fixtures, tmp_path):
     """`prepare` with the recipe's model and data, then the job: one folder, prepared once."""
     model = "alpamayo_r1" if "r1" in recipe else "alpamayo1_5"
@@ -149,10 +180,17 @@ def test_prepare_and_the_real_run_jobs_meet_in_one_folder(job, recipe, fixtures,
 
 
 def test_real_run_recipe_refuses_to_start_without_base_and_data(tmp_path):
-    r = cli("streaming_ft", "experiment=streaming_ft/alpamayo1_5", f"paths.cache_dir={tmp_path}/c", f"hydra.run.dir={tmp_path}/run")
+    r = cli(
+        "streaming_ft",
+        "experiment=streaming_ft/alpamayo1_5",
+        f"paths.cache_dir={tmp_path}/c",
+        f"hydra.run.dir={tmp_path}/run",
+    )
     assert r.returncode != 0
     assert "this recipe needs base=…" in r.stderr and "data.root=…" in r.stderr
-    assert not (tmp_path / "run" / "config.yaml").exists() and not (tmp_path / "c").exists()  # nothing started
+    assert (
+        not (tmp_path / "run" / "config.yaml").exists() and not (tmp_path / "c").exists()
+    )  # nothing started
 
 
 def test_summary_table_from_job_dirs(tmp_path):
@@ -164,16 +202,32 @@ def test_summary_table_from_job_dirs(tmp_path):
             (tmp_path / str(num) / "result.json").write_text(json.dumps({"tau": tau, "nested": {"x": num}}))
     s = summarize(tmp_path, ["tau", "nested.x"])
     assert s["swept"] == ["block"]  # debug=fdr is common to all jobs
-    assert [r["metrics"] for r in s["rows"]] == [{"tau": 5.5, "nested.x": 0}, {"tau": 7.25, "nested.x": 1}, None]
+    assert [r["metrics"] for r in s["rows"]] == [
+        {"tau": 5.5, "nested.x": 0},
+        {"tau": 7.25, "nested.x": 1},
+        None,
+    ]
     md = markdown(s)
-    assert "| job | block | tau | nested.x |" in md and "| 1 | 16 | 7.25 | 1 |" in md and "| 2 | 32 | failed | failed |" in md
+    assert (
+        "| job | block | tau | nested.x |" in md
+        and "| 1 | 16 | 7.25 | 1 |" in md
+        and "| 2 | 32 | failed | failed |" in md
+    )
 
 
 @pytest.mark.slow
 def test_drafter_block_sweep_on_the_embedded_default(tmp_path):
     """`-m block=8,16` (debug=fdr): one run dir per job, each with its export, and the summary table."""
-    r = cli("drafter", "-m", "block=8,16", "debug=fdr", "logger=none", f"paths.cache_dir={tmp_path}/cache",
-            f"hydra.sweep.dir={tmp_path}/sweep", timeout=600)  # fmt: skip
+    r = cli(
+        "drafter",
+        "-m",
+        "block=8,16",
+        "debug=fdr",
+        "logger=none",
+        f"paths.cache_dir={tmp_path}/cache",
+        f"hydra.sweep.dir={tmp_path}/sweep",
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     for num, block in ((0, 8), (1, 16)):
         cfg = json.loads((tmp_path / "sweep" / str(num) / "export" / "config.json").read_text())
@@ -184,15 +238,35 @@ def test_drafter_block_sweep_on_the_embedded_default(tmp_path):
 
 
 def test_multirun_gives_each_job_its_run_dir_wandb_run_and_a_summary(tmp_path):
-    r = cli("sft", "-m", "seed=0,1", "logger=wandb", "trainer.max_steps=2", "data.num_clips=3", "+data.world.duration_s=10",
-            "eval.max_windows=2", "eval.num_samples=1", "eval.max_new_tokens=4", f"paths.cache_dir={tmp_path}/cache",
-            f"hydra.sweep.dir={tmp_path}/sweep", env={"WANDB_MODE": "offline"}, timeout=420)  # fmt: skip
+    r = cli(
+        "sft",
+        "-m",
+        "seed=0,1",
+        "logger=wandb",
+        "trainer.max_steps=2",
+        "data.num_clips=3",
+        "+data.world.duration_s=10",
+        "eval.max_windows=2",
+        "eval.num_samples=1",
+        "eval.max_new_tokens=4",
+        f"paths.cache_dir={tmp_path}/cache",
+        f"hydra.sweep.dir={tmp_path}/sweep",
+        env={"WANDB_MODE": "offline"},
+        timeout=420,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     for num in (0, 1):
         job = tmp_path / "sweep" / str(num)
         assert (job / "export" / "model.safetensors").is_file() and (job / "result.json").is_file()
-        assert len(list((job / "wandb").glob("offline-run-*"))) == 1  # its own run, finished before the next job
+        # its own run, finished before the next job
+        assert len(list((job / "wandb").glob("offline-run-*"))) == 1
     summary = json.loads((tmp_path / "sweep" / "summary.json").read_text())
-    assert summary["swept"] == ["seed"] and [row["overrides"]["seed"] for row in summary["rows"]] == ["0", "1"]
-    assert all(isinstance(row["metrics"]["coc_token_accuracy"], float) for row in summary["rows"])
+    assert summary["swept"] == ["seed"] and [row["overrides"]["seed"] for row in summary["rows"]] == [
+        "0",
+        "1",
+    ]
+    results = [json.loads((tmp_path / "sweep" / str(n) / "result.json").read_text()) for n in (0, 1)]
+    for row, result in zip(summary["rows"], results, strict=True):
+        acc = row["metrics"]["coc_token_accuracy"]
+        assert acc == result["coc_token_accuracy"] and 0.0 <= acc <= 1.0  # a NaN fails both
     assert "| job | seed | minade_1 |" in (tmp_path / "sweep" / "summary.md").read_text()

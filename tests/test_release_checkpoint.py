@@ -8,9 +8,9 @@ import math
 
 import pytest
 import torch
+from helpers.models import tiny_inputs
 from helpers.release import OMITTED_IN_1_5, install_in_hf_cache, release_config_for, write_release
 from safetensors import safe_open
-from test_vla import tiny_inputs
 
 from flashdrive_train.model import checkpoint as ckpt_mod
 from flashdrive_train.model.backbone import BackboneNotFoundError
@@ -216,8 +216,12 @@ def test_shape_mismatch_named_before_weights_are_read(fresh, no_weights_read):
 
 
 def test_load_base_on_a_release_folder(fresh):
-    model, tok = load_base(fresh.checkpoint, backbone=fresh.backbone, dtype="bfloat16",
-                           keep_fp32=("expert", "action_in_proj", "action_out_proj"))  # fmt: skip
+    model, tok = load_base(
+        fresh.checkpoint,
+        backbone=fresh.backbone,
+        dtype="bfloat16",
+        keep_fp32=("expert", "action_in_proj", "action_out_proj"),
+    )
     ids = model.token_ids
     assert tok.get_vocab_size() == model.cfg.vlm.text.vocab_size == fresh.config["vocab_size"]
     assert (

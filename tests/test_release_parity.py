@@ -12,9 +12,9 @@ import json
 
 import pytest
 import torch
+from helpers.parity import build_inputs
 from helpers.release import write_release
 from safetensors.torch import load_file
-from test_vlm_parity import build_inputs
 from transformers import AutoModel, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
 from flashdrive_train.model.checkpoint import load_vla
@@ -66,8 +66,13 @@ def test_vlm_logits_match_nvidias_construction(built):
     # the fixture's vision tower: patch 8, merge 4, so grids are multiples of 4 patches
     input_ids, mask, pv, grid = build_inputs(cfg, [[3, (1, 8, 8), 2], [1, (1, 4, 8), 4]], pad_to=12)
     with torch.no_grad():
-        ref = vlm(input_ids=input_ids, attention_mask=mask, pixel_values=pv, image_grid_thw=grid,
-                  mm_token_type_ids=(input_ids == cfg.image_token_id).int()).logits  # fmt: skip
+        ref = vlm(
+            input_ids=input_ids,
+            attention_mask=mask,
+            pixel_values=pv,
+            image_grid_thw=grid,
+            mm_token_type_ids=(input_ids == cfg.image_token_id).int(),
+        ).logits
         got = ours.vlm(input_ids, pixel_values=pv, image_grid_thw=grid, attention_mask=mask).logits
     assert ref.abs().max().item() > 0.1 and (got - ref).abs().max().item() < ATOL
 

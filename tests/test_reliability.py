@@ -11,19 +11,20 @@ import time
 
 import pytest
 import torch
+from helpers.jobs import compose_ft
 
 from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.jobs.callbacks import NonFiniteLossError
 from flashdrive_train.model import load_vla
 from flashdrive_train.model.vla import AlpamayoVLA
 
-from test_streaming_ft import compose_ft, setup  # noqa: F401  (the module fixture)
 
-
-def test_non_finite_loss_stops_before_the_weights_and_keeps_the_export(setup, monkeypatch):  # noqa: F811
-    tmp, _, base = setup
+def test_non_finite_loss_stops_before_the_weights_and_keeps_the_export(ft_setup, monkeypatch):
+    tmp, _, base = ft_setup
     out = tmp / "nan"
-    first = streaming_ft.run(compose_ft(tmp, f"base={base}", "trainer.max_steps=1", f"paths.output_dir={out}"))
+    first = streaming_ft.run(
+        compose_ft(tmp, f"base={base}", "trainer.max_steps=1", f"paths.output_dir={out}")
+    )
     shown = (out / "export").resolve()
 
     calls = []
@@ -45,15 +46,29 @@ def test_non_finite_loss_stops_before_the_weights_and_keeps_the_export(setup, mo
     assert json.loads((out / "export" / "metadata.json").read_text())["step"] == first["step"]
 
 
-def test_sigterm_saves_a_checkpoint_and_exits_cleanly(setup):  # noqa: F811
-    tmp, _, base = setup
+def test_sigterm_saves_a_checkpoint_and_exits_cleanly(ft_setup):
+    tmp, _, base = ft_setup
     out = tmp / "term"
-    args = [f"base={base}", f"paths.root_dir={tmp}", f"paths.cache_dir={tmp}/cache", f"hydra.run.dir={out}",
-            "logger=none", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2",
-            "streaming_ft.rollout=[3,4]", "streaming_ft.decode.max_new_tokens=4", "trainer.max_steps=500",
-            "callbacks.model_checkpoint.every_n_train_steps=2"]  # fmt: skip
-    child = subprocess.Popen([sys.executable, "-m", "flashdrive_train", "streaming_ft", *args],
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    args = [
+        f"base={base}",
+        f"paths.root_dir={tmp}",
+        f"paths.cache_dir={tmp}/cache",
+        f"hydra.run.dir={out}",
+        "logger=none",
+        "data.num_clips=3",
+        "+data.world.duration_s=10",
+        "data.batch_size=2",
+        "streaming_ft.rollout=[3,4]",
+        "streaming_ft.decode.max_new_tokens=4",
+        "trainer.max_steps=500",
+        "callbacks.model_checkpoint.every_n_train_steps=2",
+    ]
+    child = subprocess.Popen(
+        [sys.executable, "-m", "flashdrive_train", "streaming_ft", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     started = out / "checkpoints" / "step0000002.ckpt"
     for _ in range(1800):
         if started.exists() or child.poll() is not None:
@@ -67,8 +82,15 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(setup):  # noqa: F811
     ckpt = torch.load(out / "checkpoints" / "sigterm.ckpt", map_location="cpu", weights_only=True)
     assert 2 <= ckpt["global_step"] < 500
     assert not (out / "export").exists()  # stopped early: no export of a half-trained expert
-    resumed = streaming_ft.run(compose_ft(tmp, f"base={base}", f"trainer.max_steps={ckpt['global_step'] + 1}",
-                                          f"paths.output_dir={tmp}/resumed", f"ckpt_path={out}/checkpoints/sigterm.ckpt"))  # fmt: skip
+    resumed = streaming_ft.run(
+        compose_ft(
+            tmp,
+            f"base={base}",
+            f"trainer.max_steps={ckpt['global_step'] + 1}",
+            f"paths.output_dir={tmp}/resumed",
+            f"ckpt_path={out}/checkpoints/sigterm.ckpt",
+        )
+    )
     assert resumed["step"] == ckpt["global_step"] + 1
 
 
@@ -80,30 +102,45 @@ class _Exploit:
         return (os.system, (f"touch {self.marker}",))
 
 
-def test_untrusted_checkpoint_is_never_unpickled(setup):  # noqa: F811
-    tmp, _, base = setup
+def test_untrusted_checkpoint_is_never_unpickled(ft_setup):
+    tmp, _, base = ft_setup
     marker = tmp / "pwned"
     evil = tmp / "evil.ckpt"
     with open(evil, "wb") as f:
         pickle.dump({"state_dict": {}, "payload": _Exploit(marker)}, f)
     with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
-        streaming_ft.run(compose_ft(tmp, f"base={base}", "trainer.max_steps=1", f"paths.output_dir={tmp}/evil",
-                                    f"ckpt_path={evil}"))  # fmt: skip
+        streaming_ft.run(
+            compose_ft(
+                tmp,
+                f"base={base}",
+                "trainer.max_steps=1",
+                f"paths.output_dir={tmp}/evil",
+                f"ckpt_path={evil}",
+            )
+        )
     assert not marker.exists()
 
 
-def test_streaming_ft_resumes_exactly(setup):  # noqa: F811
+def test_streaming_ft_resumes_exactly(ft_setup):
     """Stop at step 2, resume to 4: the same exported expert, bit for bit, as one run of 4 steps (the
     data position and the per-step RNG come back with the checkpoint)."""
-    tmp, _, base = setup
+    tmp, _, base = ft_setup
     straight = compose_ft(tmp, f"base={base}", "trainer.max_steps=4", f"paths.output_dir={tmp}/straight")
     streaming_ft.run(straight)
-    resumed = compose_ft(tmp, f"base={base}", "trainer.max_steps=4", f"paths.output_dir={tmp}/resumed4",
-                         f"ckpt_path={tmp}/straight/checkpoints/step0000002.ckpt")  # fmt: skip
+    resumed = compose_ft(
+        tmp,
+        f"base={base}",
+        "trainer.max_steps=4",
+        f"paths.output_dir={tmp}/resumed4",
+        f"ckpt_path={tmp}/straight/checkpoints/step0000002.ckpt",
+    )
     assert streaming_ft.run(resumed)["step"] == 4
     from flashdrive_train.model.loading import read_safetensors_dir
 
-    a, b = read_safetensors_dir(tmp / "straight" / "export"), read_safetensors_dir(tmp / "resumed4" / "export")
+    a, b = (
+        read_safetensors_dir(tmp / "straight" / "export"),
+        read_safetensors_dir(tmp / "resumed4" / "export"),
+    )
     assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
 
 
@@ -113,29 +150,51 @@ def drafter_cfg(tmp, base, out, *extra):
     from flashdrive_train.paths import CONF_DIR
 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose("drafter", overrides=[
-            f"base={base}", f"paths.root_dir={tmp}", f"paths.output_dir={tmp}/{out}", f"paths.cache_dir={tmp}/cache",
-            "logger=none", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2", "block=4",
-            "trainer.max_steps=4", "trainer.val_check_interval=4", "callbacks.model_checkpoint.every_n_train_steps=2",
-            "drafter.decode.max_new_tokens=6", "eval.max_windows=2", "eval.windows_per_clip=2", "eval.max_new_tokens=6",
-            *extra])  # fmt: skip
+        return compose(
+            "drafter",
+            overrides=[
+                f"base={base}",
+                f"paths.root_dir={tmp}",
+                f"paths.output_dir={tmp}/{out}",
+                f"paths.cache_dir={tmp}/cache",
+                "logger=none",
+                "data.num_clips=3",
+                "+data.world.duration_s=10",
+                "data.batch_size=2",
+                "block=4",
+                "trainer.max_steps=4",
+                "trainer.val_check_interval=4",
+                "callbacks.model_checkpoint.every_n_train_steps=2",
+                "drafter.decode.max_new_tokens=6",
+                "eval.max_windows=2",
+                "eval.windows_per_clip=2",
+                "eval.max_new_tokens=6",
+                *extra,
+            ],
+        )
 
 
-def test_drafter_resumes_exactly(setup):  # noqa: F811
+def test_drafter_resumes_exactly(ft_setup):
     from flashdrive_train.jobs import drafter
 
-    tmp, _, base = setup
+    tmp, _, base = ft_setup
     drafter.run(drafter_cfg(tmp, base, "d_straight"))
-    drafter.run(drafter_cfg(tmp, base, "d_resumed", f"ckpt_path={tmp}/d_straight/checkpoints/step0000002.ckpt"))
-    a = torch.load(tmp / "d_straight" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
-    b = torch.load(tmp / "d_resumed" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
+    drafter.run(
+        drafter_cfg(tmp, base, "d_resumed", f"ckpt_path={tmp}/d_straight/checkpoints/step0000002.ckpt")
+    )
+    a = torch.load(tmp / "d_straight" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)[
+        "state_dict"
+    ]
+    b = torch.load(tmp / "d_resumed" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)[
+        "state_dict"
+    ]
     assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_drafter_resume_with_another_block_size_is_refused(setup):  # noqa: F811
+def test_drafter_resume_with_another_block_size_is_refused(ft_setup):
     from flashdrive_train.jobs import drafter
 
-    tmp, _, base = setup
+    tmp, _, base = ft_setup
     drafter.run(drafter_cfg(tmp, base, "d_b4", "trainer.max_steps=2"))
     resume = drafter_cfg(tmp, base, "d_b8", "block=8", f"ckpt_path={tmp}/d_b4/checkpoints/last.ckpt")
     with pytest.raises(ValueError, match=r"block_size=4, but this run has block=8; resume with block=4"):

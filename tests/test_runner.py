@@ -33,9 +33,17 @@ def end(tmp_path, trainer, calls, **extra):
         (d / "model.safetensors").write_bytes(b"weights")
 
     return runner.fit_evaluate_export(
-        cfg, trainer, "module", {"datamodule": "dm"}, job="demo", evaluate=evaluate,
-        report=lambda metrics, out: calls.append(("report", metrics, out)), write_model=write_model,
-        parent=tmp_path / "base", data_fingerprint="fp", **extra,
+        cfg,
+        trainer,
+        "module",
+        {"datamodule": "dm"},
+        job="demo",
+        evaluate=evaluate,
+        report=lambda metrics, out: calls.append(("report", metrics, out)),
+        write_model=write_model,
+        parent=tmp_path / "base",
+        data_fingerprint="fp",
+        **extra,
     )
 
 
@@ -52,8 +60,14 @@ def test_rank_zero_evaluates_reports_exports_and_writes_the_result(tmp_path, mon
     assert json.loads((tmp_path / "result.json").read_text()) == result
     meta = json.loads((tmp_path / "export" / "metadata.json").read_text())
     meta.pop("git_revision")
-    assert meta == {"job": "demo", "step": 3, "parent_checkpoint": str(tmp_path / "base"),
-                    "data_fingerprint": "fp", "block_size": 4, "eval": {"minade_1": 1.5}}  # fmt: skip
+    assert meta == {
+        "job": "demo",
+        "step": 3,
+        "parent_checkpoint": str(tmp_path / "base"),
+        "data_fingerprint": "fp",
+        "block_size": 4,
+        "eval": {"minade_1": 1.5},
+    }
     assert list(meta) == ["job", "step", "parent_checkpoint", "data_fingerprint", "block_size", "eval"]
     assert (tmp_path / "export" / "model.safetensors").read_bytes() == b"weights"
     assert closed == [1]

@@ -53,8 +53,10 @@ def test_a_row_scores_the_steps_after_warmup_with_the_hook_before_each():
     assert row["minade_1"] == pytest.approx(2.0)  # the mean of clip means 1 and 3
     assert row["minade_2"] == 0.0
     assert row["coc_token_accuracy"] == 0.5 and row["tau"] == 3.0 and row["windows"] == 4
-    assert row["switches"] == {**dict.fromkeys(("streaming", "adaptive_steps", "fused", "compile"), False),
-                               "speculative": True}  # fmt: skip
+    assert row["switches"] == {
+        **dict.fromkeys(("streaming", "adaptive_steps", "fused", "compile"), False),
+        "speculative": True,
+    }
 
 
 def test_latency_takes_the_given_statistic_and_speedups_divide_by_the_baseline():
@@ -64,8 +66,10 @@ def test_latency_takes_the_given_statistic_and_speedups_divide_by_the_baseline()
     row = score_row(Engine(), [[window("a", 1.0)] * 4], noise, warmup=0, latency=statistics.median)
     assert row["latency_s"]["decode"] == 6.5  # the median of 1, 4, 9, 16 (the mean is 7.5)
     assert row["decode_tokens_per_s"] == 4 * 3 / 30  # over the total time, whatever the statistic
-    rows = {"base": {"latency_s": {"encode": 2.0}, "decode_tokens_per_s": 10.0},
-            "fast": {"latency_s": {"encode": 0.5}, "decode_tokens_per_s": 40.0}}  # fmt: skip
+    rows = {
+        "base": {"latency_s": {"encode": 2.0}, "decode_tokens_per_s": 10.0},
+        "fast": {"latency_s": {"encode": 0.5}, "decode_tokens_per_s": 40.0},
+    }
     add_speedups(rows, "base")
     assert rows["fast"]["speedup"] == {"encode": 4.0, "decode_tokens_per_s": 4.0}
     assert rows["base"]["speedup"] == {"encode": 1.0, "decode_tokens_per_s": 1.0}

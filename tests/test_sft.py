@@ -8,9 +8,9 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from flashdrive_train.data.batch import BatchBuilder
+from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.jobs import sft
 from flashdrive_train.jobs.common import vla_config
-from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import load_vla
 from flashdrive_train.model.tokenizer import build_tiny_tokenizer
@@ -23,13 +23,22 @@ def compose_sft(tmp_path, *overrides):
         return compose(
             "sft",
             overrides=[
-                f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/run", f"paths.cache_dir={tmp_path}/cache",
-                "logger=csv", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2",
-                "trainer.log_every_n_steps=1", "callbacks.model_checkpoint.every_n_train_steps=2",
-                "eval.max_windows=2", "eval.num_samples=2", "eval.max_new_tokens=6", "eval.batch_size=2",
+                f"paths.root_dir={tmp_path}",
+                f"paths.output_dir={tmp_path}/run",
+                f"paths.cache_dir={tmp_path}/cache",
+                "logger=csv",
+                "data.num_clips=3",
+                "+data.world.duration_s=10",
+                "data.batch_size=2",
+                "trainer.log_every_n_steps=1",
+                "callbacks.model_checkpoint.every_n_train_steps=2",
+                "eval.max_windows=2",
+                "eval.num_samples=2",
+                "eval.max_new_tokens=6",
+                "eval.batch_size=2",
                 *overrides,
             ],
-        )  # fmt: skip
+        )
 
 
 @pytest.fixture(scope="module")
@@ -59,15 +68,32 @@ def test_stages_learn_and_stage2_freezes_vlm(prepared):
     torch.manual_seed(0)
     model = AlpamayoVLA(model_cfg)
     builder = BatchBuilder(model, build_tiny_tokenizer(model_cfg), future_tokens=True)
-    dm = DrivingDataModule(path, model_cfg, lambda items: builder([w[0] for w in items]), batch_size=2,
-                           val_fraction=0.0, per_clip_cap=2)  # fmt: skip
+    dm = DrivingDataModule(
+        path,
+        model_cfg,
+        lambda items: builder([w[0] for w in items]),
+        batch_size=2,
+        val_fraction=0.0,
+        per_clip_cap=2,
+    )
     total = 24
-    opts = {"stage1_fraction": 0.5, "future_loss_weight": 1.0, "stage1": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
-            "stage2": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2}}  # fmt: skip
+    opts = {
+        "stage1_fraction": 0.5,
+        "future_loss_weight": 1.0,
+        "stage1": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
+        "stage2": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
+    }
     module = sft.SFTModule(model, opts, total, seed=0)
     rec = Recorder(boundary=module.stage1_steps)
-    trainer = L.Trainer(max_steps=total, callbacks=[rec], logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, use_distributed_sampler=False)  # fmt: skip
+    trainer = L.Trainer(
+        max_steps=total,
+        callbacks=[rec],
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        use_distributed_sampler=False,
+    )
     trainer.fit(module, datamodule=dm)
     ce = [rec.losses[s] for s in range(1, 13)]
     flow = [rec.losses[s] for s in range(13, 25)]
@@ -103,8 +129,12 @@ def test_run_exports_and_resumes_exactly(prepared):
         assert torch.equal(v, trained[k]), k
     assert (tmp / "a" / "export" / "tokenizer.json").is_file()
     # resume from the step-4 checkpoint: the step count continues and the losses repeat
-    resumed = compose_sft(tmp, "trainer.max_steps=6", f"paths.output_dir={tmp}/b",
-                          f"ckpt_path={tmp}/a/checkpoints/step0000004.ckpt")  # fmt: skip
+    resumed = compose_sft(
+        tmp,
+        "trainer.max_steps=6",
+        f"paths.output_dir={tmp}/b",
+        f"ckpt_path={tmp}/a/checkpoints/step0000004.ckpt",
+    )
     assert sft.run(resumed)["step"] == 6
     a, b = _losses(tmp / "a"), _losses(tmp / "b")
     assert sorted(b) == [4, 5] and all(abs(a[s] - b[s]) < 1e-6 for s in b), (a, b)

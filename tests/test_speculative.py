@@ -1,17 +1,18 @@
 """Speculative decoding is lossless: the same CoC and cache as plain greedy decoding, whatever the
 drafter proposes (a random drafter, a perfect one, one that errs at a given block position)."""
 
-
 import pytest
 import torch
+from helpers.models import builder_for, clip_windows, make_model
 
 from flashdrive_train.inference.decode import decode_coc
 from flashdrive_train.inference.speculative import (
-    ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode,
+    ReferenceDrafter,
+    SpecStats,
+    prefill_with_context,
+    speculative_decode,
 )
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
-
-from test_streaming import builder_for, clip_windows, make_model
 
 MAX_NEW = 20
 
@@ -39,8 +40,14 @@ class OracleDrafter(ReferenceDrafter):
 
 def plain(model, builder, window):
     full = builder([window], with_coc=False)
-    return decode_coc(model, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw,
-                      max_new_tokens=MAX_NEW)  # fmt: skip
+    return decode_coc(
+        model,
+        full.input_ids,
+        full.attention_mask,
+        full.pixel_values,
+        full.image_grid_thw,
+        max_new_tokens=MAX_NEW,
+    )
 
 
 @pytest.mark.parametrize("block", [4, 8, 16])
@@ -59,13 +66,19 @@ def test_speculative_equals_greedy(block):
             logits, ctx, cache = prefill_with_context(model, drafter, full)
             d = drafter
             if name == "oracle":
-                d = OracleDrafter(drafter.cfg, ref.coc[0] + [model.token_ids["cot_end"]], cache, cache.length, wrong_at,
-                                  model.cfg.vlm.text.vocab_size)  # fmt: skip
+                d = OracleDrafter(
+                    drafter.cfg,
+                    ref.coc[0] + [model.token_ids["cot_end"]],
+                    cache,
+                    cache.length,
+                    wrong_at,
+                    model.cfg.vlm.text.vocab_size,
+                )
             dec, stats = speculative_decode(model, d, logits, ctx, cache, max_new_tokens=MAX_NEW)
             assert dec.coc == ref.coc, (name, wrong_at, seed)
             assert torch.equal(dec.traj_future_start, ref.traj_future_start)
             assert dec.cache.length == ref.cache.length
-            for k_ours, k_ref in zip(dec.cache.keys, ref.cache.keys):
+            for k_ours, k_ref in zip(dec.cache.keys, ref.cache.keys, strict=True):
                 torch.testing.assert_close(k_ours, k_ref, rtol=0, atol=1e-4)
             if name == "oracle" and wrong_at is None:
                 assert max(stats.accepted) == block - 1  # full blocks accepted

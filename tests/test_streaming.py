@@ -2,59 +2,15 @@
 
 import dataclasses
 
-import numpy as np
 import pytest
 import torch
+from helpers.models import FRAMES, VIEWS, builder_for, clip_windows, make_model
 
-from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.windows import Window
 from flashdrive_train.inference.decode import decode_coc
 from flashdrive_train.inference.streaming import StreamingLayout, StreamingState, streaming_mask
-from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.kv_cache import KVCache
-from flashdrive_train.model.presets import load_preset
 from flashdrive_train.model.rope import apply_rope
-from flashdrive_train.model.tokenizer import add_alpamayo_tokens, prompt_words, word_tokenizer
-from flashdrive_train.model.vla import AlpamayoVLA
-
-VIEWS, FRAMES = 4, 4
-
-
-def make_model(layers: int = 2, seed: int = 0, model_type: str = "alpamayo_r1") -> AlpamayoVLA:
-    """``model_type="alpamayo1_5"``: prompts carry 1.5's camera names and ``frame k `` labels."""
-    cfg = dataclasses.replace(load_preset("tiny"), model_type=model_type)
-    text = dataclasses.replace(cfg.vlm.text, num_hidden_layers=layers)
-    vision = dataclasses.replace(cfg.vlm.vision, deepstack_visual_indexes=[0] if layers > 1 else [])
-    cfg = dataclasses.replace(cfg, vlm=dataclasses.replace(cfg.vlm, text=text, vision=vision))
-    torch.manual_seed(seed)
-    model = AlpamayoVLA(cfg).eval()
-    init_weights(model, std=0.2)  # large weights: context effects stand far above rounding
-    return model
-
-
-def clip_windows(model: AlpamayoVLA, n: int, seed: int = 0) -> list[Window]:
-    """n consecutive windows of one clip: window k shows frames k..k+3 of each view."""
-    cfg = model.cfg.window
-    rng = np.random.default_rng(seed)
-    video = rng.integers(0, 256, (VIEWS, n + FRAMES - 1, cfg.image_height, cfg.image_width, 3), dtype=np.uint8)
-    out = []
-    for k in range(n):
-        hist = np.cumsum(rng.uniform(0.5, 1.5, (16, 3)), 0).astype(np.float32) - 16.0
-        hist[:, 2] = 0.0
-        rot = np.broadcast_to(np.eye(3, dtype=np.float32), (16, 3, 3)).copy()
-        fut = np.cumsum(np.ones((64, 3), np.float32), 0)
-        out.append(Window(
-            clip_id="c", t0_us=100_000 * k, cameras=tuple(cfg.cameras), frames=video[:, k : k + FRAMES],
-            frame_timestamps=np.zeros((VIEWS, FRAMES), np.int64), hist_timestamps=np.zeros(16, np.int64),
-            hist_xyz=hist, hist_rot=rot, fut_timestamps=np.zeros(64, np.int64), fut_xyz=fut,
-            fut_rot=np.broadcast_to(np.eye(3, dtype=np.float32), (64, 3, 3)).copy(), coc="",
-        ))  # fmt: skip
-    return out
-
-
-def builder_for(model: AlpamayoVLA) -> BatchBuilder:
-    tok = add_alpamayo_tokens(word_tokenizer(prompt_words(), model.cfg.tokens.base_vocab_size), model.cfg)
-    return BatchBuilder(model, tok)
 
 
 def run_stream(model, builder, windows_per_clip: list[list[Window]]):
@@ -65,7 +21,9 @@ def run_stream(model, builder, windows_per_clip: list[list[Window]]):
         full = builder(ws, with_coc=False)
         logits = state.step(state.batch(builder, ws))
         with torch.no_grad():
-            ref = model.vlm(full.input_ids, full.pixel_values, full.image_grid_thw, logits_to_keep=1).logits[:, -1]
+            ref = model.vlm(full.input_ids, full.pixel_values, full.image_grid_thw, logits_to_keep=1).logits[
+                :, -1
+            ]
         yield k, logits, ref, state
 
 
@@ -128,7 +86,7 @@ def test_one_layer_streaming_equals_full_recompute():
     b = builder_for(model)
     clips = [clip_windows(model, 6, seed=s) for s in (0, 1)]
     steps = 0
-    for k, logits, ref, _ in run_stream(model, b, clips):
+    for _, logits, ref, _ in run_stream(model, b, clips):
         torch.testing.assert_close(logits, ref, rtol=0, atol=2e-5)
         steps += 1
     assert steps == 6
@@ -179,7 +137,9 @@ def test_decode_after_streaming_sees_only_the_prompt_and_its_own_tokens():
         state = StreamingState(model)
         d1 = state.decode(state.step(state.batch(b, [clip[0]])), max_new_tokens=first_tokens)
         lay = state.layout
-        assert d1.cache.length > lay.length and state.cache.length == lay.length  # decoding reads a rotated copy
+        assert (
+            d1.cache.length > lay.length and state.cache.length == lay.length
+        )  # decoding reads a rotated copy
         logits = state.step(state.batch(b, [clip[1]]))
         assert state.cache.length == lay.length
         d2 = state.decode(logits, max_new_tokens=8)
@@ -193,7 +153,9 @@ def test_streaming_decode_matches_full_decode_on_the_first_step():
     b = builder_for(model)
     ws = [clip_windows(model, 1, seed=s)[0] for s in (0, 1)]
     full = b(ws, with_coc=False)
-    ref = decode_coc(model, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, max_new_tokens=6)
+    ref = decode_coc(
+        model, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, max_new_tokens=6
+    )
     state = StreamingState(model)
     dec = state.decode(state.step(full), max_new_tokens=6)
     assert dec.coc == ref.coc

@@ -6,51 +6,21 @@ import json
 import lightning as L
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from helpers.jobs import compose_ft
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.jobs import streaming_ft
-from flashdrive_train.jobs.common import vla_config
-from flashdrive_train.jobs.training import ensure_prepared
-from flashdrive_train.model import load_vla, save_vla
+from flashdrive_train.model import load_vla
 from flashdrive_train.model.checkpoint import load_base
 from flashdrive_train.model.loading import CheckpointMismatchError, read_safetensors_dir
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
-from flashdrive_train.model.vla import AlpamayoVLA
-from flashdrive_train.paths import CONF_DIR
 
-FT = {"rollout": [3, 4], "decode": {"temperature": 0.0, "top_p": 0.98, "max_new_tokens": 4},
-      "optimizer": {"lr": 3e-3, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eps": 1e-8}, "warmup": 2}  # fmt: skip
-
-
-def compose_ft(tmp_path, *overrides):
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose(
-            "streaming_ft",
-            overrides=[
-                f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/run", f"paths.cache_dir={tmp_path}/cache",
-                "logger=csv", "data.num_clips=3", "+data.world.duration_s=10", "data.batch_size=2",
-                "trainer.log_every_n_steps=1", "callbacks.model_checkpoint.every_n_train_steps=2",
-                "streaming_ft.rollout=[3,4]", "streaming_ft.decode.max_new_tokens=4",
-                "eval.steps=5", "eval.warmup=2", "eval.num_samples=2", "eval.max_new_tokens=4", "eval.max_clips=1",
-                *overrides,
-            ],
-        )  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    """Prepared clips and an (untrained) tiny base checkpoint with its tokenizer."""
-    tmp = tmp_path_factory.mktemp("streaming_ft")
-    cfg = compose_ft(tmp)
-    model_cfg = vla_config(cfg)
-    path, _ = ensure_prepared(cfg, model_cfg)
-    torch.manual_seed(0)
-    base = tmp / "base"
-    save_vla(AlpamayoVLA(model_cfg), base)
-    build_tiny_tokenizer(model_cfg).save(str(base / "tokenizer.json"))
-    return tmp, path, base
+FT = {
+    "rollout": [3, 4],
+    "decode": {"temperature": 0.0, "top_p": 0.98, "max_new_tokens": 4},
+    "optimizer": {"lr": 3e-3, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eps": 1e-8},
+    "warmup": 2,
+}
 
 
 class Recorder(L.Callback):
@@ -62,17 +32,31 @@ class Recorder(L.Callback):
         self.Ls.append(batch.L)
 
 
-def test_only_expert_and_projections_train(setup):
-    tmp, path, base = setup
+def test_only_expert_and_projections_train(ft_setup):
+    tmp, path, base = ft_setup
     model, tok = load_base(base)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     builder = BatchBuilder(model, tok)
-    dm = DrivingDataModule(path, model.cfg, streaming_ft.RolloutCollate(builder), batch_size=2, l_range=(3, 4),
-                           val_fraction=0.0, per_clip_cap=4)  # fmt: skip
+    dm = DrivingDataModule(
+        path,
+        model.cfg,
+        streaming_ft.RolloutCollate(builder),
+        batch_size=2,
+        l_range=(3, 4),
+        val_fraction=0.0,
+        per_clip_cap=4,
+    )
     module = streaming_ft.StreamingFTModule(model, FT, total_steps=6, seed=0)
     rec = Recorder()
-    trainer = L.Trainer(max_steps=6, callbacks=[rec], logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, use_distributed_sampler=False)  # fmt: skip
+    trainer = L.Trainer(
+        max_steps=6,
+        callbacks=[rec],
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        use_distributed_sampler=False,
+    )
     trainer.fit(module, datamodule=dm)
     module.train()
     assert not model.vlm.training and not any(p.requires_grad for p in model.vlm.parameters())
@@ -84,17 +68,21 @@ def test_only_expert_and_projections_train(setup):
     assert set(rec.Ls) <= {3, 4} and len(rec.losses) == 6
 
 
-def test_rollout_keeps_no_graph_and_the_loss_reaches_the_expert(setup):
-    tmp, path, base = setup
+def test_rollout_keeps_no_graph_and_the_loss_reaches_the_expert(ft_setup):
+    tmp, path, base = ft_setup
     model, tok = load_base(base)
     builder = BatchBuilder(model, tok)
-    dm = DrivingDataModule(path, model.cfg, streaming_ft.RolloutCollate(builder), batch_size=2, l_range=(4, 4),
-                           val_fraction=0.0)  # fmt: skip
+    dm = DrivingDataModule(
+        path, model.cfg, streaming_ft.RolloutCollate(builder), batch_size=2, l_range=(4, 4), val_fraction=0.0
+    )
     dm.setup()
     rollout = next(iter(dm.train_dataloader()))
     assert rollout.L == 4
     # step 0 carries all 16 frames per sample, later steps only the 4 newest
-    assert rollout.steps[0].image_grid_thw.shape[0] == 2 * 16 and rollout.steps[1].image_grid_thw.shape[0] == 2 * 4
+    assert (
+        rollout.steps[0].image_grid_thw.shape[0] == 2 * 16
+        and rollout.steps[1].image_grid_thw.shape[0] == 2 * 4
+    )
     module = streaming_ft.StreamingFTModule(model, FT, total_steps=1, seed=0)
     dec = streaming_ft.streaming_cache(model, rollout, FT["decode"])
     assert all(not k.requires_grad and k.grad_fn is None for k in dec.cache.keys)
@@ -105,8 +93,8 @@ def test_rollout_keeps_no_graph_and_the_loss_reaches_the_expert(setup):
         assert all(p.grad is not None for p in part.parameters()), part
 
 
-def test_run_exports_an_overlay_and_reports_three_settings(setup):
-    tmp, path, base = setup
+def test_run_exports_an_overlay_and_reports_three_settings(ft_setup):
+    tmp, path, base = ft_setup
     cfg = compose_ft(tmp, f"base={base}", "trainer.max_steps=2", f"paths.output_dir={tmp}/a")
     result = streaming_ft.run(cfg)
     assert result["step"] == 2

@@ -5,7 +5,11 @@ import copy
 import pytest
 import torch
 from transformers import DynamicCache, Qwen3VLConfig, Qwen3VLTextConfig
-from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLModel, Qwen3VLTextModel, Qwen3VLTextRotaryEmbedding
+from transformers.models.qwen3_vl.modeling_qwen3_vl import (
+    Qwen3VLModel,
+    Qwen3VLTextModel,
+    Qwen3VLTextRotaryEmbedding,
+)
 
 from flashdrive_train.model.config import TextConfig, VisionConfig, VLMConfig
 from flashdrive_train.model.kv_cache import KVCache
@@ -15,19 +19,52 @@ from flashdrive_train.model.text import TextModel, causal_mask
 ATOL = 1e-5
 
 CONFIGS = {
-    "gqa": TextConfig(vocab_size=97, hidden_size=64, intermediate_size=96, num_hidden_layers=3, num_attention_heads=4,
-                      num_key_value_heads=2, head_dim=16, mrope_section=(4, 2, 2), rope_theta=10_000.0),
-    "mqa_wide_hw": TextConfig(vocab_size=97, hidden_size=48, intermediate_size=64, num_hidden_layers=2,
-                              num_attention_heads=6, num_key_value_heads=1, head_dim=24, mrope_section=(2, 5, 5),
-                              rope_theta=5_000_000.0),
-    "mha": TextConfig(vocab_size=97, hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                      num_key_value_heads=2, head_dim=16, mrope_section=(6, 1, 1), rope_theta=1_000.0),
+    "gqa": TextConfig(
+        vocab_size=97,
+        hidden_size=64,
+        intermediate_size=96,
+        num_hidden_layers=3,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        head_dim=16,
+        mrope_section=(4, 2, 2),
+        rope_theta=10_000.0,
+    ),
+    "mqa_wide_hw": TextConfig(
+        vocab_size=97,
+        hidden_size=48,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=6,
+        num_key_value_heads=1,
+        head_dim=24,
+        mrope_section=(2, 5, 5),
+        rope_theta=5_000_000.0,
+    ),
+    "mha": TextConfig(
+        vocab_size=97,
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=2,
+        head_dim=16,
+        mrope_section=(6, 1, 1),
+        rope_theta=1_000.0,
+    ),
 }
 
 
 def hf_text_config(cfg: TextConfig) -> Qwen3VLTextConfig:
-    vision = VisionConfig(depth=1, hidden_size=16, intermediate_size=16, num_heads=1, out_hidden_size=cfg.hidden_size,
-                          num_position_embeddings=16, deepstack_visual_indexes=(0,))
+    vision = VisionConfig(
+        depth=1,
+        hidden_size=16,
+        intermediate_size=16,
+        num_heads=1,
+        out_hidden_size=cfg.hidden_size,
+        num_position_embeddings=16,
+        deepstack_visual_indexes=(0,),
+    )
     d = VLMConfig(text=cfg, vision=vision).to_hf()["text_config"]
     return Qwen3VLTextConfig(**d, attn_implementation="sdpa")
 
@@ -71,12 +108,17 @@ def test_text_model_matches_transformers(name):
     visual[0, 2:6] = visual[1, 5:8] = True
     feats = [torch.randn(int(visual.sum()), cfg.hidden_size) for _ in range(2)]
     with torch.no_grad():
-        ref = hf(input_ids=ids, position_ids=pos, visual_pos_masks=visual, deepstack_visual_embeds=feats,
-                 output_hidden_states=True)
+        ref = hf(
+            input_ids=ids,
+            position_ids=pos,
+            visual_pos_masks=visual,
+            deepstack_visual_embeds=feats,
+            output_hidden_states=True,
+        )
         out = ours(input_ids=ids, position_ids=pos, deepstack=(visual, feats), output_hidden_states=True)
     assert max_diff(out.last_hidden_state, ref.last_hidden_state) < ATOL
     assert len(out.hidden_states) == len(ref.hidden_states) == cfg.num_hidden_layers + 1
-    for a, b in zip(out.hidden_states, ref.hidden_states):
+    for a, b in zip(out.hidden_states, ref.hidden_states, strict=True):
         assert max_diff(a, b) < ATOL
 
 
@@ -142,10 +184,23 @@ def _image_prompt(layout, cfg: VLMConfig, T: int) -> list[int]:
 
 
 def test_get_rope_index_matches_transformers():
-    vision = VisionConfig(depth=1, hidden_size=16, intermediate_size=16, num_heads=1, out_hidden_size=64,
-                          num_position_embeddings=16, deepstack_visual_indexes=(0,))
-    vlm = VLMConfig(text=CONFIGS["gqa"], vision=vision, image_token_id=90, video_token_id=91,
-                    vision_start_token_id=92, vision_end_token_id=93)
+    vision = VisionConfig(
+        depth=1,
+        hidden_size=16,
+        intermediate_size=16,
+        num_heads=1,
+        out_hidden_size=64,
+        num_position_embeddings=16,
+        deepstack_visual_indexes=(0,),
+    )
+    vlm = VLMConfig(
+        text=CONFIGS["gqa"],
+        vision=vision,
+        image_token_id=90,
+        video_token_id=91,
+        vision_start_token_id=92,
+        vision_end_token_id=93,
+    )
     merge = vlm.vision.spatial_merge_size
     rows = [
         [3, (1, 4, 6), 2, (1, 2, 2), 4],
@@ -157,10 +212,14 @@ def test_get_rope_index_matches_transformers():
     mask = (ids != 0).long()
     grids = torch.tensor([g for r in rows for g in r if not isinstance(g, int)])
     hf = Qwen3VLModel._from_config(Qwen3VLConfig(**vlm.to_hf()))
-    kw = dict(image_token_id=vlm.image_token_id, vision_start_token_id=vlm.vision_start_token_id,
-              spatial_merge_size=merge)
-    ref_pos, ref_delta = hf.get_rope_index(ids, mm_token_type_ids=(ids == vlm.image_token_id).int(),
-                                           image_grid_thw=grids, attention_mask=mask)
+    kw = dict(
+        image_token_id=vlm.image_token_id,
+        vision_start_token_id=vlm.vision_start_token_id,
+        spatial_merge_size=merge,
+    )
+    ref_pos, ref_delta = hf.get_rope_index(
+        ids, mm_token_type_ids=(ids == vlm.image_token_id).int(), image_grid_thw=grids, attention_mask=mask
+    )
     pos, delta = get_rope_index(ids, grids, mask, **kw)
     assert torch.equal(pos, ref_pos) and torch.equal(delta, ref_delta.view(-1, 1))
     assert pos.shape == (3, 3, T) and delta.shape == (3, 1)
@@ -191,8 +250,10 @@ def test_incremental_decode_equals_full_forward(pre_rope):
         full = ours(input_ids=ids, position_ids=pos).last_hidden_state
         cache = KVCache(cfg.num_hidden_layers, pre_rope=pre_rope)
         chunks = [(0, 5), (5, 6), (6, 9), (9, 10), (10, 12)]  # prefill, single tokens, multi-token chunks
-        outs = [ours(input_ids=ids[:, a:b], position_ids=pos[..., a:b], cache=cache).last_hidden_state
-                for a, b in chunks]
+        outs = [
+            ours(input_ids=ids[:, a:b], position_ids=pos[..., a:b], cache=cache).last_hidden_state
+            for a, b in chunks
+        ]
     assert cache.length == T and torch.equal(cache.positions, pos)
     assert all(k.shape == (B, cfg.num_key_value_heads, T, cfg.head_dim) for k in cache.keys)
     assert max_diff(torch.cat(outs, 1), full) < ATOL
@@ -219,13 +280,18 @@ def test_pre_rope_cache_equals_post_rope_cache():
     pos = random_positions(2, 10)
     caches = {p: KVCache(cfg.num_hidden_layers, pre_rope=p) for p in (False, True)}
     with torch.no_grad():
-        outs = {p: [ours(input_ids=ids[:, a:b], position_ids=pos[..., a:b], cache=c).last_hidden_state
-                    for a, b in ((0, 7), (7, 8), (8, 10))] for p, c in caches.items()}
-    for a, b in zip(outs[False], outs[True]):
+        outs = {
+            p: [
+                ours(input_ids=ids[:, a:b], position_ids=pos[..., a:b], cache=c).last_hidden_state
+                for a, b in ((0, 7), (7, 8), (8, 10))
+            ]
+            for p, c in caches.items()
+        }
+    for a, b in zip(outs[False], outs[True], strict=True):
         assert max_diff(a, b) < 1e-5
     # the stored keys differ exactly by the rotation
     cos, sin = ours.rotary_emb(pos)
-    for post, pre in zip(caches[False].keys, caches[True].keys):
+    for post, pre in zip(caches[False].keys, caches[True].keys, strict=True):
         assert max_diff(apply_rope(pre, cos, sin), post) < 1e-5
 
 
@@ -257,8 +323,12 @@ def test_slot_writes_and_move_equal_full_recompute_with_one_layer():
         cache = KVCache(1, pre_rope=True)
         ours(input_ids=torch.cat((p, f1, f2, q), 1), position_ids=pos, cache=cache)
         cache.move(torch.tensor([2]), torch.tensor([1]))
-        step = ours(input_ids=torch.cat((f3, q), 1), position_ids=pos[..., 2:], cache=cache,
-                    cache_index=torch.tensor([2, 3])).last_hidden_state
+        step = ours(
+            input_ids=torch.cat((f3, q), 1),
+            position_ids=pos[..., 2:],
+            cache=cache,
+            cache_index=torch.tensor([2, 3]),
+        ).last_hidden_state
     assert cache.length == 4 and torch.equal(cache.positions, pos)
     assert max_diff(step, full[:, 2:]) < ATOL
     with pytest.raises(ValueError, match="pre_rope"):
@@ -277,11 +347,16 @@ def test_read_without_write_leaves_cache_untouched_and_matches_writing():
             before = copy.deepcopy(cache)
             # bidirectional among the new tokens, like the action expert
             mask = torch.ones(2, 1, 3, 10, dtype=torch.bool)
-            read = ours(input_ids=ids[:, 7:], position_ids=pos[..., 7:], cache=cache, write_cache=False,
-                        attention_mask=mask).last_hidden_state
+            read = ours(
+                input_ids=ids[:, 7:],
+                position_ids=pos[..., 7:],
+                cache=cache,
+                write_cache=False,
+                attention_mask=mask,
+            ).last_hidden_state
             written = ours(input_ids=ids[:, 7:], position_ids=pos[..., 7:], cache=before, attention_mask=mask)
         assert cache.length == 7 and torch.equal(cache.positions, pos[..., :7])
-        for k, v, k0, v0 in zip(cache.keys, cache.values, before.keys, before.values):
+        for k, v, k0, v0 in zip(cache.keys, cache.values, before.keys, before.values, strict=True):
             assert torch.equal(k, k0[:, :, :7]) and torch.equal(v, v0[:, :, :7])
         assert max_diff(read, written.last_hidden_state) < 1e-6
 
@@ -305,7 +380,9 @@ def test_expert_reading_vlm_cache_matches_transformers():
     """Alpamayo's expert: a Qwen3-VL text model without embeddings, wider q-heads budget, same KV
     heads and head_dim, attending over the VLM's layer-i cache plus its own tokens (bidirectional)."""
     cfg = CONFIGS["gqa"]
-    expert_cfg = TextConfig(**{**cfg.__dict__, "hidden_size": 32, "intermediate_size": 48, "num_attention_heads": 2})
+    expert_cfg = TextConfig(
+        **{**cfg.__dict__, "hidden_size": 32, "intermediate_size": 48, "num_attention_heads": 2}
+    )
     hf_vlm, vlm = pair(cfg)
     hf_exp = Qwen3VLTextModel(hf_text_config(expert_cfg)).eval()
     randomize_(hf_exp)
@@ -323,10 +400,14 @@ def test_expert_reading_vlm_cache_matches_transformers():
     with torch.no_grad():
         hf_cache = DynamicCache(config=hf_vlm.config)
         hf_vlm(input_ids=ids, position_ids=pos, cache=hf_cache, use_cache=True)
-        ref = hf_exp(inputs_embeds=x, position_ids=x_pos, cache=hf_cache, attention_mask=mask).last_hidden_state
+        ref = hf_exp(
+            inputs_embeds=x, position_ids=x_pos, cache=hf_cache, attention_mask=mask
+        ).last_hidden_state
         for pre_rope in (False, True):
             cache = KVCache(cfg.num_hidden_layers, pre_rope=pre_rope)
             vlm(input_ids=ids, position_ids=pos, cache=cache)
-            out = expert(inputs_embeds=x, position_ids=x_pos, cache=cache, write_cache=False, attention_mask=mask)
+            out = expert(
+                inputs_embeds=x, position_ids=x_pos, cache=cache, write_cache=False, attention_mask=mask
+            )
             assert cache.length == P
             assert max_diff(out.last_hidden_state, ref) < ATOL

@@ -11,10 +11,18 @@ def test_real_ids_match_alpamayo():
     assert ids.traj_token_start == 151669
     assert ids.hist_token_start == 154669
     expected = {
-        "traj_history_start": 155674, "traj_history_end": 155676, "cot_start": 155677, "cot_end": 155678,
-        "traj_future_start": 155681, "traj_future_end": 155683, "traj_history": 155684,
-        "traj_future": 155685, "route_start": 155690, "question_start": 155693, "answer_start": 155695,
-    }  # fmt: skip
+        "traj_history_start": 155674,
+        "traj_history_end": 155676,
+        "cot_start": 155677,
+        "cot_end": 155678,
+        "traj_future_start": 155681,
+        "traj_future_end": 155683,
+        "traj_history": 155684,
+        "traj_future": 155685,
+        "route_start": 155690,
+        "question_start": 155693,
+        "answer_start": 155695,
+    }
     assert {k: ids[k] for k in expected} == expected
     assert ids.vocab_size == 155697
     assert len(ids.specials) == 28
@@ -28,7 +36,9 @@ def test_every_preset_vocab_matches_scheme(name):
 
 def _tiny_builder():
     cfg = load_preset("tiny")
-    tok = add_alpamayo_tokens(word_tokenizer(prompt_words() + ["slow", "down"], cfg.tokens.base_vocab_size), cfg)
+    tok = add_alpamayo_tokens(
+        word_tokenizer(prompt_words() + ["slow", "down"], cfg.tokens.base_vocab_size), cfg
+    )
     return cfg, tok, PromptBuilder(tok, cfg)
 
 
@@ -39,12 +49,17 @@ def test_tiny_tokenizer_realises_scheme():
     assert tok.token_to_id("<i0>") == ids.traj_token_start
     assert tok.token_to_id(f"<i{cfg.tokens.num_future_bins}>") == ids.hist_token_start
     assert [tok.token_to_id(s) for s in QWEN_SPECIALS[3:6]] == [
-        cfg.vlm.vision_start_token_id, cfg.vlm.vision_end_token_id, cfg.vlm.image_token_id,
-    ]  # fmt: skip
+        cfg.vlm.vision_start_token_id,
+        cfg.vlm.vision_end_token_id,
+        cfg.vlm.image_token_id,
+    ]
     # specials survive encode as single ids
     assert tok.encode("<|cot_start|> slow down <|cot_end|>", add_special_tokens=False).ids == [
-        ids["cot_start"], tok.token_to_id("slow"), tok.token_to_id("down"), ids["cot_end"],
-    ]  # fmt: skip
+        ids["cot_start"],
+        tok.token_to_id("slow"),
+        tok.token_to_id("down"),
+        ids["cot_end"],
+    ]
 
 
 def test_scheme_checks_base_vocab():
@@ -63,7 +78,7 @@ def test_prompt_layout_view_major():
     # 4 views x 4 frames, each vision_start + 16 pads + vision_end, in view-major order, contiguous
     assert len(lay.image_spans) == 4 and all(len(v) == 4 for v in lay.image_spans)
     flat = [s for view in lay.image_spans for s in view]
-    for (s, e), (s2, _) in zip(flat, flat[1:]):
+    for (s, e), (s2, _) in zip(flat, flat[1:], strict=True):
         assert e - s == 16 and s2 == e + 2  # next image starts after vision_end + vision_start
     for s, e in flat:
         assert x[s - 1] == cfg.vlm.vision_start_token_id and x[e] == cfg.vlm.vision_end_token_id
@@ -234,8 +249,13 @@ def _peer_ids(peer, backbone, messages, tokens_per_image, history):
     continue_final_message=True), each <|image_pad|> expanded to the image's token count (as
     Qwen3VLProcessor does), then fuse_traj_tokens writing the history ids over <|traj_history|>."""
     template = json.loads((backbone / "chat_template.json").read_text())["chat_template"]
-    text = peer.apply_chat_template(messages, chat_template=template, tokenize=False,
-                                    add_generation_prompt=False, continue_final_message=True)  # fmt: skip
+    text = peer.apply_chat_template(
+        messages,
+        chat_template=template,
+        tokenize=False,
+        add_generation_prompt=False,
+        continue_final_message=True,
+    )
     ids = peer(text.replace("<|image_pad|>", "<|image_pad|>" * tokens_per_image))["input_ids"]
     hist_pad, it = peer.convert_tokens_to_ids("<|traj_history|>"), iter(history)
     return text, [next(it) if i == hist_pad else i for i in ids]
@@ -257,9 +277,11 @@ def test_r1_prompt_is_create_message_through_qwen3_vl_chatml(tmp_path):
     assert text == (
         f"<|im_start|>system\n{SYSTEM}<|im_end|>\n<|im_start|>user\n"
         + "<|vision_start|><|image_pad|><|vision_end|>" * 16
-        + "<|traj_history_start|>" + "<|traj_history|>" * 48 + f"<|traj_history_end|>{ASK}<|im_end|>\n"
+        + "<|traj_history_start|>"
+        + "<|traj_history|>" * 48
+        + f"<|traj_history_end|>{ASK}<|im_end|>\n"
         + "<|im_start|>assistant\n<|cot_start|>"
-    )  # fmt: skip
+    )
     lay = PromptBuilder(tok, cfg).build(tokens_per_image=4, history_ids=hist)
     assert lay.input_ids == want
     nl = tok.token_to_id("\n")
@@ -292,9 +314,11 @@ def test_alpamayo1_5_prompt_labels_and_nav_text(tmp_path, nav):
     assert text == (
         f"<|im_start|>system\n{SYSTEM}<|im_end|>\n<|im_start|>user\n"
         + "".join(f"{name}: " + "".join(f"frame {k} {image}" for k in range(4)) for name in views)
-        + "<|traj_history_start|>" + "<|traj_history|>" * 48 + f"<|traj_history_end|>{route}{ASK}<|im_end|>\n"
+        + "<|traj_history_start|>"
+        + "<|traj_history|>" * 48
+        + f"<|traj_history_end|>{route}{ASK}<|im_end|>\n"
         + "<|im_start|>assistant\n<|cot_start|>"
-    )  # fmt: skip
+    )
     lay = PromptBuilder(tok, cfg).build(tokens_per_image=4, history_ids=hist, nav_text=nav or "")
     assert lay.input_ids == want
     # labels: where they sit, what they hold, and they never touch a frame

@@ -100,7 +100,7 @@ def test_vision_tower_matches_transformers(grids):
     assert embeds.shape == (n // 4, TINY.out_hidden_size)
     torch.testing.assert_close(embeds, out.pooler_output, rtol=0, atol=1e-4)
     assert len(deepstack) == len(out.deepstack_features) == len(TINY.deepstack_visual_indexes)
-    for ours_ds, ref_ds in zip(deepstack, out.deepstack_features):
+    for ours_ds, ref_ds in zip(deepstack, out.deepstack_features, strict=True):
         assert ours_ds.shape == embeds.shape
         torch.testing.assert_close(ours_ds, ref_ds, rtol=0, atol=1e-4)
 
@@ -111,7 +111,7 @@ def test_images_do_not_attend_to_each_other():
     pvs = [torch.randn(t * h * w, 1536) for t, h, w in grids]
     with torch.no_grad():
         joint, joint_ds = model(torch.cat(pvs), torch.tensor(grids))
-        alone = [model(pv, torch.tensor([g])) for pv, g in zip(pvs, grids)]
+        alone = [model(pv, torch.tensor([g])) for pv, g in zip(pvs, grids, strict=True)]
     torch.testing.assert_close(joint, torch.cat([a[0] for a in alone]), rtol=0, atol=1e-5)
     for k in range(len(joint_ds)):
         torch.testing.assert_close(joint_ds[k], torch.cat([a[1][k] for a in alone]), rtol=0, atol=1e-5)

@@ -2,42 +2,10 @@
 
 import pytest
 import torch
+from helpers.models import tiny_inputs, tiny_vla
 
-from flashdrive_train.model.image_processing import preprocess_images
-from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.kv_cache import KVCache
-from flashdrive_train.model.presets import load_preset
-from flashdrive_train.model.tokenizer import add_alpamayo_tokens, prompt_words, word_tokenizer
-from flashdrive_train.model.tokens import PromptBuilder
-from flashdrive_train.model.vla import AlpamayoVLA, action_positions, expert_attention_mask
-
-
-def tiny_vla(seed: int = 0) -> AlpamayoVLA:
-    """A tiny VLA with weights 10x the training init, so wiring effects stand far above rounding."""
-    torch.manual_seed(seed)
-    model = AlpamayoVLA(load_preset("tiny")).eval()
-    init_weights(model, std=0.2)
-    return model
-
-
-def tiny_inputs(model: AlpamayoVLA, batch: int = 2, seed: int = 0):
-    """A full teacher-forced prompt for each sample: 16 random frames, a history, a short CoC."""
-    cfg = model.cfg
-    g = torch.Generator().manual_seed(seed)
-    tok = add_alpamayo_tokens(word_tokenizer(prompt_words() + ["stop", "go", "left"], cfg.tokens.base_vocab_size), cfg)
-    builder = PromptBuilder(tok, cfg)
-    n_img = len(cfg.window.cameras) * cfg.window.num_frames
-    frames = torch.randint(0, 256, (batch * n_img, cfg.window.image_height, cfg.window.image_width, 3), generator=g)
-    pixel_values, grid = preprocess_images(frames.to(torch.uint8), cfg.image, cfg.vlm.vision)
-    per_image = int(grid[0].prod()) // cfg.vlm.vision.spatial_merge_size**2
-    hist = torch.cumsum(torch.rand(batch, 16, 3, generator=g), 1) - 8.0
-    ids, layouts = [], []
-    for b in range(batch):
-        hist_ids = model.history_token_ids(hist[b : b + 1])[0].tolist()
-        lay = builder.build(per_image, hist_ids, coc_ids=builder.encode_text("stop go left"))
-        ids.append(lay.input_ids)
-        layouts.append(lay)
-    return torch.tensor(ids), pixel_values, grid, layouts
+from flashdrive_train.model.vla import action_positions, expert_attention_mask
 
 
 def prefill(model, input_ids, pixel_values, grid):
@@ -100,7 +68,7 @@ def test_expert_reads_cache_and_mask(setup):
         hidden = visible.clone()
         hidden[:, 10] = False
         v4 = model.velocity(x, t, cache, pos, hidden)
-        for val, s in zip(cache.values, saved):
+        for val, s in zip(cache.values, saved, strict=True):
             val.copy_(s)
         v5 = model.velocity(x, t, cache, pos, hidden)
         torch.testing.assert_close(v4, v5, rtol=0, atol=1e-6)

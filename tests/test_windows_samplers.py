@@ -51,16 +51,22 @@ def test_window_spec_from_config():
     tiny = load_preset("tiny").window
     spec = WindowSpec.from_config(tiny)
     assert (spec.num_frames, spec.num_history_steps, spec.num_future_steps) == (
-        tiny.num_frames, tiny.num_history_steps, tiny.num_future_steps,
-    )  # fmt: skip
+        tiny.num_frames,
+        tiny.num_history_steps,
+        tiny.num_future_steps,
+    )
 
 
 def test_windows_carry_each_views_camera_name_and_dataset_index():
     row = _row()
     row["cameras"] = np.array(load_preset("tiny").window.cameras, dtype=object)
     w = cut_window(row, 20, SPEC)
-    assert w.cameras == ("camera_cross_left_120fov", "camera_front_wide_120fov", "camera_cross_right_120fov",
-                         "camera_front_tele_30fov")  # fmt: skip
+    assert w.cameras == (
+        "camera_cross_left_120fov",
+        "camera_front_wide_120fov",
+        "camera_cross_right_120fov",
+        "camera_front_tele_30fov",
+    )
     assert w.camera_indices == (0, 1, 2, 6)  # NVIDIA's camera_indices, what Alpamayo 1.5 names in its prompt
     unknown = cut_window(_row(), 20, SPEC)
     with pytest.raises(ValueError, match="cam_a"):
@@ -280,7 +286,13 @@ def test_sampler_pads_when_fewer_batches_than_ranks():
 def test_sampler_len_exact(batch_size, world_size, drop_last):
     for rank in range(world_size):
         s = RolloutBatchSampler(
-            POSES, SPEC, batch_size, (1, 3), per_clip_cap=9, rank=rank, world_size=world_size,
+            POSES,
+            SPEC,
+            batch_size,
+            (1, 3),
+            per_clip_cap=9,
+            rank=rank,
+            world_size=world_size,
             drop_last=drop_last,
         )
         assert len(_all(s, 0)) == len(_all(s, 4)) == len(s)

@@ -6,8 +6,8 @@ the history tokens and the action targets cannot drift apart between them.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ class VLABatch:
     t0_us: list[int]
     cocs: list[str]
 
-    def to(self, device: torch.device | str) -> "VLABatch":
+    def to(self, device: torch.device | str) -> VLABatch:
         out = {}
         for f in fields(self):
             v = getattr(self, f.name)
@@ -78,7 +78,9 @@ class BatchBuilder:
     def generation_layout(self) -> PromptLayout:
         """The layout every generation prompt (ending at ``<|cot_start|>``) shares."""
         cfg = self.cfg
-        per_image = num_image_tokens(cfg.window.image_height, cfg.window.image_width, cfg.image, cfg.vlm.vision)
+        per_image = num_image_tokens(
+            cfg.window.image_height, cfg.window.image_width, cfg.image, cfg.vlm.vision
+        )
         hist = [self.model.token_ids.hist_token_start] * (3 * cfg.window.num_history_steps)
         return self.prompts.build(per_image, hist)
 
@@ -97,19 +99,26 @@ class BatchBuilder:
         the prompt ids still describe the whole window."""
         cfg = self.cfg
         to_t = lambda name: torch.from_numpy(np.stack([getattr(w, name) for w in windows])).float()  # noqa: E731
-        hist_xyz, hist_rot, fut_xyz, fut_rot = (to_t(n) for n in ("hist_xyz", "hist_rot", "fut_xyz", "fut_rot"))
+        hist_xyz, hist_rot, fut_xyz, fut_rot = (
+            to_t(n) for n in ("hist_xyz", "hist_rot", "fut_xyz", "fut_rot")
+        )
         actions = self.model.action_space.traj_to_action(fut_xyz, fut_rot, hist_xyz, hist_rot)
         hist_ids = self.model.history_token_ids(hist_xyz)
         pick = (lambda f: f[:, -1:]) if newest_frames_only else (lambda f: f)  # noqa: E731
-        frames = np.concatenate([pick(w.frames).reshape(-1, *w.frames.shape[-3:]) for w in windows])  # view-major
+        frames = np.concatenate(
+            [pick(w.frames).reshape(-1, *w.frames.shape[-3:]) for w in windows]
+        )  # view-major
         pixel_values, grid = preprocess_images(frames, cfg.image, cfg.vlm.vision)
         per_image = int(grid[0].prod()) // cfg.vlm.vision.spatial_merge_size**2
         fut_tok = future_action_tokens(actions, self.model) if self.future_tokens else None
         seqs, labels, tfs = [], [], []
         for b, w in enumerate(windows):
-            coc = None if not with_coc else coc_override[b] if coc_override is not None else self.coc_ids(w.coc)
-            lay: PromptLayout = self.prompts.build(per_image, hist_ids[b].tolist(), coc_ids=coc,
-                                                   cameras=w.cameras, nav_text=w.nav_text)  # fmt: skip
+            coc = (
+                None if not with_coc else coc_override[b] if coc_override is not None else self.coc_ids(w.coc)
+            )
+            lay: PromptLayout = self.prompts.build(
+                per_image, hist_ids[b].tolist(), coc_ids=coc, cameras=w.cameras, nav_text=w.nav_text
+            )
             ids = list(lay.input_ids)
             lab = [IGNORE] * len(ids)
             for t in range(lay.cot_start + 1, len(ids)):  # CoC, <|cot_end|>, <|traj_future_start|>
@@ -125,7 +134,7 @@ class BatchBuilder:
         input_ids = torch.full((len(seqs), T), self.pad_id, dtype=torch.long)
         label_t = torch.full((len(seqs), T), IGNORE, dtype=torch.long)
         mask = torch.zeros(len(seqs), T, dtype=torch.bool)
-        for b, (ids, lab) in enumerate(zip(seqs, labels)):
+        for b, (ids, lab) in enumerate(zip(seqs, labels, strict=True)):
             input_ids[b, : len(ids)] = torch.tensor(ids)
             label_t[b, : len(lab)] = torch.tensor(lab)
             mask[b, : len(ids)] = True

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import lightning as L
 from torch.utils.data import DataLoader, Dataset
@@ -61,7 +62,10 @@ class ResumableLoader(DataLoader):
             yield batch
 
     def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.batch_sampler.state_dict()["epoch"], "batches_yielded": getattr(self, "_consumed", 0)}
+        return {
+            "epoch": self.batch_sampler.state_dict()["epoch"],
+            "batches_yielded": getattr(self, "_consumed", 0),
+        }
 
     def load_state_dict(self, state: dict[str, int]) -> None:
         self.batch_sampler.load_state_dict(state)
@@ -103,23 +107,35 @@ class DrivingDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         trainer = self.trainer
         sampler = RolloutBatchSampler(
-            self.dataset.clips.num_poses, self.spec, self.batch_size, l_range=self.l_range,
-            per_clip_cap=self.per_clip_cap, seed=self.seed,
-            rank=trainer.global_rank if trainer else 0, world_size=trainer.world_size if trainer else 1,
+            self.dataset.clips.num_poses,
+            self.spec,
+            self.batch_size,
+            l_range=self.l_range,
+            per_clip_cap=self.per_clip_cap,
+            seed=self.seed,
+            rank=trainer.global_rank if trainer else 0,
+            world_size=trainer.world_size if trainer else 1,
             clip_indices=self.train_idx,
-        )  # fmt: skip
+        )
         if trainer is not None:
             sampler.set_epoch(trainer.current_epoch)
         if self.record_samples is not None:
-            sampler = RecordingBatchSampler(sampler, self.record_samples / f"rank{trainer.global_rank if trainer else 0}.jsonl")
-        return ResumableLoader(self.dataset, batch_sampler=sampler, collate_fn=self.collate, num_workers=self.num_workers)
+            sampler = RecordingBatchSampler(
+                sampler, self.record_samples / f"rank{trainer.global_rank if trainer else 0}.jsonl"
+            )
+        return ResumableLoader(
+            self.dataset, batch_sampler=sampler, collate_fn=self.collate, num_workers=self.num_workers
+        )
 
     def eval_windows(self, max_windows_per_clip: int, stride: int = 5) -> list[Window]:
         self.setup()
         keys = eval_windows(
-            self.dataset.clips.num_poses, self.spec, stride=stride, max_per_clip=max_windows_per_clip,
+            self.dataset.clips.num_poses,
+            self.spec,
+            stride=stride,
+            max_per_clip=max_windows_per_clip,
             clip_indices=self.val_idx,
-        )  # fmt: skip
+        )
         return [self.dataset.window(c, i0) for c, i0 in keys]
 
     def held_out_clips(self, steps: int, max_clips: int | None = None) -> list[list[Window]]:
@@ -132,5 +148,7 @@ class DrivingDataModule(L.LightningDataModule):
             if len(valid) >= steps:
                 out.append([self.dataset.window(c, i0) for i0 in valid[:steps]])
         if not out:
-            raise ValueError(f"eval: no held-out clip of {self.prepared_dir} holds steps={steps} consecutive windows")
+            raise ValueError(
+                f"eval: no held-out clip of {self.prepared_dir} holds steps={steps} consecutive windows"
+            )
         return out

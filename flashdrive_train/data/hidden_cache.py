@@ -35,10 +35,16 @@ class HiddenStateCache:
         self.new: dict[Key, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         for shard in sorted(self.dir.glob("shard-*")):
             for r in datasets.load_from_disk(str(shard)).with_format("torch"):
-                self.rows[(r["clip_id"], int(r["t_first"]), int(r["t_last"]))] = (r["anchor"], r["context"], r["labels"])
+                self.rows[(r["clip_id"], int(r["t_first"]), int(r["t_last"]))] = (
+                    r["anchor"],
+                    r["context"],
+                    r["labels"],
+                )
         if not self.dir.is_dir():
             self.dir.mkdir(parents=True)
-            (self.dir / "settings.json").write_text(json.dumps(settings, indent=2, sort_keys=True, default=str))
+            (self.dir / "settings.json").write_text(
+                json.dumps(settings, indent=2, sort_keys=True, default=str)
+            )
 
     def __len__(self) -> int:
         return len(self.rows) + len(self.new)
@@ -54,11 +60,16 @@ class HiddenStateCache:
         if not self.new:
             return None
         keys = list(self.new)
-        ds = datasets.Dataset.from_dict({
-            "clip_id": [k[0] for k in keys], "t_first": [k[1] for k in keys], "t_last": [k[2] for k in keys],
-            "anchor": [self.new[k][0].tolist() for k in keys], "context": [self.new[k][1].numpy() for k in keys],
-            "labels": [self.new[k][2].tolist() for k in keys],
-        })  # fmt: skip
+        ds = datasets.Dataset.from_dict(
+            {
+                "clip_id": [k[0] for k in keys],
+                "t_first": [k[1] for k in keys],
+                "t_last": [k[2] for k in keys],
+                "anchor": [self.new[k][0].tolist() for k in keys],
+                "context": [self.new[k][1].numpy() for k in keys],
+                "labels": [self.new[k][2].tolist() for k in keys],
+            }
+        )
         tmp = self.dir / f".tmp-{uuid.uuid4().hex[:8]}"
         try:
             ds.save_to_disk(str(tmp))

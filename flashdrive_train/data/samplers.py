@@ -145,7 +145,7 @@ class RolloutBatchSampler:
     def _batch(self, plan: tuple[np.ndarray, np.ndarray, np.ndarray], b: int) -> list[RolloutSample]:
         clips, starts, L = plan
         sl = slice(b * self.batch_size, (b + 1) * self.batch_size)
-        return [RolloutSample(int(c), int(s), int(L[b])) for c, s in zip(clips[sl], starts[sl])]
+        return [RolloutSample(int(c), int(s), int(L[b])) for c, s in zip(clips[sl], starts[sl], strict=True)]
 
     def epoch_batches(self, epoch: int) -> list[list[RolloutSample]]:
         """All ranks' batches of ``epoch`` before sharding and padding (the same list on every rank)."""

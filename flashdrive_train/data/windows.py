@@ -116,8 +116,7 @@ def cut_window(row: Mapping[str, Any], i0: int, spec: WindowSpec) -> Window:
     n = len(pose_ts)
     if i0 not in valid_t0_indices(n, spec):
         raise ValueError(
-            f"clip {clip_id}: i0={i0} has no full window in {n} poses "
-            f"(valid {valid_t0_indices(n, spec)})"
+            f"clip {clip_id}: i0={i0} has no full window in {n} poses (valid {valid_t0_indices(n, spec)})"
         )
     t0_us = int(pose_ts[i0])
     lo, hi = i0 - spec.num_past, i0 + spec.num_future_steps + 1  # every pose the window touches
@@ -136,9 +135,7 @@ def cut_window(row: Mapping[str, Any], i0: int, spec: WindowSpec) -> Window:
     rot = quat_to_matrix(np.asarray(row["quat"])[lo:hi])
     if not (np.isfinite(xyz).all() and np.isfinite(rot).all()):
         bad_rows = ~(np.isfinite(xyz).all(-1) & np.isfinite(rot).all((-2, -1)))
-        raise ValueError(
-            f"{where}: non-finite pose at indices {(np.flatnonzero(bad_rows) + lo).tolist()}"
-        )
+        raise ValueError(f"{where}: non-finite pose at indices {(np.flatnonzero(bad_rows) + lo).tolist()}")
 
     # Ego frame at t0: rotate world offsets by R_t0ᵀ (R_t0 is world-from-ego).
     k0 = i0 - lo

@@ -27,7 +27,8 @@ class AdaptiveSteps:
         bad = [i for i in self.reuse if not 0 < i < self.num_steps]
         if bad:
             raise ValueError(
-                f"adaptive steps: reuse steps {bad} must be in 1..{self.num_steps - 1} (step 0 has no velocity to reuse)"
+                f"adaptive steps: reuse steps {bad} must be in 1..{self.num_steps - 1} "
+                "(step 0 has no velocity to reuse)"
             )
         return [i in self.reuse for i in range(self.num_steps)]
 

@@ -25,8 +25,13 @@ Captured = tuple[Tensor, Tensor, int, list[int]]
 
 
 @torch.no_grad()
-def capture(target: AlpamayoVLA, builder: BatchBuilder, windows: Sequence[Window], layer_ids: Sequence[int],
-            max_new_tokens: int) -> Captured:  # fmt: skip
+def capture(
+    target: AlpamayoVLA,
+    builder: BatchBuilder,
+    windows: Sequence[Window],
+    layer_ids: Sequence[int],
+    max_new_tokens: int,
+) -> Captured:
     """The target's greedy CoC per window and the tapped hidden states over prompt + CoC + cot_end,
     under a full prefill.
 
@@ -36,15 +41,34 @@ def capture(target: AlpamayoVLA, builder: BatchBuilder, windows: Sequence[Window
     cot_end index per row)."""
     gen = builder(windows, with_coc=False)
     cache = KVCache(target.cfg.vlm.text.num_hidden_layers)
-    out = target.vlm(gen.input_ids, gen.pixel_values, gen.image_grid_thw, attention_mask=gen.attention_mask,
-                     cache=cache, output_hidden_states=True)  # fmt: skip
-    return _decode_and_capture(target, builder, gen.input_ids, tapped(out.hidden_states, layer_ids),
-                               out.logits[:, -1], cache, layer_ids, max_new_tokens)  # fmt: skip
+    out = target.vlm(
+        gen.input_ids,
+        gen.pixel_values,
+        gen.image_grid_thw,
+        attention_mask=gen.attention_mask,
+        cache=cache,
+        output_hidden_states=True,
+    )
+    return _decode_and_capture(
+        target,
+        builder,
+        gen.input_ids,
+        tapped(out.hidden_states, layer_ids),
+        out.logits[:, -1],
+        cache,
+        layer_ids,
+        max_new_tokens,
+    )
 
 
 @torch.no_grad()
-def capture_streaming(target: AlpamayoVLA, builder: BatchBuilder, rollouts: Sequence[Sequence[Window]],
-                      layer_ids: Sequence[int], max_new_tokens: int) -> Captured:  # fmt: skip
+def capture_streaming(
+    target: AlpamayoVLA,
+    builder: BatchBuilder,
+    rollouts: Sequence[Sequence[Window]],
+    layer_ids: Sequence[int],
+    max_new_tokens: int,
+) -> Captured:
     """``capture`` for the last window of each rollout under the streaming state (the earlier windows
     streamed first), as the drafter is served. Only the prompt positions the last step recomputed
     (newest frames, history/text tail) have features; the context never reaches further back."""
@@ -57,14 +81,21 @@ def capture_streaming(target: AlpamayoVLA, builder: BatchBuilder, rollouts: Sequ
     feats = tapped(hidden, layer_ids)
     prompt_feats = feats.new_zeros(feats.shape[0], state.layout.length, feats.shape[-1])
     prompt_feats[:, slots] = feats
-    return _decode_and_capture(target, builder, batch.input_ids, prompt_feats, logits, state.read_cache(),
-                               layer_ids, max_new_tokens)  # fmt: skip
+    return _decode_and_capture(
+        target, builder, batch.input_ids, prompt_feats, logits, state.read_cache(), layer_ids, max_new_tokens
+    )
 
 
 def _decode_and_capture(
-    target: AlpamayoVLA, builder: BatchBuilder, prompt_ids: Tensor, prompt_feats: Tensor, logits: Tensor,
-    cache: KVCache, layer_ids: Sequence[int], max_new_tokens: int,
-) -> Captured:  # fmt: skip
+    target: AlpamayoVLA,
+    builder: BatchBuilder,
+    prompt_ids: Tensor,
+    prompt_feats: Tensor,
+    logits: Tensor,
+    cache: KVCache,
+    layer_ids: Sequence[int],
+    max_new_tokens: int,
+) -> Captured:
     """Decode the CoC greedily after a prefill, then run it (+ ``<|cot_end|>``) back through the
     prompt's cache for its hidden states."""
     B, P = prompt_ids.shape

@@ -23,8 +23,13 @@ log = logging.getLogger(__name__)
 
 
 @torch.no_grad()
-def closed_loop(target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, windows: Sequence[Window],
-                max_new_tokens: int) -> tuple[list[tuple[SpecStats, SpecStats]], float, float]:  # fmt: skip
+def closed_loop(
+    target: AlpamayoVLA,
+    drafter: Drafter,
+    builder: BatchBuilder,
+    windows: Sequence[Window],
+    max_new_tokens: int,
+) -> tuple[list[tuple[SpecStats, SpecStats]], float, float]:
     """Per window: speculative decoding with ``drafter`` and with a perfect drafter (the ceiling),
     both checked against plain greedy decoding. Returns ([(stats, ceiling)], seconds plain, seconds spec)."""
     drafter.eval()
@@ -44,8 +49,11 @@ def closed_loop(target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, wi
         dec, stats = speculative_decode(target, drafter, logits, ctx, cache, max_new_tokens=max_new_tokens)
         t_spec += time.perf_counter() - t
         if dec.coc != ref.coc:  # exact in exact arithmetic; fp32 near-ties can flip an argmax
-            log.warning("drafter: speculative CoC of %s@%d differs from plain greedy (a near-tie?)",
-                        w.clip_id, w.t0_us)
+            log.warning(
+                "drafter: speculative CoC of %s@%d differs from plain greedy (a near-tie?)",
+                w.clip_id,
+                w.t0_us,
+            )
         stats.lossless = dec.coc == ref.coc
         cache.crop(prompt_len)
         perfect.follow(ref.coc[0], cot_end)
@@ -60,8 +68,14 @@ def summarize(pairs: list[tuple[SpecStats, SpecStats]], block: int) -> dict[str,
     CoCs, acceptance by block position, the acceptance histograms, and the lossless fraction."""
     drafted = SpecStats.pooled(s for s, _ in pairs)
     ceiling = SpecStats.pooled(c for _, c in pairs)
-    return {"tau": drafted.tau, "tau_ceiling": ceiling.tau, "tau_ratio": drafted.tau / ceiling.tau,
-            "acceptance_by_position": drafted.acceptance_by_position(block),
-            "lossless_fraction": float(np.mean([s.lossless for s, _ in pairs])),
-            "rounds": drafted.rounds, "windows": len(pairs), "accepted_histogram": drafted.histogram(block),
-            "ceiling_histogram": ceiling.histogram(block)}  # fmt: skip
+    return {
+        "tau": drafted.tau,
+        "tau_ceiling": ceiling.tau,
+        "tau_ratio": drafted.tau / ceiling.tau,
+        "acceptance_by_position": drafted.acceptance_by_position(block),
+        "lossless_fraction": float(np.mean([s.lossless for s, _ in pairs])),
+        "rounds": drafted.rounds,
+        "windows": len(pairs),
+        "accepted_histogram": drafted.histogram(block),
+        "ceiling_histogram": ceiling.histogram(block),
+    }

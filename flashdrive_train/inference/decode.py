@@ -56,9 +56,15 @@ def decode_coc(
     last = attention_mask.long().sum(1) - 1
     logits = out.logits[torch.arange(B), last]
     return decode_after_prefill(
-        model, logits, cache, attention_mask.bool(),
-        max_new_tokens=max_new_tokens, temperature=temperature, top_p=top_p, generator=generator,
-    )  # fmt: skip
+        model,
+        logits,
+        cache,
+        attention_mask.bool(),
+        max_new_tokens=max_new_tokens,
+        temperature=temperature,
+        top_p=top_p,
+        generator=generator,
+    )
 
 
 @torch.no_grad()

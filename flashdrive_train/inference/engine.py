@@ -50,7 +50,7 @@ class Switches:
     compile: bool = False
 
     @classmethod
-    def parse(cls, d: dict) -> "Switches":
+    def parse(cls, d: dict) -> Switches:
         unknown = sorted(set(d) - set(SWITCHES))
         if unknown:
             raise ValueError(f"engine switches: unknown {unknown}; expected any of {list(SWITCHES)}")
@@ -83,7 +83,11 @@ class StepOutput:
 def check_drafter(drafter: Drafter, target: AlpamayoVLA, path: Path) -> None:
     """A drafter export must belong to this target: same hidden size, vocabulary and layer count."""
     t = target.cfg.vlm.text
-    want = {"hidden_size": t.hidden_size, "vocab_size": t.vocab_size, "num_target_layers": t.num_hidden_layers}
+    want = {
+        "hidden_size": t.hidden_size,
+        "vocab_size": t.vocab_size,
+        "num_target_layers": t.num_hidden_layers,
+    }
     got = {k: getattr(drafter.cfg, k) for k in want}
     if got != want:
         raise ValueError(f"drafter={path}: built for a target with {got}, but the base has {want}")
@@ -135,7 +139,7 @@ class Engine:
         device: str | torch.device = "cpu",
         backbone: str | Path | None = None,
         dtype: str | torch.dtype | None = None,
-    ) -> "Engine":
+    ) -> Engine:
         """An engine over a base checkpoint directory (with its ``tokenizer.json``), a ``streaming_ft``
         export overlaid on its expert, and a ``drafter`` export for speculative decoding."""
         model, tokenizer = load_base(base, overlay=streaming_ft, backbone=backbone, dtype=dtype)
@@ -193,8 +197,14 @@ class Engine:
                 cache = self.state.read_cache()  # rotated once; the streaming cache stays pre-RoPE
             else:
                 cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers)
-                res = self.model.vlm(batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images,
-                                     cache=cache, logits_to_keep=1, output_hidden_states=spec)  # fmt: skip
+                res = self.model.vlm(
+                    batch.input_ids,
+                    image_grid_thw=batch.image_grid_thw,
+                    images=images,
+                    cache=cache,
+                    logits_to_keep=1,
+                    output_hidden_states=spec,
+                )
                 logits, hidden = res.logits[:, -1], res.hidden_states
         with self._stage("decode"):
             dec, stats = self._decode(logits, hidden, cache, generator)
@@ -208,16 +218,28 @@ class Engine:
             ctx = tapped(hidden, self.drafter.cfg.target_layer_ids)[:, -self.drafter.cfg.context_len :]
             return speculative_decode(self.model, self.drafter, logits, ctx, cache, max_new_tokens=n)
         mask = torch.ones(1, cache.length, dtype=torch.bool, device=self.device)
-        dec = decode_after_prefill(self.model, logits, cache, mask, max_new_tokens=n,
-                                   temperature=self.cfg.temperature, top_p=self.cfg.top_p, generator=generator)  # fmt: skip
+        dec = decode_after_prefill(
+            self.model,
+            logits,
+            cache,
+            mask,
+            max_new_tokens=n,
+            temperature=self.cfg.temperature,
+            top_p=self.cfg.top_p,
+            generator=generator,
+        )
         return dec, None
 
     def _act(self, dec: Decoded, batch, noise: Tensor) -> Tensor:
         noise = noise[None].to(self.device)  # [1, K, 64, 2]: the clip is a batch of one
 
         def draw(nz: Tensor) -> Tensor:
-            return sample_trajectories(self.model, dec, batch.hist_xyz, batch.hist_rot, nz, self.num_steps, self.reuse)[0]
+            return sample_trajectories(
+                self.model, dec, batch.hist_xyz, batch.hist_rot, nz, self.num_steps, self.reuse
+            )[0]
 
-        with self._stage("action"):  # only the first trajectory is timed: the paper's "latency with 1 trajectory"
+        with self._stage(
+            "action"
+        ):  # only the first trajectory is timed: the paper's "latency with 1 trajectory"
             first = draw(noise[:, :1])
         return torch.cat([first, draw(noise[:, 1:])]) if noise.shape[1] > 1 else first

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 
@@ -39,7 +39,9 @@ def sample_trajectories(
     pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
     samples = []
     for k in range(noise.shape[1]):
-        actions = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise[:, k], reuse=reuse)
+        actions = model.sample_actions(
+            dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise[:, k], reuse=reuse
+        )
         samples.append(model.action_space.action_to_traj(actions, hist_xyz, hist_rot)[0])
     return torch.stack(samples, 1)
 
@@ -60,12 +62,22 @@ def predict(
     device = next(model.parameters()).device
     batch = builder(windows, with_coc=False).to(device)
     dec = decode_coc(
-        model, batch.input_ids, batch.attention_mask, batch.pixel_values, batch.image_grid_thw,
-        max_new_tokens=max_new_tokens, temperature=temperature, generator=generator,
-    )  # fmt: skip
+        model,
+        batch.input_ids,
+        batch.attention_mask,
+        batch.pixel_values,
+        batch.image_grid_thw,
+        max_new_tokens=max_new_tokens,
+        temperature=temperature,
+        generator=generator,
+    )
     # drawn sample-major, as before this helper existed, so seeded evaluations keep their numbers
     noise = torch.stack(
-        [torch.randn(len(windows), model.n_waypoints, 2, generator=generator, device=device) for _ in range(num_samples)], 1
+        [
+            torch.randn(len(windows), model.n_waypoints, 2, generator=generator, device=device)
+            for _ in range(num_samples)
+        ],
+        1,
     )
     return Prediction(
         xyz=sample_trajectories(model, dec, batch.hist_xyz, batch.hist_rot, noise, num_steps),

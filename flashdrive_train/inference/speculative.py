@@ -105,7 +105,9 @@ def speculative_decode(
         stats.accepted.append(acc)
         out += drafts[:acc].tolist() + [int(posterior[acc])]
         cache.crop(n_cached + acc + 1)  # anchor + accepted drafts stay; rejected drafts go
-        ctx = torch.cat([ctx, tapped(res.hidden_states, drafter.cfg.target_layer_ids)[:, : acc + 1]], 1)[:, -C:]
+        ctx = torch.cat([ctx, tapped(res.hidden_states, drafter.cfg.target_layer_ids)[:, : acc + 1]], 1)[
+            :, -C:
+        ]
     # the plain decoder's stop rules: the CoC ends at <|cot_end|> or after max_new_tokens tokens
     coc = out[: out.index(cot_end)] if cot_end in out else out
     coc = coc[:max_new_tokens]
@@ -121,7 +123,9 @@ def speculative_decode(
 def prefill_with_context(model: AlpamayoVLA, drafter: Drafter, batch, cache: KVCache | None = None):
     """Full prefill of one prompt ending at ``<|cot_start|>``: (logits [1, V], context, cache)."""
     cache = cache if cache is not None else KVCache(model.cfg.vlm.text.num_hidden_layers)
-    out = model.vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw, cache=cache, output_hidden_states=True)
+    out = model.vlm(
+        batch.input_ids, batch.pixel_values, batch.image_grid_thw, cache=cache, output_hidden_states=True
+    )
     ctx = tapped(out.hidden_states, drafter.cfg.target_layer_ids)[:, -drafter.cfg.context_len :]
     return out.logits[:, -1], ctx, cache
 

@@ -61,8 +61,10 @@ class StreamingLayout:
         ends = [i + 1 for i, t in enumerate(ids) if t == ve]
         views = len(cfg.window.cameras)
         if not starts or len(starts) != len(ends) or len(starts) % views:
-            raise ValueError(f"streaming: the prompt has {len(starts)} <|vision_start|> and {len(ends)} "
-                             f"<|vision_end|>, expected the same number of frames for each of {views} views")
+            raise ValueError(
+                f"streaming: the prompt has {len(starts)} <|vision_start|> and {len(ends)} "
+                f"<|vision_end|>, expected the same number of frames for each of {views} views"
+            )
         spans = list(zip(starts, ends, strict=True))
         per_view = len(spans) // views
         frames = tuple(tuple(spans[v * per_view : (v + 1) * per_view]) for v in range(views))
@@ -83,7 +85,8 @@ class StreamingLayout:
     def shift(self) -> tuple[Tensor, Tensor]:
         """(src, dst) slots: every view's frames 1..F-1 onto frames 0..F-2, frame span by frame span, so
         the text between frames (Alpamayo 1.5's ``frame k `` labels) keeps its slots and its cached KV:
-        a label's text belongs to its slot, never to a frame (the authors' ``kv_shift_mode="vision_only"``)."""
+        a label's text belongs to its slot, never to a frame (the authors'
+        ``kv_shift_mode="vision_only"``)."""
         src = [torch.arange(*f) for view in self.frames for f in view[1:]]
         dst = [torch.arange(*f) for view in self.frames for f in view[:-1]]
         return torch.cat(src), torch.cat(dst)
@@ -152,11 +155,15 @@ class StreamingState:
         if batch.image_grid_thw.shape[0] != images:
             want = "every frame" if first else "the newest frame of each view"
             got = batch.image_grid_thw.shape[0]
-            raise ValueError(f"streaming step {self.steps}: the batch holds {got} images, expected {images} "
-                             f"({want} of {B} windows); build it with StreamingState.batch")
+            raise ValueError(
+                f"streaming step {self.steps}: the batch holds {got} images, expected {images} "
+                f"({want} of {B} windows); build it with StreamingState.batch"
+            )
         if not first and P != self.layout.length:
-            raise ValueError(f"streaming step {self.steps}: the window's prompt has {P} tokens, but the "
-                             f"layout of the clip's first window has {self.layout.length}")
+            raise ValueError(
+                f"streaming step {self.steps}: the window's prompt has {P} tokens, but the "
+                f"layout of the clip's first window has {self.layout.length}"
+            )
 
     @torch.no_grad()
     def prefill(
@@ -171,8 +178,14 @@ class StreamingState:
                 raise ValueError("first streaming step: the clips' prompts differ in layout; one is needed")
             self.layout = layouts.pop()
             self.cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers, pre_rope=True)
-            out = vlm(batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images, cache=self.cache,
-                      logits_to_keep=1, output_hidden_states=output_hidden_states)  # fmt: skip
+            out = vlm(
+                batch.input_ids,
+                image_grid_thw=batch.image_grid_thw,
+                images=images,
+                cache=self.cache,
+                logits_to_keep=1,
+                output_hidden_states=output_hidden_states,
+            )
             self.steps = 1
             if output_hidden_states:
                 slots = torch.arange(self.layout.length, device=batch.input_ids.device)

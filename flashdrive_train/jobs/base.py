@@ -42,13 +42,22 @@ def _recipe_tag(job_cfg: DictConfig, parent: Path | None) -> str:
 
     recipe = OmegaConf.to_container(job_cfg, resolve=False)
     recipe.pop("paths", None)
-    key = json.dumps({"recipe": recipe, "world": WORLD_VERSION, "prompt": PROMPT_FORMAT_VERSION,
-                      "parent": str(parent)}, sort_keys=True, default=str)  # fmt: skip
+    key = json.dumps(
+        {"recipe": recipe, "world": WORLD_VERSION, "prompt": PROMPT_FORMAT_VERSION, "parent": str(parent)},
+        sort_keys=True,
+        default=str,
+    )
     return hashlib.sha1(key.encode()).hexdigest()[:8]
 
 
-def _cached_build(cfg: DictConfig, job: str, name: str, overrides: list[str], extra: dict | None = None,
-                  parent: Path | None = None) -> Path:  # fmt: skip
+def _cached_build(
+    cfg: DictConfig,
+    job: str,
+    name: str,
+    overrides: list[str],
+    extra: dict | None = None,
+    parent: Path | None = None,
+) -> Path:
     """``<cache_dir>/<name>-<tag>/export``, built by running ``job`` there the first time."""
     job_cfg = _compose(job, [f"paths.cache_dir={cfg.paths.cache_dir}", "logger=none", *overrides])
     with open_dict(job_cfg):
@@ -59,8 +68,14 @@ def _cached_build(cfg: DictConfig, job: str, name: str, overrides: list[str], ex
     if (export / "config.json").is_file():
         log.info("%s: using the cached %s %s", cfg.job, name, export)
         return export
-    log.warning("%s: no %s in %s yet; building it with `%s` %s(first time only)", cfg.job, name, cache, job,
-                " ".join(overrides) + " " if overrides else "")  # fmt: skip
+    log.warning(
+        "%s: no %s in %s yet; building it with `%s` %s(first time only)",
+        cfg.job,
+        name,
+        cache,
+        job,
+        " ".join(overrides) + " " if overrides else "",
+    )
     job_cfg.paths.root_dir = job_cfg.paths.output_dir = str(cache)
     import importlib
 
@@ -80,9 +95,12 @@ def resolve_base(cfg: DictConfig) -> Path:
             )
         return path
     tiny = load_preset("tiny")
-    if dataclasses.replace(vla_config(cfg), diffusion=tiny.diffusion, dtype=tiny.dtype) != tiny:  # steps, dtype may differ
+    if (
+        dataclasses.replace(vla_config(cfg), diffusion=tiny.diffusion, dtype=tiny.dtype) != tiny
+    ):  # steps, dtype may differ
         raise ValueError(
-            f"base is required for model_type={cfg.model.model_type} with this preset: point base=… at a local "
+            f"base is required for model_type={cfg.model.model_type} with this preset: "
+            "point base=… at a local "
             "checkpoint directory (the embedded default exists for model=tiny only)"
         )
     return _cached_build(cfg, "sft", "tiny_base", list(to_plain(cfg.get("base_sft_overrides")) or []))
@@ -102,10 +120,15 @@ def resolve_job_export(cfg: DictConfig, job: str) -> Path:
     if given:
         path = Path(given)
         if not (path / "config.json").is_file():
-            raise FileNotFoundError(f"{job}={given}: expected a `{job}` export directory (config.json + model.safetensors)")
+            raise FileNotFoundError(
+                f"{job}={given}: expected a `{job}` export directory (config.json + model.safetensors)"
+            )
         return path
     if cfg.get("base"):
-        raise ValueError(f"{job}=… is required with base={cfg.base}: the cached {job} export is trained on the tiny base only")
+        raise ValueError(
+            f"{job}=… is required with base={cfg.base}: "
+            f"the cached {job} export is trained on the tiny base only"
+        )
     base = resolve_base(cfg)  # the same error as the other jobs for a non-tiny preset without base
     overrides = list(to_plain(cfg.get(f"{job}_overrides")) or [])
     base_overrides = list(to_plain(cfg.get("base_sft_overrides")) or [])

@@ -52,7 +52,8 @@ class StopOnNonFiniteLoss(L.Callback):
         path = self.dirpath / "last-good.ckpt"
         trainer.save_checkpoint(path)
         raise NonFiniteLossError(
-            f"training loss is {value} at step {trainer.global_step}; stopped before applying it. The weights "
+            f"training loss is {value} at step {trainer.global_step}; stopped before applying it. "
+            "The weights "
             f"after step {trainer.global_step} are in {path} (resume with ckpt_path={path}, e.g. at a lower "
             "learning rate); the last export, if any, is untouched"
         )

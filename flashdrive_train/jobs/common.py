@@ -30,11 +30,17 @@ def check_required(cfg: DictConfig) -> None:
     """Real-run recipes list what they cannot run without (``required: {key: what it is}``, e.g. the
     local checkpoint and dataset); refuse to start, naming each, before anything is written."""
     need = to_plain(cfg.get("required")) or {}
-    missing = {k: why for k, why in need.items() if OmegaConf.select(cfg, k, default=None, throw_on_missing=False) in (None, "")}
+    missing = {
+        k: why
+        for k, why in need.items()
+        if OmegaConf.select(cfg, k, default=None, throw_on_missing=False) in (None, "")
+    }
     if missing:
         given = ", ".join(f"{k}=… ({why})" for k, why in missing.items())
-        raise MissingSetting(f"{cfg.job}: this recipe needs {given}; pass them as overrides, e.g. "
-                             f"{' '.join(f'{k}=/path' for k in missing)}")  # fmt: skip
+        raise MissingSetting(
+            f"{cfg.job}: this recipe needs {given}; pass them as overrides, e.g. "
+            f"{' '.join(f'{k}=/path' for k in missing)}"
+        )
 
 
 def start(cfg: DictConfig, *, print_config: bool = True) -> Path:

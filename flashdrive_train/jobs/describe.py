@@ -79,28 +79,47 @@ def memory_estimate(
         sf = rc.streaming_ft
 
         def at(b: int) -> MemoryEstimate:
-            return estimate_streaming_ft(model, vla_cfg, batch=b, rollout_max=int(sf.rollout[1]),
-                                         coc_tokens=int(sf.decode.max_new_tokens),
-                                         trained=tuple(TRAINED))  # fmt: skip
+            return estimate_streaming_ft(
+                model,
+                vla_cfg,
+                batch=b,
+                rollout_max=int(sf.rollout[1]),
+                coc_tokens=int(sf.decode.max_new_tokens),
+                trained=tuple(TRAINED),
+            )
     else:
         from ..model.drafter import Drafter, drafter_config_for
 
         dc = rc.drafter
         with torch.device("meta"):
-            drafter = Drafter(drafter_config_for(
-                vla_cfg.vlm.text, block_size=int(rc.block), num_hidden_layers=int(dc.num_hidden_layers),
-                context_len=int(dc.context_len), target_layer_ids=list(dc.target_layer_ids or []),
-            ))  # fmt: skip
+            drafter = Drafter(
+                drafter_config_for(
+                    vla_cfg.vlm.text,
+                    block_size=int(rc.block),
+                    num_hidden_layers=int(dc.num_hidden_layers),
+                    context_len=int(dc.context_len),
+                    target_layer_ids=list(dc.target_layer_ids or []),
+                )
+            )
 
         def at(b: int) -> MemoryEstimate:
-            return estimate_drafter(model, drafter, vla_cfg, batch=b, block=int(rc.block),
-                                    coc_tokens=int(dc.decode.max_new_tokens),
-                                    streaming=dc.context == "streaming")  # fmt: skip
+            return estimate_drafter(
+                model,
+                drafter,
+                vla_cfg,
+                batch=b,
+                block=int(rc.block),
+                coc_tokens=int(dc.decode.max_new_tokens),
+                streaming=dc.context == "streaming",
+            )
 
     est = at(batch)
     fits = {p.name: max_batch_that_fits(at, est.budget_gib, i) for i, p in enumerate(est.plans)}
-    return est, {"recipe": recipe or f"{job}/{vla_cfg.model_type}",
-                 "precision": str(rc.trainer.get("precision")), "max_batch": fits}  # fmt: skip
+    return est, {
+        "recipe": recipe or f"{job}/{vla_cfg.model_type}",
+        "precision": str(rc.trainer.get("precision")),
+        "max_batch": fits,
+    }
 
 
 def print_estimate(est: MemoryEstimate, info: dict) -> None:
@@ -109,10 +128,16 @@ def print_estimate(est: MemoryEstimate, info: dict) -> None:
     for name in dict.fromkeys(k for p in est.plans for k in p.parts):
         table.add_row(name, *(f"{p.parts[name]:.1f}" if name in p.parts else "-" for p in est.plans))
     table.add_row("total", *(f"{p.total:.1f}" for p in est.plans))
-    table.add_row(f"fits {est.budget_gib:.1f} GiB (80 GB)?", *("yes" if est.fits(p) else "no" for p in est.plans))
+    table.add_row(
+        f"fits {est.budget_gib:.1f} GiB (80 GB)?", *("yes" if est.fits(p) else "no" for p in est.plans)
+    )
     table.add_row("largest batch that fits", *(str(info["max_batch"][p.name]) for p in est.plans))
     notes = [f"  {note}" for note in est.notes]
-    show(table, *notes, "  an estimate of the large tensors only; leave a few GB for the CUDA context and fragmentation")
+    show(
+        table,
+        *notes,
+        "  an estimate of the large tensors only; leave a few GB for the CUDA context and fragmentation",
+    )
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
@@ -130,9 +155,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     if cfg.job in ESTIMATED_JOBS:
         est, info = memory_estimate(model, vla_cfg, cfg.job, cfg.get("recipe"))
         print_estimate(est, info)
-        summary = {"job": est.job, "batch": est.batch, "seq_len": est.seq_len, **info,
-                   "plans": {p.name: {"total_gib": p.total, "fits": est.fits(p), **p.parts}
-                             for p in est.plans}}  # fmt: skip
+        summary = {
+            "job": est.job,
+            "batch": est.batch,
+            "seq_len": est.seq_len,
+            **info,
+            "plans": {p.name: {"total_gib": p.total, "fits": est.fits(p), **p.parts} for p in est.plans},
+        }
         write_json(out / "memory_estimate.json", summary)
         return {**counts, "memory": summary}
     elif cfg.job != "describe":

@@ -16,8 +16,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -69,8 +70,15 @@ def make_blocks(ids: torch.Tensor, feats: torch.Tensor, first: int, last: int, b
 
 
 class DrafterModule(L.LightningModule):
-    def __init__(self, target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, cfg: dict[str, Any],
-                 total_steps: int, max_new_tokens: int):  # fmt: skip
+    def __init__(
+        self,
+        target: AlpamayoVLA,
+        drafter: Drafter,
+        builder: BatchBuilder,
+        cfg: dict[str, Any],
+        total_steps: int,
+        max_new_tokens: int,
+    ):
         super().__init__()
         self.target, self.drafter, self.builder, self.cfg = target, drafter, builder, cfg
         self.total_steps, self.max_new_tokens = total_steps, max_new_tokens
@@ -81,7 +89,7 @@ class DrafterModule(L.LightningModule):
         self.val_stats: list[tuple[SpecStats, SpecStats]] = []
         self.hidden_cache: HiddenStateCache | None = None  # set by run() when drafter.offline_cache is
 
-    def train(self, mode: bool = True) -> "DrafterModule":
+    def train(self, mode: bool = True) -> DrafterModule:
         super().train(mode)
         self.target.eval()  # frozen, always
         return self
@@ -90,7 +98,9 @@ class DrafterModule(L.LightningModule):
         return {k: v for k, v in super().state_dict(*args, **kwargs).items() if not k.startswith("target.")}
 
     def load_state_dict(self, state, strict: bool = True, assign: bool = False):
-        return self.drafter.load_state_dict({k.removeprefix("drafter."): v for k, v in state.items()}, strict=strict)
+        return self.drafter.load_state_dict(
+            {k.removeprefix("drafter."): v for k, v in state.items()}, strict=strict
+        )
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["drafter_config"] = dataclasses.asdict(self.drafter.cfg)
@@ -101,10 +111,17 @@ class DrafterModule(L.LightningModule):
         saved = checkpoint.get("drafter_config") or {}
         for key in ("block_size", "target_layer_ids", "context_len", "num_hidden_layers"):
             if key in saved and saved[key] != getattr(self.drafter.cfg, key):
-                name = {"block_size": "block", "target_layer_ids": "drafter.target_layer_ids",
-                        "context_len": "drafter.context_len", "num_hidden_layers": "drafter.num_hidden_layers"}[key]  # fmt: skip
-                raise ValueError(f"ckpt_path: the checkpoint is of a drafter with {key}={saved[key]}, but this run has "
-                                 f"{name}={getattr(self.drafter.cfg, key)}; resume with {name}={saved[key]} or start a new run")  # fmt: skip
+                name = {
+                    "block_size": "block",
+                    "target_layer_ids": "drafter.target_layer_ids",
+                    "context_len": "drafter.context_len",
+                    "num_hidden_layers": "drafter.num_hidden_layers",
+                }[key]
+                raise ValueError(
+                    f"ckpt_path: the checkpoint is of a drafter with {key}={saved[key]}, but this run has "
+                    f"{name}={getattr(self.drafter.cfg, key)}; "
+                    f"resume with {name}={saved[key]} or start a new run"
+                )
 
     def blocks(self, samples: Sequence[Sequence[Window]]):
         """Training blocks of a batch of rollout samples (the last window of each is captured), from
@@ -112,30 +129,41 @@ class DrafterModule(L.LightningModule):
         keys = [(s[-1].clip_id, int(s[0].t0_us), int(s[-1].t0_us)) for s in samples]
         cache = self.hidden_cache
         todo = [i for i, k in enumerate(keys) if cache is None or cache.get(k) is None]
-        fresh = dict(zip(todo, self._capture([samples[i] for i in todo]))) if todo else {}
+        fresh = dict(zip(todo, self._capture([samples[i] for i in todo]), strict=True)) if todo else {}
         if cache is not None:
             for i, part in fresh.items():
                 cache.put(keys[i], *part)
         parts = [fresh[i] if i in fresh else cache.get(k) for i, k in enumerate(keys)]
-        return tuple(torch.cat(p) for p in zip(*parts))
+        return tuple(torch.cat(p) for p in zip(*parts, strict=True))
 
     def _capture(self, samples: Sequence[Sequence[Window]]) -> list[tuple[torch.Tensor, ...]]:
         d = self.drafter.cfg
         if self.cfg.get("context", "full") == "streaming":
-            ids, feats, first, ends = capture_streaming(self.target, self.builder, samples, d.target_layer_ids,
-                                                        self.max_new_tokens)  # fmt: skip
+            ids, feats, first, ends = capture_streaming(
+                self.target, self.builder, samples, d.target_layer_ids, self.max_new_tokens
+            )
         else:
-            ids, feats, first, ends = capture(self.target, self.builder, [s[-1] for s in samples], d.target_layer_ids,
-                                              self.max_new_tokens)  # fmt: skip
-        return [make_blocks(ids[r], feats[r], first, ends[r], d.block_size, d.context_len) for r in range(len(samples))]
+            ids, feats, first, ends = capture(
+                self.target, self.builder, [s[-1] for s in samples], d.target_layer_ids, self.max_new_tokens
+            )
+        return [
+            make_blocks(ids[r], feats[r], first, ends[r], d.block_size, d.context_len)
+            for r in range(len(samples))
+        ]
 
     def on_train_end(self) -> None:
         if self.hidden_cache is not None:
             shard = self.hidden_cache.flush()
-            log.info("drafter: offline cache %s holds %d samples (new shard: %s)", self.hidden_cache.dir,
-                     len(self.hidden_cache), shard)  # fmt: skip
+            log.info(
+                "drafter: offline cache %s holds %d samples (new shard: %s)",
+                self.hidden_cache.dir,
+                len(self.hidden_cache),
+                shard,
+            )
 
-    def loss(self, anchor: torch.Tensor, ctx: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def loss(
+        self, anchor: torch.Tensor, ctx: torch.Tensor, labels: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         lm = self.target.vlm
         logits = self.drafter.logits(lm.model.language_model.embed_tokens, lm.lm_head, anchor, ctx)
         ce = F.cross_entropy(logits.transpose(1, 2).float(), labels, ignore_index=IGNORE, reduction="none")
@@ -152,7 +180,9 @@ class DrafterModule(L.LightningModule):
         return loss
 
     def validation_step(self, windows: list[Window], batch_idx: int) -> None:
-        self.val_stats += closed_loop(self.target, self.drafter, self.builder, windows, self.max_new_tokens)[0]
+        self.val_stats += closed_loop(self.target, self.drafter, self.builder, windows, self.max_new_tokens)[
+            0
+        ]
 
     def on_validation_epoch_end(self) -> None:
         if not self.val_stats:
@@ -165,7 +195,9 @@ class DrafterModule(L.LightningModule):
 
     def configure_optimizers(self):
         o = self.cfg["optimizer"]
-        opt = torch.optim.AdamW(param_groups(list(self.drafter.named_parameters()), o["lr"], o["weight_decay"]))
+        opt = torch.optim.AdamW(
+            param_groups(list(self.drafter.named_parameters()), o["lr"], o["weight_decay"])
+        )
         n = run_steps(self, self.total_steps)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 0, n, o["warmup"]))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
@@ -180,7 +212,9 @@ def save_histogram(summary: dict[str, Any], block: int, path: Path) -> None:
     ax[0].set(xlabel="draft tokens accepted per round", ylabel="fraction of rounds", title=f"block {block}")
     ax[0].legend()
     ax[1].plot(range(1, block), summary["acceptance_by_position"], marker="o")
-    ax[1].set(xlabel="block position k", ylabel="P(accepted)", ylim=(0, 1.02), title="per-position acceptance")
+    ax[1].set(
+        xlabel="block position k", ylabel="P(accepted)", ylim=(0, 1.02), title="per-position acceptance"
+    )
     save_figure(fig, path)
 
 
@@ -203,46 +237,86 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     target, tokenizer = load_base(base_dir, **base_options(cfg))
     prepared_dir, prep = ensure_prepared(cfg, target.cfg)
     dcfg = to_plain(cfg.drafter)
-    drafter = Drafter(drafter_config_for(
-        target.cfg.vlm.text, block_size=block, num_hidden_layers=dcfg["num_hidden_layers"],
-        context_len=dcfg["context_len"], target_layer_ids=list(dcfg["target_layer_ids"] or []),
-    ))  # fmt: skip
+    drafter = Drafter(
+        drafter_config_for(
+            target.cfg.vlm.text,
+            block_size=block,
+            num_hidden_layers=dcfg["num_hidden_layers"],
+            context_len=dcfg["context_len"],
+            target_layer_ids=list(dcfg["target_layer_ids"] or []),
+        )
+    )
     drafter.init_mask_embedding(target.vlm.model.language_model.embed_tokens.weight)
     builder = BatchBuilder(target, tokenizer)
     streaming = dcfg["context"] == "streaming"
     if dcfg["context"] not in ("full", "streaming"):
         raise ValueError(f"drafter.context={dcfg['context']!r}: expected 'full' or 'streaming'")
-    dm = build_datamodule(cfg, prepared_dir, target.cfg, list, l_range=tuple(dcfg["rollout"]) if streaming else (1, 1))
+    dm = build_datamodule(
+        cfg, prepared_dir, target.cfg, list, l_range=tuple(dcfg["rollout"]) if streaming else (1, 1)
+    )
     eval_cfg = to_plain(cfg.eval)
     val = dm.eval_windows(eval_cfg["windows_per_clip"])[: eval_cfg["max_windows"]]
     val_loader = DataLoader(_Windows(val), batch_size=8, collate_fn=list)
-    best = ModelCheckpoint(dirpath=Path(cfg.paths.output_dir) / "checkpoints", filename="best-tau", monitor="val/tau",
-                           mode="max", save_top_k=1, auto_insert_metric_name=False)  # fmt: skip
+    best = ModelCheckpoint(
+        dirpath=Path(cfg.paths.output_dir) / "checkpoints",
+        filename="best-tau",
+        monitor="val/tau",
+        mode="max",
+        save_top_k=1,
+        auto_insert_metric_name=False,
+    )
     trainer = build_trainer(cfg, callbacks=[best])
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
     module = DrafterModule(target, drafter, builder, dcfg, total, dcfg["decode"]["max_new_tokens"])
     if dcfg.get("offline_cache"):
-        module.hidden_cache = HiddenStateCache(dcfg["offline_cache"], {
-            "target": str(base_dir), "target_metadata": _metadata_or_none(base_dir), "taps": drafter.cfg.target_layer_ids,
-            "context": dcfg["context"], "decode": dcfg["decode"], "block": block, "context_len": drafter.cfg.context_len,
-            "data": prep["fingerprint"],
-        })  # fmt: skip
-        log.info("drafter: offline cache %s (%d samples already captured)", module.hidden_cache.dir, len(module.hidden_cache))
+        module.hidden_cache = HiddenStateCache(
+            dcfg["offline_cache"],
+            {
+                "target": str(base_dir),
+                "target_metadata": _metadata_or_none(base_dir),
+                "taps": drafter.cfg.target_layer_ids,
+                "context": dcfg["context"],
+                "decode": dcfg["decode"],
+                "block": block,
+                "context_len": drafter.cfg.context_len,
+                "data": prep["fingerprint"],
+            },
+        )
+        log.info(
+            "drafter: offline cache %s (%d samples already captured)",
+            module.hidden_cache.dir,
+            len(module.hidden_cache),
+        )
 
     def held_out() -> dict[str, Any]:
         if best.best_model_path:
-            module.load_state_dict(torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"])
+            module.load_state_dict(
+                torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"]
+            )
             log.info("drafter: best τ checkpoint %s", best.best_model_path)
         pairs, t_plain, t_spec = closed_loop(target, drafter, builder, val, eval_cfg["max_new_tokens"])
         summary = summarize(pairs, block)
-        summary.update(block=block, decode_seconds_plain=t_plain, decode_seconds_speculative=t_spec,
-                       decode_speedup=t_plain / t_spec, paper_tau_block8=5.6)  # fmt: skip
+        summary.update(
+            block=block,
+            decode_seconds_plain=t_plain,
+            decode_seconds_speculative=t_spec,
+            decode_speedup=t_plain / t_spec,
+            paper_tau_block8=5.6,
+        )
         return summary
 
     loaders = {"train_dataloaders": _train_loader(dm, trainer), "val_dataloaders": val_loader}
     return fit_evaluate_export(
-        cfg, trainer, module, loaders, job="drafter", evaluate=held_out, report=report,
-        write_model=lambda d: save_drafter(drafter, d), parent=base_dir, data_fingerprint=prep["fingerprint"],
+        cfg,
+        trainer,
+        module,
+        loaders,
+        job="drafter",
+        evaluate=held_out,
+        report=report,
+        write_model=lambda d: save_drafter(drafter, d),
+        parent=base_dir,
+        data_fingerprint=prep["fingerprint"],
         metadata={"block_size": block, "context_len": drafter.cfg.context_len},
     )
 

@@ -35,9 +35,11 @@ log = logging.getLogger(__name__)
 def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
     a = e["adaptive"]
     return EngineConfig(
-        max_new_tokens=ev["max_new_tokens"], num_steps=e.get("num_steps"),
-        adaptive=AdaptiveSteps(num_steps=a["num_steps"], reuse=tuple(a["reuse"])), compile_mode=e["compile_mode"],
-    )  # fmt: skip
+        max_new_tokens=ev["max_new_tokens"],
+        num_steps=e.get("num_steps"),
+        adaptive=AdaptiveSteps(num_steps=a["num_steps"], reuse=tuple(a["reuse"])),
+        compile_mode=e["compile_mode"],
+    )
 
 
 def report(result: dict[str, Any], out: Path) -> None:
@@ -51,13 +53,20 @@ def report(result: dict[str, Any], out: Path) -> None:
 
     cols = [*stages, "tok/s", "minADE_1", f"minADE_{k}", "CoC acc", "tau"]  # tau: tokens per verify
     unit = "ms (speedup)" if gpu else "speedup vs baseline"
-    title = (f"eval: {meta['windows']} held-out windows of {meta['clips']} clips, latency {unit} per stage "
-             f"(1 trajectory, {meta['warmup']} warm-up steps per clip excluded); minADE: mean of per-clip means")  # fmt: skip
+    title = (
+        f"eval: {meta['windows']} held-out windows of {meta['clips']} clips, latency {unit} per stage "
+        f"(1 trajectory, {meta['warmup']} warm-up steps per clip excluded); minADE: mean of per-clip means"
+    )
     table = Table(title, ["row", *cols])
     for name, r in rows.items():
         tps = f"{r['decode_tokens_per_s']:.0f}" if gpu else f"{r['speedup']['decode_tokens_per_s']:.2f}x"
-        vals = [lat(r, s) for s in stages] + [tps, f"{r['minade_1']:.3f}", f"{r[f'minade_{k}']:.3f}",
-                                               f"{r['coc_token_accuracy']:.3f}", "-" if r["tau"] is None else f"{r['tau']:.2f}"]  # fmt: skip
+        vals = [lat(r, s) for s in stages] + [
+            tps,
+            f"{r['minade_1']:.3f}",
+            f"{r[f'minade_{k}']:.3f}",
+            f"{r['coc_token_accuracy']:.3f}",
+            "-" if r["tau"] is None else f"{r['tau']:.2f}",
+        ]
         table.add_row(name, *vals)
     show(table, min_width=150)  # a narrow terminal would truncate the figures
     write_markdown(out / "eval_table.md", title, table.markdown())
@@ -74,9 +83,11 @@ def latency_chart(rows: dict[str, dict[str, Any]], gpu: bool, path: Path) -> Non
     for s in STAGES:
         vals = [rows[n]["latency_s"][s] * (1e3 if gpu else 1 / base_total) for n in names]
         ax.barh(names, vals, left=left, label=s)
-        left = [a + b for a, b in zip(left, vals)]
+        left = [a + b for a, b in zip(left, vals, strict=True)]
     ax.invert_yaxis()
-    ax.set_xlabel("latency per step (ms)" if gpu else f"latency per step, fraction of '{names[0]}' total (CPU)")
+    ax.set_xlabel(
+        "latency per step (ms)" if gpu else f"latency per step, fraction of '{names[0]}' total (CPU)"
+    )
     ax.legend(loc="lower right")
     save_figure(fig, path)
 
@@ -88,13 +99,17 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         raise ValueError("eval: rows is empty; give at least one row of engine switches")
     base_dir = resolve_base(cfg)
     ft_dir = resolve_job_export(cfg, "streaming_ft") if any(s.streaming for s in rows_cfg.values()) else None
-    drafter_dir = resolve_job_export(cfg, "drafter") if any(s.speculative for s in rows_cfg.values()) else None
+    drafter_dir = (
+        resolve_job_export(cfg, "drafter") if any(s.speculative for s in rows_cfg.values()) else None
+    )
     model_cfg = read_vla_config(base_dir, backbone=cfg.get("backbone"))
     prepared_dir, prep = ensure_prepared(cfg, model_cfg)
     ev = to_plain(cfg.eval)
     dm = build_datamodule(cfg, prepared_dir, model_cfg, collate=None)
     clips = dm.held_out_clips(ev["steps"], ev.get("max_clips"))
-    device = torch.device(cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = torch.device(
+        cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    )
     g = torch.Generator().manual_seed(cfg.seed)
     n_waypoints = model_cfg.action_space.n_waypoints
     noise = torch.randn(len(clips), ev["steps"], ev["num_samples"], n_waypoints, 2, generator=g)
@@ -102,21 +117,33 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     rows = {}
     for name, sw in rows_cfg.items():
         log.info("eval: row %s (%s)", name, sw.label())
-        engine = Engine.load(base_dir, sw, ecfg, streaming_ft=ft_dir if sw.streaming else None,
-                             drafter=drafter_dir if sw.speculative else None, device=device,
-                             **base_options(cfg))  # fmt: skip
+        engine = Engine.load(
+            base_dir,
+            sw,
+            ecfg,
+            streaming_ft=ft_dir if sw.streaming else None,
+            drafter=drafter_dir if sw.speculative else None,
+            device=device,
+            **base_options(cfg),
+        )
         rows[name] = score_row(engine, clips, noise, ev["warmup"], ev["warmup_clips"])
     add_speedups(rows, next(iter(rows)))
     result = {
         "rows": rows,
         "meta": {
             "device": str(device) if device.type == "cpu" else f"cuda ({torch.cuda.get_device_name(device)})",
-            "baseline": next(iter(rows)), "clips": len(clips), "windows": rows[next(iter(rows))]["windows"],
-            "warmup": ev["warmup"], "num_samples": ev["num_samples"], "aggregation": "mean of per-clip means",
+            "baseline": next(iter(rows)),
+            "clips": len(clips),
+            "windows": rows[next(iter(rows))]["windows"],
+            "warmup": ev["warmup"],
+            "num_samples": ev["num_samples"],
+            "aggregation": "mean of per-clip means",
             "latency": "per stage, mean over scored steps, first trajectory only",
-            "base": str(base_dir), "streaming_ft": str(ft_dir) if ft_dir else None,
-            "drafter": str(drafter_dir) if drafter_dir else None, "data_fingerprint": prep["fingerprint"],
-        },  # fmt: skip
+            "base": str(base_dir),
+            "streaming_ft": str(ft_dir) if ft_dir else None,
+            "drafter": str(drafter_dir) if drafter_dir else None,
+            "data_fingerprint": prep["fingerprint"],
+        },
     }
     report(result, out)
     write_json(out / RESULT, result)

@@ -47,8 +47,13 @@ def vlm_cache(model: AlpamayoVLA, batch: VLABatch) -> tuple[KVCache, torch.Tenso
     T = int(batch.traj_future_start.max()) + 1  # nothing after tfs is read: skip computing it
     cache = KVCache(model.cfg.vlm.text.num_hidden_layers)
     with torch.no_grad():
-        model.vlm(batch.input_ids[:, :T], batch.pixel_values, batch.image_grid_thw,
-                  attention_mask=batch.attention_mask[:, :T], cache=cache)  # fmt: skip
+        model.vlm(
+            batch.input_ids[:, :T],
+            batch.pixel_values,
+            batch.image_grid_thw,
+            attention_mask=batch.attention_mask[:, :T],
+            cache=cache,
+        )
     pos = action_positions(cache.positions, batch.traj_future_start, model.n_waypoints)
     return cache, pos, batch.prefix_visible[:, :T]
 
@@ -67,7 +72,9 @@ def assistant_ce(logits: torch.Tensor, batch: VLABatch) -> tuple[torch.Tensor, t
     """Next-token cross-entropy over the CoC span (through <|traj_future_start|>) and, when present,
     over the discrete future path after it."""
     labels, coc, fut = assistant_targets(batch)
-    per_tok = F.cross_entropy(logits[:, :-1].transpose(1, 2).float(), labels, ignore_index=IGNORE, reduction="none")
+    per_tok = F.cross_entropy(
+        logits[:, :-1].transpose(1, 2).float(), labels, ignore_index=IGNORE, reduction="none"
+    )
     ce_coc = per_tok[coc].mean()
     return ce_coc, (per_tok[fut].mean() if bool(fut.any()) else None)
 
@@ -83,7 +90,7 @@ class SFTModule(L.LightningModule):
     def stage(self) -> int:
         return 1 if self.global_step < self.stage1_steps else 2
 
-    def train(self, mode: bool = True) -> "SFTModule":
+    def train(self, mode: bool = True) -> SFTModule:
         super().train(mode)
         if self.stage == 2:  # Lightning calls train() every epoch: the frozen VLM stays in eval
             self.model.vlm.eval()
@@ -97,8 +104,9 @@ class SFTModule(L.LightningModule):
 
     def training_step(self, batch: VLABatch, batch_idx: int) -> torch.Tensor:
         if self.stage == 1:
-            logits = self.model.vlm(batch.input_ids, batch.pixel_values, batch.image_grid_thw,
-                                    attention_mask=batch.attention_mask).logits  # fmt: skip
+            logits = self.model.vlm(
+                batch.input_ids, batch.pixel_values, batch.image_grid_thw, attention_mask=batch.attention_mask
+            ).logits
             ce_coc, ce_future = assistant_ce(logits, batch)
             # each part a mean over its own tokens: the ~20 CoC tokens would otherwise drown among
             # the 129 discrete future tokens
@@ -121,7 +129,9 @@ class SFTModule(L.LightningModule):
         s1, s2 = self.sft["stage1"], self.sft["stage2"]
         vlm = param_groups(list(self.model.vlm.named_parameters()), s1["lr"], s1["weight_decay"])
         expert = param_groups(
-            [(n, p) for n, p in self.model.named_parameters() if n.split(".", 1)[0] in EXPERT_PARTS], s2["lr"], s2["weight_decay"]
+            [(n, p) for n, p in self.model.named_parameters() if n.split(".", 1)[0] in EXPERT_PARTS],
+            s2["lr"],
+            s2["weight_decay"],
         )
         opt = torch.optim.AdamW(vlm + expert, betas=(0.9, 0.95))
         n1, n2 = self.stage1_steps, self.total_steps - self.stage1_steps
@@ -132,7 +142,9 @@ class SFTModule(L.LightningModule):
 
 
 @torch.no_grad()
-def evaluate(model: AlpamayoVLA, builder: BatchBuilder, windows, eval_cfg: dict[str, Any], seed: int) -> dict[str, float]:
+def evaluate(
+    model: AlpamayoVLA, builder: BatchBuilder, windows, eval_cfg: dict[str, Any], seed: int
+) -> dict[str, float]:
     """minADE_1 / minADE_6 at 6.4 s (mean of per-clip means), the constant-velocity baseline on the
     same windows, and greedy CoC exact-token accuracy."""
     model.eval()
@@ -141,8 +153,15 @@ def evaluate(model: AlpamayoVLA, builder: BatchBuilder, windows, eval_cfg: dict[
     bs = eval_cfg["batch_size"]
     for i in range(0, len(windows), bs):
         chunk = windows[i : i + bs]
-        p = predict(model, builder, chunk, num_samples=eval_cfg["num_samples"], num_steps=eval_cfg.get("num_steps"),
-                    max_new_tokens=eval_cfg["max_new_tokens"], generator=g)  # fmt: skip
+        p = predict(
+            model,
+            builder,
+            chunk,
+            num_samples=eval_cfg["num_samples"],
+            num_steps=eval_cfg.get("num_steps"),
+            max_new_tokens=eval_cfg["max_new_tokens"],
+            generator=g,
+        )
         best, first = min_ade(p.xyz, p.fut_xyz)
         cv_ade = ade(constant_velocity(p.hist_xyz, p.fut_xyz.shape[1]), p.fut_xyz)
         mk += best.tolist()
@@ -187,8 +206,16 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         tokenizer.save(str(d / "tokenizer.json"))
 
     return fit_evaluate_export(
-        cfg, trainer, module, {"datamodule": dm}, job="sft", evaluate=held_out, report=report,
-        write_model=write, parent=None, data_fingerprint=prep["fingerprint"],
+        cfg,
+        trainer,
+        module,
+        {"datamodule": dm},
+        job="sft",
+        evaluate=held_out,
+        report=report,
+        write_model=write,
+        parent=None,
+        data_fingerprint=prep["fingerprint"],
     )
 
 

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import lightning as L
 import torch
@@ -59,7 +60,7 @@ class Rollout:
     def L(self) -> int:
         return len(self.steps)
 
-    def to(self, device: torch.device | str) -> "Rollout":  # Lightning moves batches through .to()
+    def to(self, device: torch.device | str) -> Rollout:  # Lightning moves batches through .to()
         return Rollout([b.to(device) for b in self.steps])
 
 
@@ -93,7 +94,7 @@ class StreamingFTModule(L.LightningModule):
         model.vlm.requires_grad_(False)
         model.vlm.eval()
 
-    def train(self, mode: bool = True) -> "StreamingFTModule":
+    def train(self, mode: bool = True) -> StreamingFTModule:
         super().train(mode)
         self.model.vlm.eval()  # frozen: Lightning's train() calls must not turn dropout etc. back on
         return self
@@ -113,7 +114,9 @@ class StreamingFTModule(L.LightningModule):
     def configure_optimizers(self):
         o = self.cfg["optimizer"]
         named = [(n, p) for n, p in self.model.named_parameters() if n.split(".", 1)[0] in TRAINED]
-        opt = torch.optim.AdamW(param_groups(named, o["lr"], o["weight_decay"]), betas=tuple(o["betas"]), eps=o["eps"])
+        opt = torch.optim.AdamW(
+            param_groups(named, o["lr"], o["weight_decay"]), betas=tuple(o["betas"]), eps=o["eps"]
+        )
         n, w = run_steps(self, self.total_steps), self.cfg["warmup"]
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: warmup_cosine(step, 0, n, w))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
@@ -127,7 +130,12 @@ SETTINGS = ("full_base", "streaming_base", "streaming_ft")
 
 @torch.no_grad()
 def evaluate_streaming(
-    base: AlpamayoVLA, tuned: AlpamayoVLA, builder: BatchBuilder, clips: list[list[Window]], eval_cfg: dict[str, Any], seed: int
+    base: AlpamayoVLA,
+    tuned: AlpamayoVLA,
+    builder: BatchBuilder,
+    clips: list[list[Window]],
+    eval_cfg: dict[str, Any],
+    seed: int,
 ) -> dict[str, dict[str, float]]:
     """Stream held-out clips in lockstep and score windows after warm-up three ways: full recompute
     with the base expert, streaming with the base expert, streaming with the fine-tuned expert. All
@@ -148,8 +156,14 @@ def evaluate_streaming(
         full = builder(ws, with_coc=False)  # the full recompute's input, and the windows' poses
         noise = torch.randn(len(ws), k_samples, base.n_waypoints, 2, generator=g)
         stream = state.decode(logits, **dec_kw)
-        recompute = decode_coc(base, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, **dec_kw)
-        for name, model, dec in (("full_base", base, recompute), ("streaming_base", base, stream), ("streaming_ft", tuned, stream)):
+        recompute = decode_coc(
+            base, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, **dec_kw
+        )
+        for name, model, dec in (
+            ("full_base", base, recompute),
+            ("streaming_base", base, stream),
+            ("streaming_ft", tuned, stream),
+        ):
             xyz = sample_trajectories(model, dec, full.hist_xyz, full.hist_rot, noise, num_steps)
             best, first = min_ade(xyz, full.fut_xyz)
             per[name]["m1"] += first.tolist()
@@ -187,10 +201,15 @@ def report(result: dict[str, Any], out: Path, k: int) -> None:
     for setting in SETTINGS:
         table.add_row(setting, *(f"{result[setting][c]:.3f}" for c in cols))
     gap, se = s["streaming_gap_minade_1"], s["streaming_gap_se_minade_1"]
-    note = (f"streaming gap in minADE_1: {gap:+.3f} ± {se:.3f} m (paired, standard error over clips); "
-            f"fine-tuning gains {s['ft_gain_minade_1']:+.3f} ± {s['ft_gain_se_minade_1']:.3f} m, "
-            + (f"{s['recovered_fraction_minade_1']:.2f} of the gap" if gap > 2.0 * se
-               else "but the gap is within 2 standard errors: nothing to recover"))  # fmt: skip
+    note = (
+        f"streaming gap in minADE_1: {gap:+.3f} ± {se:.3f} m (paired, standard error over clips); "
+        f"fine-tuning gains {s['ft_gain_minade_1']:+.3f} ± {s['ft_gain_se_minade_1']:.3f} m, "
+        + (
+            f"{s['recovered_fraction_minade_1']:.2f} of the gap"
+            if gap > 2.0 * se
+            else "but the gap is within 2 standard errors: nothing to recover"
+        )
+    )
     show(table, note)
     write_markdown(out / "eval_table.md", table.markdown(), note)
     write_json(out / "eval_table.json", result)
@@ -208,7 +227,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     prepared_dir, prep = ensure_prepared(cfg, model.cfg)
     sft = to_plain(cfg.streaming_ft)
     builder = BatchBuilder(model, tokenizer)
-    dm = build_datamodule(cfg, prepared_dir, model.cfg, RolloutCollate(builder), l_range=tuple(sft["rollout"]))
+    dm = build_datamodule(
+        cfg, prepared_dir, model.cfg, RolloutCollate(builder), l_range=tuple(sft["rollout"])
+    )
     trainer = build_trainer(cfg)
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
     module = StreamingFTModule(model, sft, total, cfg.seed)
@@ -217,7 +238,12 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
         base, _ = load_base(base_dir, **base_options(cfg))
         return evaluate_streaming(
-            base, model, builder, dm.held_out_clips(eval_cfg["steps"], eval_cfg.get("max_clips")), eval_cfg, cfg.seed
+            base,
+            model,
+            builder,
+            dm.held_out_clips(eval_cfg["steps"], eval_cfg.get("max_clips")),
+            eval_cfg,
+            cfg.seed,
         )
 
     def write(d: Path) -> None:
@@ -225,7 +251,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         (d / "config.json").write_text(json.dumps(alpamayo_config(model.cfg, torch.float32), indent=2))
 
     return fit_evaluate_export(
-        cfg, trainer, module, {"datamodule": dm}, job="streaming_ft", evaluate=held_out,
-        report=lambda metrics, out: report(metrics, out, cfg.eval.num_samples), write_model=write,
-        parent=base_dir, data_fingerprint=prep["fingerprint"], metadata={"overlays": list(TRAINED)},
+        cfg,
+        trainer,
+        module,
+        {"datamodule": dm},
+        job="streaming_ft",
+        evaluate=held_out,
+        report=lambda metrics, out: report(metrics, out, cfg.eval.num_samples),
+        write_model=write,
+        parent=base_dir,
+        data_fingerprint=prep["fingerprint"],
+        metadata={"overlays": list(TRAINED)},
     )

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import lightning as L
 import torch
@@ -27,15 +28,26 @@ def ensure_prepared(cfg: DictConfig, model_cfg: VLAConfig) -> tuple[Path, dict[s
 
 
 def build_datamodule(
-    cfg: DictConfig, prepared_dir: Path, model_cfg: VLAConfig, collate: Callable, l_range: tuple[int, int] = (1, 1)
+    cfg: DictConfig,
+    prepared_dir: Path,
+    model_cfg: VLAConfig,
+    collate: Callable,
+    l_range: tuple[int, int] = (1, 1),
 ) -> DrivingDataModule:
     """The job's DataModule from ``cfg.data`` (batch size, per-clip cap, split) and ``cfg.seed``."""
     data = to_plain(cfg.data)
     return DrivingDataModule(
-        prepared_dir, model_cfg, collate, batch_size=data["batch_size"], l_range=tuple(l_range),
-        per_clip_cap=data.get("per_clip_cap"), val_fraction=data["val_fraction"], seed=cfg.seed,
-        num_workers=data["num_workers"], record_samples=data.get("record_samples"),
-    )  # fmt: skip
+        prepared_dir,
+        model_cfg,
+        collate,
+        batch_size=data["batch_size"],
+        l_range=tuple(l_range),
+        per_clip_cap=data.get("per_clip_cap"),
+        val_fraction=data["val_fraction"],
+        seed=cfg.seed,
+        num_workers=data["num_workers"],
+        record_samples=data.get("record_samples"),
+    )
 
 
 def resolve_precision(trainer_cfg: dict[str, Any]) -> str:
@@ -63,11 +75,16 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
 NO_DECAY = ("bias", "norm")
 
 
-def param_groups(named: Sequence[tuple[str, torch.nn.Parameter]], lr: float, weight_decay: float) -> list[dict[str, Any]]:
+def param_groups(
+    named: Sequence[tuple[str, torch.nn.Parameter]], lr: float, weight_decay: float
+) -> list[dict[str, Any]]:
     """Two AdamW groups: decayed weights, and biases/norms without decay."""
     decay = [p for n, p in named if not any(k in n for k in NO_DECAY)]
     rest = [p for n, p in named if any(k in n for k in NO_DECAY)]
-    return [{"params": decay, "lr": lr, "weight_decay": weight_decay}, {"params": rest, "lr": lr, "weight_decay": 0.0}]
+    return [
+        {"params": decay, "lr": lr, "weight_decay": weight_decay},
+        {"params": rest, "lr": lr, "weight_decay": 0.0},
+    ]
 
 
 def step_generator(seed: int, step: int, device: torch.device | str = "cpu") -> torch.Generator:

@@ -33,8 +33,17 @@ log = logging.getLogger(__name__)
 
 
 @torch.no_grad()
-def measure(model, builder: BatchBuilder, windows, num_steps: int, num_samples: int, max_new_tokens: int,
-            batch_size: int, seed: int, schedules: dict[str, list[int]] | None = None):  # fmt: skip
+def measure(
+    model,
+    builder: BatchBuilder,
+    windows,
+    num_steps: int,
+    num_samples: int,
+    max_new_tokens: int,
+    batch_size: int,
+    seed: int,
+    schedules: dict[str, list[int]] | None = None,
+):
     """Velocities [W*K, N, 64, 2] of every step, the all-steps trajectories, and (for each schedule)
     the trajectories of the same draws with those steps reused."""
     g = torch.Generator().manual_seed(seed)
@@ -42,18 +51,28 @@ def measure(model, builder: BatchBuilder, windows, num_steps: int, num_samples: 
     for i in range(0, len(windows), batch_size):
         ws = windows[i : i + batch_size]
         batch = builder(ws, with_coc=False)
-        dec = decode_coc(model, batch.input_ids, batch.attention_mask, batch.pixel_values, batch.image_grid_thw,
-                         max_new_tokens=max_new_tokens)  # fmt: skip
+        dec = decode_coc(
+            model,
+            batch.input_ids,
+            batch.attention_mask,
+            batch.pixel_values,
+            batch.image_grid_thw,
+            max_new_tokens=max_new_tokens,
+        )
         pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
         for _ in range(num_samples):
             noise = torch.randn(len(ws), model.n_waypoints, 2, generator=g)
             trace: list[torch.Tensor] = []
-            a = model.sample_actions(dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise, trace=trace)
+            a = model.sample_actions(
+                dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise, trace=trace
+            )
             vel.append(torch.stack(trace, 1))
             full.append(model.action_space.action_to_traj(a, batch.hist_xyz, batch.hist_rot)[0])
             for name, reuse in (schedules or {}).items():
                 flags = AdaptiveSteps(num_steps, tuple(reuse)).schedule()
-                xyz = sample_trajectories(model, dec, batch.hist_xyz, batch.hist_rot, noise[:, None], num_steps, flags)
+                xyz = sample_trajectories(
+                    model, dec, batch.hist_xyz, batch.hist_rot, noise[:, None], num_steps, flags
+                )
                 sched_xyz[name].append(xyz[:, 0])
     return torch.cat(vel), torch.cat(full), {k: torch.cat(v) for k, v in sched_xyz.items()}
 
@@ -89,14 +108,24 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     schedules["paper"] = list(v["paper_reuse"])
     _, full, xyz = measure(*args, schedules=schedules)  # the same draws again (same seed), now per schedule
     rows = {
-        name: {"reuse": reuse, "expert_calls": n - len(reuse), "ade_to_all_steps": float(ade(xyz[name], full).mean())}
+        name: {
+            "reuse": reuse,
+            "expert_calls": n - len(reuse),
+            "ade_to_all_steps": float(ade(xyz[name], full).mean()),
+        }
         for name, reuse in schedules.items()
     }
     result = {
-        "windows": len(windows), "samples": ev["num_samples"], "num_steps": n, "base": str(base_dir),
-        "cosine": stats["cosine"].tolist(), "rel_diff": stats["rel_diff"].tolist(), "rel_to": stats["rel_to"].tolist(),
-        "schedules": rows, "data_fingerprint": prep["fingerprint"],
-    }  # fmt: skip
+        "windows": len(windows),
+        "samples": ev["num_samples"],
+        "num_steps": n,
+        "base": str(base_dir),
+        "cosine": stats["cosine"].tolist(),
+        "rel_diff": stats["rel_diff"].tolist(),
+        "rel_to": stats["rel_to"].tolist(),
+        "schedules": rows,
+        "data_fingerprint": prep["fingerprint"],
+    }
     plot(stats, out / "velocity_similarity.png")
     report(result, out)
     write_json(out / RESULT, result)
@@ -104,7 +133,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
 
 def report(result: dict[str, Any], out: Path) -> None:
-    draws = f"{result['windows']} held-out windows x {result['samples']} draws, {result['num_steps']} Euler steps"
+    draws = (
+        f"{result['windows']} held-out windows x {result['samples']} draws, {result['num_steps']} Euler steps"
+    )
     table = Table(f"velocity similarity over {draws}", ["step", "cos(v_i, v_i+1)", "rel diff %"], left=0)
     for i, (c, r) in enumerate(zip(result["cosine"], result["rel_diff"], strict=True)):
         table.add_row(f"{i}->{i + 1}", f"{c:.4f}", f"{100 * r:.2f}")

@@ -7,5 +7,12 @@ from .presets import load_preset
 from .vla import AlpamayoVLA
 
 __all__ = [
-    "AlpamayoVLA", "VLAConfig", "load_preset", "load_vla", "load_vlm", "overlay_vla", "read_vla_config", "save_vla",
-]  # fmt: skip
+    "AlpamayoVLA",
+    "VLAConfig",
+    "load_preset",
+    "load_vla",
+    "load_vlm",
+    "overlay_vla",
+    "read_vla_config",
+    "save_vla",
+]

@@ -53,8 +53,9 @@ def unwrap_angle(phi: torch.Tensor) -> torch.Tensor:
 _BINOMIAL_DIFF = {1: (-1.0, 1.0), 2: (-1.0, 2.0, -1.0), 3: (-1.0, 3.0, -3.0, 1.0)}
 
 
-def smoothing_gram(n: int, order: int, lam: float, dt: float, *, dtype: torch.dtype,
-                   device: torch.device) -> torch.Tensor:
+def smoothing_gram(
+    n: int, order: int, lam: float, dt: float, *, dtype: torch.dtype, device: torch.device
+) -> torch.Tensor:
     """``lam / dt^(2·order) · DᵀD`` for the (n-order, n) difference operator D of that order."""
     coeffs = _BINOMIAL_DIFF[order]
     rows = max(n - order, 0)
@@ -65,8 +66,9 @@ def smoothing_gram(n: int, order: int, lam: float, dt: float, *, dtype: torch.dt
     return (lam / dt ** (2 * order)) * (d.T @ d)
 
 
-def cholesky_solve_ridge(lhs: torch.Tensor, rhs: torch.Tensor, ridge: float,
-                         max_tries: int = 6) -> torch.Tensor:
+def cholesky_solve_ridge(
+    lhs: torch.Tensor, rhs: torch.Tensor, ridge: float, max_tries: int = 6
+) -> torch.Tensor:
     """Solve ``(lhs + ridge·I) x = rhs`` (batched); raises the ridge tenfold if a factorisation fails.
 
     Only the curvature system can go singular (a stationary car gives zero arc length and no
@@ -81,16 +83,18 @@ def cholesky_solve_ridge(lhs: torch.Tensor, rhs: torch.Tensor, ridge: float,
     raise RuntimeError(f"action space: least-squares system singular even with ridge {ridge:g}")
 
 
-def solve_scaled(s: torch.Tensor, y: torch.Tensor, *, order: int, lam: float, ridge: float,
-                 dt: float) -> torch.Tensor:
+def solve_scaled(
+    s: torch.Tensor, y: torch.Tensor, *, order: int, lam: float, ridge: float, dt: float
+) -> torch.Tensor:
     """argmin_x Σ (s_i·x_i − y_i)² + smoothing of x (no boundary constraint). (..., N) -> (..., N)."""
     n = y.shape[-1]
     lhs = torch.diag_embed(s * s) + smoothing_gram(n, order, lam, dt, dtype=y.dtype, device=y.device)
     return cholesky_solve_ridge(lhs, s * y, ridge)
 
 
-def solve_anchored(target: torch.Tensor, x0: torch.Tensor, *, order: int, lam: float, ridge: float,
-                   dt: float) -> torch.Tensor:
+def solve_anchored(
+    target: torch.Tensor, x0: torch.Tensor, *, order: int, lam: float, ridge: float, dt: float
+) -> torch.Tensor:
     """argmin over x_1..x_N of Σ (x_i − target_i)² + smoothing of (x0, x_1, ..., x_N).
 
     target: (..., N), x0: (...,) -> (..., N+1) with x0 in front.
@@ -103,8 +107,9 @@ def solve_anchored(target: torch.Tensor, x0: torch.Tensor, *, order: int, lam: f
     return torch.cat([x0.unsqueeze(-1), x], dim=-1)
 
 
-def _trapezoid_normal_equations(dxy: torch.Tensor, theta: torch.Tensor,
-                                dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _trapezoid_normal_equations(
+    dxy: torch.Tensor, theta: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Normal equations of the trapezoid speed fit  ``v_i·u_i + v_{i+1}·u_{i+1} = 2·Δp_i / dt``.
 
     u_i = (cos θ_i, sin θ_i). dxy: (..., N, 2), theta: (..., N+1). Returns AᵀA (..., N+1, N+1),
@@ -127,8 +132,15 @@ def _trapezoid_normal_equations(dxy: torch.Tensor, theta: torch.Tensor,
     return ata, atb
 
 
-def fit_speed(dxy: torch.Tensor, theta: torch.Tensor, *, dt: float, lam: float, ridge: float,
-              v0: torch.Tensor | None = None) -> torch.Tensor:
+def fit_speed(
+    dxy: torch.Tensor,
+    theta: torch.Tensor,
+    *,
+    dt: float,
+    lam: float,
+    ridge: float,
+    v0: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Speeds v_0..v_N from displacements and headings (trapezoid model, 3rd-order smoothing).
 
     With ``v0`` given it is held fixed (future fit); without it all N+1 speeds are free (history).
@@ -218,14 +230,24 @@ class UnicycleAccelCurvatureActionSpace(nn.Module):
         """Speed at t0 (the last history point) by the free-endpoint trapezoid fit. -> (...,)"""
         xy = hist_xyz[..., :2].float()
         theta = unwrap_angle(yaw_from_rot(hist_rot.float()))
-        v = fit_speed(xy[..., 1:, :] - xy[..., :-1, :], theta, dt=self.cfg.dt,
-                      lam=self.cfg.v_lambda, ridge=self.cfg.v_ridge)
+        v = fit_speed(
+            xy[..., 1:, :] - xy[..., :-1, :],
+            theta,
+            dt=self.cfg.dt,
+            lam=self.cfg.v_lambda,
+            ridge=self.cfg.v_ridge,
+        )
         return v[..., -1]
 
     # -- action -> trajectory ---------------------------------------------------------------
 
-    def action_to_traj(self, action_norm: torch.Tensor, hist_xyz: torch.Tensor, hist_rot: torch.Tensor,
-                       v0: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def action_to_traj(
+        self,
+        action_norm: torch.Tensor,
+        hist_xyz: torch.Tensor,
+        hist_rot: torch.Tensor,
+        v0: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Integrate normalised actions (..., N, 2) into future poses in the t0 frame.
 
         Returns xyz (..., N, 3) and yaw-only rotations (..., N, 3, 3), in ``hist_xyz``'s dtype.
@@ -250,9 +272,15 @@ class UnicycleAccelCurvatureActionSpace(nn.Module):
     # -- trajectory -> action ---------------------------------------------------------------
 
     @torch.no_grad()
-    def traj_to_action(self, fut_xyz: torch.Tensor, fut_rot: torch.Tensor, hist_xyz: torch.Tensor,
-                       hist_rot: torch.Tensor, v0: torch.Tensor | None = None,
-                       clamp: bool = True) -> torch.Tensor:
+    def traj_to_action(
+        self,
+        fut_xyz: torch.Tensor,
+        fut_rot: torch.Tensor,
+        hist_xyz: torch.Tensor,
+        hist_rot: torch.Tensor,
+        v0: torch.Tensor | None = None,
+        clamp: bool = True,
+    ) -> torch.Tensor:
         """Fit normalised actions (..., N, 2) that reproduce the future poses (training targets).
 
         Assumes the t0 frame: the last history pose is the origin with yaw 0. Steps:
@@ -276,14 +304,22 @@ class UnicycleAccelCurvatureActionSpace(nn.Module):
         xy = torch.cat([hist_xyz[..., -1:, :2].float(), fut_xyz[..., :2]], dim=-2)  # (..., N+1, 2)
         dxy = xy[..., 1:, :] - xy[..., :-1, :]
         yaw = unwrap_angle(yaw_from_rot(fut_rot))
-        theta = solve_anchored(yaw, torch.zeros_like(v0), order=3, lam=cfg.theta_lambda,
-                               ridge=cfg.theta_ridge, dt=dt)  # (..., N+1)
+        theta = solve_anchored(
+            yaw, torch.zeros_like(v0), order=3, lam=cfg.theta_lambda, ridge=cfg.theta_ridge, dt=dt
+        )  # (..., N+1)
         v = fit_speed(dxy, theta, dt=dt, lam=cfg.v_lambda, ridge=cfg.v_ridge, v0=v0)
-        accel = solve_scaled(torch.ones_like(dxy[..., 0]), torch.diff(v, dim=-1) / dt, order=2,
-                             lam=cfg.a_lambda, ridge=cfg.a_ridge, dt=dt)
+        accel = solve_scaled(
+            torch.ones_like(dxy[..., 0]),
+            torch.diff(v, dim=-1) / dt,
+            order=2,
+            lam=cfg.a_lambda,
+            ridge=cfg.a_ridge,
+            dt=dt,
+        )
         arc = v[..., :-1] * dt + accel * (0.5 * dt * dt)
-        kappa = solve_scaled(arc, torch.diff(theta, dim=-1), order=2, lam=cfg.kappa_lambda,
-                             ridge=cfg.kappa_ridge, dt=dt)
+        kappa = solve_scaled(
+            arc, torch.diff(theta, dim=-1), order=2, lam=cfg.kappa_lambda, ridge=cfg.kappa_ridge, dt=dt
+        )
         if clamp:
             accel, kappa = self.clamp_to_bounds(accel, kappa)
         return self.normalize(accel, kappa)

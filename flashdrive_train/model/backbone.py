@@ -60,8 +60,9 @@ def _from_hf_cache(repo_id: str) -> Path | None:
     return Path(found).parent if isinstance(found, str) else None
 
 
-def resolve_backbone(name_or_path: str | None, *, backbone: str | Path | None = None,
-                     source: str = "config.json") -> Path:  # fmt: skip
+def resolve_backbone(
+    name_or_path: str | None, *, backbone: str | Path | None = None, source: str = "config.json"
+) -> Path:
     """The local folder of the backbone ``name_or_path`` (a checkpoint's ``vlm_name_or_path``).
 
     Looked for in order: ``backbone`` (the option; it must hold a config.json), ``name_or_path`` as a

@@ -34,9 +34,14 @@ def camera_indices(names: Sequence[str]) -> tuple[int, ...]:
 
 # alpamayo1_5 helper.py CAMERA_DISPLAY_NAMES, by camera index
 CAMERA_DISPLAY_NAMES: dict[int, str] = {
-    0: "Front left camera", 1: "Front camera", 2: "Front right camera", 3: "Rear left camera",
-    4: "Rear camera", 5: "Rear right camera", 6: "Front telephoto camera",
-}  # fmt: skip
+    0: "Front left camera",
+    1: "Front camera",
+    2: "Front right camera",
+    3: "Rear left camera",
+    4: "Rear camera",
+    5: "Rear right camera",
+    6: "Front telephoto camera",
+}
 
 
 def camera_label(camera: str) -> str:

@@ -127,10 +127,13 @@ def alpamayo_config(cfg: VLAConfig, dtype: torch.dtype = torch.float32) -> dict[
 TokenLookup = Callable[[str], "int | None"]
 # Alpamayo's ``traj_token_ids`` keys (base_model.py TRAJ_TOKEN) -> the special each names
 _TRAJ_TOKEN_IDS = {
-    "history": "traj_history", "future": "traj_future",
-    "history_start": "traj_history_start", "future_start": "traj_future_start",
-    "history_end": "traj_history_end", "future_end": "traj_future_end",
-}  # fmt: skip
+    "history": "traj_history",
+    "future": "traj_future",
+    "history_start": "traj_history_start",
+    "future_start": "traj_future_start",
+    "history_end": "traj_history_end",
+    "future_end": "traj_future_end",
+}
 
 
 def _chat_ids(d: dict[str, Any], source: str, token_to_id: TokenLookup | None) -> dict[str, int]:
@@ -153,14 +156,22 @@ def _chat_ids(d: dict[str, Any], source: str, token_to_id: TokenLookup | None) -
     )
 
 
-def _image_config(base: ImageProcessorConfig, d: dict[str, Any], proc: dict[str, Any] | None,
-                  vlm: VLMConfig, proc_source: str) -> ImageProcessorConfig:  # fmt: skip
+def _image_config(
+    base: ImageProcessorConfig,
+    d: dict[str, Any],
+    proc: dict[str, Any] | None,
+    vlm: VLMConfig,
+    proc_source: str,
+) -> ImageProcessorConfig:
     """Pixels budget from config.json (NVIDIA passes min/max_pixels to the processor); mean/std from
     the backbone's ``preprocessor_config.json``, whose patch geometry must match the vision tower."""
     image = dataclasses.replace(base, **_fields(ImageProcessorConfig, d.get("flashdrive_image", {})))
     if proc is not None:
-        want = {"patch_size": vlm.vision.patch_size, "temporal_patch_size": vlm.vision.temporal_patch_size,
-                "merge_size": vlm.vision.spatial_merge_size}  # fmt: skip
+        want = {
+            "patch_size": vlm.vision.patch_size,
+            "temporal_patch_size": vlm.vision.temporal_patch_size,
+            "merge_size": vlm.vision.spatial_merge_size,
+        }
         for key, value in want.items():
             if key in proc and proc[key] != value:
                 have = f"the backbone's vision config has {value}"
@@ -170,8 +181,11 @@ def _image_config(base: ImageProcessorConfig, d: dict[str, Any], proc: dict[str,
             image_mean=tuple(proc.get("image_mean", image.image_mean)),
             image_std=tuple(proc.get("image_std", image.image_std)),
         )
-    return dataclasses.replace(image, min_pixels=d.get("min_pixels", image.min_pixels),
-                               max_pixels=d.get("max_pixels", image.max_pixels))  # fmt: skip
+    return dataclasses.replace(
+        image,
+        min_pixels=d.get("min_pixels", image.min_pixels),
+        max_pixels=d.get("max_pixels", image.max_pixels),
+    )
 
 
 def _diffusion_fields(d: dict[str, Any]) -> dict[str, Any]:
@@ -199,8 +213,10 @@ def _check_token_fields(cfg: VLAConfig, d: dict[str, Any], source: str) -> None:
                 f"{source}: traj_token_ids.{key}={got} but the token scheme puts <|{special}|> at "
                 f"{ids[special]}"
             )
-    for key, want in (("tokens_per_history_traj", 3 * cfg.window.num_history_steps),
-                      ("tokens_per_future_traj", 2 * cfg.action_space.n_waypoints)):  # fmt: skip
+    for key, want in (
+        ("tokens_per_history_traj", 3 * cfg.window.num_history_steps),
+        ("tokens_per_future_traj", 2 * cfg.action_space.n_waypoints),
+    ):
         if key in d and d[key] != want:
             raise ValueError(f"{source}: {key}={d[key]} but this model's window gives {want}")
 
@@ -294,8 +310,9 @@ def vla_config_from_alpamayo(
     return cfg
 
 
-def read_backbone_for(path: str | Path, d: dict[str, Any] | None = None, *,
-                      backbone: str | Path | None = None) -> Backbone | None:  # fmt: skip
+def read_backbone_for(
+    path: str | Path, d: dict[str, Any] | None = None, *, backbone: str | Path | None = None
+) -> Backbone | None:
     """The backbone folder a checkpoint directory needs: None for this project's checkpoints (they
     inline ``vlm_config``), else ``vlm_name_or_path`` resolved locally (``resolve_backbone``)."""
     path = Path(path)
@@ -307,8 +324,9 @@ def read_backbone_for(path: str | Path, d: dict[str, Any] | None = None, *,
     )
 
 
-def read_vla_config(path: str | Path, *, backbone: str | Path | None = None,
-                    token_to_id: TokenLookup | None = None) -> VLAConfig:  # fmt: skip
+def read_vla_config(
+    path: str | Path, *, backbone: str | Path | None = None, token_to_id: TokenLookup | None = None
+) -> VLAConfig:
     """The VLAConfig of a checkpoint directory, its backbone resolved locally when it names one.
 
     ``token_to_id`` overrides the chat-token lookup (default: the backbone folder's tokenizer.json).

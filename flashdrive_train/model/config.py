@@ -191,12 +191,29 @@ class VLMConfig:
 
 # Text-config keys an ``expert_cfg`` may carry that do not change the expert's computation here:
 # dtypes and attention kernels are run settings, the rest are HF bookkeeping.
-EXPERT_CFG_RUN_KEYS: frozenset[str] = frozenset({
-    "dtype", "torch_dtype", "attn_implementation", "_attn_implementation", "_attn_implementation_internal",
-    "initializer_range", "use_cache", "bos_token_id", "eos_token_id", "pad_token_id", "model_type",
-    "tie_word_embeddings", "transformers_version", "architectures", "output_attentions",
-    "output_hidden_states", "return_dict", "attention_dropout", "vocab_size",
-})  # fmt: skip
+EXPERT_CFG_RUN_KEYS: frozenset[str] = frozenset(
+    {
+        "dtype",
+        "torch_dtype",
+        "attn_implementation",
+        "_attn_implementation",
+        "_attn_implementation_internal",
+        "initializer_range",
+        "use_cache",
+        "bos_token_id",
+        "eos_token_id",
+        "pad_token_id",
+        "model_type",
+        "tie_word_embeddings",
+        "transformers_version",
+        "architectures",
+        "output_attentions",
+        "output_hidden_states",
+        "return_dict",
+        "attention_dropout",
+        "vocab_size",
+    }
+)
 # The expert reads the VLM's layer-i KV cache, so these must stay the VLM's.
 EXPERT_SHARED_KEYS: tuple[str, ...] = ("num_hidden_layers", "num_key_value_heads", "head_dim")
 
@@ -286,8 +303,11 @@ class ExpertConfig:
             if f.name not in (*widths, "vocab_size") and getattr(text, f.name) != getattr(vlm_text, f.name)
         }
         dtype = expert_cfg.get("dtype", expert_cfg.get("torch_dtype"))
-        return cls(**{w: getattr(text, w) for w in widths}, overrides=overrides,
-                   dtype=None if dtype is None else str(dtype).removeprefix("torch."))  # fmt: skip
+        return cls(
+            **{w: getattr(text, w) for w in widths},
+            overrides=overrides,
+            dtype=None if dtype is None else str(dtype).removeprefix("torch."),
+        )
 
     def to_alpamayo(self) -> dict[str, Any]:
         """The ``expert_cfg`` dict (text-config key names)."""
@@ -363,7 +383,8 @@ class DiffusionConfig:
                 "diffusion.use_classifier_free_guidance=true (inference_guidance_weight="
                 f"{self.inference_guidance_weight}): classifier-free guidance is unsupported. Alpamayo 1.5 "
                 "samples it with a second, unguided KV cache of the prompt without its "
-                "<|route_start|>...<|route_end|> span (sample_trajectories_from_data_with_vlm_rollout_cfg_nav); "
+                "<|route_start|>...<|route_end|> span "
+                "(sample_trajectories_from_data_with_vlm_rollout_cfg_nav); "
                 "this engine builds none. Set it false: navigation text still conditions the prompt."
             )
 
@@ -389,7 +410,8 @@ class TokenConfig:
         if self.num_future_bins + self.num_history_bins > self.traj_vocab_size:
             raise ValueError(
                 f"tokens: num_future_bins + num_history_bins = "
-                f"{self.num_future_bins + self.num_history_bins} exceeds traj_vocab_size={self.traj_vocab_size}"
+                f"{self.num_future_bins + self.num_history_bins} "
+                f"exceeds traj_vocab_size={self.traj_vocab_size}"
             )
 
 

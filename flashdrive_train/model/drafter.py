@@ -72,12 +72,17 @@ class DrafterConfig:
         half = self.head_dim // 2
         sections = (half - 2 * (half // 3), half // 3, half // 3)
         return TextConfig(
-            vocab_size=self.vocab_size, hidden_size=self.hidden_size,
-            intermediate_size=self.intermediate_size, num_hidden_layers=self.num_hidden_layers,
-            num_attention_heads=self.num_attention_heads, num_key_value_heads=self.num_key_value_heads,
-            head_dim=self.head_dim, rms_norm_eps=self.rms_norm_eps, rope_theta=self.rope_theta,
+            vocab_size=self.vocab_size,
+            hidden_size=self.hidden_size,
+            intermediate_size=self.intermediate_size,
+            num_hidden_layers=self.num_hidden_layers,
+            num_attention_heads=self.num_attention_heads,
+            num_key_value_heads=self.num_key_value_heads,
+            head_dim=self.head_dim,
+            rms_norm_eps=self.rms_norm_eps,
+            rope_theta=self.rope_theta,
             mrope_section=sections,
-        )  # fmt: skip
+        )
 
 
 class Drafter(nn.Module):
@@ -107,13 +112,25 @@ class Drafter(nn.Module):
         rest = self.mask_embedding.to(first.dtype).expand(B, blk - 1, -1)
         return torch.cat([first, rest], 1)
 
-    def logits(self, embed_tokens: nn.Embedding, lm_head: nn.Module, anchor: Tensor, context: Tensor,
-               context_mask: Tensor | None = None) -> Tensor:  # fmt: skip
+    def logits(
+        self,
+        embed_tokens: nn.Embedding,
+        lm_head: nn.Module,
+        anchor: Tensor,
+        context: Tensor,
+        context_mask: Tensor | None = None,
+    ) -> Tensor:
         """[B, blk-1, V]: the target head over the drafter's hidden states of block positions 1.."""
         return lm_head(self(self.embed_block(embed_tokens, anchor), context, context_mask)[:, 1:])
 
-    def propose(self, embed_tokens: nn.Embedding, lm_head: nn.Module, anchor: Tensor, context: Tensor,
-                banned: Tensor | None = None) -> Tensor:  # fmt: skip
+    def propose(
+        self,
+        embed_tokens: nn.Embedding,
+        lm_head: nn.Module,
+        anchor: Tensor,
+        context: Tensor,
+        banned: Tensor | None = None,
+    ) -> Tensor:
         """[B, blk-1] greedy draft tokens after ``anchor`` [B]."""
         return greedy(self.logits(embed_tokens, lm_head, anchor, context), banned)
 
@@ -148,12 +165,15 @@ def greedy(logits: Tensor, banned: Tensor | None = None) -> Tensor:
 def drafter_config_for(target_text: TextConfig, **overrides) -> DrafterConfig:
     """A drafter sized like the target's layers (DFlash's choice), with ``overrides`` on top."""
     base = dict(
-        hidden_size=target_text.hidden_size, intermediate_size=target_text.intermediate_size,
+        hidden_size=target_text.hidden_size,
+        intermediate_size=target_text.intermediate_size,
         num_attention_heads=target_text.num_attention_heads,
         num_key_value_heads=target_text.num_key_value_heads,
-        head_dim=target_text.head_dim, vocab_size=target_text.vocab_size,
-        num_target_layers=target_text.num_hidden_layers, rms_norm_eps=target_text.rms_norm_eps,
-    )  # fmt: skip
+        head_dim=target_text.head_dim,
+        vocab_size=target_text.vocab_size,
+        num_target_layers=target_text.num_hidden_layers,
+        rms_norm_eps=target_text.rms_norm_eps,
+    )
     names = {f.name for f in dataclasses.fields(DrafterConfig)}
     unknown = set(overrides) - names
     if unknown:
@@ -202,15 +222,20 @@ def drafter_config_from_dflash(d: dict, source: str = "config.json") -> DrafterC
     try:
         dc = d["dflash_config"]
         return DrafterConfig(
-            hidden_size=d["hidden_size"], intermediate_size=d["intermediate_size"],
-            num_attention_heads=d["num_attention_heads"], num_key_value_heads=d["num_key_value_heads"],
+            hidden_size=d["hidden_size"],
+            intermediate_size=d["intermediate_size"],
+            num_attention_heads=d["num_attention_heads"],
+            num_key_value_heads=d["num_key_value_heads"],
             head_dim=d.get("head_dim", d["hidden_size"] // d["num_attention_heads"]),
-            vocab_size=int(dc["mask_token_id"]), num_target_layers=d["num_target_layers"],
-            num_hidden_layers=d["num_hidden_layers"], block_size=d["block_size"],
-            context_len=int(dc.get("context_len", 8)), target_layer_ids=list(dc["target_layer_ids"]),
+            vocab_size=int(dc["mask_token_id"]),
+            num_target_layers=d["num_target_layers"],
+            num_hidden_layers=d["num_hidden_layers"],
+            block_size=d["block_size"],
+            context_len=int(dc.get("context_len", 8)),
+            target_layer_ids=list(dc["target_layer_ids"]),
             rms_norm_eps=d["rms_norm_eps"],
             rope_theta=float(d.get("rope_parameters", {}).get("rope_theta", d.get("rope_theta", 1e6))),
-        )  # fmt: skip
+        )
     except KeyError as err:
         raise ValueError(f"{source}: not a DFlash drafter config, missing key {err}") from None
 

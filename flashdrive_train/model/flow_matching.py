@@ -36,8 +36,9 @@ class FlowMatching:
 
     # -- training ---------------------------------------------------------------------------
 
-    def sample_t(self, batch: int, generator: torch.Generator | None = None,
-                 device: torch.device | str | None = None) -> torch.Tensor:
+    def sample_t(
+        self, batch: int, generator: torch.Generator | None = None, device: torch.device | str | None = None
+    ) -> torch.Tensor:
         """(batch,) float32 training times in (0, t_max].
 
         Drawn in float64 so that a Beta draw of 1 − 1e-9 does not round to t = 0 in float32.
@@ -46,8 +47,12 @@ class FlowMatching:
         if cfg.t_sampler == "beta":
             s = self._beta(batch, generator)
         else:
-            s = torch.rand(batch, generator=generator, dtype=torch.float64,
-                           device=generator.device if generator is not None else "cpu")
+            s = torch.rand(
+                batch,
+                generator=generator,
+                dtype=torch.float64,
+                device=generator.device if generator is not None else "cpu",
+            )
         t = cfg.t_max * (1.0 - s)
         return t.to(device=device if device is not None else s.device, dtype=torch.float32)
 
@@ -90,16 +95,25 @@ class FlowMatching:
 
     # -- inference --------------------------------------------------------------------------
 
-    def time_grid(self, num_steps: int | None = None,
-                  device: torch.device | str | None = None) -> torch.Tensor:
+    def time_grid(
+        self, num_steps: int | None = None, device: torch.device | str | None = None
+    ) -> torch.Tensor:
         """The Euler grid linspace(0, 1, N+1) (fp32)."""
         n = num_steps or self.cfg.num_inference_steps
         return torch.linspace(0.0, 1.0, n + 1, device=device)
 
-    def sample(self, velocity_fn: VelocityFn, shape: Sequence[int], num_steps: int | None = None,
-               noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
-               reuse: Sequence[bool] | None = None, device: torch.device | str | None = None,
-               dtype: torch.dtype = torch.float32, trace: list | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        velocity_fn: VelocityFn,
+        shape: Sequence[int],
+        num_steps: int | None = None,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        reuse: Sequence[bool] | None = None,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+        trace: list | None = None,
+    ) -> torch.Tensor:
         """Integrate dx/dt = velocity_fn(x_t, t) from noise (t=0) to data (t=1) with Euler steps.
 
         velocity_fn gets x_t (shape) and fp32 t of shape (B, 1, ..., 1), the start of the interval.

@@ -24,11 +24,15 @@ from flashdrive_train.model.config import TokenConfig
 class DeltaTrajectoryTokenizer:
     """Quantise per-step xyz deltas of the history into ``num_bins`` bins per axis."""
 
-    def __init__(self, delta_min: Sequence[float] = (-4.0, -4.0, -10.0),
-                 delta_max: Sequence[float] = (4.0, 4.0, 10.0), num_bins: int = 1000) -> None:
+    def __init__(
+        self,
+        delta_min: Sequence[float] = (-4.0, -4.0, -10.0),
+        delta_max: Sequence[float] = (4.0, 4.0, 10.0),
+        num_bins: int = 1000,
+    ) -> None:
         if len(delta_min) != 3 or len(delta_max) != 3:
             raise ValueError("history tokenizer: delta_min/delta_max need 3 values (x, y, z)")
-        if any(hi <= lo for lo, hi in zip(delta_min, delta_max)):
+        if any(hi <= lo for lo, hi in zip(delta_min, delta_max, strict=True)):
             raise ValueError(f"history tokenizer: need min < max, got {delta_min} / {delta_max}")
         if num_bins < 2:
             raise ValueError(f"history tokenizer: num_bins={num_bins} must be >= 2")
@@ -37,7 +41,7 @@ class DeltaTrajectoryTokenizer:
         self.num_bins = int(num_bins)
 
     @classmethod
-    def from_config(cls, cfg: TokenConfig) -> "DeltaTrajectoryTokenizer":
+    def from_config(cls, cfg: TokenConfig) -> DeltaTrajectoryTokenizer:
         return cls(cfg.history_delta_min, cfg.history_delta_max, cfg.num_history_bins)
 
     @property
@@ -51,8 +55,10 @@ class DeltaTrajectoryTokenizer:
         return (hi - lo) / (self.num_bins - 1)
 
     def _bounds(self, dtype: torch.dtype, device: torch.device | str) -> tuple[torch.Tensor, torch.Tensor]:
-        return (torch.tensor(self.delta_min, dtype=dtype, device=device),
-                torch.tensor(self.delta_max, dtype=dtype, device=device))
+        return (
+            torch.tensor(self.delta_min, dtype=dtype, device=device),
+            torch.tensor(self.delta_max, dtype=dtype, device=device),
+        )
 
     def encode(self, hist_xyz: torch.Tensor, offset: int = 0) -> torch.LongTensor:
         """(B, Th, 3) positions -> (B, 3·Th) ids = bins + offset."""

@@ -76,7 +76,9 @@ class KVCache:
         """Copy every layer's K/V from slots ``src`` to slots ``dst`` (overlap allowed); positions stay
         with their slots, so the moved keys are read at their new slots' positions."""
         if not self.pre_rope:
-            raise ValueError("KVCache.move needs pre_rope=True: post-RoPE keys keep their old slots' rotation")
+            raise ValueError(
+                "KVCache.move needs pre_rope=True: post-RoPE keys keep their old slots' rotation"
+            )
         self._require_slots()
         for store in (self.keys, self.values):
             for t in store:

@@ -203,8 +203,9 @@ def load_into_meta(
     module.load_state_dict(state, strict=False, assign=True)
 
 
-def materialize_meta_buffers(module: nn.Module, *, dtype_for: Callable[[str], torch.dtype],
-                             device: str | torch.device = "cpu") -> list[str]:  # fmt: skip
+def materialize_meta_buffers(
+    module: nn.Module, *, dtype_for: Callable[[str], torch.dtype], device: str | torch.device = "cpu"
+) -> list[str]:
     """Replace every buffer still on the meta device with an uninitialised one (for the caller to
     rebuild); returns their names. A parameter still on meta is a bug and raises."""
     left = [n for n, p in module.named_parameters() if p.is_meta]

@@ -87,8 +87,15 @@ class MemoryEstimate:
         return plan.total <= self.budget_gib
 
 
-def _plans(name_parts: dict[str, float], frozen_gib: float, largest_frozen_gib: float, world: int,
-           act_full: float, act_ckpt: float, ddp_buckets: float) -> list[MemoryPlan]:  # fmt: skip
+def _plans(
+    name_parts: dict[str, float],
+    frozen_gib: float,
+    largest_frozen_gib: float,
+    world: int,
+    act_full: float,
+    act_ckpt: float,
+    ddp_buckets: float,
+) -> list[MemoryPlan]:
     out = []
     for fsdp in (False, True):
         for ckpt in (False, True):
@@ -107,9 +114,16 @@ def _largest_layer_params(model: torch.nn.Module) -> int:
     return max(sum(p.numel() for p in layer.parameters()) for layer in layers)
 
 
-def estimate_streaming_ft(model: torch.nn.Module, cfg: VLAConfig, *, batch: int, rollout_max: int,
-                          coc_tokens: int, trained: tuple[str, ...],
-                          world: int = 8) -> MemoryEstimate:  # fmt: skip
+def estimate_streaming_ft(
+    model: torch.nn.Module,
+    cfg: VLAConfig,
+    *,
+    batch: int,
+    rollout_max: int,
+    coc_tokens: int,
+    trained: tuple[str, ...],
+    world: int = 8,
+) -> MemoryEstimate:
     """streaming_ft: frozen VLM, trained expert and projections; the batch's rollout caches."""
     n_train = sum(p.numel() for n, p in model.named_parameters() if n.split(".", 1)[0] in trained)
     n_frozen = sum(p.numel() for n, p in model.named_parameters() if n.split(".", 1)[0] not in trained)
@@ -130,8 +144,15 @@ def estimate_streaming_ft(model: torch.nn.Module, cfg: VLAConfig, *, batch: int,
         "rollout KV caches": kv_cache,
         "frozen VLM step (one layer)": vlm_step,
     }
-    plans = _plans(common, n_frozen * frozen_b / GIB, _largest_layer_params(model) * frozen_b / GIB, world,
-                   expert_saved + concat_kv, ckpt_inputs + one_layer, n_train * 4 / GIB)  # fmt: skip
+    plans = _plans(
+        common,
+        n_frozen * frozen_b / GIB,
+        _largest_layer_params(model) * frozen_b / GIB,
+        world,
+        expert_saved + concat_kv,
+        ckpt_inputs + one_layer,
+        n_train * 4 / GIB,
+    )
     notes = [
         f"prompt {s} tokens per window (images, history, {PROMPT_TEXT_TOKENS} text tokens, "
         f"{coc_tokens} CoC); "
@@ -142,9 +163,17 @@ def estimate_streaming_ft(model: torch.nn.Module, cfg: VLAConfig, *, batch: int,
     return MemoryEstimate("streaming_ft", batch, s, plans, notes)
 
 
-def estimate_drafter(model: torch.nn.Module, drafter: torch.nn.Module, cfg: VLAConfig, *, batch: int,
-                     block: int, coc_tokens: int, streaming: bool,
-                     world: int = 8) -> MemoryEstimate:  # fmt: skip
+def estimate_drafter(
+    model: torch.nn.Module,
+    drafter: torch.nn.Module,
+    cfg: VLAConfig,
+    *,
+    batch: int,
+    block: int,
+    coc_tokens: int,
+    streaming: bool,
+    world: int = 8,
+) -> MemoryEstimate:
     """drafter: the frozen target whole, the trained drafter; every CoC token of the batch anchors a block."""
     n_train = sum(p.numel() for p in drafter.parameters())
     n_frozen = sum(p.numel() for p in model.parameters())
@@ -178,8 +207,15 @@ def estimate_drafter(model: torch.nn.Module, drafter: torch.nn.Module, cfg: VLAC
         / GIB,
     }
     ckpt = anchors * (block + dcfg.context_len) * dcfg.num_hidden_layers * layer.hidden_size * act_b / GIB
-    plans = _plans(common, n_frozen * frozen_b / GIB, _largest_layer_params(model) * frozen_b / GIB, world,
-                   drafter_act, ckpt + drafter_act / dcfg.num_hidden_layers, n_train * 4 / GIB)  # fmt: skip
+    plans = _plans(
+        common,
+        n_frozen * frozen_b / GIB,
+        _largest_layer_params(model) * frozen_b / GIB,
+        world,
+        drafter_act,
+        ckpt + drafter_act / dcfg.num_hidden_layers,
+        n_train * 4 / GIB,
+    )
     notes = [
         f"prompt {s} tokens per window; {anchors} anchors per step ({batch} windows x {coc_tokens} CoC "
         "tokens), "
@@ -205,5 +241,11 @@ def max_batch_that_fits(estimate_at, budget_gib: float, plan_index: int, upto: i
     return lo
 
 
-__all__ = ["MemoryEstimate", "MemoryPlan", "estimate_drafter", "estimate_streaming_ft", "max_batch_that_fits",
-           "prompt_tokens"]  # fmt: skip
+__all__ = [
+    "MemoryEstimate",
+    "MemoryPlan",
+    "estimate_drafter",
+    "estimate_streaming_ft",
+    "max_batch_that_fits",
+    "prompt_tokens",
+]

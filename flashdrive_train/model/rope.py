@@ -99,7 +99,9 @@ def get_rope_index(
                     f"{image_token_id}; only images are supported (no videos)"
                 )
             if next_grid == len(grids):
-                raise ValueError(f"row {b}: more images in input_ids than rows in image_grid_thw ({len(grids)})")
+                raise ValueError(
+                    f"row {b}: more images in input_ids than rows in image_grid_thw ({len(grids)})"
+                )
             t, h, w = grids[next_grid]
             next_grid += 1
             h, w = h // spatial_merge_size, w // spatial_merge_size
@@ -115,7 +117,9 @@ def get_rope_index(
             done = s + 1 + n
             n_image_tokens += n
         if ids.count(image_token_id) != n_image_tokens:
-            raise ValueError(f"row {b}: image tokens outside a <vision_start> + image block, or more than its grid")
+            raise ValueError(
+                f"row {b}: image tokens outside a <vision_start> + image block, or more than its grid"
+            )
         chunks.append(torch.arange(len(ids) - done).expand(3, -1) + pos)
         row = torch.cat(chunks, dim=1)
         position_ids[:, b, keep_all[b]] = row

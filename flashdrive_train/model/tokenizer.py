@@ -182,8 +182,14 @@ def write_tiny_backbone_tokenizer(
     tok.save(str(out / TOKENIZER_FILE))
     template = CHAT_TEMPLATE.read_text()
     added = {
-        str(tok.token_to_id(s)): {"content": s, "lstrip": False, "normalized": False, "rstrip": False,
-                                  "single_word": False, "special": True}  # fmt: skip
+        str(tok.token_to_id(s)): {
+            "content": s,
+            "lstrip": False,
+            "normalized": False,
+            "rstrip": False,
+            "single_word": False,
+            "special": True,
+        }
         for s in QWEN_SPECIALS
     }
     config = {

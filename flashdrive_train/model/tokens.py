@@ -21,34 +21,61 @@ from .config import TokenConfig, VLAConfig
 
 # NVIDIA's SPECIAL_TOKENS_KEYS (alpamayo_r1 models/base_model.py), in order
 SPECIAL_KEYS: tuple[str, ...] = (
-    "prompt_start", "prompt_end",
-    "image_start", "image_pre_tkn", "image_end",
-    "traj_history_start", "traj_history_pre_tkn", "traj_history_end",
-    "cot_start", "cot_end",
-    "meta_action_start", "meta_action_end",
-    "traj_future_start", "traj_future_pre_tkn", "traj_future_end",
-    "traj_history", "traj_future",
+    "prompt_start",
+    "prompt_end",
+    "image_start",
+    "image_pre_tkn",
+    "image_end",
+    "traj_history_start",
+    "traj_history_pre_tkn",
+    "traj_history_end",
+    "cot_start",
+    "cot_end",
+    "meta_action_start",
+    "meta_action_end",
+    "traj_future_start",
+    "traj_future_pre_tkn",
+    "traj_future_end",
+    "traj_history",
+    "traj_future",
     "image_pad",
-    "vectorized_wm", "vectorized_wm_start", "vectorized_wm_end", "vectorized_wm_pre_tkn",
-    "route_start", "route_pad", "route_end",
-    "question_start", "question_end",
-    "answer_start", "answer_end",
-)  # fmt: skip
+    "vectorized_wm",
+    "vectorized_wm_start",
+    "vectorized_wm_end",
+    "vectorized_wm_pre_tkn",
+    "route_start",
+    "route_pad",
+    "route_end",
+    "question_start",
+    "question_end",
+    "answer_start",
+    "answer_end",
+)
 
 # Alpamayo 1.5 renames the slots it does not use to ``_padding_k`` (alpamayo1_5 models/base_model.py);
 # the ids stay, only the token strings differ.
 ALPAMAYO1_5_RENAMES: dict[str, str] = {
-    "image_pre_tkn": "_padding_0", "traj_history_pre_tkn": "_padding_1",
-    "meta_action_start": "_padding_2", "meta_action_end": "_padding_3", "traj_future_pre_tkn": "_padding_4",
-    "vectorized_wm": "_padding_5", "vectorized_wm_start": "_padding_6", "vectorized_wm_end": "_padding_7",
+    "image_pre_tkn": "_padding_0",
+    "traj_history_pre_tkn": "_padding_1",
+    "meta_action_start": "_padding_2",
+    "meta_action_end": "_padding_3",
+    "traj_future_pre_tkn": "_padding_4",
+    "vectorized_wm": "_padding_5",
+    "vectorized_wm_start": "_padding_6",
+    "vectorized_wm_end": "_padding_7",
     "vectorized_wm_pre_tkn": "_padding_8",
-}  # fmt: skip
+}
 
 # Qwen's own specials that the prompt uses; they live inside the base vocabulary.
 QWEN_SPECIALS: tuple[str, ...] = (
-    "<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
-    "<|image_pad|>", "<|video_pad|>",
-)  # fmt: skip
+    "<|endoftext|>",
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|vision_start|>",
+    "<|vision_end|>",
+    "<|image_pad|>",
+    "<|video_pad|>",
+)
 
 SYSTEM_PROMPT = "You are a driving assistant that generates safe and accurate actions."
 INSTRUCTION = (

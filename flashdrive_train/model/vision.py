@@ -78,7 +78,7 @@ class VisionAttention(nn.Module):
                 F.scaled_dot_product_attention(qi.transpose(0, 1), ki.transpose(0, 1), vi.transpose(0, 1))
                 .transpose(0, 1)
                 .reshape(qi.shape[0], -1)
-                for qi, ki, vi in zip(q.split(seg_lens), k.split(seg_lens), v.split(seg_lens))
+                for qi, ki, vi in zip(q.split(seg_lens), k.split(seg_lens), v.split(seg_lens), strict=True)
             ]
             out = torch.cat(outs)
         return self.proj(out)
@@ -168,9 +168,7 @@ class VisionModel(nn.Module):
         init_weights(self)
 
     @torch.no_grad()
-    def rot_pos_emb(
-        self, grid_thw: torch.Tensor, device: torch.device
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def rot_pos_emb(self, grid_thw: torch.Tensor, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         """2D rotary cos/sin [N_patches, head_dim]: the first half of the frequencies rotates by the
         patch row, the second by the column, duplicated for the rotate-half pairing."""
         head_dim = self.cfg.hidden_size // self.cfg.num_heads

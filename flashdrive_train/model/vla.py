@@ -70,7 +70,9 @@ class AlpamayoVLA(nn.Module):
         expert_text = cfg.expert_text
         self.vlm = VLM(cfg.vlm)
         self.expert = TextModel(expert_text, with_embeddings=False)
-        self.action_in_proj = PerWaypointActionInProj(cfg.action_in_proj, action_dim=2, out_dim=expert_text.hidden_size)
+        self.action_in_proj = PerWaypointActionInProj(
+            cfg.action_in_proj, action_dim=2, out_dim=expert_text.hidden_size
+        )
         self.action_out_proj = nn.Linear(expert_text.hidden_size, 2)
         for part in (self.expert, self.action_in_proj, self.action_out_proj):
             init_weights(part)
@@ -105,7 +107,9 @@ class AlpamayoVLA(nn.Module):
         """
         h = self.action_in_proj(x_t, t)
         mask = expert_attention_mask(prefix_visible, x_t.shape[1])
-        out = self.expert(inputs_embeds=h, position_ids=positions, attention_mask=mask, cache=cache, write_cache=False)
+        out = self.expert(
+            inputs_embeds=h, position_ids=positions, attention_mask=mask, cache=cache, write_cache=False
+        )
         return self.action_out_proj(out.last_hidden_state)
 
     def flow_matching_loss(
@@ -117,7 +121,8 @@ class AlpamayoVLA(nn.Module):
         noise: torch.Tensor | None = None,
         t: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Alpamayo's stage-2 loss on normalised actions [B, n, 2]; noise and t may be given for golden tests."""
+        """Alpamayo's stage-2 loss on normalised actions [B, n, 2]; noise and t may be given for golden
+        tests."""
         noise = torch.randn_like(actions) if noise is None else noise
         t = self.flow.sample_t(actions.shape[0], device=actions.device) if t is None else t
         x_t = self.flow.interpolate(actions, noise, t)
@@ -143,6 +148,12 @@ class AlpamayoVLA(nn.Module):
         dtype = self.action_out_proj.weight.dtype
         return self.flow.sample(
             lambda x, t: self.velocity(x, t, cache, positions, prefix_visible),
-            shape, num_steps=num_steps, noise=noise, generator=generator,
-            device=prefix_visible.device, dtype=dtype, reuse=reuse, trace=trace,
-        )  # fmt: skip
+            shape,
+            num_steps=num_steps,
+            noise=noise,
+            generator=generator,
+            device=prefix_visible.device,
+            dtype=dtype,
+            reuse=reuse,
+            trace=trace,
+        )

@@ -14,11 +14,11 @@ import torch
 from torch import Tensor, nn
 
 from flashdrive_train.model.config import VLMConfig
+from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.rope import get_rope_index
 from flashdrive_train.model.text import TextModel, causal_mask
 from flashdrive_train.model.vision import VisionModel
-from flashdrive_train.model.init import init_weights
 
 
 class VLMModel(nn.Module):
@@ -68,7 +68,9 @@ class VLM(nn.Module):
         is_image = input_ids == self.cfg.image_token_id
         n = int(is_image.sum())
         if n != feats.shape[0]:
-            raise ValueError(f"input_ids hold {n} image tokens but the images give {feats.shape[0]} embeddings")
+            raise ValueError(
+                f"input_ids hold {n} image tokens but the images give {feats.shape[0]} embeddings"
+            )
         embeds = embeds.masked_scatter(is_image[..., None], feats.to(embeds.dtype))
         return embeds, (is_image, deepstack)
 
@@ -116,7 +118,8 @@ class VLM(nn.Module):
         if attention_mask is not None:
             if attention_mask.shape != (B, cached + T):
                 raise ValueError(
-                    f"attention_mask must be [B, cached + T] = [{B}, {cached + T}], got {tuple(attention_mask.shape)}"
+                    f"attention_mask must be [B, cached + T] = [{B}, {cached + T}], "
+                    f"got {tuple(attention_mask.shape)}"
                 )
             mask = causal_mask(cached + torch.arange(T, device=input_ids.device), cached + T, attention_mask)
         out = self.model.language_model(

@@ -33,21 +33,53 @@ HUB_ID = "flashdrive-fixtures/Qwen3-VL-tiny-Instruct"  # a hub-style id no hub s
 # NVIDIA's added specials in their order (alpamayo_r1 base_model.py SPECIAL_TOKENS_KEYS; 1.5 renames
 # the unused ones _padding_k at the same positions). <|image_pad|> is Qwen's own, so it adds no id.
 SPECIAL_KEYS = (
-    "prompt_start", "prompt_end", "image_start", "image_pre_tkn", "image_end", "traj_history_start",
-    "traj_history_pre_tkn", "traj_history_end", "cot_start", "cot_end", "meta_action_start",
-    "meta_action_end", "traj_future_start", "traj_future_pre_tkn", "traj_future_end", "traj_history",
-    "traj_future", "image_pad", "vectorized_wm_0", "vectorized_wm_1", "vectorized_wm_2",
-    "vectorized_wm_3", "route_start", "route_pad", "route_end", "question_start", "question_end",
-    "answer_start", "answer_end",
-)  # fmt: skip
-TRAJ_TOKEN = {"history": "traj_history", "future": "traj_future", "history_start": "traj_history_start",
-              "future_start": "traj_future_start", "history_end": "traj_history_end",
-              "future_end": "traj_future_end"}  # fmt: skip
+    "prompt_start",
+    "prompt_end",
+    "image_start",
+    "image_pre_tkn",
+    "image_end",
+    "traj_history_start",
+    "traj_history_pre_tkn",
+    "traj_history_end",
+    "cot_start",
+    "cot_end",
+    "meta_action_start",
+    "meta_action_end",
+    "traj_future_start",
+    "traj_future_pre_tkn",
+    "traj_future_end",
+    "traj_history",
+    "traj_future",
+    "image_pad",
+    "vectorized_wm_0",
+    "vectorized_wm_1",
+    "vectorized_wm_2",
+    "vectorized_wm_3",
+    "route_start",
+    "route_pad",
+    "route_end",
+    "question_start",
+    "question_end",
+    "answer_start",
+    "answer_end",
+)
+TRAJ_TOKEN = {
+    "history": "traj_history",
+    "future": "traj_future",
+    "history_start": "traj_history_start",
+    "future_start": "traj_future_start",
+    "history_end": "traj_history_end",
+    "future_end": "traj_future_end",
+}
 OMITTED_IN_1_5 = (
-    "action_in_proj.sinus.0.freqs", "action_in_proj.sinus.1.freqs",
-    "action_in_proj.timestep_fourier_encoder.freqs", "action_space.accel_mean", "action_space.accel_std",
-    "action_space.curvature_mean", "action_space.curvature_std",
-)  # fmt: skip
+    "action_in_proj.sinus.0.freqs",
+    "action_in_proj.sinus.1.freqs",
+    "action_in_proj.timestep_fourier_encoder.freqs",
+    "action_space.accel_mean",
+    "action_space.accel_std",
+    "action_space.curvature_mean",
+    "action_space.curvature_std",
+)
 _PKG = {"alpamayo_r1": "alpamayo_r1", "alpamayo1_5": "alpamayo1_5"}
 _ARCH = {"alpamayo_r1": "AlpamayoR1", "alpamayo1_5": "Alpamayo1_5"}
 
@@ -81,39 +113,66 @@ def _qwen3_vl_config(cfg: VLAConfig) -> dict:
         "tie_word_embeddings": cfg.vlm.tie_word_embeddings,
         "transformers_version": "4.57.1",
         "text_config": {
-            "model_type": "qwen3_vl_text", "attention_bias": t.attention_bias, "attention_dropout": 0.0,
-            "bos_token_id": 0, "eos_token_id": cfg.tokens.im_end_token_id, "dtype": "bfloat16",
-            "head_dim": t.head_dim, "hidden_act": t.hidden_act, "hidden_size": t.hidden_size,
-            "initializer_range": 0.02, "intermediate_size": t.intermediate_size,
+            "model_type": "qwen3_vl_text",
+            "attention_bias": t.attention_bias,
+            "attention_dropout": 0.0,
+            "bos_token_id": 0,
+            "eos_token_id": cfg.tokens.im_end_token_id,
+            "dtype": "bfloat16",
+            "head_dim": t.head_dim,
+            "hidden_act": t.hidden_act,
+            "hidden_size": t.hidden_size,
+            "initializer_range": 0.02,
+            "intermediate_size": t.intermediate_size,
             "max_position_embeddings": t.max_position_embeddings,
-            "num_attention_heads": t.num_attention_heads, "num_hidden_layers": t.num_hidden_layers,
-            "num_key_value_heads": t.num_key_value_heads, "rms_norm_eps": t.rms_norm_eps,
-            "rope_scaling": {"mrope_interleaved": True, "mrope_section": list(t.mrope_section),
-                             "rope_type": "default"},
-            "rope_theta": t.rope_theta, "use_cache": True,
+            "num_attention_heads": t.num_attention_heads,
+            "num_hidden_layers": t.num_hidden_layers,
+            "num_key_value_heads": t.num_key_value_heads,
+            "rms_norm_eps": t.rms_norm_eps,
+            "rope_scaling": {
+                "mrope_interleaved": True,
+                "mrope_section": list(t.mrope_section),
+                "rope_type": "default",
+            },
+            "rope_theta": t.rope_theta,
+            "use_cache": True,
             "vocab_size": cfg.tokens.base_vocab_size,  # the backbone's own, before Alpamayo's tokens
         },
         "vision_config": {
-            "model_type": "qwen3_vl", "deepstack_visual_indexes": list(v.deepstack_visual_indexes),
-            "depth": v.depth, "hidden_act": v.hidden_act, "hidden_size": v.hidden_size,
-            "in_channels": v.in_channels, "initializer_range": 0.02, "intermediate_size": v.intermediate_size,
-            "num_heads": v.num_heads, "num_position_embeddings": v.num_position_embeddings,
-            "out_hidden_size": v.out_hidden_size, "patch_size": v.patch_size,
-            "spatial_merge_size": v.spatial_merge_size, "temporal_patch_size": v.temporal_patch_size,
+            "model_type": "qwen3_vl",
+            "deepstack_visual_indexes": list(v.deepstack_visual_indexes),
+            "depth": v.depth,
+            "hidden_act": v.hidden_act,
+            "hidden_size": v.hidden_size,
+            "in_channels": v.in_channels,
+            "initializer_range": 0.02,
+            "intermediate_size": v.intermediate_size,
+            "num_heads": v.num_heads,
+            "num_position_embeddings": v.num_position_embeddings,
+            "out_hidden_size": v.out_hidden_size,
+            "patch_size": v.patch_size,
+            "spatial_merge_size": v.spatial_merge_size,
+            "temporal_patch_size": v.temporal_patch_size,
         },
-    }  # fmt: skip
+    }
 
 
 def _preprocessor_config(cfg: VLAConfig) -> dict:
     v = cfg.vlm.vision
     return {
-        "image_processor_type": "Qwen2VLImageProcessorFast", "processor_class": "Qwen3VLProcessor",
-        "do_resize": True, "do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True,
-        "image_mean": list(cfg.image.image_mean), "image_std": list(cfg.image.image_std),
-        "patch_size": v.patch_size, "temporal_patch_size": v.temporal_patch_size,
+        "image_processor_type": "Qwen2VLImageProcessorFast",
+        "processor_class": "Qwen3VLProcessor",
+        "do_resize": True,
+        "do_rescale": True,
+        "rescale_factor": 1 / 255,
+        "do_normalize": True,
+        "image_mean": list(cfg.image.image_mean),
+        "image_std": list(cfg.image.image_std),
+        "patch_size": v.patch_size,
+        "temporal_patch_size": v.temporal_patch_size,
         "merge_size": v.spatial_merge_size,
         "size": {"shortest_edge": cfg.image.min_pixels, "longest_edge": cfg.image.max_pixels},
-    }  # fmt: skip
+    }
 
 
 def _release_config(cfg: VLAConfig, hub_id: str, expert_extra: dict) -> dict:
@@ -121,13 +180,23 @@ def _release_config(cfg: VLAConfig, hub_id: str, expert_extra: dict) -> dict:
     ids = special_ids(cfg)
     action_space_cfg = {
         "_target_": f"{pkg}.action_space.UnicycleAccelCurvatureActionSpace",
-        "accel_mean": a.accel_mean, "accel_std": a.accel_std, "curvature_mean": a.curvature_mean,
-        "curvature_std": a.curvature_std, "accel_bounds": list(a.accel_bounds),
-        "curvature_bounds": list(a.curvature_bounds), "dt": a.dt, "n_waypoints": a.n_waypoints,
-        "theta_lambda": a.theta_lambda, "theta_ridge": a.theta_ridge, "v_lambda": a.v_lambda,
-        "v_ridge": a.v_ridge, "a_lambda": a.a_lambda, "a_ridge": a.a_ridge,
-        "kappa_lambda": a.kappa_lambda, "kappa_ridge": a.kappa_ridge,
-    }  # fmt: skip
+        "accel_mean": a.accel_mean,
+        "accel_std": a.accel_std,
+        "curvature_mean": a.curvature_mean,
+        "curvature_std": a.curvature_std,
+        "accel_bounds": list(a.accel_bounds),
+        "curvature_bounds": list(a.curvature_bounds),
+        "dt": a.dt,
+        "n_waypoints": a.n_waypoints,
+        "theta_lambda": a.theta_lambda,
+        "theta_ridge": a.theta_ridge,
+        "v_lambda": a.v_lambda,
+        "v_ridge": a.v_ridge,
+        "a_lambda": a.a_lambda,
+        "a_ridge": a.a_ridge,
+        "kappa_lambda": a.kappa_lambda,
+        "kappa_ridge": a.kappa_ridge,
+    }
     e = cfg.expert
     d = {
         "architectures": [_ARCH[cfg.model_type]],
@@ -147,9 +216,14 @@ def _release_config(cfg: VLAConfig, hub_id: str, expert_extra: dict) -> dict:
         "vocab_size": max(ids.values()) + 1,
         "traj_token_start_idx": t.base_vocab_size,
         "traj_token_ids": {k: ids[v] for k, v in TRAJ_TOKEN.items()},
-        "expert_cfg": {"head_dim": e.head_dim, "hidden_size": e.hidden_size,
-                       "intermediate_size": e.intermediate_size,
-                       "num_attention_heads": e.num_attention_heads, "dtype": "bfloat16", **expert_extra},
+        "expert_cfg": {
+            "head_dim": e.head_dim,
+            "hidden_size": e.hidden_size,
+            "intermediate_size": e.intermediate_size,
+            "num_attention_heads": e.num_attention_heads,
+            "dtype": "bfloat16",
+            **expert_extra,
+        },
         "expert_non_causal_attention": True,
         "keep_same_dtype": True,
         "action_in_proj_cfg": {
@@ -161,19 +235,26 @@ def _release_config(cfg: VLAConfig, hub_id: str, expert_extra: dict) -> dict:
         },
         "action_out_proj_cfg": {"_target_": "torch.nn.Linear"},
         "action_space_cfg": action_space_cfg,
-        "diffusion_cfg": {"_target_": f"{pkg}.diffusion.flow_matching.FlowMatching", "int_method": "euler",
-                          "num_inference_steps": cfg.diffusion.num_inference_steps, "x_dims": "???"},
+        "diffusion_cfg": {
+            "_target_": f"{pkg}.diffusion.flow_matching.FlowMatching",
+            "int_method": "euler",
+            "num_inference_steps": cfg.diffusion.num_inference_steps,
+            "x_dims": "???",
+        },
         "hist_traj_tokenizer_cfg": {
             "_target_": f"{pkg}.models.delta_tokenizer.DeltaTrajectoryTokenizer",
-            "ego_xyz_min": list(t.history_delta_min), "ego_xyz_max": list(t.history_delta_max),
+            "ego_xyz_min": list(t.history_delta_min),
+            "ego_xyz_max": list(t.history_delta_max),
             "num_bins": t.num_history_bins,
         },
         "traj_tokenizer_cfg": {
             "_target_": f"{pkg}.action_space.discrete_action_space.DiscreteTrajectoryTokenizer",
-            "action_space_cfg": action_space_cfg, "dims_min": [-t.future_action_bound] * 2,
-            "dims_max": [t.future_action_bound] * 2, "num_bins": t.num_future_bins,
+            "action_space_cfg": action_space_cfg,
+            "dims_min": [-t.future_action_bound] * 2,
+            "dims_max": [t.future_action_bound] * 2,
+            "num_bins": t.num_future_bins,
         },
-    }  # fmt: skip
+    }
     if cfg.model_type == "alpamayo1_5":
         d |= {"include_camera_ids": True, "include_frame_nums": True}
     return d
@@ -240,8 +321,10 @@ def write_release(
             model.action_out_proj.bias.normal_()
     ckpt = root / f"Alpamayo-{model_type}-tiny"
     ckpt.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().to(torch.bfloat16) if v.is_floating_point() else v.detach()
-             for k, v in model.state_dict().items()}  # fmt: skip
+    state = {
+        k: v.detach().to(torch.bfloat16) if v.is_floating_point() else v.detach()
+        for k, v in model.state_dict().items()
+    }
     if model_type == "alpamayo1_5":
         state = {k: v for k, v in state.items() if k not in OMITTED_IN_1_5}
     d = _release_config(cfg, hub_id, expert_extra or {})

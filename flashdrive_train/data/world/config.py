@@ -42,25 +42,49 @@ class ScenarioSpec:
 DEFAULT_SCENARIOS: tuple[ScenarioSpec, ...] = (
     # signals every 90-170 m, crosswalks, sharp curves: stop-and-go
     ScenarioSpec(
-        name="urban", weight=0.45, speed_limit=(10.0, 14.0), num_lanes=2, light_spacing=(90.0, 170.0),
-        crossing_spacing=(50.0, 120.0), crosswalk_at_light_prob=0.7, traffic_gap=(18.0, 60.0),
-        straight_length=(40.0, 140.0), curve_length=(25.0, 70.0), curve_curvature=(1 / 80, 1 / 45),
+        name="urban",
+        weight=0.45,
+        speed_limit=(10.0, 14.0),
+        num_lanes=2,
+        light_spacing=(90.0, 170.0),
+        crossing_spacing=(50.0, 120.0),
+        crosswalk_at_light_prob=0.7,
+        traffic_gap=(18.0, 60.0),
+        straight_length=(40.0, 140.0),
+        curve_length=(25.0, 70.0),
+        curve_curvature=(1 / 80, 1 / 45),
         props="buildings",
     ),
     ScenarioSpec(
-        name="arterial", weight=0.35, speed_limit=(14.0, 19.0), num_lanes=2, light_spacing=(200.0, 340.0),
-        crossing_spacing=None, crosswalk_at_light_prob=0.3, traffic_gap=(22.0, 75.0),
-        straight_length=(50.0, 180.0), curve_length=(40.0, 110.0), curve_curvature=(1 / 200, 1 / 90),
+        name="arterial",
+        weight=0.35,
+        speed_limit=(14.0, 19.0),
+        num_lanes=2,
+        light_spacing=(200.0, 340.0),
+        crossing_spacing=None,
+        crosswalk_at_light_prob=0.3,
+        traffic_gap=(22.0, 75.0),
+        straight_length=(50.0, 180.0),
+        curve_length=(40.0, 110.0),
+        curve_curvature=(1 / 200, 1 / 90),
         props="trees",
     ),
     # no signals: lead braking, lane changes, long gentle curves at speed
     ScenarioSpec(
-        name="highway", weight=0.20, speed_limit=(20.0, 24.0), num_lanes=3, light_spacing=None,
-        crossing_spacing=None, crosswalk_at_light_prob=0.0, traffic_gap=(30.0, 100.0),
-        straight_length=(60.0, 220.0), curve_length=(80.0, 200.0), curve_curvature=(1 / 400, 1 / 200),
+        name="highway",
+        weight=0.20,
+        speed_limit=(20.0, 24.0),
+        num_lanes=3,
+        light_spacing=None,
+        crossing_spacing=None,
+        crosswalk_at_light_prob=0.0,
+        traffic_gap=(30.0, 100.0),
+        straight_length=(60.0, 220.0),
+        curve_length=(80.0, 200.0),
+        curve_curvature=(1 / 400, 1 / 200),
         props="trees",
     ),
-)  # fmt: skip
+)
 
 
 @dataclass

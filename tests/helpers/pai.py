@@ -11,9 +11,9 @@ import av
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from flashdrive_train.model.cameras import CAMERAS
 from flashdrive_train.data.clip import Clip
 from flashdrive_train.data.physical_ai_av_writer import dataset_clip_uuid
+from flashdrive_train.model.cameras import CAMERAS
 
 # the front camera at 30 Hz, the others at 10 Hz: mixed rates, like a real rig
 RATES = {"camera_front_wide_120fov": 30}
