@@ -198,6 +198,12 @@ def within(seconds: float, fn, *args):
 
     def child():
         os.setpgrp()
+        # a forked child inherits the parent's forkserver handle, whose server is not its own child
+        # (waitpid fails with ECHILD): forget it so prepare starts a forkserver of this process
+        from multiprocessing import forkserver
+
+        server = forkserver._forkserver
+        server._forkserver_pid = server._forkserver_address = server._forkserver_alive_fd = None
         try:
             send.send(("ok", fn(*args)))
         except BaseException as err:
