@@ -5,7 +5,7 @@ import csv
 import lightning as L
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from helpers.jobs import compose_job
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.datamodule import DrivingDataModule
@@ -15,30 +15,18 @@ from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import load_vla
 from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
-from flashdrive_train.paths import CONF_DIR
 
 
 def compose_sft(tmp_path, *overrides):
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose(
-            "sft",
-            overrides=[
-                f"paths.root_dir={tmp_path}",
-                f"paths.output_dir={tmp_path}/run",
-                f"paths.cache_dir={tmp_path}/cache",
-                "logger=csv",
-                "data.num_clips=3",
-                "+data.world.duration_s=10",
-                "data.batch_size=2",
-                "trainer.log_every_n_steps=1",
-                "callbacks.model_checkpoint.every_n_train_steps=2",
-                "eval.max_windows=2",
-                "eval.num_samples=2",
-                "eval.max_new_tokens=6",
-                "eval.batch_size=2",
-                *overrides,
-            ],
-        )
+    return compose_job(
+        "sft",
+        tmp_path,
+        "eval.max_windows=2",
+        "eval.num_samples=2",
+        "eval.max_new_tokens=6",
+        "eval.batch_size=2",
+        *overrides,
+    )
 
 
 @pytest.fixture(scope="module")

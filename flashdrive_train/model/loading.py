@@ -70,16 +70,22 @@ def stored_tensors(path: str | Path) -> dict[str, StoredTensor]:
     out: dict[str, StoredTensor] = {}
     for file, keys in safetensors_files(path).items():
         with safe_open(str(file), framework="pt") as f:
-            stored = set(f.keys())
-            if keys is not None and not set(keys) <= stored:
-                absent = sorted(set(keys) - stored)
-                raise CheckpointMismatchError(
-                    f"{file}: the index assigns it tensors it lacks: {', '.join(absent)}"
-                )
-            for key in keys if keys is not None else sorted(stored):
+            for key in _indexed_keys(file, f, keys):
                 sl = f.get_slice(key)
                 out[key] = StoredTensor(file, tuple(sl.get_shape()), sl.get_dtype())
     return out
+
+
+def _indexed_keys(file: Path, f, keys: list[str] | None) -> list[str]:
+    """The tensors to read from an open shard: those the index assigns it (all present, else an error
+    naming the shard and the absent ones), or every tensor of an unindexed file."""
+    stored = set(f.keys())
+    if keys is None:
+        return sorted(stored)
+    absent = sorted(set(keys) - stored)
+    if absent:
+        raise CheckpointMismatchError(f"{file}: the index assigns it tensors it lacks: {', '.join(absent)}")
+    return list(keys)
 
 
 def read_safetensors_dir(path: str | Path, device: str | torch.device = "cpu") -> dict[str, Tensor]:
@@ -87,13 +93,7 @@ def read_safetensors_dir(path: str | Path, device: str | torch.device = "cpu") -
     state: dict[str, Tensor] = {}
     for file, keys in safetensors_files(path).items():
         with safe_open(str(file), framework="pt", device=str(device)) as f:
-            stored = set(f.keys())
-            if keys is not None and not set(keys) <= stored:
-                absent = sorted(set(keys) - stored)
-                raise CheckpointMismatchError(
-                    f"{file}: the index assigns it tensors it lacks: {', '.join(absent)}"
-                )
-            for key in keys if keys is not None else sorted(stored):
+            for key in _indexed_keys(file, f, keys):
                 state[key] = f.get_tensor(key)
     return state
 

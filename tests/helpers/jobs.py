@@ -1,31 +1,42 @@
-"""Composed job configs the tests share."""
+"""Job configs the tests compose: a small run (3 short clips, batch 2, CSV logs) in a temporary root."""
 
 from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
 
 from flashdrive_train.paths import CONF_DIR
 
+SMALL_RUN = [
+    "logger=csv",
+    "data.num_clips=3",
+    "+data.world.duration_s=10",
+    "data.batch_size=2",
+    "trainer.log_every_n_steps=1",
+    "callbacks.model_checkpoint.every_n_train_steps=2",
+]
 
-def compose_ft(tmp_path, *overrides):
+
+def compose_job(job: str, tmp_path, *overrides: str) -> DictConfig:
+    """``job``'s config for a small run whose root, output and cache lie under ``tmp_path``."""
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose(
-            "streaming_ft",
-            overrides=[
-                f"paths.root_dir={tmp_path}",
-                f"paths.output_dir={tmp_path}/run",
-                f"paths.cache_dir={tmp_path}/cache",
-                "logger=csv",
-                "data.num_clips=3",
-                "+data.world.duration_s=10",
-                "data.batch_size=2",
-                "trainer.log_every_n_steps=1",
-                "callbacks.model_checkpoint.every_n_train_steps=2",
-                "streaming_ft.rollout=[3,4]",
-                "streaming_ft.decode.max_new_tokens=4",
-                "eval.steps=5",
-                "eval.warmup=2",
-                "eval.num_samples=2",
-                "eval.max_new_tokens=4",
-                "eval.max_clips=1",
-                *overrides,
-            ],
-        )
+        dirs = [
+            f"paths.root_dir={tmp_path}",
+            f"paths.output_dir={tmp_path}/run",
+            f"paths.cache_dir={tmp_path}/cache",
+        ]
+        return compose(job, overrides=[*dirs, *SMALL_RUN, *overrides])
+
+
+def compose_ft(tmp_path, *overrides: str) -> DictConfig:
+    """A small streaming_ft run: rollouts of 3-4 windows, 4 CoC tokens, one held-out clip scored."""
+    return compose_job(
+        "streaming_ft",
+        tmp_path,
+        "streaming_ft.rollout=[3,4]",
+        "streaming_ft.decode.max_new_tokens=4",
+        "eval.steps=5",
+        "eval.warmup=2",
+        "eval.num_samples=2",
+        "eval.max_new_tokens=4",
+        "eval.max_clips=1",
+        *overrides,
+    )
