@@ -1,8 +1,21 @@
+import dataclasses
+import itertools
+import json
+
 import pytest
 
+from flashdrive_train.data.world import COC_WORDS
 from flashdrive_train.model.presets import load_preset, preset_names
-from flashdrive_train.model.tokenizer import add_alpamayo_tokens, prompt_words, word_tokenizer
-from flashdrive_train.model.tokens import QWEN_SPECIALS, PromptBuilder, TokenIds
+from flashdrive_train.model.tokenizer import (
+    TokenizerError,
+    add_alpamayo_tokens,
+    build_tiny_tokenizer,
+    load_alpamayo_tokenizer,
+    prompt_words,
+    word_tokenizer,
+    write_tiny_backbone_tokenizer,
+)
+from flashdrive_train.model.tokens import QWEN_SPECIALS, PromptBuilder, TokenIds, special_token_names
 
 
 def test_real_ids_match_alpamayo():
@@ -78,7 +91,7 @@ def test_prompt_layout_view_major():
     # 4 views x 4 frames, each vision_start + 16 pads + vision_end, in view-major order, contiguous
     assert len(lay.image_spans) == 4 and all(len(v) == 4 for v in lay.image_spans)
     flat = [s for view in lay.image_spans for s in view]
-    for (s, e), (s2, _) in zip(flat, flat[1:], strict=True):
+    for (s, e), (s2, _) in itertools.pairwise(flat):
         assert e - s == 16 and s2 == e + 2  # next image starts after vision_end + vision_start
     for s, e in flat:
         assert x[s - 1] == cfg.vlm.vision_start_token_id and x[e] == cfg.vlm.vision_end_token_id
@@ -107,18 +120,6 @@ def test_prompt_for_generation_stops_at_cot_start():
 
 
 # ---- the tokenizer as Alpamayo builds it --------------------------------------------------------
-
-import dataclasses  # noqa: E402
-import json  # noqa: E402
-
-from flashdrive_train.data.world import COC_WORDS  # noqa: E402
-from flashdrive_train.model.tokenizer import (  # noqa: E402
-    TokenizerError,
-    build_tiny_tokenizer,
-    load_alpamayo_tokenizer,
-    write_tiny_backbone_tokenizer,
-)
-from flashdrive_train.model.tokens import special_token_names  # noqa: E402
 
 transformers = pytest.importorskip("transformers")  # the peer: NVIDIA's own calls, offline
 
@@ -344,7 +345,7 @@ def test_labels_follow_the_windows_cameras(tmp_path):
     assert lay.input_ids[s:e] == b.encode_text("Rear camera: frame 0 ")
     with pytest.raises(ValueError, match="camera name per view"):
         b.build(4, hist, cameras=["camera_front_wide_120fov"], num_views=2)
-    with pytest.raises(ValueError, match="'camera_roof' has no PhysicalAI-AV camera index"):
+    with pytest.raises(ValueError, match=r"\['camera_roof'\] are not PhysicalAI-AV cameras"):
         b.build(4, hist, cameras=["camera_roof"], num_views=1)
 
 
