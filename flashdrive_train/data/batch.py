@@ -14,7 +14,7 @@ import torch
 from tokenizers import Tokenizer
 
 from ..model.config import VLAConfig
-from ..model.image_processing import num_image_tokens, preprocess_images
+from ..model.image_processing import num_image_tokens, preprocess_images, resized_size
 from ..model.tokens import PromptBuilder, PromptLayout
 from ..model.vla import AlpamayoVLA
 from .windows import Window
@@ -108,7 +108,11 @@ class BatchBuilder:
         frames = np.concatenate(
             [pick(w.frames).reshape(-1, *w.frames.shape[-3:]) for w in windows]
         )  # view-major
-        pixel_values, grid = preprocess_images(frames, cfg.image, cfg.vlm.vision)
+        # every frame to the processor's size for the model's raw frame size (NVIDIA's processor on the
+        # raw frames), whether it comes raw or already resized by prepare: so the image-token count is
+        # the config's (generation_layout), the same for prepare, prompt layout and streaming
+        size = resized_size(cfg.window.image_height, cfg.window.image_width, cfg.image, cfg.vlm.vision)
+        pixel_values, grid = preprocess_images(frames, cfg.image, cfg.vlm.vision, size=size)
         per_image = int(grid[0].prod()) // cfg.vlm.vision.spatial_merge_size**2
         fut_tok = future_action_tokens(actions, self.model) if self.future_tokens else None
         seqs, labels, tfs = [], [], []

@@ -35,7 +35,7 @@ from ..data.windows import Window
 from ..inference.capture import capture, capture_streaming
 from ..inference.closed_loop import closed_loop, summarize
 from ..inference.speculative import SpecStats
-from ..model.checkpoint import load_base
+from ..model.checkpoint import check_base, load_base
 from ..model.drafter import Drafter, drafter_config_for, save_drafter
 from ..model.vla import AlpamayoVLA
 from ..report import Table, save_figure, show, subplots, write_json
@@ -234,8 +234,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     L.seed_everything(cfg.seed, workers=True)
     block = int(cfg.block)
     base_dir = resolve_base(cfg)
+    # base and dataset are checked (and the data prepared) before any weight is read
+    prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
     target, tokenizer = load_base(base_dir, **base_options(cfg))
-    prepared_dir, prep = ensure_prepared(cfg, target.cfg)
     dcfg = to_plain(cfg.drafter)
     drafter = Drafter(
         drafter_config_for(

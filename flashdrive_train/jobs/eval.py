@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 from ..inference.adaptive import AdaptiveSteps
 from ..inference.engine import STAGES, Engine, EngineConfig, Switches
 from ..inference.scoring import add_speedups, score_row
-from ..model.checkpoint import read_vla_config
+from ..model.checkpoint import check_base
 from ..report import RESULT, Table, save_figure, show, subplots, write_json, write_markdown
 from .base import base_options, resolve_base, resolve_job_export
 from .common import start, to_plain
@@ -102,7 +102,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     drafter_dir = (
         resolve_job_export(cfg, "drafter") if any(s.speculative for s in rows_cfg.values()) else None
     )
-    model_cfg = read_vla_config(base_dir, backbone=cfg.get("backbone"))
+    model_cfg = check_base(base_dir, backbone=cfg.get("backbone"))  # before data or weights
     prepared_dir, prep = ensure_prepared(cfg, model_cfg)
     ev = to_plain(cfg.eval)
     dm = build_datamodule(cfg, prepared_dir, model_cfg, collate=None)

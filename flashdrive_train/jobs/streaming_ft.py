@@ -27,7 +27,7 @@ from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
 from ..inference.streaming import StreamingState, window_batch
 from ..metrics import mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
-from ..model.checkpoint import alpamayo_config, load_base
+from ..model.checkpoint import alpamayo_config, check_base, load_base
 from ..model.loading import write_safetensors_dir
 from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
 from ..report import Table, show, write_json, write_markdown
@@ -222,9 +222,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     start(cfg)
     L.seed_everything(cfg.seed, workers=True)
     base_dir = resolve_base(cfg)
+    # base and dataset are checked (and the data prepared) before any weight is read
+    prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
     model, tokenizer = load_base(base_dir, **base_options(cfg), keep_fp32=TRAINED)  # fp32 masters
     log.info("streaming_ft: base %s", base_dir)
-    prepared_dir, prep = ensure_prepared(cfg, model.cfg)
     sft = to_plain(cfg.streaming_ft)
     builder = BatchBuilder(model, tokenizer)
     dm = build_datamodule(

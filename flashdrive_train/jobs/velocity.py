@@ -22,7 +22,7 @@ from ..inference.adaptive import AdaptiveSteps, propose_reuse, velocity_stats
 from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
 from ..metrics import ade
-from ..model.checkpoint import load_base
+from ..model.checkpoint import check_base, load_base
 from ..model.vla import action_positions
 from ..report import RESULT, Table, save_figure, show, subplots, write_json
 from .base import base_options, resolve_base
@@ -93,9 +93,10 @@ def plot(stats: dict[str, torch.Tensor], path: Path) -> None:
 def run(cfg: DictConfig) -> dict[str, Any]:
     out = start(cfg)
     base_dir = resolve_base(cfg)
+    # base and dataset are checked (and the data prepared) before any weight is read
+    prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
     model, tokenizer = load_base(base_dir, **base_options(cfg))
     model.eval()
-    prepared_dir, prep = ensure_prepared(cfg, model.cfg)
     v, ev = to_plain(cfg.velocity), to_plain(cfg.eval)
     dm = build_datamodule(cfg, prepared_dir, model.cfg, collate=None)
     windows = dm.eval_windows(ev["max_windows_per_clip"])[: ev.get("max_windows")]

@@ -506,6 +506,33 @@ def load_tokenizer(base_dir: str | Path, cfg: VLAConfig, *, backbone: Backbone |
     return load_alpamayo_tokenizer([Path(base_dir), *([backbone.path] if backbone else [])], cfg)
 
 
+def check_base(base_dir: str | Path, *, backbone: str | Path | None = None) -> VLAConfig:
+    """Everything ``load_base`` checks before it reads a weight, without reading one: config.json
+    (model_type, token fields), the backbone folder, the tokenizer's added-token ids against the
+    checkpoint's, and every shard's header (the index's files, names and shapes against the model built
+    on the meta device). Jobs call it first, so a bad base fails before data is prepared or weights load.
+    Returns the checkpoint's VLAConfig."""
+    base_dir = Path(base_dir)
+    d = read_config_json(base_dir)
+    found = read_backbone_for(base_dir, d, backbone=backbone)
+    lookup = None if found is None else found.token_to_id()
+    if found is not None and lookup is None and not (base_dir / "tokenizer.json").is_file():
+        raise _no_tokenizer(base_dir, found)
+    cfg = vla_config_from_alpamayo(d, str(base_dir / "config.json"), backbone=found, token_to_id=lookup)
+    load_tokenizer(base_dir, cfg, backbone=found)
+    with torch.device("meta"):
+        model = AlpamayoVLA(cfg)
+    stored = stored_tensors(base_dir)
+    if any(k.startswith("vlm.") for k in stored):  # a partial export: load_vla names its base
+        check_shapes(
+            model,
+            {k: v.shape for k, v in stored.items()},
+            source=str(base_dir),
+            allow_missing=ALPAMAYO_1_5_OMITTED,
+        )
+    return cfg
+
+
 def load_base(
     base_dir: str | Path,
     overlay: str | Path | None = None,

@@ -120,8 +120,13 @@ class Drafter(nn.Module):
         context: Tensor,
         context_mask: Tensor | None = None,
     ) -> Tensor:
-        """[B, blk-1, V]: the target head over the drafter's hidden states of block positions 1.."""
-        return lm_head(self(self.embed_block(embed_tokens, anchor), context, context_mask)[:, 1:])
+        """[B, blk-1, V]: the target head over the drafter's hidden states of block positions 1..
+
+        The drafter computes in its own dtype (fp32 masters) and the frozen target's embeddings and head
+        in theirs (bf16 in the real-run recipes); outside autocast (the closed-loop eval) each side's
+        input is cast at the boundary, inside it autocast picks the same kernels as before."""
+        hidden = self(self.embed_block(embed_tokens, anchor), context, context_mask)[:, 1:]
+        return lm_head(hidden.to(lm_head.weight.dtype))
 
     def propose(
         self,
@@ -140,6 +145,8 @@ class Drafter(nn.Module):
         """context_mask [B, C] bool: which context entries are real (False: padding before the CoC start)."""
         B, Q, _ = block_embeds.shape
         C = target_hidden.shape[1]
+        dtype = self.fc.weight.dtype  # a bf16 target's hidden states and embeddings enter a fp32 drafter
+        block_embeds, target_hidden = block_embeds.to(dtype), target_hidden.to(dtype)
         ctx = self.hidden_norm(self.fc(target_hidden))
         pos = torch.arange(C + Q, device=block_embeds.device)  # context 0..C-1, block C..C+Q-1
         cos, sin = self.rotary(pos.expand(3, B, -1))

@@ -116,18 +116,26 @@ def _to_nchw_float(frames: Frames, channels: int) -> tuple[torch.Tensor, bool]:
 
 
 def preprocess_images(
-    frames: Frames | Sequence[Frames], proc_cfg: ImageProcessorConfig, vision_cfg: VisionConfig
+    frames: Frames | Sequence[Frames],
+    proc_cfg: ImageProcessorConfig,
+    vision_cfg: VisionConfig,
+    *,
+    size: tuple[int, int] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """RGB frames -> (pixel_values [N_patches, C*T*P*P] float32, image_grid_thw [n_images, 3] long).
 
     ``frames`` is uint8 [N, H, W, 3] (numpy or torch) or float [N, 3, H, W] in [0, 1], or a sequence of
     such batches (sizes may differ; output keeps their order). Outputs live on the frames' device.
+    ``size``: the (h, w) to resize to instead of the smart resize of the frames' own size; the jobs pass
+    the processor's size for the model's raw frame size, so frames a prepare already resized to it are
+    not resized again (the smart resize is not idempotent when the pixel budget is tight: 1080x1920 ->
+    32x64 -> 64x64 under a 4096-pixel budget).
     """
     if isinstance(frames, (list, tuple)):
-        outs = [preprocess_images(f, proc_cfg, vision_cfg) for f in frames]
+        outs = [preprocess_images(f, proc_cfg, vision_cfg, size=size) for f in frames]
         return torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
     x, is_uint8 = _to_nchw_float(frames, vision_cfg.in_channels)
-    h, w = resized_size(x.shape[-2], x.shape[-1], proc_cfg, vision_cfg)
+    h, w = size or resized_size(x.shape[-2], x.shape[-1], proc_cfg, vision_cfg)
     x = resize_frames(x, h, w, quantize=is_uint8)
     if is_uint8:
         x = x / 255.0

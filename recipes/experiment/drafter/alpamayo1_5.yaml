@@ -9,8 +9,7 @@
 #   python -m flashdrive_train drafter experiment=drafter/alpamayo1_5 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
 # Per GPU (`describe model=alpamayo1_5 job=drafter`): ~445 GiB at 64 windows, as every CoC token
 # (up to 256 per window) anchors a block and their logits alone take ~228 GiB; no plan fits 80 GB.
-# Under DDP: data.batch_size<=3 windows (the authors' 64 likely counts blocks, not windows). The
-# target stays fp32 (model.dtype=bfloat16 fails the closed-loop eval: the drafter does not cast).
+# Under DDP: data.batch_size<=3 windows (the authors' 64 likely counts blocks, not windows).
 defaults:
   - override /model: alpamayo1_5
   - override /data: physical_ai_av
@@ -19,6 +18,8 @@ defaults:
 required:  # the job refuses to start without these
   base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
   data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
+model:
+  dtype: bfloat16  # the frozen target loaded straight into bf16; the drafter keeps fp32 masters
 block: 8
 data:
   batch_size: 64

@@ -16,6 +16,8 @@ defaults:
 required:  # the job refuses to start without these
   base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
   data.root: a local PhysicalAI-AV copy (the dataset's own download layout or a Hugging Face cache)
+model:
+  dtype: bfloat16  # the frozen target loaded straight into bf16; the drafter keeps fp32 masters
 block: 16
 data:
   batch_size: 64
