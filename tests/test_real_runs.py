@@ -178,6 +178,42 @@ def test_velocity(world):
     assert r["base"] == str(world["releases"]["alpamayo1_5"].checkpoint)
 
 
+# ---- frame size: prepared frames are not resized twice ----------------------------------------------
+
+
+def test_prepared_frames_give_the_raw_frames_image_tokens():
+    """A release config.json has no window, so the raw frame size is the preset's; under the tiny
+    pixel budget (4096) a 270x480 frame smart-resizes to 32x64, and 32x64 again to 64x96. A prepared
+    frame (stored at 32x64) must give what the processor gives the raw frame: the same grid, prompt and
+    pixels (before: a [1, 8, 12] grid, three times the image tokens of the layout)."""
+    import dataclasses
+
+    from helpers.models import builder_for, clip_windows
+
+    from flashdrive_train.model.image_processing import num_image_tokens, resize_frames, resized_size
+    from flashdrive_train.model.presets import load_preset
+    from flashdrive_train.model.vla import AlpamayoVLA
+
+    cfg = load_preset("tiny")
+    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, image_height=270, image_width=480))
+    size = resized_size(270, 480, cfg.image, cfg.vlm.vision)
+    assert size == (32, 64) and resized_size(*size, cfg.image, cfg.vlm.vision) == (64, 96)
+    model = AlpamayoVLA(cfg).eval()
+    builder = builder_for(model)
+    raw = clip_windows(model, 1)
+    # prepare's resize (data.prepare.clip_to_row): bicubic, antialiased, quantised to uint8
+    x = torch.from_numpy(raw[0].frames).reshape(-1, 270, 480, 3).permute(0, 3, 1, 2).float()
+    small = resize_frames(x, *size, quantize=True).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    prepared = [dataclasses.replace(raw[0], frames=small.reshape(*raw[0].frames.shape[:2], *size, 3))]
+    a, b = builder(raw), builder(prepared)
+    assert a.image_grid_thw.tolist() == b.image_grid_thw.tolist() == [[1, 4, 8]] * 16
+    assert torch.equal(a.input_ids, b.input_ids) and torch.equal(a.pixel_values, b.pixel_values)
+    per_image = num_image_tokens(270, 480, cfg.image, cfg.vlm.vision)
+    layout = builder.generation_layout()
+    assert per_image == 2 and int((b.input_ids[0] == cfg.vlm.image_token_id).sum()) == 16 * per_image
+    assert list(layout.input_ids).count(cfg.vlm.image_token_id) == 16 * per_image
+
+
 # ---- bad input fails before training ----------------------------------------------------------------
 
 

@@ -129,7 +129,7 @@ def preprocess_images(
     ``size``: the (h, w) to resize to instead of the smart resize of the frames' own size; the jobs pass
     the processor's size for the model's raw frame size, so frames a prepare already resized to it are
     not resized again (the smart resize is not idempotent when the pixel budget is tight: 1080x1920 ->
-    32x64 -> 64x64 under a 4096-pixel budget).
+    32x64 -> 64x96 under a 4096-pixel budget).
     """
     if isinstance(frames, (list, tuple)):
         outs = [preprocess_images(f, proc_cfg, vision_cfg, size=size) for f in frames]
