@@ -458,12 +458,7 @@ def load_vla(
     with torch.device("meta"):
         model = AlpamayoVLA(cfg)
     stored = stored_tensors(path)
-    if not any(k.startswith("vlm.") for k in stored) and (path / "metadata.json").is_file():
-        parent = json.loads((path / "metadata.json").read_text()).get("parent_checkpoint")
-        raise CheckpointMismatchError(
-            f"{path} holds only {sorted({k.split('.')[0] for k in stored})} tensors (a partial export): "
-            f"load_vla(<base>, overlay='{path}') with its base, e.g. {parent}"
-        )
+    _refuse_partial_export(path, stored)
     check_shapes(
         model, {k: v.shape for k, v in stored.items()}, source=source, allow_missing=ALPAMAYO_1_5_OMITTED
     )
@@ -523,14 +518,20 @@ def check_base(base_dir: str | Path, *, backbone: str | Path | None = None) -> V
     with torch.device("meta"):
         model = AlpamayoVLA(cfg)
     stored = stored_tensors(base_dir)
-    if any(k.startswith("vlm.") for k in stored):  # a partial export: load_vla names its base
-        check_shapes(
-            model,
-            {k: v.shape for k, v in stored.items()},
-            source=str(base_dir),
-            allow_missing=ALPAMAYO_1_5_OMITTED,
-        )
+    _refuse_partial_export(base_dir, stored)
+    shapes = {k: v.shape for k, v in stored.items()}
+    check_shapes(model, shapes, source=str(base_dir), allow_missing=ALPAMAYO_1_5_OMITTED)
     return cfg
+
+
+def _refuse_partial_export(path: Path, stored: dict) -> None:
+    """A streaming_ft export (no ``vlm.*``) is an overlay, not a base: say which base it belongs to."""
+    if not any(k.startswith("vlm.") for k in stored) and (path / "metadata.json").is_file():
+        parent = json.loads((path / "metadata.json").read_text()).get("parent_checkpoint")
+        raise CheckpointMismatchError(
+            f"{path} holds only {sorted({k.split('.')[0] for k in stored})} tensors (a partial export): "
+            f"load_vla(<base>, overlay='{path}') with its base, e.g. {parent}"
+        )
 
 
 def load_base(
