@@ -458,12 +458,7 @@ def load_vla(
     with torch.device("meta"):
         model = AlpamayoVLA(cfg)
     stored = stored_tensors(path)
-    if not any(k.startswith("vlm.") for k in stored) and (path / "metadata.json").is_file():
-        parent = json.loads((path / "metadata.json").read_text()).get("parent_checkpoint")
-        raise CheckpointMismatchError(
-            f"{path} holds only {sorted({k.split('.')[0] for k in stored})} tensors (a partial export): "
-            f"load_vla(<base>, overlay='{path}') with its base, e.g. {parent}"
-        )
+    _refuse_partial_export(path, stored)
     check_shapes(
         model, {k: v.shape for k, v in stored.items()}, source=source, allow_missing=ALPAMAYO_1_5_OMITTED
     )
@@ -504,6 +499,39 @@ def load_tokenizer(base_dir: str | Path, cfg: VLAConfig, *, backbone: Backbone |
     from .tokenizer import load_alpamayo_tokenizer
 
     return load_alpamayo_tokenizer([Path(base_dir), *([backbone.path] if backbone else [])], cfg)
+
+
+def check_base(base_dir: str | Path, *, backbone: str | Path | None = None) -> VLAConfig:
+    """Everything ``load_base`` checks before it reads a weight, without reading one: config.json
+    (model_type, token fields), the backbone folder, the tokenizer's added-token ids against the
+    checkpoint's, and every shard's header (the index's files, names and shapes against the model built
+    on the meta device). Jobs call it first, so a bad base fails before data is prepared or weights load.
+    Returns the checkpoint's VLAConfig."""
+    base_dir = Path(base_dir)
+    d = read_config_json(base_dir)
+    found = read_backbone_for(base_dir, d, backbone=backbone)
+    lookup = None if found is None else found.token_to_id()
+    if found is not None and lookup is None and not (base_dir / "tokenizer.json").is_file():
+        raise _no_tokenizer(base_dir, found)
+    cfg = vla_config_from_alpamayo(d, str(base_dir / "config.json"), backbone=found, token_to_id=lookup)
+    load_tokenizer(base_dir, cfg, backbone=found)
+    with torch.device("meta"):
+        model = AlpamayoVLA(cfg)
+    stored = stored_tensors(base_dir)
+    _refuse_partial_export(base_dir, stored)
+    shapes = {k: v.shape for k, v in stored.items()}
+    check_shapes(model, shapes, source=str(base_dir), allow_missing=ALPAMAYO_1_5_OMITTED)
+    return cfg
+
+
+def _refuse_partial_export(path: Path, stored: dict) -> None:
+    """A streaming_ft export (no ``vlm.*``) is an overlay, not a base: say which base it belongs to."""
+    if not any(k.startswith("vlm.") for k in stored) and (path / "metadata.json").is_file():
+        parent = json.loads((path / "metadata.json").read_text()).get("parent_checkpoint")
+        raise CheckpointMismatchError(
+            f"{path} holds only {sorted({k.split('.')[0] for k in stored})} tensors (a partial export): "
+            f"load_vla(<base>, overlay='{path}') with its base, e.g. {parent}"
+        )
 
 
 def load_base(
