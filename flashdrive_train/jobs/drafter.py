@@ -195,9 +195,7 @@ class DrafterModule(L.LightningModule):
 
     def configure_optimizers(self):
         o = self.cfg["optimizer"]
-        opt = torch.optim.AdamW(
-            param_groups(list(self.drafter.named_parameters()), o["lr"], o["weight_decay"])
-        )
+        opt = torch.optim.AdamW(param_groups(self.drafter, o["lr"], o["weight_decay"]))
         n = run_steps(self, self.total_steps)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 0, n, o["warmup"]))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

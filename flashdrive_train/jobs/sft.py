@@ -127,11 +127,9 @@ class SFTModule(L.LightningModule):
 
     def configure_optimizers(self):
         s1, s2 = self.sft["stage1"], self.sft["stage2"]
-        vlm = param_groups(list(self.model.vlm.named_parameters()), s1["lr"], s1["weight_decay"])
+        vlm = param_groups(self.model.vlm, s1["lr"], s1["weight_decay"])
         expert = param_groups(
-            [(n, p) for n, p in self.model.named_parameters() if n.split(".", 1)[0] in EXPERT_PARTS],
-            s2["lr"],
-            s2["weight_decay"],
+            self.model, s2["lr"], s2["weight_decay"], lambda n: n.split(".", 1)[0] in EXPERT_PARTS
         )
         opt = torch.optim.AdamW(vlm + expert, betas=(0.9, 0.95))
         n1, n2 = self.stage1_steps, self.total_steps - self.stage1_steps

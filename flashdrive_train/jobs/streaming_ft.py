@@ -73,8 +73,13 @@ class RolloutCollate:
         return Rollout([window_batch(self.builder, [s[k] for s in samples], first=k == 0) for k in range(n)])
 
 
+def trained_part(name: str) -> bool:
+    """Whether a parameter/state name of the VLA belongs to a part this job trains."""
+    return name.split(".", 1)[0] in TRAINED
+
+
 def trained_state(model: AlpamayoVLA) -> dict[str, torch.Tensor]:
-    return {k: v for k, v in model.state_dict().items() if k.split(".", 1)[0] in TRAINED}
+    return {k: v for k, v in model.state_dict().items() if trained_part(k)}
 
 
 def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: dict[str, Any], generator=None):
@@ -113,10 +118,8 @@ class StreamingFTModule(L.LightningModule):
 
     def configure_optimizers(self):
         o = self.cfg["optimizer"]
-        named = [(n, p) for n, p in self.model.named_parameters() if n.split(".", 1)[0] in TRAINED]
-        opt = torch.optim.AdamW(
-            param_groups(named, o["lr"], o["weight_decay"]), betas=tuple(o["betas"]), eps=o["eps"]
-        )
+        groups = param_groups(self.model, o["lr"], o["weight_decay"], trained_part)
+        opt = torch.optim.AdamW(groups, betas=tuple(o["betas"]), eps=o["eps"])
         n, w = run_steps(self, self.total_steps), self.cfg["warmup"]
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: warmup_cosine(step, 0, n, w))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

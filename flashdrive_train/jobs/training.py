@@ -16,6 +16,7 @@ from omegaconf import DictConfig
 from ..data.datamodule import DrivingDataModule
 from ..data.prepare import prepare_configured
 from ..model.config import VLAConfig
+from ..model.text import RMSNorm
 from .common import to_plain
 
 log = logging.getLogger(__name__)
@@ -70,20 +71,42 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
     )
 
 
-# no weight decay on biases and norm gains (RMSNorm, q/k-norm, LayerNorm): decaying a gain towards 0
-# fights the scale the norm exists to set (the FlashDrive authors' list also missed q/k-norm)
-NO_DECAY = ("bias", "norm")
+# Modules whose parameters are gains/shifts of a normalisation: decaying a gain towards 0 fights the
+# scale the norm exists to set. Decided by module type, not by name: the action encoder's RMSNorms
+# (``action_in_proj.encoder.trunk.{2,5}``) have no "norm" in their names and were decayed (the
+# FlashDrive authors' bug G12; their name list also missed q/k-norm).
+NORM_TYPES: tuple[type[torch.nn.Module], ...] = (
+    RMSNorm,
+    torch.nn.RMSNorm,
+    torch.nn.LayerNorm,
+    torch.nn.GroupNorm,
+    torch.nn.modules.batchnorm._NormBase,
+)
+
+
+def no_decay_names(root: torch.nn.Module) -> set[str]:
+    """Names (as ``root.named_parameters()`` gives them) of every norm parameter and every bias."""
+    names = set()
+    for prefix, module in root.named_modules():
+        for local, _ in module.named_parameters(recurse=False):
+            if isinstance(module, NORM_TYPES) or local == "bias":
+                names.add(f"{prefix}.{local}" if prefix else local)
+    return names
 
 
 def param_groups(
-    named: Sequence[tuple[str, torch.nn.Parameter]], lr: float, weight_decay: float
+    root: torch.nn.Module,
+    lr: float,
+    weight_decay: float,
+    trained: Callable[[str], bool] = lambda name: True,
 ) -> list[dict[str, Any]]:
-    """Two AdamW groups: decayed weights, and biases/norms without decay."""
-    decay = [p for n, p in named if not any(k in n for k in NO_DECAY)]
-    rest = [p for n, p in named if any(k in n for k in NO_DECAY)]
+    """Two AdamW groups over ``root``'s parameters whose names pass ``trained``: decayed weights,
+    and norm parameters and biases without decay (``no_decay_names``). Every job's optimizer."""
+    skip = no_decay_names(root)
+    named = [(n, p) for n, p in root.named_parameters() if trained(n)]
     return [
-        {"params": decay, "lr": lr, "weight_decay": weight_decay},
-        {"params": rest, "lr": lr, "weight_decay": 0.0},
+        {"params": [p for n, p in named if n not in skip], "lr": lr, "weight_decay": weight_decay},
+        {"params": [p for n, p in named if n in skip], "lr": lr, "weight_decay": 0.0},
     ]
 
 
