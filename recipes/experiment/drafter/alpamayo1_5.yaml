@@ -32,6 +32,9 @@ trainer:
 drafter:
   num_hidden_layers: 2
   context_len: 8
+  # contexts captured under the streaming state, as the engine serves them to the drafter (the
+  # authors trained on full-prefill contexts but served streaming ones: their bug G9)
+  context: streaming
   target_layer_ids: [24, 30, 31, 32, 34]
   gamma: 3
   optimizer: {lr: 2.4e-3, weight_decay: 0.01, warmup: 0.1}
