@@ -38,7 +38,8 @@ drafter:
   target_layer_ids: []  # empty: DFlash's even spread (every layer of a target shallower than 8)
   gamma: null  # position-weight decay exp(-(k-1)/gamma); null: 4 for block 8, 7 for block 16, block/2 else
   # the target prefill contexts are captured under: full (the authors') or streaming (as served:
-  # `rollout` windows streamed, the last one captured)
+  # `rollout` windows streamed, the last one captured). The real-run recipes train on streaming
+  # (the authors trained on full-prefill contexts and served streaming ones: their bug G9)
   context: full
   rollout: [2, 5]
   offline_cache: null  # a folder: captured blocks are kept there (datasets shards) and reused by later runs
@@ -49,3 +50,5 @@ eval:  # closed-loop draft + verify against the frozen target on held-out window
   max_windows: 48
   windows_per_clip: 6
   max_new_tokens: 24
+  context: null  # the contexts drafted under: full, streaming, or null for drafter.context's
+  rollout: 5  # under streaming: the drafted window is the last of this many streamed ones

@@ -7,10 +7,13 @@ import torch
 from helpers.models import builder_for, clip_windows, make_model
 
 from flashdrive_train.data.batch import IGNORE
+from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.inference.capture import capture, capture_streaming
-from flashdrive_train.inference.closed_loop import closed_loop
+from flashdrive_train.inference.closed_loop import closed_loop, drafting_prefill
+from flashdrive_train.inference.decode import decode_after_prefill
 from flashdrive_train.inference.speculative import tapped
 from flashdrive_train.jobs import drafter as job
+from flashdrive_train.model.checkpoint import read_vla_config
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 
 
@@ -81,6 +84,44 @@ def test_streaming_capture_is_exact_with_one_layer_and_stale_with_two():
     assert diffs[0] > 1e-3
 
 
+def test_closed_loop_drafts_on_the_contexts_capture_trains_on():
+    """The held-out closed loop hands the drafter the contexts the job trains it on: a one-window
+    rollout the full prefill's (``capture``), a longer one the streaming state's after the earlier
+    windows (``capture_streaming``); with two layers the two differ, so the choice is seen."""
+    model = make_model(layers=2)
+    b = builder_for(model)
+    rollout = clip_windows(model, 3, seed=5)
+    drafter = Drafter(drafter_config_for(model.cfg.vlm.text, block_size=4, context_len=8))
+    taps, C = drafter.cfg.target_layer_ids, drafter.cfg.context_len
+    ctxs = []
+    for samples, captured in (
+        ([rollout[-1]], capture(model, b, [rollout[-1]], taps, max_new_tokens=6)),
+        (rollout, capture_streaming(model, b, [rollout], taps, max_new_tokens=6)),
+    ):
+        ids, feats, first, ends = captured
+        logits, ctx, cache = drafting_prefill(model, drafter, b, samples)
+        assert cache.length == first
+        torch.testing.assert_close(ctx, feats[:, first - C : first], rtol=0, atol=1e-4)
+        mask = torch.ones(1, cache.length, dtype=torch.bool)
+        dec = decode_after_prefill(model, logits, cache, mask, max_new_tokens=6)
+        assert dec.coc[0] == ids[0, first : ends[0]].tolist()  # the CoC the blocks are cut from
+        ctxs.append(ctx)
+    assert float((ctxs[0] - ctxs[1]).abs().max()) > 1e-3
+
+
+def test_eval_rollouts_end_at_windows_with_streamed_predecessors(ft_setup):
+    _, path, base = ft_setup
+    dm = DrivingDataModule(path, read_vla_config(base), list, batch_size=1, val_fraction=0.5)
+    singles = dm.eval_rollouts(6, steps=1)
+    assert [r[0].t0_us for r in singles] == [w.t0_us for w in dm.eval_windows(6)] and singles
+    rollouts = dm.eval_rollouts(6, steps=4)
+    assert rollouts and all(len(r) == 4 for r in rollouts)
+    for r in rollouts:
+        assert len({w.clip_id for w in r}) == 1
+        dt = {b.t0_us - a.t0_us for a, b in zip(r, r[1:], strict=False)}
+        assert len(dt) == 1 and dt.pop() > 0  # consecutive windows, one pose step apart
+
+
 def test_overfit_one_clip_reaches_full_block_acceptance():
     target = make_model(layers=2)
     b = builder_for(target)
@@ -103,7 +144,7 @@ def test_overfit_one_clip_reaches_full_block_acceptance():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    ((stats, ceiling),) = closed_loop(target, drafter, b, [window], max_new_tokens=16)[0]
+    ((stats, ceiling),) = closed_loop(target, drafter, b, [[window]], max_new_tokens=16)[0]
     assert ceiling.tau > 3.0  # the CoC is long enough to fill blocks
     assert stats.accepted == ceiling.accepted  # every round as long as a perfect drafter's
 

@@ -349,6 +349,13 @@ def test_eval_windows():
     ]
 
 
+def test_eval_windows_with_history_keeps_t0s_that_have_that_many_before_them():
+    assert eval_windows(POSES, SPEC, clip_indices=[4, 0], history=3) == [(0, i) for i in range(18, 56)]
+    out = eval_windows(POSES, SPEC, stride=10, max_per_clip=4, history=3)
+    assert out and all(i0 - 3 in valid_t0_indices(POSES[c], SPEC) for c, i0 in out)
+    assert [i0 for c, i0 in out if c == 2][0] == 18
+
+
 def test_held_out_split_stable_and_nonempty():
     ids = [f"clip-{i:04d}" for i in range(300)]
     train, val = held_out_split(ids, 0.1, seed=0)

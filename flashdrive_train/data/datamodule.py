@@ -138,6 +138,23 @@ class DrivingDataModule(L.LightningDataModule):
         )
         return [self.dataset.window(c, i0) for c, i0 in keys]
 
+    def eval_rollouts(self, max_windows_per_clip: int, steps: int, stride: int = 5) -> list[list[Window]]:
+        """Per evaluation window, the ``steps`` consecutive windows ending at it (the earlier ones are
+        streamed first). The windows are picked as ``eval_windows`` picks them among the t0s with
+        ``steps - 1`` valid t0s before them; ``steps=1`` gives ``eval_windows``' windows."""
+        if steps < 1:
+            raise ValueError(f"eval rollouts: steps must be >= 1, got {steps}")
+        self.setup()
+        keys = eval_windows(
+            self.dataset.clips.num_poses,
+            self.spec,
+            stride=stride,
+            max_per_clip=max_windows_per_clip,
+            clip_indices=self.val_idx,
+            history=steps - 1,
+        )
+        return [[self.dataset.window(c, i) for i in range(i0 - steps + 1, i0 + 1)] for c, i0 in keys]
+
     def held_out_clips(self, steps: int, max_clips: int | None = None) -> list[list[Window]]:
         """Per held-out clip, ``steps`` consecutive windows from its first valid t0 (what streaming
         evaluations run through, one clip at a time)."""

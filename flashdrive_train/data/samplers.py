@@ -181,14 +181,16 @@ def eval_windows(
     stride: int = 1,
     max_per_clip: int | None = None,
     clip_indices: Sequence[int] | None = None,
+    history: int = 0,
 ) -> list[tuple[int, int]]:
     """Fixed ``(clip_index, i0)`` list for evaluation: every ``stride``-th valid t0 per clip, thinned
-    evenly over the clip to at most ``max_per_clip``. No randomness."""
+    evenly over the clip to at most ``max_per_clip``. No randomness. ``history``: only t0s with that
+    many valid t0s before them in the clip (the windows a streaming evaluation streams first)."""
     if stride < 1:
         raise ValueError(f"eval_windows: stride must be >= 1, got {stride}")
     out = []
     for c in range(len(num_poses_per_clip)) if clip_indices is None else clip_indices:
-        i0s = valid_t0_indices(int(num_poses_per_clip[c]), spec)[::stride]
+        i0s = valid_t0_indices(int(num_poses_per_clip[c]), spec)[history::stride]
         if max_per_clip is not None and len(i0s) > max_per_clip:
             keep = np.linspace(0, len(i0s) - 1, max_per_clip).round().astype(int)
             i0s = [i0s[k] for k in keep]

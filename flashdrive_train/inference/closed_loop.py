@@ -1,6 +1,10 @@
 """Closed-loop drafting: draft and verify against the frozen target on held-out windows (reference
 note B), as the drafter is measured: τ, its ceiling under the perfect drafter, and whether the
-speculative CoC equals plain greedy decoding."""
+speculative CoC equals plain greedy decoding.
+
+Each held-out sample is a rollout: its last window is drafted, under a full prefill when the rollout
+is that window alone, else under the streaming state after the earlier windows were streamed (the
+contexts the engine serves the drafter)."""
 
 from __future__ import annotations
 
@@ -15,11 +19,31 @@ import torch
 from ..data.batch import BatchBuilder
 from ..data.windows import Window
 from ..model.drafter import Drafter
+from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
 from .decode import decode_after_prefill
-from .speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode
+from .speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode, tapped
+from .streaming import StreamingState
 
 log = logging.getLogger(__name__)
+
+
+@torch.no_grad()
+def drafting_prefill(
+    target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, rollout: Sequence[Window]
+) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
+    """(logits [1, V] at ``<|cot_start|>``, the drafter's context, a cache holding exactly the prompt)
+    of the rollout's last window: a full prefill for a one-window rollout, else the streaming state's
+    step after the earlier windows, its context the tapped states of the slots it recomputed (what the
+    engine's streaming + speculative path hands the drafter)."""
+    if len(rollout) == 1:
+        return prefill_with_context(target, drafter, builder([rollout[0]], with_coc=False))
+    state = StreamingState(target)
+    for w in rollout[:-1]:
+        state.step(state.batch(builder, [w]))
+    logits, hidden, _ = state.step(state.batch(builder, [rollout[-1]]), output_hidden_states=True)
+    ctx = tapped(hidden, drafter.cfg.target_layer_ids)[:, -drafter.cfg.context_len :]
+    return logits, ctx, state.read_cache()
 
 
 @torch.no_grad()
@@ -27,18 +51,19 @@ def closed_loop(
     target: AlpamayoVLA,
     drafter: Drafter,
     builder: BatchBuilder,
-    windows: Sequence[Window],
+    rollouts: Sequence[Sequence[Window]],
     max_new_tokens: int,
 ) -> tuple[list[tuple[SpecStats, SpecStats]], float, float]:
-    """Per window: speculative decoding with ``drafter`` and with a perfect drafter (the ceiling),
-    both checked against plain greedy decoding. Returns ([(stats, ceiling)], seconds plain, seconds spec)."""
+    """Per rollout (its last window, see ``drafting_prefill``): speculative decoding with ``drafter``
+    and with a perfect drafter (the ceiling), both checked against plain greedy decoding.
+    Returns ([(stats, ceiling)], seconds plain, seconds spec)."""
     drafter.eval()
     perfect = ReferenceDrafter(drafter.cfg)
     cot_end = target.token_ids["cot_end"]
     out, t_plain, t_spec = [], 0.0, 0.0
-    for w in windows:
-        full = builder([w], with_coc=False)
-        logits, ctx, cache = prefill_with_context(target, drafter, full)
+    for rollout in rollouts:
+        w = rollout[-1]
+        logits, ctx, cache = drafting_prefill(target, drafter, builder, rollout)
         prompt_len = cache.length
         t = time.perf_counter()
         mask = torch.ones(1, prompt_len, dtype=torch.bool, device=logits.device)

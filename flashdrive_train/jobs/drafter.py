@@ -46,6 +46,8 @@ from .training import build_datamodule, build_trainer, ensure_prepared, param_gr
 
 log = logging.getLogger(__name__)
 
+CONTEXTS = ("full", "streaming")  # the prefill a drafter's contexts are captured under
+
 
 def default_gamma(block: int) -> float:
     """DFlash's recommendation: 4 for block 8, 7 for block 16; block/2 otherwise."""
@@ -179,8 +181,8 @@ class DrafterModule(L.LightningModule):
         self.log("train/acc_pos1", acc[0], batch_size=len(anchor))
         return loss
 
-    def validation_step(self, windows: list[Window], batch_idx: int) -> None:
-        self.val_stats += closed_loop(self.target, self.drafter, self.builder, windows, self.max_new_tokens)[
+    def validation_step(self, rollouts: list[list[Window]], batch_idx: int) -> None:
+        self.val_stats += closed_loop(self.target, self.drafter, self.builder, rollouts, self.max_new_tokens)[
             0
         ]
 
@@ -216,15 +218,15 @@ def save_histogram(summary: dict[str, Any], block: int, path: Path) -> None:
     save_figure(fig, path)
 
 
-class _Windows(torch.utils.data.Dataset):
-    def __init__(self, windows: list[Window]):
-        self.windows = windows
+class _Rollouts(torch.utils.data.Dataset):
+    def __init__(self, rollouts: list[list[Window]]):
+        self.rollouts = rollouts
 
     def __len__(self) -> int:
-        return len(self.windows)
+        return len(self.rollouts)
 
-    def __getitem__(self, i: int) -> Window:
-        return self.windows[i]
+    def __getitem__(self, i: int) -> list[Window]:
+        return self.rollouts[i]
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
@@ -246,15 +248,19 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     )
     drafter.init_mask_embedding(target.vlm.model.language_model.embed_tokens.weight)
     builder = BatchBuilder(target, tokenizer)
+    eval_cfg = to_plain(cfg.eval)
+    eval_context = eval_cfg.get("context") or dcfg["context"]
+    for key, value in (("drafter.context", dcfg["context"]), ("eval.context", eval_context)):
+        if value not in CONTEXTS:
+            raise ValueError(f"{key}={value!r}: expected one of {', '.join(CONTEXTS)}")
     streaming = dcfg["context"] == "streaming"
-    if dcfg["context"] not in ("full", "streaming"):
-        raise ValueError(f"drafter.context={dcfg['context']!r}: expected 'full' or 'streaming'")
     dm = build_datamodule(
         cfg, prepared_dir, target.cfg, list, l_range=tuple(dcfg["rollout"]) if streaming else (1, 1)
     )
-    eval_cfg = to_plain(cfg.eval)
-    val = dm.eval_windows(eval_cfg["windows_per_clip"])[: eval_cfg["max_windows"]]
-    val_loader = DataLoader(_Windows(val), batch_size=8, collate_fn=list)
+    # held-out rollouts: the last window is drafted, after eval.rollout - 1 streamed ones if streaming
+    steps = int(eval_cfg["rollout"]) if eval_context == "streaming" else 1
+    val = dm.eval_rollouts(eval_cfg["windows_per_clip"], steps)[: eval_cfg["max_windows"]]
+    val_loader = DataLoader(_Rollouts(val), batch_size=8, collate_fn=list)
     best = ModelCheckpoint(
         dirpath=Path(cfg.paths.output_dir) / "checkpoints",
         filename="best-tau",
@@ -296,6 +302,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         summary = summarize(pairs, block)
         summary.update(
             block=block,
+            context=dcfg["context"],
+            eval_context=eval_context,
+            eval_rollout=steps,
+            clips=len({r[-1].clip_id for r in val}),
             decode_seconds_plain=t_plain,
             decode_seconds_speculative=t_spec,
             decode_speedup=t_plain / t_spec,
@@ -332,8 +342,9 @@ def _train_loader(dm: DrivingDataModule, trainer: L.Trainer) -> DataLoader:
 
 def report(s: dict[str, Any], out: Path) -> None:
     save_histogram(s, s["block"], out / "acceptance.png")
-    windows = f"{s['windows']} held-out windows ({s['rounds']} rounds)"
-    t = Table(f"drafter block {s['block']}: closed-loop on {windows}", ["metric", "value"])
+    windows = f"{s['windows']} held-out windows of {s['clips']} clips ({s['rounds']} rounds)"
+    contexts = f"trained on {s['context']} contexts, scored on {s['eval_context']}"
+    t = Table(f"drafter block {s['block']}: closed-loop on {windows}; {contexts}", ["metric", "value"])
     t.add_row("τ (accepted + 1 per verify)", f"{s['tau']:.2f}")
     t.add_row("τ ceiling (perfect drafter, same CoCs)", f"{s['tau_ceiling']:.2f}")
     t.add_row("τ / ceiling", f"{s['tau_ratio']:.2f}")
