@@ -4,17 +4,19 @@ one-clip overfit gate (full-block acceptance closed-loop against the frozen targ
 import math
 
 import torch
+from helpers.jobs import compose_drafter
 from helpers.models import builder_for, clip_windows, make_model
 
 from flashdrive_train.data.batch import IGNORE
 from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.inference.capture import capture, capture_streaming
-from flashdrive_train.inference.closed_loop import closed_loop, drafting_prefill
+from flashdrive_train.inference.closed_loop import closed_loop, drafting_prefill, summarize
 from flashdrive_train.inference.decode import decode_after_prefill
 from flashdrive_train.inference.speculative import tapped
 from flashdrive_train.jobs import drafter as job
-from flashdrive_train.model.checkpoint import read_vla_config
-from flashdrive_train.model.drafter import Drafter, drafter_config_for
+from flashdrive_train.jobs.training import build_datamodule, ensure_prepared
+from flashdrive_train.model.checkpoint import load_base, read_vla_config
+from flashdrive_train.model.drafter import Drafter, drafter_config_for, load_drafter
 
 
 def test_blocks_context_and_labels_line_up():
@@ -174,3 +176,23 @@ def test_offline_cache_reuses_captured_blocks(tmp_path):
     for x, y in zip(fresh, again.blocks(samples), strict=True):
         assert torch.equal(x, y)
     assert len(HiddenStateCache(tmp_path, {**settings, "taps": [1]})) == 0  # other settings: other folder
+
+
+def test_job_scores_the_held_out_closed_loop_on_the_context_asked(ft_setup):
+    """A full-context drafter scored on streaming contexts (eval.context=streaming): the job's τ is
+    the closed loop over its held-out rollouts of eval.rollout windows, recomputed from the export."""
+    tmp, _, base = ft_setup
+    cfg = compose_drafter(tmp, base, "d_eval_streaming", "eval.context=streaming", "eval.rollout=3")
+    result = job.run(cfg)
+    assert (result["context"], result["eval_context"], result["eval_rollout"]) == ("full", "streaming", 3)
+    target, tok = load_base(base)
+    prepared, _ = ensure_prepared(cfg, target.cfg)
+    dm = build_datamodule(cfg, prepared, target.cfg, list, l_range=(1, 1))
+    ev = cfg.eval
+    val = dm.eval_rollouts(ev.windows_per_clip, steps=3)[: ev.max_windows]
+    pairs, _, _ = closed_loop(
+        target, load_drafter(result["export"]), builder_for(target), val, ev.max_new_tokens
+    )
+    again = summarize(pairs, cfg.block)
+    assert result["windows"] == again["windows"] == 2 and result["clips"] == len({r[-1].clip_id for r in val})
+    assert (result["tau"], result["tau_ceiling"]) == (again["tau"], again["tau_ceiling"])

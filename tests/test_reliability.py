@@ -11,7 +11,7 @@ import time
 
 import pytest
 import torch
-from helpers.jobs import compose_ft
+from helpers.jobs import compose_drafter, compose_ft
 
 from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.jobs.callbacks import NonFiniteLossError
@@ -144,43 +144,13 @@ def test_streaming_ft_resumes_exactly(ft_setup):
     assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def drafter_cfg(tmp, base, out, *extra):
-    from hydra import compose, initialize_config_dir
-
-    from flashdrive_train.paths import CONF_DIR
-
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose(
-            "drafter",
-            overrides=[
-                f"base={base}",
-                f"paths.root_dir={tmp}",
-                f"paths.output_dir={tmp}/{out}",
-                f"paths.cache_dir={tmp}/cache",
-                "logger=none",
-                "data.num_clips=3",
-                "+data.world.duration_s=10",
-                "data.batch_size=2",
-                "block=4",
-                "trainer.max_steps=4",
-                "trainer.val_check_interval=4",
-                "callbacks.model_checkpoint.every_n_train_steps=2",
-                "drafter.decode.max_new_tokens=6",
-                "eval.max_windows=2",
-                "eval.windows_per_clip=2",
-                "eval.max_new_tokens=6",
-                *extra,
-            ],
-        )
-
-
 def test_drafter_resumes_exactly(ft_setup):
     from flashdrive_train.jobs import drafter
 
     tmp, _, base = ft_setup
-    drafter.run(drafter_cfg(tmp, base, "d_straight"))
+    drafter.run(compose_drafter(tmp, base, "d_straight"))
     drafter.run(
-        drafter_cfg(tmp, base, "d_resumed", f"ckpt_path={tmp}/d_straight/checkpoints/step0000002.ckpt")
+        compose_drafter(tmp, base, "d_resumed", f"ckpt_path={tmp}/d_straight/checkpoints/step0000002.ckpt")
     )
     a = torch.load(tmp / "d_straight" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)[
         "state_dict"
@@ -195,7 +165,7 @@ def test_drafter_resume_with_another_block_size_is_refused(ft_setup):
     from flashdrive_train.jobs import drafter
 
     tmp, _, base = ft_setup
-    drafter.run(drafter_cfg(tmp, base, "d_b4", "trainer.max_steps=2"))
-    resume = drafter_cfg(tmp, base, "d_b8", "block=8", f"ckpt_path={tmp}/d_b4/checkpoints/last.ckpt")
+    drafter.run(compose_drafter(tmp, base, "d_b4", "trainer.max_steps=2"))
+    resume = compose_drafter(tmp, base, "d_b8", "block=8", f"ckpt_path={tmp}/d_b4/checkpoints/last.ckpt")
     with pytest.raises(ValueError, match=r"block_size=4, but this run has block=8; resume with block=4"):
         drafter.run(resume)

@@ -29,3 +29,30 @@ def compose_ft(tmp_path, *overrides):
                 *overrides,
             ],
         )
+
+
+def compose_drafter(tmp, base, out, *overrides):
+    """A few-step drafter run (block 4) on the tiny base ``base``, its run dir ``tmp/out``."""
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose(
+            "drafter",
+            overrides=[
+                f"base={base}",
+                f"paths.root_dir={tmp}",
+                f"paths.output_dir={tmp}/{out}",
+                f"paths.cache_dir={tmp}/cache",
+                "logger=none",
+                "data.num_clips=3",
+                "+data.world.duration_s=10",
+                "data.batch_size=2",
+                "block=4",
+                "trainer.max_steps=4",
+                "trainer.val_check_interval=4",
+                "callbacks.model_checkpoint.every_n_train_steps=2",
+                "drafter.decode.max_new_tokens=6",
+                "eval.max_windows=2",
+                "eval.windows_per_clip=2",
+                "eval.max_new_tokens=6",
+                *overrides,
+            ],
+        )
