@@ -3,6 +3,7 @@ one-clip overfit gate (full-block acceptance closed-loop against the frozen targ
 
 import math
 
+import pytest
 import torch
 from helpers.jobs import compose_drafter
 from helpers.models import builder_for, clip_windows, make_model
@@ -196,3 +197,10 @@ def test_job_scores_the_held_out_closed_loop_on_the_context_asked(ft_setup):
     again = summarize(pairs, cfg.block)
     assert result["windows"] == again["windows"] == 2 and result["clips"] == len({r[-1].clip_id for r in val})
     assert (result["tau"], result["tau_ceiling"]) == (again["tau"], again["tau_ceiling"])
+
+
+def test_an_unknown_eval_context_is_refused_before_training(ft_setup):
+    tmp, _, base = ft_setup
+    with pytest.raises(ValueError, match=r"eval.context='prefill': expected one of full, streaming"):
+        job.run(compose_drafter(tmp, base, "d_bad_context", "eval.context=prefill"))
+    assert not (tmp / "d_bad_context" / "checkpoints").exists()
