@@ -44,8 +44,8 @@ streaming_ft:
 eval:  # held-out clips streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)
   max_clips: 12  # of the 19 held-out clips (192-clip default): keeps the report under a minute on 2 cores
   steps: 24  # consecutive windows per clip (2.4 s)
-  warmup: 4  # streaming steps before the first scored window
-  every: 2  # score every n-th window after warm-up
+  warmup: 4  # streaming steps before the windows the summary counts (the by-step curve starts at the full prefill)
+  every: 2  # score every n-th window, counting from the full prefill
   num_samples: 6
   num_steps: null  # model.diffusion.num_inference_steps
   max_new_tokens: 24

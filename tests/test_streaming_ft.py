@@ -121,3 +121,9 @@ def test_run_exports_an_overlay_and_reports_three_settings(ft_setup):
     table = (tmp / "a" / "eval_table.md").read_text()
     assert all(s in table for s in streaming_ft.SETTINGS)
     assert (tmp / "a" / "minade.png").is_file() and (tmp / "a" / "csv" / "eval_table.csv").is_file()
+    # minADE_1 by streaming step since the full prefill (eval.steps=5, every 2): at step 0 the
+    # streaming cache is the full prefill, so streaming with the base expert equals full recompute
+    curve = result["by_step"]
+    assert curve["steps"] == [0, 2, 4]
+    assert curve["streaming_base"][0] == pytest.approx(curve["full_base"][0], abs=1e-5)
+    assert (tmp / "a" / "minade_by_step.png").is_file()

@@ -176,11 +176,11 @@ def evaluate_streaming(
     dec_kw = {"max_new_tokens": eval_cfg["max_new_tokens"]}
     g = torch.Generator().manual_seed(seed)
     per: dict[str, dict[str, list]] = {s: {"m1": [], "mk": [], "coc": []} for s in SETTINGS}
-    clip_ids, refs = [], []
+    clip_ids, refs, since = [], [], []  # since: streaming steps since the clip's full prefill
     for k in track(range(len(clips[0])), "streaming_ft: held-out streaming", unit="steps"):
         ws = [c[k] for c in clips]
         logits = state.step(state.batch(builder, ws))
-        if k < eval_cfg["warmup"] or (k - eval_cfg["warmup"]) % eval_cfg["every"]:
+        if k % eval_cfg["every"]:
             continue
         full = builder(ws, with_coc=False)  # the full recompute's input, and the windows' poses
         noise = torch.randn(len(ws), k_samples, base.n_waypoints, 2, generator=g)
@@ -200,7 +200,26 @@ def evaluate_streaming(
             per[name]["coc"] += dec.coc
         clip_ids += [w.clip_id for w in ws]
         refs += [builder.coc_ids(w.coc) for w in ws]
-    out = {}
+        since += [k] * len(ws)
+    # minADE_1 against streaming steps since the full prefill (step 0 is the full prefill itself:
+    # streaming equals full recompute there), then the summary over the steps after warm-up only
+    out: dict[str, Any] = {
+        "by_step": {
+            "steps": sorted(set(since)),
+            **{
+                s: [mean_of_clip_means(*_at(per[s]["m1"], clip_ids, since, k)) for k in sorted(set(since))]
+                for s in SETTINGS
+            },
+        }
+    }
+    keep = [k >= eval_cfg["warmup"] for k in since]
+    if not any(keep):
+        raise ValueError(
+            f"streaming_ft eval: no scored window after eval.warmup={eval_cfg['warmup']} streaming steps "
+            f"(eval.steps={len(clips[0])}, eval.every={eval_cfg['every']})"
+        )
+    clip_ids, refs = _kept(clip_ids, keep), _kept(refs, keep)
+    per = {s: {m: _kept(v, keep) for m, v in r.items()} for s, r in per.items()}
     for name, r in per.items():
         out[name] = {
             "minade_1": mean_of_clip_means(r["m1"], clip_ids),
@@ -229,6 +248,16 @@ def evaluate_streaming(
     return out
 
 
+def _kept(values: list, keep: list[bool]) -> list:
+    return [v for v, ok in zip(values, keep, strict=True) if ok]
+
+
+def _at(values: list[float], clip_ids: list[str], since: list[int], k: int) -> tuple[list, list]:
+    """The values and clip ids of the windows scored ``k`` streaming steps after the full prefill."""
+    keep = [s == k for s in since]
+    return _kept(values, keep), _kept(clip_ids, keep)
+
+
 def report(result: dict[str, Any], out: Path, k: int) -> Logged:
     s, cols = result["summary"], ["minade_1", f"minade_{k}", "coc_token_accuracy"]
     title = f"streaming_ft: held-out, {s['windows']} windows of {s['clips']} clips (mean of per-clip means)"
@@ -249,7 +278,8 @@ def report(result: dict[str, Any], out: Path, k: int) -> Logged:
     write_markdown(out / "eval_table.md", table.markdown(), note)
     write_json(out / "eval_table.json", result)
     png = minade_chart(result, k, out / "minade.png")
-    return Logged(tables={"eval_table": table}, images={"minade": png})
+    curve = minade_by_step_chart(result, out / "minade_by_step.png")
+    return Logged(tables={"eval_table": table}, images={"minade": png, "minade_by_step": curve})
 
 
 def minade_chart(result: dict[str, Any], k: int, path: Path) -> Path:
@@ -275,6 +305,24 @@ def minade_chart(result: dict[str, Any], k: int, path: Path) -> Path:
     )
     ax.legend()
     ax.grid(axis="y", alpha=0.3)
+    return save_figure(fig, path)
+
+
+def minade_by_step_chart(result: dict[str, Any], path: Path) -> Path:
+    """minADE_1 against streaming steps since the full prefill: full recompute, and streaming with the
+    base and the fine-tuned expert (step 0 is the full prefill, where streaming is exact)."""
+    curve, s = result["by_step"], result["summary"]
+    fig, ax = subplots(figsize=(7, 3.8))
+    labels = ("full recompute, base", "streaming, base", "streaming, fine-tuned")
+    for setting, label in zip(SETTINGS, labels, strict=True):
+        ax.plot(curve["steps"], curve[setting], marker="o", label=label)
+    ax.set(
+        xlabel="streaming steps since the full prefill",
+        ylabel="minADE_1 at 6.4 s (m)",
+        title=f"streaming_ft: minADE_1 by streaming step, {s['clips']} held-out clips",
+    )
+    ax.legend()
+    ax.grid(alpha=0.3)
     return save_figure(fig, path)
 
 

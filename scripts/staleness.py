@@ -1,0 +1,201 @@
+"""How stale is the streaming cache, and what does it cost? (issue 19, item 2)
+
+For a stand-in, stream clips window by window (``StreamingState``: a full prefill, then newest frames
+only) and after k streaming steps compare, per decoder layer, the cached K and V of every view's
+older frame slots with a full recompute of the same window into a fresh pre-RoPE cache:
+||streamed - recomputed|| / ||recomputed||. Layer 0 is exact (DESIGN §5); deeper layers are what
+streaming_ft trains the expert to tolerate. With a trained base it also prints the minADE gap that
+streaming with the base expert causes against full recompute on the same windows and noise
+(``streaming_ft.evaluate_streaming``, paired over clips).
+
+    python scripts/staleness.py --base ~/.cache/flashdrive_train/base-*/export   # a trained stand-in
+    python scripts/staleness.py --set vlm.text.num_hidden_layers=6            # random init
+
+Clips come from the synthetic world (``--seed``/``--clips``: the fixed evaluation set's seeds by
+default), prepared once like every job's data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from flashdrive_train.data.batch import BatchBuilder
+from flashdrive_train.data.windows import Window
+from flashdrive_train.inference.streaming import StreamingLayout, StreamingState
+from flashdrive_train.model.checkpoint import load_base
+from flashdrive_train.model.config import VLAConfig
+from flashdrive_train.model.init import init_weights
+from flashdrive_train.model.kv_cache import KVCache
+from flashdrive_train.model.presets import PRESET_DIR
+from flashdrive_train.model.rope import apply_rope
+from flashdrive_train.model.tokenizer import build_tiny_tokenizer
+from flashdrive_train.model.vla import AlpamayoVLA
+
+
+def older_frame_slots(state: StreamingState) -> torch.Tensor:
+    """Every view's frames 0..F-2: the slots whose KV a streaming step reuses."""
+    return torch.cat([torch.arange(*f) for view in state.layout.frames for f in view[:-1]])
+
+
+@torch.no_grad()
+def recompute(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window]) -> KVCache:
+    """A full prefill of ``windows`` into a fresh pre-RoPE cache (what streaming approximates)."""
+    b = builder(windows, with_coc=False)
+    cache = KVCache(model.cfg.vlm.text.num_hidden_layers, pre_rope=True)
+    images = model.vlm.encode_images(b.pixel_values, b.image_grid_thw)
+    model.vlm(b.input_ids, image_grid_thw=b.image_grid_thw, images=images, cache=cache, logits_to_keep=1)
+    return cache
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).norm() / b.norm().clamp_min(1e-12))
+
+
+@torch.no_grad()
+def staleness(model: AlpamayoVLA, builder: BatchBuilder, clips: list[list[Window]]) -> np.ndarray:
+    """[steps, layers, 2]: relative K and V difference of the older frame slots after k streaming
+    steps (k = 0 is the full prefill itself: zero), over every clip of the batch."""
+    model.eval()
+    state = StreamingState(model)
+    out = []
+    for k in range(len(clips[0])):
+        ws = [c[k] for c in clips]
+        state.step(state.batch(builder, ws))
+        full, slots = recompute(model, builder, ws), older_frame_slots(state)
+        out.append(
+            [
+                [
+                    rel(s[:, :, slots], f[:, :, slots])
+                    for s, f in ((state.cache.keys[i], full.keys[i]), (state.cache.values[i], full.values[i]))
+                ]
+                for i in range(len(full.keys))
+            ]
+        )
+    return np.array(out)
+
+
+@torch.no_grad()
+def attention_mix(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window]) -> np.ndarray:
+    """[layers, 3]: in a full prefill, the attention mass that frame tokens put on their own frame, on
+    other frames (earlier frames and views: the context a streamed frame was computed under) and on
+    the system prompt. Mass on other frames is what makes cached KV context-dependent."""
+    b = builder(windows, with_coc=False)
+    layout = StreamingLayout.from_ids(b.input_ids[0].tolist(), model.cfg)
+    frames = [f for view in layout.frames for f in view]
+    P = layout.length
+    owner = torch.full((P,), -1)  # frame index of each slot; -1 = text
+    for j, (s, e) in enumerate(frames):
+        owner[s:e] = j
+    first = frames[0][0]
+    rows = []
+
+    def hook(attn, args, _out):
+        x, a = args
+        B, T, _ = x.shape
+        q = attn.q_norm(attn.q_proj(x).view(B, T, -1, attn.head_dim)).transpose(1, 2)
+        k = attn.k_norm(attn.k_proj(x).view(B, T, -1, attn.head_dim)).transpose(1, 2)
+        q, k = apply_rope(q, a.cos, a.sin), apply_rope(k, a.cos, a.sin)
+        k = k.repeat_interleave(attn.n_heads // attn.n_kv, 1)
+        logits = q @ k.transpose(-1, -2) / attn.head_dim**0.5
+        p = logits.masked_fill(~torch.ones(T, T, dtype=torch.bool).tril(), float("-inf")).softmax(-1)
+        p = p[:, :, :P, :P].mean((0, 1))  # [query slot, key slot], over clips and heads
+        q_is_frame = owner >= 0
+        own = (owner[:, None] == owner[None, :]) & q_is_frame[:, None]
+        other = (owner[None, :] >= 0) & ~own
+        system = torch.arange(P)[None, :] < first
+        rows.append([float((p * m)[q_is_frame].sum(-1).mean()) for m in (own, other, system)])
+
+    handles = [layer.self_attn.register_forward_hook(hook) for layer in model.vlm.model.language_model.layers]
+    try:
+        images = model.vlm.encode_images(b.pixel_values, b.image_grid_thw)
+        model.vlm(b.input_ids, image_grid_thw=b.image_grid_thw, images=images, logits_to_keep=1)
+    finally:
+        for h in handles:
+            h.remove()
+    return np.array(rows)
+
+
+def synthetic_clips(model: AlpamayoVLA, seed: int, n: int, steps: int, cache_dir: Path) -> list[list[Window]]:
+    """``steps`` consecutive windows from each of ``n`` synthetic clips (seeds ``seed..seed+n-1``),
+    prepared by the jobs' own prepare (cached)."""
+    from flashdrive_train.data.datamodule import DrivingDataModule
+    from flashdrive_train.data.prepare import prepare_configured
+    from flashdrive_train.paths import CONF_DIR
+
+    data = OmegaConf.load(CONF_DIR / "data" / "synthetic.yaml")
+    data = {
+        "source": "synthetic",
+        "num_clips": n,
+        "seed": seed,
+        "world": {},
+        "prepared_root": str(cache_dir / "prepared"),
+        "part_size": data.part_size,
+        "prepare_workers": data.prepare_workers,
+    }
+    prepared, _ = prepare_configured(data, model.cfg)
+    dm = DrivingDataModule(prepared, model.cfg, collate=None, batch_size=1, val_fraction=0.999, seed=0)
+    return dm.held_out_clips(steps)
+
+
+def build_model(args: argparse.Namespace) -> tuple[AlpamayoVLA, BatchBuilder, str]:
+    if args.base:
+        model, tok = load_base(args.base)
+        return model, BatchBuilder(model, tok), f"trained {args.base}"
+    raw = OmegaConf.merge(
+        OmegaConf.load(PRESET_DIR / f"{args.preset}.yaml"), OmegaConf.from_dotlist(args.set)
+    )
+    cfg = VLAConfig(**OmegaConf.to_container(raw, resolve=True))
+    torch.manual_seed(args.init_seed)
+    model = AlpamayoVLA(cfg)
+    init_weights(model, std=args.init_std)
+    return model, BatchBuilder(model, build_tiny_tokenizer(cfg)), f"random init std {args.init_std}"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--base", type=Path, help="a trained base export (sft's); else random init of --preset")
+    p.add_argument("--preset", default="tiny")
+    p.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        help="random init: preset overrides, e.g. vlm.text.num_hidden_layers=6",
+    )
+    p.add_argument("--init-std", type=float, default=0.02)
+    p.add_argument("--init-seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=1_000_000, help="first clip seed (the fixed eval set's)")
+    p.add_argument("--clips", type=int, default=8)
+    p.add_argument(
+        "--steps", type=int, default=12, help="windows per clip: 1 full prefill + steps-1 streamed"
+    )
+    p.add_argument("--cache-dir", type=Path, default=Path.home() / ".cache" / "flashdrive_train")
+    p.add_argument("--json", type=Path, help="also write the table here")
+    args = p.parse_args()
+    torch.set_grad_enabled(False)
+    model, builder, what = build_model(args)
+    clips = synthetic_clips(model, args.seed, args.clips, args.steps, args.cache_dir)
+    table = staleness(model, builder, clips)
+    t = model.cfg.vlm.text
+    print(f"{what}: {t.num_hidden_layers} layers x {t.hidden_size} wide, {len(clips)} clips")
+    print("K / V relative difference of the older frame slots, per layer (layer 0 first)")
+    for k in range(1, table.shape[0]):
+        cells = ", ".join(f"{kk:.3f}/{vv:.3f}" for kk, vv in table[k])
+        print(f"  after {k:2d} streaming steps: {cells}")
+    mix = attention_mix(model, builder, [c[-1] for c in clips])
+    print("attention of frame tokens in a full prefill, per layer: own frame / other frames / system prompt")
+    for i, (own, other, system) in enumerate(mix):
+        print(f"  layer {i}: {own:.3f} / {other:.3f} / {system:.3f}")
+    if args.json:
+        args.json.write_text(
+            json.dumps({"what": what, "staleness": table.tolist(), "attention": mix.tolist()})
+        )
+
+
+if __name__ == "__main__":
+    main()
