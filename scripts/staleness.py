@@ -82,9 +82,10 @@ def staleness(model: AlpamayoVLA, builder: BatchBuilder, clips: list[list[Window
 
 @torch.no_grad()
 def attention_mix(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window]) -> np.ndarray:
-    """[layers, 3]: in a full prefill, the attention mass that frame tokens put on their own frame, on
+    """[layers, 4]: in a full prefill, the attention mass that frame tokens put on their own frame, on
     other frames (earlier frames and views: the context a streamed frame was computed under) and on
-    the system prompt. Mass on other frames is what makes cached KV context-dependent."""
+    the system prompt, and the size of the attention update against the residual stream it adds to.
+    Mass on other frames, and updates that move the stream, make cached KV context-dependent."""
     b = builder(windows, with_coc=False)
     layout = StreamingLayout.from_ids(b.input_ids[0].tolist(), model.cfg)
     frames = [f for view in layout.frames for f in view]
@@ -111,14 +112,24 @@ def attention_mix(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Windo
         system = torch.arange(P)[None, :] < first
         rows.append([float((p * m)[q_is_frame].sum(-1).mean()) for m in (own, other, system)])
 
-    handles = [layer.self_attn.register_forward_hook(hook) for layer in model.vlm.model.language_model.layers]
+    residual = []
+
+    def layer_hook(layer, args, _out):  # how much one attention update moves a frame token's stream
+        # (runs the layer's attention again: its hook records each layer twice, hence rows[::2])
+        x = args[0][:, :P][:, owner >= 0]
+        y = layer.self_attn(layer.input_layernorm(args[0]), args[1])[:, :P][:, owner >= 0]
+        residual.append(float(y.norm(dim=-1).mean() / x.norm(dim=-1).mean()))
+
+    layers = model.vlm.model.language_model.layers
+    handles = [layer.self_attn.register_forward_hook(hook) for layer in layers]
+    handles += [layer.register_forward_hook(layer_hook) for layer in layers]
     try:
         images = model.vlm.encode_images(b.pixel_values, b.image_grid_thw)
         model.vlm(b.input_ids, image_grid_thw=b.image_grid_thw, images=images, logits_to_keep=1)
     finally:
         for h in handles:
             h.remove()
-    return np.array(rows)
+    return np.array([[*r, q] for r, q in zip(rows[::2], residual, strict=True)])
 
 
 def synthetic_clips(model: AlpamayoVLA, seed: int, n: int, steps: int, cache_dir: Path) -> list[list[Window]]:
@@ -143,6 +154,120 @@ def synthetic_clips(model: AlpamayoVLA, seed: int, n: int, steps: int, cache_dir
     return dm.held_out_clips(steps)
 
 
+def minade_gap(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespace) -> dict:
+    """Streaming with the base expert against full recompute on ``--gap-clips`` clips, same windows and
+    noise, as streaming_ft's report computes it (its ``eval`` settings)."""
+    from hydra import compose, initialize_config_dir
+
+    from flashdrive_train.jobs.common import to_plain
+    from flashdrive_train.jobs.streaming_ft import evaluate_streaming
+    from flashdrive_train.paths import CONF_DIR
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        eval_cfg = to_plain(compose("streaming_ft", overrides=["paths.output_dir=."]).eval)
+    clips = synthetic_clips(model, args.seed, args.gap_clips, eval_cfg["steps"], args.cache_dir)
+    r = evaluate_streaming(model, model, builder, clips, eval_cfg, seed=0)
+    s = r["summary"]
+    print(
+        f"minADE_1 on {s['clips']} clips ({s['windows']} windows after warm-up): full recompute "
+        f"{r['full_base']['minade_1']:.3f} m, streaming {r['streaming_base']['minade_1']:.3f} m, gap "
+        f"{s['streaming_gap_minade_1']:+.3f} ± {s['streaming_gap_se_minade_1']:.3f} m (paired s.e.)"
+    )
+    print(
+        "  by streaming step:",
+        ", ".join(
+            f"{k}: {a - b:+.3f}"
+            for k, a, b in zip(
+                r["by_step"]["steps"], r["by_step"]["streaming_base"], r["by_step"]["full_base"], strict=True
+            )
+        ),
+    )
+    return {"summary": s, "by_step": r["by_step"]}
+
+
+@torch.no_grad()
+def frame_dependence(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespace) -> dict:
+    """How much the model's trajectory depends on what the frames show: minADE_1 with each window's own
+    frames against the same windows with another clip's frames (history, poses and noise the same).
+    A model whose plans barely change without its frames cannot lose much to stale frame KV."""
+    import dataclasses
+
+    from flashdrive_train.inference.predict import predict
+    from flashdrive_train.metrics import mean_of_clip_means, min_ade, paired_clip_difference
+
+    clips = synthetic_clips(model, args.seed, args.blind_clips, 12, args.cache_dir)
+    windows = [c[k] for c in clips for k in (4, 8)]
+    shift = 2 * (len(clips) // 2)  # another clip's window at the same step
+    swapped = [
+        dataclasses.replace(w, frames=windows[(i + shift) % len(windows)].frames)
+        for i, w in enumerate(windows)
+    ]
+    out = {}
+    for name, ws in (("own", windows), ("other", swapped)):
+        p = predict(
+            model, builder, ws, num_samples=1, max_new_tokens=24, generator=torch.Generator().manual_seed(0)
+        )
+        out[name] = min_ade(p.xyz, p.fut_xyz)[1].tolist()
+    ids = [w.clip_id for w in windows]
+    d, se = paired_clip_difference(out["other"], out["own"], ids)
+    print(
+        f"frame dependence on {len(clips)} clips: minADE_1 own frames "
+        f"{mean_of_clip_means(out['own'], ids):.3f} m, "
+        f"another clip's frames {mean_of_clip_means(out['other'], ids):.3f} m ({d:+.3f} ± {se:.3f})"
+    )
+    return {"own": mean_of_clip_means(out["own"], ids), "other_minus_own": d, "se": se}
+
+
+@torch.no_grad()
+def expert_reads(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window]) -> np.ndarray:
+    """[layers, 5]: the expert's attention mass, per layer, over a full prefill's cache: on the older
+    frames (the slots streaming reuses), the newest frames, the other prompt text, the decoded CoC,
+    and its own action tokens (one draw, every flow step averaged)."""
+    from flashdrive_train.inference.decode import decode_coc
+    from flashdrive_train.inference.predict import sample_trajectories
+
+    b = builder(windows, with_coc=False)
+    layout = StreamingLayout.from_ids(b.input_ids[0].tolist(), model.cfg)
+    P = layout.length
+    kind = torch.full((P,), 2)  # 0 older frame, 1 newest frame, 2 text
+    for view in layout.frames:
+        for j, (s, e) in enumerate(view):
+            kind[s:e] = 1 if j == len(view) - 1 else 0
+    sums = np.zeros((model.cfg.vlm.text.num_hidden_layers, 5))
+
+    def hook(attn, args, _out):
+        x, a = args
+        B, T, _ = x.shape
+        q = apply_rope(
+            attn.q_norm(attn.q_proj(x).view(B, T, -1, attn.head_dim)).transpose(1, 2), a.cos, a.sin
+        )
+        k_new = apply_rope(
+            attn.k_norm(attn.k_proj(x).view(B, T, -1, attn.head_dim)).transpose(1, 2), a.cos, a.sin
+        )
+        keys = torch.cat((a.cache.keys[attn.layer_idx], k_new), 2).repeat_interleave(
+            attn.n_heads // attn.n_kv, 1
+        )
+        logits = (q @ keys.transpose(-1, -2)) / attn.head_dim**0.5
+        p = (
+            logits.masked_fill(~a.mask, float("-inf")).softmax(-1).mean((0, 1, 2))
+        )  # over rows, heads, queries
+        S, C = p.shape[0], a.cache.keys[attn.layer_idx].shape[2]
+        slot_kind = torch.cat((kind, torch.full((C - P,), 3), torch.full((S - C,), 4)))
+        sums[attn.layer_idx] += [float(p[slot_kind == c].sum()) for c in range(5)]
+
+    dec = decode_coc(
+        model, b.input_ids, b.attention_mask, b.pixel_values, b.image_grid_thw, max_new_tokens=24
+    )
+    handles = [layer.self_attn.register_forward_hook(hook) for layer in model.expert.layers]
+    try:
+        noise = torch.randn(len(windows), 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(0))
+        sample_trajectories(model, dec, b.hist_xyz, b.hist_rot, noise)
+    finally:
+        for h in handles:
+            h.remove()
+    return sums / sums.sum(-1, keepdims=True)
+
+
 def build_model(args: argparse.Namespace) -> tuple[AlpamayoVLA, BatchBuilder, str]:
     if args.base:
         model, tok = load_base(args.base)
@@ -153,6 +278,10 @@ def build_model(args: argparse.Namespace) -> tuple[AlpamayoVLA, BatchBuilder, st
     cfg = VLAConfig(**OmegaConf.to_container(raw, resolve=True))
     torch.manual_seed(args.init_seed)
     model = AlpamayoVLA(cfg)
+    if args.ckpt:  # a training checkpoint of this architecture (sft's, mid-run)
+        state = torch.load(args.ckpt, map_location="cpu", weights_only=True)["state_dict"]
+        model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+        return model, BatchBuilder(model, build_tiny_tokenizer(cfg)), f"checkpoint {args.ckpt}"
     init_weights(model, std=args.init_std)
     return model, BatchBuilder(model, build_tiny_tokenizer(cfg)), f"random init std {args.init_std}"
 
@@ -167,6 +296,9 @@ def main() -> None:
         default=[],
         help="random init: preset overrides, e.g. vlm.text.num_hidden_layers=6",
     )
+    p.add_argument(
+        "--ckpt", type=Path, help="an sft Lightning checkpoint of --preset (+ --set) instead of random init"
+    )
     p.add_argument("--init-std", type=float, default=0.02)
     p.add_argument("--init-seed", type=int, default=0)
     p.add_argument("--seed", type=int, default=1_000_000, help="first clip seed (the fixed eval set's)")
@@ -175,6 +307,12 @@ def main() -> None:
         "--steps", type=int, default=12, help="windows per clip: 1 full prefill + steps-1 streamed"
     )
     p.add_argument("--cache-dir", type=Path, default=Path.home() / ".cache" / "flashdrive_train")
+    p.add_argument(
+        "--gap-clips", type=int, default=0, help="trained base: also the minADE gap on this many clips"
+    )
+    p.add_argument(
+        "--blind-clips", type=int, default=0, help="also minADE with another clip's frames on this many"
+    )
     p.add_argument("--json", type=Path, help="also write the table here")
     args = p.parse_args()
     torch.set_grad_enabled(False)
@@ -188,13 +326,25 @@ def main() -> None:
         cells = ", ".join(f"{kk:.3f}/{vv:.3f}" for kk, vv in table[k])
         print(f"  after {k:2d} streaming steps: {cells}")
     mix = attention_mix(model, builder, [c[-1] for c in clips])
-    print("attention of frame tokens in a full prefill, per layer: own frame / other frames / system prompt")
-    for i, (own, other, system) in enumerate(mix):
-        print(f"  layer {i}: {own:.3f} / {other:.3f} / {system:.3f}")
+    print(
+        "frame tokens in a full prefill, per layer: attention on own frame / other frames / system prompt;"
+        " |attention update| / |residual stream|"
+    )
+    for i, (own, other, system, update) in enumerate(mix):
+        print(f"  layer {i}: {own:.3f} / {other:.3f} / {system:.3f}; {update:.3f}")
+    reads = expert_reads(model, builder, [c[-1] for c in clips])
+    print(
+        "the expert's attention per layer: older frames / newest frames / prompt text / CoC / action tokens"
+    )
+    for i, row in enumerate(reads):
+        print(f"  layer {i}: " + " / ".join(f"{x:.3f}" for x in row))
+    result = {"what": what, "staleness": table.tolist(), "attention": mix.tolist(), "expert": reads.tolist()}
+    if args.blind_clips:
+        result["frame_dependence"] = frame_dependence(model, builder, args)
+    if args.gap_clips:
+        result["gap"] = minade_gap(model, builder, args)
     if args.json:
-        args.json.write_text(
-            json.dumps({"what": what, "staleness": table.tolist(), "attention": mix.tolist()})
-        )
+        args.json.write_text(json.dumps(result))
 
 
 if __name__ == "__main__":
