@@ -6,6 +6,7 @@ defaults:
   - hydra: default
   - model: tiny
   - data: synthetic
+  - eval_data: ${data}  # the clips held-out reports score (conf/eval_data/): synthetic, or held_out for data=physical_ai_av
   - sim: default
   - logger: none  # logger=csv|wandb records the config, the table and its figures
   - _self_

@@ -7,6 +7,7 @@ defaults:
   - hydra: default
   - model: tiny
   - data: synthetic
+  - eval_data: ${data}  # the clips held-out reports score (conf/eval_data/): synthetic, or held_out for data=physical_ai_av
   - trainer: default
   - logger: csv
   - callbacks: default

@@ -26,6 +26,9 @@ from typing import Any, ClassVar, Union
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
+from .data.evalset import SOURCES as EVAL_DATA_SOURCES
+from .data.evalset import eval_data_errors
+
 
 class ConfigError(ValueError):
     """A composed config that does not fit its schema; the message names every bad key."""
@@ -206,6 +209,31 @@ class DataSchema:
 
 
 @dataclass
+class EvalDataSchema:
+    """``conf/eval_data/*.yaml``: the clips held-out reports score. ``held_out`` sets only ``source``."""
+
+    source: str = setting(one_of(*EVAL_DATA_SOURCES))
+    # synthetic: a seed range of data's world, prepared like data
+    num_clips: int = setting(at_least(1))
+    seed: int = setting()
+    world: dict[str, Any] = setting()  # ${data.world}: typed with data's
+    prepared_dir: str | None = setting()
+    prepared_root: str = setting()
+    part_size: int = setting(at_least(1))
+    prepare_workers: int = setting(at_least(0))
+    strict: bool = setting()
+
+
+def _eval_data_apart(v: Mapping[str, Any], prefix: str) -> list[str]:
+    """``data.evalset.eval_data_errors``: a synthetic evaluation set of the synthetic world only,
+    its seeds apart from the training clips'."""
+    data, eval_data = v.get("data"), v.get("eval_data")
+    if not isinstance(data, Mapping) or not isinstance(eval_data, Mapping):
+        return []
+    return eval_data_errors(data, eval_data)
+
+
+@dataclass
 class OptimizerSchema:
     lr: float = setting(above(0))
     weight_decay: float = setting(at_least(0))
@@ -226,8 +254,11 @@ class JobSchema:
 class DataJobSchema(JobSchema):
     """A job that reads prepared data (every job but ``describe``)."""
 
+    cross_checks: ClassVar = staticmethod(_eval_data_apart)
+
     seed: int = setting()
     data: DataSchema = field(default_factory=DataSchema)
+    eval_data: EvalDataSchema = field(default_factory=EvalDataSchema)
     summary_metrics: list[str] = setting()
     optimized_metric: str | None = setting()
     required: dict[str, str] | None = setting()
@@ -256,7 +287,9 @@ def _checkpoint_keep(v: Mapping[str, Any], prefix: str) -> list[str]:
 
 @dataclass
 class TrainingJobSchema(BaseJobSchema):
-    cross_checks: ClassVar = staticmethod(_checkpoint_keep)
+    cross_checks: ClassVar = staticmethod(
+        lambda v, prefix: [*_eval_data_apart(v, prefix), *_checkpoint_keep(v, prefix)]
+    )
 
     ckpt_path: str | None = setting()
     trainer: TrainerSchema = field(default_factory=TrainerSchema)
@@ -389,7 +422,7 @@ class DrafterSection:
 
 @dataclass
 class DrafterEvalSchema:
-    max_windows: int = setting(at_least(1))
+    max_windows: int | None = setting(at_least(1))
     windows_per_clip: int = setting(at_least(1))
     max_new_tokens: int = setting(at_least(1))
     context: str | None = setting(one_of(*DRAFTER_CONTEXTS, None))
@@ -545,6 +578,9 @@ def _leaf(node: DictConfig | ListConfig, key: Any) -> Any:
         value = node[key]
     except OmegaConfBaseException:
         return node._get_node(key)._value()  # the interpolation as written
+    if OmegaConf.is_config(value) and OmegaConf.is_interpolation(node, key):
+        # a whole section taken from another (eval_data.world: ${data.world}) is checked there, once
+        return node._get_node(key)._value()
     return _plain(value)
 
 

@@ -6,7 +6,7 @@ os.environ.setdefault("WANDB_MODE", "disabled")
 
 import pytest  # noqa: E402
 import torch
-from helpers.jobs import compose_ft
+from helpers.jobs import EVAL_SETS_ENV, compose_ft
 
 from flashdrive_train.jobs.common import vla_config
 from flashdrive_train.jobs.training import ensure_prepared
@@ -21,6 +21,16 @@ def _deterministic():
     dtype = torch.get_default_dtype()
     yield
     torch.set_default_dtype(dtype)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _shared_eval_sets(tmp_path_factory):
+    """One folder of prepared evaluation sets for the session (``helpers.jobs.EVAL_SETS_ENV``): the
+    small runs' eval set (``eval_data.num_clips=2``) is prepared once, not once per test's cache, as
+    every job with the same settings reuses it outside the tests."""
+    os.environ[EVAL_SETS_ENV] = str(tmp_path_factory.mktemp("eval_sets"))
+    yield
+    os.environ.pop(EVAL_SETS_ENV, None)
 
 
 @pytest.fixture(scope="module")

@@ -72,6 +72,7 @@ def test_velocity_job_plots_and_scores_its_proposals(tmp_path):
                 f"paths.output_dir={tmp_path}/run",
                 f"paths.cache_dir={tmp_path}/cache",
                 "data.num_clips=3",
+                "eval_data.num_clips=2",
                 "data.world.duration_s=10",
                 "eval.max_windows=3",
                 "eval.num_samples=2",

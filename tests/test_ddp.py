@@ -31,6 +31,7 @@ def test_two_rank_ddp(ft_setup, job, launcher):
         f"paths.cache_dir={tmp}/cache",
         "logger=none",
         "data.num_clips=3",
+        "eval_data.num_clips=2",
         "data.world.duration_s=10",
         "data.batch_size=2",
         "trainer.max_steps=2",

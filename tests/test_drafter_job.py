@@ -15,7 +15,7 @@ from flashdrive_train.inference.closed_loop import closed_loop, drafting_prefill
 from flashdrive_train.inference.decode import decode_after_prefill
 from flashdrive_train.inference.speculative import tapped
 from flashdrive_train.jobs import drafter as job
-from flashdrive_train.jobs.training import build_datamodule, ensure_prepared
+from flashdrive_train.jobs.training import build_datamodule, ensure_prepared, eval_set
 from flashdrive_train.model.checkpoint import load_base, read_vla_config
 from flashdrive_train.model.drafter import Drafter, check_drafter_export, drafter_config_for, load_drafter
 
@@ -190,7 +190,8 @@ def test_job_scores_the_held_out_closed_loop_on_the_context_asked(ft_setup):
     prepared, _ = ensure_prepared(cfg, target.cfg)
     dm = build_datamodule(cfg, prepared, target.cfg, list, l_range=(1, 1))
     ev = cfg.eval
-    val = dm.eval_rollouts(ev.windows_per_clip, steps=3)[: ev.max_windows]
+    val = eval_set(cfg, target.cfg, dm).rollouts(ev.windows_per_clip, steps=3)[: ev.max_windows]
+    assert {r[-1].clip_id for r in val} <= {"synth-1000000", "synth-1000001"}  # the eval set's clips
     pairs, _, _ = closed_loop(
         target, load_drafter(result["export"]), builder_for(target), val, ev.max_new_tokens
     )

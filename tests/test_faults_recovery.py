@@ -393,6 +393,7 @@ def test_sigterm_during_the_evaluation_leaves_the_trained_checkpoint(ft_setup):
         f"hydra.run.dir={out}",
         "logger=none",
         "data.num_clips=3",
+        "eval_data.num_clips=2",
         "data.world.duration_s=10",
         "data.batch_size=2",
         "data.prepare_workers=0",

@@ -257,6 +257,7 @@ def test_multirun_gives_each_job_its_run_dir_wandb_run_and_a_summary(tmp_path):
         "logger=wandb",
         "trainer.max_steps=2",
         "data.num_clips=3",
+        "eval_data.num_clips=2",
         "data.world.duration_s=10",
         "eval.max_windows=2",
         "eval.num_samples=1",

@@ -62,6 +62,7 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(ft_setup):
         f"hydra.run.dir={out}",
         "logger=none",
         "data.num_clips=3",
+        "eval_data.num_clips=2",
         "data.world.duration_s=10",
         "data.batch_size=2",
         "streaming_ft.rollout=[3,4]",

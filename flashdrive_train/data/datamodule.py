@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +11,7 @@ import lightning as L
 from torch.utils.data import DataLoader, Dataset
 
 from ..model.config import VLAConfig
+from .evalset import HELD_OUT, describe
 from .prepare import PreparedClips, load_prepared
 from .samplers import RolloutBatchSampler, RolloutSample, eval_windows, held_out_split
 from .windows import Window, WindowSpec, cut_window, valid_t0_indices
@@ -130,37 +131,86 @@ class DrivingDataModule(L.LightningDataModule):
             self.dataset, batch_sampler=sampler, collate_fn=self.collate, num_workers=self.num_workers
         )
 
+    def held_out(self) -> EvalClips:
+        """The held-out split as an evaluation set (``eval_data=held_out``)."""
+        self.setup()
+        what = describe({"source": HELD_OUT}, len(self.val_idx), len(self.dataset.clips))
+        return EvalClips(self.dataset, self.val_idx, what, self.prepared_dir, self.summary.get("fingerprint"))
+
     def eval_windows(self, max_windows_per_clip: int, stride: int = 5) -> list[Window]:
-        return [r[-1] for r in self.eval_rollouts(max_windows_per_clip, 1, stride)]
+        return self.held_out().windows(max_windows_per_clip, stride)
 
     def eval_rollouts(self, max_windows_per_clip: int, steps: int, stride: int = 5) -> list[list[Window]]:
+        return self.held_out().rollouts(max_windows_per_clip, steps, stride)
+
+    def held_out_clips(self, steps: int, max_clips: int | None = None) -> list[list[Window]]:
+        return self.held_out().clips(steps, max_clips)
+
+
+class EvalClips:
+    """The clips a held-out report scores (``clip_indices`` of ``dataset``), cut as the jobs need
+    them: per-clip windows (sft, velocity), rollouts ending at them (drafter) and runs of consecutive
+    windows from each clip's start (streaming_ft, eval, closed_loop). ``label`` names the set in
+    reports (``data.evalset.describe``)."""
+
+    def __init__(
+        self,
+        dataset: RolloutDataset,
+        clip_indices: Sequence[int],
+        label: str,
+        where: Path,
+        fingerprint: str | None = None,
+    ):
+        self.dataset, self.clip_indices, self.label, self.where = dataset, list(clip_indices), label, where
+        self.fingerprint = fingerprint  # of the prepared folder the clips come from
+
+    def info(self) -> dict[str, Any]:
+        """What a result records of the set: its name, clip count, folder and data fingerprint."""
+        return {
+            "label": self.label,
+            "clips": len(self),
+            "prepared_dir": str(self.where),
+            "fingerprint": self.fingerprint,
+        }
+
+    def __len__(self) -> int:
+        return len(self.clip_indices)
+
+    @property
+    def clip_ids(self) -> list[str]:
+        ids = self.dataset.clips.clip_ids
+        return [ids[c] for c in self.clip_indices]
+
+    def windows(self, max_windows_per_clip: int, stride: int = 5) -> list[Window]:
+        """Up to ``max_windows_per_clip`` windows per clip, ``stride`` t0s apart (``eval_windows``)."""
+        return [r[-1] for r in self.rollouts(max_windows_per_clip, 1, stride)]
+
+    def rollouts(self, max_windows_per_clip: int, steps: int, stride: int = 5) -> list[list[Window]]:
         """Per evaluation window, the ``steps`` consecutive windows ending at it (the earlier ones are
-        streamed first). The windows are picked as ``eval_windows`` picks them among the t0s with
-        ``steps - 1`` valid t0s before them; ``steps=1`` gives ``eval_windows``' windows."""
+        streamed first). The windows are picked as ``windows`` picks them among the t0s with
+        ``steps - 1`` valid t0s before them; ``steps=1`` gives ``windows``' windows."""
         if steps < 1:
             raise ValueError(f"eval rollouts: steps must be >= 1, got {steps}")
-        self.setup()
         keys = eval_windows(
             self.dataset.clips.num_poses,
-            self.spec,
+            self.dataset.spec,
             stride=stride,
             max_per_clip=max_windows_per_clip,
-            clip_indices=self.val_idx,
+            clip_indices=self.clip_indices,
             history=steps - 1,
         )
         return [[self.dataset.window(c, i) for i in range(i0 - steps + 1, i0 + 1)] for c, i0 in keys]
 
-    def held_out_clips(self, steps: int, max_clips: int | None = None) -> list[list[Window]]:
-        """Per held-out clip, ``steps`` consecutive windows from its first valid t0 (what streaming
-        evaluations run through, one clip at a time)."""
-        self.setup()
+    def clips(self, steps: int, max_clips: int | None = None) -> list[list[Window]]:
+        """Per clip (the first ``max_clips``; None: all), ``steps`` consecutive windows from its first
+        valid t0 (what streaming evaluations run through, one clip at a time)."""
         out = []
-        for c in self.val_idx[:max_clips]:
-            valid = valid_t0_indices(self.dataset.clips.num_poses[c], self.spec)
+        for c in self.clip_indices[:max_clips]:
+            valid = valid_t0_indices(self.dataset.clips.num_poses[c], self.dataset.spec)
             if len(valid) >= steps:
                 out.append([self.dataset.window(c, i0) for i0 in valid[:steps]])
         if not out:
             raise ValueError(
-                f"eval: no held-out clip of {self.prepared_dir} holds steps={steps} consecutive windows"
+                f"eval: no clip of the {self.label} ({self.where}) holds steps={steps} consecutive windows"
             )
         return out

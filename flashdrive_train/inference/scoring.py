@@ -10,7 +10,7 @@ from typing import Any
 import torch
 
 from ..data.windows import Window
-from ..metrics import mean_of_clip_means, min_ade, token_accuracy
+from ..metrics import clip_mean_se, mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
 from ..progress import track
 from .engine import STAGES, Engine, Switches
 from .speculative import SpecStats
@@ -91,10 +91,35 @@ def score_row(
         "decode_tokens_per_s": tokens / sum(lat["decode"]),
         "minade_1": mean_of_clip_means(m1, ids),
         f"minade_{k}": mean_of_clip_means(mk, ids),
+        # standard errors over clips (NaN below 2 clips); the per-clip means pair rows (same clips and
+        # noise) in ``add_paired_differences``
+        "minade_1_se": clip_mean_se(m1, ids),
+        f"minade_{k}_se": clip_mean_se(mk, ids),
+        "clip_means": {"minade_1": _clip_means(m1, ids), f"minade_{k}": _clip_means(mk, ids)},
         "coc_token_accuracy": token_accuracy(coc, refs),
         "tau": spec.tau if spec.rounds else None,
         "windows": len(ids),
     }
+
+
+def _clip_means(values: Sequence[float], ids: Sequence[str]) -> dict[str, float]:
+    out: dict[str, list[float]] = {}
+    for v, c in zip(values, ids, strict=True):
+        out.setdefault(c, []).append(v)
+    return {c: sum(v) / len(v) for c, v in out.items()}
+
+
+def add_paired_differences(rows: dict[str, dict[str, Any]], baseline: str) -> None:
+    """Each row's ``vs_baseline``: per minADE, the mean over clips of (row - ``baseline``) per-clip
+    means and its paired standard error over clips (every row scores the same clips with the same
+    noise, so the clip-to-clip spread that both share cancels)."""
+    ref = rows[baseline]["clip_means"]
+    for r in rows.values():
+        r["vs_baseline"] = {}
+        for metric, means in r["clip_means"].items():
+            ids = list(means)
+            diff, se = paired_clip_difference([means[c] for c in ids], [ref[metric][c] for c in ids], ids)
+            r["vs_baseline"][metric] = {"diff": diff, "se": se}
 
 
 def add_speedups(rows: dict[str, dict[str, Any]], baseline: str) -> None:

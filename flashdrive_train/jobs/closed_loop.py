@@ -38,7 +38,7 @@ from .base import resolve_base, resolve_job_export
 from .common import start, to_plain
 from .eval import check_exports, engine_config, latency_chart, load_row_engine
 from .logs import Logged, record
-from .training import build_datamodule, ensure_prepared
+from .training import build_datamodule, ensure_prepared, eval_set
 
 log = logging.getLogger(__name__)
 
@@ -147,7 +147,8 @@ def report(result: dict[str, Any], out: Path, traces: dict[str, list[EpisodeTrac
     ]
     meta = result["meta"]
     title = (
-        f"closed_loop: {meta['episodes']} episodes x {meta['steps']} steps "
+        f"closed_loop: {meta['episodes']} episodes x {meta['steps']} steps from clips of the "
+        f"{meta.get('eval_set', {}).get('label', 'held-out split')} "
         f"(AlpaSim metrics, mean over episodes; latency: {meta['warmup']} warm-up steps per episode excluded)"
     )
     table = Table(title, ["row", *cols])
@@ -187,7 +188,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     cl = to_plain(cfg.closed_loop)
     spec = WindowSpec.from_config(model_cfg.window)
     dm = build_datamodule(cfg, prepared_dir, model_cfg, collate=None)
-    clips = dm.held_out_clips(1, cl.get("max_clips"))
+    held_out_set = eval_set(cfg, model_cfg, dm)
+    clips = held_out_set.clips(1, cl.get("max_clips"))
     # the world renders at the model's frame size, as prepare resizes recorded clips to it
     world_cfg = dataclasses.replace(
         SyntheticWorldConfig(**(to_plain(cfg.data.world) or {})),
@@ -227,6 +229,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "streaming_ft": str(ft_dir) if ft_dir else None,
             "drafter": str(drafter_dir) if drafter_dir else None,
             "data_fingerprint": prep["fingerprint"],
+            "eval_set": held_out_set.info(),
         },
     }
     record(cfg, result, report(result, out, traces))  # the config, figures and table into the loggers

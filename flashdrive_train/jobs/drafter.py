@@ -44,7 +44,15 @@ from .common import start, to_plain
 from .logs import Logged
 from .runner import fit_evaluate_export
 from .trained_state import TrainedStateOnly
-from .training import build_datamodule, build_trainer, ensure_prepared, param_groups, run_steps, warmup_cosine
+from .training import (
+    build_datamodule,
+    build_trainer,
+    ensure_prepared,
+    eval_set,
+    param_groups,
+    run_steps,
+    warmup_cosine,
+)
 
 log = logging.getLogger(__name__)
 
@@ -275,7 +283,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     )
     # held-out rollouts: the last window is drafted, after eval.rollout - 1 streamed ones if streaming
     steps = int(eval_cfg["rollout"]) if eval_context == "streaming" else 1
-    val = dm.eval_rollouts(eval_cfg["windows_per_clip"], steps)[: eval_cfg["max_windows"]]
+    held_out_set = eval_set(cfg, target.cfg, dm)
+    val = held_out_set.rollouts(eval_cfg["windows_per_clip"], steps)[: eval_cfg.get("max_windows")]
     val_loader = DataLoader(_Rollouts(val), batch_size=8, collate_fn=list)
     best = ModelCheckpoint(
         dirpath=Path(cfg.paths.output_dir) / "checkpoints",
@@ -330,6 +339,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             decode_seconds_speculative=t_spec,
             decode_speedup=t_plain / t_spec,
             paper_tau_block8=5.6,
+            eval_set=held_out_set.info(),
         )
         return summary
 
@@ -362,7 +372,8 @@ def _train_loader(dm: DrivingDataModule, trainer: L.Trainer) -> DataLoader:
 
 def report(s: dict[str, Any], out: Path) -> Logged:
     png = save_histogram(s, s["block"], out / "acceptance.png")
-    windows = f"{s['windows']} held-out windows of {s['clips']} clips ({s['rounds']} rounds)"
+    scored = s.get("eval_set", {}).get("label", "held-out clips")
+    windows = f"{s['windows']} windows of {s['clips']} clips, {scored} ({s['rounds']} rounds)"
     contexts = f"trained on {s['context']} contexts, scored on {s['eval_context']}"
     t = Table(f"drafter block {s['block']}: closed-loop on {windows}; {contexts}", ["metric", "value"])
     t.add_row("τ (accepted + 1 per verify)", f"{s['tau']:.2f}")

@@ -14,6 +14,7 @@ reports latency as speedups against the baseline row of the same run; millisecon
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ from omegaconf import DictConfig
 
 from ..inference.adaptive import AdaptiveSteps
 from ..inference.engine import STAGES, Engine, EngineConfig, Switches
-from ..inference.scoring import add_speedups, score_row
+from ..inference.scoring import add_paired_differences, add_speedups, score_row
 from ..model.checkpoint import check_base, check_overlay, check_overlay_values
 from ..model.config import VLAConfig
 from ..model.drafter import check_drafter_export, check_drafter_values
@@ -31,7 +32,7 @@ from ..report import RESULT, Table, save_figure, show, subplots, write_json, wri
 from .base import base_options, resolve_base, resolve_job_export
 from .common import start, to_plain
 from .logs import Logged, record
-from .training import build_datamodule, ensure_prepared
+from .training import build_datamodule, ensure_prepared, eval_set
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,11 @@ def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
     )
 
 
+def pm(value: float, se: float, sign: str = "") -> str:
+    """``value ± se`` (the error left out where undefined: below 2 clips)."""
+    return f"{value:{sign}.3f}" + (f" ± {se:.3f}" if math.isfinite(se) else "")
+
+
 def report(result: dict[str, Any], out: Path) -> Logged:
     rows, meta = result["rows"], result["meta"]
     gpu, k = meta["device"].startswith("cuda"), meta["num_samples"]
@@ -55,19 +61,26 @@ def report(result: dict[str, Any], out: Path) -> Logged:
         x = f"{r['speedup'][s]:.2f}x"
         return f"{r['latency_s'][s] * 1e3:.1f} ms ({x})" if gpu else x
 
-    cols = [*stages, "tok/s", "minADE_1", f"minADE_{k}", "CoC acc", "tau"]  # tau: tokens per verify
+    base = meta["baseline"]
+    # tau: tokens per verify; d: the paired difference from the baseline row over clips
+    cols = [*stages, "tok/s", "minADE_1", f"minADE_{k}", f"d minADE_1 vs {base}", "CoC acc", "tau"]
     unit = "ms (speedup)" if gpu else "speedup vs baseline"
     title = (
-        f"eval: {meta['windows']} held-out windows of {meta['clips']} clips, latency {unit} per stage "
-        f"(1 trajectory, {meta['warmup']} warm-up steps per clip excluded); minADE: mean of per-clip means"
+        f"eval: {meta['windows']} windows of {meta['clips']} clips of the "
+        f"{meta.get('eval_set', {}).get('label', 'held-out split')}, latency {unit} per stage "
+        f"(1 trajectory, {meta['warmup']} warm-up steps per clip excluded); minADE: mean of per-clip means "
+        "± standard error over clips"
     )
     table = Table(title, ["row", *cols])
     for name, r in rows.items():
         tps = f"{r['decode_tokens_per_s']:.0f}" if gpu else f"{r['speedup']['decode_tokens_per_s']:.2f}x"
         vals = [lat(r, s) for s in stages] + [
             tps,
-            f"{r['minade_1']:.3f}",
-            f"{r[f'minade_{k}']:.3f}",
+            pm(r["minade_1"], r["minade_1_se"]),
+            pm(r[f"minade_{k}"], r[f"minade_{k}_se"]),
+            "-"
+            if name == base
+            else pm(r["vs_baseline"]["minade_1"]["diff"], r["vs_baseline"]["minade_1"]["se"], "+"),
             f"{r['coc_token_accuracy']:.3f}",
             "-" if r["tau"] is None else f"{r['tau']:.2f}",
         ]
@@ -147,7 +160,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     prepared_dir, prep = ensure_prepared(cfg, model_cfg)
     ev = to_plain(cfg.eval)
     dm = build_datamodule(cfg, prepared_dir, model_cfg, collate=None)
-    clips = dm.held_out_clips(ev["steps"], ev.get("max_clips"))
+    held_out_set = eval_set(cfg, model_cfg, dm)
+    clips = held_out_set.clips(ev["steps"], ev.get("max_clips"))
     device = torch.device(
         cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     )
@@ -161,6 +175,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         engine = load_row_engine(cfg, base_dir, sw, ecfg, ft_dir, drafter_dir, device)
         rows[name] = score_row(engine, clips, noise, ev["warmup"], ev["warmup_clips"], name=name)
     add_speedups(rows, next(iter(rows)))
+    add_paired_differences(rows, next(iter(rows)))
+    # one figure per clip and row: a file of their own, not figures in every logger's summary
+    write_json(out / "eval_clip_means.json", {name: r.pop("clip_means") for name, r in rows.items()})
     result = {
         "rows": rows,
         "meta": {
@@ -176,6 +193,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "streaming_ft": str(ft_dir) if ft_dir else None,
             "drafter": str(drafter_dir) if drafter_dir else None,
             "data_fingerprint": prep["fingerprint"],
+            "eval_set": held_out_set.info(),
         },
     }
     record(cfg, result, report(result, out))  # the config, figures, table and PNG into the loggers

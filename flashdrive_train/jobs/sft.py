@@ -10,6 +10,7 @@ flow-matching loss over the VLM's KV cache of the prompt through ``<|traj_future
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,7 @@ from ..data.windows import Window
 from ..data.world.coc_grammar import template_of
 from ..inference.baselines import constant_velocity
 from ..inference.predict import Prediction, predict
-from ..metrics import ade, mean_of_clip_means, min_ade, token_accuracy
+from ..metrics import ade, clip_mean_se, mean_of_clip_means, min_ade, token_accuracy
 from ..model.checkpoint import save_vla
 from ..model.hf_vlm import HF_VLM_DIR, read_chat_template, write_hf_vlm
 from ..model.kv_cache import KVCache
@@ -38,6 +39,7 @@ from .training import (
     build_datamodule,
     build_trainer,
     ensure_prepared,
+    eval_set,
     param_groups,
     run_steps,
     step_generator,
@@ -162,10 +164,11 @@ def evaluate(
     seed: int,
     examples: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """minADE_1 / minADE_6 at 6.4 s (mean of per-clip means), the constant-velocity baseline on the
-    same windows, greedy CoC exact-token accuracy, overall and per CoC template (the synthetic
-    world's; windows whose CoC no template renders are in the overall figure only). ``examples``
-    receives the first ``eval.plot_windows`` windows' front frame, poses and samples for the report."""
+    """minADE_1 / minADE_6 at 6.4 s (mean of per-clip means, with standard errors over clips), the
+    constant-velocity baseline on the same windows, greedy CoC exact-token accuracy, overall and per
+    CoC template (the synthetic world's; windows whose CoC no template renders are in the overall
+    figure only). ``examples`` receives the first ``eval.plot_windows`` windows' front frame, poses
+    and samples for the report."""
     model.eval()
     g = torch.Generator().manual_seed(seed)
     m1, mk, cv, clips, coc_pred, coc_ref, templates = [], [], [], [], [], [], []
@@ -205,6 +208,10 @@ def evaluate(
         "minade_1": mean_of_clip_means(m1, clips),
         f"minade_{k}": mean_of_clip_means(mk, clips),
         "cv_ade": mean_of_clip_means(cv, clips),
+        # standard errors of those means over clips (NaN below 2 clips)
+        "minade_1_se": clip_mean_se(m1, clips),
+        f"minade_{k}_se": clip_mean_se(mk, clips),
+        "cv_ade_se": clip_mean_se(cv, clips),
         "coc_token_accuracy": token_accuracy(coc_pred, coc_ref),
         **(
             {
@@ -245,6 +252,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     sft = to_plain(cfg.sft)
     builder = BatchBuilder(model, tokenizer, future_tokens=sft["future_tokens"])
     dm = build_datamodule(cfg, prepared_dir, model_cfg, lambda items: builder([w[0] for w in items]))
+    held_out_set = eval_set(cfg, model_cfg, dm)  # prepared now: a bad eval_data fails before training
     trainer = build_trainer(cfg)
     module = SFTModule(model, sft, trainer.max_steps, cfg.seed)
 
@@ -252,8 +260,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
     def held_out() -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
-        windows = dm.eval_windows(eval_cfg["max_windows_per_clip"])[: eval_cfg.get("max_windows")]
-        return evaluate(model, builder, windows, eval_cfg, cfg.seed, examples)
+        windows = held_out_set.windows(eval_cfg["max_windows_per_clip"])[: eval_cfg.get("max_windows")]
+        return {
+            **evaluate(model, builder, windows, eval_cfg, cfg.seed, examples),
+            "eval_set": held_out_set.info(),
+        }
 
     def write(d: Path) -> None:
         save_vla(model, d)
@@ -272,16 +283,26 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         write_model=write,
         parent=None,
         data_fingerprint=prep["fingerprint"],
+        undefined_ok=undefined_ok(cfg.eval.num_samples),
     )
 
 
+def undefined_ok(k: int) -> tuple[str, ...]:
+    """Standard errors over one clip are NaN by design (``eval.max_windows`` may keep one clip)."""
+    return ("minade_1_se", f"minade_{k}_se", "cv_ade_se")
+
+
 def report(metrics: dict[str, Any], out: Path, examples: list[dict[str, Any]] = ()) -> Logged:
-    table = Table("sft: held-out evaluation (mean of per-clip means)", ["metric", "value"])
-    minade = [k for k in metrics if k.startswith("minade_")]  # minADE_K follows eval.num_samples
+    scored = metrics.get("eval_set", {}).get("label", "held-out windows")
+    title = f"sft: {scored} (mean of per-clip means ± standard error over clips)"
+    table = Table(title, ["metric", "value"])
+    # minADE_K follows eval.num_samples
+    minade = [k for k in metrics if k.startswith("minade_") and k[len("minade_") :].isdigit()]
     for k in [*minade, "cv_ade", "coc_token_accuracy", "windows", "clips"]:
         if k in metrics:
-            v = metrics[k]
-            table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
+            v, se = metrics[k], metrics.get(f"{k}_se")
+            text = f"{v:.3f}" if isinstance(v, float) else str(v)
+            table.add_row(k, text + (f" ± {se:.3f}" if isinstance(se, float) and math.isfinite(se) else ""))
     show(table)
     logged = Logged(tables={"eval": table})
     if examples:

@@ -42,6 +42,7 @@ from .training import (
     build_datamodule,
     build_trainer,
     ensure_prepared,
+    eval_set,
     param_groups,
     run_steps,
     step_generator,
@@ -231,7 +232,8 @@ def evaluate_streaming(
 
 def report(result: dict[str, Any], out: Path, k: int) -> Logged:
     s, cols = result["summary"], ["minade_1", f"minade_{k}", "coc_token_accuracy"]
-    title = f"streaming_ft: held-out, {s['windows']} windows of {s['clips']} clips (mean of per-clip means)"
+    scored = result.get("eval_set", {}).get("label", "held-out clips")
+    title = f"streaming_ft: {s['windows']} windows of {s['clips']} clips, {scored} (mean of per-clip means)"
     table = Table(title, ["setting", *cols])
     for setting in SETTINGS:
         table.add_row(setting, *(f"{result[setting][c]:.3f}" for c in cols))
@@ -271,7 +273,7 @@ def minade_chart(result: dict[str, Any], k: int, path: Path) -> Path:
     ax.set_xticks(x, ["full recompute, base", "streaming, base", "streaming, fine-tuned"])
     ax.set(
         ylabel="minADE at 6.4 s (m)",
-        title=f"streaming_ft: {s['windows']} held-out windows of {s['clips']} clips (± s.e. over clips)",
+        title=f"streaming_ft: {s['windows']} windows of {s['clips']} clips (± s.e. over clips)",
     )
     ax.legend()
     ax.grid(axis="y", alpha=0.3)
@@ -295,6 +297,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     dm = build_datamodule(
         cfg, prepared_dir, model.cfg, RolloutCollate(builder), l_range=tuple(sft["rollout"])
     )
+    held_out_set = eval_set(cfg, model.cfg, dm)  # prepared now: a bad eval_data fails before training
     trainer = build_trainer(cfg)
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
     module = StreamingFTModule(model, sft, total, cfg.seed, fingerprint)
@@ -302,14 +305,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     def held_out() -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
         base, _ = load_base(base_dir, **base_options(cfg))
-        return evaluate_streaming(
+        result = evaluate_streaming(
             base,
             model,
             builder,
-            dm.held_out_clips(eval_cfg["steps"], eval_cfg.get("max_clips")),
+            held_out_set.clips(eval_cfg["steps"], eval_cfg.get("max_clips")),
             eval_cfg,
             cfg.seed,
         )
+        return {**result, "eval_set": held_out_set.info()}
 
     return fit_evaluate_export(
         cfg,

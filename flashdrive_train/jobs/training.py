@@ -14,8 +14,10 @@ from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ProgressBar
 from omegaconf import DictConfig
 
-from ..data.datamodule import DrivingDataModule
-from ..data.prepare import prepare_configured
+from ..data.datamodule import DrivingDataModule, EvalClips, RolloutDataset
+from ..data.evalset import SYNTHETIC, check_eval_data, describe
+from ..data.prepare import PreparedClips, load_prepared, prepare_configured
+from ..data.windows import WindowSpec
 from ..model.config import VLAConfig
 from ..model.text import RMSNorm
 from .callbacks import OptimizerSettingsFromConfig, PlainTrainingProgress, ResumeMidEpoch
@@ -29,6 +31,23 @@ def ensure_prepared(cfg: DictConfig, model_cfg: VLAConfig) -> tuple[Path, dict[s
     """Prepare ``cfg.data`` unless an identical prepare already did (``data.prepare.prepare_configured``)."""
     path, summary = prepare_configured(to_plain(cfg.data), model_cfg)
     return path, summary.to_dict()
+
+
+def eval_set(cfg: DictConfig, model_cfg: VLAConfig, dm: DrivingDataModule) -> EvalClips:
+    """The clips every held-out report scores (``cfg.eval_data``, ``data.evalset``): the fixed
+    synthetic set, prepared like ``cfg.data`` (by ``prepare_configured``, into a folder keyed by its
+    settings, so the first job prepares it and every later one reuses it), or ``dm``'s held-out
+    split. Refuses a synthetic set whose seeds overlap the training clips'."""
+    data, eval_data = to_plain(cfg.data), to_plain(cfg.eval_data)
+    check_eval_data(data, eval_data)
+    if eval_data.get("source") != SYNTHETIC:
+        return dm.held_out()
+    path, summary = prepare_configured(eval_data, model_cfg)
+    ds, recorded = load_prepared(path, cameras=model_cfg.window.cameras)
+    clips = PreparedClips(ds, recorded)  # checks the content against summary.json
+    dataset = RolloutDataset(clips, WindowSpec.from_config(model_cfg.window))
+    label = describe(eval_data, len(clips))
+    return EvalClips(dataset, range(len(clips)), label, path, summary.fingerprint)
 
 
 def build_datamodule(

@@ -29,7 +29,7 @@ from ..report import RESULT, Table, save_figure, show, subplots, write_json
 from .base import base_options, resolve_base
 from .common import start, to_plain
 from .logs import Logged, record
-from .training import build_datamodule, ensure_prepared
+from .training import build_datamodule, ensure_prepared, eval_set
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     model.eval()
     v, ev = to_plain(cfg.velocity), to_plain(cfg.eval)
     dm = build_datamodule(cfg, prepared_dir, model.cfg, collate=None)
-    windows = dm.eval_windows(ev["max_windows_per_clip"])[: ev.get("max_windows")]
+    held_out_set = eval_set(cfg, model.cfg, dm)
+    windows = held_out_set.windows(ev["max_windows_per_clip"])[: ev.get("max_windows")]
     builder = BatchBuilder(model, tokenizer)
     n = v["num_steps"]
     args = (model, builder, windows, n, ev["num_samples"], ev["max_new_tokens"], ev["batch_size"], cfg.seed)
@@ -129,6 +130,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "rel_to": stats["rel_to"].tolist(),
         "schedules": rows,
         "data_fingerprint": prep["fingerprint"],
+        "eval_set": held_out_set.info(),
     }
     logged = report(result, out)
     logged.images["velocity_similarity"] = plot(stats, out / "velocity_similarity.png")
@@ -139,7 +141,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
 def report(result: dict[str, Any], out: Path) -> Logged:
     draws = (
-        f"{result['windows']} held-out windows x {result['samples']} draws, {result['num_steps']} Euler steps"
+        f"{result['windows']} windows of the {result['eval_set']['label']} x {result['samples']} draws, "
+        f"{result['num_steps']} Euler steps"
     )
     table = Table(f"velocity similarity over {draws}", ["step", "cos(v_i, v_i+1)", "rel diff %"], left=0)
     for i, (c, r) in enumerate(zip(result["cosine"], result["rel_diff"], strict=True)):

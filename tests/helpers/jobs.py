@@ -1,4 +1,7 @@
-"""Job configs the tests compose: a small run (3 short clips, batch 2, CSV logs) in a temporary root."""
+"""Job configs the tests compose: a small run (3 short clips, batch 2, CSV logs; an eval set of 2
+clips) in a temporary root."""
+
+import os
 
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
@@ -8,6 +11,7 @@ from flashdrive_train.paths import CONF_DIR
 SMALL_RUN = [
     "logger=csv",
     "data.num_clips=3",
+    "++eval_data.num_clips=2",  # ++: eval_data=held_out (data=physical_ai_av) has no such key
     "data.world.duration_s=10",
     "data.batch_size=2",
     "trainer.log_every_n_steps=1",
@@ -15,13 +19,25 @@ SMALL_RUN = [
 ]
 
 
+# a folder for prepared eval sets shared by the session's tests (conftest sets it): keyed by their
+# settings like every prepared folder, so one is prepared once; unset, each test's cache holds its own
+EVAL_SETS_ENV = "FLASHDRIVE_TEST_EVAL_SETS"
+
+
+def shared_eval_sets() -> list[str]:
+    root = os.environ.get(EVAL_SETS_ENV)
+    return [f"++eval_data.prepared_root={root}"] if root else []
+
+
 def compose_job(job: str, tmp_path, *overrides: str) -> DictConfig:
-    """``job``'s config for a small run whose root, output and cache lie under ``tmp_path``."""
+    """``job``'s config for a small run whose root, output and cache lie under ``tmp_path`` (the eval
+    set's folder in the session's shared one, ``shared_eval_sets``)."""
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         dirs = [
             f"paths.root_dir={tmp_path}",
             f"paths.output_dir={tmp_path}/run",
             f"paths.cache_dir={tmp_path}/cache",
+            *shared_eval_sets(),
         ]
         return compose(job, overrides=[*dirs, *SMALL_RUN, *overrides])
 
@@ -52,8 +68,10 @@ def compose_drafter(tmp, base, out, *overrides):
                 f"paths.root_dir={tmp}",
                 f"paths.output_dir={tmp}/{out}",
                 f"paths.cache_dir={tmp}/cache",
+                *shared_eval_sets(),
                 "logger=none",
                 "data.num_clips=3",
+                "++eval_data.num_clips=2",  # ++: eval_data=held_out (data=physical_ai_av) has no such key
                 "data.world.duration_s=10",
                 "data.batch_size=2",
                 "block=4",

@@ -5,5 +5,6 @@
 base_sft_overrides: [experiment=sft/smoke]
 trainer: {max_steps: 4, val_check_interval: null}
 data: {num_clips: 4, batch_size: 2, world: {duration_s: 10.0}}
+eval_data: {num_clips: 2}
 streaming_ft: {rollout: [3, 4], warmup: 1}
 eval: {steps: 6, warmup: 2, every: 2, num_samples: 2, max_clips: 1, max_new_tokens: 8}
