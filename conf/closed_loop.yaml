@@ -31,7 +31,7 @@ engine:
   compile_mode: auto
 
 closed_loop:
-  max_clips: 4  # held-out clips, one episode each
+  max_clips: 4  # the eval set's first clips (eval_data), one episode each; null: all
   steps: 40  # 4 s at 10 Hz
   warmup: 4  # steps per episode driven and scored by the metrics, but left out of the latency (compilation)
   plot_episodes: 4  # episodes drawn in closed_loop_paths.png

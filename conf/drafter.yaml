@@ -50,7 +50,8 @@ drafter:
   decode: {max_new_tokens: 24}  # the target's CoC, greedy as it is served
   optimizer: {lr: 3.0e-3, weight_decay: 0.01, warmup: 30}
 
-eval:  # closed-loop draft + verify against the frozen target on held-out windows
+eval:  # closed-loop draft + verify against the frozen target on windows of the eval set (eval_data)
+  # at every validation (the best τ is kept): the first 8 clips' windows; null: every clip's
   max_windows: 48
   windows_per_clip: 6
   max_new_tokens: 24

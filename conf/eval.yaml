@@ -31,7 +31,7 @@ engine:
   compile_mode: auto  # torch.compile mode; auto = max-autotune (CUDA graphs) on CUDA, default on CPU
 
 eval:
-  max_clips: 4
+  max_clips: 4  # the eval set's first clips (eval_data); null: all (6 rows x 20 steps each: slow on CPU)
   steps: 20  # consecutive windows per clip
   warmup: 4  # steps per clip run but not scored
   # whole clips (the first ones) each row runs unscored before scoring: torch.compile recompiles for a

@@ -42,8 +42,8 @@ streaming_ft:
   optimizer: {lr: 2.0e-5, weight_decay: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8}
   warmup: 20  # steps of linear warm-up, then cosine to 0.1x
 
-eval:  # held-out clips streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)
-  max_clips: 12  # of the 19 held-out clips (192-clip default): keeps the report under a minute on 2 cores
+eval:  # the eval set's clips (eval_data) streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)
+  max_clips: null  # null: every clip of the eval set (eval_data.num_clips); a number: its first n
   steps: 24  # consecutive windows per clip (2.4 s)
   warmup: 4  # streaming steps before the first scored window
   every: 2  # score every n-th window after warm-up

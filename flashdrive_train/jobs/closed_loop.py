@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,7 @@ from ..data.world import SyntheticWorldConfig
 from ..data.world.trace import simulate
 from ..inference.engine import STAGES, Engine, Switches
 from ..inference.scoring import aggregate_latency
+from ..metrics import clip_mean_se
 from ..model.checkpoint import check_base
 from ..report import RESULT, Table, save_figure, show, subplots, write_json, write_markdown
 from ..sim import ClosedLoopConfig, ClosedLoopWorld, EpisodeTrace, episode_metrics
@@ -82,8 +84,11 @@ def run_row(
         traces.append(trace)
         per_episode.append({"seed": seed, "i_start": i_start, **episode_metrics(trace)})
     names = [k for k in per_episode[0] if k not in ("seed", "i_start")]
+    ids = [str(e) for e in range(len(per_episode))]  # one episode per clip: the independent units
     summary = {
         "metrics": {k: float(np.mean([float(p[k]) for p in per_episode])) for k in names},
+        # standard error of each mean over episodes (NaN below 2); rows share episodes and noise
+        "metrics_se": {k: clip_mean_se([float(p[k]) for p in per_episode], ids) for k in names},
         "latency_s": aggregate_latency(lat),
         "episodes": per_episode,
     }
@@ -149,12 +154,17 @@ def report(result: dict[str, Any], out: Path, traces: dict[str, list[EpisodeTrac
     title = (
         f"closed_loop: {meta['episodes']} episodes x {meta['steps']} steps from clips of the "
         f"{meta.get('eval_set', {}).get('label', 'held-out split')} "
-        f"(AlpaSim metrics, mean over episodes; latency: {meta['warmup']} warm-up steps per episode excluded)"
+        f"(AlpaSim metrics, mean over episodes ± standard error; latency: {meta['warmup']} warm-up steps "
+        "per episode excluded)"
     )
     table = Table(title, ["row", *cols])
     for name, r in rows.items():
-        m = r["metrics"]
-        table.add_row(name, *[f"{m[c]:.3f}" for c in cols[:-1]], f"{r['latency_s']['total'] * 1e3:.1f}")
+        m, se = r["metrics"], r.get("metrics_se", {})
+        cells = [
+            f"{m[c]:.3f}" + (f" ± {se[c]:.3f}" if math.isfinite(se.get(c, math.nan)) else "")
+            for c in cols[:-1]
+        ]
+        table.add_row(name, *cells, f"{r['latency_s']['total'] * 1e3:.1f}")
     show(table, min_width=150)
     write_markdown(out / "closed_loop_table.md", title, table.markdown())
     write_json(out / "closed_loop_table.json", result)
