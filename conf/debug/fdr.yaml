@@ -5,7 +5,8 @@ trainer:
 data:
   num_clips: 3
   world: {duration_s: 10.0}
-eval_data: {num_clips: 2}  # of data's world (10 s clips); ignored by eval_data=held_out
+# one clip of data's world (10 s): as many as the held-out split of 3 clips held (standard errors NaN)
+eval_data: {num_clips: 1}
 base_sft_overrides: [debug=fdr]  # jobs that start from the tiny base build (and cache) a debug one
 eval:
   max_windows: 4  # sft
