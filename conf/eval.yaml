@@ -6,6 +6,7 @@ defaults:
   - hydra: default
   - model: tiny
   - data: synthetic
+  - eval_data: ${data}  # the clips held-out reports score (conf/eval_data/): synthetic, or held_out for data=physical_ai_av
   - logger: none  # logger=csv|wandb records the config, the report's figures, tables and PNGs
   - _self_
   # after _self_: these override the job's own values
@@ -30,7 +31,7 @@ engine:
   compile_mode: auto  # torch.compile mode; auto = max-autotune (CUDA graphs) on CUDA, default on CPU
 
 eval:
-  max_clips: 4
+  max_clips: 4  # the eval set's first clips (eval_data); null: all (6 rows x 20 steps each: slow on CPU)
   steps: 20  # consecutive windows per clip
   warmup: 4  # steps per clip run but not scored
   # whole clips (the first ones) each row runs unscored before scoring: torch.compile recompiles for a
