@@ -38,7 +38,7 @@ export:
   hf_vlm: false
 
 eval:
-  max_windows_per_clip: 12
+  max_windows_per_clip: 4  # x 48 eval-set clips = 192 windows, what 16 held-out clips x 12 gave
   max_windows: null
   batch_size: 16
   num_samples: 6

@@ -44,7 +44,7 @@ streaming_ft:
 
 eval:  # the eval set's clips (eval_data) streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)
   max_clips: null  # null: every clip of the eval set (eval_data.num_clips); a number: its first n
-  steps: 24  # consecutive windows per clip (2.4 s)
+  steps: 12  # consecutive windows per clip (1.2 s): 6 scored (every 2), 4 of them after warm-up
   warmup: 4  # streaming steps before the windows the summary counts (the by-step curve starts at the full prefill)
   every: 2  # score every n-th window, counting from the full prefill
   num_samples: 6

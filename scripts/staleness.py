@@ -11,8 +11,8 @@ streaming with the base expert causes against full recompute on the same windows
     python scripts/staleness.py --base ~/.cache/flashdrive_train/base-*/export   # a trained stand-in
     python scripts/staleness.py --set vlm.text.num_hidden_layers=6            # random init
 
-Clips come from the synthetic world (``--seed``/``--clips``: the fixed evaluation set's seeds by
-default), prepared once like every job's data.
+Clips are the first ``--clips`` of the jobs' fixed evaluation set (``conf/eval_data``; ``--overrides``
+names another), prepared and cached by the jobs' own code.
 """
 
 from __future__ import annotations
@@ -132,26 +132,17 @@ def attention_mix(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Windo
     return np.array([[*r, q] for r, q in zip(rows[::2], residual, strict=True)])
 
 
-def synthetic_clips(model: AlpamayoVLA, seed: int, n: int, steps: int, cache_dir: Path) -> list[list[Window]]:
-    """``steps`` consecutive windows from each of ``n`` synthetic clips (seeds ``seed..seed+n-1``),
-    prepared by the jobs' own prepare (cached)."""
-    from flashdrive_train.data.datamodule import DrivingDataModule
-    from flashdrive_train.data.prepare import prepare_configured
+def eval_clips(model: AlpamayoVLA, n: int, steps: int, overrides: list[str]) -> list[list[Window]]:
+    """``steps`` consecutive windows from each of the first ``n`` clips of the jobs' evaluation set
+    (``conf/eval_data``, prepared and cached by the jobs' own code)."""
+    from hydra import compose, initialize_config_dir
+
+    from flashdrive_train.jobs.training import eval_set
     from flashdrive_train.paths import CONF_DIR
 
-    data = OmegaConf.load(CONF_DIR / "data" / "synthetic.yaml")
-    data = {
-        "source": "synthetic",
-        "num_clips": n,
-        "seed": seed,
-        "world": {},
-        "prepared_root": str(cache_dir / "prepared"),
-        "part_size": data.part_size,
-        "prepare_workers": data.prepare_workers,
-    }
-    prepared, _ = prepare_configured(data, model.cfg)
-    dm = DrivingDataModule(prepared, model.cfg, collate=None, batch_size=1, val_fraction=0.999, seed=0)
-    return dm.held_out_clips(steps)
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose("streaming_ft", overrides=["paths.output_dir=.", *overrides])
+    return eval_set(cfg, model.cfg, None).clips(steps, n)
 
 
 def minade_gap(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespace) -> dict:
@@ -164,8 +155,8 @@ def minade_gap(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespa
     from flashdrive_train.paths import CONF_DIR
 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        eval_cfg = to_plain(compose("streaming_ft", overrides=["paths.output_dir=."]).eval)
-    clips = synthetic_clips(model, args.seed, args.gap_clips, eval_cfg["steps"], args.cache_dir)
+        eval_cfg = to_plain(compose("streaming_ft", overrides=["paths.output_dir=.", *args.overrides]).eval)
+    clips = eval_clips(model, args.gap_clips, eval_cfg["steps"], args.overrides)
     r = evaluate_streaming(model, model, builder, clips, eval_cfg, seed=0)
     s = r["summary"]
     print(
@@ -195,7 +186,7 @@ def frame_dependence(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.N
     from flashdrive_train.inference.predict import predict
     from flashdrive_train.metrics import mean_of_clip_means, min_ade, paired_clip_difference
 
-    clips = synthetic_clips(model, args.seed, args.blind_clips, 12, args.cache_dir)
+    clips = eval_clips(model, args.blind_clips, 12, args.overrides)
     windows = [c[k] for c in clips for k in (4, 8)]
     shift = 2 * (len(clips) // 2)  # another clip's window at the same step
     swapped = [
@@ -301,12 +292,16 @@ def main() -> None:
     )
     p.add_argument("--init-std", type=float, default=0.02)
     p.add_argument("--init-seed", type=int, default=0)
-    p.add_argument("--seed", type=int, default=1_000_000, help="first clip seed (the fixed eval set's)")
+    p.add_argument(
+        "--overrides",
+        nargs="*",
+        default=[],
+        help="job config overrides for the clips, e.g. eval_data.seed=2000000",
+    )
     p.add_argument("--clips", type=int, default=8)
     p.add_argument(
         "--steps", type=int, default=12, help="windows per clip: 1 full prefill + steps-1 streamed"
     )
-    p.add_argument("--cache-dir", type=Path, default=Path.home() / ".cache" / "flashdrive_train")
     p.add_argument(
         "--gap-clips", type=int, default=0, help="trained base: also the minADE gap on this many clips"
     )
@@ -317,7 +312,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_grad_enabled(False)
     model, builder, what = build_model(args)
-    clips = synthetic_clips(model, args.seed, args.clips, args.steps, args.cache_dir)
+    clips = eval_clips(model, args.clips, args.steps, args.overrides)
     table = staleness(model, builder, clips)
     t = model.cfg.vlm.text
     print(f"{what}: {t.num_hidden_layers} layers x {t.hidden_size} wide, {len(clips)} clips")

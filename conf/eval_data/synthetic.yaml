@@ -6,7 +6,11 @@
 # eval_data.seed=… eval_data.num_clips=…
 source: synthetic
 seed: 1000000  # clip i is generated from seed + i, as in data
-num_clips: 128
+# 48: on the default stand-in the streaming gap's per-clip paired s.d. is 0.11 m (31 clips, 10 windows
+# each; scripts/staleness.py), ~0.17 m at streaming_ft's 4 summary windows per clip, so 0.1 m is ~4
+# standard errors; the fine-tune's gain varies more (s.d. ~0.5 m: 0.1 m is ~1.4 s.e.; name more clips
+# with eval_data.num_clips=200 for that). More clips lengthen every first run's reports on 2 cores.
+num_clips: 48
 world: ${data.world}  # the training world, whatever data.world.* overrides say
 prepared_dir: null
 prepared_root: ${data.prepared_root}
