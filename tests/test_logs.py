@@ -186,7 +186,8 @@ def test_sft_report_draws_trajectories_over_front_frames_and_coc_per_template(tm
 
 
 def test_streaming_ft_and_drafter_reports_log_their_plots(tmp_path):
-    """contract: streaming_ft's report draws the three settings' minADE with error bars (minade.png),
+    """contract: streaming_ft's report draws the three settings' minADE with error bars (minade.png)
+    and against streaming steps (minade_by_step.png), tables the CoC per template,
     the drafter's its acceptance per position (acceptance.png); both are handed to the loggers."""
     k, nan = 2, float("nan")
     settings = streaming_ft.SETTINGS
@@ -204,9 +205,17 @@ def test_streaming_ft_and_drafter_reports_log_their_plots(tmp_path):
         "recovered_fraction_minade_1": -1.0,
         **{f"{s}_se_minade_{m}": nan if s == "full_base" else 0.1 for s in settings for m in (1, k)},
     }
+    result["by_step"] = {"steps": [0, 2], **{s: [1.0, 1.5] for s in settings}}
+    result["full_base"]["coc_token_accuracy_by_template"] = {"lead_braking": 0.75}
+    result["streaming_base"]["coc_token_accuracy_by_template"] = {"lead_braking": 0.5}
     logged = streaming_ft.report(result, tmp_path, k)
-    assert logged.images == {"minade": tmp_path / "minade.png"} and logged.images["minade"].is_file()
-    assert set(logged.tables) == {"eval_table"}
+    assert logged.images == {
+        "minade": tmp_path / "minade.png",
+        "minade_by_step": tmp_path / "minade_by_step.png",
+    }
+    assert all(p.is_file() for p in logged.images.values())
+    assert set(logged.tables) == {"eval_table", "coc_by_template"}
+    assert [list(r) for r in logged.tables["coc_by_template"].rows] == [["lead_braking", "0.750", "0.500"]]
     s = {
         "block": 4, "windows": 2, "clips": 1, "rounds": 3, "context": "full", "eval_context": "full",
         "tau": 2.0, "tau_ceiling": 3.0, "tau_ratio": 0.67, "acceptance_by_position": [0.9, 0.5, 0.1],

@@ -127,3 +127,15 @@ def test_run_exports_an_overlay_and_reports_three_settings(ft_setup):
     assert curve["steps"] == [0, 2, 4]
     assert curve["streaming_base"][0] == pytest.approx(curve["full_base"][0], abs=1e-5)
     assert (tmp / "a" / "minade_by_step.png").is_file()
+    by_template = result["streaming_base"]["coc_token_accuracy_by_template"]
+    assert by_template and all(0.0 <= a <= 1.0 for a in by_template.values())
+
+
+def test_the_verdict_needs_three_standard_errors_and_half_the_gap():
+    s = {"streaming_gap_minade_1": 0.30, "streaming_gap_se_minade_1": 0.05, "ft_gain_minade_1": 0.20}
+    s |= {"ft_gain_se_minade_1": 0.04, "recovered_fraction_minade_1": 0.20 / 0.30}
+    assert streaming_ft.verdict(s).endswith("0.67 of the gap: at least half of it recovered")
+    s |= {"ft_gain_minade_1": 0.10, "recovered_fraction_minade_1": 0.10 / 0.30}
+    assert streaming_ft.verdict(s).endswith("0.33 of the gap: less than half of it recovered")
+    s |= {"streaming_gap_se_minade_1": 0.11}  # 0.30 m is 2.7 standard errors: not a gap yet
+    assert streaming_ft.verdict(s).endswith("within 3 standard errors: no streaming loss to recover")

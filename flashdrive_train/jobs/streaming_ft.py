@@ -24,6 +24,7 @@ from omegaconf import DictConfig
 
 from ..data.batch import BatchBuilder, VLABatch
 from ..data.windows import Window
+from ..data.world.coc_grammar import template_of
 from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
 from ..inference.streaming import StreamingState, window_batch
@@ -143,6 +144,7 @@ class StreamingFTModule(TrainedStateOnly, L.LightningModule):
 # evaluation: the paper's Table A1 in miniature
 
 SETTINGS = ("full_base", "streaming_base", "streaming_ft")
+GAP_SE = 3.0  # a streaming gap counts once it is this many standard errors (issue 19's bar)
 # NaN by design, not for want of data: standard errors over one held-out clip, and the recovered
 # fraction of a gap within its noise
 UNDEFINED_OK = (
@@ -177,7 +179,7 @@ def evaluate_streaming(
     dec_kw = {"max_new_tokens": eval_cfg["max_new_tokens"]}
     g = torch.Generator().manual_seed(seed)
     per: dict[str, dict[str, list]] = {s: {"m1": [], "mk": [], "coc": []} for s in SETTINGS}
-    clip_ids, refs, since = [], [], []  # since: streaming steps since the clip's full prefill
+    clip_ids, refs, templates, since = [], [], [], []  # since: streaming steps since the full prefill
     for k in track(range(len(clips[0])), "streaming_ft: held-out streaming", unit="steps"):
         ws = [c[k] for c in clips]
         logits = state.step(state.batch(builder, ws))
@@ -201,6 +203,7 @@ def evaluate_streaming(
             per[name]["coc"] += dec.coc
         clip_ids += [w.clip_id for w in ws]
         refs += [builder.coc_ids(w.coc) for w in ws]
+        templates += [template_of(w.coc) for w in ws]
         since += [k] * len(ws)
     # minADE_1 against streaming steps since the full prefill (step 0 is the full prefill itself:
     # streaming equals full recompute there), then the summary over the steps after warm-up only
@@ -219,7 +222,7 @@ def evaluate_streaming(
             f"streaming_ft eval: no scored window after eval.warmup={eval_cfg['warmup']} streaming steps "
             f"(eval.steps={len(clips[0])}, eval.every={eval_cfg['every']})"
         )
-    clip_ids, refs = _kept(clip_ids, keep), _kept(refs, keep)
+    clip_ids, refs, templates = _kept(clip_ids, keep), _kept(refs, keep), _kept(templates, keep)
     per = {s: {m: _kept(v, keep) for m, v in r.items()} for s, r in per.items()}
     for name, r in per.items():
         out[name] = {
@@ -230,6 +233,15 @@ def evaluate_streaming(
     m1 = {s: per[s]["m1"] for s in SETTINGS}
     gap, gap_se = paired_clip_difference(m1["streaming_base"], m1["full_base"], clip_ids)
     gain, gain_se = paired_clip_difference(m1["streaming_base"], m1["streaming_ft"], clip_ids)
+    for name in ("full_base", "streaming_base"):  # the CoC per template (streaming_ft shares streaming's)
+        coc = per[name]["coc"]
+        out[name]["coc_token_accuracy_by_template"] = {
+            t: token_accuracy(
+                [c for c, u in zip(coc, templates, strict=True) if u == t],
+                [r for r, u in zip(refs, templates, strict=True) if u == t],
+            )
+            for t in sorted({u for u in templates if u is not None})
+        }
     out["summary"] = {
         "windows": len(clip_ids),
         "clips": len(set(clip_ids)),
@@ -237,8 +249,8 @@ def evaluate_streaming(
         "streaming_gap_se_minade_1": gap_se,
         "ft_gain_minade_1": gain,  # streaming_base - streaming_ft
         "ft_gain_se_minade_1": gain_se,
-        # a fraction of a gap within its noise is noise: reported only for a gap over 2 standard errors
-        "recovered_fraction_minade_1": gain / gap if gap > 2.0 * gap_se else float("nan"),
+        # a fraction of a gap within its noise is noise: reported only for a gap over GAP_SE standard errors
+        "recovered_fraction_minade_1": gain / gap if gap > GAP_SE * gap_se else float("nan"),
         # each setting's error bar: the standard error of its mean of per-clip means
         **{
             f"{s}_se_{m}": clip_mean_se(per[s][key], clip_ids)
@@ -266,22 +278,41 @@ def report(result: dict[str, Any], out: Path, k: int) -> Logged:
     table = Table(title, ["setting", *cols])
     for setting in SETTINGS:
         table.add_row(setting, *(f"{result[setting][c]:.3f}" for c in cols))
-    gap, se = s["streaming_gap_minade_1"], s["streaming_gap_se_minade_1"]
-    note = (
-        f"streaming gap in minADE_1: {gap:+.3f} ± {se:.3f} m (paired, standard error over clips); "
-        f"fine-tuning gains {s['ft_gain_minade_1']:+.3f} ± {s['ft_gain_se_minade_1']:.3f} m, "
-        + (
-            f"{s['recovered_fraction_minade_1']:.2f} of the gap"
-            if gap > 2.0 * se
-            else "but the gap is within 2 standard errors: nothing to recover"
-        )
-    )
+    note = verdict(s)
     show(table, note)
     write_markdown(out / "eval_table.md", table.markdown(), note)
     write_json(out / "eval_table.json", result)
     png = minade_chart(result, k, out / "minade.png")
     curve = minade_by_step_chart(result, out / "minade_by_step.png")
-    return Logged(tables={"eval_table": table}, images={"minade": png, "minade_by_step": curve})
+    logged = Logged(tables={"eval_table": table}, images={"minade": png, "minade_by_step": curve})
+    full, stream = (
+        result[x].get("coc_token_accuracy_by_template", {}) for x in ("full_base", "streaming_base")
+    )
+    if full:
+        per = Table(
+            "streaming_ft: greedy CoC exact-token accuracy per template",
+            ["template", "full recompute", "streaming"],
+        )
+        for t in full:
+            per.add_row(t, f"{full[t]:.3f}", f"{stream[t]:.3f}")
+        show(per)
+        logged.tables["coc_by_template"] = per
+    return logged
+
+
+def verdict(s: dict[str, Any]) -> str:
+    """The paper's property in words: a streaming loss of at least 3 standard errors, and whether the
+    fine-tune recovers at least half of it."""
+    gap, se = s["streaming_gap_minade_1"], s["streaming_gap_se_minade_1"]
+    gain, gain_se = s["ft_gain_minade_1"], s["ft_gain_se_minade_1"]
+    head = (
+        f"streaming gap in minADE_1: {gap:+.3f} ± {se:.3f} m (paired, standard error over clips); "
+        f"fine-tuning gains {gain:+.3f} ± {gain_se:.3f} m, "
+    )
+    if not gap > GAP_SE * se:
+        return head + f"but the gap is within {GAP_SE:g} standard errors: no streaming loss to recover"
+    half = "at least half" if gain >= gap / 2 else "less than half"
+    return head + f"{s['recovered_fraction_minade_1']:.2f} of the gap: {half} of it recovered"
 
 
 def minade_chart(result: dict[str, Any], k: int, path: Path) -> Path:
