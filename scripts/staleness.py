@@ -151,7 +151,7 @@ def minade_gap(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespa
     from hydra import compose, initialize_config_dir
 
     from flashdrive_train.jobs.common import to_plain
-    from flashdrive_train.jobs.streaming_ft import evaluate_streaming
+    from flashdrive_train.jobs.streaming_ft import evaluate_streaming, plan_shift
     from flashdrive_train.paths import CONF_DIR
 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
@@ -164,6 +164,7 @@ def minade_gap(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespa
         f"{r['full_base']['minade_1']:.3f} m, streaming {r['streaming_base']['minade_1']:.3f} m, gap "
         f"{s['streaming_gap_minade_1']:+.3f} ± {s['streaming_gap_se_minade_1']:.3f} m (paired s.e.)"
     )
+    print(" ", plan_shift(s))
     print(
         "  by streaming step:",
         ", ".join(

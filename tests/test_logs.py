@@ -203,6 +203,9 @@ def test_streaming_ft_and_drafter_reports_log_their_plots(tmp_path):
         "ft_gain_minade_1": -1.0,
         "ft_gain_se_minade_1": 0.1,
         "recovered_fraction_minade_1": -1.0,
+        "streaming_shift_ade_1": 0.5,
+        "sampler_spread_ade_1": 1.5,
+        "streaming_same_coc": 0.75,
         **{f"{s}_se_minade_{m}": nan if s == "full_base" else 0.1 for s in settings for m in (1, k)},
     }
     result["by_step"] = {"steps": [0, 2], **{s: [1.0, 1.5] for s in settings}}

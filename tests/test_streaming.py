@@ -231,3 +231,26 @@ def test_labelled_one_layer_streaming_equals_full_recompute():
         torch.testing.assert_close(logits, ref, rtol=0, atol=2e-5)
         steps += 1
     assert steps == 5
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_the_streaming_report_measures_how_far_streaming_moves_the_plan(layers):
+    """evaluate_streaming's plan shift (the same noise planned from the streamed and the recomputed
+    cache): zero where streaming is exact (one layer), and the CoC the same in every window; with two
+    layers the stale KV move the plan."""
+    from flashdrive_train.jobs.streaming_ft import evaluate_streaming
+
+    model = make_model(layers=layers)
+    b = builder_for(model)
+    clips = [
+        [dataclasses.replace(w, clip_id=f"c{s}") for w in clip_windows(model, 4, seed=s)] for s in (0, 1)
+    ]
+    cfg = {"num_samples": 2, "num_steps": 2, "max_new_tokens": 3, "every": 1, "warmup": 1}
+    s = evaluate_streaming(model, model, b, clips, cfg, seed=0)["summary"]
+    assert s["sampler_spread_ade_1"] > 0.0  # two noise draws: two plans
+    if layers == 1:
+        assert s["streaming_shift_ade_1"] == pytest.approx(0.0, abs=1e-4)
+        assert s["streaming_same_coc"] == 1.0
+        assert s["streaming_gap_minade_1"] == pytest.approx(0.0, abs=1e-4)
+    else:
+        assert s["streaming_shift_ade_1"] > 1e-2

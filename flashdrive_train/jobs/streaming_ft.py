@@ -28,7 +28,7 @@ from ..data.world.coc_grammar import template_of
 from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
 from ..inference.streaming import StreamingState, window_batch
-from ..metrics import clip_mean_se, mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
+from ..metrics import ade, clip_mean_se, mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
 from ..model.checkpoint import check_base, load_base, save_overlay
 from ..model.provenance import base_fingerprint
 from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
@@ -151,6 +151,7 @@ UNDEFINED_OK = (
     "summary.streaming_gap_se_minade_1",
     "summary.ft_gain_se_minade_1",
     "summary.recovered_fraction_minade_1",
+    "summary.sampler_spread_ade_1",  # one sample per window: no second draw to compare
     *(f"summary.{s}_se_minade_1" for s in SETTINGS),
 )
 
@@ -180,6 +181,7 @@ def evaluate_streaming(
     g = torch.Generator().manual_seed(seed)
     per: dict[str, dict[str, list]] = {s: {"m1": [], "mk": [], "coc": []} for s in SETTINGS}
     clip_ids, refs, templates, since = [], [], [], []  # since: streaming steps since the full prefill
+    shift, spread, same_coc = [], [], []  # what streaming changes, and the sampler's own scale
     for k in track(range(len(clips[0])), "streaming_ft: held-out streaming", unit="steps"):
         ws = [c[k] for c in clips]
         logits = state.step(state.batch(builder, ws))
@@ -191,16 +193,24 @@ def evaluate_streaming(
         recompute = decode_coc(
             base, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, **dec_kw
         )
+        plans = {}
         for name, model, dec in (
             ("full_base", base, recompute),
             ("streaming_base", base, stream),
             ("streaming_ft", tuned, stream),
         ):
             xyz = sample_trajectories(model, dec, full.hist_xyz, full.hist_rot, noise, num_steps)
+            plans[name] = xyz
             best, first = min_ade(xyz, full.fut_xyz)
             per[name]["m1"] += first.tolist()
             per[name]["mk"] += best.tolist()
             per[name]["coc"] += dec.coc
+        # the same noise draw planned from the streamed and the recomputed cache: how far the stale
+        # cache moves the plan; two noise draws of one cache: how far the sampler alone moves it
+        shift += ade(plans["streaming_base"][:, 0], plans["full_base"][:, 0]).tolist()
+        if k_samples > 1:
+            spread += ade(plans["full_base"][:, 1], plans["full_base"][:, 0]).tolist()
+        same_coc += [float(a == b) for a, b in zip(stream.coc, recompute.coc, strict=True)]
         clip_ids += [w.clip_id for w in ws]
         refs += [builder.coc_ids(w.coc) for w in ws]
         templates += [template_of(w.coc) for w in ws]
@@ -222,6 +232,7 @@ def evaluate_streaming(
             f"streaming_ft eval: no scored window after eval.warmup={eval_cfg['warmup']} streaming steps "
             f"(eval.steps={len(clips[0])}, eval.every={eval_cfg['every']})"
         )
+    shift, spread, same_coc = _kept(shift, keep), _kept(spread, keep) if spread else [], _kept(same_coc, keep)
     clip_ids, refs, templates = _kept(clip_ids, keep), _kept(refs, keep), _kept(templates, keep)
     per = {s: {m: _kept(v, keep) for m, v in r.items()} for s, r in per.items()}
     for name, r in per.items():
@@ -251,6 +262,11 @@ def evaluate_streaming(
         "ft_gain_se_minade_1": gain_se,
         # a fraction of a gap within its noise is noise: reported only for a gap over GAP_SE standard errors
         "recovered_fraction_minade_1": gain / gap if gap > GAP_SE * gap_se else float("nan"),
+        # a stale cache that moves the plan in a direction unrelated to its error costs minADE only
+        # to second order (|e + d| - |e| ~ |d|^2 / 2|e| for d orthogonal to the error e)
+        "streaming_shift_ade_1": mean_of_clip_means(shift, clip_ids),
+        "sampler_spread_ade_1": mean_of_clip_means(spread, clip_ids) if spread else float("nan"),
+        "streaming_same_coc": mean_of_clip_means(same_coc, clip_ids),
         # each setting's error bar: the standard error of its mean of per-clip means
         **{
             f"{s}_se_{m}": clip_mean_se(per[s][key], clip_ids)
@@ -278,9 +294,9 @@ def report(result: dict[str, Any], out: Path, k: int) -> Logged:
     table = Table(title, ["setting", *cols])
     for setting in SETTINGS:
         table.add_row(setting, *(f"{result[setting][c]:.3f}" for c in cols))
-    note = verdict(s)
-    show(table, note)
-    write_markdown(out / "eval_table.md", table.markdown(), note)
+    note, moved = verdict(s), plan_shift(s)
+    show(table, note, moved)
+    write_markdown(out / "eval_table.md", table.markdown(), note, moved)
     write_json(out / "eval_table.json", result)
     png = minade_chart(result, k, out / "minade.png")
     curve = minade_by_step_chart(result, out / "minade_by_step.png")
@@ -313,6 +329,17 @@ def verdict(s: dict[str, Any]) -> str:
         return head + f"but the gap is within {GAP_SE:g} standard errors: no streaming loss to recover"
     half = "at least half" if gain >= gap / 2 else "less than half"
     return head + f"{s['recovered_fraction_minade_1']:.2f} of the gap: {half} of it recovered"
+
+
+def plan_shift(s: dict[str, Any]) -> str:
+    """How much streaming changes the base expert's plans and CoC, whatever it does to their error."""
+    spread = s["sampler_spread_ade_1"]
+    scale = f" (a second noise draw moves it {spread:.3f} m)" if math.isfinite(spread) else ""
+    return (
+        f"streaming moves the base expert's plan {s['streaming_shift_ade_1']:.3f} m ADE from full "
+        f"recompute's under the same noise{scale}; the greedy CoC is the same in "
+        f"{s['streaming_same_coc']:.0%} of windows"
+    )
 
 
 def minade_chart(result: dict[str, Any], k: int, path: Path) -> Path:
