@@ -99,6 +99,8 @@ def test_streaming_ft_paper_recipe():
     assert bad.returncode != 0 and "streaming_ft.rollout" in bad.stderr
 
 
+# slow: test_multirun_… runs sft from the CLI (two jobs, wandb offline) in the default suite
+@pytest.mark.slow
 def test_sft_fast_dev_run(tmp_path):
     env_dirs = [f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run"]
     r = cli("sft", "debug=fdr", "logger=none", *env_dirs)
@@ -107,7 +109,8 @@ def test_sft_fast_dev_run(tmp_path):
     assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "result.json").is_file()
 
 
-@pytest.mark.parametrize("job", ["streaming_ft", "drafter"])
+# drafter: slow, the same base build path as streaming_ft
+@pytest.mark.parametrize("job", ["streaming_ft", pytest.param("drafter", marks=pytest.mark.slow)])
 def test_base_jobs_fast_dev_run_build_a_debug_base(tmp_path, job):
     """debug=fdr builds (and caches apart) a debug tiny base with sft, then runs one step of the job."""
     env_dirs = [f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/run"]
@@ -140,6 +143,8 @@ def test_prepare_physical_ai_av_from_cli(tmp_path):
     assert missing.returncode != 0 and "data.root" in missing.stderr
 
 
+# slow: test_multirun_… checks the offline wandb runs of two CLI sft jobs in the default suite
+@pytest.mark.slow
 def test_wandb_offline(tmp_path):
     # not debug=fdr: Lightning's fast_dev_run swaps every logger for a dummy
     r = cli(
@@ -169,6 +174,9 @@ def test_wandb_offline(tmp_path):
     assert list((runs[0] / "files" / "media" / "table").rglob("eval_*.table.json"))
 
 
+# slow: builds three exports in subprocesses; test_real_runs.test_eval_uncompiled_rows runs eval's rows
+# in the default suite
+@pytest.mark.slow
 def test_eval_fast_dev_run_builds_its_exports_and_writes_the_table(tmp_path):
     """eval debug=fdr: the debug base, streaming_ft and drafter exports are built once and cached, every
     row of the paper's ablation is scored on the same windows, and the table lands as JSON, md and PNG."""

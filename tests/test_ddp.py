@@ -17,8 +17,14 @@ from flashdrive_train.model.drafter import load_drafter
 REPO = Path(__file__).resolve().parents[1]
 
 
+# Lightning's own launcher: slow (its relaunch argv is tested in test_cli); torchrun in the default suite
 @pytest.mark.parametrize(
-    "job,launcher", [("streaming_ft", "lightning"), ("drafter", "lightning"), ("streaming_ft", "torchrun")]
+    "job,launcher",
+    [
+        pytest.param("streaming_ft", "lightning", marks=pytest.mark.slow),
+        pytest.param("drafter", "lightning", marks=pytest.mark.slow),
+        ("streaming_ft", "torchrun"),
+    ],
 )
 def test_two_rank_ddp(ft_setup, job, launcher):
     """launcher: Lightning spawning the second rank itself, or scripts/launch.sh starting both with

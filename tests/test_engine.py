@@ -104,6 +104,8 @@ def test_fused_drafter_equals_unfused(world):
             torch.testing.assert_close(fused(block, hidden, mask), want, atol=1e-6, rtol=1e-6)
 
 
+# slow: torch.compile on CPU compiles every graph (~2 min on the shared 2 cores)
+@pytest.mark.slow
 def test_compiled_equals_eager(world):
     sw = dict(streaming=True, adaptive_steps=True, fused=True)
     eager = run(world, Switches(**sw))

@@ -277,6 +277,9 @@ def test_workers_skip_every_bad_clip_kind_and_a_dying_worker(bad_pav, tmp_path, 
     assert clips.clip_ids == ["good-0", "good-1"]
 
 
+# slow: a worker pool of its own (~20-30 s); the default suite keeps the bad-clip kinds, a dying worker
+# and the CLI's default workers
+@pytest.mark.slow
 def test_strict_names_the_clip_whose_worker_died(bad_pav, tmp_path):
     src = DyingSource(bad_pav, CAMS, clip_ids=["good-0", "dies"])
     kind, msg = within(
@@ -286,6 +289,9 @@ def test_strict_names_the_clip_whose_worker_died(bad_pav, tmp_path):
     assert "clip dies: worker_died: the process loading it was killed by signal SIGKILL" in msg
 
 
+# slow: a worker pool of its own (~20-30 s); the default suite keeps the bad-clip kinds, a dying worker
+# and the CLI's default workers
+@pytest.mark.slow
 def test_an_unexpected_error_in_a_worker_stops_naming_the_clip(tmp_path):
     clips = {f"c{i}": fake_clip(f"c{i}", seed=i) for i in range(3)}
     kind, msg = within(
@@ -455,6 +461,9 @@ class RaisingSource(FakeSource):
         return super().load(clip_id)
 
 
+# slow: a worker pool of its own (~20-30 s); the default suite keeps the bad-clip kinds, a dying worker
+# and the CLI's default workers
+@pytest.mark.slow
 def test_a_worker_error_that_does_not_unpickle_stops_naming_the_clip(tmp_path):
     clips = {f"c{i}": fake_clip(f"c{i}", seed=i) for i in range(3)}
     src = RaisingSource(clips)
@@ -474,6 +483,9 @@ class FlakySource(PhysicalAIAVSource):
         return super().load(clip_id)
 
 
+# slow: a worker pool of its own (~20-30 s); the default suite keeps the bad-clip kinds, a dying worker
+# and the CLI's default workers
+@pytest.mark.slow
 def test_a_clip_whose_worker_died_once_is_retried_and_kept(bad_pav, tmp_path):
     src = FlakySource(bad_pav, CAMS, clip_ids=["good-0", "good-1"])
     src.marker = str(tmp_path / "died-once")

@@ -171,6 +171,8 @@ def test_eval_default_rows(world):
     assert r["meta"]["clips"] == 2
 
 
+# slow: test_adaptive.test_velocity_job_plots_and_scores_its_proposals runs the job in the default suite
+@pytest.mark.slow
 def test_velocity(world):
     args = ["model=alpamayo1_5", "data=physical_ai_av", "model.dtype=bfloat16", *inputs(world, "alpamayo1_5")]
     r = run_job(world, "velocity", "velocity", *args, *VELOCITY)["result"]
@@ -279,8 +281,16 @@ def _too_few_frames(world):
     return {"data.root": root}, [str(root), "too_short", "needs 80 poses (8.0 s)"]
 
 
+# one CLI run each (~15-25 s on the shared cores): the default suite keeps the release folder's kind
 @pytest.mark.parametrize(
-    "make", [_wrong_model_type, _missing_shard, _tokenizer_ids, _missing_camera, _too_few_frames]
+    "make",
+    [
+        _missing_shard,
+        *(
+            pytest.param(m, marks=pytest.mark.slow)
+            for m in (_wrong_model_type, _tokenizer_ids, _missing_camera, _too_few_frames)
+        ),
+    ],
 )
 def test_bad_input_fails_before_training(world, make):
     """Config, base folder and dataset are checked before any weight loads; the error names the file
