@@ -180,34 +180,45 @@ def minade_gap(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespa
 @torch.no_grad()
 def frame_dependence(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespace) -> dict:
     """How much the model's trajectory depends on what the frames show: minADE_1 with each window's own
-    frames against the same windows with another clip's frames (history, poses and noise the same).
-    A model whose plans barely change without its frames cannot lose much to stale frame KV."""
+    frames against the same windows with another clip's frames (history, poses and noise the same),
+    and with another clip's older frames only (each view's newest frame its own): what the older
+    frames alone carry bounds what stale KV of theirs can cost. A model whose plans barely change
+    without them cannot lose much to streaming."""
     import dataclasses
 
     from flashdrive_train.inference.predict import predict
-    from flashdrive_train.metrics import mean_of_clip_means, min_ade, paired_clip_difference
+    from flashdrive_train.metrics import ade, mean_of_clip_means, min_ade, paired_clip_difference
 
     clips = eval_clips(model, args.blind_clips, 12, args.overrides)
     windows = [c[k] for c in clips for k in (4, 8)]
     shift = 2 * (len(clips) // 2)  # another clip's window at the same step
-    swapped = [
-        dataclasses.replace(w, frames=windows[(i + shift) % len(windows)].frames)
-        for i, w in enumerate(windows)
-    ]
-    out = {}
-    for name, ws in (("own", windows), ("other", swapped)):
+    other = [windows[(i + shift) % len(windows)].frames for i in range(len(windows))]
+    settings = {
+        "own": windows,
+        "other": [dataclasses.replace(w, frames=o) for w, o in zip(windows, other, strict=True)],
+        "other_older": [
+            dataclasses.replace(w, frames=np.concatenate([o[:, :-1], w.frames[:, -1:]], axis=1))
+            for w, o in zip(windows, other, strict=True)
+        ],
+    }
+    err, plans = {}, {}
+    for name, ws in settings.items():
         p = predict(
             model, builder, ws, num_samples=1, max_new_tokens=24, generator=torch.Generator().manual_seed(0)
         )
-        out[name] = min_ade(p.xyz, p.fut_xyz)[1].tolist()
+        err[name], plans[name] = min_ade(p.xyz, p.fut_xyz)[1].tolist(), p.xyz[:, 0]
     ids = [w.clip_id for w in windows]
-    d, se = paired_clip_difference(out["other"], out["own"], ids)
-    print(
-        f"frame dependence on {len(clips)} clips: minADE_1 own frames "
-        f"{mean_of_clip_means(out['own'], ids):.3f} m, "
-        f"another clip's frames {mean_of_clip_means(out['other'], ids):.3f} m ({d:+.3f} ± {se:.3f})"
-    )
-    return {"own": mean_of_clip_means(out["own"], ids), "other_minus_own": d, "se": se}
+    out = {"own": mean_of_clip_means(err["own"], ids)}
+    print(f"frame dependence on {len(clips)} clips: minADE_1 own frames {out['own']:.3f} m")
+    for name, what in (("other", "another clip's frames"), ("other_older", "another clip's older frames")):
+        d, se = paired_clip_difference(err[name], err["own"], ids)
+        moved = mean_of_clip_means(ade(plans[name], plans["own"]).tolist(), ids)
+        out |= {f"{name}_minus_own": d, f"{name}_se": se, f"{name}_plan_shift": moved}
+        print(
+            f"  {what}: {mean_of_clip_means(err[name], ids):.3f} m ({d:+.3f} ± {se:.3f}); "
+            f"the plan moves {moved:.3f} m ADE"
+        )
+    return out
 
 
 @torch.no_grad()
