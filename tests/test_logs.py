@@ -219,6 +219,12 @@ def test_streaming_ft_and_drafter_reports_log_their_plots(tmp_path):
     assert all(p.is_file() for p in logged.images.values())
     assert set(logged.tables) == {"eval_table", "coc_by_template"}
     assert [list(r) for r in logged.tables["coc_by_template"].rows] == [["lead_braking", "0.750", "0.500"]]
+    md = (tmp_path / "eval_table.md").read_text()  # the verdict, then how far streaming moved the plan
+    assert "streaming gap in minADE_1: +1.000 ± 0.100 m" in md
+    assert (
+        "moves the base expert's plan 0.500 m ADE from full recompute's under the same noise (a second "
+        "noise draw moves it 1.500 m); the greedy CoC is the same in 75% of windows" in md
+    )
     s = {
         "block": 4, "windows": 2, "clips": 1, "rounds": 3, "context": "full", "eval_context": "full",
         "tau": 2.0, "tau_ceiling": 3.0, "tau_ratio": 0.67, "acceptance_by_position": [0.9, 0.5, 0.1],
