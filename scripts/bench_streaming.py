@@ -94,7 +94,7 @@ def bench_step(preset: str, batch: int, reps: int) -> dict[str, float]:
             full.input_ids,
             image_grid_thw=full.image_grid_thw,
             images=full_images,
-            cache=KVCache(model.cfg.vlm.text.num_hidden_layers),
+            cache=KVCache(model.cfg.vlm.text.num_hidden_layers, full.input_ids.shape[1]),
             logits_to_keep=1,
         )
 

@@ -47,7 +47,7 @@ def older_frame_slots(state: StreamingState) -> torch.Tensor:
 def recompute(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window]) -> KVCache:
     """A full prefill of ``windows`` into a fresh pre-RoPE cache (what streaming approximates)."""
     b = builder(windows, with_coc=False)
-    cache = KVCache(model.cfg.vlm.text.num_hidden_layers, pre_rope=True)
+    cache = KVCache(model.cfg.vlm.text.num_hidden_layers, b.input_ids.shape[1], pre_rope=True)
     images = model.vlm.encode_images(b.pixel_values, b.image_grid_thw)
     model.vlm(b.input_ids, image_grid_thw=b.image_grid_thw, images=images, cache=cache, logits_to_keep=1)
     return cache
@@ -251,9 +251,9 @@ def expert_reads(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window
             attn.n_heads // attn.n_kv, 1
         )
         logits = (q @ keys.transpose(-1, -2)) / attn.head_dim**0.5
-        p = (
-            logits.masked_fill(~a.mask, float("-inf")).softmax(-1).mean((0, 1, 2))
-        )  # over rows, heads, queries
+        if a.mask is not None:  # None: every row sees the whole cache
+            logits = logits.masked_fill(~a.mask, float("-inf"))
+        p = logits.softmax(-1).mean((0, 1, 2))  # over rows, heads, queries
         S, C = p.shape[0], a.cache.keys[attn.layer_idx].shape[2]
         slot_kind = torch.cat((kind, torch.full((C - P,), 3), torch.full((S - C,), 4)))
         sums[attn.layer_idx] += [float(p[slot_kind == c].sum()) for c in range(5)]

@@ -25,7 +25,7 @@ from flashdrive_train.model.vla import action_positions
 def outputs(model, inputs):
     """Logits of the teacher-forced prompt and the sampled actions from fixed noise."""
     input_ids, pv, grid, layouts = inputs
-    cache = KVCache(model.cfg.vlm.text.num_hidden_layers)
+    cache = KVCache(model.cfg.vlm.text.num_hidden_layers, input_ids.shape[1] + model.n_waypoints)
     with torch.no_grad():
         logits = model.vlm(input_ids=input_ids, pixel_values=pv, image_grid_thw=grid, cache=cache).logits
     tfs = torch.tensor([lay.traj_future_start for lay in layouts])

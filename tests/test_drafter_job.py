@@ -102,7 +102,7 @@ def test_closed_loop_drafts_on_the_contexts_capture_trains_on():
         (rollout, capture_streaming(model, b, [rollout], taps, max_new_tokens=6)),
     ):
         ids, feats, first, ends = captured
-        logits, ctx, cache = drafting_prefill(model, drafter, b, samples)
+        logits, ctx, cache = drafting_prefill(model, drafter, b, samples, max_new_tokens=6)
         assert cache.length == first
         torch.testing.assert_close(ctx, feats[:, first - C : first], rtol=0, atol=1e-4)
         mask = torch.ones(1, cache.length, dtype=torch.bool)

@@ -53,7 +53,7 @@ def test_release_parses_from_its_backbone(release):
 
 def _outputs(model, inputs):
     input_ids, pv, grid, layouts = inputs
-    cache = KVCache(model.cfg.vlm.text.num_hidden_layers)
+    cache = KVCache(model.cfg.vlm.text.num_hidden_layers, input_ids.shape[1] + model.n_waypoints)
     with torch.no_grad():
         logits = model.vlm(input_ids=input_ids, pixel_values=pv, image_grid_thw=grid, cache=cache).logits
     tfs = torch.tensor([lay.traj_future_start for lay in layouts])

@@ -112,8 +112,8 @@ def test_rerotated_pre_rope_keys_equal_keys_at_new_positions():
     next(stream)
     _, _, _, state = next(stream)
     cache = state.cache
-    fresh = KVCache(model.cfg.vlm.text.num_hidden_layers)  # keys stored rotated
     full = b([clip[1]], with_coc=False)
+    fresh = KVCache(model.cfg.vlm.text.num_hidden_layers, full.input_ids.shape[1])  # keys stored rotated
     with torch.no_grad():
         model.vlm(full.input_ids, full.pixel_values, full.image_grid_thw, cache=fresh)
     lay = state.layout

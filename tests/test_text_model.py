@@ -248,7 +248,7 @@ def test_incremental_decode_equals_full_forward(pre_rope):
     pos = random_positions(B, T)
     with torch.no_grad():
         full = ours(input_ids=ids, position_ids=pos).last_hidden_state
-        cache = KVCache(cfg.num_hidden_layers, pre_rope=pre_rope)
+        cache = KVCache(cfg.num_hidden_layers, T, pre_rope=pre_rope)
         chunks = [(0, 5), (5, 6), (6, 9), (9, 10), (10, 12)]  # prefill, single tokens, multi-token chunks
         outs = [
             ours(input_ids=ids[:, a:b], position_ids=pos[..., a:b], cache=cache).last_hidden_state
@@ -267,7 +267,7 @@ def test_default_positions_continue_after_cache():
     cont = pos.amax(dim=(0, 2))[:, None] + 1 + torch.arange(3)
     with torch.no_grad():
         full = ours(input_ids=ids, position_ids=torch.cat((pos, cont.expand(3, 2, 3)), -1)).last_hidden_state
-        cache = KVCache(cfg.num_hidden_layers)
+        cache = KVCache(cfg.num_hidden_layers, 8)
         ours(input_ids=ids[:, :5], position_ids=pos, cache=cache)
         tail = ours(input_ids=ids[:, 5:], cache=cache).last_hidden_state
     assert max_diff(tail, full[:, 5:]) < ATOL
@@ -278,7 +278,7 @@ def test_pre_rope_cache_equals_post_rope_cache():
     _, ours = pair(cfg)
     ids = torch.randint(0, cfg.vocab_size, (2, 10))
     pos = random_positions(2, 10)
-    caches = {p: KVCache(cfg.num_hidden_layers, pre_rope=p) for p in (False, True)}
+    caches = {p: KVCache(cfg.num_hidden_layers, 10, pre_rope=p) for p in (False, True)}
     with torch.no_grad():
         outs = {
             p: [
@@ -300,7 +300,7 @@ def test_rerotated_pre_rope_keys_equal_keys_computed_at_new_positions():
     _, ours = pair(cfg)
     ids = torch.randint(0, cfg.vocab_size, (2, 9))
     old, new = random_positions(2, 9), random_positions(2, 9) + 100
-    pre, post = KVCache(cfg.num_hidden_layers, pre_rope=True), KVCache(cfg.num_hidden_layers)
+    pre, post = KVCache(cfg.num_hidden_layers, 9, pre_rope=True), KVCache(cfg.num_hidden_layers, 9)
     with torch.no_grad():
         ours(input_ids=ids, position_ids=old, cache=pre)
         ours(input_ids=ids, position_ids=new, cache=post)
@@ -320,7 +320,7 @@ def test_slot_writes_and_move_equal_full_recompute_with_one_layer():
     pos = random_positions(B, 4)
     with torch.no_grad():
         full = ours(input_ids=torch.cat((p, f2, f3, q), 1), position_ids=pos).last_hidden_state
-        cache = KVCache(1, pre_rope=True)
+        cache = KVCache(1, 4, pre_rope=True)
         ours(input_ids=torch.cat((p, f1, f2, q), 1), position_ids=pos, cache=cache)
         cache.move(torch.tensor([2]), torch.tensor([1]))
         step = ours(
@@ -332,7 +332,7 @@ def test_slot_writes_and_move_equal_full_recompute_with_one_layer():
     assert cache.length == 4 and torch.equal(cache.positions, pos)
     assert max_diff(step, full[:, 2:]) < ATOL
     with pytest.raises(ValueError, match="pre_rope"):
-        KVCache(1).move(torch.tensor([0]), torch.tensor([1]))
+        KVCache(1, 1).move(torch.tensor([0]), torch.tensor([1]))
 
 
 def test_read_without_write_leaves_cache_untouched_and_matches_writing():
@@ -341,7 +341,7 @@ def test_read_without_write_leaves_cache_untouched_and_matches_writing():
     ids = torch.randint(0, cfg.vocab_size, (2, 10))
     pos = random_positions(2, 10)
     for pre_rope in (False, True):
-        cache = KVCache(cfg.num_hidden_layers, pre_rope=pre_rope)
+        cache = KVCache(cfg.num_hidden_layers, 10, pre_rope=pre_rope)
         with torch.no_grad():
             ours(input_ids=ids[:, :7], position_ids=pos[..., :7], cache=cache)
             before = copy.deepcopy(cache)
@@ -369,7 +369,7 @@ def test_crop_then_redecode():
     pos = random_positions(1, 8)
     with torch.no_grad():
         full = ours(input_ids=ids, position_ids=pos).last_hidden_state
-        cache = KVCache(cfg.num_hidden_layers)
+        cache = KVCache(cfg.num_hidden_layers, 8)
         ours(input_ids=torch.cat((ids[:, :5], other), 1), position_ids=pos, cache=cache)
         cache.crop(5)
         tail = ours(input_ids=ids[:, 5:], position_ids=pos[..., 5:], cache=cache).last_hidden_state
@@ -404,7 +404,7 @@ def test_expert_reading_vlm_cache_matches_transformers():
             inputs_embeds=x, position_ids=x_pos, cache=hf_cache, attention_mask=mask
         ).last_hidden_state
         for pre_rope in (False, True):
-            cache = KVCache(cfg.num_hidden_layers, pre_rope=pre_rope)
+            cache = KVCache(cfg.num_hidden_layers, P + N, pre_rope=pre_rope)
             vlm(input_ids=ids, position_ids=pos, cache=cache)
             out = expert(
                 inputs_embeds=x, position_ids=x_pos, cache=cache, write_cache=False, attention_mask=mask

@@ -1,5 +1,7 @@
 """The VLA wiring: the expert over the VLM cache, its bidirectional mask and its positions."""
 
+import copy
+
 import pytest
 import torch
 from helpers.models import tiny_inputs, tiny_vla
@@ -9,7 +11,7 @@ from flashdrive_train.model.vla import action_positions, expert_attention_mask
 
 
 def prefill(model, input_ids, pixel_values, grid):
-    cache = KVCache(model.cfg.vlm.text.num_hidden_layers)
+    cache = KVCache(model.cfg.vlm.text.num_hidden_layers, input_ids.shape[1] + model.n_waypoints)
     with torch.no_grad():
         model.vlm(input_ids=input_ids, pixel_values=pixel_values, image_grid_thw=grid, cache=cache)
     return cache
@@ -91,3 +93,28 @@ def test_flow_loss_and_sampling_shapes(setup):
     assert model.vlm.lm_head.weight.grad is None  # the cache was built without grad
     out = model.sample_actions(cache, pos, visible, num_steps=3, noise=noise)
     assert out.shape == actions.shape and torch.isfinite(out).all()
+
+
+def test_fp32_expert_reads_a_bf16_cache_in_fp32(setup):
+    """A bf16 backbone's cache read by the fp32 masters of a trained expert (streaming_ft with
+    model.dtype=bfloat16): sampling promotes the cache to fp32, exactly as the grad-mode read of
+    training does, and never rounds the expert's own keys to bf16."""
+    model, cache, pos, visible, _ = setup
+    half = copy.deepcopy(cache)
+    for store in (half._k, half._v):
+        for i, t in enumerate(store):
+            store[i] = t.to(torch.bfloat16)
+    g = torch.Generator().manual_seed(7)
+    x, t = torch.randn(2, model.n_waypoints, 2, generator=g), torch.tensor([0.4, 0.8])
+    with torch.no_grad():
+        v_read = model.velocity(x, t, half, pos, None)
+    with torch.enable_grad():
+        v_train = model.velocity(x, t, half, pos, None)
+    assert v_read.dtype == torch.float32
+    torch.testing.assert_close(v_read, v_train.detach(), rtol=0, atol=0)
+    with torch.no_grad():  # and it is the fp32 cache rounded once, nothing more
+        rounded = copy.deepcopy(cache)
+        for store in (rounded._k, rounded._v):
+            for i, t_ in enumerate(store):
+                store[i] = t_.to(torch.bfloat16).float()
+        torch.testing.assert_close(v_read, model.velocity(x, t, rounded, pos, None), rtol=0, atol=1e-6)

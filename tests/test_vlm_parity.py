@@ -109,7 +109,7 @@ def test_prefill_then_decode_matches_full_forward(checkpoint):
     new = torch.randint(0, 100, (3, 2))
     full_ids, full_mask = torch.cat((input_ids, new), 1), torch.cat((mask, torch.ones_like(new)), 1)
     ref = hf_forward(hf, full_ids, full_mask, pv, grid).logits
-    cache = KVCache(CFG.text.num_hidden_layers)
+    cache = KVCache(CFG.text.num_hidden_layers, full_ids.shape[1])
     with torch.no_grad():
         pre = ours(
             input_ids,

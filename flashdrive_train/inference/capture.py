@@ -16,7 +16,7 @@ from ..data.batch import BatchBuilder
 from ..data.windows import Window
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
-from .decode import decode_after_prefill
+from .decode import cache_room, decode_after_prefill, new_cache
 from .speculative import tapped
 from .streaming import StreamingState
 
@@ -40,7 +40,7 @@ def capture(
     a cached prefix equal the full forward's). Returns (ids [B, T], feats [B, T, F], first CoC index,
     cot_end index per row)."""
     gen = builder(windows, with_coc=False)
-    cache = KVCache(target.cfg.vlm.text.num_hidden_layers)
+    cache = new_cache(target, gen.input_ids.shape[1], cache_room(target, max_new_tokens))
     out = target.vlm(
         gen.input_ids,
         gen.pixel_values,
@@ -82,7 +82,14 @@ def capture_streaming(
     prompt_feats = feats.new_zeros(feats.shape[0], state.layout.length, feats.shape[-1])
     prompt_feats[:, slots] = feats
     return _decode_and_capture(
-        target, builder, batch.input_ids, prompt_feats, logits, state.read_cache(), layer_ids, max_new_tokens
+        target,
+        builder,
+        batch.input_ids,
+        prompt_feats,
+        logits,
+        state.read_cache(cache_room(target, max_new_tokens)),
+        layer_ids,
+        max_new_tokens,
     )
 
 

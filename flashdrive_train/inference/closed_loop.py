@@ -22,7 +22,7 @@ from ..model.drafter import Drafter
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
 from ..progress import track
-from .decode import decode_after_prefill
+from .decode import cache_room, decode_after_prefill
 from .speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode, tapped
 from .streaming import StreamingState
 
@@ -31,20 +31,26 @@ log = logging.getLogger(__name__)
 
 @torch.no_grad()
 def drafting_prefill(
-    target: AlpamayoVLA, drafter: Drafter, builder: BatchBuilder, rollout: Sequence[Window]
+    target: AlpamayoVLA,
+    drafter: Drafter,
+    builder: BatchBuilder,
+    rollout: Sequence[Window],
+    max_new_tokens: int,
 ) -> tuple[torch.Tensor, torch.Tensor, KVCache]:
-    """(logits [1, V] at ``<|cot_start|>``, the drafter's context, a cache holding exactly the prompt)
-    of the rollout's last window: a full prefill for a one-window rollout, else the streaming state's
-    step after the earlier windows, its context the tapped states of the slots it recomputed (what the
-    engine's streaming + speculative path hands the drafter)."""
+    """(logits [1, V] at ``<|cot_start|>``, the drafter's context, a cache holding exactly the prompt,
+    with room to decode ``max_new_tokens``) of the rollout's last window: a full prefill for a
+    one-window rollout, else the streaming state's step after the earlier windows, its context the
+    tapped states of the slots it recomputed (what the engine's streaming + speculative path hands
+    the drafter)."""
     if len(rollout) == 1:
-        return prefill_with_context(target, drafter, builder([rollout[0]], with_coc=False))
+        batch = builder([rollout[0]], with_coc=False)
+        return prefill_with_context(target, drafter, batch, max_new_tokens=max_new_tokens)
     state = StreamingState(target)
     for w in rollout[:-1]:
         state.step(state.batch(builder, [w]))
     logits, hidden, _ = state.step(state.batch(builder, [rollout[-1]]), output_hidden_states=True)
     ctx = tapped(hidden, drafter.cfg.target_layer_ids)[:, -drafter.cfg.context_len :]
-    return logits, ctx, state.read_cache()
+    return logits, ctx, state.read_cache(cache_room(target, max_new_tokens, drafter.cfg.block_size))
 
 
 @torch.no_grad()
@@ -66,7 +72,7 @@ def closed_loop(
     out, t_plain, t_spec = [], 0.0, 0.0
     for rollout in rollouts if progress is None else track(rollouts, progress, unit="rollouts"):
         w = rollout[-1]
-        logits, ctx, cache = drafting_prefill(target, drafter, builder, rollout)
+        logits, ctx, cache = drafting_prefill(target, drafter, builder, rollout, max_new_tokens)
         prompt_len = cache.length
         t = time.perf_counter()
         mask = torch.ones(1, prompt_len, dtype=torch.bool, device=logits.device)

@@ -15,6 +15,20 @@ from torch import Tensor
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
 
+MAX_NEW_TOKENS = 64  # the decoders' default CoC budget
+
+
+def cache_room(model: AlpamayoVLA, max_new_tokens: int, draft_block: int = 0) -> int:
+    """Cache slots a clip needs past its prompt: the CoC, ``<|cot_end|>`` and ``<|traj_future_start|>``,
+    one verify block of ``draft_block`` tokens beyond the committed ones (speculative decoding) and the
+    expert's action tokens, which it writes past the cache as scratch (``KVCache.read``)."""
+    return max_new_tokens + 2 + draft_block + model.n_waypoints
+
+
+def new_cache(model: AlpamayoVLA, prompt_len: int, room: int, pre_rope: bool = False) -> KVCache:
+    """An empty static cache of the VLM for a prompt of ``prompt_len`` tokens plus ``room``."""
+    return KVCache(model.cfg.vlm.text.num_hidden_layers, prompt_len + room, pre_rope=pre_rope)
+
 
 @dataclass
 class Decoded:
@@ -43,15 +57,15 @@ def decode_coc(
     pixel_values: Tensor,
     image_grid_thw: Tensor,
     *,
-    max_new_tokens: int = 64,
+    max_new_tokens: int = MAX_NEW_TOKENS,
     temperature: float = 0.0,
     top_p: float = 1.0,
     generator: torch.Generator | None = None,
     cache: KVCache | None = None,
 ) -> Decoded:
     """Prefill prompts ending at ``<|cot_start|>`` and decode each row's CoC (greedy at temperature 0)."""
-    B = input_ids.shape[0]
-    cache = cache if cache is not None else KVCache(model.cfg.vlm.text.num_hidden_layers)
+    B, P = input_ids.shape
+    cache = cache if cache is not None else new_cache(model, P, cache_room(model, max_new_tokens))
     out = model.vlm(input_ids, pixel_values, image_grid_thw, attention_mask=attention_mask, cache=cache)
     last = attention_mask.long().sum(1) - 1
     logits = out.logits[torch.arange(B), last]
@@ -74,14 +88,15 @@ def decode_after_prefill(
     cache: KVCache,
     mask: Tensor,
     *,
-    max_new_tokens: int = 64,
+    max_new_tokens: int = MAX_NEW_TOKENS,
     temperature: float = 0.0,
     top_p: float = 1.0,
     generator: torch.Generator | None = None,
 ) -> Decoded:
     """Decode from a prefilled cache: ``logits`` [B, V] at each row's last prompt token, ``mask`` [B, S]
-    the cache slots each row may read. Every decode step passes an explicit mask (prompt slots plus the
-    row's own generated tokens), so nothing stale or empty in the cache is ever attended.
+    the cache slots each row may read. A step reads the prompt slots plus the row's own generated
+    tokens, so nothing stale or empty in the cache is ever attended: while every slot is readable (one
+    clip, or rows without padding) the token attends with no mask, else under the explicit one.
 
     A row that reaches ``max_new_tokens`` without ``<|cot_end|>`` gets ``<|cot_end|>`` and
     ``<|traj_future_start|>`` appended, so every row ends with the latter in the cache.
@@ -115,7 +130,8 @@ def decode_after_prefill(
             mask = mask[:, :-1]
             break
         step_ids = torch.where(active, nxt, torch.zeros_like(nxt))[:, None]
-        logits = model.vlm(step_ids, attention_mask=mask, cache=cache).logits[:, -1]
+        step_mask = None if bool(mask.all()) else mask
+        logits = model.vlm(step_ids, attention_mask=step_mask, cache=cache).logits[:, -1]
         if bool((state == 2).all()):
             break
     slots = torch.arange(cache.length, device=device)

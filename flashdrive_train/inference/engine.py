@@ -32,7 +32,7 @@ from ..model.kv_cache import KVCache
 from ..model.text import fuse_projections
 from ..model.vla import AlpamayoVLA
 from .adaptive import AdaptiveSteps
-from .decode import Decoded, decode_after_prefill
+from .decode import MAX_NEW_TOKENS, Decoded, cache_room, decode_after_prefill, new_cache
 from .predict import sample_trajectories
 from .speculative import SpecStats, speculative_decode, tapped
 from .streaming import StreamingState
@@ -63,7 +63,7 @@ class Switches:
 
 @dataclass
 class EngineConfig:
-    max_new_tokens: int = 64
+    max_new_tokens: int = MAX_NEW_TOKENS
     num_steps: int | None = None  # plain Euler steps (None: the model's diffusion.num_inference_steps)
     adaptive: AdaptiveSteps = field(default_factory=AdaptiveSteps)
     compile_mode: str = "auto"  # auto: max-autotune (CUDA graphs) on CUDA, default on CPU
@@ -112,6 +112,9 @@ class Engine:
         if switches.compile:
             self._compile()
         self.state = StreamingState(model) if switches.streaming else None
+        block = self.drafter.cfg.block_size if switches.speculative else 0
+        self.room = cache_room(model, self.cfg.max_new_tokens, block)
+        self._cache: KVCache | None = None  # the clip's decode cache, reused step after step
         self.latency: dict[str, float] = {}
 
     @classmethod
@@ -158,6 +161,15 @@ class Engine:
         if self.state is not None:
             self.state.reset()
 
+    def _clip_cache(self, prompt_len: int) -> KVCache:
+        """The decode cache for a prompt of ``prompt_len`` tokens: preallocated once and cleared each
+        step (a clip's prompts have one length), so its buffers keep their addresses."""
+        cap = prompt_len + self.room
+        if self._cache is None or self._cache.capacity != cap:
+            self._cache = new_cache(self.model, prompt_len, self.room)
+        self._cache.clear()
+        return self._cache
+
     @contextmanager
     def _stage(self, name: str):
         _sync(self.device)
@@ -181,9 +193,10 @@ class Engine:
             if self.state is not None:
                 out = self.state.prefill(batch, images, output_hidden_states=spec)
                 logits, hidden = (out[0], out[1]) if spec else (out, None)
-                cache = self.state.read_cache()  # rotated once; the streaming cache stays pre-RoPE
+                # rotated once into the decode cache; the streaming cache stays pre-RoPE
+                cache = self.state.read_cache(self.room, self._clip_cache(batch.input_ids.shape[1]))
             else:
-                cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers)
+                cache = self._clip_cache(batch.input_ids.shape[1])
                 res = self.model.vlm(
                     batch.input_ids,
                     image_grid_thw=batch.image_grid_thw,

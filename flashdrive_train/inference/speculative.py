@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from ..model.drafter import Drafter, DrafterConfig, greedy
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
-from .decode import Decoded
+from .decode import MAX_NEW_TOKENS, Decoded, cache_room, new_cache
 
 
 @dataclass
@@ -76,11 +76,13 @@ def speculative_decode(
     context: Tensor,
     cache: KVCache,
     *,
-    max_new_tokens: int = 64,
+    max_new_tokens: int = MAX_NEW_TOKENS,
 ) -> tuple[Decoded, SpecStats]:
     """Decode after a prefill of one prompt (batch 1): ``logits`` [1, V] at ``<|cot_start|>``,
     ``context`` [1, >=1, taps*H] its tapped hidden states (the last ``context_len`` are used), and
-    ``cache`` holding exactly the prompt. Returns the same ``Decoded`` as plain greedy decoding."""
+    ``cache`` holding exactly the prompt, with room for ``cache_room(model, max_new_tokens,
+    block_size)``. Returns the same ``Decoded`` as plain greedy decoding. The verify block attends to
+    the cache in full and causally within itself, with no materialised mask."""
     if logits.shape[0] != 1:
         raise ValueError(f"speculative_decode runs one clip at a time, got batch {logits.shape[0]}")
     ids = model.token_ids
@@ -97,8 +99,7 @@ def speculative_decode(
         drafts = drafter.propose(embed, head, anchor, ctx, banned)[0]  # [blk-1]
         block = torch.cat([anchor, drafts])[None]  # [1, blk]
         n_cached = cache.length
-        mask = torch.ones(1, n_cached + block.shape[1], dtype=torch.bool, device=logits.device)
-        res = model.vlm(block, attention_mask=mask, cache=cache, output_hidden_states=True)
+        res = model.vlm(block, cache=cache, output_hidden_states=True)
         posterior = _greedy(res.logits[0], banned)  # the target's next token after each block position
         match = (drafts == posterior[:-1]).long().cumprod(0)
         acc = int(match.sum())
@@ -113,16 +114,24 @@ def speculative_decode(
     coc = coc[:max_new_tokens]
     cache.crop(min(cache.length, prompt_len + len(coc)))  # drop anything cached past the CoC
     tail = coc[cache.length - prompt_len :] + [cot_end, tfs]
-    mask = torch.ones(1, cache.length + len(tail), dtype=torch.bool, device=logits.device)
-    model.vlm(torch.tensor([tail], device=logits.device), attention_mask=mask, cache=cache)
+    model.vlm(torch.tensor([tail], device=logits.device), cache=cache)
     visible = torch.ones(1, cache.length, dtype=torch.bool, device=logits.device)
     return Decoded([coc], cache, visible, torch.tensor([cache.length - 1], device=logits.device)), stats
 
 
 @torch.no_grad()
-def prefill_with_context(model: AlpamayoVLA, drafter: Drafter, batch, cache: KVCache | None = None):
-    """Full prefill of one prompt ending at ``<|cot_start|>``: (logits [1, V], context, cache)."""
-    cache = cache if cache is not None else KVCache(model.cfg.vlm.text.num_hidden_layers)
+def prefill_with_context(
+    model: AlpamayoVLA,
+    drafter: Drafter,
+    batch,
+    cache: KVCache | None = None,
+    max_new_tokens: int = MAX_NEW_TOKENS,
+) -> tuple[Tensor, Tensor, KVCache]:
+    """Full prefill of one prompt ending at ``<|cot_start|>``: (logits [1, V], context, cache), the
+    cache sized for a speculative or plain decode of up to ``max_new_tokens``."""
+    if cache is None:
+        room = cache_room(model, max_new_tokens, drafter.cfg.block_size)
+        cache = new_cache(model, batch.input_ids.shape[1], room)
     out = model.vlm(
         batch.input_ids, batch.pixel_values, batch.image_grid_thw, cache=cache, output_hidden_states=True
     )

@@ -7,11 +7,11 @@ the first window's full prompt gave it. Keys are cached before RoPE and rotated 
 position when read, so a frame whose KV moves one frame-slot left takes the position of its new slot.
 
 The state owns its call protocol: one ``step`` per window. The first step of a clip is a full
-prefill (every frame) and fixes the clip's ``StreamingLayout``, read from that window's prompt; each
-step after it:
-  1. drop the previous step's CoC tokens (slots >= prompt length),
-  2. move every view's frames 1-3 into the slots of frames 0-2 (all layers),
-  3. encode only the newest frame of each view and run it, plus the history/text tail, through the
+prefill (every frame) and fixes the clip's ``StreamingLayout``, read from that window's prompt, and
+the cache, preallocated for exactly the prompt (decoding reads a copy, ``read_cache``); each step
+after it:
+  1. move every view's frames 1-3 into the slots of frames 0-2 (all layers, in place),
+  2. encode only the newest frame of each view and run it, plus the history/text tail, through the
      decoder at their own slots under the streaming mask, overwriting those slots.
 ``StreamingState.batch`` (or ``window_batch`` where the batches are built ahead, in a collate) builds
 the batch each step takes. Older frames keep KV computed in older contexts: exact in layer 0, stale
@@ -34,7 +34,7 @@ from ..model.rope import apply_rope
 from ..model.text import causal_mask
 from ..model.tokens import TokenIds
 from ..model.vla import AlpamayoVLA
-from .decode import Decoded, decode_after_prefill
+from .decode import MAX_NEW_TOKENS, Decoded, cache_room, decode_after_prefill, new_cache
 
 
 @dataclass(frozen=True)
@@ -177,7 +177,7 @@ class StreamingState:
             if len(layouts) != 1:
                 raise ValueError("first streaming step: the clips' prompts differ in layout; one is needed")
             self.layout = layouts.pop()
-            self.cache = KVCache(self.model.cfg.vlm.text.num_hidden_layers, pre_rope=True)
+            self.cache = new_cache(self.model, self.layout.length, 0, pre_rope=True)
             out = vlm(
                 batch.input_ids,
                 image_grid_thw=batch.image_grid_thw,
@@ -192,7 +192,6 @@ class StreamingState:
                 return out.logits[:, -1], out.hidden_states, slots
             return out.logits[:, -1]
         layout, cache = self.layout, self.cache
-        cache.crop(layout.length)  # the previous step's CoC: never read again
         cache.move(*(s.to(batch.input_ids.device) for s in layout.shift()))
         slots = layout.step_slots().to(batch.input_ids.device)
         embeds, deepstack = vlm.embed(batch.input_ids[:, slots], images)
@@ -210,25 +209,35 @@ class StreamingState:
         return (logits, out.hidden_states, slots) if output_hidden_states else logits
 
     @torch.no_grad()
-    def read_cache(self) -> KVCache:
+    def read_cache(self, room: int, into: KVCache | None = None) -> KVCache:
         """The prompt's KV after ``step``, keys rotated once at their slots' positions, as a plain
-        (post-RoPE) cache for decoding and the expert to read and append to. Reading the pre-RoPE cache
-        directly would re-rotate every prompt key on every decode token and every flow-matching step;
-        the result is the same either way (the same rotation of the same keys). The streaming cache
-        itself stays pre-RoPE and untouched, ready for the next shift."""
+        (post-RoPE) cache with ``room`` slots past the prompt (``cache_room``) for decoding and the
+        expert. ``into``: a cache to reuse (cleared first; a clip's engine keeps one), else a new one.
+        Reading the pre-RoPE cache directly would re-rotate every prompt key on every decode token and
+        every flow-matching step; the result is the same either way (the same rotation of the same
+        keys). The streaming cache itself stays pre-RoPE and untouched, ready for the next shift."""
         c = self.cache
         if c is None or c.length != self.layout.length:
             raise ValueError("StreamingState.read_cache must follow step()")
+        if into is None:
+            into = new_cache(self.model, c.length, room)
+        elif into.pre_rope or into.capacity < c.length + room:
+            raise ValueError(
+                f"read_cache: `into` must be a post-RoPE cache of capacity >= {c.length + room}, got "
+                f"pre_rope={into.pre_rope}, capacity {into.capacity}"
+            )
+        into.clear()
         cos, sin = self.model.vlm.model.language_model.rotary_emb(c.positions)
-        out = KVCache(len(c.keys), pre_rope=False)
-        out.keys = [apply_rope(k, cos, sin) for k in c.keys]
-        out.values = list(c.values)  # appends concatenate into new tensors: these are never written
-        out.positions = c.positions.clone()
-        return out
+        into.write_positions(c.positions)
+        for i, (k, v) in enumerate(zip(c.keys, c.values, strict=True)):
+            into.update(i, apply_rope(k, cos, sin), v)
+        return into
 
-    def decode(self, logits: Tensor, **decode_kwargs) -> Decoded:
-        """Decode the CoC after ``step`` (see ``decode_after_prefill``) over ``read_cache()``; every
-        decode step is masked to the prompt plus the row's own generated tokens."""
-        cache = self.read_cache()
+    def decode(self, logits: Tensor, max_new_tokens: int = MAX_NEW_TOKENS, **decode_kwargs) -> Decoded:
+        """Decode the CoC after ``step`` (see ``decode_after_prefill``) over ``read_cache``; every
+        decode step reads the prompt plus the row's own generated tokens."""
+        cache = self.read_cache(cache_room(self.model, max_new_tokens))
         mask = torch.ones(logits.shape[0], self.layout.length, dtype=torch.bool, device=logits.device)
-        return decode_after_prefill(self.model, logits, cache, mask, **decode_kwargs)
+        return decode_after_prefill(
+            self.model, logits, cache, mask, max_new_tokens=max_new_tokens, **decode_kwargs
+        )

@@ -53,7 +53,8 @@ def vlm_cache(model: AlpamayoVLA, batch: VLABatch) -> tuple[KVCache, torch.Tenso
     """The frozen VLM's cache of each prompt through <|traj_future_start|>, the action positions and
     the cache slots the expert may read."""
     T = int(batch.traj_future_start.max()) + 1  # nothing after tfs is read: skip computing it
-    cache = KVCache(model.cfg.vlm.text.num_hidden_layers)
+    # room for the expert's action tokens: a no-grad read (sampling) writes them past the prompt
+    cache = KVCache(model.cfg.vlm.text.num_hidden_layers, T + model.n_waypoints)
     with torch.no_grad():
         model.vlm(
             batch.input_ids[:, :T],

@@ -1,4 +1,4 @@
-"""KV cache with per-slot mRoPE positions, shared by decode, streaming and the action expert."""
+"""Static KV cache with per-slot mRoPE positions, shared by decode, verify, streaming and the expert."""
 
 from __future__ import annotations
 
@@ -7,83 +7,131 @@ from torch import Tensor
 
 
 class KVCache:
-    """Keys and values of every cached token, per layer, plus each slot's 3-axis position.
+    """Keys and values of every cached token, per layer, plus each slot's 3-axis position, in buffers
+    preallocated for ``capacity`` slots (allocated on the first write, which fixes batch, heads, dtype
+    and device): writes copy into them by index and reads are views, so decoding allocates nothing
+    per token and the buffers keep their addresses for a clip's whole life (CUDA graphs).
 
     Invariants, holding between forwards (a forward writes the positions first, then layer by layer):
-      * ``keys[i]`` and ``values[i]`` are ``[B, n_kv, S, head_dim]`` for every layer, and
-        ``positions`` is ``[3, B, S]`` with ``S == length``.
+      * ``keys[i]`` and ``values[i]`` are views ``[B, n_kv, S, head_dim]`` of layer i's buffers, and
+        ``positions`` a view ``[3, B, S]``, with ``S == length <= capacity``. Slots ``>= length`` hold
+        no state: ``crop`` only moves ``length`` back, and a reader's scratch writes land there.
       * ``positions[:, b, s]`` is the position of slot ``s``. With ``pre_rope=False`` keys are stored
         already rotated at that position. With ``pre_rope=True`` keys are stored un-rotated and every
         reader rotates them at ``positions`` when it attends, so a key copied to another slot
         (``move``) takes that slot's position: positions belong to slots, not to tokens.
-      * Writes (append, ``index`` writes, ``move``) mutate the cache; ``read`` never does. Index writes
-        and ``move`` happen in place, so do not write into a cache whose tensors a pending backward
-        still needs (the VLM's cache is built without grad).
+      * Appending T tokens writes slots ``[length, length + T)``; an ``index`` write overwrites slots
+        ``< length``. Either way the same K/V at the same slots give the same attention outputs.
+      * Appending past ``capacity`` raises (naming both lengths): size the cache from the prompt, the
+        CoC, one draft block and the expert's action tokens (``inference.decode.cache_room``).
+      * Writes (append, ``index``, ``move``) happen in place; ``read`` leaves slots ``< length``
+        untouched. Never write into a cache whose buffers a pending backward saved: the VLM's cache is
+        built without grad, and a read under grad mode concatenates instead of writing (so autograd
+        keeps tensors of its own).
     """
 
-    def __init__(self, num_layers: int, pre_rope: bool = False) -> None:
-        self.pre_rope = pre_rope
-        self.keys: list[Tensor | None] = [None] * num_layers
-        self.values: list[Tensor | None] = [None] * num_layers
-        self.positions: Tensor | None = None
+    def __init__(self, num_layers: int, capacity: int, pre_rope: bool = False) -> None:
+        if capacity < 1:
+            raise ValueError(f"KVCache: capacity must be >= 1 slot, got {capacity}")
+        self.capacity, self.pre_rope = capacity, pre_rope
+        self.length = 0
+        self._k: list[Tensor | None] = [None] * num_layers
+        self._v: list[Tensor | None] = [None] * num_layers
+        self._pos: Tensor | None = None  # [3, B, capacity]
 
     @property
-    def length(self) -> int:
-        return 0 if self.positions is None else self.positions.shape[-1]
+    def positions(self) -> Tensor | None:
+        return None if self._pos is None else self._pos[..., : self.length]
+
+    @property
+    def keys(self) -> list[Tensor | None]:
+        return [None if k is None else k[:, :, : self.length] for k in self._k]
+
+    @property
+    def values(self) -> list[Tensor | None]:
+        return [None if v is None else v[:, :, : self.length] for v in self._v]
 
     def write_positions(self, position_ids: Tensor, index: Tensor | None = None) -> Tensor:
         """Record the positions of T new tokens [3, B, T], appended or at slots ``index`` [T]; returns
-        the positions of the whole cache."""
-        if index is None:
-            if self.positions is None:  # own the storage: index writes later mutate it in place
-                self.positions = position_ids.clone(memory_format=torch.contiguous_format)
-            else:
-                self.positions = torch.cat((self.positions, position_ids), -1)
-        else:
+        the positions of the whole cache. An append reserves its T slots for the layers' K/V."""
+        if index is not None:
             self._require_slots()
             self.positions.index_copy_(-1, index, position_ids)
+            return self.positions
+        T = position_ids.shape[-1]
+        self._check_room(T, "append")
+        if self._pos is None:
+            B = position_ids.shape[1]
+            self._pos = position_ids.new_zeros(3, B, self.capacity)
+        elif self._pos.shape[1] != position_ids.shape[1]:
+            raise ValueError(
+                f"KVCache holds batch {self._pos.shape[1]}, got positions of batch {position_ids.shape[1]}"
+            )
+        self._pos[..., self.length : self.length + T] = position_ids
+        self.length += T
         return self.positions
 
     def update(self, layer: int, k: Tensor, v: Tensor, index: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Store layer ``layer``'s new k/v [B, n_kv, T, D] (appended, or at slots ``index``); return the
-        layer's full keys and values."""
+        """Store layer ``layer``'s new k/v [B, n_kv, T, D] in the T slots the positions' append reserved
+        (``index`` None) or at slots ``index``; return views of the layer's keys and values."""
+        if self._k[layer] is None:
+            B, n_kv, _, D = k.shape
+            self._k[layer] = k.new_zeros(B, n_kv, self.capacity, D)
+            self._v[layer] = v.new_zeros(B, n_kv, self.capacity, v.shape[-1])
+        keys, values = self._k[layer][:, :, : self.length], self._v[layer][:, :, : self.length]
         if index is None:
-            if self.keys[layer] is None:
-                self.keys[layer], self.values[layer] = k, v
-            else:
-                self.keys[layer] = torch.cat((self.keys[layer], k), 2)
-                self.values[layer] = torch.cat((self.values[layer], v), 2)
+            keys[:, :, -k.shape[2] :] = k
+            values[:, :, -v.shape[2] :] = v
         else:
-            self.keys[layer].index_copy_(2, index, k)
-            self.values[layer].index_copy_(2, index, v)
-        return self.keys[layer], self.values[layer]
+            keys.index_copy_(2, index, k)
+            values.index_copy_(2, index, v)
+        return keys, values
 
     def read(self, layer: int, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
-        """The layer's cached keys/values followed by k/v, without writing anything."""
-        if self.keys[layer] is None:
+        """The layer's cached keys/values followed by k/v [B, n_kv, T, D], slots ``< length`` untouched.
+
+        Without grad, k/v go to the scratch slots ``[length, length + T)`` and views come back (no
+        allocation: the expert's Euler steps); under grad mode the result is a new concatenation, so
+        the buffers are never part of a graph that a later write would invalidate. So is a read in
+        another dtype than the cache's (fp32 masters of a trained expert over a bf16 backbone's
+        cache): the concatenation promotes the cache to the reader's dtype rather than rounding the
+        reader's keys to the cache's."""
+        if self._k[layer] is None:
             return k, v
-        return torch.cat((self.keys[layer], k), 2), torch.cat((self.values[layer], v), 2)
+        keys, values = self._k[layer], self._v[layer]
+        n, T = self.length, k.shape[2]
+        if torch.is_grad_enabled() or k.dtype != keys.dtype:
+            return torch.cat((keys[:, :, :n], k), 2), torch.cat((values[:, :, :n], v), 2)
+        self._check_room(T, "read with")
+        keys[:, :, n : n + T], values[:, :, n : n + T] = k, v
+        return keys[:, :, : n + T], values[:, :, : n + T]
 
     def crop(self, length: int) -> None:
-        """Keep the first ``length`` slots."""
-        if self.positions is None:
-            return
-        self.positions = self.positions[..., :length]
-        self.keys = [None if k is None else k[:, :, :length] for k in self.keys]
-        self.values = [None if v is None else v[:, :, :length] for v in self.values]
+        """Keep the first ``length`` slots (no-op past the current length); the buffers stay."""
+        self.length = max(0, min(length, self.length))
+
+    def clear(self) -> None:
+        """Empty the cache and keep its buffers (the next clip of the same shape reuses them)."""
+        self.length = 0
 
     def move(self, src: Tensor, dst: Tensor) -> None:
-        """Copy every layer's K/V from slots ``src`` to slots ``dst`` (overlap allowed); positions stay
-        with their slots, so the moved keys are read at their new slots' positions."""
+        """Copy every layer's K/V from slots ``src`` to slots ``dst`` (overlap allowed), in place;
+        positions stay with their slots, so the moved keys are read at their new slots' positions."""
         if not self.pre_rope:
             raise ValueError(
                 "KVCache.move needs pre_rope=True: post-RoPE keys keep their old slots' rotation"
             )
         self._require_slots()
-        for store in (self.keys, self.values):
-            for t in store:
-                t.index_copy_(2, dst, t.index_select(2, src))  # index_select copies, so overlap is safe
+        for t in (*self.keys, *self.values):
+            t.index_copy_(2, dst, t.index_select(2, src))  # index_select copies, so overlap is safe
+
+    def _check_room(self, T: int, what: str) -> None:
+        if self.length + T > self.capacity:
+            raise ValueError(
+                f"KVCache full: cannot {what} {T} tokens at length {self.length}, capacity "
+                f"{self.capacity}; size it for prompt + CoC + draft block + action tokens"
+            )
 
     def _require_slots(self) -> None:
-        if self.positions is None:
+        if self.length == 0:
             raise ValueError("cannot write at explicit slots of an empty cache; append first")

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.attention.bias import CausalBias, causal_lower_right
 
 from flashdrive_train.model.config import TextConfig
 from flashdrive_train.model.kv_cache import KVCache
@@ -45,6 +46,23 @@ def causal_mask(q_slots: Tensor, kv_len: int, key_padding: Tensor | None = None)
     return mask
 
 
+def attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None, is_causal: bool = False) -> Tensor:
+    """SDPA of q [B, H, T, D] over k/v [B, n_kv, S, D]; GQA through SDPA's ``enable_gqa``, so no KV head
+    is ever copied. ``mask`` is what the call needs and no more:
+
+      * None: every key (one decoded token or the expert over a valid cache prefix), or with
+        ``is_causal`` plain causal, T == S (a prefill from an empty cache);
+      * ``causal_lower_right(T, S)``: the T queries are the last T of the S keys, causal among
+        themselves (a verify block or a chunk appended to a cache), never materialised where a kernel
+        takes it (the flash kernel on CUDA in half precision);
+      * bool [B|1, 1, T, S], True = may attend: padding, a streaming step's [Q, P] block, hidden slots.
+
+    On CUDA the first two run the flash kernel; a bool mask runs SDPA's masked kernels.
+    """
+    gqa = k.shape[1] != q.shape[1]
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, enable_gqa=gqa)
+
+
 @dataclass
 class Attend:
     """What every layer needs from one forward, computed once in ``TextModel.forward`` (or, for the
@@ -54,7 +72,7 @@ class Attend:
     sin: Tensor
     kv_cos: Tensor | None  # rotation of all keys read, for a pre-RoPE cache or a context
     kv_sin: Tensor | None
-    mask: Tensor | None  # bool [B|1, 1, T|1, S]; None = plain causal (is_causal) or see everything
+    mask: Tensor | None  # bool [B|1, 1, T|1, S], a CausalBias, or None: see ``attention``
     row_ok: Tensor | None  # [B|1, 1, T, 1]: False where the given mask allowed no key at all
     is_causal: bool
     cache: KVCache | None
@@ -133,14 +151,7 @@ class TextAttention(nn.Module):
                 k, v = cache.read(self.layer_idx, k, v)
             if cache.pre_rope:
                 k = apply_rope(k, a.kv_cos, a.kv_sin)
-        if a.mask is None:
-            gqa = self.n_kv != self.n_heads
-            y = F.scaled_dot_product_attention(q, k, v, is_causal=a.is_causal, enable_gqa=gqa)
-        else:
-            # SDPA kernels with a mask do not all support enable_gqa; expand the KV heads instead
-            rep = self.n_heads // self.n_kv
-            k, v = k.repeat_interleave(rep, 1), v.repeat_interleave(rep, 1)
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=a.mask)
+        y = attention(q, k, v, a.mask, a.is_causal)
         if a.row_ok is not None:
             y = y * a.row_ok  # rows with no visible key output exactly 0 on every backend
         return self.o_proj(y.transpose(1, 2).reshape(B, T, -1))
@@ -235,6 +246,7 @@ class TextModel(nn.Module):
         write_cache: bool = True,
         deepstack: tuple[Tensor, list[Tensor]] | None = None,
         output_hidden_states: bool = False,
+        causal: bool = True,
     ) -> TextOutput:
         """Run the decoder on T new tokens.
 
@@ -245,6 +257,10 @@ class TextModel(nn.Module):
           followed by the new tokens (S = cache length + T). None = causal by slot: each new token sees
           the slots up to its own (appended tokens sit after the cache, ``cache_index`` gives explicit
           slots). Rows with no True give an output of exactly 0 (transformers' behaviour for padding).
+          Only what the call needs is built (see ``attention``): no mask for one appended token, a
+          lower-right causal bias for a chunk after the cache, a [T, S] block for slot writes.
+        causal: with no attention_mask, False lets every new token see every key read (the expert's
+          action tokens, bidirectional among themselves, over a fully visible cache): no mask at all.
         cache / cache_index / write_cache: append the new K/V (cache_index None), write them at slots
           cache_index [T], or (write_cache=False) read the cache plus the new K/V and write nothing.
         deepstack: (visual_pos_mask [B, T], features): features[k] [N_visual, hidden] are added to the
@@ -271,27 +287,30 @@ class TextModel(nn.Module):
         cos, sin = self.rotary_emb(position_ids)
 
         kv_cos = kv_sin = None
+        kv_len = T
         if cache is not None:
             if write_cache:
                 kv_pos = cache.write_positions(position_ids, cache_index)
+                kv_len = cache.length
             else:
-                kv_pos = torch.cat((cache.positions, position_ids), -1) if cached else position_ids
+                kv_len = cached + T
+                if cache.pre_rope:
+                    kv_pos = torch.cat((cache.positions, position_ids), -1) if cached else position_ids
             if cache.pre_rope:
                 kv_cos, kv_sin = self.rotary_emb(kv_pos)
-            kv_len = kv_pos.shape[-1]
-        else:
-            kv_len = T
 
         mask, is_causal = attention_mask, False
         appended = cache_index is None
-        if mask is None:
+        if mask is None and causal:
             if appended and cached == 0:
                 is_causal = True  # also right for T == 1; a plain bool keeps torch.compile's shapes symbolic
-            elif not (appended and T == 1):  # a single appended token sees everything: no mask
-                q_slots = cache_index if not appended else cached + torch.arange(T, device=dev)
-                mask = causal_mask(q_slots, kv_len)
+            elif not appended:  # slots written in place: the [T, S] block of "key slot <= query slot"
+                mask = causal_mask(cache_index, kv_len)
+            elif T > 1:  # a chunk after the cache: causal within the chunk only
+                mask = causal_lower_right(T, kv_len)
+            # a single appended token sees every valid slot: no mask at all
         row_ok = None
-        if mask is not None:
+        if isinstance(mask, Tensor) and not isinstance(mask, CausalBias):
             if mask.dtype != torch.bool or mask.ndim != 4 or mask.shape[-2:] != (T, kv_len):
                 raise ValueError(
                     f"attention_mask must be bool [B, 1, {T}, {kv_len}] (new tokens x keys read), "

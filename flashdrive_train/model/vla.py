@@ -43,6 +43,12 @@ def action_positions(prefix_positions: torch.Tensor, traj_future_start: torch.Te
     return pos.unsqueeze(0).expand(3, -1, -1)
 
 
+def visible_or_none(prefix_visible: torch.Tensor) -> torch.Tensor | None:
+    """None where every row may read every cache slot: the expert then attends with no mask at all
+    (checked once per sample or loss, not per Euler step: the check reads the device)."""
+    return None if bool(prefix_visible.all()) else prefix_visible
+
+
 def expert_attention_mask(prefix_visible: torch.Tensor, n: int) -> torch.Tensor:
     """[B, 1, n, S + n] bool mask: every action token sees the visible prefix and all n action tokens.
 
@@ -99,16 +105,22 @@ class AlpamayoVLA(nn.Module):
         t: torch.Tensor,
         cache: KVCache,
         positions: torch.Tensor,
-        prefix_visible: torch.Tensor,
+        prefix_visible: torch.Tensor | None,
     ) -> torch.Tensor:
         """The expert's velocity for noisy actions x_t [B, n, 2] at flow time t, given the VLM cache.
 
-        positions: [3, B, n] (see ``action_positions``); the cache is read, never written.
+        positions: [3, B, n] (see ``action_positions``); the cache is read, never written (its slots
+        ``< length``). prefix_visible [B, S] the slots each row may read; None = all of them (no mask).
         """
         h = self.action_in_proj(x_t, t)
-        mask = expert_attention_mask(prefix_visible, x_t.shape[1])
+        mask = None if prefix_visible is None else expert_attention_mask(prefix_visible, x_t.shape[1])
         out = self.expert(
-            inputs_embeds=h, position_ids=positions, attention_mask=mask, cache=cache, write_cache=False
+            inputs_embeds=h,
+            position_ids=positions,
+            attention_mask=mask,
+            cache=cache,
+            write_cache=False,
+            causal=False,
         )
         return self.action_out_proj(out.last_hidden_state)
 
@@ -126,7 +138,7 @@ class AlpamayoVLA(nn.Module):
         noise = torch.randn_like(actions) if noise is None else noise
         t = self.flow.sample_t(actions.shape[0], device=actions.device) if t is None else t
         x_t = self.flow.interpolate(actions, noise, t)
-        pred = self.velocity(x_t, t, cache, positions, prefix_visible)
+        pred = self.velocity(x_t, t, cache, positions, visible_or_none(prefix_visible))
         return self.flow.loss(pred, self.flow.target(actions, noise))
 
     @torch.no_grad()
@@ -146,8 +158,9 @@ class AlpamayoVLA(nn.Module):
         b = prefix_visible.shape[0]
         shape = (b, self.n_waypoints, 2)
         dtype = self.action_out_proj.weight.dtype
+        visible = visible_or_none(prefix_visible)
         return self.flow.sample(
-            lambda x, t: self.velocity(x, t, cache, positions, prefix_visible),
+            lambda x, t: self.velocity(x, t, cache, positions, visible),
             shape,
             num_steps=num_steps,
             noise=noise,
