@@ -196,3 +196,36 @@ def test_engine_loads_base_overlay_and_drafter_exports(world, tmp_path):
     save_drafter(other, tmp_path / "wrong")
     with pytest.raises(ValueError, match=r"drafter=.*wrong: built for a target with \{'hidden_size': 32"):
         Engine.load(tmp_path / "base", Switches(speculative=True), drafter=tmp_path / "wrong")
+
+
+@pytest.mark.parametrize("speculative", [False, True])
+def test_engine_attends_without_masks_where_none_is_needed(world, monkeypatch, speculative):
+    """Over a streamed clip: decode tokens and the expert attend with no mask, a verify block under
+    the lower-right causal bias, and the only bool mask is the streaming step's [Q, P] block; the
+    clip's decode cache is allocated once and reused by every step."""
+    from flashdrive_train.model import text
+
+    model, builder, drafter, windows, noise = world
+    sw = Switches(streaming=True, speculative=speculative)
+    engine = Engine(
+        copy.deepcopy(model), builder, sw, EngineConfig(max_new_tokens=MAX_NEW), copy.deepcopy(drafter)
+    )
+    kinds, real = [], text.attention
+
+    def spy(q, k, v, mask=None, is_causal=False):
+        assert k.shape[1] == model.cfg.vlm.text.num_key_value_heads  # no copied KV heads
+        kinds.append("causal" if is_causal else "none" if mask is None else type(mask).__name__)
+        if type(mask) is torch.Tensor:
+            kinds[-1] = ("bool", tuple(mask.shape))
+        return real(q, k, v, mask, is_causal)
+
+    monkeypatch.setattr(text, "attention", spy)
+    engine.step(windows[0], noise[0])
+    ptr = engine._cache.keys[0].data_ptr()
+    assert set(kinds) == {"causal", "none"} | ({"CausalBias"} if speculative else set())
+    kinds.clear()
+    engine.step(windows[1], noise[1])
+    assert engine._cache.keys[0].data_ptr() == ptr
+    lay = engine.state.layout
+    block = ("bool", (1, 1, len(lay.step_slots()), lay.length))
+    assert set(kinds) == {block, "none"} | ({"CausalBias"} if speculative else set())

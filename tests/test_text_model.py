@@ -411,3 +411,181 @@ def test_expert_reading_vlm_cache_matches_transformers():
             )
             assert cache.length == P
             assert max_diff(out.last_hidden_state, ref) < ATOL
+
+
+# ---- static cache and attention paths ----------------------------------------------------------
+
+
+def test_appended_and_index_written_cache_give_equal_outputs():
+    """The same K/V at the same slots attend alike however they were written: a cache appended chunk
+    by chunk, and one whose every slot is overwritten by index in shuffled query order."""
+    cfg = CONFIGS["gqa"]
+    _, ours = pair(cfg)
+    B, S = 2, 9
+    ids = torch.randint(0, cfg.vocab_size, (B, S + 1))
+    pos = random_positions(B, S + 1)
+    order = torch.randperm(S)
+    appended, indexed = KVCache(cfg.num_hidden_layers, S + 1), KVCache(cfg.num_hidden_layers, S + 1)
+    with torch.no_grad():
+        out_a = torch.cat(
+            [
+                ours(input_ids=ids[:, a:b], position_ids=pos[..., a:b], cache=appended).last_hidden_state
+                for a, b in ((0, 4), (4, 5), (5, 9))
+            ],
+            1,
+        )
+        garbage = torch.randint(0, cfg.vocab_size, (B, S))
+        ours(input_ids=garbage, position_ids=random_positions(B, S), cache=indexed)
+        out_i = ours(
+            input_ids=ids[:, order], position_ids=pos[..., order], cache=indexed, cache_index=order
+        ).last_hidden_state
+        nxt = [
+            ours(input_ids=ids[:, S:], position_ids=pos[..., S:], cache=c).last_hidden_state
+            for c in (appended, indexed)
+        ]
+    assert max_diff(out_i, out_a[:, order]) < ATOL
+    assert max_diff(nxt[0], nxt[1]) < ATOL
+    assert appended.length == indexed.length == S + 1 and torch.equal(appended.positions, indexed.positions)
+    for a, b in zip(appended.keys + appended.values, indexed.keys + indexed.values, strict=True):
+        assert max_diff(a, b) < ATOL
+
+
+def test_static_cache_writes_in_place_and_reads_views():
+    """Decode, crop, slot writes, moves and the expert's scratch reads never reallocate: every read is
+    a view of buffers allocated once, by the first write."""
+    cfg = CONFIGS["gqa"]
+    _, ours = pair(cfg)
+    ids = torch.randint(0, cfg.vocab_size, (1, 12))
+    cache = KVCache(cfg.num_hidden_layers, 16, pre_rope=True)
+    with torch.no_grad():
+        ours(input_ids=ids[:, :8], cache=cache)
+        ptrs = [t.data_ptr() for t in (*cache.keys, *cache.values, cache.positions)]
+        for i in range(8, 11):
+            ours(input_ids=ids[:, i : i + 1], cache=cache)
+        cache.crop(9)
+        ours(input_ids=ids[:, 9:12], cache=cache)  # a verify-sized chunk
+        cache.move(torch.tensor([2, 3]), torch.tensor([1, 2]))
+        ours(
+            input_ids=ids[:, 3:5],
+            position_ids=cache.positions[..., 3:5],
+            cache=cache,
+            cache_index=torch.tensor([3, 4]),
+        )
+        ours(input_ids=ids[:, :4], cache=cache, write_cache=False, causal=False)  # 4 scratch slots
+    assert cache.length == 12 and cache.capacity == 16
+    assert [t.data_ptr() for t in (*cache.keys, *cache.values, cache.positions)] == ptrs
+    assert all(k.shape == (1, cfg.num_key_value_heads, 12, cfg.head_dim) for k in cache.keys)
+
+
+def test_full_cache_fails_naming_the_length():
+    cfg = CONFIGS["gqa"]
+    _, ours = pair(cfg)
+    ids = torch.randint(0, cfg.vocab_size, (1, 8))
+    cache = KVCache(cfg.num_hidden_layers, 6)
+    with torch.no_grad():
+        ours(input_ids=ids[:, :5], cache=cache)
+        with pytest.raises(ValueError, match="cannot append 2 tokens at length 5, capacity 6"):
+            ours(input_ids=ids[:, 5:7], cache=cache)
+        with pytest.raises(ValueError, match="cannot read with 3 tokens at length 5, capacity 6"):
+            ours(input_ids=ids[:, 5:8], cache=cache, write_cache=False, causal=False)
+        ours(input_ids=ids[:, 5:6], cache=cache)  # the last slot still fits
+    assert cache.length == 6
+    with pytest.raises(ValueError, match="capacity must be >= 1"):
+        KVCache(1, 0)
+
+
+def _reference_attention(q, k, v, allowed):
+    """Softmax attention with the KV heads copied out and an explicit bool mask [.., T, S]."""
+    rep = q.shape[1] // k.shape[1]
+    k, v = k.repeat_interleave(rep, 1), v.repeat_interleave(rep, 1)
+    scores = (q @ k.transpose(-1, -2)) / q.shape[-1] ** 0.5
+    return scores.masked_fill(~allowed, float("-inf")).softmax(-1) @ v
+
+
+@pytest.mark.parametrize("path", ["decode", "expert", "prefill", "verify", "slots"])
+def test_attention_paths_equal_the_masked_reference(path):
+    """Each mask-free (or small-mask) path of ``attention`` with GQA through SDPA equals plain masked
+    attention over copied KV heads."""
+    from torch.nn.attention.bias import causal_lower_right
+
+    from flashdrive_train.model.text import attention
+
+    g = torch.Generator().manual_seed(0)
+    B, H, KV, D, S = 2, 6, 2, 16, 13
+    T = {"decode": 1, "expert": 5, "prefill": S, "verify": 4, "slots": 6}[path]
+    q, k, v = (torch.randn(B, h, n, D, generator=g) for h, n in ((H, T), (KV, S), (KV, S)))
+    q_slots = torch.arange(S - T, S)  # appended queries are the last T keys
+    mask, is_causal = None, False
+    if path in ("decode", "expert"):
+        allowed = torch.ones(T, S, dtype=torch.bool)
+    elif path == "prefill":
+        is_causal, allowed = True, causal_mask(q_slots, S)[0, 0]
+    elif path == "verify":
+        mask, allowed = causal_lower_right(T, S), causal_mask(q_slots, S)[0, 0]
+    else:  # a streaming step: explicit slots in the middle, the [Q, P] block
+        q_slots = torch.tensor([3, 4, 5, 9, 10, 11])
+        mask = causal_mask(q_slots, S)
+        allowed = mask[0, 0]
+    out = attention(q, k, v, mask, is_causal)
+    assert max_diff(out, _reference_attention(q, k, v, allowed)) < ATOL
+
+
+def test_call_sites_pass_only_the_mask_they_need(monkeypatch):
+    """Full prefill: plain causal; one decoded token and the expert: no mask; a verify chunk: the
+    lower-right causal bias; slot writes: the [Q, P] bool block. KV heads are never copied. Each path
+    equals the same forward under an explicit full mask."""
+    from torch.nn.attention.bias import CausalBias
+
+    from flashdrive_train.model import text
+
+    cfg = CONFIGS["gqa"]
+    _, ours = pair(cfg)
+    calls = []
+    real = text.attention
+
+    def spy(q, k, v, mask=None, is_causal=False):
+        kind = "causal" if is_causal else "none" if mask is None else type(mask).__name__
+        calls.append((kind, k.shape[1], None if mask is None else tuple(mask.shape)))
+        return real(q, k, v, mask, is_causal)
+
+    ids = torch.randint(0, cfg.vocab_size, (1, 12))
+    ones = lambda t, s: torch.ones(1, 1, t, s, dtype=torch.bool)  # noqa: E731
+    tri = lambda t, s: causal_mask(torch.arange(s - t, s), s)  # noqa: E731
+
+    def run():
+        """(outputs, explicit-mask outputs, kinds) of prefill 8, decode 1, verify 3, slots 2, expert 4."""
+        outs, refs, kinds = [], [], []
+        for masked in (False, True):
+            cache = KVCache(cfg.num_hidden_layers, 16, pre_rope=True)
+            calls.clear()
+            steps = [
+                dict(input_ids=ids[:, :8], attention_mask=tri(8, 8)),
+                dict(input_ids=ids[:, 8:9], attention_mask=ones(1, 9)),
+                dict(input_ids=ids[:, 9:12], attention_mask=tri(3, 12)),
+                dict(
+                    input_ids=ids[:, 4:6],
+                    cache_index=torch.tensor([4, 5]),
+                    attention_mask=causal_mask(torch.tensor([4, 5]), 12),
+                ),
+                dict(input_ids=ids[:, :4], write_cache=False, causal=False, attention_mask=ones(4, 16)),
+            ]
+            res = []
+            for s in steps:
+                if "cache_index" in s:
+                    s["position_ids"] = cache.positions[..., s["cache_index"]]
+                if not masked:
+                    s.pop("attention_mask")
+                res.append(ours(cache=cache, **s).last_hidden_state)
+            (refs if masked else outs).append(res)
+            if not masked:
+                kinds = [c[0] for c in calls[:: cfg.num_hidden_layers]]
+                assert all(c[1] == cfg.num_key_value_heads for c in calls)  # no copied KV heads
+                assert calls[3 * cfg.num_hidden_layers][2] == (1, 1, 2, 12)  # the [Q, P] block
+        return outs[0], refs[0], kinds
+
+    monkeypatch.setattr(text, "attention", spy)
+    with torch.no_grad():
+        outs, refs, kinds = run()
+    assert kinds == ["causal", "none", CausalBias.__name__, "Tensor", "none"]
+    for a, b in zip(outs, refs, strict=True):
+        assert max_diff(a, b) < ATOL

@@ -95,6 +95,37 @@ def test_flow_loss_and_sampling_shapes(setup):
     assert out.shape == actions.shape and torch.isfinite(out).all()
 
 
+def test_expert_gradient_through_the_static_cache_is_unchanged(setup):
+    """Training reads the no-grad VLM cache under grad mode: the read concatenates, so a no-grad read
+    between forward and backward (sampling writes its action tokens into the scratch slots) changes
+    neither the loss nor a gradient, and the cache's buffers never join the graph."""
+    model, cache, pos, visible, _ = setup
+    g = torch.Generator().manual_seed(5)
+    actions, noise = (torch.randn(2, model.n_waypoints, 2, generator=g) for _ in range(2))
+    t = torch.tensor([0.3, 0.7])
+    params = [p for p in model.expert.parameters() if p.requires_grad]
+
+    def grads(sample_between: bool):
+        model.zero_grad(set_to_none=True)
+        loss = model.flow_matching_loss(actions, cache, pos, visible, noise=noise, t=t)
+        if sample_between:
+            with torch.no_grad():
+                model.sample_actions(cache, pos, visible, num_steps=2, noise=noise + 1.0)
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in params]
+
+    (l0, g0), (l1, g1) = grads(False), grads(True)
+    assert torch.equal(l0, l1) and all(torch.equal(a, b) for a, b in zip(g0, g1, strict=True))
+    assert all(not k.requires_grad and k.grad_fn is None for k in (*cache.keys, *cache.values))
+    with torch.no_grad():  # the no-grad read (scratch views) and the grad-mode read (a concatenation) agree
+        x = torch.randn(2, model.n_waypoints, 2, generator=g)
+        v_scratch = model.velocity(x, t, cache, pos, None)
+    with torch.enable_grad():
+        v_cat = model.velocity(x, t, cache, pos, None)
+    torch.testing.assert_close(v_cat.detach(), v_scratch, rtol=0, atol=1e-6)
+    model.zero_grad(set_to_none=True)
+
+
 def test_fp32_expert_reads_a_bf16_cache_in_fp32(setup):
     """A bf16 backbone's cache read by the fp32 masters of a trained expert (streaming_ft with
     model.dtype=bfloat16): sampling promotes the cache to fp32, exactly as the grad-mode read of
