@@ -200,9 +200,9 @@ def test_engine_loads_base_overlay_and_drafter_exports(world, tmp_path):
 
 @pytest.mark.parametrize("speculative", [False, True])
 def test_engine_attends_without_masks_where_none_is_needed(world, monkeypatch, speculative):
-    """Over a streamed clip: decode tokens and the expert attend with no mask, a verify block under
-    the lower-right causal bias, and the only bool mask is the streaming step's [Q, P] block; the
-    clip's decode cache is allocated once and reused by every step."""
+    """Over a streamed clip: decode tokens and the expert attend with no mask, a verify block under its
+    own lower-right causal [T, S] block, and the only other mask is the streaming step's [Q, P]
+    block; the clip's decode cache is allocated once and reused by every step."""
     from flashdrive_train.model import text
 
     model, builder, drafter, windows, noise = world
@@ -212,20 +212,25 @@ def test_engine_attends_without_masks_where_none_is_needed(world, monkeypatch, s
     )
     kinds, real = [], text.attention
 
-    def spy(q, k, v, mask=None, is_causal=False):
+    def spy(q, k, v, mask=None, is_causal=False, gqa=False):
         assert k.shape[1] == model.cfg.vlm.text.num_key_value_heads  # no copied KV heads
-        kinds.append("causal" if is_causal else "none" if mask is None else type(mask).__name__)
-        if type(mask) is torch.Tensor:
-            kinds[-1] = ("bool", tuple(mask.shape))
-        return real(q, k, v, mask, is_causal)
+        if is_causal or mask is None:
+            kinds.append("causal" if is_causal else "none")
+        else:
+            T, S = mask.shape[-2:]
+            verify = T <= drafter.cfg.block_size and torch.equal(
+                mask, text.chunk_causal_mask(T, S, mask.device)
+            )
+            kinds.append("verify" if verify else ("block", tuple(mask.shape)))
+        return real(q, k, v, mask, is_causal, gqa)
 
     monkeypatch.setattr(text, "attention", spy)
     engine.step(windows[0], noise[0])
     ptr = engine._cache.keys[0].data_ptr()
-    assert set(kinds) == {"causal", "none"} | ({"CausalBias"} if speculative else set())
+    assert set(kinds) == {"causal", "none"} | ({"verify"} if speculative else set())
     kinds.clear()
     engine.step(windows[1], noise[1])
     assert engine._cache.keys[0].data_ptr() == ptr
     lay = engine.state.layout
-    block = ("bool", (1, 1, len(lay.step_slots()), lay.length))
-    assert set(kinds) == {block, "none"} | ({"CausalBias"} if speculative else set())
+    block = ("block", (1, 1, len(lay.step_slots()), lay.length))
+    assert set(kinds) == {block, "none"} | ({"verify"} if speculative else set())

@@ -526,16 +526,14 @@ def test_attention_paths_equal_the_masked_reference(path):
         q_slots = torch.tensor([3, 4, 5, 9, 10, 11])
         mask = causal_mask(q_slots, S)
         allowed = mask[0, 0]
-    out = attention(q, k, v, mask, is_causal)
+    out = attention(q, k, v, mask, is_causal, gqa=True)
     assert max_diff(out, _reference_attention(q, k, v, allowed)) < ATOL
 
 
 def test_call_sites_pass_only_the_mask_they_need(monkeypatch):
-    """Full prefill: plain causal; one decoded token and the expert: no mask; a verify chunk: the
-    lower-right causal bias; slot writes: the [Q, P] bool block. KV heads are never copied. Each path
-    equals the same forward under an explicit full mask."""
-    from torch.nn.attention.bias import CausalBias
-
+    """Full prefill: plain causal; one decoded token and the expert: no mask; a verify chunk: its own
+    [T, S] causal block (on CPU; a CausalBias on CUDA); slot writes: the [Q, P] bool block. KV heads
+    are never copied. Each path equals the same forward under an explicit full mask."""
     from flashdrive_train.model import text
 
     cfg = CONFIGS["gqa"]
@@ -543,10 +541,11 @@ def test_call_sites_pass_only_the_mask_they_need(monkeypatch):
     calls = []
     real = text.attention
 
-    def spy(q, k, v, mask=None, is_causal=False):
+    def spy(q, k, v, mask=None, is_causal=False, gqa=False):
+        assert gqa
         kind = "causal" if is_causal else "none" if mask is None else type(mask).__name__
         calls.append((kind, k.shape[1], None if mask is None else tuple(mask.shape)))
-        return real(q, k, v, mask, is_causal)
+        return real(q, k, v, mask, is_causal, gqa)
 
     ids = torch.randint(0, cfg.vocab_size, (1, 12))
     ones = lambda t, s: torch.ones(1, 1, t, s, dtype=torch.bool)  # noqa: E731
@@ -580,12 +579,13 @@ def test_call_sites_pass_only_the_mask_they_need(monkeypatch):
             if not masked:
                 kinds = [c[0] for c in calls[:: cfg.num_hidden_layers]]
                 assert all(c[1] == cfg.num_key_value_heads for c in calls)  # no copied KV heads
+                assert calls[2 * cfg.num_hidden_layers][2] == (1, 1, 3, 12)  # the verify block's own
                 assert calls[3 * cfg.num_hidden_layers][2] == (1, 1, 2, 12)  # the [Q, P] block
         return outs[0], refs[0], kinds
 
     monkeypatch.setattr(text, "attention", spy)
     with torch.no_grad():
         outs, refs, kinds = run()
-    assert kinds == ["causal", "none", CausalBias.__name__, "Tensor", "none"]
+    assert kinds == ["causal", "none", "Tensor", "Tensor", "none"]
     for a, b in zip(outs, refs, strict=True):
         assert max_diff(a, b) < ATOL

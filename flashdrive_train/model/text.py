@@ -46,20 +46,34 @@ def causal_mask(q_slots: Tensor, kv_len: int, key_padding: Tensor | None = None)
     return mask
 
 
-def attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None, is_causal: bool = False) -> Tensor:
+def chunk_causal_mask(T: int, kv_len: int, device: torch.device) -> Tensor:
+    """T queries that are the last T of ``kv_len`` keys, causal among themselves (a verify block, a
+    chunk appended to a cache). On CUDA in eager a ``CausalBias``, which reaches the flash kernel with
+    nothing materialised; elsewhere the [1, 1, T, S] bool block, which is what ``CausalBias`` itself
+    falls back to on CPU, and which torch.compile traces (it cannot trace ``CausalBias``: the whole
+    forward would fall back to eager)."""
+    if device.type == "cuda" and not torch.compiler.is_compiling():
+        return causal_lower_right(T, kv_len)
+    return causal_mask(torch.arange(kv_len - T, kv_len, device=device), kv_len)
+
+
+def attention(
+    q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None, is_causal: bool = False, gqa: bool = False
+) -> Tensor:
     """SDPA of q [B, H, T, D] over k/v [B, n_kv, S, D]; GQA through SDPA's ``enable_gqa``, so no KV head
     is ever copied. ``mask`` is what the call needs and no more:
 
       * None: every key (one decoded token or the expert over a valid cache prefix), or with
         ``is_causal`` plain causal, T == S (a prefill from an empty cache);
-      * ``causal_lower_right(T, S)``: the T queries are the last T of the S keys, causal among
-        themselves (a verify block or a chunk appended to a cache), never materialised where a kernel
-        takes it (the flash kernel on CUDA in half precision);
-      * bool [B|1, 1, T, S], True = may attend: padding, a streaming step's [Q, P] block, hidden slots.
+      * ``causal_lower_right(T, S)`` (``chunk_causal_mask`` on CUDA): the T queries are the last T of
+        the S keys, causal among themselves, not materialised (the flash kernel in half precision);
+      * bool [B|1, 1, T, S], True = may attend: padding, a streaming step's [Q, P] block, a verify
+        block's [T, S] elsewhere, hidden slots.
 
-    On CUDA the first two run the flash kernel; a bool mask runs SDPA's masked kernels.
+    On CUDA the first two run the flash kernel; a bool mask runs SDPA's masked kernels. ``gqa``: k/v
+    have fewer heads than q (the module's config says so: a shape comparison would be symbolic under
+    torch.compile, and SDPA takes a plain bool only).
     """
-    gqa = k.shape[1] != q.shape[1]
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, enable_gqa=gqa)
 
 
@@ -151,7 +165,7 @@ class TextAttention(nn.Module):
                 k, v = cache.read(self.layer_idx, k, v)
             if cache.pre_rope:
                 k = apply_rope(k, a.kv_cos, a.kv_sin)
-        y = attention(q, k, v, a.mask, a.is_causal)
+        y = attention(q, k, v, a.mask, a.is_causal, self.n_kv != self.n_heads)
         if a.row_ok is not None:
             y = y * a.row_ok  # rows with no visible key output exactly 0 on every backend
         return self.o_proj(y.transpose(1, 2).reshape(B, T, -1))
@@ -257,8 +271,8 @@ class TextModel(nn.Module):
           followed by the new tokens (S = cache length + T). None = causal by slot: each new token sees
           the slots up to its own (appended tokens sit after the cache, ``cache_index`` gives explicit
           slots). Rows with no True give an output of exactly 0 (transformers' behaviour for padding).
-          Only what the call needs is built (see ``attention``): no mask for one appended token, a
-          lower-right causal bias for a chunk after the cache, a [T, S] block for slot writes.
+          Only what the call needs is built (see ``attention``): no mask for one appended token,
+          ``chunk_causal_mask`` for a chunk after the cache, a [T, S] block for slot writes.
         causal: with no attention_mask, False lets every new token see every key read (the expert's
           action tokens, bidirectional among themselves, over a fully visible cache): no mask at all.
         cache / cache_index / write_cache: append the new K/V (cache_index None), write them at slots
@@ -307,10 +321,10 @@ class TextModel(nn.Module):
             elif not appended:  # slots written in place: the [T, S] block of "key slot <= query slot"
                 mask = causal_mask(cache_index, kv_len)
             elif T > 1:  # a chunk after the cache: causal within the chunk only
-                mask = causal_lower_right(T, kv_len)
+                mask = chunk_causal_mask(T, kv_len, dev)
             # a single appended token sees every valid slot: no mask at all
         row_ok = None
-        if isinstance(mask, Tensor) and not isinstance(mask, CausalBias):
+        if mask is not None and not isinstance(mask, CausalBias):  # a bool mask: check it
             if mask.dtype != torch.bool or mask.ndim != 4 or mask.shape[-2:] != (T, kv_len):
                 raise ValueError(
                     f"attention_mask must be bool [B, 1, {T}, {kv_len}] (new tokens x keys read), "
