@@ -3,6 +3,9 @@ import os
 # before anything imports huggingface_hub or wandb
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
+# before torch: the tiny models gain nothing from intra-op threads, and the jobs the tests start (CLI
+# runs, prepare and DataLoader workers) inherit it, so threads do not oversubscribe a small machine
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 import torch
