@@ -29,6 +29,7 @@ engine:
   num_steps: null  # plain Euler steps; null = model.diffusion.num_inference_steps
   adaptive: {num_steps: 8, reuse: [3, 4, 5, 6]}
   compile_mode: auto
+  dtype: auto  # weights and activations: auto = bfloat16 on CUDA (the release's), model.dtype elsewhere (float32)
 
 closed_loop:
   max_clips: 4  # the eval set's first clips (eval_data), one episode each; null: all

@@ -29,6 +29,7 @@ engine:
   num_steps: null  # plain Euler steps; null = model.diffusion.num_inference_steps (Alpamayo: 10)
   adaptive: {num_steps: 8, reuse: [3, 4, 5, 6]}  # the paper's schedule: steps 3-6 reuse step 2's velocity
   compile_mode: auto  # torch.compile mode; auto = max-autotune (CUDA graphs) on CUDA, default on CPU
+  dtype: auto  # weights and activations: auto = bfloat16 on CUDA (the release's), model.dtype elsewhere (float32)
 
 eval:
   max_clips: 4  # the eval set's first clips (eval_data); null: all (6 rows x 20 steps each: slow on CPU)

@@ -466,6 +466,7 @@ class EngineSchema:
     num_steps: int | None = setting(at_least(1))
     adaptive: AdaptiveSchema = field(default_factory=AdaptiveSchema)
     compile_mode: str = setting()
+    dtype: str = setting(one_of("auto", "float32", "bfloat16", "float16"))
 
 
 @dataclass

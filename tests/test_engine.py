@@ -234,3 +234,48 @@ def test_engine_attends_without_masks_where_none_is_needed(world, monkeypatch, s
     lay = engine.state.layout
     block = ("block", (1, 1, len(lay.step_slots()), lay.length))
     assert set(kinds) == {block, "none"} | ({"verify"} if speculative else set())
+
+
+def test_engine_dtype_rule_and_bad_names():
+    from flashdrive_train.inference.engine import engine_dtype
+
+    assert engine_dtype("auto", "cpu") == torch.float32 and engine_dtype(None, "cpu") == torch.float32
+    assert engine_dtype("auto", "cuda") == torch.bfloat16  # the device is only named, never touched
+    assert engine_dtype("auto", "cpu", fallback="bfloat16") == torch.bfloat16  # model.dtype off CUDA
+    assert engine_dtype("float32", "cuda") == torch.float32  # an explicit dtype wins everywhere
+    for bad in ("int8", "fp32", "bool"):
+        with pytest.raises(ValueError, match=f"engine.dtype='{bad}': expected auto, float32, bfloat16"):
+            engine_dtype(bad, "cpu")
+
+
+def test_engine_loads_every_weight_in_its_dtype(world, tmp_path):
+    """engine.dtype=bfloat16: the base, the overlay and the drafter are read straight into bf16 (the
+    same values as rounding the fp32 weights), and the engine steps in it."""
+    from helpers.exports import write_drafter, write_overlay
+
+    from flashdrive_train.model import save_vla
+    from flashdrive_train.model.tokenizer import build_tiny_tokenizer
+
+    model, _, drafter, windows, noise = world
+    save_vla(model, tmp_path / "base")
+    build_tiny_tokenizer(model.cfg).save(str(tmp_path / "base" / "tokenizer.json"))
+    write_overlay(model, tmp_path / "base", tmp_path / "ft")
+    write_drafter(drafter, tmp_path / "base", tmp_path / "dft")
+    switches = Switches(streaming=True, speculative=True)
+    engine = Engine.load(
+        tmp_path / "base",
+        switches,
+        EngineConfig(max_new_tokens=MAX_NEW),
+        streaming_ft=tmp_path / "ft",
+        drafter=tmp_path / "dft",
+        dtype="bfloat16",
+    )
+    for part in (engine.model, engine.drafter):
+        dtypes = {p.dtype for p in part.parameters()}
+        assert dtypes == {torch.bfloat16}, dtypes
+    w = engine.model.vlm.model.language_model.layers[0].self_attn.q_proj.weight
+    ref = model.vlm.model.language_model.layers[0].self_attn.q_proj.weight
+    assert torch.equal(w, ref.to(torch.bfloat16))
+    for k, window in enumerate(windows):
+        out = engine.step(window, noise[k, :1])
+        assert torch.isfinite(out.xyz).all() and out.spec.rounds >= 1

@@ -3,7 +3,7 @@
 # needs only `base` and what it changes. README "Closed loop in AlpaSim" shows a driver config.
 base: ???  # base checkpoint folder (with its tokenizer.json): a release folder or an sft export
 backbone: null  # a release base's backbone folder; null = its vlm_name_or_path as a folder or in the HF cache
-dtype: null  # null = the checkpoint's own dtype; float32 for parity checks
+dtype: null  # null = auto: bfloat16 on CUDA, float32 elsewhere (inference.engine.engine_dtype)
 streaming_ft: null  # a streaming_ft export overlaid on base; needed with switches.streaming (as eval's rows)
 drafter: null  # a drafter export; needed with switches.speculative
 switches: {}  # any of streaming, speculative, adaptive_steps, fused, compile (eval's row switches)

@@ -80,6 +80,17 @@ class StepOutput:
     spec: SpecStats | None = None
 
 
+def engine_dtype(name: str | None, device: str | torch.device, fallback: str = "float32") -> torch.dtype:
+    """The engine's dtype: ``auto`` (or None) is bfloat16 on CUDA, the release's dtype, and ``fallback``
+    elsewhere (float32: bf16 matmuls on a CPU are slow and its bf16 error is what a GPU would see)."""
+    if name in (None, "auto"):
+        name = "bfloat16" if torch.device(device).type == "cuda" else fallback
+    value = getattr(torch, str(name).removeprefix("torch."), None)
+    if not isinstance(value, torch.dtype) or not value.is_floating_point:
+        raise ValueError(f"engine.dtype={name!r}: expected auto, float32, bfloat16 or float16")
+    return value
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -131,13 +142,16 @@ class Engine:
         dtype: str | torch.dtype | None = None,
     ) -> Engine:
         """An engine over a base checkpoint directory (with its ``tokenizer.json``), a ``streaming_ft``
-        export overlaid on its expert, and a ``drafter`` export for speculative decoding."""
-        model, tokenizer = load_base(base, overlay=streaming_ft, backbone=backbone, dtype=dtype)
-        model = model.to(device)
+        export overlaid on its expert, and a ``drafter`` export for speculative decoding. Every weight
+        is read straight into ``dtype`` (``engine_dtype``) on ``device``: no fp32 copy of the model."""
+        dtype = engine_dtype(dtype, device) if not isinstance(dtype, torch.dtype) else dtype
+        model, tokenizer = load_base(
+            base, overlay=streaming_ft, backbone=backbone, dtype=dtype, device=device
+        )
         d = None
         if drafter is not None:
             check_drafter_export(drafter, base, model.cfg.vlm.text)  # before its weights are read
-            d = load_drafter(drafter, device=device)
+            d = load_drafter(drafter, device=device, dtype=dtype)
         return cls(model, BatchBuilder(model, tokenizer), switches, cfg, d)
 
     def _compile(self) -> None:

@@ -22,7 +22,7 @@ import torch
 from omegaconf import DictConfig
 
 from ..inference.adaptive import AdaptiveSteps
-from ..inference.engine import STAGES, Engine, EngineConfig, Switches
+from ..inference.engine import STAGES, Engine, EngineConfig, Switches, engine_dtype
 from ..inference.scoring import add_paired_differences, add_speedups, score_row
 from ..model.checkpoint import check_base, check_overlay, check_overlay_values
 from ..model.config import VLAConfig
@@ -67,7 +67,8 @@ def report(result: dict[str, Any], out: Path) -> Logged:
     unit = "ms (speedup)" if gpu else "speedup vs baseline"
     title = (
         f"eval: {meta['windows']} windows of {meta['clips']} clips of the "
-        f"{meta.get('eval_set', {}).get('label', 'held-out split')}, latency {unit} per stage "
+        f"{meta.get('eval_set', {}).get('label', 'held-out split')} in {meta.get('dtype', 'float32')}, "
+        f"latency {unit} per stage "
         f"(1 trajectory, {meta['warmup']} warm-up steps per clip excluded); minADE: mean of per-clip means "
         "± standard error over clips"
     )
@@ -133,7 +134,10 @@ def load_row_engine(
     device: str,
 ) -> Engine:
     """The engine of one row (eval's and closed_loop's): the base, plus the streaming_ft overlay and
-    the drafter where the row's switches use them."""
+    the drafter where the row's switches use them, in ``engine.dtype`` (``engine_dtype``; auto falls back
+    to ``model.dtype`` off CUDA)."""
+    options = base_options(cfg)
+    options["dtype"] = engine_dtype(cfg.engine.get("dtype", "auto"), device, options["dtype"])
     return Engine.load(
         base_dir,
         switches,
@@ -141,7 +145,7 @@ def load_row_engine(
         streaming_ft=ft_dir if switches.streaming else None,
         drafter=drafter_dir if switches.speculative else None,
         device=device,
-        **base_options(cfg),
+        **options,
     )
 
 
@@ -182,6 +186,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "rows": rows,
         "meta": {
             "device": str(device) if device.type == "cpu" else f"cuda ({torch.cuda.get_device_name(device)})",
+            "dtype": str(next(engine.model.parameters()).dtype).removeprefix("torch."),  # engine.dtype
             "baseline": next(iter(rows)),
             "clips": len(clips),
             "windows": rows[next(iter(rows))]["windows"],

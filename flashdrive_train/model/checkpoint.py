@@ -727,11 +727,12 @@ def load_base(
     backbone: str | Path | None = None,
     dtype: torch.dtype | str | None = None,
     keep_fp32: Iterable[str] = (),
+    device: str | torch.device = "cpu",
 ):
     """(model, tokenizer) of a base checkpoint directory, optionally overlaid (``load_vla``).
 
     Config, backbone and tokenizer are resolved and checked first, so a bad base fails before any
-    weight is read; ``backbone``, ``dtype`` and ``keep_fp32`` as in ``load_vla``.
+    weight is read; ``backbone``, ``dtype``, ``keep_fp32`` and ``device`` as in ``load_vla``.
     """
     base_dir = Path(base_dir)
     d = _base_config(base_dir)
@@ -741,5 +742,5 @@ def load_base(
         raise _no_tokenizer(base_dir, found)  # before any weight is read
     cfg = vla_config_from_alpamayo(d, str(base_dir / "config.json"), backbone=found, token_to_id=lookup)
     tokenizer = load_tokenizer(base_dir, cfg, backbone=found)
-    model = load_vla(base_dir, overlay=overlay, dtype=dtype, keep_fp32=keep_fp32, cfg=cfg)
+    model = load_vla(base_dir, overlay=overlay, dtype=dtype, keep_fp32=keep_fp32, cfg=cfg, device=device)
     return model, tokenizer

@@ -316,9 +316,10 @@ def _drafter_files(path: Path) -> list[Path]:
     return [path / "model.safetensors"]
 
 
-def load_drafter(path, device: str | torch.device = "cpu") -> Drafter:
+def load_drafter(path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> Drafter:
     """Read a DFlash drafter directory strictly (missing or unexpected tensors name themselves; a NaN
-    or inf tensor is refused). ``check_drafter_export`` checks it against the target it serves."""
+    or inf tensor is refused), in ``dtype`` (None: fp32, its training masters' dtype).
+    ``check_drafter_export`` checks it against the target it serves."""
     from pathlib import Path
 
     from safetensors.torch import load_file
@@ -329,7 +330,7 @@ def load_drafter(path, device: str | torch.device = "cpu") -> Drafter:
     files = _drafter_files(path)  # an earlier version's export is named before its config is read
     config = path / "config.json"
     cfg = drafter_config_from_dflash(read_json_object(config, "a DFlash drafter config"), str(config))
-    drafter = Drafter(cfg).to(device)
+    drafter = Drafter(cfg).to(device=device, dtype=dtype)  # the load below casts the tensors to it
     state: dict[str, Tensor] = {}
     for file in files:
         state.update(load_file(str(file), device=str(device)))
