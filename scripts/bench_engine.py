@@ -12,7 +12,7 @@ but not timed (compilation, the first full prefill). CPU figures are ratios; mil
 something on a GPU. The paper (Table 1, RTX PRO 6000, on top of the system-optimised baseline):
 encode 3.4x, prefill 3.2x, decode 2.9x, action 2.4x, end to end 2.9x.
 
-    python scripts/bench_engine.py --model small
+    python scripts/bench_engine.py --model small --repeats 3 --json bench.json   # issue 16's CPU figure
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16   # CUDA graphs
 """
 
@@ -29,7 +29,7 @@ from omegaconf import OmegaConf
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
-from flashdrive_train.inference.scoring import add_speedups, score_row
+from flashdrive_train.inference.scoring import score_row
 from flashdrive_train.inference.speculative import ReferenceDrafter
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.presets import load_preset
@@ -58,10 +58,13 @@ def make_engine(args, switches: Switches, cfg: EngineConfig):
     return Engine(model, builder, switches, cfg, drafter)
 
 
-def run_row(args, switches: Switches, clips, noise) -> dict:
+def prepare_row(args, switches: Switches, clips, noise) -> tuple[Engine, object]:
+    """The row's engine, built (fused, compiled) once for every repeat, and its ``before_step``: for a
+    speculative row, feeding the reference drafter the target's greedy CoC of each step, recorded in an
+    untimed pass under the same switches without speculation."""
     cfg = EngineConfig(max_new_tokens=args.max_new_tokens, adaptive=AdaptiveSteps(*args.adaptive))
     refs = None
-    if switches.speculative:  # the target's greedy CoC under the same switches, for the reference drafter
+    if switches.speculative:
         plain = make_engine(args, Switches(**{**vars(switches), "speculative": False, "compile": False}), cfg)
         refs = []
         for c, clip in enumerate(clips):
@@ -71,7 +74,32 @@ def run_row(args, switches: Switches, clips, noise) -> dict:
     engine = make_engine(args, switches, cfg)
     cot_end = engine.model.token_ids["cot_end"]
     follow = (lambda c, k: engine.drafter.follow(refs[c][k], cot_end)) if refs is not None else None
-    return score_row(engine, clips, noise, args.warmup, latency=statistics.median, before_step=follow)
+    return engine, follow
+
+
+# the paper's ablation (Table 1): each technique on top of the system-optimised row; system and all
+# against the baseline
+TECHNIQUES = ("streaming", "speculative", "adaptive_steps", "all")
+# FlashDrive Table 1 (Alpamayo 1.5-10B, RTX PRO 6000, 1 trajectory), ms: encode, prefill, decode,
+# action, total; printed beside a GPU run's rows ("all" + W4A8 is the paper's 151.4 ms row)
+PAPER_MS = {
+    "baseline": (87.0, 165.3, 271.7, 192.9, 716.9),
+    "system": (40.5, 188.3, 170.6, 113.9, 513.3),
+    "streaming": (12.0, 59.6, 170.5, 113.8, 355.8),
+    "speculative": (40.7, 187.3, 58.2, 115.0, 401.3),
+    "adaptive_steps": (40.9, 188.3, 173.6, 47.6, 450.4),
+    "all": (12.1, 58.9, 57.5, 47.5, 176.0),
+}
+
+
+def comparisons(names: list[str]) -> list[tuple[str, str]]:
+    """(row, reference) pairs the benchmark reports, among the rows it ran."""
+    pairs = [(n, "system") for n in TECHNIQUES if n in names and "system" in names]
+    return pairs + [(n, names[0]) for n in names[1:] if n in ("system", "all") or "system" not in names]
+
+
+def spread(values: list[float]) -> dict[str, float]:
+    return {"median": statistics.median(values), "min": min(values), "max": max(values)}
 
 
 def main() -> None:
@@ -82,6 +110,7 @@ def main() -> None:
     p.add_argument("--clips", type=int, default=1)
     p.add_argument("--steps", type=int, default=8, help="windows per clip")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps per clip")
+    p.add_argument("--repeats", type=int, default=1, help="timed passes over every row, interleaved")
     p.add_argument("--max-new-tokens", type=int, default=32)
     p.add_argument("--block", type=int, default=8)
     p.add_argument(
@@ -104,35 +133,57 @@ def main() -> None:
     )
     del model
     gpu = args.device.startswith("cuda")
-    results = {}
-    for name in names:
-        sw = Switches.parse(rows_cfg[name] or {})
-        results[name] = run_row(args, sw, clips, noise)
-        r = results[name]
-        print(
-            f"{name:>15}: "
-            + "  ".join(f"{s} {r['latency_s'][s] * 1e3:8.1f} ms" for s in [*STAGES, "total"])
-            + (f"  tau {r['tau']:.2f}" if r["tau"] else ""),
-            flush=True,
-        )
-    add_speedups(results, names[0])
+    engines = {name: prepare_row(args, Switches.parse(rows_cfg[name] or {}), clips, noise) for name in names}
+    repeats: list[dict] = []
+    for rep in range(args.repeats):
+        # every repeat runs every row once, the order rotated, so drift in the machine's speed falls on
+        # all rows alike rather than on the last ones
+        order = names[rep % len(names) :] + names[: rep % len(names)]
+        results = {}
+        for name in order:
+            engine, follow = engines[name]
+            r = score_row(engine, clips, noise, args.warmup, latency=statistics.median, before_step=follow)
+            results[name] = r
+            print(
+                f"repeat {rep + 1} {name:>15}: "
+                + "  ".join(f"{s} {r['latency_s'][s] * 1e3:8.1f} ms" for s in [*STAGES, "total"])
+                + (f"  tau {r['tau']:.2f}" if r["tau"] else ""),
+                flush=True,
+            )
+        repeats.append(results)
+    stages = [*STAGES, "total"]
+
+    def ratios(row: str, ref: str, s: str) -> dict[str, float]:  # one speed-up per repeat, same pass
+        return spread([rep[ref]["latency_s"][s] / rep[row]["latency_s"][s] for rep in repeats])
+
+    summary = {f"{row} vs {ref}": {s: ratios(row, ref, s) for s in stages} for row, ref in comparisons(names)}
+    ms = {n: {s: spread([r[n]["latency_s"][s] * 1e3 for r in repeats]) for s in stages} for n in names}
+    steps = args.clips * (args.steps - args.warmup)
     print(
-        f"\n{args.model} on {args.device} ({'ms, ' if gpu else ''}speedup vs '{names[0]}'; median of "
-        f"{args.clips * (args.steps - args.warmup)} steps after {args.warmup} warm-up steps per clip, "
-        "1 trajectory)"
+        f"\n{args.model} on {args.device}, {args.dtype}: speed-up, median [min-max] of {args.repeats} "
+        f"interleaved repeat(s); each repeat the median of {steps} steps after {args.warmup} warm-up "
+        "steps per clip, 1 trajectory"
     )
-    header = f"{'row':>15} " + " ".join(f"{s:>16}" for s in [*STAGES, "total"]) + f" {'tok/s':>8} {'tau':>5}"
-    print(header)
-    for name, r in results.items():
-        cells = []
-        for s in [*STAGES, "total"]:
-            x = r["speedup"][s]
-            cells.append(f"{r['latency_s'][s] * 1e3:7.1f} ms {x:5.2f}x" if gpu else f"{x:15.2f}x")
-        tps = r["speedup"]["decode_tokens_per_s"]
-        print(f"{name:>15} " + " ".join(f"{c:>16}" for c in cells) + f" {tps:7.2f}x {r['tau'] or 0:5.2f}")
+    print(f"{'row vs reference':>28} " + " ".join(f"{s:>18}" for s in stages))
+    for label, per in summary.items():
+        cells = [f"{v['median']:5.2f}x [{v['min']:.2f}-{v['max']:.2f}]" for v in (per[s] for s in stages)]
+        print(f"{label:>28} " + " ".join(f"{c:>18}" for c in cells))
+    if gpu:
+        name = torch.cuda.get_device_name(args.device)
+        print(f"\nmedian ms per stage on {name} (paper, RTX PRO 6000, in brackets)")
+        print(f"{'row':>15} " + " ".join(f"{s:>16}" for s in stages))
+        for n in names:
+            paper = PAPER_MS.get(n, (float("nan"),) * len(stages))
+            cells = [f"{ms[n][s]['median']:7.1f} [{p:6.1f}]" for s, p in zip(stages, paper, strict=True)]
+            print(f"{n:>15} " + " ".join(f"{c:>16}" for c in cells))
+    taus = {n: repeats[0][n]["tau"] for n in names if repeats[0][n]["tau"]}
+    if taus:
+        print("tau: " + ", ".join(f"{n} {t:.2f}" for n, t in taus.items()))
     if args.json:
+        out = {"args": {k: str(v) for k, v in vars(args).items()}, "speedup": summary}
+        out.update(latency_ms=ms, repeats=repeats)
         with open(args.json, "w") as f:
-            json.dump({"args": {k: str(v) for k, v in vars(args).items()}, "rows": results}, f, indent=2)
+            json.dump(out, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,56 @@
+"""On a CUDA device (``-m gpu``; ``scripts/gpu_check.sh`` runs these): the attention paths on the GPU's
+kernels equal the masked reference, and the engine runs a streamed clip in bf16 with every technique,
+eager and compiled (CUDA graphs), with the same CoC. Skipped without CUDA."""
+
+import copy
+
+import pytest
+import torch
+from helpers.models import builder_for, clip_windows, make_model
+
+from flashdrive_train.inference.engine import Engine, EngineConfig, Switches
+from flashdrive_train.model.drafter import Drafter, drafter_config_for
+from flashdrive_train.model.text import attention, causal_mask, chunk_causal_mask
+
+pytestmark = [
+    pytest.mark.gpu,
+    pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device"),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("path", ["decode", "prefill", "verify"])
+def test_cuda_attention_paths_equal_the_masked_reference(path, dtype):
+    g = torch.Generator(device="cuda").manual_seed(0)
+    B, H, KV, D, S = 1, 8, 2, 64, 300
+    T = {"decode": 1, "prefill": S, "verify": 9}[path]
+    q, k, v = (
+        torch.randn(B, h, n, D, generator=g, device="cuda", dtype=dtype)
+        for h, n in ((H, T), (KV, S), (KV, S))
+    )
+    allowed = causal_mask(torch.arange(S - T, S, device="cuda"), S)
+    mask = chunk_causal_mask(T, S, q.device) if path == "verify" else None
+    out = attention(q, k, v, mask, is_causal=path == "prefill", gqa=True)
+    rep = H // KV
+    ref = torch.nn.functional.scaled_dot_product_attention(
+        q.float(), k.float().repeat_interleave(rep, 1), v.float().repeat_interleave(rep, 1), attn_mask=allowed
+    )
+    tol = 1e-5 if dtype == torch.float32 else 2e-2
+    assert (out.float() - ref).abs().max() < tol
+
+
+def test_cuda_engine_streams_a_clip_in_bf16_eager_and_compiled():
+    model = make_model(layers=2).to("cuda", torch.bfloat16)
+    torch.manual_seed(1)
+    drafter = Drafter(drafter_config_for(model.cfg, block_size=4)).to("cuda", torch.bfloat16).eval()
+    windows = clip_windows(model, 6, seed=3)
+    noise = torch.randn(6, 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(0))
+    cfg = EngineConfig(max_new_tokens=12, compile_mode="reduce-overhead")
+    runs = {}
+    for compiled in (False, True):
+        sw = Switches(streaming=True, speculative=True, adaptive_steps=True, fused=True, compile=compiled)
+        engine = Engine(copy.deepcopy(model), builder_for(model), sw, cfg, copy.deepcopy(drafter))
+        runs[compiled] = [engine.step(w, noise[i].to(torch.bfloat16)) for i, w in enumerate(windows)]
+    for eager, compiled in zip(runs[False], runs[True], strict=True):
+        assert torch.isfinite(compiled.xyz).all() and compiled.spec.rounds >= 1
+        assert compiled.coc == eager.coc
