@@ -26,7 +26,7 @@ from torch import Tensor
 
 from ..data.batch import BatchBuilder
 from ..data.windows import Window
-from ..model.checkpoint import load_base
+from ..model.checkpoint import load_base, torch_dtype
 from ..model.drafter import Drafter, check_drafter_export, load_drafter
 from ..model.kv_cache import KVCache
 from ..model.text import fuse_projections
@@ -85,8 +85,11 @@ def engine_dtype(name: str | None, device: str | torch.device, fallback: str = "
     elsewhere (float32: bf16 matmuls on a CPU are slow and its bf16 error is what a GPU would see)."""
     if name in (None, "auto"):
         name = "bfloat16" if torch.device(device).type == "cuda" else fallback
-    value = getattr(torch, str(name).removeprefix("torch."), None)
-    if not isinstance(value, torch.dtype) or not value.is_floating_point:
+    try:
+        value = torch_dtype(name)
+    except ValueError:
+        value = None
+    if value is None or not value.is_floating_point:
         raise ValueError(f"engine.dtype={name!r}: expected auto, float32, bfloat16 or float16")
     return value
 

@@ -556,7 +556,7 @@ def _copy_overlay(model: AlpamayoVLA, path: Path, base: Path) -> list[str]:
     return sorted(state)
 
 
-def _torch_dtype(name: str | torch.dtype | None, default: torch.dtype = torch.float32) -> torch.dtype:
+def torch_dtype(name: str | torch.dtype | None, default: torch.dtype = torch.float32) -> torch.dtype:
     if name is None:
         return default
     if isinstance(name, torch.dtype):
@@ -577,7 +577,7 @@ def keep_same_dtype_of(d: dict[str, Any]) -> torch.dtype | None:
     if not d.get("keep_same_dtype", True):
         return None
     expert_cfg = d.get("expert_cfg") or {}
-    return _torch_dtype(expert_cfg.get("dtype") or d.get("model_dtype") or "bfloat16")
+    return torch_dtype(expert_cfg.get("dtype") or d.get("model_dtype") or "bfloat16")
 
 
 def load_vla(
@@ -609,7 +609,7 @@ def load_vla(
     source = str(path)
     if cfg is None:
         cfg = read_vla_config(path, backbone=backbone, token_to_id=token_to_id)
-    run_dtype = _torch_dtype(dtype)
+    run_dtype = torch_dtype(dtype)
     fp32 = tuple(keep_fp32)
 
     def dtype_for(name: str) -> torch.dtype:
