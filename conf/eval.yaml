@@ -30,6 +30,7 @@ engine:
   adaptive: {num_steps: 8, reuse: [3, 4, 5, 6]}  # the paper's schedule: steps 3-6 reuse step 2's velocity
   compile_mode: auto  # torch.compile mode; auto = max-autotune (CUDA graphs) on CUDA, default on CPU
   dtype: auto  # weights and activations: auto = bfloat16 on CUDA (the release's), model.dtype elsewhere (float32)
+  quant_group_size: 32  # input channels per 4-bit weight scale, for a row with quant: w4a8 / w4a8_reference
 
 eval:
   max_clips: 4  # the eval set's first clips (eval_data); null: all (6 rows x 20 steps each: slow on CPU)
@@ -42,7 +43,9 @@ eval:
   num_samples: 6
   max_new_tokens: 24  # the longest tiny-world CoC is 20 words (Alpamayo: 128)
 
-# the paper's ablation: the baseline, system optimisations, each technique on top of them, all together
+# the paper's ablation: the baseline, system optimisations, each technique on top of them, all together.
+# A row may also set quant: int8 | w4a8 | w4a8_reference (inference/quant.py), e.g. the paper's last row:
+# +rows.all_w4a8='{fused: true, compile: true, streaming: true, speculative: true, adaptive_steps: true, quant: w4a8}'
 rows:
   baseline: {}
   system: {fused: true, compile: true}

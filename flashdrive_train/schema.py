@@ -437,7 +437,9 @@ class DrafterSchema(TrainingJobSchema):
 
 
 # the engine switches a row of eval may set (inference.engine.SWITCHES; a test keeps them equal)
-ROW_SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile")
+ROW_SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant")
+# inference.quant.QUANT_MODES (a test keeps them equal)
+QUANT_MODES = ("none", "int8", "w4a8", "w4a8_reference")
 
 
 def _some_rows(v: Any) -> str | None:
@@ -445,8 +447,14 @@ def _some_rows(v: Any) -> str | None:
 
 
 def _row(v: Any) -> str | None:
-    bad = sorted(set(v or {}) - set(ROW_SWITCHES))
-    return f"switches among {', '.join(ROW_SWITCHES)} (not {', '.join(bad)})" if bad else None
+    v = v or {}
+    bad = sorted(set(v) - set(ROW_SWITCHES))
+    if bad:
+        return f"switches among {', '.join(ROW_SWITCHES)} (not {', '.join(bad)})"
+    if v.get("quant", "none") not in QUANT_MODES:
+        return f"quant one of {', '.join(QUANT_MODES)} (not {v['quant']!r})"
+    flags = [k for k, x in v.items() if k != "quant" and not isinstance(x, bool)]
+    return f"true or false for {', '.join(flags)}" if flags else None
 
 
 @dataclass
@@ -467,6 +475,7 @@ class EngineSchema:
     adaptive: AdaptiveSchema = field(default_factory=AdaptiveSchema)
     compile_mode: str = setting()
     dtype: str = setting(one_of("auto", "float32", "bfloat16", "float16"))
+    quant_group_size: int = setting(at_least(1))
 
 
 @dataclass
@@ -490,7 +499,7 @@ class EvalSchema(BaseJobSchema):
     drafter_overrides: list[str] = setting()
     engine: EngineSchema = field(default_factory=EngineSchema)
     eval: TableEvalSchema = field(default_factory=TableEvalSchema)
-    rows: dict[str, dict[str, bool] | None] = setting(_some_rows, entries=_row)
+    rows: dict[str, dict[str, Any] | None] = setting(_some_rows, entries=_row)  # _row types them
 
 
 @dataclass
@@ -514,7 +523,7 @@ class ClosedLoopSchema(BaseJobSchema):
     engine: EngineSchema = field(default_factory=EngineSchema)
     closed_loop: ClosedLoopSection = field(default_factory=ClosedLoopSection)
     sim: dict[str, Any] = setting()  # typed by sim.ClosedLoopConfig (checked by the job)
-    rows: dict[str, dict[str, bool] | None] = setting(_some_rows, entries=_row)
+    rows: dict[str, dict[str, Any] | None] = setting(_some_rows, entries=_row)  # _row types them
 
 
 @dataclass

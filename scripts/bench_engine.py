@@ -14,6 +14,7 @@ encode 3.4x, prefill 3.2x, decode 2.9x, action 2.4x, end to end 2.9x.
 
     python scripts/bench_engine.py --model small --repeats 3 --json bench.json   # issue 16's CPU figure
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16   # CUDA graphs
+    python scripts/bench_engine.py --rows all --quant int8   # the all row with int8 weights, against all
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from omegaconf import OmegaConf
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
+from flashdrive_train.inference.quant import QUANT_MODES
 from flashdrive_train.inference.scoring import score_row
 from flashdrive_train.inference.speculative import ReferenceDrafter
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
@@ -95,7 +97,9 @@ PAPER_MS = {
 def comparisons(names: list[str]) -> list[tuple[str, str]]:
     """(row, reference) pairs the benchmark reports, among the rows it ran."""
     pairs = [(n, "system") for n in TECHNIQUES if n in names and "system" in names]
-    return pairs + [(n, names[0]) for n in names[1:] if n in ("system", "all") or "system" not in names]
+    pairs += [(n, "all") for n in names if n.startswith("all+") and "all" in names]  # --quant
+    pairs += [(n, names[0]) for n in names[1:] if n in ("system", "all") or "system" not in names]
+    return list(dict.fromkeys(pairs))
 
 
 def spread(values: list[float]) -> dict[str, float]:
@@ -117,6 +121,9 @@ def main() -> None:
         "--adaptive", type=int, nargs="+", default=[8, 3, 4, 5, 6], help="num_steps then reused steps"
     )
     p.add_argument("--rows", nargs="*", default=None, help="rows of conf/eval.yaml (default: all)")
+    p.add_argument(
+        "--quant", default=None, choices=QUANT_MODES[1:], help="also run the all row with this quant mode"
+    )
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json", default=None, help="also write the results here")
     args = p.parse_args()
@@ -126,6 +133,9 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     rows_cfg = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "eval.yaml").rows)
     names = args.rows or list(rows_cfg)
+    if args.quant:  # the paper's last row: all techniques with quantised weights, against all
+        rows_cfg[f"all+{args.quant}"] = {**(rows_cfg["all"] or {}), "quant": args.quant}
+        names.append(f"all+{args.quant}")
     model, _ = build(args.model, "meta")  # shapes only: the clips need the window config
     clips = [clip_windows(model, args.steps, seed=s) for s in range(args.clips)]
     noise = torch.randn(

@@ -76,7 +76,9 @@ def test_every_engine_row_drives_the_loop(parts, name):
 
 @pytest.mark.slow  # torch.compile on CPU: tens of seconds
 @pytest.mark.parametrize(
-    "sw", [Switches(compile=True), Switches(**dict.fromkeys(SWITCHES, True))], ids=Switches.label
+    "sw",
+    [Switches(compile=True), Switches(**{s: True for s in SWITCHES if s != "quant"})],
+    ids=Switches.label,
 )
 def test_compiled_rows_drive_the_loop(parts, sw):
     """contract: the compile row and conf's `all` row (every switch) drive the loop with finite metrics."""

@@ -24,12 +24,25 @@ floors = _floors_module()
 HOST_PROVIDED = {"alpasim_driver": REPO / "flashdrive_train" / "integrations" / "alpasim"}
 
 
-def _imported_top_modules(package: Path) -> dict[str, set[Path]]:
-    """Top-level names of every import in the package, function-local ones included, with the files
-    that import each."""
+# extras a user installs for one feature: the package imports them inside the functions that need them
+FEATURE_EXTRAS = ("quant",)
+
+
+def _module_level(tree: ast.AST):
+    """The nodes of a module outside its function bodies."""
+    for node in ast.iter_child_nodes(tree):
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            yield node
+            yield from _module_level(node)
+
+
+def _imported_top_modules(package: Path, module_level: bool = False) -> dict[str, set[Path]]:
+    """Top-level names of every import in the package (function-local ones too, unless
+    ``module_level``), with the files that import each."""
     names: dict[str, set[Path]] = {}
     for file in package.rglob("*.py"):
-        for node in ast.walk(ast.parse(file.read_text(), str(file))):
+        tree = ast.parse(file.read_text(), str(file))
+        for node in _module_level(tree) if module_level else ast.walk(tree):
             if isinstance(node, ast.Import):
                 found = {a.name.split(".")[0] for a in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
@@ -43,19 +56,28 @@ def _imported_top_modules(package: Path) -> dict[str, set[Path]]:
 
 def test_every_third_party_import_of_the_package_is_a_declared_dependency():
     """contract: each module flashdrive_train imports comes from a distribution in project.dependencies
-    (huggingface_hub was imported but not declared); a host-provided module only inside its plugin."""
-    declared = {floors.normalize(r.name) for r in floors.declared(REPO / "pyproject.toml", extras=())}
+    (huggingface_hub was imported but not declared), or from a feature extra (torchao: quant) and then
+    only inside a function; a host-provided module only inside its plugin."""
+    pyproject = REPO / "pyproject.toml"
+    declared = {floors.normalize(r.name) for r in floors.declared(pyproject, extras=())}
+    optional = {floors.normalize(r.name) for r in floors.declared(pyproject, extras=FEATURE_EXTRAS)}
+    optional -= declared
     providers = packages_distributions()
-    undeclared = {}
+    at_module_level = _imported_top_modules(REPO / "flashdrive_train", module_level=True)
+    undeclared, eager = {}, {}
     for module, files in sorted(_imported_top_modules(REPO / "flashdrive_train").items()):
         if module in HOST_PROVIDED:
             outside = sorted(str(f) for f in files if HOST_PROVIDED[module] not in f.parents)
             assert not outside, f"{module} is provided by its host only inside its plugin: {outside}"
             continue
         dists = {floors.normalize(d) for d in providers.get(module, [module])}
-        if not dists & declared:
+        if dists & optional and module in at_module_level:
+            eager[module] = sorted(str(f) for f in at_module_level[module])
+        elif not dists & (declared | optional):
             undeclared[module] = sorted(dists)
     assert not undeclared, f"imported by flashdrive_train but not in pyproject's dependencies: {undeclared}"
+    assert not eager, f"a feature extra's module imported at module level (every user would need it): {eager}"
+    assert "torchao" in optional  # the quant extra is seen as one
 
 
 def test_floors_are_the_highest_bound_per_name_and_the_features_the_code_needs():

@@ -115,6 +115,25 @@ def test_compiled_equals_eager(world):
         torch.testing.assert_close(b.xyz, a.xyz, atol=1e-3, rtol=1e-3)
 
 
+# slow: torch.compile on CPU (~1 min)
+@pytest.mark.slow
+def test_a_compiled_clip_compiles_in_its_first_windows_only(world):
+    """Graphs are per clip, not per token: once a clip's first full and first streaming window have run,
+    later windows (each token a new cache length, each verify block its own accepted length) replay
+    what is compiled; dynamo raises on any recompile."""
+    model, builder, drafter, _, _ = world
+    windows = clip_windows(model, 5, seed=5)
+    noise = torch.randn(5, K, model.n_waypoints, 2, generator=torch.Generator().manual_seed(2))
+    sw = Switches(streaming=True, speculative=True, adaptive_steps=True, fused=True, compile=True)
+    cfg = EngineConfig(max_new_tokens=MAX_NEW)
+    engine = Engine(copy.deepcopy(model), builder, sw, cfg, copy.deepcopy(drafter))
+    for i in range(2):
+        engine.step(windows[i], noise[i])
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        outs = [engine.step(windows[i], noise[i]) for i in range(2, 5)]
+    assert all(torch.isfinite(o.xyz).all() and o.spec.rounds >= 2 for o in outs)
+
+
 def test_adaptive_steps_without_reuse_is_plain_euler(world):
     n = world[0].cfg.diffusion.num_inference_steps
     plain = run(world, Switches())

@@ -12,6 +12,7 @@ from omegaconf import OmegaConf
 
 from flashdrive_train import cli, schema
 from flashdrive_train.inference.engine import SWITCHES
+from flashdrive_train.inference.quant import QUANT_MODES
 from flashdrive_train.jobs import describe, drafter, streaming_ft
 from flashdrive_train.paths import CONF_DIR, RECIPES_DIR
 from flashdrive_train.schema import ConfigError, validate
@@ -90,6 +91,12 @@ def test_every_bad_key_is_named_at_once_and_each_kind_of_value_is_checked():
     text = _refusal(eval_cfg, "eval", eval__warmup=30, eval__steps=6)
     assert "eval.warmup=30: expected < eval.steps=6" in text, text
     assert "rows.system=" in _refusal(eval_cfg, "eval", rows__system__fusd=True)
+    assert "quant one of none, int8, w4a8, w4a8_reference (not 'int4')" in _refusal(
+        eval_cfg, "eval", rows__all__quant="int4"
+    )
+    assert "true or false for fused" in _refusal(eval_cfg, "eval", rows__all__fused="int8")
+    text = _refusal(eval_cfg, "eval", engine__quant_group_size=0)
+    assert "engine.quant_group_size=0: expected >= 1" in text, text
 
 
 @pytest.mark.parametrize(
@@ -166,5 +173,6 @@ def test_the_schemas_follow_the_code_they_describe():
     lightning = {v for lit in literals for v in typing.get_args(lit)}
     assert set(schema.PRECISIONS) == lightning | {"auto"}
     assert schema.DRAFTER_CONTEXTS == drafter.CONTEXTS and schema.ROW_SWITCHES == SWITCHES
+    assert schema.QUANT_MODES == QUANT_MODES
     assert schema.DESCRIBED_JOBS == ("describe", *describe.ESTIMATED_JOBS)
     assert OmegaConf.is_config(OmegaConf.structured(schema.SCHEMAS["eval"]))

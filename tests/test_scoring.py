@@ -56,6 +56,7 @@ def test_a_row_scores_the_steps_after_warmup_with_the_hook_before_each():
     assert row["switches"] == {
         **dict.fromkeys(("streaming", "adaptive_steps", "fused", "compile"), False),
         "speculative": True,
+        "quant": "none",
     }
 
 

@@ -6,10 +6,11 @@ backbone: null  # a release base's backbone folder; null = its vlm_name_or_path 
 dtype: null  # null = auto: bfloat16 on CUDA, float32 elsewhere (inference.engine.engine_dtype)
 streaming_ft: null  # a streaming_ft export overlaid on base; needed with switches.streaming (as eval's rows)
 drafter: null  # a drafter export; needed with switches.speculative
-switches: {}  # any of streaming, speculative, adaptive_steps, fused, compile (eval's row switches)
+switches: {}  # any of streaming, speculative, adaptive_steps, fused, compile, quant (eval's row switches)
 engine:  # as eval's engine section
   num_steps: null  # plain Euler steps; null = model.diffusion.num_inference_steps (Alpamayo: 10)
   adaptive: {num_steps: 8, reuse: [3, 4, 5, 6]}  # the paper's schedule: steps 3-6 reuse step 2's velocity
   compile_mode: auto  # torch.compile mode; auto = max-autotune (CUDA graphs) on CUDA, default on CPU
+  quant_group_size: 32  # input channels per 4-bit weight scale (switches.quant: w4a8)
   max_new_tokens: 128  # the CoC's token budget (Alpamayo's)
 num_samples: 1  # flow-matching draws per call; AlpaSim drives draw 0, seeded by its inference_seed

@@ -8,6 +8,8 @@ Each FlashDrive technique is a switch over the same pipeline and the same interf
                   ``adaptive.reuse`` (the paper: 8 steps, steps 3-6 reuse step 2's velocity)
   fused           one QKV and one gate/up matmul per decoder layer (``fuse_projections``)
   compile         ``torch.compile`` of every stage's modules; on CUDA in a CUDA-graph mode
+  quant           weight quantisation of the transformer blocks (``quant.QUANT_MODES``: none, int8,
+                  w4a8, w4a8_reference), after fusing and before compiling
 
 The engine owns its model (fusing and compiling change it in place) and runs one clip at a time,
 batch 1, as a car would. ``step`` returns the CoC, the trajectories and each stage's latency; stages
@@ -34,11 +36,12 @@ from ..model.vla import AlpamayoVLA
 from .adaptive import AdaptiveSteps
 from .decode import MAX_NEW_TOKENS, Decoded, cache_room, decode_after_prefill, new_cache
 from .predict import sample_trajectories
+from .quant import QUANT_MODES, quantize
 from .speculative import SpecStats, speculative_decode, tapped
 from .streaming import StreamingState
 
 STAGES = ("encode", "prefill", "decode", "action")
-SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile")
+SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant")
 
 
 @dataclass(frozen=True)
@@ -48,16 +51,21 @@ class Switches:
     adaptive_steps: bool = False
     fused: bool = False
     compile: bool = False
+    quant: str = "none"  # quant.QUANT_MODES
 
     @classmethod
     def parse(cls, d: dict) -> Switches:
         unknown = sorted(set(d) - set(SWITCHES))
         if unknown:
             raise ValueError(f"engine switches: unknown {unknown}; expected any of {list(SWITCHES)}")
-        return cls(**{k: bool(v) for k, v in d.items()})
+        quant = str(d.get("quant") or "none")
+        if quant not in QUANT_MODES:
+            raise ValueError(f"engine switches: quant={quant!r}; expected one of {', '.join(QUANT_MODES)}")
+        return cls(**{k: bool(v) for k, v in d.items() if k != "quant"}, quant=quant)
 
     def label(self) -> str:
-        on = [s for s in SWITCHES if getattr(self, s)]
+        on = [s for s in SWITCHES if s != "quant" and getattr(self, s)]
+        on += [self.quant] if self.quant != "none" else []
         return "+".join(on) if on else "baseline"
 
 
@@ -67,6 +75,7 @@ class EngineConfig:
     num_steps: int | None = None  # plain Euler steps (None: the model's diffusion.num_inference_steps)
     adaptive: AdaptiveSteps = field(default_factory=AdaptiveSteps)
     compile_mode: str = "auto"  # auto: max-autotune (CUDA graphs) on CUDA, default on CPU
+    quant_group_size: int = 32  # input channels per 4-bit weight scale (w4a8)
     temperature: float = 0.0  # speculative decoding is greedy; sampling only without it
     top_p: float = 1.0
 
@@ -123,6 +132,7 @@ class Engine:
             fuse_projections(model)
             if self.drafter is not None:
                 fuse_projections(self.drafter)
+        quantize(model, switches.quant, self.cfg.quant_group_size)
         if switches.compile:
             self._compile()
         self.state = StreamingState(model) if switches.streaming else None

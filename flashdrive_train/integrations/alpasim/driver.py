@@ -50,6 +50,7 @@ class EngineSettings:
     num_steps: int | None = MISSING
     adaptive: AdaptiveSettings = field(default_factory=AdaptiveSettings)
     compile_mode: str = MISSING
+    quant_group_size: int = MISSING
     max_new_tokens: int = MISSING
 
 
@@ -62,7 +63,7 @@ class DriverSettings:
     dtype: str | None = MISSING
     streaming_ft: str | None = MISSING
     drafter: str | None = MISSING
-    switches: dict[str, bool] = MISSING
+    switches: dict[str, Any] = MISSING  # bools, and quant a mode name
     engine: EngineSettings = field(default_factory=EngineSettings)
     num_samples: int = MISSING
 
