@@ -15,6 +15,7 @@ encode 3.4x, prefill 3.2x, decode 2.9x, action 2.4x, end to end 2.9x.
     python scripts/bench_engine.py --model small --repeats 3 --json bench.json   # issue 16's CPU figure
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16   # CUDA graphs
     python scripts/bench_engine.py --rows all --quant int8   # the all row with int8 weights, against all
+    python scripts/bench_engine.py --rows system speculative --profile system speculative   # ops per stage
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+from collections import Counter
 
 import torch
 from bench_streaming import clip_windows
@@ -30,6 +32,7 @@ from omegaconf import OmegaConf
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
+from flashdrive_train.inference.profiling import format_stage_tables, stage_times
 from flashdrive_train.inference.quant import QUANT_MODES
 from flashdrive_train.inference.scoring import score_row
 from flashdrive_train.inference.speculative import ReferenceDrafter
@@ -102,6 +105,24 @@ def comparisons(names: list[str]) -> list[tuple[str, str]]:
     return list(dict.fromkeys(pairs))
 
 
+def profile_row(engine: Engine, follow, clips, noise, warmup: int) -> tuple[dict, int]:
+    """Op self-times per stage over the steps after ``warmup`` (one profiled pass), and how many steps."""
+    total = {s: Counter() for s in STAGES}
+    steps = 0
+    for c, clip in enumerate(clips):
+        engine.reset()
+        for k, w in enumerate(clip):
+            if follow is not None:
+                follow(c, k)
+            if k < warmup:
+                engine.step(w, noise[c, k])
+                continue
+            for s, ops in stage_times(lambda: engine.step(w, noise[c, k]), engine.device).items():  # noqa: B023
+                total[s].update(ops)
+            steps += 1
+    return total, steps
+
+
 def spread(values: list[float]) -> dict[str, float]:
     return {"median": statistics.median(values), "min": min(values), "max": max(values)}
 
@@ -124,6 +145,7 @@ def main() -> None:
     p.add_argument(
         "--quant", default=None, choices=QUANT_MODES[1:], help="also run the all row with this quant mode"
     )
+    p.add_argument("--profile", nargs="*", default=[], help="rows to profile after timing: top ops per stage")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json", default=None, help="also write the results here")
     args = p.parse_args()
@@ -133,6 +155,9 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     rows_cfg = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "eval.yaml").rows)
     names = args.rows or list(rows_cfg)
+    unknown = sorted(set(args.profile) - set(names) - ({f"all+{args.quant}"} if args.quant else set()))
+    if unknown:
+        p.error(f"--profile {' '.join(unknown)}: not among the rows run ({', '.join(names)})")
     if args.quant:  # the paper's last row: all techniques with quantised weights, against all
         rows_cfg[f"all+{args.quant}"] = {**(rows_cfg["all"] or {}), "quant": args.quant}
         names.append(f"all+{args.quant}")
@@ -189,9 +214,15 @@ def main() -> None:
     taus = {n: repeats[0][n]["tau"] for n in names if repeats[0][n]["tau"]}
     if taus:
         print("tau: " + ", ".join(f"{n} {t:.2f}" for n, t in taus.items()))
+    profiles = {}
+    for name in args.profile:  # after the timed passes: the profiler's own overhead times nothing
+        per, n = profile_row(*engines[name], clips, noise, args.warmup)
+        print(f"\nprofile of row {name} ({'device' if gpu else 'CPU'} self time, {n} steps):")
+        print(format_stage_tables(per, n))
+        profiles[name] = {s: {op: us / n / 1e3 for op, us in ops.items()} for s, ops in per.items()}
     if args.json:
         out = {"args": {k: str(v) for k, v in vars(args).items()}, "speedup": summary}
-        out.update(latency_ms=ms, repeats=repeats)
+        out.update(latency_ms=ms, repeats=repeats, profile_ms=profiles)
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
 

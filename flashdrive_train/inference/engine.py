@@ -41,6 +41,7 @@ from .speculative import SpecStats, speculative_decode, tapped
 from .streaming import StreamingState
 
 STAGES = ("encode", "prefill", "decode", "action")
+STAGE_RANGE = "stage:"  # + the stage: torch.profiler's name for each stage's range (scripts/bench_engine.py)
 SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant")
 
 
@@ -201,7 +202,8 @@ class Engine:
     def _stage(self, name: str):
         _sync(self.device)
         t = time.perf_counter()
-        yield
+        with torch.profiler.record_function(f"{STAGE_RANGE}{name}"):  # a profiler's per-stage range
+            yield
         _sync(self.device)
         self.latency[name] = time.perf_counter() - t
 
