@@ -14,7 +14,7 @@ encode 3.4x, prefill 3.2x, decode 2.9x, action 2.4x, end to end 2.9x.
 
     python scripts/bench_engine.py --model small --repeats 3 --json bench.json   # issue 16's CPU figure
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16   # CUDA graphs
-    python scripts/bench_engine.py --rows all --quant int8   # the all row with int8 weights, against all
+    python scripts/bench_engine.py --rows all --quant int8 w4a8_reference   # quantised weights, vs all
     python scripts/bench_engine.py --rows system speculative --profile system speculative   # ops per stage
 """
 
@@ -143,7 +143,7 @@ def main() -> None:
     )
     p.add_argument("--rows", nargs="*", default=None, help="rows of conf/eval.yaml (default: all)")
     p.add_argument(
-        "--quant", default=None, choices=QUANT_MODES[1:], help="also run the all row with this quant mode"
+        "--quant", nargs="*", default=[], choices=QUANT_MODES[1:], help="also run the all row in these modes"
     )
     p.add_argument("--profile", nargs="*", default=[], help="rows to profile after timing: top ops per stage")
     p.add_argument("--threads", type=int, default=None)
@@ -155,12 +155,12 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     rows_cfg = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "eval.yaml").rows)
     names = args.rows or list(rows_cfg)
-    unknown = sorted(set(args.profile) - set(names) - ({f"all+{args.quant}"} if args.quant else set()))
+    for mode in args.quant:  # the paper's last row: all techniques with quantised weights, against all
+        rows_cfg[f"all+{mode}"] = {**(rows_cfg["all"] or {}), "quant": mode}
+        names.append(f"all+{mode}")
+    unknown = sorted(set(args.profile) - set(names))
     if unknown:
         p.error(f"--profile {' '.join(unknown)}: not among the rows run ({', '.join(names)})")
-    if args.quant:  # the paper's last row: all techniques with quantised weights, against all
-        rows_cfg[f"all+{args.quant}"] = {**(rows_cfg["all"] or {}), "quant": args.quant}
-        names.append(f"all+{args.quant}")
     model, _ = build(args.model, "meta")  # shapes only: the clips need the window config
     clips = [clip_windows(model, args.steps, seed=s) for s in range(args.clips)]
     noise = torch.randn(
