@@ -97,6 +97,9 @@ PAPER_MS = {
 }
 
 
+TOKENS = "decode tok/s"  # the summary's per-token decode column
+
+
 def comparisons(names: list[str]) -> list[tuple[str, str]]:
     """(row, reference) pairs the benchmark reports, among the rows it ran."""
     pairs = [(n, "system") for n in TECHNIQUES if n in names and "system" in names]
@@ -182,6 +185,7 @@ def main() -> None:
             print(
                 f"repeat {rep + 1} {name:>15}: "
                 + "  ".join(f"{s} {r['latency_s'][s] * 1e3:8.1f} ms" for s in [*STAGES, "total"])
+                + f"  decode {r['decode_tokens_per_s']:6.1f} tok/s"
                 + (f"  tau {r['tau']:.2f}" if r["tau"] else ""),
                 flush=True,
             )
@@ -189,9 +193,13 @@ def main() -> None:
     stages = [*STAGES, "total"]
 
     def ratios(row: str, ref: str, s: str) -> dict[str, float]:  # one speed-up per repeat, same pass
+        if s == TOKENS:  # decode per token: rows that decode different CoCs differ in tokens per step
+            tok = "decode_tokens_per_s"
+            return spread([rep[row][tok] / rep[ref][tok] for rep in repeats])
         return spread([rep[ref]["latency_s"][s] / rep[row]["latency_s"][s] for rep in repeats])
 
-    summary = {f"{row} vs {ref}": {s: ratios(row, ref, s) for s in stages} for row, ref in comparisons(names)}
+    cols = [*stages, TOKENS]
+    summary = {f"{row} vs {ref}": {s: ratios(row, ref, s) for s in cols} for row, ref in comparisons(names)}
     ms = {n: {s: spread([r[n]["latency_s"][s] * 1e3 for r in repeats]) for s in stages} for n in names}
     steps = args.clips * (args.steps - args.warmup)
     print(
@@ -199,9 +207,9 @@ def main() -> None:
         f"interleaved repeat(s); each repeat the median of {steps} steps after {args.warmup} warm-up "
         "steps per clip, 1 trajectory"
     )
-    print(f"{'row vs reference':>28} " + " ".join(f"{s:>18}" for s in stages))
+    print(f"{'row vs reference':>28} " + " ".join(f"{s:>18}" for s in cols))
     for label, per in summary.items():
-        cells = [f"{v['median']:5.2f}x [{v['min']:.2f}-{v['max']:.2f}]" for v in (per[s] for s in stages)]
+        cells = [f"{v['median']:5.2f}x [{v['min']:.2f}-{v['max']:.2f}]" for v in (per[s] for s in cols)]
         print(f"{label:>28} " + " ".join(f"{c:>18}" for c in cells))
     if gpu:
         name = torch.cuda.get_device_name(args.device)
