@@ -110,6 +110,9 @@ def test_round_trip_and_bad_export(tmp_path):
     for k, v in d.state_dict().items():
         assert torch.equal(v, back.state_dict()[k]), k
     assert back.cfg == d.cfg
+    half = load_drafter(tmp_path / "ok", dtype=torch.bfloat16)  # read into bf16, never built in fp32
+    for k, v in d.state_dict().items():
+        assert torch.equal(half.state_dict()[k], v.to(torch.bfloat16)), k
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "config.json").write_text('{"hidden_size": 64}')
     with pytest.raises(ValueError, match="bad/config.json.*dflash_config"):

@@ -318,27 +318,27 @@ def _drafter_files(path: Path) -> list[Path]:
 
 def load_drafter(path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> Drafter:
     """Read a DFlash drafter directory strictly (missing or unexpected tensors name themselves; a NaN
-    or inf tensor is refused), in ``dtype`` (None: fp32, its training masters' dtype).
-    ``check_drafter_export`` checks it against the target it serves."""
+    or inf tensor is refused), each tensor read straight into ``dtype`` (None: the default dtype, fp32,
+    its training masters'). ``check_drafter_export`` checks it against the target it serves."""
     from pathlib import Path
 
-    from safetensors.torch import load_file
-
-    from .loading import load_state_dict_strict
+    from .loading import load_into_meta, materialize_meta_buffers, stored_tensors
 
     path = Path(path)
-    files = _drafter_files(path)  # an earlier version's export is named before its config is read
+    _drafter_files(path)  # an earlier version's export is named before its config is read
     config = path / "config.json"
     cfg = drafter_config_from_dflash(read_json_object(config, "a DFlash drafter config"), str(config))
-    drafter = Drafter(cfg).to(device=device, dtype=dtype)  # the load below casts the tensors to it
-    state: dict[str, Tensor] = {}
-    for file in files:
-        state.update(load_file(str(file), device=str(device)))
-    missing = [k for k in DFLASH_TENSORS if k not in state]
+    stored = stored_tensors(path)  # headers only: a wrong export fails before any weight is read
+    missing = [k for k in DFLASH_TENSORS if k not in stored]
     if missing:
         raise ValueError(f"{path}: not a DFlash drafter, missing {missing}")
-    refuse_nonfinite(path, nonfinite(state), "drafter")
-    load_state_dict_strict(drafter, state, source=str(path))
+    with torch.device("meta"):  # each tensor is read straight into dtype on device: no fp32 copy first
+        drafter = Drafter(cfg)
+    check_shapes(drafter, {k: v.shape for k, v in stored.items()}, source=str(path))
+    want = dtype or torch.get_default_dtype()
+    load_into_meta(drafter, stored, dtype_for=lambda _: want, device=device)
+    materialize_meta_buffers(drafter, dtype_for=lambda _: want, device=device)
+    refuse_nonfinite(path, nonfinite(drafter.state_dict()), "drafter")
     return drafter
 
 
