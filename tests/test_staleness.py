@@ -1,0 +1,28 @@
+"""scripts/staleness.py measures what DESIGN §5 says: the full prefill and layer 0 are exact, deeper
+layers of the older frame slots are stale."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+from helpers.models import builder_for, clip_windows, make_model
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "staleness.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("staleness", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_staleness_is_exact_at_the_prefill_and_in_layer_0_and_stale_deeper():
+    staleness = _script().staleness
+    model = make_model(layers=2)
+    clips = [clip_windows(model, 3, seed=s) for s in (0, 1)]
+    got = staleness(model, builder_for(model), clips)  # [steps, layers, (K, V)]
+    assert got.shape == (3, 2, 2)
+    assert np.abs(got[0]).max() < 1e-5  # step 0 is the full prefill itself
+    assert np.abs(got[:, 0]).max() < 1e-5  # layer 0's K/V see only their own token
+    assert got[1:, 1].min() > 1e-3  # layer 1's saw the frames that streaming dropped
