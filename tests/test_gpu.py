@@ -54,3 +54,26 @@ def test_cuda_engine_streams_a_clip_in_bf16_eager_and_compiled():
     for eager, compiled in zip(runs[False], runs[True], strict=True):
         assert torch.isfinite(compiled.xyz).all() and compiled.spec.rounds >= 1
         assert compiled.coc == eager.coc
+
+
+def test_cuda_graphs_run_every_cache_writing_graph_and_a_clip_compiles_in_its_first_windows():
+    """Over the static caches (``KVCache.allocate`` marks their buffers static addresses) CUDA-graph
+    trees skip no compiled graph for writing the cache, and once a clip's first full and streaming
+    windows have run, later windows replay what is compiled: dynamo raises on any recompile."""
+    from torch._dynamo.utils import counters
+
+    model = make_model(layers=2).to("cuda", torch.bfloat16)
+    torch.manual_seed(1)
+    drafter = Drafter(drafter_config_for(model.cfg, block_size=4)).to("cuda", torch.bfloat16).eval()
+    windows = clip_windows(model, 5, seed=5)
+    noise = torch.randn(5, 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(2))
+    sw = Switches(streaming=True, speculative=True, adaptive_steps=True, fused=True, compile=True)
+    cfg = EngineConfig(max_new_tokens=12, compile_mode="reduce-overhead")
+    engine = Engine(copy.deepcopy(model), builder_for(model), sw, cfg, copy.deepcopy(drafter))
+    counters.clear()
+    for i in range(2):
+        engine.step(windows[i], noise[i].to(torch.bfloat16))
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        outs = [engine.step(windows[i], noise[i].to(torch.bfloat16)) for i in range(2, 5)]
+    assert all(torch.isfinite(o.xyz).all() for o in outs)
+    assert counters["inductor"]["cudagraph_skips"] == 0, dict(counters["inductor"])

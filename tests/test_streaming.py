@@ -254,3 +254,25 @@ def test_the_streaming_report_measures_how_far_streaming_moves_the_plan(layers):
         assert s["streaming_gap_minade_1"] == pytest.approx(0.0, abs=1e-4)
     else:
         assert s["streaming_shift_ade_1"] > 1e-2
+
+
+def test_a_static_state_streams_the_same_into_buffers_it_keeps_from_clip_to_clip():
+    """The engine's state (``static=True``: allocated before the first forward, reused by the next
+    clip of the same layout) gives the logits of the lazily allocated one, and every clip's writes
+    land in the same buffers (CUDA graphs replay over fixed addresses)."""
+    model = make_model(layers=2)
+    builder = builder_for(model)
+    clips = [clip_windows(model, 2, seed=s) for s in (0, 1)]
+    logits, addresses = {}, []
+    for static in (False, True):
+        state, logits[static] = StreamingState(model, static=static), []
+        for clip in clips:
+            state.reset()
+            for w in clip:
+                logits[static].append(state.step(state.batch(builder, [w])))
+            if static:
+                # the views themselves, kept alive: a freed buffer's address could be handed out again
+                addresses.append((*state.cache.keys, *state.cache.values))
+    for a, b in zip(logits[False], logits[True], strict=True):
+        torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-6)
+    assert [t.data_ptr() for t in addresses[0]] == [t.data_ptr() for t in addresses[1]]

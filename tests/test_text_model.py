@@ -477,6 +477,33 @@ def test_static_cache_writes_in_place_and_reads_views():
     assert all(k.shape == (1, cfg.num_key_value_heads, 12, cfg.head_dim) for k in cache.keys)
 
 
+def test_a_cache_allocated_up_front_keeps_its_buffers_and_equals_one_allocated_by_its_first_write():
+    """The engine's cache (``KVCache.allocate``, before any compiled forward) decodes exactly as a
+    lazily allocated one, into the buffers it was given."""
+    cfg = CONFIGS["gqa"]
+    _, ours = pair(cfg)
+    ids = torch.randint(0, cfg.vocab_size, (1, 11))
+    lazy = KVCache(cfg.num_hidden_layers, 16)
+    eager = KVCache(cfg.num_hidden_layers, 16).allocate(
+        1, cfg.num_key_value_heads, cfg.head_dim, torch.float32, torch.device("cpu")
+    )
+    ptrs = [t.data_ptr() for t in (*eager._k, *eager._v, eager._pos)]
+    with torch.no_grad():
+        for cache in (lazy, eager):
+            outs = [ours(input_ids=ids[:, :8], cache=cache).last_hidden_state]
+            outs += [ours(input_ids=ids[:, i : i + 1], cache=cache).last_hidden_state for i in range(8, 11)]
+            cache.outs = outs
+    for a, b in zip(lazy.outs, eager.outs, strict=True):
+        assert torch.equal(a, b)
+    lazy_state, eager_state = (
+        (*lazy.keys, *lazy.values, lazy.positions),
+        (*eager.keys, *eager.values, eager.positions),
+    )
+    for a, b in zip(lazy_state, eager_state, strict=True):
+        assert torch.equal(a, b)
+    assert [t.data_ptr() for t in (*eager._k, *eager._v, eager._pos)] == ptrs
+
+
 def test_full_cache_fails_naming_the_length():
     cfg = CONFIGS["gqa"]
     _, ours = pair(cfg)

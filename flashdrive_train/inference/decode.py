@@ -25,9 +25,18 @@ def cache_room(model: AlpamayoVLA, max_new_tokens: int, draft_block: int = 0) ->
     return max_new_tokens + 2 + draft_block + model.n_waypoints
 
 
-def new_cache(model: AlpamayoVLA, prompt_len: int, room: int, pre_rope: bool = False) -> KVCache:
-    """An empty static cache of the VLM for a prompt of ``prompt_len`` tokens plus ``room``."""
-    return KVCache(model.cfg.vlm.text.num_hidden_layers, prompt_len + room, pre_rope=pre_rope)
+def new_cache(
+    model: AlpamayoVLA, prompt_len: int, room: int, pre_rope: bool = False, batch: int | None = None
+) -> KVCache:
+    """An empty static cache of the VLM for a prompt of ``prompt_len`` tokens plus ``room``; with
+    ``batch``, its buffers allocated now in the language model's dtype and device (``KVCache.allocate``:
+    the engine's, for CUDA graphs), else on the first write."""
+    text = model.cfg.vlm.text
+    cache = KVCache(text.num_hidden_layers, prompt_len + room, pre_rope=pre_rope)
+    if batch is not None:
+        weight = next(model.vlm.model.language_model.parameters())
+        cache.allocate(batch, text.num_key_value_heads, text.head_dim, weight.dtype, weight.device)
+    return cache
 
 
 @dataclass

@@ -136,7 +136,7 @@ class Engine:
         quantize(model, switches.quant, self.cfg.quant_group_size)
         if switches.compile:
             self._compile()
-        self.state = StreamingState(model) if switches.streaming else None
+        self.state = StreamingState(model, static=True) if switches.streaming else None
         block = self.drafter.cfg.block_size if switches.speculative else 0
         self.room = cache_room(model, self.cfg.max_new_tokens, block)
         self._cache: KVCache | None = None  # the clip's decode cache, reused step after step
@@ -194,7 +194,7 @@ class Engine:
         step (a clip's prompts have one length), so its buffers keep their addresses."""
         cap = prompt_len + self.room
         if self._cache is None or self._cache.capacity != cap:
-            self._cache = new_cache(self.model, prompt_len, self.room)
+            self._cache = new_cache(self.model, prompt_len, self.room, batch=1)
         self._cache.clear()
         return self._cache
 

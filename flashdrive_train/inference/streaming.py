@@ -116,14 +116,18 @@ def window_batch(builder: BatchBuilder, windows: Sequence[Window], *, first: boo
 class StreamingState:
     """The streaming cache of a batch of clips (one window per clip per ``step``, in clip order)."""
 
-    def __init__(self, model: AlpamayoVLA) -> None:
-        self.model = model
+    def __init__(self, model: AlpamayoVLA, static: bool = False) -> None:
+        """``static``: allocate the cache before the first forward and keep its buffers from clip to
+        clip while the layout's length stays (``KVCache.allocate``; the engine's, for CUDA graphs)."""
+        self.model, self.static = model, static
         self.cache: KVCache | None = None
         self.layout: StreamingLayout | None = None  # fixed by a clip's first step
         self.steps = 0
+        self._kept: KVCache | None = None  # static: the last clip's cache, reused at the same length
 
     def reset(self) -> None:
         """Start new clips: the next step is a full prefill again."""
+        self._kept = self.cache if self.static and self.cache is not None else self._kept
         self.cache, self.layout, self.steps = None, None, 0
 
     def batch(self, builder: BatchBuilder, windows: Sequence[Window]) -> VLABatch:
@@ -177,7 +181,7 @@ class StreamingState:
             if len(layouts) != 1:
                 raise ValueError("first streaming step: the clips' prompts differ in layout; one is needed")
             self.layout = layouts.pop()
-            self.cache = new_cache(self.model, self.layout.length, 0, pre_rope=True)
+            self.cache = self._first_cache(batch.input_ids.shape[0])
             out = vlm(
                 batch.input_ids,
                 image_grid_thw=batch.image_grid_thw,
@@ -209,6 +213,13 @@ class StreamingState:
         return (logits, out.hidden_states, slots) if output_hidden_states else logits
 
     @torch.no_grad()
+    def _first_cache(self, batch: int) -> KVCache:
+        kept, length = self._kept, self.layout.length
+        if kept is not None and kept.capacity == length and kept.batch == batch:
+            kept.clear()
+            return kept
+        return new_cache(self.model, length, 0, pre_rope=True, batch=batch if self.static else None)
+
     def read_cache(self, room: int, into: KVCache | None = None) -> KVCache:
         """The prompt's KV after ``step``, keys rotated once at their slots' positions, as a plain
         (post-RoPE) cache with ``room`` slots past the prompt (``cache_room``) for decoding and the

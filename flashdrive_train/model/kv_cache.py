@@ -9,8 +9,9 @@ from torch import Tensor
 class KVCache:
     """Keys and values of every cached token, per layer, plus each slot's 3-axis position, in buffers
     preallocated for ``capacity`` slots (allocated on the first write, which fixes batch, heads, dtype
-    and device): writes copy into them by index and reads are views, so decoding allocates nothing
-    per token and the buffers keep their addresses for a clip's whole life (CUDA graphs).
+    and device, or up front by ``allocate``): writes copy into them by index and reads are views, so
+    decoding allocates nothing per token and the buffers keep their addresses for a clip's whole life
+    (CUDA graphs).
 
     Invariants, holding between forwards (a forward writes the positions first, then layer by layer):
       * ``keys[i]`` and ``values[i]`` are views ``[B, n_kv, S, head_dim]`` of layer i's buffers, and
@@ -38,6 +39,27 @@ class KVCache:
         self._k: list[Tensor | None] = [None] * num_layers
         self._v: list[Tensor | None] = [None] * num_layers
         self._pos: Tensor | None = None  # [3, B, capacity]
+
+    def allocate(
+        self, batch: int, kv_heads: int, head_dim: int, dtype: torch.dtype, device: torch.device
+    ) -> KVCache:
+        """Allocate every buffer now, outside any compiled region, and mark each a static address for
+        torch.compile: CUDA-graph trees skip a graph that writes into an input they do not own unless
+        it is static, and the decode, verify and expert graphs all write the cache. A later write's
+        shapes must match (batch, heads, dtype)."""
+        num_layers = len(self._k)
+        self._pos = torch.zeros(3, batch, self.capacity, dtype=torch.long, device=device)
+        self._k = [torch.zeros(batch, kv_heads, self.capacity, head_dim, dtype=dtype, device=device)]
+        self._k += [torch.zeros_like(self._k[0]) for _ in range(num_layers - 1)]
+        self._v = [torch.zeros_like(self._k[0]) for _ in range(num_layers)]
+        for t in (self._pos, *self._k, *self._v):
+            torch._dynamo.mark_static_address(t)
+        return self
+
+    @property
+    def batch(self) -> int | None:
+        """The batch its buffers hold (None before they are allocated)."""
+        return None if self._pos is None else self._pos.shape[1]
 
     @property
     def positions(self) -> Tensor | None:
