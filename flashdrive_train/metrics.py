@@ -37,6 +37,22 @@ def clip_mean_se(values: Sequence[float], clip_ids: Sequence[str]) -> float:
     return float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) > 1 else float("nan")
 
 
+def ratio_se(num: Sequence[float], den: Sequence[float], clip_ids: Sequence[str]) -> float:
+    """Standard error over clips of the pooled ratio sum(num) / sum(den) (e.g. τ: committed tokens
+    over verify rounds), by the delta method on per-clip totals: sqrt(sum_c (n_c - R d_c)^2 /
+    (C (C - 1))) / mean_c d_c. NaN below 2 clips."""
+    n_by: dict[str, float] = defaultdict(float)
+    d_by: dict[str, float] = defaultdict(float)
+    for x, y, c in zip(num, den, clip_ids, strict=True):
+        n_by[c] += float(x)
+        d_by[c] += float(y)
+    n, d = np.array(list(n_by.values())), np.array([d_by[c] for c in n_by])
+    if len(n) < 2 or d.sum() == 0:
+        return float("nan")
+    resid = n - n.sum() / d.sum() * d
+    return float(np.sqrt((resid**2).sum() / (len(n) * (len(n) - 1))) / d.mean())
+
+
 def paired_clip_difference(
     a: Sequence[float], b: Sequence[float], clip_ids: Sequence[str]
 ) -> tuple[float, float]:

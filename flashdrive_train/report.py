@@ -90,6 +90,11 @@ def check_finite(metrics: dict[str, Any], what: str, undefined_ok: Collection[st
         )
 
 
+def pm(value: float, se: float, sign: str = "") -> str:
+    """``value ± se`` to 3 decimals (the error left out where undefined: below 2 clips)."""
+    return f"{value:{sign}.3f}" + (f" ± {se:.3f}" if math.isfinite(se) else "")
+
+
 def write_json(path: Path, data: Any) -> Path:
     path.write_text(json.dumps(data, indent=2, default=str))
     return path

@@ -227,11 +227,14 @@ def test_streaming_ft_and_drafter_reports_log_their_plots(tmp_path):
     )
     s = {
         "block": 4, "windows": 2, "clips": 1, "rounds": 3, "context": "full", "eval_context": "full",
-        "tau": 2.0, "tau_ceiling": 3.0, "tau_ratio": 0.67, "acceptance_by_position": [0.9, 0.5, 0.1],
+        "tau": 2.0, "tau_se": 0.25, "tau_ceiling": 3.0, "tau_ceiling_se": float("nan"), "tau_ratio": 0.67,
+        "acceptance_by_position": [0.9, 0.5, 0.1],
         "accepted_histogram": [1, 1, 1, 0], "ceiling_histogram": [0, 1, 1, 1],
         "decode_speedup": 1.2, "lossless_fraction": 1.0,
     }  # fmt: skip
     logged = drafter.report(s, tmp_path)
+    rows = logged.tables["drafter_eval"].markdown()
+    assert "2.000 ± 0.250" in rows and "| 3.000 |" in rows  # an SE over one clip is left out
     assert logged.images == {"acceptance": tmp_path / "acceptance.png"}
     assert logged.images["acceptance"].is_file() and set(logged.tables) == {"drafter_eval"}
 

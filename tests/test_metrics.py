@@ -3,7 +3,16 @@ import math
 import torch
 
 from flashdrive_train.inference.baselines import constant_velocity
-from flashdrive_train.metrics import ade, mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
+from flashdrive_train.inference.closed_loop import summarize
+from flashdrive_train.inference.speculative import SpecStats
+from flashdrive_train.metrics import (
+    ade,
+    mean_of_clip_means,
+    min_ade,
+    paired_clip_difference,
+    ratio_se,
+    token_accuracy,
+)
 
 
 def test_ade_is_xy_mean_l2():
@@ -46,3 +55,24 @@ def test_constant_velocity_is_exact_on_constant_velocity():
     path = torch.stack([12.0 * t, -0.5 * t, torch.zeros_like(t)], -1)[None]
     cv = constant_velocity(path[:, :16], 64)
     assert torch.allclose(cv, path[:, 16:], atol=1e-4)
+
+
+def test_ratio_se_over_clips_golden():
+    """Clip a: 10 tokens over 5 rounds (two windows), clip b: 6 over 2. R = 16/7; residuals
+    n_c - R d_c = -10/7, +10/7; mean d 3.5: se = sqrt((200/49) / 2) / 3.5 = 0.40816."""
+    se = ratio_se([4, 6, 6], [2, 3, 2], ["a", "a", "b"])
+    assert math.isclose(se, math.sqrt((200 / 49) / 2) / 3.5, rel_tol=1e-12)
+    assert math.isclose(se, 0.408163, rel_tol=1e-5)
+    assert math.isnan(ratio_se([4], [2], ["a"]))  # one clip: undefined
+
+
+def test_tau_has_its_standard_error_over_clips():
+    def stats(accepted, clip):
+        return SpecStats(accepted, clip=clip)
+
+    pairs = [(stats([3, 1], "a"), stats([3, 3], "a")), (stats([5], "b"), stats([7], "b"))]
+    s = summarize(pairs, block=8)
+    assert s["tau"] == (4 + 2 + 6) / 3
+    assert math.isclose(s["tau_se"], ratio_se([6, 6], [2, 1], ["a", "b"]), rel_tol=1e-12)
+    assert s["tau_se"] > 0
+    assert math.isnan(summarize([(SpecStats([1]), SpecStats([1]))], 8)["tau_se"])  # no clip recorded

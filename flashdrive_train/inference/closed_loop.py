@@ -18,6 +18,7 @@ import torch
 
 from ..data.batch import BatchBuilder
 from ..data.windows import Window
+from ..metrics import ratio_se
 from ..model.drafter import Drafter
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
@@ -88,10 +89,11 @@ def closed_loop(
                 w.clip_id,
                 w.t0_us,
             )
-        stats.lossless = dec.coc == ref.coc
+        stats.lossless, stats.clip = dec.coc == ref.coc, w.clip_id
         cache.crop(prompt_len)
         perfect.follow(ref.coc[0], cot_end)
         _, ceiling = speculative_decode(target, perfect, logits, ctx, cache, max_new_tokens=max_new_tokens)
+        ceiling.clip = w.clip_id
         out.append((stats, ceiling))
     drafter.train()
     return out, t_plain, t_spec
@@ -102,9 +104,18 @@ def summarize(pairs: list[tuple[SpecStats, SpecStats]], block: int) -> dict[str,
     CoCs, acceptance by block position, the acceptance histograms, and the lossless fraction."""
     drafted = SpecStats.pooled(s for s, _ in pairs)
     ceiling = SpecStats.pooled(c for _, c in pairs)
+
+    def se(stats: list[SpecStats]) -> float:  # over clips, the independent units
+        clips = [s.clip for s in stats]
+        if None in clips:
+            return float("nan")
+        return ratio_se([s.committed for s in stats], [s.rounds for s in stats], clips)
+
     return {
         "tau": drafted.tau,
+        "tau_se": se([s for s, _ in pairs]),
         "tau_ceiling": ceiling.tau,
+        "tau_ceiling_se": se([c for _, c in pairs]),
         "tau_ratio": drafted.tau / ceiling.tau,
         "acceptance_by_position": drafted.acceptance_by_position(block),
         "lossless_fraction": float(np.mean([s.lossless for s, _ in pairs])),

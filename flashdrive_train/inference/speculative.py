@@ -29,6 +29,7 @@ class SpecStats:
 
     accepted: list[int] = field(default_factory=list)  # drafts accepted per round (0..B-1)
     lossless: bool = True  # set by callers that compare against plain greedy decoding
+    clip: str | None = None  # the clip decoded, set by callers that report over clips
 
     @classmethod
     def pooled(cls, stats: Iterable[SpecStats]) -> SpecStats:
@@ -41,9 +42,14 @@ class SpecStats:
         return len(self.accepted)
 
     @property
+    def committed(self) -> int:
+        """Tokens committed over all rounds (accepted drafts + one bonus each)."""
+        return sum(a + 1 for a in self.accepted)
+
+    @property
     def tau(self) -> float:
         """Mean tokens committed per target verify (accepted drafts + the bonus); NaN without rounds."""
-        return sum(a + 1 for a in self.accepted) / self.rounds if self.rounds else float("nan")
+        return self.committed / self.rounds if self.rounds else float("nan")
 
     def acceptance_by_position(self, block: int) -> list[float]:
         """P(the draft at block position k is accepted), k = 1..block-1: a draft counts only with every

@@ -34,7 +34,7 @@ from ..inference.engine import STAGES, Engine, Switches
 from ..inference.scoring import aggregate_latency
 from ..metrics import clip_mean_se
 from ..model.checkpoint import check_base
-from ..report import RESULT, Table, save_figure, show, subplots, write_json, write_markdown
+from ..report import RESULT, Table, pm, save_figure, show, subplots, write_json, write_markdown
 from ..sim import ClosedLoopConfig, ClosedLoopWorld, EpisodeTrace, episode_metrics
 from .base import resolve_base, resolve_job_export
 from .common import start, to_plain
@@ -160,10 +160,7 @@ def report(result: dict[str, Any], out: Path, traces: dict[str, list[EpisodeTrac
     table = Table(title, ["row", *cols])
     for name, r in rows.items():
         m, se = r["metrics"], r.get("metrics_se", {})
-        cells = [
-            f"{m[c]:.3f}" + (f" ± {se[c]:.3f}" if math.isfinite(se.get(c, math.nan)) else "")
-            for c in cols[:-1]
-        ]
+        cells = [pm(m[c], se.get(c, math.nan)) for c in cols[:-1]]
         table.add_row(name, *cells, f"{r['latency_s']['total'] * 1e3:.1f}")
     show(table, min_width=150)
     write_markdown(out / "closed_loop_table.md", title, table.markdown())

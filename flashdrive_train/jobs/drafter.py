@@ -38,7 +38,7 @@ from ..model.checkpoint import check_base, load_base
 from ..model.drafter import Drafter, drafter_config_for, save_drafter
 from ..model.provenance import base_fingerprint, read_export_metadata
 from ..model.vla import AlpamayoVLA
-from ..report import Table, save_figure, show, subplots, write_json
+from ..report import Table, pm, save_figure, show, subplots, write_json
 from .base import base_options, resolve_base
 from .common import start, to_plain
 from .logs import Logged
@@ -361,6 +361,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "context_len": drafter.cfg.context_len,
             "base_fingerprint": fingerprint,
         },
+        undefined_ok=("tau_se", "tau_ceiling_se"),  # standard errors over clips: NaN below 2 clips
     )
 
 
@@ -376,8 +377,8 @@ def report(s: dict[str, Any], out: Path) -> Logged:
     windows = f"{s['windows']} windows of {s['clips']} clips, {scored} ({s['rounds']} rounds)"
     contexts = f"trained on {s['context']} contexts, scored on {s['eval_context']}"
     t = Table(f"drafter block {s['block']}: closed-loop on {windows}; {contexts}", ["metric", "value"])
-    t.add_row("τ (accepted + 1 per verify)", f"{s['tau']:.2f}")
-    t.add_row("τ ceiling (perfect drafter, same CoCs)", f"{s['tau_ceiling']:.2f}")
+    t.add_row("τ (accepted + 1 per verify)", pm(s["tau"], s["tau_se"]))
+    t.add_row("τ ceiling (perfect drafter, same CoCs)", pm(s["tau_ceiling"], s["tau_ceiling_se"]))
     t.add_row("τ / ceiling", f"{s['tau_ratio']:.2f}")
     t.add_row("paper τ (block 8, Alpamayo 1.5)", "5.6")
     t.add_row("acceptance by position", " ".join(f"{a:.2f}" for a in s["acceptance_by_position"]))

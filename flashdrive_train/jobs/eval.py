@@ -14,7 +14,6 @@ reports latency as speedups against the baseline row of the same run; millisecon
 from __future__ import annotations
 
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,7 @@ from ..model.checkpoint import check_base, check_overlay, check_overlay_values
 from ..model.config import VLAConfig
 from ..model.drafter import check_drafter_export, check_drafter_values
 from ..progress import track
-from ..report import RESULT, Table, save_figure, show, subplots, write_json, write_markdown
+from ..report import RESULT, Table, pm, save_figure, show, subplots, write_json, write_markdown
 from .base import base_options, resolve_base, resolve_job_export
 from .common import start, to_plain
 from .logs import Logged, record
@@ -46,11 +45,6 @@ def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
         compile_mode=e["compile_mode"],
         quant_group_size=e["quant_group_size"],
     )
-
-
-def pm(value: float, se: float, sign: str = "") -> str:
-    """``value ± se`` (the error left out where undefined: below 2 clips)."""
-    return f"{value:{sign}.3f}" + (f" ± {se:.3f}" if math.isfinite(se) else "")
 
 
 def report(result: dict[str, Any], out: Path) -> Logged:
