@@ -212,7 +212,6 @@ class StreamingState:
         logits = vlm.lm_head(out.last_hidden_state[:, -1])
         return (logits, out.hidden_states, slots) if output_hidden_states else logits
 
-    @torch.no_grad()
     def _first_cache(self, batch: int) -> KVCache:
         kept, length = self._kept, self.layout.length
         if kept is not None and kept.capacity == length and kept.batch == batch:
@@ -220,6 +219,7 @@ class StreamingState:
             return kept
         return new_cache(self.model, length, 0, pre_rope=True, batch=batch if self.static else None)
 
+    @torch.no_grad()
     def read_cache(self, room: int, into: KVCache | None = None) -> KVCache:
         """The prompt's KV after ``step``, keys rotated once at their slots' positions, as a plain
         (post-RoPE) cache with ``room`` slots past the prompt (``cache_room``) for decoding and the
