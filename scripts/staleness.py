@@ -3,7 +3,8 @@
 For a stand-in, stream clips window by window (``StreamingState``: a full prefill, then newest frames
 only) and after k streaming steps compare, per decoder layer, the cached K and V of every view's
 older frame slots with a full recompute of the same window into a fresh pre-RoPE cache:
-||streamed - recomputed|| / ||recomputed||. Layer 0 is exact (DESIGN §5); deeper layers are what
+||streamed - recomputed|| / ||recomputed||; for a labelled prompt (Alpamayo 1.5's) also of the label
+slots, which keep the clip's full-prefill KV. Layer 0 is exact (DESIGN §5); deeper layers are what
 streaming_ft trains the expert to tolerate. With a trained base it also prints the minADE gap that
 streaming with the base expert causes against full recompute on the same windows and noise
 (``streaming_ft.evaluate_streaming``, paired over clips).
@@ -35,12 +36,26 @@ from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import PRESET_DIR
 from flashdrive_train.model.rope import apply_rope
 from flashdrive_train.model.tokenizer import build_tiny_tokenizer
+from flashdrive_train.model.tokens import LABELLED_MODEL_TYPES
 from flashdrive_train.model.vla import AlpamayoVLA
 
 
 def older_frame_slots(state: StreamingState) -> torch.Tensor:
-    """Every view's frames 0..F-2: the slots whose KV a streaming step reuses."""
+    """Every view's frames 0..F-2: the slots whose KV a streaming step reuses, shifted."""
     return torch.cat([torch.arange(*f) for view in state.layout.frames for f in view[:-1]])
+
+
+def label_slots(state: StreamingState) -> torch.Tensor:
+    """The text between the first frame and the tail (Alpamayo 1.5's camera and ``frame k`` labels;
+    empty in an unlabelled prompt): slots a streaming step never recomputes, so their KV stay those of
+    the clip's full prefill."""
+    layout = state.layout
+    inside = torch.zeros(layout.length, dtype=torch.bool)
+    inside[layout.frames[0][0][0] : layout.tail[0]] = True
+    for view in layout.frames:
+        for s, e in view:
+            inside[s:e] = False
+    return inside.nonzero().flatten()
 
 
 @torch.no_grad()
@@ -58,16 +73,18 @@ def rel(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 @torch.no_grad()
-def staleness(model: AlpamayoVLA, builder: BatchBuilder, clips: list[list[Window]]) -> np.ndarray:
-    """[steps, layers, 2]: relative K and V difference of the older frame slots after k streaming
-    steps (k = 0 is the full prefill itself: zero), over every clip of the batch."""
+def staleness(
+    model: AlpamayoVLA, builder: BatchBuilder, clips: list[list[Window]], slots_of=older_frame_slots
+) -> np.ndarray:
+    """[steps, layers, 2]: relative K and V difference of the older frame slots (or ``slots_of``'s)
+    after k streaming steps (k = 0 is the full prefill itself: zero), over every clip of the batch."""
     model.eval()
     state = StreamingState(model)
     out = []
     for k in range(len(clips[0])):
         ws = [c[k] for c in clips]
         state.step(state.batch(builder, ws))
-        full, slots = recompute(model, builder, ws), older_frame_slots(state)
+        full, slots = recompute(model, builder, ws), slots_of(state)
         out.append(
             [
                 [
@@ -332,6 +349,13 @@ def main() -> None:
     for k in range(1, table.shape[0]):
         cells = ", ".join(f"{kk:.3f}/{vv:.3f}" for kk, vv in table[k])
         print(f"  after {k:2d} streaming steps: {cells}")
+    labels = None
+    if model.cfg.model_type in LABELLED_MODEL_TYPES:
+        labels = staleness(model, builder, clips, label_slots)
+        print("K / V relative difference of the label slots (never recomputed), per layer")
+        for k in range(1, labels.shape[0]):
+            cells = ", ".join(f"{kk:.3f}/{vv:.3f}" for kk, vv in labels[k])
+            print(f"  after {k:2d} streaming steps: {cells}")
     mix = attention_mix(model, builder, [c[-1] for c in clips])
     print(
         "frame tokens in a full prefill, per layer: attention on own frame / other frames / system prompt;"
@@ -345,7 +369,13 @@ def main() -> None:
     )
     for i, row in enumerate(reads):
         print(f"  layer {i}: " + " / ".join(f"{x:.3f}" for x in row))
-    result = {"what": what, "staleness": table.tolist(), "attention": mix.tolist(), "expert": reads.tolist()}
+    result = {
+        "what": what,
+        "staleness": table.tolist(),
+        "label_staleness": None if labels is None else labels.tolist(),
+        "attention": mix.tolist(),
+        "expert": reads.tolist(),
+    }
     if args.blind_clips:
         result["frame_dependence"] = frame_dependence(model, builder, args)
     if args.gap_clips:

@@ -26,3 +26,20 @@ def test_staleness_is_exact_at_the_prefill_and_in_layer_0_and_stale_deeper():
     assert np.abs(got[0]).max() < 1e-5  # step 0 is the full prefill itself
     assert np.abs(got[:, 0]).max() < 1e-5  # layer 0's K/V see only their own token
     assert got[1:, 1].min() > 1e-3  # layer 1's saw the frames that streaming dropped
+
+
+def test_label_slots_are_the_text_between_frames_and_stay_those_of_the_full_prefill():
+    script = _script()
+    model = make_model(layers=2, model_type="alpamayo1_5")
+    clips = [clip_windows(model, 3, seed=s) for s in (0, 1)]
+    got = script.staleness(model, builder_for(model), clips, script.label_slots)
+    assert got.shape == (3, 2, 2)
+    assert np.abs(got[:, 0]).max() < 1e-5  # layer 0: a label's own token, at its own slot
+    assert got[1:, 1].min() > 1e-3  # layer 1: computed over the clip's first window, never again
+    unlabelled = make_model(layers=2)
+    from flashdrive_train.inference.streaming import StreamingState
+
+    state = StreamingState(unlabelled)
+    builder = builder_for(unlabelled)
+    state.step(state.batch(builder, [clip_windows(unlabelled, 1)[0]]))
+    assert script.label_slots(state).numel() == 0  # R1's prompt: frames back to back
