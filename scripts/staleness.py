@@ -239,6 +239,74 @@ def frame_dependence(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.N
 
 
 @torch.no_grad()
+def context_swap(
+    model: AlpamayoVLA,
+    builder: BatchBuilder,
+    own_clips: list[list[Window]],
+    others: list[list[Window]],
+    primer: int,
+    max_new_tokens: int = 24,
+) -> list[dict]:
+    """Does the stand-in read the context its cached frames were computed under? A probe, not a
+    stand-in: each clip is streamed twice over the same windows, once from its own full prefill, once
+    after ``primer`` windows of another clip (``others``), its windows then streamed one newest frame
+    at a time, so that from its window F-1 on the window shows only its own frames while their deep KV
+    were computed with the other clip's frames in context (a context that fades one frame a step).
+    Per step from F-1: minADE_1 of the swapped minus the own cache (same noise, base expert, paired
+    over clips) and how far the plan moves; near zero means the plans do not read what a frame's
+    cached context was."""
+    from flashdrive_train.inference.predict import sample_trajectories
+    from flashdrive_train.metrics import ade, mean_of_clip_means, min_ade, paired_clip_difference
+
+    F = model.cfg.window.num_frames
+    own, swapped = StreamingState(model), StreamingState(model)
+    for k in range(primer):
+        swapped.step(swapped.batch(builder, [c[k] for c in others]))
+    g = torch.Generator().manual_seed(0)
+    rows = []
+    for k in range(len(own_clips[0])):
+        ws = [c[k] for c in own_clips]
+        own_logits = own.step(own.batch(builder, ws))
+        swapped_logits = swapped.step(swapped.batch(builder, ws))  # a streaming step from the first
+        if k < F - 1:  # the swapped cache still holds the other clip's frames
+            continue
+        full = builder(ws, with_coc=False)
+        noise = torch.randn(len(ws), 1, model.n_waypoints, 2, generator=g)
+        err, plan = {}, {}
+        for name, state, logits in (("own", own, own_logits), ("swapped", swapped, swapped_logits)):
+            xyz = sample_trajectories(
+                model,
+                state.decode(logits, max_new_tokens=max_new_tokens),
+                full.hist_xyz,
+                full.hist_rot,
+                noise,
+                None,
+            )
+            err[name], plan[name] = min_ade(xyz, full.fut_xyz)[1].tolist(), xyz[:, 0]
+        ids = [w.clip_id for w in ws]
+        d, se = paired_clip_difference(err["swapped"], err["own"], ids)
+        moved = mean_of_clip_means(ade(plan["swapped"], plan["own"]).tolist(), ids)
+        rows.append(
+            {"step": k, "own": mean_of_clip_means(err["own"], ids), "diff": d, "se": se, "shift": moved}
+        )
+    return rows
+
+
+def print_context_swap(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespace) -> dict:
+    """``context_swap`` on ``--swap-clips`` clips of the evaluation set, primed by as many others."""
+    n = args.swap_clips
+    clips = eval_clips(model, 2 * n, args.steps, args.overrides)
+    rows = context_swap(model, builder, clips[:n], clips[n:], args.swap_primer)
+    print(
+        f"context swap on {n} clips (after {args.swap_primer} windows of another clip): minADE_1 swapped"
+        " - own cache, and how far the plan moves, by streaming step"
+    )
+    for r in rows:
+        print(f"  step {r['step']:2d}: {r['diff']:+.3f} ± {r['se']:.3f} m; plan moves {r['shift']:.3f} m ADE")
+    return {"rows": rows}
+
+
+@torch.no_grad()
 def expert_reads(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window]) -> np.ndarray:
     """[layers, 5]: the expert's attention mass, per layer, over a full prefill's cache: on the older
     frames (the slots streaming reuses), the newest frames, the other prompt text, the decoded CoC,
@@ -337,6 +405,10 @@ def main() -> None:
     p.add_argument(
         "--blind-clips", type=int, default=0, help="also minADE with another clip's frames on this many"
     )
+    p.add_argument(
+        "--swap-clips", type=int, default=0, help="also the context-swap probe on this many clips (x2 read)"
+    )
+    p.add_argument("--swap-primer", type=int, default=4, help="the other clip's windows streamed first")
     p.add_argument("--json", type=Path, help="also write the table here")
     args = p.parse_args()
     torch.set_grad_enabled(False)
@@ -380,6 +452,8 @@ def main() -> None:
         result["frame_dependence"] = frame_dependence(model, builder, args)
     if args.gap_clips:
         result["gap"] = minade_gap(model, builder, args)
+    if args.swap_clips:
+        result["context_swap"] = print_context_swap(model, builder, args)
     if args.json:
         args.json.write_text(json.dumps(result))
 

@@ -43,3 +43,20 @@ def test_label_slots_are_the_text_between_frames_and_stay_those_of_the_full_pref
     builder = builder_for(unlabelled)
     state.step(state.batch(builder, [clip_windows(unlabelled, 1)[0]]))
     assert script.label_slots(state).numel() == 0  # R1's prompt: frames back to back
+
+
+def test_context_swap_is_exact_for_one_layer_once_the_window_shows_its_own_frames():
+    """With one layer a cached frame's KV see only its own token, so the other clip's context can
+    change nothing from window F-1 on (an off-by-one in the probe would show here); two layers do
+    read it."""
+    swap = _script().context_swap
+    for layers, exact in ((1, True), (2, False)):
+        model = make_model(layers=layers)
+        own = [clip_windows(model, 5, seed=s) for s in (0, 1)]
+        others = [clip_windows(model, 4, seed=s) for s in (2, 3)]
+        rows = swap(model, builder_for(model), own, others, primer=3, max_new_tokens=4)
+        assert [r["step"] for r in rows] == [3, 4]  # windows F-1 = 3 and 4
+        if exact:
+            assert max(abs(r["shift"]) + abs(r["diff"]) for r in rows) < 1e-4
+        else:
+            assert rows[0]["shift"] > 1e-3
