@@ -1,11 +1,14 @@
 """scripts/staleness.py measures what DESIGN §5 says: the full prefill and layer 0 are exact, deeper
-layers of the older frame slots are stale."""
+layers of the older frame slots (and of 1.5's label slots) are stale; its context-swap probe scores
+only windows that show their own frames."""
 
 import importlib.util
 from pathlib import Path
 
 import numpy as np
 from helpers.models import builder_for, clip_windows, make_model
+
+from flashdrive_train.inference.streaming import StreamingState
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "staleness.py"
 
@@ -37,8 +40,6 @@ def test_label_slots_are_the_text_between_frames_and_stay_those_of_the_full_pref
     assert np.abs(got[:, 0]).max() < 1e-5  # layer 0: a label's own token, at its own slot
     assert got[1:, 1].min() > 1e-3  # layer 1: computed over the clip's first window, never again
     unlabelled = make_model(layers=2)
-    from flashdrive_train.inference.streaming import StreamingState
-
     state = StreamingState(unlabelled)
     builder = builder_for(unlabelled)
     state.step(state.batch(builder, [clip_windows(unlabelled, 1)[0]]))
