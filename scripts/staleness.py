@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -73,28 +74,37 @@ def rel(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 @torch.no_grad()
-def staleness(
-    model: AlpamayoVLA, builder: BatchBuilder, clips: list[list[Window]], slots_of=older_frame_slots
-) -> np.ndarray:
-    """[steps, layers, 2]: relative K and V difference of the older frame slots (or ``slots_of``'s)
-    after k streaming steps (k = 0 is the full prefill itself: zero), over every clip of the batch."""
+def staleness_by(
+    model: AlpamayoVLA,
+    builder: BatchBuilder,
+    clips: list[list[Window]],
+    slot_sets: dict[str, Callable[[StreamingState], torch.Tensor]],
+) -> dict[str, np.ndarray]:
+    """Per slot set, [steps, layers, 2]: relative K and V difference of its slots after k streaming
+    steps (k = 0 is the full prefill itself: zero), over every clip of the batch; one streaming pass
+    and one recompute per step serve every set."""
     model.eval()
     state = StreamingState(model)
-    out = []
+    out: dict[str, list] = {name: [] for name in slot_sets}
     for k in range(len(clips[0])):
         ws = [c[k] for c in clips]
         state.step(state.batch(builder, ws))
-        full, slots = recompute(model, builder, ws), slots_of(state)
-        out.append(
-            [
-                [
-                    rel(s[:, :, slots], f[:, :, slots])
-                    for s, f in ((state.cache.keys[i], full.keys[i]), (state.cache.values[i], full.values[i]))
-                ]
-                for i in range(len(full.keys))
-            ]
-        )
-    return np.array(out)
+        full = recompute(model, builder, ws)
+        pairs = [
+            ((state.cache.keys[i], full.keys[i]), (state.cache.values[i], full.values[i]))
+            for i in range(len(full.keys))
+        ]
+        for name, slots_of in slot_sets.items():
+            slots = slots_of(state)
+            out[name].append([[rel(a[:, :, slots], b[:, :, slots]) for a, b in layer] for layer in pairs])
+    return {name: np.array(rows) for name, rows in out.items()}
+
+
+def staleness(
+    model: AlpamayoVLA, builder: BatchBuilder, clips: list[list[Window]], slots_of=older_frame_slots
+) -> np.ndarray:
+    """[steps, layers, 2] of ``staleness_by`` for one slot set: the older frame slots by default."""
+    return staleness_by(model, builder, clips, {"slots": slots_of})["slots"]
 
 
 @torch.no_grad()
@@ -414,16 +424,17 @@ def main() -> None:
     torch.set_grad_enabled(False)
     model, builder, what = build_model(args)
     clips = eval_clips(model, args.clips, args.steps, args.overrides)
-    table = staleness(model, builder, clips)
+    labelled = model.cfg.model_type in LABELLED_MODEL_TYPES
+    sets = {"frames": older_frame_slots} | ({"labels": label_slots} if labelled else {})
+    tables = staleness_by(model, builder, clips, sets)
+    table, labels = tables["frames"], tables.get("labels")
     t = model.cfg.vlm.text
     print(f"{what}: {t.num_hidden_layers} layers x {t.hidden_size} wide, {len(clips)} clips")
     print("K / V relative difference of the older frame slots, per layer (layer 0 first)")
     for k in range(1, table.shape[0]):
         cells = ", ".join(f"{kk:.3f}/{vv:.3f}" for kk, vv in table[k])
         print(f"  after {k:2d} streaming steps: {cells}")
-    labels = None
-    if model.cfg.model_type in LABELLED_MODEL_TYPES:
-        labels = staleness(model, builder, clips, label_slots)
+    if labels is not None:
         print("K / V relative difference of the label slots (never recomputed), per layer")
         for k in range(1, labels.shape[0]):
             cells = ", ".join(f"{kk:.3f}/{vv:.3f}" for kk, vv in labels[k])
