@@ -6,6 +6,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import torch
 from helpers.models import builder_for, clip_windows, make_model
 
 from flashdrive_train.inference.streaming import StreamingState
@@ -39,6 +40,20 @@ def test_label_slots_are_the_text_between_frames_and_stay_those_of_the_full_pref
     assert got.shape == (3, 2, 2)
     assert np.abs(got[:, 0]).max() < 1e-5  # layer 0: a label's own token, at its own slot
     assert got[1:, 1].min() > 1e-3  # layer 1: computed over the clip's first window, never again
+    state, builder = StreamingState(model), builder_for(model)
+    state.step(state.batch(builder, [c[0] for c in clips]))  # the full prefill
+    slots = script.label_slots(state)
+    assert slots.numel() > 0
+    prefill = [
+        (k[:, :, slots].clone(), v[:, :, slots].clone())
+        for k, v in zip(state.cache.keys, state.cache.values, strict=True)
+    ]
+    for step in (1, 2):
+        state.step(state.batch(builder, [c[step] for c in clips]))
+        for (k, v), (k0, v0) in zip(
+            zip(state.cache.keys, state.cache.values, strict=True), prefill, strict=True
+        ):
+            assert torch.equal(k[:, :, slots], k0) and torch.equal(v[:, :, slots], v0)
     unlabelled = make_model(layers=2)
     state = StreamingState(unlabelled)
     builder = builder_for(unlabelled)
