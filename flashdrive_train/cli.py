@@ -6,8 +6,10 @@ dropped, so that the argv Lightning re-launches DDP children with still names th
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import importlib
+import os
 import sys
 from dataclasses import dataclass
 from typing import Any
@@ -228,7 +230,30 @@ def check_overrides(job: str, overrides: list[str], multirun: bool = False) -> N
             _check_config(job, _compose(job, run), f" (multirun job {num}: {swept})")
 
 
+ROOT_ENV = "FLASHDRIVE_ROOT"
+
+
+@contextlib.contextmanager
+def _launch_root() -> Any:
+    """``FLASHDRIVE_ROOT`` (``paths.root_dir``) set to the launch directory when unset, for this call
+    and the processes it starts (nested base builds, DDP children): an absolute root in every saved
+    config, and one that a sweeper can resolve before Hydra's own config exists."""
+    if os.environ.get(ROOT_ENV):
+        yield
+        return
+    os.environ[ROOT_ENV] = os.getcwd()
+    try:
+        yield
+    finally:
+        os.environ.pop(ROOT_ENV, None)
+
+
 def main(argv: list[str] | None = None) -> int:
+    with _launch_root():
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(job_table())

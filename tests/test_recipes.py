@@ -1,6 +1,7 @@
 """Recipes compose as documented, real-run recipes refuse to start without their inputs, and a
 multirun ends with a summary table of its jobs."""
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -227,26 +228,72 @@ def test_summary_table_from_job_dirs(tmp_path):
     )
 
 
+def only_sweep_dir(root: Path, job: str) -> Path:
+    """The one multirun folder a sweep typed with no ``hydra.sweep.dir`` made under ``root``."""
+    (sweep,) = (root / "logs" / job / "multiruns").iterdir()
+    return sweep
+
+
+def test_every_sweep_recipe_resolves_its_sweep_dir_before_hydra_is_set(tmp_path, monkeypatch):
+    """Hydra's sweepers read ``hydra.sweep.dir`` before the Hydra config exists, so it may use no
+    ``hydra:`` interpolation (``${hydra:runtime.cwd}`` there failed every sweep typed without a
+    literal ``hydra.sweep.dir``); resolved with the root the CLI sets, it lies under that root."""
+    monkeypatch.setenv("FLASHDRIVE_ROOT", str(tmp_path))
+    sweeps = [(job, o) for job, o, _ in recipes() if o.startswith("sweep=")]
+    assert len(sweeps) >= 3
+    for job, override in sweeps:
+        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+            searchpath = f"hydra.searchpath=[file://{RECIPES_DIR}]"
+            cfg = compose(job, overrides=[searchpath, override], return_hydra_config=True)
+        assert str(cfg.hydra.mode).endswith("MULTIRUN"), override
+        monkeypatch.setattr(HydraConfig.instance(), "cfg", None)  # unset, as the sweeper meets it
+        sweep_dir = Path(str(cfg.hydra.sweep.dir))
+        assert sweep_dir.parent == tmp_path / "logs" / job / "multiruns", (override, sweep_dir)
+
+
 @pytest.mark.slow
-def test_drafter_block_sweep_on_the_embedded_default(tmp_path):
-    """`-m block=8,16` (debug=fdr): one run dir per job, each with its export, and the summary table."""
+def test_drafter_block_sweep_as_typed_from_another_directory(tmp_path):
+    """`-m block=8,16` (debug=fdr) as typed, from another working directory and no sweep dir given:
+    one run dir per job under logs/drafter/multiruns/, each with its export, and the summary table."""
     r = cli(
-        "drafter",
-        "-m",
-        "block=8,16",
-        "debug=fdr",
-        "logger=none",
-        f"paths.cache_dir={tmp_path}/cache",
-        f"hydra.sweep.dir={tmp_path}/sweep",
-        timeout=600,
-    )
+        "drafter", "-m", "block=8,16", "debug=fdr", "logger=none", f"paths.cache_dir={tmp_path}/cache",
+        cwd=tmp_path, timeout=600,
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
+    sweep = only_sweep_dir(tmp_path, "drafter")
     for num, block in ((0, 8), (1, 16)):
-        cfg = json.loads((tmp_path / "sweep" / str(num) / "export" / "config.json").read_text())
+        cfg = json.loads((sweep / str(num) / "export" / "config.json").read_text())
         assert cfg["block_size"] == block
-    summary = json.loads((tmp_path / "sweep" / "summary.json").read_text())
+    summary = json.loads((sweep / "summary.json").read_text())
     assert summary["swept"] == ["block"] and all(row["metrics"]["tau"] >= 1 for row in summary["rows"])
+    for row in summary["rows"]:
+        result = json.loads((sweep / row["job"] / "result.json").read_text())
+        assert row["metrics"]["tau"] == result["tau"]
     assert "sweep summary" in r.stdout
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("hydra_plugins.hydra_optuna_sweeper") is None,
+    reason="the optional `sweep` extra (hydra-optuna-sweeper) is not installed",
+)
+def test_optuna_sweep_as_typed_from_another_directory(tmp_path):
+    """``sweep=streaming_ft_optuna`` as typed (two trials, debug=fdr), from another working directory:
+    each trial's run dir and result under logs/streaming_ft/multiruns/, the summary equal to them."""
+    r = cli(
+        "streaming_ft", "sweep=streaming_ft_optuna", "debug=fdr", "logger=none",
+        "hydra.sweeper.n_trials=2", f"paths.cache_dir={tmp_path}/cache",
+        cwd=tmp_path, timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    sweep = only_sweep_dir(tmp_path, "streaming_ft")
+    summary = json.loads((sweep / "summary.json").read_text())
+    assert [row["job"] for row in summary["rows"]] == ["0", "1"]
+    assert set(summary["swept"]) == {"streaming_ft.optimizer.lr", "streaming_ft.warmup"}
+    for row in summary["rows"]:
+        result = json.loads((sweep / row["job"] / "result.json").read_text())
+        got = row["metrics"]["streaming_ft.minade_1"]
+        assert got == result["streaming_ft"]["minade_1"] and got > 0  # a NaN fails both
+    assert "Best value" in r.stdout + r.stderr
 
 
 def test_multirun_gives_each_job_its_run_dir_wandb_run_and_a_summary(tmp_path):
@@ -263,25 +310,26 @@ def test_multirun_gives_each_job_its_run_dir_wandb_run_and_a_summary(tmp_path):
         "eval.num_samples=1",
         "eval.max_new_tokens=4",
         f"paths.cache_dir={tmp_path}/cache",
-        f"hydra.sweep.dir={tmp_path}/sweep",
+        cwd=tmp_path,  # as typed: no sweep dir given, the run root is the working directory
         env={"WANDB_MODE": "offline"},
         timeout=420,
     )
     assert r.returncode == 0, r.stderr[-3000:]
+    sweep = only_sweep_dir(tmp_path, "sft")
     for num in (0, 1):
-        job = tmp_path / "sweep" / str(num)
+        job = sweep / str(num)
         assert (job / "export" / "model.safetensors").is_file() and (job / "result.json").is_file()
         # its own run, finished before the next job, in the multirun's group, named by its own seed
         (run,) = (job / "wandb").glob("offline-run-*")
         recorded = offline_run(run)
-        assert (recorded["group"], recorded["name"]) == ("sft/sweep", f"sft:seed={num}")
-    summary = json.loads((tmp_path / "sweep" / "summary.json").read_text())
+        assert (recorded["group"], recorded["name"]) == (f"sft/{sweep.name}", f"sft:seed={num}")
+    summary = json.loads((sweep / "summary.json").read_text())
     assert summary["swept"] == ["seed"] and [row["overrides"]["seed"] for row in summary["rows"]] == [
         "0",
         "1",
     ]
-    results = [json.loads((tmp_path / "sweep" / str(n) / "result.json").read_text()) for n in (0, 1)]
+    results = [json.loads((sweep / str(n) / "result.json").read_text()) for n in (0, 1)]
     for row, result in zip(summary["rows"], results, strict=True):
         acc = row["metrics"]["coc_token_accuracy"]
         assert acc == result["coc_token_accuracy"] and 0.0 <= acc <= 1.0  # a NaN fails both
-    assert "| job | seed | minade_1 |" in (tmp_path / "sweep" / "summary.md").read_text()
+    assert "| job | seed | minade_1 |" in (sweep / "summary.md").read_text()
