@@ -43,7 +43,7 @@ drafter:
   gamma: null  # position-weight decay exp(-(k-1)/gamma); null: 4 for block 8, 7 for block 16, block/2 else
   # the target prefill contexts are captured under: full (the authors') or streaming (as served:
   # `rollout` windows streamed, the last one captured). The real-run recipes train on streaming
-  # (the authors trained on full-prefill contexts and served streaming ones: their bug G9)
+  # (the authors trained on full-prefill contexts and served streaming ones, a mismatch)
   context: full
   rollout: [2, 5]
   offline_cache: null  # a folder: captured blocks are kept there (datasets shards) and reused by later runs

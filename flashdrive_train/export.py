@@ -1,4 +1,4 @@
-"""The export writer and reader shared by every job and the engine (DESIGN §6).
+"""The export writer and reader shared by every job and the engine (docs/design.md, export contract).
 
 ``<run dir>/export`` is a symlink to ``<run dir>/exports/step-NNNNNNN``. A new export is written into
 a temporary folder, renamed into ``exports/``, and only then is the ``export`` link swapped with an

@@ -1,4 +1,5 @@
-"""Metrics of DESIGN §7: ADE over xy at 6.4 s, minADE_K, per-clip aggregation, CoC token accuracy."""
+"""The project's metrics (docs/design.md): ADE over xy at 6.4 s, minADE_K, per-clip aggregation, CoC
+token accuracy."""
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ but not timed (compilation, the first full prefill). CPU figures are ratios; mil
 something on a GPU. The paper (Table 1, RTX PRO 6000, on top of the system-optimised baseline):
 encode 3.4x, prefill 3.2x, decode 2.9x, action 2.4x, end to end 2.9x.
 
-    python scripts/bench_engine.py --model small --repeats 3 --json bench.json   # issue 16's CPU figure
+    python scripts/bench_engine.py --model small --repeats 3 --json bench.json   # docs/engine.md's CPU table
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16   # CUDA graphs
     python scripts/bench_engine.py --rows all --quant int8 w4a8_reference   # quantised weights, vs all
     python scripts/bench_engine.py --rows system speculative --profile system speculative   # ops per stage

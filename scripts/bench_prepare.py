@@ -1,7 +1,7 @@
 """Prepare throughput and storage per clip, against the authors' per-window layout on the same clips.
 
 The FlashDrive authors dump 120 full windows per clip (t0 = 1.7 s + k * 0.1 s), each a tokenized
-16-image prompt with the processor's float32 ``pixel_values`` plus poses (flashdrive_ref.md §A).
+16-image prompt with the processor's float32 ``pixel_values`` plus poses.
 Their bytes are computed here from the same clips' windows with this repo's processor, so the ratio
 compares layouts, not resolutions.
 

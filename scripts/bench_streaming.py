@@ -156,14 +156,14 @@ def main() -> None:
         print(f"  {stage:<8} full {f * 1e3:8.1f} ms   streaming {s * 1e3:8.1f} ms   speed-up {f / s:5.2f}x")
     stages = ("encode", "prefill")
     step = sum(r[f"{s}_stream"] for s in stages) / sum(r[f"{s}_full"] for s in stages)
-    print(f"  no-grad rollout step (encode + prefill): streaming / full {step:.2f} (issue 16: <= 0.30)")
+    print(f"  no-grad rollout step (encode + prefill): streaming / full {step:.2f} (target: <= 0.30)")
     if not args.skip_memory:
         mem = bench_memory(args.model, args.batch)
         a, b = mem[5], mem[17]
         print(
             f"  streaming_ft step peak RSS above baseline: L=5 {a / 2**20:.1f} MiB, "
             f"L=17 {b / 2**20:.1f} MiB, "
-            f"ratio {b / max(a, 1):.2f} (issue 16: <= 1.10)"
+            f"ratio {b / max(a, 1):.2f} (target: <= 1.10)"
         )
 
 

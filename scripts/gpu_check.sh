@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check of issue 16, sized to fit 8 minutes on one card: the GPU tests (-m gpu), then the
+# The GPU check, sized to fit 8 minutes on one card: the GPU tests (-m gpu), then the
 # engine's rows on Alpamayo 1.5-10B-shaped random weights in bf16 on CUDA, printing ms per stage beside
 # the paper's Table 1 (scripts/bench_engine.py's PAPER_MS). Writes $OUT/gpu_bench.json (OUT: default .).
 #   bash scripts/gpu_check.sh

@@ -1,13 +1,13 @@
-"""How stale is the streaming cache, and what does it cost? (issue 19, item 2)
+"""How stale is the streaming cache, and what does it cost?
 
 For a stand-in, stream clips window by window (``StreamingState``: a full prefill, then newest frames
 only) and after k streaming steps compare, per decoder layer, the cached K and V of every view's
 older frame slots with a full recompute of the same window into a fresh pre-RoPE cache:
 ||streamed - recomputed|| / ||recomputed||; for a labelled prompt (Alpamayo 1.5's) also of the label
-slots, which keep the clip's full-prefill KV. Layer 0 is exact (DESIGN §5); deeper layers are what
-streaming_ft trains the expert to tolerate. With a trained base it also prints the minADE gap that
-streaming with the base expert causes against full recompute on the same windows and noise
-(``streaming_ft.evaluate_streaming``, paired over clips).
+slots, which keep the clip's full-prefill KV. Layer 0 is exact (docs/design.md, streaming contract);
+deeper layers are what streaming_ft trains the expert to tolerate. With a trained base it also prints
+the minADE gap that streaming with the base expert causes against full recompute on the same windows
+and noise (``streaming_ft.evaluate_streaming``, paired over clips).
 
     python scripts/staleness.py --base ~/.cache/flashdrive_train/base-*/export   # a trained stand-in
     python scripts/staleness.py --set vlm.text.num_hidden_layers=6            # random init

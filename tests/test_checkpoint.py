@@ -84,7 +84,7 @@ def test_config_roundtrip(name):
 
 
 def test_real_style_config_parses_to_the_8b_shapes():
-    # The keys a released Alpamayo-R1 config.json carries (alpamayo_arch.md §5), none of ours.
+    # The keys a released Alpamayo-R1 config.json carries , none of ours.
     d = {
         "architectures": ["AlpamayoR1"],
         "model_type": "alpamayo_r1",

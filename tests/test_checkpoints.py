@@ -1,4 +1,4 @@
-"""Checkpoints (issue 17, item 6): the periodic ones are kept by ``callbacks.checkpoint.keep`` (the
+"""Checkpoints: the periodic ones are kept by ``callbacks.checkpoint.keep`` (the
 newest N, deleting only what the callback wrote), and those of jobs with a frozen base hold the trained
 parts only (``jobs.trained_state``), the frozen ones restored from the base on resume."""
 

@@ -38,9 +38,9 @@ def test_mistyped_group_option_names_choices(tmp_path):
     assert "model/tinyy" in r.stderr and "alpamayo_r1" in r.stderr and "tiny" in r.stderr
 
 
-# Parameter counts of Alpamayo-R1-10B derived from its config in the reference note (alpamayo_arch.md
-# §5: vision 0.576B, embed_tokens 0.638B, LM layers 6.946B, lm_head 0.638B, expert 2.279B,
-# action_in_proj 1.35M, action_out_proj 4.1k). Rounded as the note rounds them.
+# Parameter counts of Alpamayo-R1-10B derived from its released config.json: vision 0.576B,
+# embed_tokens 0.638B, LM layers 6.946B, lm_head 0.638B, expert 2.279B, action_in_proj 1.35M,
+# action_out_proj 4.1k, rounded to these digits.
 R1_COUNTS = {
     "vision tower": (0.576e9, 0.0005e9),
     "text embeddings": (0.638e9, 0.0005e9),

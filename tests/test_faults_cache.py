@@ -277,7 +277,7 @@ def test_every_command_the_configs_document_passes_the_override_check():
 @pytest.mark.slow
 def test_two_streaming_ft_runs_over_an_empty_cache_build_one_base(tmp_path):
     """contract: two jobs started together over an empty cache pay one base build between them and
-    record the step folder they trained on (the issue's repro: two `streaming_ft debug=fdr`)."""
+    record the step folder they trained on (two `streaming_ft debug=fdr`)."""
     import subprocess
     import sys
 
@@ -307,7 +307,7 @@ def test_two_streaming_ft_runs_over_an_empty_cache_build_one_base(tmp_path):
 @pytest.mark.slow
 def test_sft_with_no_held_out_clip_fails_before_prepare(tmp_path):
     """contract: `sft data.val_fraction=0` fails at once naming the key; no data prepared, no
-    result.json, no export (the issue's repro exited 0 with NaN in result.json)."""
+    result.json, no export (rather than exit 0 with NaN in result.json)."""
     from helpers.cli import cli
 
     r = cli(

@@ -1,7 +1,6 @@
-"""Faults and resumes (issue 20, items 5, 7 and 8): what a non-finite loss leaves, what a resume
-continues, what a cut-short evaluation loses. Each test reproduces its item first (it fails on the
-code before the fix). The unit tests drive real Lightning fits of a toy model over the project's own
-loader and callbacks; the end-to-end ones (slow) run the jobs."""
+"""Faults and resumes: what a non-finite loss leaves, what a resume continues, what a cut-short
+evaluation loses. Each test reproduces its fault first. The unit tests drive real Lightning fits of a
+toy model over the project's own loader and callbacks; the end-to-end ones (slow) run the jobs."""
 
 import json
 
@@ -333,7 +332,7 @@ def test_streaming_ft_resumes_exactly_mid_epoch(ft_setup):
 def test_drafter_resumes_exactly_from_a_max_steps_stop(ft_setup):
     """contract: a drafter run stopped by max_steps mid-epoch and resumed from its last.ckpt to a
     larger max_steps exports the same drafter, bit for bit, at the same epoch, as one uninterrupted
-    run (the issue's repro; the LR is in warm-up, which a larger max_steps leaves unchanged), and so
+    run (the LR is in warm-up, which a larger max_steps leaves unchanged), and so
     does one resumed from a periodic checkpoint mid-epoch."""
     from helpers.jobs import compose_drafter
 

@@ -39,7 +39,7 @@ def test_sizes_by_hand():
     ddp = est.plans[0]
     n_train = sum(p.numel() for n, p in model.named_parameters() if n.split(".")[0] in TRAINED)
     n_frozen = sum(p.numel() for p in model.parameters()) - n_train
-    assert abs(n_train / 1e9 - 2.28) < 0.01  # the expert and its projections (alpamayo_arch.md §5)
+    assert abs(n_train / 1e9 - 2.28) < 0.01  # the expert and its projections (Alpamayo-R1-10B's config)
     assert ddp.parts["trained weights (fp32 masters)"] * GIB == n_train * 4
     assert ddp.parts["gradients + AdamW moments"] * GIB == n_train * 12
     assert ddp.parts["frozen weights"] * GIB == n_frozen * 2

@@ -74,7 +74,7 @@ def test_paper_recipes_compose_with_the_papers_settings(job, recipe, model, batc
 @pytest.mark.parametrize("recipe", ["alpamayo1_5", "alpamayo1_5_b16", "alpamayo_r1"])
 def test_real_drafter_recipes_train_on_streaming_contexts(recipe):
     """Trained as served: the engine hands the drafter streaming contexts (the authors trained on
-    full-prefill ones, their G9); the held-out τ is scored on the same (eval.context follows)."""
+    full-prefill ones); the held-out τ is scored on the same (eval.context follows)."""
     cfg = composed("drafter", f"experiment=drafter/{recipe}")
     assert cfg.drafter.context == "streaming" and cfg.eval.context is None
     assert composed("drafter").drafter.context == "full"  # the tiny stand-in's default

@@ -40,7 +40,7 @@ def test_non_finite_loss_stops_before_the_weights_and_keeps_the_export(ft_setup,
         streaming_ft.run(compose_ft(tmp, f"base={base}", "trainer.max_steps=6", f"paths.output_dir={out}"))
     ckpt = torch.load(out / "checkpoints" / "last-good.ckpt", map_location="cpu", weights_only=True)
     # the NaN at step 2 condemns the weights it came from: the last good state is the one after step 1
-    # (issue 20, item 5; tests/test_faults_recovery.py)
+    # (tests/test_faults_recovery.py)
     assert ckpt["global_step"] == 1 and ckpt["last_good"] == {
         "step": 1,
         "failed_at_step": 2,

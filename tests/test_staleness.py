@@ -1,6 +1,6 @@
-"""scripts/staleness.py measures what DESIGN §5 says: the full prefill and layer 0 are exact, deeper
-layers of the older frame slots (and of 1.5's label slots) are stale; its context-swap probe scores
-only windows that show their own frames."""
+"""scripts/staleness.py measures what the streaming contract says (docs/design.md): the full prefill
+and layer 0 are exact, deeper layers of the older frame slots (and of 1.5's label slots) are stale;
+its context-swap probe scores only windows that show their own frames."""
 
 import importlib.util
 from pathlib import Path

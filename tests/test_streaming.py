@@ -1,4 +1,4 @@
-"""The streaming contract (DESIGN §5): what is exact is tested as exact."""
+"""The streaming contract (docs/design.md): what is exact is tested as exact."""
 
 import dataclasses
 
@@ -48,7 +48,7 @@ def test_layout_slots():
 
 
 def test_mask_matches_an_independent_reference():
-    """Built here region by region from DESIGN §5's rule, not from slot order."""
+    """Built here region by region from the streaming mask's rule, not from slot order."""
     model = make_model()
     lay = StreamingLayout.from_ids(builder_for(model).generation_layout().input_ids, model.cfg)
     slots = lay.step_slots()

@@ -109,7 +109,7 @@ def test_run_exports_an_overlay_and_reports_three_settings(ft_setup):
     merged = load_vla(base, overlay=export)
     ckpt = torch.load(tmp / "a" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     trained = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
-    assert set(trained) == want  # the checkpoint holds the trained parts only (issue 17 item 6)
+    assert set(trained) == want  # the checkpoint holds the trained parts only
     for k, v in trained.items():
         assert torch.equal(merged.state_dict()[k], v), k
     assert any(not torch.equal(merged.state_dict()[k], model.state_dict()[k]) for k in want)

@@ -19,7 +19,7 @@ from flashdrive_train.model.tokens import QWEN_SPECIALS, PromptBuilder, TokenIds
 
 
 def test_real_ids_match_alpamayo():
-    # Figures from the reference note (alpamayo_arch.md §1), derived there from Alpamayo's build.
+    # Alpamayo's token ids, as its tokenizer build assigns them.
     ids = TokenIds.from_config(load_preset("alpamayo_r1").tokens)
     assert ids.traj_token_start == 151669
     assert ids.hist_token_start == 154669

@@ -1,6 +1,6 @@
 """Every job's optimizer leaves norm gains and biases undecayed and decays every other trained weight,
 decided on the real module tree by module type (the action encoder's RMSNorms at
-``action_in_proj.encoder.trunk.{2,5}`` have no "norm" in their names: the authors' bug G12)."""
+``action_in_proj.encoder.trunk.{2,5}`` have no "norm" in their names, so a name list would decay them)."""
 
 from helpers.models import builder_for, make_model
 
@@ -48,7 +48,7 @@ def test_streaming_ft_decays_no_norm_gain_or_bias():
     decayed, undecayed = split(opt.param_groups, model)
     trained = {n for n, _ in model.named_parameters() if n.split(".", 1)[0] in EXPERT_PARTS}
     check(decayed, undecayed, trained, expected_no_decay(model))
-    # the gains today's name rule decayed, and a q/k-norm of the expert
+    # the gains a name rule would decay, and a q/k-norm of the expert
     for k in (2, 5):
         assert f"action_in_proj.encoder.trunk.{k}.weight" in undecayed
     assert any(".q_norm." in n for n in undecayed) and any(".k_norm." in n for n in undecayed)

@@ -1,6 +1,6 @@
 # The AlpaSim driver plugin's settings (flashdrive_train/integrations/alpasim). AlpaSim's driver config
 # names a YAML file of these keys in model.checkpoint_path; that file is merged over this one, so it
-# needs only `base` and what it changes. README "Closed loop in AlpaSim" shows a driver config.
+# needs only `base` and what it changes. docs/closed_loop.md shows a driver config.
 base: ???  # base checkpoint folder (with its tokenizer.json): a release folder or an sft export
 backbone: null  # a release base's backbone folder; null = its vlm_name_or_path as a folder or in the HF cache
 dtype: null  # null = auto: bfloat16 on CUDA, float32 elsewhere (inference.engine.engine_dtype)

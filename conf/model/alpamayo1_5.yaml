@@ -1,4 +1,4 @@
-# Alpamayo 1.5-10B shapes: the same backbone, expert wiring and action head as R1 (alpamayo_arch.md §7);
+# Alpamayo 1.5-10B shapes: the same backbone, expert wiring and action head as R1;
 # its checkpoints omit the Fourier-frequency and action-statistics buffers, which load_vla rebuilds.
 # the frozen parts' dtype for a run (float32 | bfloat16); trained parts keep fp32 master weights
 dtype: float32

@@ -1,4 +1,4 @@
-# Alpamayo-R1-10B shapes (Qwen3-VL-8B backbone + 2.3B expert); sources in ../shared/reference/alpamayo_arch.md.
+# Alpamayo-R1-10B shapes (Qwen3-VL-8B backbone + 2.3B expert), as its released config.json gives them.
 # Usable with random weights for latency work, or with load_vla(<checkpoint dir>).
 # the frozen parts' dtype for a run (float32 | bfloat16); trained parts keep fp32 master weights
 dtype: float32

@@ -74,7 +74,7 @@ class Window:
     fut_rot: np.ndarray  # float32 [num_future_steps, 3, 3]
     coc: str  # chain-of-causation text at t0, "" where none
     # Alpamayo 1.5's navigation instruction at t0 (its prompt's <|route_start|>...<|route_end|>), "" where
-    # the source has none (neither PhysicalAI-AV nor the synthetic world provides one today)
+    # the source has none (neither PhysicalAI-AV nor the synthetic world provides one)
     nav_text: str = ""
 
     @property

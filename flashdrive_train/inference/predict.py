@@ -71,7 +71,8 @@ def predict(
         temperature=temperature,
         generator=generator,
     )
-    # drawn sample-major, as before this helper existed, so seeded evaluations keep their numbers
+    # drawn sample-major (sample k's noise for every window, then sample k+1's): the order a seeded
+    # evaluation's figures are defined by
     noise = torch.stack(
         [
             torch.randn(len(windows), model.n_waypoints, 2, generator=generator, device=device)

@@ -1,4 +1,5 @@
-"""Streaming KV reuse across overlapping windows (DESIGN §5): one state for streaming_ft, eval and the engine.
+"""Streaming KV reuse across overlapping windows: one state for streaming_ft, eval and the engine
+(docs/design.md, streaming contract).
 
 Consecutive windows of a clip are 0.1 s apart, so each view's frames 1-3 of one window are frames 0-2
 of the next. A ``StreamingState`` keeps one KV cache per clip (a batch of clips runs in lockstep) whose

@@ -11,7 +11,7 @@ prefill: ``inference.scoring.aggregate_latency``, as ``eval``). The report write
 markdown), ``closed_loop_paths.png`` (a few episodes' paths over the road) and
 ``closed_loop_latency.png`` (per-stage latency per row), logged through ``jobs.logs.record``.
 
-Not here (issue 21): the paper's 100 AlpaSim clips (that is the AlpaSim driver plugin,
+Not here: the paper's 100 AlpaSim clips (that is the AlpaSim driver plugin,
 ``integrations.alpasim``); episodes beyond the synthetic world (``data.source=synthetic`` only).
 """
 

@@ -1,4 +1,4 @@
-"""``drafter``: train a DFlash drafter from the frozen target's hidden states (reference note B).
+"""``drafter``: train a DFlash drafter from the frozen target's hidden states (FlashDrive's DFlash recipe).
 
 Per step, for a batch of windows the frozen target (1) greedily decodes its own CoC, as it is served,
 and (2) runs one teacher-forced forward over prompt + that CoC + ``<|cot_end|>``, from which the

@@ -1,4 +1,4 @@
-"""``streaming_ft``: fine-tune the action expert on the streaming cache (FlashDrive, reference note A).
+"""``streaming_ft``: fine-tune the action expert on the streaming cache (FlashDrive's rollout recipe).
 
 A rollout sample is L consecutive windows of one clip (L drawn per batch). Window 1 is a full prefill,
 windows 2..L-1 are streaming steps without gradient, and window L is a streaming step followed by the
@@ -144,7 +144,7 @@ class StreamingFTModule(TrainedStateOnly, L.LightningModule):
 # evaluation: the paper's Table A1 in miniature
 
 SETTINGS = ("full_base", "streaming_base", "streaming_ft")
-GAP_SE = 3.0  # a streaming gap counts once it is this many standard errors (issue 19's bar)
+GAP_SE = 3.0  # a streaming gap counts once it is this many standard errors
 # NaN by design, not for want of data: standard errors over one held-out clip, and the recovered
 # fraction of a gap within its noise
 UNDEFINED_OK = (

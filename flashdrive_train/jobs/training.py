@@ -103,8 +103,8 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
 
 # Modules whose parameters are gains/shifts of a normalisation: decaying a gain towards 0 fights the
 # scale the norm exists to set. Decided by module type, not by name: the action encoder's RMSNorms
-# (``action_in_proj.encoder.trunk.{2,5}``) have no "norm" in their names and were decayed (the
-# FlashDrive authors' bug G12; their name list also missed q/k-norm).
+# (``action_in_proj.encoder.trunk.{2,5}``) have no "norm" in their names, so a name
+# list decays them (the FlashDrive authors' code does, and its list also misses q/k-norm).
 NORM_TYPES: tuple[type[torch.nn.Module], ...] = (
     RMSNorm,
     torch.nn.RMSNorm,

@@ -66,7 +66,7 @@ ALPAMAYO_1_5_OMITTED: tuple[str, ...] = (
 )
 
 _ARCH = {"alpamayo_r1": "AlpamayoR1", "alpamayo1_5": "Alpamayo1_5"}
-_REAL_BACKBONE = "nvidia/Cosmos-Reason2-8B"  # Alpamayo's training configs (alpamayo_arch.md §1)
+_REAL_BACKBONE = "nvidia/Cosmos-Reason2-8B"  # the backbone Alpamayo's training configs name
 
 
 def _fields(cls: type, d: dict[str, Any]) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""The DFlash block-diffusion drafter (z-lab DFlash; FlashDrive reference note B).
+"""The DFlash block-diffusion drafter (z-lab DFlash, as FlashDrive trains it).
 
 The text model's decoder layers (``text.DecoderLayer``, Qwen3-style), whose queries come only from the
 block's token embeddings ([anchor, MASK, ...]); in every layer the keys and values are the fused target
@@ -150,7 +150,7 @@ class Drafter(nn.Module):
 
         The drafter computes in its own dtype (fp32 masters) and the frozen target's embeddings and head
         in theirs (bf16 in the real-run recipes); outside autocast (the closed-loop eval) each side's
-        input is cast at the boundary, inside it autocast picks the same kernels as before."""
+        input is cast at the boundary, inside it autocast picks the kernels."""
         hidden = self(self.embed_block(embed_tokens, anchor), context, context_mask)[:, 1:]
         return lm_head(hidden.to(lm_head.weight.dtype))
 
@@ -221,7 +221,7 @@ def drafter_config_for(target: VLAConfig, mask_token: str = DEFAULT_MASK_TOKEN, 
 
 
 # ---------------------------------------------------------------------------------------------
-# the z-lab DFlash checkpoint format (DESIGN §6)
+# the z-lab DFlash checkpoint format (docs/design.md, export contract)
 
 DFLASH_TENSORS = ("fc.weight", "hidden_norm.weight", "norm.weight")  # plus layers.N.*
 # Earlier exports kept their own MASK row here (id = the target's vocab size, past its table)

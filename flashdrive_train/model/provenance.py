@@ -1,4 +1,5 @@
-"""Which base an export was trained on, and whether it may be applied to a given one (DESIGN §6).
+"""Which base an export was trained on, and whether it may be applied to a given one (docs/design.md,
+export contract).
 
 Every export of a job that starts from a base (``streaming_ft``'s overlay, the drafter) records the
 base's fingerprint in its ``metadata.json`` (``base_fingerprint``); applying it to a base recomputes

@@ -2,7 +2,7 @@
 
 Importing this module imports ``alpasim_driver`` (AlpaSim's driver package, present wherever AlpaSim's
 driver loads plugins); nothing else in flashdrive_train imports it. Register it in the environment
-that runs AlpaSim's driver (README "Closed loop in AlpaSim"):
+that runs AlpaSim's driver (docs/closed_loop.md):
 
     [project.entry-points."alpasim.models"]
     flashdrive = "flashdrive_train.integrations.alpasim.plugin:FlashDriveModel"

@@ -1,5 +1,5 @@
 # @package _global_
-# The authors' DFlash drafter for Alpamayo 1.5-10B (reference note B, dflash/run_training.sh): 2 draft
+# The authors' DFlash drafter for Alpamayo 1.5-10B (their dflash/run_training.sh): 2 draft
 # layers, block 8, tapped target layers [24, 30, 31, 32, 34] of 36, context 8, prefix-weighted CE with
 # gamma 3, AdamW (wd 0.01) at 3e-4 per GPU (2.4e-3 on their 8), 10% warm-up then cosine, clip 1.0,
 # batch 64 per GPU, 15 epochs. Block 16: experiment=drafter/alpamayo1_5_b16.
@@ -34,7 +34,7 @@ drafter:
   num_hidden_layers: 2
   context_len: 8
   # contexts captured under the streaming state, as the engine serves them to the drafter (the
-  # authors trained on full-prefill contexts but served streaming ones: their bug G9)
+  # authors trained on full-prefill contexts but served streaming ones, a mismatch)
   context: streaming
   target_layer_ids: [24, 30, 31, 32, 34]
   gamma: 3

@@ -1,6 +1,6 @@
 # @package _global_
 # The authors' block-16 DFlash drafter for Alpamayo 1.5-10B (their `Alpamayo1_5-DFlash-B16`; otherwise
-# the settings of experiment=drafter/alpamayo1_5, reference note B): 2 draft layers, tapped target
+# the settings of experiment=drafter/alpamayo1_5): 2 draft layers, tapped target
 # layers [24, 30, 31, 32, 34], context 8, gamma 3, AdamW 3e-4 per GPU, batch 64 per GPU, 15 epochs.
 # The job prepares the data on first use; to prepare ahead (the job then finds the same folder):
 #   python -m flashdrive_train prepare model=alpamayo1_5 data=physical_ai_av data.root=/data/PhysicalAI-AV
@@ -32,7 +32,7 @@ drafter:
   num_hidden_layers: 2
   context_len: 8
   # contexts captured under the streaming state, as the engine serves them to the drafter (the
-  # authors trained on full-prefill contexts but served streaming ones: their bug G9)
+  # authors trained on full-prefill contexts but served streaming ones, a mismatch)
   context: streaming
   target_layer_ids: [24, 30, 31, 32, 34]
   gamma: 3

@@ -33,7 +33,7 @@ drafter:
   num_hidden_layers: 2
   context_len: 8
   # contexts captured under the streaming state, as the engine serves them to the drafter (the
-  # authors trained on full-prefill contexts but served streaming ones: their bug G9)
+  # authors trained on full-prefill contexts but served streaming ones, a mismatch)
   context: streaming
   target_layer_ids: [24, 30, 31, 32, 34]
   gamma: 3

@@ -1,7 +1,7 @@
 # @package _global_
 # FlashDrive's streaming fine-tune of Alpamayo 1.5-10B's action expert, the paper's settings: rollout
 # L 5..17, AdamW lr 1e-5 (wd 1e-4, none on biases/norms), cosine after 1000 warm-up steps, grad clip
-# 1.0, 5 epochs, batch 32 (reference note A: v1.5 config). Needs a local checkpoint and dataset:
+# 1.0, 5 epochs, batch 32 (the authors' v1.5 config). Needs a local checkpoint and dataset:
 # The job prepares the data on first use; to prepare ahead (the job then finds the same folder):
 #   python -m flashdrive_train prepare model=alpamayo1_5 data=physical_ai_av data.root=/data/PhysicalAI-AV
 # then:

@@ -1,5 +1,5 @@
 # @package _global_
-# The FlashDrive authors' expert fine-tune (reference note A; LZ configs/train_expert.yaml): AdamW
+# The FlashDrive authors' expert fine-tune (their configs/train_expert.yaml): AdamW
 # lr 1e-5, betas (0.9, 0.999), eps 1e-8, weight decay 1e-4 (none on biases and norms), cosine with
 # 1000 warm-up steps, grad clip 1.0, L in [5, 17], sampled CoC at the last step (T 0.6, top-p 0.98).
 # Their total is 5 epochs of their loader; set trainer.max_steps for your data.
