@@ -7,6 +7,7 @@ dropped, so that the argv Lightning re-launches DDP children with still names th
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import difflib
 import importlib
 import os
@@ -185,6 +186,25 @@ def _check_config(job: str, cfg: Any, label: str = "") -> None:
         raise SystemExit(f"flashdrive_train {job}{label}: {err}") from None
 
 
+def _trainer_keywords(overrides: list[str]) -> list[str]:
+    """``trainer.K=v`` for any Lightning Trainer keyword K (``schema.TrainerSchema``) becomes
+    ``++trainer.K=v`` where ``conf/trainer/default.yaml`` does not set K, so every Trainer argument
+    takes a plain override, as Lightning's own CLI allows; other keys still fail as mistyped."""
+    from omegaconf import OmegaConf
+
+    from .schema import TrainerSchema
+
+    listed = set(OmegaConf.load(CONF_DIR / "trainer" / "default.yaml").keys())
+    keywords = {f.name for f in dataclasses.fields(TrainerSchema)} - listed
+    out = []
+    for override in overrides:
+        key = _plain_key(override)
+        if key and key.startswith("trainer.") and key.removeprefix("trainer.") in keywords:
+            override = "++" + override
+        out.append(override)
+    return out
+
+
 def _is_group_override(override: str) -> bool:
     return "=" in override and _is_group(override.split("=", 1)[0])
 
@@ -261,7 +281,7 @@ def _main(argv: list[str] | None) -> int:
     if argv[0].startswith("--config-name"):  # a re-launched DDP child: already rewritten
         hydra_argv = argv
     else:
-        job, overrides = argv[0], argv[1:]
+        job, overrides = argv[0], _trainer_keywords(argv[1:])
         if job not in JOBS:
             close = difflib.get_close_matches(job, JOBS, n=1)
             hint = f" Did you mean '{close[0]}'?" if close else ""

@@ -86,11 +86,13 @@ def counting(
     console: Console | None = None,
     plain: PlainLines = PLAIN_LINES,
     enabled: bool = True,
+    note: Callable[[], str] | None = None,
 ) -> Iterator[Callable[[int], None]]:
     """``advance(n=1)`` for a loop that counts ``total`` ``unit`` (None: unknown) under
     ``description``. ``console`` (default rich's global console, the one Lightning's progress bar draws
     on) decides a live bar (a terminal) or plain lines; nothing is shown when ``enabled`` is false,
-    ``total`` is 0 or this is not rank 0."""
+    ``total`` is 0 or this is not rank 0. ``note`` adds its text to each plain line (a training
+    run's loss, learning rate and throughput; a bar in a terminal has its own)."""
     if not enabled or total == 0 or _rank() != 0:
         yield lambda n=1: None
         return
@@ -99,7 +101,7 @@ def counting(
         with _rich(description, total, console) as advance:
             yield advance
     else:
-        with _plain(description, total, unit, plain) as advance:
+        with _plain(description, total, unit, plain, note) as advance:
             yield advance
 
 
@@ -179,7 +181,7 @@ def _live(display: Progress) -> Iterator[None]:
 
 @contextmanager
 def _plain(
-    description: str, total: int | None, unit: str, plain: PlainLines
+    description: str, total: int | None, unit: str, plain: PlainLines, note: Callable[[], str] | None = None
 ) -> Iterator[Callable[[int], None]]:
     """Plain lines (``PlainLines``): a line when the count passes another ``every_fraction`` of the
     total, or ``every_seconds`` after the last line; a loop that ends short of its total (or has
@@ -197,7 +199,7 @@ def _plain(
             before * marks / total
         )
         if done == total or passed_mark or now - last >= plain.every_seconds:
-            _line(description, done, total, unit, now - start)
+            _line(description, done, total, unit, now - start, note=note() if note else "")
             last = now
 
     yield advance
@@ -206,17 +208,26 @@ def _plain(
 
 
 def _line(
-    description: str, done: int, total: int | None, unit: str, elapsed: float, finished: bool = False
+    description: str,
+    done: int,
+    total: int | None,
+    unit: str,
+    elapsed: float,
+    finished: bool = False,
+    note: str = "",
 ) -> None:
-    """One plain line: ``done/total unit (pct), elapsed, ETA``; without a total (or for a loop that
-    ended short of it, ``finished``) the count and the elapsed time."""
+    """One plain line: ``done/total unit (pct), elapsed, ETA`` and the ``note``; without a total (or
+    for a loop that ended short of it, ``finished``) the count and the elapsed time."""
+    note = f"; {note}" if note else ""
     if total is None or finished:
         count = f"{done}" if total is None else f"{done} of {total}"
-        log.info("%s: %s %s, %s elapsed%s", description, count, unit, _clock(elapsed), " (done)" * finished)
+        done_ = " (done)" * finished
+        log.info("%s: %s %s, %s elapsed%s%s", description, count, unit, _clock(elapsed), done_, note)
         return
     eta = f", ETA {_clock(elapsed / done * (total - done))}" if 0 < done < total else ""
     pct = 100.0 * done / total
-    log.info("%s: %d/%d %s (%.0f%%), %s elapsed%s", description, done, total, unit, pct, _clock(elapsed), eta)
+    line = "%s: %d/%d %s (%.0f%%), %s elapsed%s%s"
+    log.info(line, description, done, total, unit, pct, _clock(elapsed), eta, note)
 
 
 def _clock(seconds: float) -> str:

@@ -12,6 +12,7 @@ val_check_interval: null
 check_val_every_n_epoch: null
 num_sanity_val_steps: 0
 gradient_clip_val: 1.0
+accumulate_grad_batches: 1  # batches per optimizer step: the global batch is data.batch_size x this x GPUs
 deterministic: false
 enable_model_summary: false  # the callbacks group adds RichModelSummary
 use_distributed_sampler: false  # our batch samplers shard across ranks themselves

@@ -240,9 +240,10 @@ class PlainTrainingProgress(L.Callback):
 
     def on_train_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         from ..progress import counting
+        from .train_stats import metrics_line
 
         total = trainer.max_steps - trainer.global_step if trainer.max_steps > 0 else None
-        self._session = counting("train", total, unit="steps")
+        self._session = counting("train", total, unit="steps", note=lambda: metrics_line(trainer))
         self._advance, self._step = self._session.__enter__(), trainer.global_step
 
     def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, *args: Any) -> None:

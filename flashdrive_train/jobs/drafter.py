@@ -43,6 +43,7 @@ from .base import base_options, resolve_base
 from .common import start, to_plain
 from .logs import Logged
 from .runner import fit_evaluate_export
+from .train_stats import StepCounts
 from .trained_state import TrainedStateOnly
 from .training import (
     build_datamodule,
@@ -198,6 +199,8 @@ class DrafterModule(TrainedStateOnly, L.LightningModule):
 
     def training_step(self, samples: list[list[Window]], batch_idx: int) -> torch.Tensor:
         anchor, ctx, labels = self.blocks(samples)
+        # samples: windows; tokens: the block positions trained
+        self.step_counts = StepCounts(len(samples), int((labels != IGNORE).sum()))
         loss, acc = self.loss(anchor, ctx, labels)
         self.log("train/loss", loss, prog_bar=True, batch_size=len(anchor))
         self.log("train/acc_pos1", acc[0], batch_size=len(anchor))

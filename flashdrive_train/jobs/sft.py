@@ -35,6 +35,7 @@ from ..report import Table, save_figure, show, subplots
 from .common import start, to_plain, vla_config
 from .logs import Logged
 from .runner import fit_evaluate_export
+from .train_stats import StepCounts
 from .training import (
     build_datamodule,
     build_trainer,
@@ -116,6 +117,7 @@ class SFTModule(L.LightningModule):
             self.model.vlm.eval()
 
     def training_step(self, batch: VLABatch, batch_idx: int) -> torch.Tensor:
+        self.step_counts = StepCounts(batch.input_ids.shape[0], int(batch.attention_mask.sum()))
         if self.stage == 1:
             logits = self.model.vlm(
                 batch.input_ids, batch.pixel_values, batch.image_grid_thw, attention_mask=batch.attention_mask

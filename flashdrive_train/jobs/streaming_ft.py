@@ -38,6 +38,7 @@ from .base import base_options, resolve_base
 from .common import start, to_plain
 from .logs import Logged
 from .runner import fit_evaluate_export
+from .train_stats import StepCounts
 from .trained_state import TrainedStateOnly
 from .training import (
     build_datamodule,
@@ -120,6 +121,9 @@ class StreamingFTModule(TrainedStateOnly, L.LightningModule):
         return self
 
     def training_step(self, rollout: Rollout, batch_idx: int) -> torch.Tensor:
+        # a sample is one rollout; its tokens, what each of its L steps fed the VLM
+        tokens = sum(int(b.attention_mask.sum()) for b in rollout.steps)
+        self.step_counts = StepCounts(rollout.steps[-1].input_ids.shape[0], tokens)
         g = step_generator(self.seed, self.global_step, rollout.steps[-1].actions.device)
         dec = streaming_cache(self.model, rollout, self.cfg["decode"], generator=g)
         last = rollout.steps[-1]

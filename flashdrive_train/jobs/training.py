@@ -23,6 +23,7 @@ from ..model.text import RMSNorm
 from .callbacks import OptimizerSettingsFromConfig, PlainTrainingProgress, ResumeMidEpoch
 from .common import to_plain
 from .logs import build_loggers
+from .train_stats import TrainingStats
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +89,12 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
         cbs = [c for c in cbs if not isinstance(c, LearningRateMonitor)]
     kwargs = to_plain(cfg.trainer)
     kwargs["precision"] = resolve_precision(kwargs)
+    if kwargs.get("fast_dev_run") and loggers:
+        log.warning(
+            "trainer.fast_dev_run (debug=fdr) records nothing: Lightning swaps the %s logger for a dummy; "
+            "for a short logged run use trainer.max_steps=N instead",
+            "/".join(type(lg).__name__ for lg in loggers),
+        )
     if not rich.get_console().is_terminal and any(isinstance(c, ProgressBar) for c in cbs):
         # a log file: plain lines of steps instead of a bar that draws nothing until the end
         cbs = [c for c in cbs if not isinstance(c, ProgressBar)] + [PlainTrainingProgress()]
@@ -95,7 +102,8 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
     # whatever the callbacks group says: how a resume restores is not an option
     return L.Trainer(
         **kwargs,
-        callbacks=[*cbs, *callbacks, ResumeMidEpoch(), OptimizerSettingsFromConfig()],
+        # TrainingStats first: its figures are logged before a progress line prints them
+        callbacks=[TrainingStats(), *cbs, *callbacks, ResumeMidEpoch(), OptimizerSettingsFromConfig()],
         logger=loggers or False,
         default_root_dir=cfg.paths.output_dir,
     )
