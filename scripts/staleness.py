@@ -37,7 +37,6 @@ from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import PRESET_DIR
 from flashdrive_train.model.rope import apply_rope
 from flashdrive_train.model.tokenizer import build_tiny_tokenizer
-from flashdrive_train.model.tokens import LABELLED_MODEL_TYPES
 from flashdrive_train.model.vla import AlpamayoVLA
 
 
@@ -424,7 +423,7 @@ def main() -> None:
     torch.set_grad_enabled(False)
     model, builder, what = build_model(args)
     clips = eval_clips(model, args.clips, args.steps, args.overrides)
-    labelled = model.cfg.model_type in LABELLED_MODEL_TYPES
+    labelled = model.cfg.camera_labels or model.cfg.frame_labels
     sets = {"frames": older_frame_slots} | ({"labels": label_slots} if labelled else {})
     tables = staleness_by(model, builder, clips, sets)
     table, labels = tables["frames"], tables.get("labels")

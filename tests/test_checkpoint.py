@@ -79,7 +79,9 @@ def test_config_roundtrip(name):
     d = json.loads(json.dumps(alpamayo_config(cfg)))
     # the 8B presets name their backbone (its folder gives the shapes and the chat-token ids)
     named = {} if "vlm_config" in d else {"backbone": backbone_of(cfg), "token_to_id": chat_token_lookup(cfg)}
-    assert vla_config_from_alpamayo(d, **named) == cfg
+    # config.json says which labels the prompts carry, where the preset leaves it to the model type
+    said = dataclasses.replace(cfg, include_camera_ids=cfg.camera_labels, include_frame_nums=cfg.frame_labels)
+    assert vla_config_from_alpamayo(d, **named) == said
     assert ("vlm_config" in d) == (name in ("tiny", "small"))  # the 8B backbone is named, not inlined
 
 

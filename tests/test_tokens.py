@@ -3,8 +3,12 @@ import itertools
 import json
 
 import pytest
+from helpers.release import backbone_of, chat_token_lookup, release_config_json
 
 from flashdrive_train.data.world import COC_WORDS
+from flashdrive_train.model.cameras import CAMERAS
+from flashdrive_train.model.checkpoint import alpamayo_config, vla_config_from_alpamayo
+from flashdrive_train.model.config import ConfigFieldError, WindowConfig
 from flashdrive_train.model.presets import load_preset, preset_names
 from flashdrive_train.model.tokenizer import (
     TokenizerError,
@@ -222,18 +226,37 @@ ASK = "output the chain-of-thought reasoning of the driving process, then output
 NAV = "Turn left onto Main Street in 40m"
 
 
-def _message(n_views, n_frames, camera_indices=None, nav_text=None):
+NAMES = {
+    0: "Front left camera",
+    1: "Front camera",
+    2: "Front right camera",
+    3: "Rear left camera",
+    4: "Rear camera",
+    5: "Rear right camera",
+    6: "Front telephoto camera",
+}
+
+
+def _message(n_views, n_frames, camera_indices=None, nav_text=None, *, camera_ids=None, frame_nums=None):
     """The message list NVIDIA's helper.create_message returns (alpamayo_r1 and alpamayo1_5 helper.py),
-    built here from its documented layout: images view-major (1.5: "<name>: " before a camera's first
-    frame and "frame k " before each), then 48 history placeholders, the optional route span and the
-    instruction; the assistant turn holds only <|cot_start|>."""
-    names = {0: "Front left camera", 1: "Front camera", 2: "Front right camera", 6: "Front telephoto camera"}
+    built here from its documented layout: images view-major (1.5, given camera_indices: "<name>: "
+    before a camera's first frame and "frame k " before each), then 48 history placeholders, the route
+    span when nav_text is not None (empty for "") and the instruction; the assistant turn holds only
+    <|cot_start|>. ``camera_ids`` / ``frame_nums`` (default: both when camera_indices are given) set
+    the two labels apart as NVIDIA's training recipes do (alpamayo-recipes chat_template
+    components.construct_image: the camera's name part when include_camera_ids, each "frame k " part
+    when include_frame_nums, the indices asserted ascending)."""
+    labelled = camera_indices is not None
+    camera_ids = labelled if camera_ids is None else camera_ids
+    frame_nums = labelled if frame_nums is None else frame_nums
+    if camera_indices is not None:
+        assert list(camera_indices) == sorted(camera_indices)
     images = []
     for v in range(n_views):
+        if camera_ids:
+            images.append({"type": "text", "text": f"{NAMES[camera_indices[v]]}: "})
         for f in range(n_frames):
-            if camera_indices is not None:
-                if f == 0:
-                    images.append({"type": "text", "text": f"{names[camera_indices[v]]}: "})
+            if frame_nums:
                 images.append({"type": "text", "text": f"frame {f} "})
             images.append({"type": "image", "image": None})
     route = f"<|route_start|>{nav_text}<|route_end|>" if nav_text is not None else ""
@@ -320,7 +343,7 @@ def test_alpamayo1_5_prompt_labels_and_nav_text(tmp_path, nav):
         + f"<|traj_history_end|>{route}{ASK}<|im_end|>\n"
         + "<|im_start|>assistant\n<|cot_start|>"
     )
-    lay = PromptBuilder(tok, cfg).build(tokens_per_image=4, history_ids=hist, nav_text=nav or "")
+    lay = PromptBuilder(tok, cfg).build(tokens_per_image=4, history_ids=hist, nav_text=nav)
     assert lay.input_ids == want
     # labels: where they sit, what they hold, and they never touch a frame
     for v, view in enumerate(lay.label_spans):
@@ -335,6 +358,68 @@ def test_alpamayo1_5_prompt_labels_and_nav_text(tmp_path, nav):
         assert rs == lay.history_span[1] + 1  # right after <|traj_history_end|>
     else:
         assert lay.route_span is None and ids["route_start"] not in lay.input_ids
+
+
+FLAGS = list(itertools.product([False, True], repeat=2))
+
+
+@pytest.mark.parametrize("camera_ids,frame_nums", FLAGS)
+def test_release_1_5_config_flags_set_each_label_as_nvidias_prompt(tmp_path, camera_ids, frame_nums):
+    """A release-shaped 1.5 config.json's include_camera_ids / include_frame_nums, each on its own,
+    give the prompt NVIDIA's message gives with those flags, token for token, for 2, 4 and 7 cameras
+    with no route span (nav_text None), an empty one ("") and an instruction."""
+    cfg, backbone, tok, peer, hist = _prompt_case(tmp_path, "alpamayo1_5")
+    cfg = dataclasses.replace(cfg, include_camera_ids=camera_ids, include_frame_nums=frame_nums)
+    d = release_config_json(cfg)
+    assert (d["include_camera_ids"], d["include_frame_nums"]) == (camera_ids, frame_nums)
+    read = vla_config_from_alpamayo(d, backbone=backbone_of(cfg), token_to_id=chat_token_lookup(cfg))
+    assert (read.include_camera_ids, read.include_frame_nums) == (camera_ids, frame_nums)
+    builder = PromptBuilder(tok, read)
+    for cams in ([1, 6], [0, 1, 2, 6], list(range(7))):
+        names = [CAMERAS[i] for i in cams]
+        for nav in (None, "", NAV):
+            msg = _message(len(cams), 4, cams, nav, camera_ids=camera_ids, frame_nums=frame_nums)
+            text, want = _peer_ids(peer, backbone, msg, 4, hist)
+            lay = builder.build(4, hist, cameras=names, nav_text=nav)
+            assert lay.input_ids == want, (cams, nav)
+            assert ("Rear camera: " in text) == (camera_ids and 4 in cams)
+            assert ("frame 3 " in text) == frame_nums
+            if nav is None:
+                assert lay.route_span is None and "<|route_start|>" not in text
+            else:
+                rs, re_ = lay.route_span
+                assert text.count(f"<|route_start|>{nav}<|route_end|>") == 1
+                assert re_ - rs == 2 + len(builder.encode_text(nav))  # "" gives the two tokens alone
+
+
+def test_a_1_5_config_that_does_not_say_labels_both_an_r1_neither(tmp_path):
+    """Unset flags take the model type's release format: 1.5 labels as NVIDIA's helper does given the
+    loader's camera indices, R1 never; a config.json's own False wins over the model type."""
+    r15 = dataclasses.replace(load_preset("tiny"), model_type="alpamayo1_5")
+    assert (r15.camera_labels, r15.frame_labels) == (True, True)
+    assert (load_preset("tiny").camera_labels, load_preset("tiny").frame_labels) == (False, False)
+    d = release_config_json(r15)
+    d.pop("include_camera_ids")
+    d["include_frame_nums"] = False
+    read = vla_config_from_alpamayo(d, backbone=backbone_of(r15), token_to_id=chat_token_lookup(r15))
+    assert (read.camera_labels, read.frame_labels) == (True, False)
+    with pytest.raises(ConfigFieldError, match="include_camera_ids"):
+        vla_config_from_alpamayo(
+            {**d, "include_camera_ids": "yes"}, backbone=backbone_of(r15), token_to_id=chat_token_lookup(r15)
+        )
+    r1 = load_preset("tiny")
+    exported = alpamayo_config(dataclasses.replace(r1, include_frame_nums=True))
+    assert (exported["include_camera_ids"], exported["include_frame_nums"]) == (False, True)
+
+
+def test_views_take_camera_index_order(tmp_path):
+    """The window's cameras are sorted by camera index as NVIDIA's loader stacks them, whatever order a
+    config lists them in; a prompt given views out of that order is refused by name."""
+    shuffled = ["camera_front_tele_30fov", "camera_cross_left_120fov", "camera_front_wide_120fov"]
+    assert WindowConfig(cameras=shuffled).cameras == tuple(CAMERAS[i] for i in (0, 1, 6))
+    cfg, _, tok, _, hist = _prompt_case(tmp_path, "alpamayo1_5")
+    with pytest.raises(ValueError, match="not in camera-index order"):
+        PromptBuilder(tok, cfg).build(4, hist, cameras=shuffled, num_views=3)
 
 
 def test_labels_follow_the_windows_cameras(tmp_path):

@@ -73,15 +73,20 @@ class Window:
     fut_xyz: np.ndarray  # float32 [num_future_steps, 3]
     fut_rot: np.ndarray  # float32 [num_future_steps, 3, 3]
     coc: str  # chain-of-causation text at t0, "" where none
-    # Alpamayo 1.5's navigation instruction at t0 (its prompt's <|route_start|>...<|route_end|>), "" where
-    # the source has none (neither PhysicalAI-AV nor the synthetic world provides one today)
-    nav_text: str = ""
+    # Alpamayo 1.5's navigation instruction at t0 (its prompt's <|route_start|>...<|route_end|>), None
+    # where the source has none (no route span; "" would give an empty one, as in NVIDIA's helper)
+    nav_text: str | None = None
 
     @property
     def camera_indices(self) -> tuple[int, ...]:
         """Each view's PhysicalAI-AV camera index, as NVIDIA's loader gives ``camera_indices``: what
         Alpamayo 1.5's prompt turns into the camera's display name. Unknown names are an error."""
         return camera_indices(self.cameras)
+
+
+def _nav_text(value: Any) -> str | None:
+    """A stored per-pose instruction: None (a null in the column) stays None."""
+    return None if value is None else str(value)
 
 
 def valid_t0_indices(num_poses: int, spec: WindowSpec) -> range:
@@ -166,5 +171,5 @@ def cut_window(row: Mapping[str, Any], i0: int, spec: WindowSpec) -> Window:
         fut_xyz=xyz_ego[fut].astype(np.float32),
         fut_rot=rot_ego[fut].astype(np.float32),
         coc=str(row["coc"][i0]),
-        nav_text=str(row["nav_text"][i0]) if "nav_text" in row else "",
+        nav_text=None if row.get("nav_text") is None else _nav_text(row["nav_text"][i0]),
     )

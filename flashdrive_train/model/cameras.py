@@ -32,6 +32,12 @@ def camera_indices(names: Sequence[str]) -> tuple[int, ...]:
     return tuple(CAMERA_INDEX[n] for n in names)
 
 
+def in_index_order(names: Sequence[str]) -> tuple[str, ...]:
+    """``names`` sorted by camera index, as NVIDIA's loader stacks the views; names that are not
+    PhysicalAI-AV cameras (a custom source's) keep their order, after the known ones."""
+    return tuple(sorted(names, key=lambda n: CAMERA_INDEX.get(n, len(CAMERAS))))
+
+
 # alpamayo1_5 helper.py CAMERA_DISPLAY_NAMES, by camera index
 CAMERA_DISPLAY_NAMES: dict[int, str] = {
     0: "Front left camera",

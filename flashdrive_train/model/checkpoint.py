@@ -123,6 +123,8 @@ def alpamayo_config(cfg: VLAConfig, dtype: torch.dtype = torch.float32) -> dict[
             "dims_min": [-t.future_action_bound] * 2,
             "dims_max": [t.future_action_bound] * 2,
         },
+        "include_camera_ids": cfg.camera_labels,
+        "include_frame_nums": cfg.frame_labels,
         "im_start_token_id": t.im_start_token_id,
         "im_end_token_id": t.im_end_token_id,
         "flashdrive_window": dataclasses.asdict(cfg.window),
@@ -212,6 +214,8 @@ _TOP_LEVEL_TYPES: dict[str, Any] = {
     "min_pixels": int,
     "max_pixels": int,
     "expert_non_causal_attention": bool,
+    "include_camera_ids": bool,
+    "include_frame_nums": bool,
     "keep_same_dtype": bool,
     "model_dtype": str | None,
     "im_start_token_id": int,
@@ -365,6 +369,9 @@ def vla_config_from_alpamayo(
         window=WindowConfig(
             **{**dataclasses.asdict(base.window), **_fields(WindowConfig, d.get("flashdrive_window", {}))}
         ),
+        # the prompt's labels, each on its own; unset: the model type's release format
+        include_camera_ids=d.get("include_camera_ids", base.include_camera_ids),
+        include_frame_nums=d.get("include_frame_nums", base.include_frame_nums),
     )
     _check_token_fields(cfg, d, source)
     return cfg

@@ -15,6 +15,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from .cameras import in_index_order
+
 
 class ConfigFieldError(ValueError):
     """A field of a checkpoint's config.json of the wrong type, or a required one absent."""
@@ -532,7 +534,15 @@ class WindowConfig:
     image_width: int = 1920
 
     def __post_init__(self) -> None:
-        self.cameras = tuple(self.cameras)
+        # NVIDIA's loader sorts the views by camera index (load_physical_aiavdataset.py) and its
+        # training recipes assert that order, so the data, the prompt and the engine take them so too
+        self.cameras = in_index_order(self.cameras)
+
+
+# The model types whose release prompts carry both labels when a config does not say: NVIDIA's 1.5
+# helper labels every camera and frame whenever the loader's camera_indices are passed, as all its
+# examples do (helper.create_message, test_inference.py)
+LABELLED_MODEL_TYPES = frozenset({"alpamayo1_5"})
 
 
 @dataclass
@@ -549,6 +559,12 @@ class VLAConfig:
     tokens: TokenConfig = field(default_factory=TokenConfig)
     image: ImageProcessorConfig = field(default_factory=ImageProcessorConfig)
     window: WindowConfig = field(default_factory=WindowConfig)
+    # Alpamayo 1.5's prompt labels (its config.json keys): the camera's display name before each
+    # camera's first frame, "frame k " before each frame; each on its own, as NVIDIA's recipes set them
+    # (vla_processor default.yaml: neither, nav.yaml: both). None: the model type's release format
+    # (``camera_labels`` / ``frame_labels``).
+    include_camera_ids: bool | None = None
+    include_frame_nums: bool | None = None
     # The run's dtype for the frozen parts (``model.dtype``): "float32" or "bfloat16". A run setting,
     # never read from a checkpoint; trainable parts keep fp32 master weights either way.
     dtype: str = "float32"
@@ -574,6 +590,20 @@ class VLAConfig:
                 f"window.num_future_steps={self.window.num_future_steps} must equal "
                 f"action_space.n_waypoints={self.action_space.n_waypoints}"
             )
+
+    @property
+    def camera_labels(self) -> bool:
+        """Whether prompts name each camera before its first frame."""
+        if self.include_camera_ids is None:
+            return self.model_type in LABELLED_MODEL_TYPES
+        return self.include_camera_ids
+
+    @property
+    def frame_labels(self) -> bool:
+        """Whether prompts put ``frame k `` before each frame."""
+        if self.include_frame_nums is None:
+            return self.model_type in LABELLED_MODEL_TYPES
+        return self.include_frame_nums
 
     @property
     def expert_text(self) -> TextConfig:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from tokenizers import Tokenizer
 
-from .cameras import camera_label
+from .cameras import camera_label, in_index_order
 from .config import TokenConfig, VLAConfig
 
 # NVIDIA's SPECIAL_TOKENS_KEYS (alpamayo_r1 models/base_model.py), in order
@@ -87,9 +87,6 @@ INSTRUCTION = (
 # 1.5's labels and route span, the tiny backbone's newline token and label words.
 PROMPT_FORMAT_VERSION = 2
 
-# Models whose prompts label cameras and frames (1.5's helper, given the dataset's camera_indices)
-LABELLED_MODEL_TYPES = frozenset({"alpamayo1_5"})
-
 
 def special(key: str) -> str:
     return f"<|{key}|>"
@@ -152,7 +149,7 @@ class PromptLayout:
     frames oldest first. ``label_spans[v][f]`` is the text right before that frame's
     ``<|vision_start|>`` (Alpamayo 1.5: ``"Front camera: frame 0 "``, ``"frame 1 "``, ...); it is empty
     (start == end) in an unlabelled prompt. A label's text depends only on its slot, never on the window.
-    ``route_span`` covers ``<|route_start|>`` … ``<|route_end|>`` (None without navigation text).
+    ``route_span`` covers ``<|route_start|>`` … ``<|route_end|>`` (None when ``nav_text`` is None).
     ``traj_future_start`` is the index of ``<|traj_future_start|>``, or -1 when the prompt stops at
     ``<|cot_start|>`` for generation.
     """
@@ -210,8 +207,9 @@ class PromptBuilder:
     ``continue_final_message=True``.
 
     ``<|im_start|>system\n`` prompt ``<|im_end|>\n<|im_start|>user\n``, then for each view its frames
-    oldest first, each ``<|vision_start|>`` + image pads + ``<|vision_end|>`` (Alpamayo 1.5: the camera's
-    display name before its first frame and ``frame k `` before each), then ``<|traj_history_start|>``
+    oldest first, each ``<|vision_start|>`` + image pads + ``<|vision_end|>`` (with the config's
+    ``include_camera_ids`` the camera's display name before its first frame, with
+    ``include_frame_nums`` ``frame k `` before each), then ``<|traj_history_start|>``
     + 48 history ids + ``<|traj_history_end|>``, the optional ``<|route_start|>`` navigation text
     ``<|route_end|>``, the instruction, ``<|im_end|>\n<|im_start|>assistant\n<|cot_start|>``, left open;
     teacher forcing continues with the CoC, ``<|cot_end|>``, ``<|traj_future_start|>``.
@@ -221,7 +219,7 @@ class PromptBuilder:
         self.tok = tokenizer
         self.cfg = cfg
         self.ids = TokenIds.from_config(cfg.tokens)
-        self.labelled = cfg.model_type in LABELLED_MODEL_TYPES
+        self.camera_labels, self.frame_labels = cfg.camera_labels, cfg.frame_labels
         self.vision_start = cfg.vlm.vision_start_token_id
         self.vision_end = cfg.vlm.vision_end_token_id
         self.image_pad = cfg.vlm.image_token_id
@@ -253,21 +251,29 @@ class PromptBuilder:
         num_frames: int | None = None,
         *,
         cameras: Sequence[str] | None = None,
-        nav_text: str = "",
+        nav_text: str | None = None,
     ) -> PromptLayout:
         """Build one prompt. ``history_ids`` are token ids (already offset into the history bins).
 
         With ``coc_ids`` the prompt is complete through ``<|traj_future_start|>`` (teacher forcing);
         without, it ends at ``<|cot_start|>`` for the VLM to generate the reasoning. ``cameras`` (the
-        window's, default the config's) name the labels; ``nav_text`` ("" for none) is the route span.
+        window's, default the config's, in camera-index order) name the labels. ``nav_text`` is the
+        route span's text, as NVIDIA's helper takes it: None gives no span, "" an empty one.
         """
         cameras = tuple(self.cfg.window.cameras if cameras is None else cameras)
         num_views = len(cameras) if num_views is None else num_views
         num_frames = self.cfg.window.num_frames if num_frames is None else num_frames
-        if self.labelled and len(cameras) < num_views:
-            raise ValueError(
-                f"a labelled prompt needs a camera name per view: {num_views} views, cameras {cameras}"
-            )
+        if self.camera_labels:
+            if len(cameras) < num_views:
+                raise ValueError(
+                    f"a prompt with camera labels (include_camera_ids) needs a camera name per view: "
+                    f"{num_views} views, cameras {cameras}"
+                )
+            if in_index_order(cameras[:num_views]) != cameras[:num_views]:
+                raise ValueError(
+                    f"cameras {list(cameras[:num_views])} are not in camera-index order "
+                    f"{list(in_index_order(cameras[:num_views]))}: NVIDIA's loader sorts the views so"
+                )
         want_hist = 3 * self.cfg.window.num_history_steps
         if len(history_ids) != want_hist:
             raise ValueError(f"history_ids has {len(history_ids)} tokens, expected {want_hist}")
@@ -284,8 +290,10 @@ class PromptBuilder:
             view, view_marks = [], []
             for f in range(num_frames):
                 m = b.mark()
-                if self.labelled:
-                    b.add_text((camera_label(cameras[v]) if f == 0 else "") + frame_label(f))
+                if self.camera_labels and f == 0:
+                    b.add_text(camera_label(cameras[v]))
+                if self.frame_labels:
+                    b.add_text(frame_label(f))
                 vs = b.add_ids([self.vision_start])
                 view_marks.append((m, vs))
                 view.append((vs + 1, vs + 1 + tokens_per_image))
@@ -296,7 +304,7 @@ class PromptBuilder:
         hs = b.add_ids([self.ids["traj_history_start"], *history_ids, self.ids["traj_history_end"]]) + 1
         history_span = (hs, hs + len(history_ids))
         route_span = None
-        if nav_text:  # NVIDIA: f"<|route_start|>{nav_text}<|route_end|>" before the instruction
+        if nav_text is not None:  # NVIDIA: f"<|route_start|>{nav_text}<|route_end|>" before the instruction
             rs = b.add_ids([self.ids["route_start"]])
             b.add_text(nav_text)
             route_span = (rs, b.add_ids([self.ids["route_end"]]) + 1)

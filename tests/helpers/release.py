@@ -256,7 +256,8 @@ def _release_config(cfg: VLAConfig, hub_id: str, expert_extra: dict) -> dict:
         },
     }
     if cfg.model_type == "alpamayo1_5":
-        d |= {"include_camera_ids": True, "include_frame_nums": True}
+        # Alpamayo1_5Config's own keys, which save_pretrained always writes
+        d |= {"include_camera_ids": cfg.camera_labels, "include_frame_nums": cfg.frame_labels}
     return d
 
 
@@ -290,6 +291,11 @@ def write_backbone(folder: Path, cfg: VLAConfig) -> Path:
     (folder / "preprocessor_config.json").write_text(json.dumps(_preprocessor_config(cfg), indent=2))
     write_tiny_backbone_tokenizer(folder, base_vocab_size=cfg.tokens.base_vocab_size)
     return folder
+
+
+def release_config_json(cfg: VLAConfig, hub_id: str = HUB_ID) -> dict:
+    """The ``config.json`` dict ``write_release`` writes for ``cfg``, without writing weights."""
+    return _release_config(cfg, hub_id, {})
 
 
 def release_config_for(model_type: str = "alpamayo_r1", preset: str = "tiny") -> VLAConfig:
