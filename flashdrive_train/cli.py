@@ -52,6 +52,7 @@ JOBS: dict[str, Job] = {
     "describe": Job(
         "flashdrive_train.jobs.describe", "build a model preset and print its modules and parameter counts"
     ),
+    "merge": Job("flashdrive_train.jobs.merge", "base + streaming_ft overlay -> a full checkpoint; hf_vlm"),
 }
 
 

@@ -7,6 +7,7 @@ atomic ``os.replace``, so a job killed at any point leaves the previous export w
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -134,3 +135,72 @@ def read_metadata(export_dir: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"{export_dir} is not an export of this project: {path} is missing")
     return read_json_object(path, "an export's metadata (job, step, parent checkpoint, ...)")
+
+
+# a merged checkpoint leaves out what the base's folder holds about its own run: the merge writes its own
+_NOT_COPIED = {"metadata.json", "train_config.yaml", "result.json"}
+
+
+def write_merged(
+    base: str | Path, overlay: str | Path, out: str | Path, *, dtype: Any = None
+) -> dict[str, Any]:
+    """Write ``base`` with ``overlay``'s tensors in place of its own into ``out``, in the base's layout:
+    each of the base's weight files again under its name with the same tensors (an index's shard
+    assignment kept, its ``total_size`` recomputed), every floating tensor cast to ``dtype`` (None:
+    each as stored), and the base's other files (``config.json`` byte for byte, tokenizer files). The
+    overlay must be checked against the base first (``check_overlay``). Tensors the overlay holds that
+    the base's files leave out (Alpamayo 1.5's non-persistent buffers, rebuilt from the config on
+    load) stay out. Returns {"from_overlay": names written from the overlay, "left_out": names left out}.
+    Reads one tensor at a time, so a 10B base needs no more memory than its largest tensor."""
+    from safetensors.torch import save_file
+
+    from .model.checkpoint import ALPAMAYO_1_5_OMITTED
+    from .model.loading import INDEX_FILE, SINGLE_FILE, open_safetensors, safetensors_files, stored_tensors
+
+    base, overlay, out = Path(base), Path(overlay), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = safetensors_files(base)
+    in_base = set(stored_tensors(base))
+    from_overlay = {k: v.file for k, v in stored_tensors(overlay).items()}
+    left_out = sorted(set(from_overlay) - in_base)
+    unplaced = [k for k in left_out if k not in ALPAMAYO_1_5_OMITTED]
+    if unplaced:
+        raise ValueError(
+            f"streaming_ft={overlay}: tensors {unplaced[:5]} are in no weight file of base={base}; "
+            "check_overlay should have refused it"
+        )
+
+    def cast(t: Any) -> Any:
+        return t.to(dtype) if dtype is not None and t.is_floating_point() else t
+
+    total, written = 0, []
+    with contextlib.ExitStack() as stack:
+        handles: dict[Path, Any] = {}
+
+        def overlay_tensor(name: str) -> Any:
+            file = from_overlay[name]
+            if file not in handles:
+                handles[file] = stack.enter_context(open_safetensors(file))
+            return handles[file].get_tensor(name)
+
+        for file, keys in files.items():
+            shard: dict[str, Any] = {}
+            with open_safetensors(file) as f:
+                for name in keys if keys is not None else sorted(f.keys()):
+                    t = overlay_tensor(name) if name in from_overlay else f.get_tensor(name)
+                    shard[name] = cast(t).contiguous()
+                    if name in from_overlay:
+                        written.append(name)
+            total += sum(t.numel() * t.element_size() for t in shard.values())
+            save_file(shard, str(out / file.name), metadata={"format": "pt"})
+            del shard
+    index = base / INDEX_FILE
+    if index.is_file():
+        d = read_json_object(index, "a safetensors index")
+        d["metadata"] = {**(d.get("metadata") or {}), "total_size": total}
+        (out / INDEX_FILE).write_text(json.dumps(d, indent=2))
+    weights = {f.name for f in files} | {INDEX_FILE, SINGLE_FILE}
+    for f in sorted(base.iterdir()):
+        if f.is_file() and f.name not in weights and f.name not in _NOT_COPIED:
+            shutil.copyfile(f, out / f.name)
+    return {"from_overlay": sorted(written), "left_out": left_out}

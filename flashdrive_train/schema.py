@@ -555,6 +555,20 @@ class DescribeSchema(JobSchema):
     device: str = setting()
 
 
+@dataclass
+class MergeSchema:
+    """``merge`` reads no data and no preset: its model is the base's."""
+
+    job: str = setting()
+    paths: PathsSchema = field(default_factory=PathsSchema)
+    logger: dict[str, Any] | None = setting(entries=target)
+    base: str | None = setting()
+    backbone: str | None = setting()
+    streaming_ft: str | None = setting()
+    hf_vlm: bool = setting()
+    dtype: str = setting(one_of("bfloat16", "float32"))
+
+
 SCHEMAS: dict[str, type] = {
     "prepare": PrepareSchema,
     "sft": SftSchema,
@@ -564,6 +578,7 @@ SCHEMAS: dict[str, type] = {
     "velocity": VelocitySchema,
     "closed_loop": ClosedLoopSchema,
     "describe": DescribeSchema,
+    "merge": MergeSchema,
 }
 
 

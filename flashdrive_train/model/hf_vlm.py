@@ -194,3 +194,39 @@ def write_hf_vlm(
     tokenizer.save(str(out / TOKENIZER_FILE))
     write_safetensors_dir(state, out, max_shard_bytes=max_shard_bytes)
     return out
+
+
+def base_chat_template(base_dir: str | Path, backbone_dir: str | Path | None) -> str:
+    """The chat template of a base: its backbone folder's (a release's), else the base folder's own,
+    else, for this project's checkpoints (they inline ``vlm_config`` and were built on the tiny
+    backbone), the tiny backbone's ChatML template."""
+    from .loading import read_config_json
+    from .tokenizer import CHAT_TEMPLATE
+
+    for folder in [*([backbone_dir] if backbone_dir is not None else []), base_dir]:
+        try:
+            return read_chat_template(folder)
+        except FileNotFoundError:
+            continue
+    if backbone_dir is None and "vlm_config" in read_config_json(base_dir):
+        return CHAT_TEMPLATE.read_text()
+    looked = ", ".join(str(f) for f in [backbone_dir, base_dir] if f is not None)
+    raise FileNotFoundError(f"hf_vlm of base={base_dir}: no chat template in {looked}")
+
+
+def write_hf_vlm_of(
+    base_dir: str | Path,
+    out: str | Path,
+    *,
+    backbone: str | Path | None = None,
+    dtype: torch.dtype | None = torch.bfloat16,
+) -> Path:
+    """``write_hf_vlm`` for the VLM of a base checkpoint directory (a release or this project's): its
+    backbone resolved as ``load_base`` does, the tokenizer with Alpamayo's tokens, the backbone's chat
+    template (``base_chat_template``) and the base's image-processor settings."""
+    from .checkpoint import load_base, read_backbone_for
+
+    found = read_backbone_for(base_dir, backbone=backbone)
+    template = base_chat_template(base_dir, None if found is None else found.path)
+    model, tokenizer = load_base(base_dir, backbone=backbone, dtype=dtype)
+    return write_hf_vlm(model.vlm, tokenizer, model.cfg.image, out, chat_template=template, dtype=dtype)
