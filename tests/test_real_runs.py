@@ -203,9 +203,9 @@ def test_prepared_frames_give_the_raw_frames_image_tokens():
     model = AlpamayoVLA(cfg).eval()
     builder = builder_for(model)
     raw = clip_windows(model, 1)
-    # prepare's resize (data.prepare.clip_to_row): bicubic, antialiased, quantised to uint8
-    x = torch.from_numpy(raw[0].frames).reshape(-1, 270, 480, 3).permute(0, 3, 1, 2).float()
-    small = resize_frames(x, *size, quantize=True).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    # prepare's resize (data.prepare.clip_to_row): the processor's uint8 bicubic antialiased path
+    x = torch.from_numpy(raw[0].frames).reshape(-1, 270, 480, 3).permute(0, 3, 1, 2)
+    small = resize_frames(x, *size).permute(0, 2, 3, 1).numpy()
     prepared = [dataclasses.replace(raw[0], frames=small.reshape(*raw[0].frames.shape[:2], *size, 3))]
     a, b = builder(raw), builder(prepared)
     assert a.image_grid_thw.tolist() == b.image_grid_thw.tolist() == [[1, 4, 8]] * 16

@@ -1,6 +1,8 @@
 """Vision tower and image preprocessing: parity with transformers' Qwen3-VL / Qwen2-VL reference code."""
 
 import dataclasses
+import hashlib
+import importlib.util
 import math
 
 import numpy as np
@@ -200,15 +202,88 @@ def test_preprocess_mixed_sizes_keeps_order():
     ],
 )
 def test_preprocess_resize_close_to_processor(size, proc):
-    """Our bicubic (torch, antialiased, PIL's a=-0.5 kernel) vs the PIL backend: within one uint8 level
-    on camera-like frames. (On white noise PIL's intermediate uint8 pass can differ by more.)"""
+    """Our resize (torch's uint8 bicubic antialiased kernel) vs the processor's PIL backend: within two
+    uint8 levels on camera-like frames (on white noise PIL's upscale can differ by far more). NVIDIA's
+    processor is the torchvision one, matched exactly below."""
     frames = _smooth_frames(2, *size)
     ref = _hf_processor(proc, TINY)(images=list(frames), return_tensors="pt")
     pixel_values, grid = preprocess_images(frames, proc, TINY)
     assert grid.tolist() == ref["image_grid_thw"].tolist()
     diff = (pixel_values - ref["pixel_values"].float()).abs()
-    assert diff.max().item() <= LEVEL * 1.001
+    assert diff.max().item() <= 2 * LEVEL * 1.001
     assert diff.mean().item() < 0.3 * LEVEL
+
+
+# transformers' Qwen2VLImageProcessor, the torchvision backend NVIDIA's Alpamayo runs (Qwen3-VL-2B-Instruct's
+# folder names Qwen2VLImageProcessorFast), on seeded noise frames (np.random.default_rng(seed).integers(0,
+# 256, (n, H, W, 3), uint8)), mean = std = 0.5, patch 16, merge 2: the sha256 of its pixel_values turned back
+# into uint8 levels (round((v * 0.5 + 0.5) * 255), row-major bytes) and its grid. Recorded with
+# transformers 5.27.1, torchvision 0.29.1 and torch 2.14.1 on the CPU, where PyPI's torchvision imports
+# (it does not beside the CPU torch the tests install, so the peer cannot run here).
+NVIDIA_PROCESSOR = {
+    # name: ((n, H, W), (min_pixels, max_pixels), seed, grid, sha256)
+    "camera_alpamayo": (
+        (2, 1080, 1920),
+        (163840, 196608),
+        0,
+        (1, 20, 36),
+        "00b39826b57b827ae2b9e344d81d7bfe5434f5087f4bbe2ee49fa2a9ddb23824",
+    ),
+    "camera_tiny_budget": (
+        (2, 1080, 1920),
+        (4096, 4096),
+        1,
+        (1, 2, 4),
+        "d3de30d1f5813d5c2fc441f83d4c1aa070b66df77ecf564a82cab4d5ec031214",
+    ),
+    "down_h_up_w": (
+        (2, 100, 150),
+        (4096, 20000),
+        2,
+        (1, 6, 10),
+        "55c945b709a58c1805f4a701f91303ca16cb0c8d5f39a75eafd8378a42f9b618",
+    ),
+    "upscale": (
+        (2, 50, 70),
+        (10000, 40000),
+        3,
+        (1, 6, 8),
+        "e731e7c17e47455195bd5c526c9ffd065a1b4bab055081a62352c5fcc1d84af9",
+    ),
+    "small_noise": (
+        (3, 80, 112),
+        (4096, 8192),
+        4,
+        (1, 4, 8),
+        "291b19c7045cbaddae583ec15e027ae86ad5a15e5767842f26e7c39c4f0f567e",
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(NVIDIA_PROCESSOR))
+def test_preprocess_equals_nvidias_processor_on_noise_and_camera_sized_frames(name):
+    """contract: our pixel values are the torchvision-backend processor's to float rounding (6e-8 when
+    recorded), on white noise, where a float resize rounded once is up to 21 levels off, and on
+    1080x1920 camera frames resized to the Alpamayo budget (320x576) and to a tiny one: the same uint8
+    levels, hash for hash. Where torchvision imports, the live processor is compared as well."""
+    (n, h, w), (lo, hi), seed, grid_want, sha = NVIDIA_PROCESSOR[name]
+    frames = np.random.default_rng(seed).integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    proc = ImageProcessorConfig(min_pixels=lo, max_pixels=hi, image_mean=(0.5,) * 3, image_std=(0.5,) * 3)
+    pixel_values, grid = preprocess_images(frames, proc, TINY)
+    assert grid.tolist() == [list(grid_want)] * n
+    levels = (pixel_values.double() * 0.5 + 0.5) * 255
+    assert (levels - levels.round()).abs().max().item() < 1e-4  # uint8 levels, rescaled and normalised
+    assert hashlib.sha256(levels.round().to(torch.uint8).numpy().tobytes()).hexdigest() == sha
+    if importlib.util.find_spec("torchvision") is None:  # the torchvision backend needs it
+        return
+    from transformers import Qwen2VLImageProcessor
+    from transformers.image_processing_backends import TorchvisionBackend
+
+    sizes = {"min_pixels": lo, "max_pixels": hi, "image_mean": [0.5] * 3, "image_std": [0.5] * 3}
+    processor = Qwen2VLImageProcessor(patch_size=16, merge_size=2, temporal_patch_size=2, **sizes)
+    assert isinstance(processor, TorchvisionBackend)
+    ref = processor(images=list(frames), return_tensors="pt")["pixel_values"]
+    torch.testing.assert_close(pixel_values, ref.float(), rtol=0, atol=1e-6)
 
 
 def test_preprocess_feeds_vision_tower():

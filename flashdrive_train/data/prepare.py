@@ -40,8 +40,9 @@ from .sources import make_source
 from .windows import WindowSpec, valid_t0_indices
 
 # bump when the row layout or what a folder records changes: invalidates every prepared fingerprint
-# (2: settings.json, the window spec in every fingerprint, a content checksum in summary.json)
-FORMAT_VERSION = 2
+# (2: settings.json, the window spec in every fingerprint, a content checksum in summary.json; 3: frames
+# resized through the processor's uint8 path, model.image_processing.resize_frames)
+FORMAT_VERSION = 3
 
 
 def features(num_cameras: int) -> datasets.Features:
@@ -98,8 +99,8 @@ def clip_to_row(
             np.asarray(clip.frames[cam]), np.asarray(clip.frame_timestamps[cam], np.int64), grid
         )
         if frames.shape[1:3] != (h, w):
-            x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
-            frames = resize_frames(x, h, w, quantize=True).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+            x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
+            frames = np.ascontiguousarray(resize_frames(x, h, w).permute(0, 2, 3, 1).numpy())
         per_cam.append(frames)
         per_cam_ts.append(ts)
     stacked = np.stack(per_cam, axis=1)  # [N, n_cam, H, W, 3]

@@ -28,6 +28,10 @@ PROCESSOR_CLASS = "Qwen3VLProcessor"
 # Qwen's ChatML: a turn ends at <|im_end|>; <|endoftext|> pads (Qwen3-VL's tokenizer_config.json)
 EOS_TOKEN, PAD_TOKEN = "<|im_end|>", "<|endoftext|>"
 _RESAMPLE_BICUBIC = 3  # PIL.Image.BICUBIC, the resize image_processing.py implements
+# What Qwen3-VL-2B-Instruct's folder names, the processor NVIDIA's Alpamayo opens: transformers 4.57 reads
+# it as the torchvision backend (whose uint8 resize image_processing.py reproduces), 5.x as the
+# torchvision backend where torchvision imports and the PIL one elsewhere
+IMAGE_PROCESSOR_TYPE = "Qwen2VLImageProcessorFast"
 # save_pretrained's default shard size ("5GB"): the 8B backbone's weights go in several files
 MAX_SHARD_BYTES = 5 * 10**9
 
@@ -58,7 +62,7 @@ def image_processor_config(image: ImageProcessorConfig, vision: VisionConfig) ->
     (smart resize to multiples of patch x merge within [min_pixels, max_pixels], bicubic, /255,
     mean/std, patches of temporal_patch_size repeated frames)."""
     return {
-        "image_processor_type": "Qwen2VLImageProcessor",
+        "image_processor_type": IMAGE_PROCESSOR_TYPE,
         "processor_class": PROCESSOR_CLASS,
         "do_resize": True,
         "resample": _RESAMPLE_BICUBIC,

@@ -5,8 +5,11 @@ one Qwen3-VL uses): rows are patches in merge-block order (each 2x2 block of pat
 row the flat (C, T, P, P) voxel of one patch, with a still image repeated over T. Works on any device,
 so the engine can preprocess on the GPU.
 
-Resizing is bicubic with antialiasing, which is what the processor's torchvision backend runs (PIL
-bicubic kernel, a = -0.5); against the PIL backend it agrees to within a few uint8 levels.
+Resizing is the processor's: NVIDIA's Alpamayo opens Qwen3-VL-2B-Instruct's processor folder, which
+names the torchvision backend (``Qwen2VLImageProcessorFast``); torchvision hands uint8 frames on the
+CPU to torch's own uint8 bicubic antialiased interpolation unchanged (separable passes in fixed point,
+each rounded and clamped to uint8), and so does ``resize_frames``, pixel for pixel. Float frames are
+resized in float. Against the PIL backend the uint8 path agrees to within one level.
 """
 
 from __future__ import annotations
@@ -67,16 +70,19 @@ def num_image_tokens(
     return t * gh * gw // vision_cfg.spatial_merge_size**2
 
 
-def resize_frames(x: torch.Tensor, height: int, width: int, quantize: bool) -> torch.Tensor:
-    """Bicubic antialiased resize of float frames [N, C, H, W].
+def resize_frames(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Bicubic antialiased resize of frames [N, C, H, W], in their dtype.
 
-    ``quantize`` rounds to integers in [0, 255], as the processor does for uint8 input (x then holds
-    0..255 values); float input is resized without rounding.
+    uint8 frames take torch's uint8 kernel, as the processor's torchvision backend does; it runs on the
+    CPU (where the processor runs it), so frames on another device go there and back. Float frames are
+    resized in float, without rounding.
     """
     if tuple(x.shape[-2:]) == (height, width):
         return x
-    y = F.interpolate(x, size=(height, width), mode="bicubic", align_corners=False, antialias=True)
-    return y.clamp_(0, 255).round_() if quantize else y
+    if x.dtype == torch.uint8:
+        y = F.interpolate(x.cpu(), size=(height, width), mode="bicubic", align_corners=False, antialias=True)
+        return y.to(x.device)
+    return F.interpolate(x, size=(height, width), mode="bicubic", align_corners=False, antialias=True)
 
 
 def patchify(x: torch.Tensor, vision_cfg: VisionConfig) -> torch.Tensor:
@@ -95,8 +101,9 @@ def patchify(x: torch.Tensor, vision_cfg: VisionConfig) -> torch.Tensor:
     return x.reshape(n * gh * gw, c * t * p * p)
 
 
-def _to_nchw_float(frames: Frames, channels: int) -> tuple[torch.Tensor, bool]:
-    """Frames as float32 [N, C, H, W] plus whether they were uint8 (values 0..255, channels-last)."""
+def _to_nchw(frames: Frames, channels: int) -> tuple[torch.Tensor, bool]:
+    """Frames as [N, C, H, W] (uint8 kept, float as float32) plus whether they were uint8 (values
+    0..255, channels-last)."""
     x = torch.from_numpy(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
     if x.dim() == 3:
         x = x[None]
@@ -112,7 +119,7 @@ def _to_nchw_float(frames: Frames, channels: int) -> tuple[torch.Tensor, bool]:
         raise ValueError(f"preprocess_images: frames must be uint8 or float, got {x.dtype}")
     elif x.shape[1] != channels:
         raise ValueError(f"preprocess_images: float frames must be [N, {channels}, H, W], got {shape}")
-    return x.float(), is_uint8
+    return (x if is_uint8 else x.float()), is_uint8
 
 
 def preprocess_images(
@@ -134,11 +141,11 @@ def preprocess_images(
     if isinstance(frames, (list, tuple)):
         outs = [preprocess_images(f, proc_cfg, vision_cfg, size=size) for f in frames]
         return torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
-    x, is_uint8 = _to_nchw_float(frames, vision_cfg.in_channels)
+    x, is_uint8 = _to_nchw(frames, vision_cfg.in_channels)
     h, w = size or resized_size(x.shape[-2], x.shape[-1], proc_cfg, vision_cfg)
-    x = resize_frames(x, h, w, quantize=is_uint8)
+    x = resize_frames(x, h, w)
     if is_uint8:
-        x = x / 255.0
+        x = x.float() / 255.0
     mean = torch.tensor(proc_cfg.image_mean, dtype=x.dtype, device=x.device)[:, None, None]
     std = torch.tensor(proc_cfg.image_std, dtype=x.dtype, device=x.device)[:, None, None]
     pixel_values = patchify((x - mean) / std, vision_cfg)
