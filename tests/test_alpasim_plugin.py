@@ -21,7 +21,12 @@ from flashdrive_train.data.windows import Window
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import Engine, EngineConfig, Switches
 from flashdrive_train.integrations.alpasim.convert import ego_history
-from flashdrive_train.integrations.alpasim.driver import flow_noise, load_settings, model_class
+from flashdrive_train.integrations.alpasim.driver import (
+    flow_noise,
+    headings_from_rotations,
+    load_settings,
+    model_class,
+)
 from flashdrive_train.integrations.alpasim.serve import session_aware
 from flashdrive_train.model import save_vla
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
@@ -174,6 +179,25 @@ def test_ego_history_is_alpamayos_rig_frame_at_t0():
         ego_history(poses, t0, HIST, STEP_US)
 
 
+@pytest.mark.parametrize("v0,accel", [(0.0, -0.05), (-0.3, 0.0)], ids=["standstill", "reverse_creep"])
+def test_headings_are_the_action_spaces_at_standstill_and_in_reverse(v0, accel):
+    """contract: the driver's headings are the yaw of the action space's own rotations: a car at rest
+    that rolls back a few millimetres, or creeps in reverse, keeps facing forward (headings near 0,
+    turning by the curvature), where AlpaSim's finite differences of the waypoints turn it by pi."""
+    space = make_model(layers=1).action_space
+    n = space.cfg.n_waypoints
+    kappa = torch.full((1, n), 0.01)
+    actions = space.normalize(torch.full((1, n), accel), kappa)
+    hist_xyz = torch.zeros(1, 16, 3)
+    hist_rot = torch.eye(3).expand(1, 16, 3, 3)
+    xyz, rot = space.action_to_traj(actions, hist_xyz, hist_rot, v0=torch.tensor([v0]))
+    headings = headings_from_rotations(rot[0])
+    assert headings.shape == (n,) and np.abs(headings).max() < 0.05
+    assert np.all(np.diff(xyz[0, :, 0].double().numpy()) < 0)  # it does move backwards
+    finite = api.BaseTrajectoryModel._compute_headings_from_trajectory(xyz[0, :, :2].double().numpy())
+    assert np.abs(np.abs(finite) - math.pi).max() < 0.05  # finite differences: facing backwards
+
+
 def test_plugin_predict_equals_the_engine_per_session(served):
     """contract: predict on AlpaSim-shaped inputs (cameras in any dict order, 20 Hz local-frame poses)
     returns, over successive calls of two interleaved sessions batched as AlpaSim's worker batches
@@ -201,9 +225,8 @@ def test_plugin_predict_equals_the_engine_per_session(served):
             pred = got[s][k]
             assert isinstance(pred, api.ModelPrediction) and pred.trajectory_xy.shape == (64, 2)
             np.testing.assert_array_equal(pred.trajectory_xy, step.xyz[0, :, :2].double().numpy())
-            np.testing.assert_array_equal(
-                pred.headings, api.BaseTrajectoryModel._compute_headings_from_trajectory(pred.trajectory_xy)
-            )
+            assert step.rot.shape == (1, 64, 3, 3)
+            np.testing.assert_array_equal(pred.headings, headings_from_rotations(step.rot[0]))
             assert pred.reasoning_text == ref.builder.prompts.tok.decode(step.coc)
     assert (
         ref.state.steps == CALLS

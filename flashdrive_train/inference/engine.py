@@ -35,7 +35,7 @@ from ..model.text import fuse_projections
 from ..model.vla import AlpamayoVLA
 from .adaptive import AdaptiveSteps
 from .decode import MAX_NEW_TOKENS, Decoded, cache_room, decode_after_prefill, new_cache
-from .predict import sample_trajectories
+from .predict import sample_poses
 from .quant import QUANT_MODES, quantize
 from .speculative import SpecStats, speculative_decode, tapped
 from .streaming import StreamingState
@@ -88,6 +88,7 @@ class StepOutput:
     latency: dict[str, float]  # seconds per stage
     decoded_tokens: int  # CoC tokens + <|cot_end|> + <|traj_future_start|>
     spec: SpecStats | None = None
+    rot: Tensor | None = None  # [K, 64, 3, 3] the action space's rotations of xyz's poses
 
 
 def engine_dtype(name: str | None, device: str | torch.device, fallback: str = "float32") -> torch.dtype:
@@ -237,9 +238,9 @@ class Engine:
                 logits, hidden = res.logits[:, -1], res.hidden_states
         with self._stage("decode"):
             dec, stats = self._decode(logits, hidden, cache, generator)
-        xyz = self._act(dec, batch, noise)
+        xyz, rot = self._act(dec, batch, noise)
         tokens = len(dec.coc[0]) + 2
-        return StepOutput(dec.coc[0], xyz, dict(self.latency), tokens, stats)
+        return StepOutput(dec.coc[0], xyz, dict(self.latency), tokens, stats, rot)
 
     def _decode(self, logits: Tensor, hidden, cache: KVCache, generator) -> tuple[Decoded, SpecStats | None]:
         n = self.cfg.max_new_tokens
@@ -259,16 +260,21 @@ class Engine:
         )
         return dec, None
 
-    def _act(self, dec: Decoded, batch, noise: Tensor) -> Tensor:
+    def _act(self, dec: Decoded, batch, noise: Tensor) -> tuple[Tensor, Tensor]:
+        """(positions [K, 64, 3], rotations [K, 64, 3, 3]) of the K draws."""
         noise = noise[None].to(self.device)  # [1, K, 64, 2]: the clip is a batch of one
 
-        def draw(nz: Tensor) -> Tensor:
-            return sample_trajectories(
+        def draw(nz: Tensor) -> tuple[Tensor, Tensor]:
+            xyz, rot = sample_poses(
                 self.model, dec, batch.hist_xyz, batch.hist_rot, nz, self.num_steps, self.reuse
-            )[0]
+            )
+            return xyz[0], rot[0]
 
         with self._stage(
             "action"
         ):  # only the first trajectory is timed: the paper's "latency with 1 trajectory"
             first = draw(noise[:, :1])
-        return torch.cat([first, draw(noise[:, 1:])]) if noise.shape[1] > 1 else first
+        if noise.shape[1] == 1:
+            return first
+        rest = draw(noise[:, 1:])
+        return torch.cat([first[0], rest[0]]), torch.cat([first[1], rest[1]])

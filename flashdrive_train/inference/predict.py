@@ -24,6 +24,32 @@ class Prediction:
 
 
 @torch.no_grad()
+def sample_poses(
+    model: AlpamayoVLA,
+    dec: Decoded,
+    hist_xyz: torch.Tensor,
+    hist_rot: torch.Tensor,
+    noise: torch.Tensor,
+    num_steps: int | None = None,
+    reuse: list[bool] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """([B, K, 64, 3] positions, [B, K, 64, 3, 3] rotations), ego frame at t0, from the expert over a
+    decoded cache, one per noise draw ``noise`` [B, K, 64, 2]; the same noise gives the same draw for
+    any expert. The rotations are the action space's own (the heading it integrated), which finite
+    differences of the positions cannot recover at standstill or in reverse. ``reuse``: the
+    adaptive-step schedule (``FlowMatching.sample``)."""
+    pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
+    xyz, rot = [], []
+    for k in range(noise.shape[1]):
+        actions = model.sample_actions(
+            dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise[:, k], reuse=reuse
+        )
+        p, r = model.action_space.action_to_traj(actions, hist_xyz, hist_rot)
+        xyz.append(p)
+        rot.append(r)
+    return torch.stack(xyz, 1), torch.stack(rot, 1)
+
+
 def sample_trajectories(
     model: AlpamayoVLA,
     dec: Decoded,
@@ -33,17 +59,8 @@ def sample_trajectories(
     num_steps: int | None = None,
     reuse: list[bool] | None = None,
 ) -> torch.Tensor:
-    """[B, K, 64, 3] trajectories (ego frame at t0) from the expert over a decoded cache, one per
-    noise draw ``noise`` [B, K, 64, 2]; the same noise gives the same draw for any expert. ``reuse``:
-    the adaptive-step schedule (``FlowMatching.sample``)."""
-    pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
-    samples = []
-    for k in range(noise.shape[1]):
-        actions = model.sample_actions(
-            dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise[:, k], reuse=reuse
-        )
-        samples.append(model.action_space.action_to_traj(actions, hist_xyz, hist_rot)[0])
-    return torch.stack(samples, 1)
+    """The positions of ``sample_poses``: [B, K, 64, 3]."""
+    return sample_poses(model, dec, hist_xyz, hist_rot, noise, num_steps, reuse)[0]
 
 
 @torch.no_grad()

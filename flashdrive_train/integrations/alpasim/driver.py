@@ -117,6 +117,14 @@ def build_engine(settings: DriverSettings, device: str | torch.device) -> Engine
     )
 
 
+def headings_from_rotations(rot: torch.Tensor) -> np.ndarray:
+    """(T,) yaw angles in radians (the rig frame at t0) of rotations [T, 3, 3]: the heading the
+    action space integrated, as AlpaSim's Alpamayo wrapper takes it from the model's rotations.
+    Finite differences of the positions would flip it by pi at standstill or creeping in reverse."""
+    r = rot.detach().cpu().double()
+    return torch.atan2(r[:, 1, 0], r[:, 0, 0]).numpy()
+
+
 def flow_noise(seed: int, num_samples: int, num_waypoints: int) -> torch.Tensor:
     """[K, waypoints, 2] flow-matching draws of one call, from AlpaSim's ``inference_seed`` (the
     session's seed plus the call's count), so a rerun of a session draws the same noise."""
@@ -271,8 +279,7 @@ def model_class(api: ModuleType | Any) -> type:
             log.info("FlashDriveModel session %s (%s ms) chain-of-causation: %s", session_id, ms, text)
             return api.ModelPrediction(
                 trajectory_xy=xy,
-                # AlpaSim's own headings from positions: the engine returns waypoints, not rotations
-                headings=self._compute_headings_from_trajectory(xy),
+                headings=headings_from_rotations(out.rot[0]),
                 reasoning_text=text,
             )
 
