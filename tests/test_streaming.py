@@ -221,10 +221,22 @@ def test_labelled_first_step_equals_full_prefill():
     assert torch.equal(logits, ref)
 
 
-def test_labelled_one_layer_streaming_equals_full_recompute():
+@pytest.mark.parametrize(
+    "labels",
+    [
+        {},
+        {"include_camera_ids": True, "include_frame_nums": False},
+        {"include_frame_nums": True, "include_camera_ids": False},
+    ],
+    ids=["both", "camera_ids_only", "frame_nums_only"],
+)
+def test_labelled_one_layer_streaming_equals_full_recompute(labels):
     """Labels keep their cached KV across steps; in layer 0 that KV is the label's own (same text, same
-    slot, same position), so with one layer streaming stays exact with labels present."""
-    model = make_model(layers=1, model_type=LABELLED)
+    slot, same position), so with one layer streaming stays exact with labels present, whichever of
+    the two the checkpoint's flags ask for."""
+    model = make_model(layers=1, model_type=LABELLED, **labels)
+    spans = builder_for(model).generation_layout().label_spans
+    assert all((e > s) == (f == 0 or model.cfg.frame_labels) for v in spans for f, (s, e) in enumerate(v))
     clips = [clip_windows(model, 5, seed=s) for s in (0, 1)]
     steps = 0
     for _, logits, ref, _ in run_stream(model, builder_for(model), clips):

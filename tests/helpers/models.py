@@ -18,9 +18,12 @@ from flashdrive_train.model.vla import AlpamayoVLA
 VIEWS, FRAMES = 4, 4
 
 
-def make_model(layers: int = 2, seed: int = 0, model_type: str = "alpamayo_r1") -> AlpamayoVLA:
-    """``model_type="alpamayo1_5"``: prompts carry 1.5's camera names and ``frame k `` labels."""
-    cfg = dataclasses.replace(load_preset("tiny"), model_type=model_type)
+def make_model(
+    layers: int = 2, seed: int = 0, model_type: str = "alpamayo_r1", **labels: bool
+) -> AlpamayoVLA:
+    """``model_type="alpamayo1_5"``: prompts carry 1.5's camera names and ``frame k `` labels;
+    ``labels`` (``include_camera_ids``, ``include_frame_nums``) set them one by one."""
+    cfg = dataclasses.replace(load_preset("tiny"), model_type=model_type, **labels)
     text = dataclasses.replace(cfg.vlm.text, num_hidden_layers=layers)
     vision = dataclasses.replace(cfg.vlm.vision, deepstack_visual_indexes=[0] if layers > 1 else [])
     cfg = dataclasses.replace(cfg, vlm=dataclasses.replace(cfg.vlm, text=text, vision=vision))
