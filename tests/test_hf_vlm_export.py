@@ -2,7 +2,6 @@
 and ``AutoProcessor``, gives the project's prompt ids, pixels and logits."""
 
 import dataclasses
-import importlib.util
 import json
 import subprocess
 import sys
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers.hf import open_processor
 
 from flashdrive_train.model.config import VLMConfig
 from flashdrive_train.model.hf_vlm import read_chat_template, write_hf_vlm
@@ -71,29 +71,6 @@ def test_read_chat_template_names_the_folder_without_one(tmp_path):
     looked in, before any hf_vlm file is written."""
     with pytest.raises(FileNotFoundError, match=f"{tmp_path}: no chat template.*tokenizer_config"):
         read_chat_template(tmp_path)
-
-
-def open_processor(folder):
-    """``AutoProcessor.from_pretrained(folder)``. Without torchvision transformers cannot build any
-    Qwen3-VL video processor (not even for Qwen's own folders), so one is stood in for it: the images'
-    path (image processor, tokenizer, chat template, pad expansion) is the folder's either way."""
-    from transformers import AutoProcessor
-
-    if importlib.util.find_spec("torchvision") is not None:
-        return AutoProcessor.from_pretrained(folder)
-    from transformers import ProcessorMixin
-
-    class NoVideoProcessor(dict):  # a dict: the processor's repr serialises its parts to JSON
-        pass
-
-    check = ProcessorMixin.check_argument_for_proper_class
-
-    def allow_stand_in(self, name, arg):
-        return None if isinstance(arg, NoVideoProcessor) else check(self, name, arg)
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(ProcessorMixin, "check_argument_for_proper_class", allow_stand_in)
-        return AutoProcessor.from_pretrained(folder, video_processor=NoVideoProcessor())
 
 
 def alpamayo_messages(n_images, frames, n_history):

@@ -6,6 +6,7 @@ import json
 import pytest
 import torch
 from helpers.exports import write_metadata, write_overlay
+from helpers.hf import open_processor
 from helpers.release import OMITTED_IN_1_5, write_release
 from hydra import compose, initialize_config_dir
 from safetensors.torch import load_file
@@ -115,8 +116,6 @@ def test_hf_vlm_of_a_release_opens_in_transformers(trained, tmp_path):
     transformers' Qwen3VLForConditionalGeneration and AutoProcessor open: the same weights, the
     tokenizer with Alpamayo's ids, and the logits of our VLM on the same ids (fp32)."""
     transformers = pytest.importorskip("transformers")
-    from test_hf_vlm_export import open_processor
-
     release, _ = trained
     base, backbone = f"base={release.checkpoint}", f"backbone={release.backbone}"
     result = merge.run(merge_cfg(tmp_path, base, backbone, "hf_vlm=true", "dtype=float32"))
