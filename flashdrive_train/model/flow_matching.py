@@ -8,6 +8,10 @@ near t=0, the noisy end) or a uniform draw on the same range (0, t_max].
 The Euler sampler takes an optional per-step ``reuse`` schedule: on a step marked True it skips the
 model and reuses the previous step's velocity. That is the seam for FlashDrive's adaptive-step flow
 matching (cache the velocity on middle steps); with no schedule it is Alpamayo's plain Euler.
+
+Alpamayo 1.5's classifier-free guidance (``diffusion/flow_matching.py`` ``_guided_v``) blends a second,
+unguided velocity at every step, v = (1 − w)·v_uncond + w·v_cond, and its initial noise is scaled by a
+``temperature`` (``randn * temperature``).
 """
 
 from __future__ import annotations
@@ -113,14 +117,19 @@ class FlowMatching:
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
         trace: list | None = None,
+        unguided_fn: VelocityFn | None = None,
+        guidance_weight: float = 1.0,
+        temperature: float = 1.0,
     ) -> torch.Tensor:
         """Integrate dx/dt = velocity_fn(x_t, t) from noise (t=0) to data (t=1) with Euler steps.
 
         velocity_fn gets x_t (shape) and fp32 t of shape (B, 1, ..., 1), the start of the interval.
         ``reuse[i]`` True skips the model on step i and reuses the last velocity (step 0 always
         evaluates). ``trace``, if given, receives the velocity used on every step (what the velocity
-        similarity analysis measures). Gradients flow if the caller enables them; wrap in
-        ``torch.no_grad`` for inference.
+        similarity analysis measures). With ``unguided_fn`` that velocity is Alpamayo 1.5's guided
+        blend (1 − guidance_weight)·unguided_fn + guidance_weight·velocity_fn, and a reused step
+        reuses the blend. The start is ``noise * temperature`` (the noise drawn here when None).
+        Gradients flow if the caller enables them; wrap in ``torch.no_grad`` for inference.
         """
         n = num_steps or self.cfg.num_inference_steps
         if reuse is not None:
@@ -133,17 +142,25 @@ class FlowMatching:
             noise = torch.randn(*shape, generator=generator, device=device, dtype=dtype)
         elif tuple(noise.shape) != tuple(shape):
             raise ValueError(f"flow matching: noise shape {tuple(noise.shape)} != {tuple(shape)}")
-        x = noise
+        x = noise * temperature if temperature != 1.0 else noise
         grid = self.time_grid(n, device=x.device)  # fp32 even for bf16 x, so t and dt stay exact-ish
         t_shape = (x.shape[0], *([1] * (x.dim() - 1)))
         v = None
         for i in range(n):
             if v is None or not (reuse is not None and reuse[i]):
-                v = velocity_fn(x, grid[i].expand(t_shape))
+                t = grid[i].expand(t_shape)
+                v = velocity_fn(x, t)
+                if unguided_fn is not None:
+                    v = guided_velocity(v, unguided_fn(x, t), guidance_weight)
             if trace is not None:
                 trace.append(v)
             x = x + (grid[i + 1] - grid[i]) * v
         return x
 
 
-__all__ = ["FlowMatching", "VelocityFn"]
+def guided_velocity(guided: torch.Tensor, unguided: torch.Tensor, weight: float) -> torch.Tensor:
+    """Alpamayo 1.5's classifier-free-guidance blend (Guided Flows, eq. 6): (1 − w)·v_u + w·v_g."""
+    return (1 - weight) * unguided + weight * guided
+
+
+__all__ = ["FlowMatching", "VelocityFn", "guided_velocity"]

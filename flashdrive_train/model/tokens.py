@@ -321,3 +321,16 @@ class PromptBuilder:
             b.add_ids([self.ids["cot_end"]])
             tfs = b.add_ids([self.ids["traj_future_start"]])
         return PromptLayout(b.ids, spans, history_span, cot_start, cot_span, tfs, labels, route_span)
+
+
+def remove_nav_text(input_ids: Sequence[int], ids: TokenIds) -> list[int]:
+    """The unguided prompt of Alpamayo 1.5's classifier-free guidance (NVIDIA's
+    ``nav_utils.remove_nav_text``): ``input_ids`` without everything from the first
+    ``<|route_start|>`` through the first ``<|route_end|>``, both included. A prompt without both is an
+    error naming the one missing."""
+    ids_list = list(input_ids)
+    for key in ("route_start", "route_end"):
+        if ids[key] not in ids_list:
+            raise ValueError(f"remove_nav_text: the prompt has no {special(key)} (id {ids[key]})")
+    start, end = ids_list.index(ids["route_start"]), ids_list.index(ids["route_end"])
+    return ids_list[:start] + ids_list[end + 1 :]

@@ -12,6 +12,8 @@ bidirectionally among those tokens; the tokens' positions continue straight afte
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
@@ -59,6 +61,17 @@ def expert_attention_mask(prefix_visible: torch.Tensor, n: int) -> torch.Tensor:
     own = torch.ones(bsz, n, dtype=torch.bool, device=prefix_visible.device)
     row = torch.cat([prefix_visible.bool(), own], dim=1)  # [B, S + n]
     return row[:, None, None, :].expand(bsz, 1, n, row.shape[1])
+
+
+@dataclass
+class UnguidedBranch:
+    """Alpamayo 1.5's unguided branch: the VLM cache of the prompt without its route span (the guided
+    CoC replayed on it, ``tokens.remove_nav_text``), the action positions in it and its readable
+    slots, as ``sample_actions`` takes them for the guided one."""
+
+    cache: KVCache
+    positions: torch.Tensor  # [3, B, n]
+    prefix_visible: torch.Tensor  # [B, S]
 
 
 class AlpamayoVLA(nn.Module):
@@ -152,13 +165,25 @@ class AlpamayoVLA(nn.Module):
         generator: torch.Generator | None = None,
         reuse: list[bool] | None = None,
         trace: list | None = None,
+        unguided: UnguidedBranch | None = None,
+        guidance_weight: float | None = None,
+        temperature: float = 1.0,
     ) -> torch.Tensor:
         """Euler-integrate the expert's velocity field from noise to normalised actions [B, n, 2];
-        ``reuse``/``trace`` as in ``FlowMatching.sample`` (adaptive steps, velocity analysis)."""
+        ``reuse``/``trace`` as in ``FlowMatching.sample`` (adaptive steps, velocity analysis).
+        ``unguided``: Alpamayo 1.5's classifier-free guidance, the expert's velocity over the
+        unguided branch's cache blended in at every step with ``guidance_weight`` (default the
+        config's ``inference_guidance_weight``); ``temperature`` scales the initial noise."""
         b = prefix_visible.shape[0]
         shape = (b, self.n_waypoints, 2)
         dtype = self.action_out_proj.weight.dtype
         visible = visible_or_none(prefix_visible)
+        unguided_fn = None
+        if unguided is not None:
+            u_visible = visible_or_none(unguided.prefix_visible)
+            unguided_fn = lambda x, t: self.velocity(x, t, unguided.cache, unguided.positions, u_visible)  # noqa: E731
+        if guidance_weight is None:
+            guidance_weight = self.cfg.diffusion.inference_guidance_weight
         return self.flow.sample(
             lambda x, t: self.velocity(x, t, cache, positions, visible),
             shape,
@@ -169,4 +194,7 @@ class AlpamayoVLA(nn.Module):
             dtype=dtype,
             reuse=reuse,
             trace=trace,
+            unguided_fn=unguided_fn,
+            guidance_weight=guidance_weight,
+            temperature=temperature,
         )
