@@ -2,18 +2,22 @@
 as a transformers Qwen3-VL folder, both from a release-shaped base (``helpers.release``)."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
 from helpers.exports import write_metadata, write_overlay
 from helpers.hf import open_processor
+from helpers.models import make_model
 from helpers.release import OMITTED_IN_1_5, write_release
 from hydra import compose, initialize_config_dir
 from safetensors.torch import load_file
 
 from flashdrive_train.jobs import merge
+from flashdrive_train.model import save_vla
 from flashdrive_train.model.checkpoint import load_vla
 from flashdrive_train.model.loading import CheckpointMismatchError
+from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.tokens import TokenIds
 from flashdrive_train.model.vla import EXPERT_PARTS
 from flashdrive_train.paths import CONF_DIR
@@ -134,3 +138,19 @@ def test_hf_vlm_of_a_release_opens_in_transformers(trained, tmp_path):
     with torch.no_grad():
         diff = (hf(input_ids=ids).logits - ours(ids).logits).abs().max().item()
     assert diff < 1e-4, diff
+
+
+def test_hf_vlm_of_a_project_checkpoint_opens_in_transformers(tmp_path):
+    """contract: a checkpoint of this project (config.json inlining vlm_config, tokenizer.json beside
+    the weights, as sft exports it) gives its VLM too, with the tiny backbone's ChatML template."""
+    transformers = pytest.importorskip("transformers")
+    model = make_model(layers=1)
+    base = save_vla(model, tmp_path / "base")
+    build_tiny_tokenizer(model.cfg).save(str(base / "tokenizer.json"))
+    result = merge.run(merge_cfg(tmp_path, f"base={base}", "hf_vlm=true", "dtype=float32"))
+    out = Path(result["hf_vlm"])
+    hf = transformers.Qwen3VLForConditionalGeneration.from_pretrained(out).eval()
+    theirs = hf.state_dict()
+    assert all(torch.equal(theirs[k], v) for k, v in model.vlm.state_dict().items())
+    processor = open_processor(out)
+    assert "<|im_start|>" in processor.chat_template
