@@ -172,17 +172,26 @@ class Engine:
         mode = self.cfg.compile_mode
         if mode == "auto":
             mode = "max-autotune" if self.device.type == "cuda" else "default"
-        m = self.model
         # one code object (TextModel.forward) serves the full and streaming prefill, decode, verify and
         # the expert, each its own graph: dynamo's default of 8 per code object would fall back to eager
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-        # the decoder sees a growing cache while decoding: dynamic shapes, one graph for every length
-        m.vlm.model.visual.compile(mode=mode)
-        m.vlm.model.language_model.compile(mode=mode, dynamic=True)
-        for part in (m.expert, m.action_in_proj, m.action_out_proj):
-            part.compile(mode=mode)
-        if self.drafter is not None:
-            self.drafter.compile(mode=mode)
+        lm = self.model.vlm.model.language_model
+        for part in self.compiled_parts():
+            # the decoder sees a growing cache while decoding: dynamic shapes, one graph for every length
+            part.compile(mode=mode, dynamic=True) if part is lm else part.compile(mode=mode)
+
+    def compiled_parts(self) -> list[torch.nn.Module]:
+        """The modules ``compile`` compiles, each its own graph (CUDA graphs on CUDA): the vision tower,
+        the language model, the expert, its action projections and the drafter."""
+        m = self.model
+        parts = [
+            m.vlm.model.visual,
+            m.vlm.model.language_model,
+            m.expert,
+            m.action_in_proj,
+            m.action_out_proj,
+        ]
+        return parts + ([self.drafter] if self.drafter is not None else [])
 
     def reset(self) -> None:
         """Start a new clip."""
@@ -211,6 +220,12 @@ class Engine:
     def step(self, window: Window, noise: Tensor, generator: torch.Generator | None = None) -> StepOutput:
         """One window of the current clip; ``noise`` [K, 64, 2] the flow-matching draws."""
         self.latency = {}
+        # CUDA-graph trees: one generation per step. Without the marker every compiled call starts a
+        # new generation and frees the outputs of the calls before it, which the next module still
+        # reads (DeepStack features into the LM, action_in_proj -> expert -> action_out_proj); within
+        # a generation a live output is never overwritten. Nothing a step returns or keeps for the next
+        # one is a compiled output: the caches are static buffers allocated outside the graphs.
+        torch.compiler.cudagraph_mark_step_begin()
         if self.state is not None:  # the clip's first window in full, each view's newest frame after
             batch = self.state.batch(self.builder, [window]).to(self.device)
         else:
@@ -218,10 +233,15 @@ class Engine:
         spec = self.switches.speculative
         with self._stage("encode"):
             images = self.model.vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
+        # Each stage lets go of the compiled outputs it read before the next stage's compiled calls, so
+        # within the step's generation those calls start at the tree's root: a decode or verify graph is
+        # recorded once per shape, not again under each history of live outputs (DeepStack features,
+        # the prefill's hidden states) that came before it.
         with self._stage("prefill"):
             if self.state is not None:
                 out = self.state.prefill(batch, images, output_hidden_states=spec)
                 logits, hidden = (out[0], out[1]) if spec else (out, None)
+                del out
                 # rotated once into the decode cache; the streaming cache stays pre-RoPE
                 cache = self.state.read_cache(self.room, self._clip_cache(batch.input_ids.shape[1]))
             else:
@@ -235,16 +255,26 @@ class Engine:
                     output_hidden_states=spec,
                 )
                 logits, hidden = res.logits[:, -1], res.hidden_states
+                del res
+            ctx = self._context(hidden)
+            del images, hidden
         with self._stage("decode"):
-            dec, stats = self._decode(logits, hidden, cache, generator)
+            dec, stats = self._decode(logits, ctx, cache, generator)
         xyz = self._act(dec, batch, noise)
         tokens = len(dec.coc[0]) + 2
         return StepOutput(dec.coc[0], xyz, dict(self.latency), tokens, stats)
 
-    def _decode(self, logits: Tensor, hidden, cache: KVCache, generator) -> tuple[Decoded, SpecStats | None]:
+    def _context(self, hidden: tuple[Tensor, ...] | None) -> Tensor | None:
+        """The drafter's context from the prefill's hidden states (a new tensor: they can go)."""
+        if hidden is None:
+            return None
+        return tapped(hidden, self.drafter.cfg.target_layer_ids)[:, -self.drafter.cfg.context_len :]
+
+    def _decode(
+        self, logits: Tensor, ctx: Tensor | None, cache: KVCache, generator
+    ) -> tuple[Decoded, SpecStats | None]:
         n = self.cfg.max_new_tokens
         if self.switches.speculative:
-            ctx = tapped(hidden, self.drafter.cfg.target_layer_ids)[:, -self.drafter.cfg.context_len :]
             return speculative_decode(self.model, self.drafter, logits, ctx, cache, max_new_tokens=n)
         mask = torch.ones(1, cache.length, dtype=torch.bool, device=self.device)
         dec = decode_after_prefill(

@@ -107,14 +107,14 @@ def speculative_decode(
         n_cached = cache.length
         res = model.vlm(block, cache=cache, output_hidden_states=True)
         posterior = _greedy(res.logits[0], banned)  # the target's next token after each block position
+        hidden = tapped(res.hidden_states, drafter.cfg.target_layer_ids)
+        del res  # compiled outputs (CUDA graphs): dead before the next round's graphs (Engine.step)
         match = (drafts == posterior[:-1]).long().cumprod(0)
         acc = int(match.sum())
         stats.accepted.append(acc)
         out += drafts[:acc].tolist() + [int(posterior[acc])]
         cache.crop(n_cached + acc + 1)  # anchor + accepted drafts stay; rejected drafts go
-        ctx = torch.cat([ctx, tapped(res.hidden_states, drafter.cfg.target_layer_ids)[:, : acc + 1]], 1)[
-            :, -C:
-        ]
+        ctx = torch.cat([ctx, hidden[:, : acc + 1]], 1)[:, -C:]
     # the plain decoder's stop rules: the CoC ends at <|cot_end|> or after max_new_tokens tokens
     coc = out[: out.index(cot_end)] if cot_end in out else out
     coc = coc[:max_new_tokens]

@@ -116,18 +116,22 @@ def window_batch(builder: BatchBuilder, windows: Sequence[Window], *, first: boo
 class StreamingState:
     """The streaming cache of a batch of clips (one window per clip per ``step``, in clip order)."""
 
-    def __init__(self, model: AlpamayoVLA, static: bool = False) -> None:
+    def __init__(self, model: AlpamayoVLA, static: bool = False, pool: list[KVCache] | None = None) -> None:
         """``static``: allocate the cache before the first forward and keep its buffers from clip to
-        clip while the layout's length stays (``KVCache.allocate``; the engine's, for CUDA graphs)."""
+        clip while the layout's length stays (``KVCache.allocate``; the engine's, for CUDA graphs).
+        ``pool``: idle static caches shared with other states (an AlpaSim driver's sessions): a state
+        gives its cache back on ``reset`` and takes one of the clip's shape from it on a first step, so
+        a new session reuses the buffers, and the CUDA graphs recorded over them, of one that ended."""
         self.model, self.static = model, static
         self.cache: KVCache | None = None
         self.layout: StreamingLayout | None = None  # fixed by a clip's first step
         self.steps = 0
-        self._kept: KVCache | None = None  # static: the last clip's cache, reused at the same length
+        self.pool: list[KVCache] = [] if pool is None else pool
 
     def reset(self) -> None:
-        """Start new clips: the next step is a full prefill again."""
-        self._kept = self.cache if self.static and self.cache is not None else self._kept
+        """Start new clips: the next step is a full prefill again (a static cache goes to the pool)."""
+        if self.static and self.cache is not None:
+            self.pool.append(self.cache)
         self.cache, self.layout, self.steps = None, None, 0
 
     def batch(self, builder: BatchBuilder, windows: Sequence[Window]) -> VLABatch:
@@ -213,10 +217,11 @@ class StreamingState:
         return (logits, out.hidden_states, slots) if output_hidden_states else logits
 
     def _first_cache(self, batch: int) -> KVCache:
-        kept, length = self._kept, self.layout.length
-        if kept is not None and kept.capacity == length and kept.batch == batch:
-            kept.clear()
-            return kept
+        length = self.layout.length
+        for i, kept in enumerate(self.pool if self.static else []):
+            if kept.capacity == length and kept.batch == batch:
+                kept.clear()
+                return self.pool.pop(i)
         return new_cache(self.model, length, 0, pre_rope=True, batch=batch if self.static else None)
 
     @torch.no_grad()
