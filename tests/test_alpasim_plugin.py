@@ -323,3 +323,25 @@ def test_served_driver_hands_session_ids_to_the_model():
     assert seen == [["s1", "s2"]] and service._model.ids is None
     asyncio.run(service.close_session(types.SimpleNamespace(session_uuid="s1"), None))
     assert service.closed == ["s1"] and service._model.ended == ["s1"]
+
+
+def test_sessions_keep_static_caches_from_one_pool(served):
+    """Every session streams into static buffers allocated before its first forward (CUDA graphs
+    replay over them), and a session started after one ended takes over the ended one's buffers."""
+    root, plugin, cameras, shape = served
+    driver = plugin.driver
+    inputs = {s: alpasim_inputs(7 + i, 2, shape, cameras, session_seed=90 + i) for i, s in enumerate("pq")}
+    for k in range(2):
+        with plugin.sessions(["p", "q"]):
+            plugin.predict_batch([inputs["p"][k], inputs["q"][k]])
+    states = {s: driver._states[s] for s in "pq"}
+    assert all(st.static and st.pool is driver._pool for st in states.values())
+    held = {s: [t.data_ptr() for t in states[s].cache.keys] for s in "pq"}
+    assert held["p"] != held["q"]  # live sessions never share a cache
+    plugin.end_session("p")
+    assert len(driver._pool) >= 1
+    with plugin.sessions(["r"]):
+        plugin.predict_batch([inputs["p"][0]])
+    assert [t.data_ptr() for t in driver._states["r"].cache.keys] == held["p"]
+    plugin.end_session("q")
+    plugin.end_session("r")

@@ -132,6 +132,9 @@ class FlashDriveDriver:
         self.spec = WindowSpec.from_config(w)  # the dataset's 10 Hz grid: frames, history, future
         self.cameras: tuple[str, ...] = tuple(w.cameras)
         self._states: dict[str, StreamingState] = {}
+        # every session's state static (CUDA graphs replay over its buffers), drawing its cache from one
+        # pool: an ended session's buffers go to the next one instead of new graphs over new buffers
+        self._pool = engine.state.pool if engine.state is not None else []
         self._last_frames: dict[str, np.ndarray] = {}  # each session's previous frame timestamps
 
     @property
@@ -160,7 +163,9 @@ class FlashDriveDriver:
                     "the streaming engine needs AlpaSim's session id, which AlpaSim's model interface "
                     "does not pass: run the driver as `python -m flashdrive_train.integrations.alpasim.serve`"
                 )
-            state = self._states.setdefault(session_id, StreamingState(self.engine.model))
+            if session_id not in self._states:
+                self._states[session_id] = self._new_state()
+            state = self._states[session_id]
             last = self._last_frames.get(session_id)
             ts = window.frame_timestamps
             if state.steps and not (last.shape == ts.shape and np.array_equal(last[:, 1:], ts[:, :-1])):
@@ -180,8 +185,13 @@ class FlashDriveDriver:
         """Drop a finished session's cache (a session never seen is no error: it had none)."""
         state = self._states.pop(session_id, None)
         self._last_frames.pop(session_id, None)
-        if state is not None and self.engine.state is state:  # let its cache go
-            self.engine.state = StreamingState(self.engine.model)
+        if state is not None:
+            state.reset()  # its cache back to the pool
+            if self.engine.state is state:
+                self.engine.state = self._new_state()
+
+    def _new_state(self) -> StreamingState:
+        return StreamingState(self.engine.model, static=True, pool=self._pool)
 
     def coc_text(self, ids: list[int]) -> str:
         return self.engine.builder.prompts.tok.decode(ids)
