@@ -94,10 +94,31 @@ def test_rollout_keeps_no_graph_and_the_loss_reaches_the_expert(ft_setup):
         assert all(p.grad is not None for p in part.parameters()), part
 
 
-def test_run_exports_an_overlay_and_reports_three_settings(ft_setup):
+def test_run_exports_an_overlay_and_reports_three_settings(ft_setup, monkeypatch):
     tmp, path, base = ft_setup
     cfg = compose_ft(tmp, f"base={base}", "trainer.max_steps=2", f"paths.output_dir={tmp}/a")
+    # spies: the held-out evaluation runs on the trainer's device (Lightning's teardown has moved the
+    # module to the CPU by then): the base is read onto it and both models are there when scored
+    trainers, loads, evaluated = [], [], []
+    build_trainer, load, evaluate = (
+        streaming_ft.build_trainer,
+        streaming_ft.load_base,
+        streaming_ft.evaluate_streaming,
+    )
+    monkeypatch.setattr(
+        streaming_ft, "build_trainer", lambda c: trainers.append(build_trainer(c)) or trainers[-1]
+    )
+    monkeypatch.setattr(
+        streaming_ft, "load_base", lambda *a, **k: loads.append(k.get("device")) or load(*a, **k)
+    )
+
+    def spy(base_model, tuned, *args):
+        evaluated.append({next(m.parameters()).device for m in (base_model, tuned)})
+        return evaluate(base_model, tuned, *args)
+
+    monkeypatch.setattr(streaming_ft, "evaluate_streaming", spy)
     result = streaming_ft.run(cfg)
+    assert loads[-1] == trainers[0].strategy.root_device and evaluated == [{loads[-1]}]
     assert result["step"] == 2
     assert set(result) >= set(streaming_ft.SETTINGS)
     export = tmp / "a" / "export"

@@ -175,6 +175,7 @@ def evaluate_streaming(
     three see the same noise per (window, sample); the two streaming settings share the CoC."""
     base.eval()
     tuned.eval()
+    device = next(base.parameters()).device  # batches and noise go to the models' device
     state = StreamingState(base)  # the VLM is frozen: base and tuned share its weights
     k_samples, num_steps = eval_cfg["num_samples"], eval_cfg.get("num_steps")
     dec_kw = {"max_new_tokens": eval_cfg["max_new_tokens"]}
@@ -184,11 +185,11 @@ def evaluate_streaming(
     shift, spread, same_coc = [], [], []  # what streaming changes, and the sampler's own scale
     for k in track(range(len(clips[0])), "streaming_ft: held-out streaming", unit="steps"):
         ws = [c[k] for c in clips]
-        logits = state.step(state.batch(builder, ws))
+        logits = state.step(state.batch(builder, ws).to(device))
         if k % eval_cfg["every"]:
             continue
-        full = builder(ws, with_coc=False)  # the full recompute's input, and the windows' poses
-        noise = torch.randn(len(ws), k_samples, base.n_waypoints, 2, generator=g)
+        full = builder(ws, with_coc=False).to(device)  # the full recompute's input, the windows' poses
+        noise = torch.randn(len(ws), k_samples, base.n_waypoints, 2, generator=g).to(device)
         stream = state.decode(logits, **dec_kw)
         recompute = decode_coc(
             base, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, **dec_kw
@@ -410,10 +411,12 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
     def held_out() -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
-        base, _ = load_base(base_dir, **base_options(cfg))
+        # on the training device: Lightning's teardown has moved the trained model to the CPU
+        device = trainer.strategy.root_device
+        base, _ = load_base(base_dir, **base_options(cfg), device=device)
         result = evaluate_streaming(
             base,
-            model,
+            model.to(device),
             builder,
             held_out_set.clips(eval_cfg["steps"], eval_cfg.get("max_clips")),
             eval_cfg,
