@@ -21,9 +21,12 @@ encode 3.4x, prefill 3.2x, decode 2.9x, action 2.4x, end to end 2.9x.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import statistics
+import traceback
 from collections import Counter
+from contextlib import contextmanager
 
 import torch
 from bench_streaming import clip_windows
@@ -43,10 +46,24 @@ from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR
 
 
+@contextmanager
+def built_as(device: str, dtype: torch.dtype):
+    """Modules built inside are created on ``device`` in ``dtype``: Alpamayo 1.5 is 22 GB in bf16, and
+    44 GB more if it were made in fp32 first and cast."""
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        with torch.device(device):
+            yield
+    finally:
+        torch.set_default_dtype(default)
+
+
 def build(preset: str, device: str = "cpu", dtype: torch.dtype = torch.float32):
-    """Random weights, built on the device itself (alpamayo1_5 in fp32 on the host would need 40 GB)."""
+    """Random weights, built on the device in the benchmark's dtype (the cast only reaches buffers
+    made in an explicit dtype)."""
     torch.manual_seed(0)
-    with torch.device(device):
+    with built_as(device, dtype):
         model = AlpamayoVLA(load_preset(preset))
     model = model.to(dtype).eval()
     return model, BatchBuilder(model, build_tiny_tokenizer(model.cfg))
@@ -57,10 +74,18 @@ def make_engine(args, switches: Switches, cfg: EngineConfig):
     drafter = None
     if switches.speculative:
         torch.manual_seed(1)
-        real = Drafter(drafter_config_for(model.cfg, block_size=args.block))
+        with built_as(args.device, args.dtype):
+            real = Drafter(drafter_config_for(model.cfg, block_size=args.block))
         real = real.to(args.device, args.dtype)
         drafter = ReferenceDrafter(real.cfg, drafter=real)
     return Engine(model, builder, switches, cfg, drafter)
+
+
+def free(device: str) -> None:
+    """Let a row's model go before the next one is built: one row's weights on the device at a time."""
+    gc.collect()
+    if device.startswith("cuda"):
+        torch.cuda.empty_cache()
 
 
 def prepare_row(args, switches: Switches, clips, noise) -> tuple[Engine, object]:
@@ -76,6 +101,7 @@ def prepare_row(args, switches: Switches, clips, noise) -> tuple[Engine, object]
             plain.reset()
             refs.append([plain.step(w, noise[c, k]).coc for k, w in enumerate(clip)])
         del plain
+        free(args.device)
     engine = make_engine(args, switches, cfg)
     cot_end = engine.model.token_ids["cot_end"]
     follow = (lambda c, k: engine.drafter.follow(refs[c][k], cot_end)) if refs is not None else None
@@ -171,25 +197,56 @@ def main() -> None:
     )
     del model
     gpu = args.device.startswith("cuda")
-    engines = {name: prepare_row(args, Switches.parse(rows_cfg[name] or {}), clips, noise) for name in names}
-    repeats: list[dict] = []
+    if gpu:
+        count_graph_recordings()
+    repeats: list[dict] = [{} for _ in range(args.repeats)]
+    profiles: dict[str, dict] = {}
+    failed: dict[str, str] = {}
     for rep in range(args.repeats):
         # every repeat runs every row once, the order rotated, so drift in the machine's speed falls on
-        # all rows alike rather than on the last ones
+        # all rows alike rather than on the last ones; each row is built (fused, compiled) for its pass
+        # and freed after it, so one row's model is on the device at a time
         order = names[rep % len(names) :] + names[: rep % len(names)]
-        results = {}
         for name in order:
-            engine, follow = engines[name]
-            r = score_row(engine, clips, noise, args.warmup, latency=statistics.median, before_step=follow)
-            results[name] = r
+            if gpu:
+                torch.cuda.reset_peak_memory_stats(args.device)
+            graphs = recorded_graphs()
+            engine = follow = None
+            try:
+                engine, follow = prepare_row(args, Switches.parse(rows_cfg[name] or {}), clips, noise)
+                r = score_row(
+                    engine, clips, noise, args.warmup, latency=statistics.median, before_step=follow
+                )
+            except Exception as err:  # noqa: BLE001 - one failing row (a GPU's first run) keeps the rest
+                traceback.print_exc()
+                print(f"repeat {rep + 1} {name:>15}: FAILED {type(err).__name__}: {err}", flush=True)
+                failed[name] = f"{type(err).__name__}: {err}"
+                del engine, follow
+                free(args.device)
+                continue
+            if gpu:
+                r["peak_memory_gb"] = torch.cuda.max_memory_allocated(args.device) / 2**30
+                r["cuda_graphs_recorded"] = recorded_graphs() - graphs
+            repeats[rep][name] = r
             print(
                 f"repeat {rep + 1} {name:>15}: "
                 + "  ".join(f"{s} {r['latency_s'][s] * 1e3:8.1f} ms" for s in [*STAGES, "total"])
                 + f"  decode {r['decode_tokens_per_s']:6.1f} tok/s"
-                + (f"  tau {r['tau']:.2f}" if r["tau"] else ""),
+                + (f"  tau {r['tau']:.2f}" if r["tau"] else "")
+                + (f"  peak {r['peak_memory_gb']:.1f} GiB" if gpu else "")
+                + (f"  graphs {r['cuda_graphs_recorded']}" if gpu else ""),
                 flush=True,
             )
-        repeats.append(results)
+            if rep == args.repeats - 1 and name in args.profile:  # after timing: the profiler's own
+                per, n = profile_row(engine, follow, clips, noise, args.warmup)  # overhead times nothing
+                print(f"\nprofile of row {name} ({'device' if gpu else 'CPU'} self time, {n} steps):")
+                print(format_stage_tables(per, n))
+                profiles[name] = {s: {op: us / n / 1e3 for op, us in ops.items()} for s, ops in per.items()}
+            del engine, follow
+            free(args.device)
+            if args.json:  # after every row: a run cut short keeps the rows it finished
+                write_json(args, {"repeats": repeats, "profile_ms": profiles, "failed": failed})
+    names = [n for n in names if n not in failed]
     stages = [*STAGES, "total"]
 
     def ratios(row: str, ref: str, s: str) -> dict[str, float]:  # one speed-up per repeat, same pass
@@ -222,17 +279,37 @@ def main() -> None:
     taus = {n: repeats[0][n]["tau"] for n in names if repeats[0][n]["tau"]}
     if taus:
         print("tau: " + ", ".join(f"{n} {t:.2f}" for n, t in taus.items()))
-    profiles = {}
-    for name in args.profile:  # after the timed passes: the profiler's own overhead times nothing
-        per, n = profile_row(*engines[name], clips, noise, args.warmup)
-        print(f"\nprofile of row {name} ({'device' if gpu else 'CPU'} self time, {n} steps):")
-        print(format_stage_tables(per, n))
-        profiles[name] = {s: {op: us / n / 1e3 for op, us in ops.items()} for s, ops in per.items()}
     if args.json:
-        out = {"args": {k: str(v) for k, v in vars(args).items()}, "speedup": summary}
-        out.update(latency_ms=ms, repeats=repeats, profile_ms=profiles)
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+        out = {"speedup": summary, "latency_ms": ms, "repeats": repeats, "profile_ms": profiles}
+        write_json(args, {**out, "failed": failed})
+    if failed:
+        raise SystemExit(f"bench_engine: rows failed: {', '.join(failed)}")
+
+
+def write_json(args, results: dict) -> None:
+    with open(args.json, "w") as f:
+        json.dump({"args": {k: str(v) for k, v in vars(args).items()}, **results}, f, indent=2)
+
+
+_RECORDED = [0]
+
+
+def count_graph_recordings() -> None:
+    """Count the CUDA graphs the trees record (torch keeps no count of its own): a graph recorded in
+    a timed step is time the row pays."""
+    from torch._inductor.cudagraph_trees import CUDAGraphTreeManager
+
+    record = CUDAGraphTreeManager.record_function
+
+    def counted(self, *args, **kwargs):
+        _RECORDED[0] += 1
+        return record(self, *args, **kwargs)
+
+    CUDAGraphTreeManager.record_function = counted
+
+
+def recorded_graphs() -> int:
+    return _RECORDED[0]
 
 
 if __name__ == "__main__":
