@@ -92,7 +92,11 @@ def prepare_row(args, switches: Switches, clips, noise) -> tuple[Engine, object]
     """The row's engine, built (fused, compiled) once for every repeat, and its ``before_step``: for a
     speculative row, feeding the reference drafter the target's greedy CoC of each step, recorded in an
     untimed pass under the same switches without speculation."""
-    cfg = EngineConfig(max_new_tokens=args.max_new_tokens, adaptive=AdaptiveSteps(*args.adaptive))
+    cfg = EngineConfig(
+        max_new_tokens=args.max_new_tokens,
+        adaptive=AdaptiveSteps(*args.adaptive),
+        compile_mode=args.compile_mode,
+    )
     refs = None
     if switches.speculative:
         plain = make_engine(args, Switches(**{**vars(switches), "speculative": False, "compile": False}), cfg)
@@ -167,6 +171,12 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=1, help="timed passes over every row, interleaved")
     p.add_argument("--max-new-tokens", type=int, default=32)
     p.add_argument("--block", type=int, default=8)
+    p.add_argument(
+        "--compile-mode",
+        default="auto",
+        help="torch.compile mode of the compiled rows (auto: max-autotune on CUDA; reduce-overhead: CUDA "
+        "graphs without autotuning, minutes less to compile)",
+    )
     p.add_argument(
         "--adaptive", type=int, nargs="+", default=[8, 3, 4, 5, 6], help="num_steps then reused steps"
     )

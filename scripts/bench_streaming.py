@@ -25,7 +25,6 @@ import torch
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.windows import Window
 from flashdrive_train.inference.streaming import StreamingState
-from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import load_preset
 from flashdrive_train.model.tokenizer import build_tiny_tokenizer
@@ -113,6 +112,10 @@ def bench_step(preset: str, batch: int, reps: int) -> dict[str, float]:
 
 
 def _train_step_peak(preset: str, L: int, batch: int, queue) -> None:
+    # here, not at the top: bench_engine imports this module's clips on a GPU image without the
+    # training stack (datasets)
+    from flashdrive_train.jobs import streaming_ft
+
     model, builder = build(preset)
     collate = streaming_ft.RolloutCollate(builder)
     rollout = collate([clip_windows(model, L, seed=s) for s in range(batch)])

@@ -1,16 +1,79 @@
 #!/usr/bin/env bash
-# The GPU check of issue 16, sized to fit 8 minutes on one card: the GPU tests (-m gpu), then the
-# engine's rows on Alpamayo 1.5-10B-shaped random weights in bf16 on CUDA, printing ms per stage beside
-# the paper's Table 1 (scripts/bench_engine.py's PAPER_MS). Writes $OUT/gpu_bench.json (OUT: default .).
-#   bash scripts/gpu_check.sh
-set -euo pipefail
+# The GPU check, for a GPU machine's image as it is (Python 3.12, a CUDA torch, lightning, transformers,
+# safetensors, pyarrow; no network): installs the wheels of scripts/gpu_wheels.sh that the image lacks
+# into a folder on PYTHONPATH, then runs tests/test_gpu.py and the engine's baseline, system and all
+# rows on Alpamayo 1.5-10B-shaped random weights in bf16 (ms per stage beside the paper's Table 1,
+# peak memory, CUDA graphs recorded; $OUT/gpu_bench.json, written after every row). Each part runs
+# under its own time limit and the next part runs whatever the last one did; one summary line per
+# part at the end. Sized for one 10-minute call:
+#   bash scripts/gpu_wheels.sh    # here, once: gpu_wheels/ (a few MB)
+#   run(command="bash scripts/gpu_check.sh", carry=["gpu_wheels"], timeout_s=600)
+# PY: the image's python (default python3; never the checkout's .venv, built for another machine).
+set -uo pipefail
 cd "$(dirname "$0")/.."
-PY=${PY:-.venv/bin/python}
+PY=${PY:-python3}
 OUT=${OUT:-.}
-"$PY" -c 'import sys, torch; sys.exit(0 if torch.cuda.is_available() else "gpu_check: no CUDA device (torch.cuda.is_available() is False)")'
-"$PY" -c 'import torch; print("device:", torch.cuda.get_device_name(0), "| torch", torch.__version__)'
-timeout 180 "$PY" -m pytest -q -m gpu tests
-# one clip of 6 windows, 3 of them warm-up (CUDA-graph capture); every eval row, and all with int8
-# weights (torchao 0.18 has no W4A8 kernel: the paper's W4A8 row cannot be timed through it)
-timeout 330 "$PY" scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16 \
-  --steps 6 --warmup 3 --max-new-tokens 64 --quant int8 --json "$OUT/gpu_bench.json"
+WHEELS=${WHEELS:-gpu_wheels}
+SITE=${SITE:-${TMPDIR:-/tmp}/flashdrive_gpu_site}
+TEST_S=${TEST_S:-150}
+BENCH_S=${BENCH_S:-390}
+mkdir -p "$OUT"
+SUMMARY=()
+
+part() {  # part NAME CMD...: run CMD, record one summary line, never stop the script
+  local name=$1 start=$SECONDS rc
+  shift
+  echo "=== gpu_check: $name"
+  "$@"
+  rc=$?
+  local how="ok"
+  [ "$rc" -eq 0 ] || how="FAILED (exit $rc$([ "$rc" -eq 124 ] && echo ', time limit'))"
+  SUMMARY+=("gpu_check: $name: $how in $((SECONDS - start)) s")
+  return 0
+}
+
+install_wheels() {  # the carried wheels whose distribution the image lacks, into $SITE
+  local missing=() w dist
+  for w in "$WHEELS"/*.whl; do
+    [ -e "$w" ] || { echo "no wheels in $WHEELS: run scripts/gpu_wheels.sh and carry $WHEELS"; return 1; }
+    dist=$(basename "$w" | cut -d- -f1)
+    "$PY" -c 'import importlib.metadata as m, sys; m.version(sys.argv[1])' "$dist" 2>/dev/null || missing+=("$w")
+  done
+  echo "installing ${#missing[@]} wheels the image lacks into $SITE: ${missing[*]##*/}"
+  [ "${#missing[@]}" -eq 0 ] && return 0
+  if "$PY" -m pip --version >/dev/null 2>&1; then
+    "$PY" -m pip install -q --no-index --find-links "$WHEELS" --no-deps --target "$SITE" "${missing[@]}"
+  else  # pure-Python wheels are zip files laid out as site-packages
+    for w in "${missing[@]}"; do "$PY" -m zipfile -e "$w" "$SITE"; done
+  fi
+}
+
+device() {
+  "$PY" - <<'EOF'
+import sys, torch
+print("python", sys.version.split()[0], "| torch", torch.__version__, "| CUDA", torch.version.cuda)
+if not torch.cuda.is_available():
+    sys.exit("no CUDA device (torch.cuda.is_available() is False)")
+p = torch.cuda.get_device_properties(0)
+print(f"device: {p.name}, {p.total_memory / 2**30:.0f} GiB, sm_{p.major}{p.minor}")
+EOF
+}
+
+imports() {  # the engine's and the benchmark's imports, nothing else (no data, logging or job stack)
+  "$PY" -c 'import flashdrive_train.inference.engine, flashdrive_train.inference.scoring' &&
+    (cd scripts && "$PY" -c 'import bench_engine')
+}
+
+export PYTHONPATH="$PWD:$SITE${PYTHONPATH:+:$PYTHONPATH}"
+part "wheels" install_wheels
+part "device" device
+part "imports" imports
+# only tests/test_gpu.py: --noconftest keeps the suite's conftest (data preparation, the job stack) out
+part "tests/test_gpu.py" timeout "$TEST_S" "$PY" -m pytest -q -p no:cacheprovider --noconftest -m gpu \
+  tests/test_gpu.py
+# one clip of 5 windows, 3 of them warm-up (compilation, CUDA-graph capture, the first full prefill);
+# reduce-overhead: CUDA graphs without max-autotune's GEMM search, which alone outlasts the call
+part "bench (baseline, system, all)" timeout "$BENCH_S" "$PY" scripts/bench_engine.py --model alpamayo1_5 \
+  --device cuda --dtype bfloat16 --rows baseline system all --compile-mode reduce-overhead --steps 5 \
+  --warmup 3 --max-new-tokens 32 --repeats 1 --json "$OUT/gpu_bench.json"
+printf '%s\n' "${SUMMARY[@]}"

@@ -1,6 +1,7 @@
-"""On a CUDA device (``-m gpu``; ``scripts/gpu_check.sh`` runs these): the attention paths on the GPU's
-kernels equal the masked reference, and the engine runs a streamed clip in bf16 with every technique,
-eager and compiled (CUDA graphs), with the same CoC. Skipped without CUDA."""
+"""On a CUDA device (``-m gpu``; ``scripts/gpu_check.sh`` runs these, without the suite's conftest): the
+attention paths on the GPU's kernels equal the masked reference, and the engine runs a clip in bf16,
+the system row and every technique, eager and compiled (CUDA graphs), with the same CoC. Skipped
+without CUDA."""
 
 import copy
 
@@ -39,7 +40,17 @@ def test_cuda_attention_paths_equal_the_masked_reference(path, dtype):
     assert (out.float() - ref).abs().max() < tol
 
 
-def test_cuda_engine_streams_a_clip_in_bf16_eager_and_compiled():
+ROWS = {  # conf/eval.yaml's system row (plain decode, the full prefill) and its all row
+    "system": dict(fused=True),
+    "all": dict(streaming=True, speculative=True, adaptive_steps=True, fused=True),
+}
+
+
+@pytest.mark.parametrize("row", list(ROWS))
+def test_cuda_engine_runs_a_clip_in_bf16_eager_and_compiled(row):
+    """Compiled with CUDA-graph trees (one generation per step): every step's outputs, read only after
+    the whole clip has run, are those of eager; no graph output of one module was overwritten while
+    the next read it ("accessing tensor output of CUDAGraphs that has been overwritten")."""
     model = make_model(layers=2).to("cuda", torch.bfloat16)
     torch.manual_seed(1)
     drafter = Drafter(drafter_config_for(model.cfg, block_size=4)).to("cuda", torch.bfloat16).eval()
@@ -48,12 +59,14 @@ def test_cuda_engine_streams_a_clip_in_bf16_eager_and_compiled():
     cfg = EngineConfig(max_new_tokens=12, compile_mode="reduce-overhead")
     runs = {}
     for compiled in (False, True):
-        sw = Switches(streaming=True, speculative=True, adaptive_steps=True, fused=True, compile=compiled)
+        sw = Switches(**ROWS[row], compile=compiled)
         engine = Engine(copy.deepcopy(model), builder_for(model), sw, cfg, copy.deepcopy(drafter))
         runs[compiled] = [engine.step(w, noise[i].to(torch.bfloat16)) for i, w in enumerate(windows)]
     for eager, compiled in zip(runs[False], runs[True], strict=True):
-        assert torch.isfinite(compiled.xyz).all() and compiled.spec.rounds >= 1
+        assert torch.isfinite(compiled.xyz).all()
+        assert compiled.spec is None or compiled.spec.rounds >= 1
         assert compiled.coc == eager.coc
+        torch.testing.assert_close(compiled.xyz, eager.xyz, atol=0.5, rtol=0.05)  # bf16 over 64 waypoints
 
 
 def test_cuda_graphs_run_every_cache_writing_graph_and_a_clip_compiles_in_its_first_windows():
