@@ -46,6 +46,26 @@ ROWS = {  # conf/eval.yaml's system row (plain decode, the full prefill) and its
 }
 
 
+@pytest.mark.parametrize("T", [1, 9, 300])
+def test_cuda_masked_gqa_attention_runs_a_fused_kernel(T):
+    """A bool mask with GQA (the streaming prefill, verify and the tail under torch.compile) runs the
+    memory-efficient or flash kernel: the math kernel is ruled out, so a fallback raises."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    g = torch.Generator(device="cuda").manual_seed(0)
+    B, H, KV, D, S = 1, 16, 8, 128, 300
+    q = torch.randn(B, H, T, D, generator=g, device="cuda", dtype=torch.bfloat16)
+    k, v = (torch.randn(B, KV, S, D, generator=g, device="cuda", dtype=torch.bfloat16) for _ in range(2))
+    mask = causal_mask(torch.arange(S - T, S, device="cuda"), S)
+    with sdpa_kernel([SDPBackend.MATH]):
+        ref = attention(q, k, v, mask, gqa=True)
+    with sdpa_kernel(
+        [SDPBackend.EFFICIENT_ATTENTION, SDPBackend.FLASH_ATTENTION, SDPBackend.CUDNN_ATTENTION]
+    ):
+        out = attention(q, k, v, mask, gqa=True)
+    assert (out.float() - ref.float()).abs().max() < 2e-2
+
+
 @pytest.mark.parametrize("row", list(ROWS))
 def test_cuda_engine_runs_a_clip_in_bf16_eager_and_compiled(row):
     """Compiled with CUDA-graph trees (one generation per step): every step's outputs, read only after

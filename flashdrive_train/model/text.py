@@ -70,11 +70,22 @@ def attention(
       * bool [B|1, 1, T, S], True = may attend: padding, a streaming step's [Q, P] block, a verify
         block's [T, S] elsewhere, hidden slots.
 
-    On CUDA the first two run the flash kernel; a bool mask runs SDPA's masked kernels. ``gqa``: k/v
-    have fewer heads than q (the module's config says so: a shape comparison would be symbolic under
+    On CUDA the first two run the flash kernel; a bool mask runs SDPA's memory-efficient kernel, which
+    takes a mask but not GQA (flash takes GQA but no mask): there k/v are expanded to q's heads
+    (``expand_kv``), else the call would fall to the math kernel (fp32 scores, materialised). ``gqa``:
+    k/v have fewer heads than q (the module's config says so: a shape comparison would be symbolic under
     torch.compile, and SDPA takes a plain bool only).
     """
+    if gqa and expand_kv(q, mask):
+        rep = q.shape[1] // k.shape[1]
+        k, v, gqa = k.repeat_interleave(rep, 1), v.repeat_interleave(rep, 1), False
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, enable_gqa=gqa)
+
+
+def expand_kv(q: Tensor, mask: Tensor | None) -> bool:
+    """Whether a GQA call repeats k/v per query head: a tensor mask on CUDA (see ``attention``). The
+    CPU's math kernel repeats them itself, so elsewhere nothing changes."""
+    return q.is_cuda and isinstance(mask, Tensor) and not isinstance(mask, CausalBias)
 
 
 @dataclass
