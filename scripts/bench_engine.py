@@ -138,9 +138,11 @@ def comparisons(names: list[str]) -> list[tuple[str, str]]:
     return list(dict.fromkeys(pairs))
 
 
-def profile_row(engine: Engine, follow, clips, noise, warmup: int) -> tuple[dict, int]:
-    """Op self-times per stage over the steps after ``warmup`` (one profiled pass), and how many steps."""
+def profile_row(engine: Engine, follow, clips, noise, warmup: int) -> tuple[dict, int, Counter, int]:
+    """Op self-times per stage over the steps after ``warmup`` (one profiled pass), how many steps,
+    the host syncs per stage and the tokens decoded in those steps."""
     total = {s: Counter() for s in STAGES}
+    syncs, tokens = Counter(), 0
     steps = 0
     for c, clip in enumerate(clips):
         engine.reset()
@@ -150,10 +152,13 @@ def profile_row(engine: Engine, follow, clips, noise, warmup: int) -> tuple[dict
             if k < warmup:
                 engine.step(w, noise[c, k])
                 continue
-            for s, ops in stage_times(lambda: engine.step(w, noise[c, k]), engine.device).items():  # noqa: B023
+            out = []
+            step = lambda: out.append(engine.step(w, noise[c, k]))  # noqa: B023, E731
+            for s, ops in stage_times(step, engine.device, syncs).items():
                 total[s].update(ops)
+            tokens += out[0].decoded_tokens
             steps += 1
-    return total, steps
+    return total, steps, syncs, tokens
 
 
 def spread(values: list[float]) -> dict[str, float]:
@@ -248,10 +253,14 @@ def main() -> None:
                 flush=True,
             )
             if rep == args.repeats - 1 and name in args.profile:  # after timing: the profiler's own
-                per, n = profile_row(engine, follow, clips, noise, args.warmup)  # overhead times nothing
+                per, n, syncs, tokens = profile_row(engine, follow, clips, noise, args.warmup)
                 print(f"\nprofile of row {name} ({'device' if gpu else 'CPU'} self time, {n} steps):")
                 print(format_stage_tables(per, n))
+                per_stage = ", ".join(f"{s} {syncs[s] / n:.1f}" for s in STAGES)
+                per_token = syncs["decode"] / max(tokens, 1)
+                print(f"host syncs per step: {per_stage}; decode {per_token:.2f} per decoded token")
                 profiles[name] = {s: {op: us / n / 1e3 for op, us in ops.items()} for s, ops in per.items()}
+                profiles[name]["host_syncs_per_step"] = {s: syncs[s] / n for s in STAGES}
             del engine, follow
             free(args.device)
             if args.json:  # after every row: a run cut short keeps the rows it finished

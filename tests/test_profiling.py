@@ -29,3 +29,25 @@ def test_each_stage_holds_its_ops_and_no_more_than_its_time(engine_and_window):
     assert not any("conv" in n for s in ("decode", "action") for n in per[s])  # the patch embed is encode's
     text = format_stage_tables(per, steps=1, top=3)
     assert text.count(" ms per step") == len(STAGES) and text.count("%") == 3 * len(STAGES)
+
+
+@pytest.mark.parametrize("speculative", [False, True])
+def test_decoding_waits_for_the_device_once_per_token_or_round(speculative):
+    """Host syncs (``profiling.SYNCS``), counted on the CPU: one copy of the token(s) per decoded token,
+    or per speculative round, plus one before the loop; the plain loop used to read 4 values and each
+    appended token apart."""
+    from collections import Counter
+
+    from flashdrive_train.model.drafter import Drafter, drafter_config_for
+
+    model = make_model(layers=1)
+    torch.manual_seed(1)
+    drafter = Drafter(drafter_config_for(model.cfg, block_size=4)).eval() if speculative else None
+    sw = Switches(speculative=speculative)
+    engine = Engine(model, builder_for(model), sw, EngineConfig(max_new_tokens=8), drafter)
+    window, noise = clip_windows(model, 1, seed=0)[0], torch.randn(1, model.n_waypoints, 2)
+    syncs, out = Counter(), {}
+    stage_times(lambda: out.setdefault("step", engine.step(window, noise)), engine.device, syncs)
+    step = out["step"]
+    loops = len(step.spec.accepted) if speculative else step.decoded_tokens
+    assert syncs["decode"] == loops + 1, (syncs, loops)

@@ -47,6 +47,16 @@ class Decoded:
     traj_future_start: Tensor  # [B] slot of <|traj_future_start|>
 
 
+HOST_RANGE = "host sync"  # torch.profiler's name for a device-to-host copy of values the host needs
+
+
+def host_list(t: Tensor) -> list:
+    """``t.tolist()``, under a profiler range: on CUDA each is a wait for the device (the per-stage
+    profile counts them, ``profiling.host_syncs``)."""
+    with torch.profiler.record_function(HOST_RANGE):
+        return t.tolist()
+
+
 def _pick(logits: Tensor, temperature: float, top_p: float, generator: torch.Generator | None) -> Tensor:
     if temperature <= 0:
         return logits.argmax(-1)
@@ -121,6 +131,9 @@ def decode_after_prefill(
     coc: list[list[int]] = [[] for _ in range(B)]
     state = torch.zeros(B, dtype=torch.long, device=device)  # 0 CoC, 1 need tfs, 2 done
     tfs_slot = torch.full((B,), -1, dtype=torch.long, device=device)
+    # every slot readable so far (then a decode step needs no mask): the prompt's, read once, and each
+    # step's from the host copy below
+    unmasked = host_list(mask.all().reshape(1))[0]
     for step in range(max_new_tokens + 2):
         logits[:, banned] = float("-inf")
         nxt = _pick(logits, temperature, top_p, generator)
@@ -128,20 +141,24 @@ def decode_after_prefill(
         nxt = torch.where(force_end, torch.full_like(nxt, cot_end), nxt)
         nxt = torch.where(state == 1, torch.full_like(nxt, tfs), nxt)  # after <|cot_end|> comes tfs
         active = state < 2
-        for b in torch.nonzero(active & (state == 0) & (nxt != cot_end)).flatten().tolist():
-            coc[b].append(int(nxt[b]))
+        was = state
         slot = cache.length
         tfs_slot = torch.where(active & (nxt == tfs), torch.full_like(tfs_slot, slot), tfs_slot)
         mask = torch.cat([mask, active[:, None]], 1)
         state = torch.where(active & (nxt == tfs), torch.full_like(state, 2), state)
         state = torch.where((state == 0) & (nxt == cot_end), torch.ones_like(state), state)
-        if not bool(active.any()):
+        # the one device-to-host transfer of a token: the control flow below needs these values
+        toks, before, after = host_list(torch.stack([nxt, was, state]))
+        for b in range(B):
+            if before[b] == 0 and toks[b] != cot_end:  # an active row still in its CoC
+                coc[b].append(toks[b])
+        if all(s == 2 for s in before):  # no row was active
             mask = mask[:, :-1]
             break
         step_ids = torch.where(active, nxt, torch.zeros_like(nxt))[:, None]
-        step_mask = None if bool(mask.all()) else mask
-        logits = model.vlm(step_ids, attention_mask=step_mask, cache=cache).logits[:, -1]
-        if bool((state == 2).all()):
+        unmasked = unmasked and all(s < 2 for s in before)
+        logits = model.vlm(step_ids, attention_mask=None if unmasked else mask, cache=cache).logits[:, -1]
+        if all(s == 2 for s in after):
             break
     slots = torch.arange(cache.length, device=device)
     visible = mask[:, : cache.length] & (slots[None] <= tfs_slot[:, None])

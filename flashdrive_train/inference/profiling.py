@@ -13,9 +13,19 @@ from collections.abc import Callable
 import torch
 from torch.profiler import ProfilerActivity, profile
 
+from .decode import HOST_RANGE
 from .engine import STAGE_RANGE, STAGES
 
 OVERHEAD = "(python / framework, no op)"
+# where the host waits for the device's values: a scalar read (item, bool, int), a data-dependent
+# shape (nonzero), a list copy (``decode.host_list``) and, on CUDA, the runtime's own waits
+SYNCS = (
+    "aten::_local_scalar_dense",
+    "aten::nonzero",
+    HOST_RANGE,
+    "cudaStreamSynchronize",
+    "cudaDeviceSynchronize",
+)
 
 
 def _stage_of(event) -> str | None:
@@ -26,9 +36,12 @@ def _stage_of(event) -> str | None:
     return None
 
 
-def stage_times(run_step: Callable[[], object], device: torch.device) -> dict[str, Counter]:
+def stage_times(
+    run_step: Callable[[], object], device: torch.device, syncs: Counter | None = None
+) -> dict[str, Counter]:
     """Profile one call of ``run_step`` (an engine step): per stage, microseconds of self time by op
-    name; the stage's own range is ``OVERHEAD``."""
+    name; the stage's own range is ``OVERHEAD``. ``syncs`` counts each stage's host syncs (``SYNCS``),
+    which on a CPU are counted, not felt."""
     cuda = device.type == "cuda"
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
     with profile(activities=activities) as prof:
@@ -39,6 +52,8 @@ def stage_times(run_step: Callable[[], object], device: torch.device) -> dict[st
         if stage is None or ev.device_type != torch.autograd.DeviceType.CPU:
             continue
         name = OVERHEAD if ev.name.startswith(STAGE_RANGE) else ev.name
+        if syncs is not None and name in SYNCS:
+            syncs[stage] += 1
         per[stage][name] += ev.self_device_time_total if cuda else ev.self_cpu_time_total
     return per
 

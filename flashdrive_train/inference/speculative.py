@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from ..model.drafter import Drafter, DrafterConfig, greedy
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
-from .decode import MAX_NEW_TOKENS, Decoded, cache_room, new_cache
+from .decode import MAX_NEW_TOKENS, Decoded, cache_room, host_list, new_cache
 
 
 @dataclass
@@ -98,10 +98,10 @@ def speculative_decode(
     C = drafter.cfg.context_len
     prompt_len = cache.length
     ctx = context[:, -C:]
-    out = [int(_greedy(logits[0], banned))]  # committed tokens; the last one is not in the cache yet
+    anchor = _greedy(logits[0], banned)[None]  # [1]: the last committed token, on the device
+    out = host_list(anchor)  # committed tokens; the last one is not in the cache yet
     stats = SpecStats()
     while cot_end not in out and len(out) < max_new_tokens:
-        anchor = torch.tensor([out[-1]], device=logits.device)
         drafts = drafter.propose(embed, head, anchor, ctx, banned)[0]  # [blk-1]
         block = torch.cat([anchor, drafts])[None]  # [1, blk]
         n_cached = cache.length
@@ -109,10 +109,16 @@ def speculative_decode(
         posterior = _greedy(res.logits[0], banned)  # the target's next token after each block position
         hidden = tapped(res.hidden_states, drafter.cfg.target_layer_ids)
         del res  # compiled outputs (CUDA graphs): dead before the next round's graphs (Engine.step)
-        match = (drafts == posterior[:-1]).long().cumprod(0)
-        acc = int(match.sum())
+        # the round's one device-to-host transfer: the drafts and the target's tokens; accepted are the
+        # drafts up to the first the target disagrees with, then the target's own token there
+        both = host_list(torch.cat([drafts, posterior]))
+        drafted, target = both[: len(drafts)], both[len(drafts) :]
+        acc = next(
+            (i for i, (d, t) in enumerate(zip(drafted, target[:-1], strict=True)) if d != t), len(drafted)
+        )
         stats.accepted.append(acc)
-        out += drafts[:acc].tolist() + [int(posterior[acc])]
+        out += drafted[:acc] + [target[acc]]
+        anchor = posterior[acc : acc + 1]  # the next round's anchor without a host-to-device copy
         cache.crop(n_cached + acc + 1)  # anchor + accepted drafts stay; rejected drafts go
         ctx = torch.cat([ctx, hidden[:, : acc + 1]], 1)[:, -C:]
     # the plain decoder's stop rules: the CoC ends at <|cot_end|> or after max_new_tokens tokens
