@@ -57,6 +57,15 @@ def test_int8_stores_int8_rows_within_half_a_step(model):
     assert type(lm) is nn.Parameter and torch.equal(lm, model.vlm.lm_head.weight)
 
 
+def test_quantising_leaves_inductors_settings_alone(model):
+    """A quantised row changes no process-wide compile setting the rows after it would inherit."""
+    before = torch._inductor.config.get_config_copy()
+    for mode in ("int8", "w4a8_reference"):
+        quantize(copy.deepcopy(model), mode)
+    after = torch._inductor.config.get_config_copy()
+    assert {k: after[k] for k in before if after[k] != before[k]} == {}
+
+
 def test_w4a8_reference_stores_int4_groups_and_quantises_activations(model):
     q = copy.deepcopy(model)
     quantize(q, "w4a8_reference", group_size=32)

@@ -53,7 +53,9 @@ def _apply(model: nn.Module, names: list[str], mode: str, group_size: int) -> No
             f"engine quant={mode} needs torchao (pip install 'flashdrive_train[quant]'): {e}"
         ) from e
     if mode == "int8":
-        config = Int8WeightOnlyConfig()
+        # torchao would otherwise switch on inductor's coordinate-descent tuning (and two more flags)
+        # for the whole process: every row compiled after this one, quantised or not
+        config = Int8WeightOnlyConfig(set_inductor_config=False)
     else:
         config = Int8DynamicActivationIntxWeightConfig(
             weight_dtype=torch.int4, weight_granularity=PerGroup(group_size)
