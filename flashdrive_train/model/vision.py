@@ -27,12 +27,12 @@ _ACTIVATIONS = {
 }
 
 
-def merge_block_order(h: int, w: int, merge: int) -> torch.Tensor:
-    """Raster index (row * w + col) of each patch, listed in merge-block order.
+def merge_block_order(h: int, w: int, merge: int, device: torch.device | str | None = None) -> torch.Tensor:
+    """Raster index (row * w + col) of each patch, listed in merge-block order, made on ``device``.
 
     Block-major over the (h/merge, w/merge) grid, then row-major inside each merge x merge block.
     """
-    idx = torch.arange(h * w).view(h // merge, merge, w // merge, merge)
+    idx = torch.arange(h * w, device=device).view(h // merge, merge, w // merge, merge)
     return idx.permute(0, 2, 1, 3).reshape(-1)
 
 
@@ -168,34 +168,38 @@ class VisionModel(nn.Module):
         init_weights(self)
 
     @torch.no_grad()
-    def rot_pos_emb(self, grid_thw: torch.Tensor, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """2D rotary cos/sin [N_patches, head_dim]: the first half of the frequencies rotates by the
-        patch row, the second by the column, duplicated for the rotate-half pairing."""
+    def rot_pos_emb(
+        self, grids: list[tuple[int, int, int]], device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """2D rotary cos/sin [N_patches, head_dim] for the images' (t, h, w) ``grids``: the first half
+        of the frequencies rotates by the patch row, the second by the column, duplicated for the
+        rotate-half pairing. Positions are made on the device, once per frame size."""
         head_dim = self.cfg.hidden_size // self.cfg.num_heads
         quarter = head_dim // 4
         inv_freq = 1.0 / VISION_ROPE_THETA ** (
             torch.arange(quarter, dtype=torch.float32, device=device) / quarter
         )
-        rows = []
-        for t, h, w in _grid_list(grid_thw):
-            order = merge_block_order(h, w, self.merge).to(device)
-            rc = torch.stack((order // w, order % w), dim=-1)  # [h*w, 2] (row, col)
-            rows.append(rc.repeat(t, 1))
+        rows, cache = [], {}
+        for t, h, w in grids:
+            if (h, w) not in cache:
+                order = merge_block_order(h, w, self.merge, device)
+                cache[(h, w)] = torch.stack((order // w, order % w), dim=-1)  # [h*w, 2] (row, col)
+            rows.append(cache[(h, w)].repeat(t, 1))
         pos = torch.cat(rows).float()
         angles = (pos[:, :, None] * inv_freq).flatten(1)  # [N, head_dim/2]: rows' freqs, then cols'
         angles = torch.cat((angles, angles), dim=-1)
         return angles.cos(), angles.sin()
 
-    def interpolated_pos_embed(self, grid_thw: torch.Tensor) -> torch.Tensor:
-        """The learned side x side table resized to each frame's (h, w) grid (bilinear,
+    def interpolated_pos_embed(self, grids: list[tuple[int, int, int]]) -> torch.Tensor:
+        """The learned side x side table resized to each image's (t, h, w) grid (bilinear,
         align_corners=True), in merge-block order: [N_patches, hidden]."""
         table = self.pos_embed.weight.view(self.side, self.side, -1).permute(2, 0, 1)[None]
         cache: dict[tuple[int, int], torch.Tensor] = {}
         parts = []
-        for t, h, w in _grid_list(grid_thw):
+        for t, h, w in grids:
             if (h, w) not in cache:
                 grid = F.interpolate(table, size=(h, w), mode="bilinear", align_corners=True)[0]
-                order = merge_block_order(h, w, self.merge).to(table.device)
+                order = merge_block_order(h, w, self.merge, table.device)
                 cache[(h, w)] = grid.flatten(1).t()[order]
             parts.append(cache[(h, w)].repeat(t, 1))
         return torch.cat(parts)
@@ -208,7 +212,7 @@ class VisionModel(nn.Module):
         Returns the merged embeddings [N_patches / merge^2, out_hidden_size] and one tensor of the same
         shape per ``deepstack_visual_indexes`` entry. Attention is full within each frame only.
         """
-        grids = _grid_list(grid_thw)
+        grids = _grid_list(grid_thw)  # the one read of the grid on the host (a sync on CUDA)
         n_expected = sum(t * h * w for t, h, w in grids)
         if pixel_values.shape[0] != n_expected:
             raise ValueError(
@@ -216,8 +220,8 @@ class VisionModel(nn.Module):
                 f"implies {n_expected}"
             )
         x = self.patch_embed(pixel_values)
-        x = x + self.interpolated_pos_embed(grid_thw).to(x.dtype)
-        rope = self.rot_pos_emb(grid_thw, x.device)
+        x = x + self.interpolated_pos_embed(grids).to(x.dtype)
+        rope = self.rot_pos_emb(grids, x.device)
         seg_lens = [h * w for t, h, w in grids for _ in range(t)]  # one attention segment per frame
 
         ds_slot = {}  # layer -> merger; a repeated index uses its first merger, as transformers does
