@@ -127,12 +127,13 @@ class StreamingState:
         self.layout: StreamingLayout | None = None  # fixed by a clip's first step
         self.steps = 0
         self.pool: list[KVCache] = [] if pool is None else pool
+        self._slots: tuple[Tensor, Tensor, Tensor] | None = None  # the clip's shift and step slots
 
     def reset(self) -> None:
         """Start new clips: the next step is a full prefill again (a static cache goes to the pool)."""
         if self.static and self.cache is not None:
             self.pool.append(self.cache)
-        self.cache, self.layout, self.steps = None, None, 0
+        self.cache, self.layout, self.steps, self._slots = None, None, 0, None
 
     def batch(self, builder: BatchBuilder, windows: Sequence[Window]) -> VLABatch:
         """The batch the next ``step`` takes for ``windows`` (see ``window_batch``)."""
@@ -200,8 +201,11 @@ class StreamingState:
                 return out.logits[:, -1], out.hidden_states, slots
             return out.logits[:, -1]
         layout, cache = self.layout, self.cache
-        cache.move(*(s.to(batch.input_ids.device) for s in layout.shift()))
-        slots = layout.step_slots().to(batch.input_ids.device)
+        if self._slots is None:  # once per clip: each step's copy to the device would be a host sync
+            device = batch.input_ids.device
+            self._slots = tuple(t.to(device) for t in (*layout.shift(), layout.step_slots()))
+        src, dst, slots = self._slots
+        cache.move(src, dst)
         embeds, deepstack = vlm.embed(batch.input_ids[:, slots], images)
         out = vlm.model.language_model(
             inputs_embeds=embeds,
