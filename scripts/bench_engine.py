@@ -31,6 +31,7 @@ from contextlib import contextmanager
 import torch
 from bench_streaming import clip_windows
 from omegaconf import OmegaConf
+from tokenizers import AddedToken, Tokenizer, models
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
@@ -41,7 +42,13 @@ from flashdrive_train.inference.scoring import score_row
 from flashdrive_train.inference.speculative import ReferenceDrafter
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.presets import load_preset
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
+from flashdrive_train.model.tokenizer import (
+    add_alpamayo_tokens,
+    build_tiny_tokenizer,
+    prompt_words,
+    word_tokenizer,
+)
+from flashdrive_train.model.tokens import QWEN_SPECIALS
 from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR
 
@@ -66,7 +73,41 @@ def build(preset: str, device: str = "cpu", dtype: torch.dtype = torch.float32):
     with built_as(device, dtype):
         model = AlpamayoVLA(load_preset(preset))
     model = model.to(dtype).eval()
-    return model, BatchBuilder(model, build_tiny_tokenizer(model.cfg))
+    return model, BatchBuilder(model, bench_tokenizer(model.cfg))
+
+
+def bench_tokenizer(cfg) -> Tokenizer:
+    """The prompt's words for a preset of any vocabulary: the tiny stand-in's own tokenizer where its
+    Qwen specials sit at the front; for a release-shaped preset (Qwen's specials at 151643-151656) a
+    word-level one with the specials at the config's ids and the prompt's words below them, then
+    Alpamayo's tokens, checked as for a real backbone (``add_alpamayo_tokens``)."""
+    v = cfg.vlm
+    specials = dict(
+        zip(
+            QWEN_SPECIALS,
+            (
+                cfg.tokens.im_start_token_id - 1,  # <|endoftext|>, as in Qwen's vocabulary
+                cfg.tokens.im_start_token_id,
+                cfg.tokens.im_end_token_id,
+                v.vision_start_token_id,
+                v.vision_end_token_id,
+                v.image_token_id,
+                v.image_token_id + 1,  # <|video_pad|>
+            ),
+            strict=True,
+        )
+    )
+    if max(specials.values()) < len(QWEN_SPECIALS):
+        return build_tiny_tokenizer(cfg)
+    vocab = dict(specials)
+    free = (i for i in range(cfg.tokens.base_vocab_size) if i not in specials.values())
+    for w in ("<|unk|>", *prompt_words()):
+        vocab.setdefault(w, next(free))
+    vocab.update({f"<|reserved_{i}|>": i for i in free})
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<|unk|>"))
+    tok.pre_tokenizer = word_tokenizer([], len(QWEN_SPECIALS) + 1).pre_tokenizer  # the tiny one's split
+    tok.add_special_tokens([AddedToken(s, special=True, normalized=False) for s in QWEN_SPECIALS])
+    return add_alpamayo_tokens(tok, cfg)
 
 
 def make_engine(args, switches: Switches, cfg: EngineConfig):

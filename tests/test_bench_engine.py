@@ -73,3 +73,28 @@ def test_the_bench_builds_its_model_in_the_target_dtype(monkeypatch):
     model, _ = bench.build("tiny", "cpu", torch.bfloat16)
     assert made == [{torch.bfloat16}] and torch.get_default_dtype() == torch.float32
     assert {b.dtype for b in model.buffers() if b.is_floating_point()} <= {torch.bfloat16}
+
+
+def test_the_bench_prompts_a_release_shaped_vocabulary():
+    """Alpamayo 1.5's ids (Qwen's specials at 151643-151656, Alpamayo's tokens after 151669): the
+    bench's tokenizer puts every special where the config has it, and an engine steps on it (here the
+    tiny model's widths under 1.5's vocabulary; the real one does not fit a CPU test)."""
+    import dataclasses
+
+    from flashdrive_train.inference.engine import EngineConfig
+    from flashdrive_train.model.presets import load_preset
+
+    bench = load_bench()
+    tiny, release = load_preset("tiny"), load_preset("alpamayo1_5")
+    ids = {k: getattr(release.vlm, k) for k in ("image_token_id", "video_token_id", "vision_start_token_id")}
+    text = dataclasses.replace(tiny.vlm.text, vocab_size=release.vlm.text.vocab_size)
+    vlm = dataclasses.replace(tiny.vlm, text=text, vision_end_token_id=release.vlm.vision_end_token_id, **ids)
+    cfg = dataclasses.replace(tiny, model_type="alpamayo1_5", vlm=vlm, tokens=release.tokens)
+    tok = bench.bench_tokenizer(cfg)
+    assert tok.token_to_id("<|vision_start|>") == 151652 and tok.token_to_id("<|im_start|>") == 151644
+    assert tok.get_vocab_size(with_added_tokens=True) == release.vlm.text.vocab_size
+    model = AlpamayoVLA(cfg).eval()
+    engine = Engine(model, bench.BatchBuilder(model, tok), bench.Switches(), EngineConfig(max_new_tokens=3))
+    window = bench.clip_windows(model, 1)[0]
+    out = engine.step(window, torch.randn(1, model.n_waypoints, 2))
+    assert torch.isfinite(out.xyz).all() and len(out.coc) <= 3
