@@ -110,3 +110,30 @@ def test_cuda_graphs_run_every_cache_writing_graph_and_a_clip_compiles_in_its_fi
         outs = [engine.step(windows[i], noise[i].to(torch.bfloat16)) for i in range(2, 5)]
     assert all(torch.isfinite(o.xyz).all() for o in outs)
     assert counters["inductor"]["cudagraph_skips"] == 0, dict(counters["inductor"])
+
+
+def test_cuda_w4a8_fp8_kernel_matches_its_reference():
+    """quant=w4a8_fp8 (fbgemm's f8i4 kernels through torchao) gives the numbers of its CPU reference
+    (``Fp8Int4ReferenceLinear``), which assumes the kernel rounds each int4 x group-scale product to
+    e4m3: a wrong assumption shows as a few percent here. Skipped without fbgemm-gpu-genai or sm_90."""
+    pytest.importorskip("torchao")
+    pytest.importorskip("fbgemm_gpu.experimental.gen_ai")
+    if torch.cuda.get_device_capability() < (9, 0):
+        pytest.skip("the f8i4 kernels need sm_90 or newer")
+    from torch import nn
+
+    from flashdrive_train.inference.quant import quantize
+
+    torch.manual_seed(0)
+    lin = nn.Linear(512, 256, bias=False)
+    block = nn.ModuleDict(
+        {"language_model": nn.ModuleDict({"layers": nn.ModuleList([nn.ModuleDict({"p": lin})])})}
+    )
+    block = block.to("cuda", torch.bfloat16)
+    ref, ker = copy.deepcopy(block), copy.deepcopy(block)
+    assert quantize(ref, "w4a8_fp8_reference") == quantize(ker, "w4a8_fp8") == 1
+    x = torch.randn(7, 512, device="cuda", dtype=torch.bfloat16)
+    with torch.no_grad():
+        y_ref = ref["language_model"]["layers"][0]["p"](x).float()
+        y = ker["language_model"]["layers"][0]["p"](x).float()
+    assert (y - y_ref).abs().max() < 0.01 * y_ref.abs().max()

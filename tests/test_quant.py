@@ -2,6 +2,7 @@
 and the engine over quantised weights (speculative still lossless against its own greedy)."""
 
 import copy
+import dataclasses
 import sys
 
 import pytest
@@ -10,10 +11,11 @@ from helpers.models import builder_for, clip_windows, make_model
 from torch import nn
 
 from flashdrive_train.inference.engine import Engine, EngineConfig, Switches
-from flashdrive_train.inference.quant import quantize, quantized_linears
+from flashdrive_train.inference.quant import Fp8Int4ReferenceLinear, quantize, quantized_linears
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.text import fuse_projections
+from flashdrive_train.model.vla import AlpamayoVLA
 
 pytest.importorskip("torchao")
 BLOCK_PREFIXES = ("vlm.model.visual.blocks.", "vlm.model.language_model.layers.", "expert.layers.")
@@ -87,11 +89,17 @@ def test_modes_fail_clearly(model):
     q = copy.deepcopy(model)
     with pytest.raises(ValueError, match=r"no w4a8 kernel for device 'cpu'.*w4a8_reference"):
         quantize(q, "w4a8")
-    with pytest.raises(ValueError, match=r"quant='int4': expected one of none, int8, w4a8, w4a8_reference"):
+    with pytest.raises(
+        ValueError, match=r"quant='int4': expected one of none, int8, w4a8, w4a8_reference, w4a8_fp8,"
+    ):
         quantize(q, "int4")
     too_wide = r"quant_group_size=24 does not divide .*visual\.blocks\.0\.attn\.qkv \(32\)"
     with pytest.raises(ValueError, match=too_wide):
         quantize(q, "w4a8_reference", group_size=24)
+    with pytest.raises(ValueError, match=r"no w4a8_fp8 kernel for device 'cpu'.*w4a8_fp8_reference"):
+        quantize(q, "w4a8_fp8")
+    with pytest.raises(ValueError, match=r"kernels' group of 128 does not divide .*qkv \(32\)"):
+        quantize(q, "w4a8_fp8_reference")
     with pytest.raises(ValueError, match="not torch.float64"):
         quantize(copy.deepcopy(model).double(), "int8")
     assert all(type(p) is nn.Parameter for p in q.parameters())  # every refusal changed nothing
@@ -133,3 +141,64 @@ def test_quantised_engine_streams_and_speculates_losslessly(model, quant):
         torch.testing.assert_close(b.xyz, a.xyz, atol=0.05, rtol=0)
     moved = max((a.xyz - f.xyz).abs().max().item() for f, a in zip(full, plain, strict=True))
     assert moved > 0.1  # the switch changed the weights the engine ran
+
+
+@pytest.fixture(scope="module")
+def wide():
+    """A one-layer model whose block linears are multiples of 128 wide (the f8i4 kernels' group)."""
+    cfg = make_model(layers=1).cfg
+    text = dataclasses.replace(cfg.vlm.text, hidden_size=128, intermediate_size=256)
+    vision = dataclasses.replace(cfg.vlm.vision, hidden_size=128, intermediate_size=256, out_hidden_size=128)
+    expert = dataclasses.replace(cfg.expert, hidden_size=128, intermediate_size=256)
+    cfg = dataclasses.replace(cfg, vlm=dataclasses.replace(cfg.vlm, text=text, vision=vision), expert=expert)
+    torch.manual_seed(0)
+    model = AlpamayoVLA(cfg).eval()
+    init_weights(model, std=0.2)
+    for part in (model.expert, model.action_in_proj, model.action_out_proj):
+        init_weights(part)
+    return model
+
+
+def test_w4a8_fp8_reference_rounds_weights_and_activations_as_the_kernel(wide):
+    q = copy.deepcopy(wide)
+    assert quantize(q, "w4a8_fp8_reference") == len(quantized_linears(wide))
+    name = "vlm.model.language_model.layers.0.mlp.down_proj"  # 256 inputs: 2 groups of 128
+    w, layer = wide.get_submodule(name).weight.detach(), q.get_submodule(name)
+    assert isinstance(layer, Fp8Int4ReferenceLinear)
+    assert int(layer.qdata.min()) >= -8 and int(layer.qdata.max()) <= 7
+    assert layer.group_scale.dtype == torch.float8_e4m3fn and layer.group_scale.shape == (128, 2)
+    deq = layer.dequantize()
+    assert max(len(torch.unique(g)) for g in deq.reshape(-1, 128)) <= 16  # 4 bits per weight
+    # a group's int4 step is its largest magnitude / 8, whose positive end clamps to 7 (one step off);
+    # e4m3's 3 mantissa bits add up to 1/16 of a value (at most 8 steps) twice: the row's rounding and
+    # the rounding of int4 x group scale
+    step = w.reshape(128, 2, 128).abs().amax(-1, keepdim=True) / 8
+    err = (deq.reshape(128, 2, 128) - w.reshape(128, 2, 128)).abs()
+    assert (err <= 2 * step).all() and (err > step).any()
+    x = torch.randn(5, 256, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        y, y_w4 = layer(x), nn.functional.linear(x, deq)
+    assert 0 < (y - y_w4).abs().max() < 0.1 * y_w4.abs().max()  # activations rounded to e4m3 per token
+
+
+def test_w4a8_fp8_reference_engine_speculates_losslessly(wide):
+    torch.manual_seed(1)
+    drafter = Drafter(drafter_config_for(wide.cfg, block_size=4)).eval()
+    windows, builder = clip_windows(wide, 2, seed=3), builder_for(wide)
+    noise = torch.randn(2, 1, wide.n_waypoints, 2, generator=torch.Generator().manual_seed(0))
+
+    def run(**sw):
+        e = Engine(
+            copy.deepcopy(wide),
+            builder,
+            Switches(streaming=True, fused=True, **sw),
+            EngineConfig(12),
+            drafter,
+        )
+        return [e.step(w, noise[i]) for i, w in enumerate(windows)]
+
+    full, plain = run(), run(quant="w4a8_fp8_reference")
+    spec = run(quant="w4a8_fp8_reference", speculative=True)
+    for a, b in zip(plain, spec, strict=True):
+        assert a.coc == b.coc and torch.isfinite(a.xyz).all()
+    assert max((a.xyz - f.xyz).abs().max().item() for f, a in zip(full, plain, strict=True)) > 0

@@ -9,7 +9,7 @@ Each FlashDrive technique is a switch over the same pipeline and the same interf
   fused           one QKV and one gate/up matmul per decoder layer (``fuse_projections``)
   compile         ``torch.compile`` of every stage's modules; on CUDA in a CUDA-graph mode
   quant           weight quantisation of the transformer blocks (``quant.QUANT_MODES``: none, int8,
-                  w4a8, w4a8_reference), after fusing and before compiling
+                  w4a8, w4a8_reference, w4a8_fp8, w4a8_fp8_reference), after fusing and before compiling
 
 The engine owns its model (fusing and compiling change it in place) and runs one clip at a time,
 batch 1, as a car would. ``step`` returns the CoC, the trajectories and each stage's latency; stages
