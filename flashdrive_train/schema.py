@@ -439,7 +439,7 @@ class DrafterSchema(TrainingJobSchema):
 # the engine switches a row of eval may set (inference.engine.SWITCHES; a test keeps them equal)
 ROW_SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant")
 # inference.quant.QUANT_MODES (a test keeps them equal)
-QUANT_MODES = ("none", "int8", "w4a8", "w4a8_reference")
+QUANT_MODES = ("none", "int8", "w4a8", "w4a8_reference", "w4a8_fp8", "w4a8_fp8_reference")
 
 
 def _some_rows(v: Any) -> str | None:

@@ -91,8 +91,9 @@ def test_every_bad_key_is_named_at_once_and_each_kind_of_value_is_checked():
     text = _refusal(eval_cfg, "eval", eval__warmup=30, eval__steps=6)
     assert "eval.warmup=30: expected < eval.steps=6" in text, text
     assert "rows.system=" in _refusal(eval_cfg, "eval", rows__system__fusd=True)
-    assert "quant one of none, int8, w4a8, w4a8_reference (not 'int4')" in _refusal(
-        eval_cfg, "eval", rows__all__quant="int4"
+    assert (
+        "quant one of none, int8, w4a8, w4a8_reference, w4a8_fp8, w4a8_fp8_reference (not 'int4')"
+        in _refusal(eval_cfg, "eval", rows__all__quant="int4")
     )
     assert "true or false for fused" in _refusal(eval_cfg, "eval", rows__all__fused="int8")
     text = _refusal(eval_cfg, "eval", engine__quant_group_size=0)
