@@ -123,7 +123,10 @@ def make_engine(args, switches: Switches, cfg: EngineConfig):
 
 
 def free(device: str) -> None:
-    """Let a row's model go before the next one is built: one row's weights on the device at a time."""
+    """Let a row's model go before the next one is built: one row's weights on the device at a time.
+    Dynamo's caches and the CUDA-graph trees (their memory pools, the graphs recorded over the row's
+    weights) are dropped too: nothing compiled for one row keeps its tensors alive into the next."""
+    torch._dynamo.reset()
     gc.collect()
     if device.startswith("cuda"):
         torch.cuda.empty_cache()

@@ -15,8 +15,8 @@ PY=${PY:-python3}
 OUT=${OUT:-.}
 WHEELS=${WHEELS:-gpu_wheels}
 SITE=${SITE:-${TMPDIR:-/tmp}/flashdrive_gpu_site}
-TEST_S=${TEST_S:-150}
-BENCH_S=${BENCH_S:-390}
+TEST_S=${TEST_S:-180}
+BENCH_S=${BENCH_S:-360}
 mkdir -p "$OUT"
 SUMMARY=()
 
