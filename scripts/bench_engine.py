@@ -8,13 +8,18 @@ the block size, and the decode figure the best case; the tiny stand-in's `eval` 
 trained drafter reaches.
 
 Every row runs the same clip(s) with the same noise; the first --warmup steps of each clip are run
-but not timed (compilation, the first full prefill). CPU figures are ratios; milliseconds only mean
-something on a GPU. The paper (Table 1, RTX PRO 6000, on top of the system-optimised baseline):
-encode 3.4x, prefill 3.2x, decode 2.9x, action 2.4x, end to end 2.9x.
+but not timed (compilation, the first full prefill). Each row's model is built for its pass and freed
+after it (Alpamayo 1.5 is 22 GB in bf16), and --json is rewritten after every row. On a GPU each row
+also reports its peak memory and the CUDA graphs it recorded; --profile prints each stage's top ops
+and host syncs. CPU figures are ratios; milliseconds only mean something on a GPU. The paper
+(Table 1, RTX PRO 6000, on top of the system-optimised baseline): encode 3.4x, prefill 3.2x,
+decode 2.9x, action 2.4x, end to end 2.9x.
 
     python scripts/bench_engine.py --model small --repeats 3 --json bench.json   # issue 16's CPU figure
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16   # CUDA graphs
     python scripts/bench_engine.py --rows all --quant int8 w4a8_reference   # quantised weights, vs all
+    python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16 --rows all \
+        --quant w4a8_fp8 --compile-mode reduce-overhead   # FP8 x INT4 (fbgemm-gpu-genai, sm_90+)
     python scripts/bench_engine.py --rows system speculative --profile system speculative   # ops per stage
 """
 
