@@ -137,3 +137,32 @@ def test_cuda_w4a8_fp8_kernel_matches_its_reference():
         y_ref = ref["language_model"]["layers"][0]["p"](x).float()
         y = ker["language_model"]["layers"][0]["p"](x).float()
     assert (y - y_ref).abs().max() < 0.01 * y_ref.abs().max()
+
+
+def test_cuda_a_freed_bench_row_leaves_no_memory_behind():
+    """scripts/bench_engine.py holds one row at a time: once a compiled row (CUDA graphs recorded over
+    its weights) is freed, the device's allocated memory is back where it was before the row."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    scripts = Path(__file__).resolve().parents[1] / "scripts"
+    sys.path.insert(0, str(scripts))
+    try:
+        spec = importlib.util.spec_from_file_location("bench_engine", scripts / "bench_engine.py")
+        bench = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(bench)
+    finally:
+        sys.path.remove(str(scripts))
+    torch.cuda.synchronize()
+    before = torch.cuda.memory_allocated()
+    model, builder = bench.build("tiny", "cuda", torch.bfloat16)
+    cfg = EngineConfig(max_new_tokens=6, compile_mode="reduce-overhead")
+    engine = Engine(model, builder, Switches(fused=True, compile=True), cfg)
+    windows = clip_windows(model, 3, seed=1)
+    for w in windows:
+        engine.step(w, torch.randn(1, model.n_waypoints, 2, dtype=torch.bfloat16))
+    assert torch.cuda.memory_allocated() > before
+    del engine, model, builder
+    bench.free("cuda")
+    assert torch.cuda.memory_allocated() <= before + 2**20
