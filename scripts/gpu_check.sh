@@ -29,6 +29,7 @@ part() {  # part NAME CMD...: run CMD, record one summary line, never stop the s
   local how="ok"
   [ "$rc" -eq 0 ] || how="FAILED (exit $rc$([ "$rc" -eq 124 ] && echo ', time limit'))"
   SUMMARY+=("gpu_check: $name: $how in $((SECONDS - start)) s")
+  echo "${SUMMARY[-1]}"  # now too: a call cut short keeps the lines of the parts it finished
   return 0
 }
 
