@@ -8,26 +8,35 @@ the block size, and the decode figure the best case; the tiny stand-in's `eval` 
 trained drafter reaches.
 
 Every row runs the same clip(s) with the same noise; the first --warmup steps of each clip are run
-but not timed (compilation, the first full prefill). CPU figures are ratios; milliseconds only mean
-something on a GPU. The paper (Table 1, RTX PRO 6000, on top of the system-optimised baseline):
-encode 3.4x, prefill 3.2x, decode 2.9x, action 2.4x, end to end 2.9x.
+but not timed (compilation, the first full prefill). Each row's model is built for its pass and freed
+after it (Alpamayo 1.5 is 22 GB in bf16), and --json is rewritten after every row. On a GPU each row
+also reports its peak memory and the CUDA graphs it recorded; --profile prints each stage's top ops
+and host syncs. CPU figures are ratios; milliseconds only mean something on a GPU. The paper
+(Table 1, RTX PRO 6000, on top of the system-optimised baseline): encode 3.4x, prefill 3.2x,
+decode 2.9x, action 2.4x, end to end 2.9x.
 
     python scripts/bench_engine.py --model small --repeats 3 --json bench.json   # docs/engine.md's CPU table
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16   # CUDA graphs
     python scripts/bench_engine.py --rows all --quant int8 w4a8_reference   # quantised weights, vs all
+    python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16 --rows all \
+        --quant w4a8_fp8 --compile-mode reduce-overhead   # FP8 x INT4 (fbgemm-gpu-genai, sm_90+)
     python scripts/bench_engine.py --rows system speculative --profile system speculative   # ops per stage
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import statistics
+import traceback
 from collections import Counter
+from contextlib import contextmanager
 
 import torch
 from bench_streaming import clip_windows
 from omegaconf import OmegaConf
+from tokenizers import AddedToken, Tokenizer, models
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.inference.adaptive import AdaptiveSteps
@@ -38,18 +47,72 @@ from flashdrive_train.inference.scoring import score_row
 from flashdrive_train.inference.speculative import ReferenceDrafter
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.presets import load_preset
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
+from flashdrive_train.model.tokenizer import (
+    add_alpamayo_tokens,
+    build_tiny_tokenizer,
+    prompt_words,
+    word_tokenizer,
+)
+from flashdrive_train.model.tokens import QWEN_SPECIALS
 from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR
 
 
+@contextmanager
+def built_as(device: str, dtype: torch.dtype):
+    """Modules built inside are created on ``device`` in ``dtype``: Alpamayo 1.5 is 22 GB in bf16, and
+    44 GB more if it were made in fp32 first and cast."""
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        with torch.device(device):
+            yield
+    finally:
+        torch.set_default_dtype(default)
+
+
 def build(preset: str, device: str = "cpu", dtype: torch.dtype = torch.float32):
-    """Random weights, built on the device itself (alpamayo1_5 in fp32 on the host would need 40 GB)."""
+    """Random weights, built on the device in the benchmark's dtype (the cast only reaches buffers
+    made in an explicit dtype)."""
     torch.manual_seed(0)
-    with torch.device(device):
+    with built_as(device, dtype):
         model = AlpamayoVLA(load_preset(preset))
     model = model.to(dtype).eval()
-    return model, BatchBuilder(model, build_tiny_tokenizer(model.cfg))
+    return model, BatchBuilder(model, bench_tokenizer(model.cfg))
+
+
+def bench_tokenizer(cfg) -> Tokenizer:
+    """The prompt's words for a preset of any vocabulary: the tiny stand-in's own tokenizer where its
+    Qwen specials sit at the front; for a release-shaped preset (Qwen's specials at 151643-151656) a
+    word-level one with the specials at the config's ids and the prompt's words below them, then
+    Alpamayo's tokens, checked as for a real backbone (``add_alpamayo_tokens``)."""
+    v = cfg.vlm
+    specials = dict(
+        zip(
+            QWEN_SPECIALS,
+            (
+                cfg.tokens.im_start_token_id - 1,  # <|endoftext|>, as in Qwen's vocabulary
+                cfg.tokens.im_start_token_id,
+                cfg.tokens.im_end_token_id,
+                v.vision_start_token_id,
+                v.vision_end_token_id,
+                v.image_token_id,
+                v.image_token_id + 1,  # <|video_pad|>
+            ),
+            strict=True,
+        )
+    )
+    if max(specials.values()) < len(QWEN_SPECIALS):
+        return build_tiny_tokenizer(cfg)
+    vocab = dict(specials)
+    free = (i for i in range(cfg.tokens.base_vocab_size) if i not in specials.values())
+    for w in ("<|unk|>", *prompt_words()):
+        vocab.setdefault(w, next(free))
+    vocab.update({f"<|reserved_{i}|>": i for i in free})
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<|unk|>"))
+    tok.pre_tokenizer = word_tokenizer([], len(QWEN_SPECIALS) + 1).pre_tokenizer  # the tiny one's split
+    tok.add_special_tokens([AddedToken(s, special=True, normalized=False) for s in QWEN_SPECIALS])
+    return add_alpamayo_tokens(tok, cfg)
 
 
 def make_engine(args, switches: Switches, cfg: EngineConfig):
@@ -57,17 +120,32 @@ def make_engine(args, switches: Switches, cfg: EngineConfig):
     drafter = None
     if switches.speculative:
         torch.manual_seed(1)
-        real = Drafter(drafter_config_for(model.cfg, block_size=args.block))
+        with built_as(args.device, args.dtype):
+            real = Drafter(drafter_config_for(model.cfg, block_size=args.block))
         real = real.to(args.device, args.dtype)
         drafter = ReferenceDrafter(real.cfg, drafter=real)
     return Engine(model, builder, switches, cfg, drafter)
+
+
+def free(device: str) -> None:
+    """Let a row's model go before the next one is built: one row's weights on the device at a time.
+    Dynamo's caches and the CUDA-graph trees (their memory pools, the graphs recorded over the row's
+    weights) are dropped too: nothing compiled for one row keeps its tensors alive into the next."""
+    torch._dynamo.reset()
+    gc.collect()
+    if device.startswith("cuda"):
+        torch.cuda.empty_cache()
 
 
 def prepare_row(args, switches: Switches, clips, noise) -> tuple[Engine, object]:
     """The row's engine, built (fused, compiled) once for every repeat, and its ``before_step``: for a
     speculative row, feeding the reference drafter the target's greedy CoC of each step, recorded in an
     untimed pass under the same switches without speculation."""
-    cfg = EngineConfig(max_new_tokens=args.max_new_tokens, adaptive=AdaptiveSteps(*args.adaptive))
+    cfg = EngineConfig(
+        max_new_tokens=args.max_new_tokens,
+        adaptive=AdaptiveSteps(*args.adaptive),
+        compile_mode=args.compile_mode,
+    )
     refs = None
     if switches.speculative:
         plain = make_engine(args, Switches(**{**vars(switches), "speculative": False, "compile": False}), cfg)
@@ -76,6 +154,7 @@ def prepare_row(args, switches: Switches, clips, noise) -> tuple[Engine, object]
             plain.reset()
             refs.append([plain.step(w, noise[c, k]).coc for k, w in enumerate(clip)])
         del plain
+        free(args.device)
     engine = make_engine(args, switches, cfg)
     cot_end = engine.model.token_ids["cot_end"]
     follow = (lambda c, k: engine.drafter.follow(refs[c][k], cot_end)) if refs is not None else None
@@ -108,9 +187,11 @@ def comparisons(names: list[str]) -> list[tuple[str, str]]:
     return list(dict.fromkeys(pairs))
 
 
-def profile_row(engine: Engine, follow, clips, noise, warmup: int) -> tuple[dict, int]:
-    """Op self-times per stage over the steps after ``warmup`` (one profiled pass), and how many steps."""
+def profile_row(engine: Engine, follow, clips, noise, warmup: int) -> tuple[dict, int, Counter, int]:
+    """Op self-times per stage over the steps after ``warmup`` (one profiled pass), how many steps,
+    the host syncs per stage and the tokens decoded in those steps."""
     total = {s: Counter() for s in STAGES}
+    syncs, tokens = Counter(), 0
     steps = 0
     for c, clip in enumerate(clips):
         engine.reset()
@@ -120,10 +201,13 @@ def profile_row(engine: Engine, follow, clips, noise, warmup: int) -> tuple[dict
             if k < warmup:
                 engine.step(w, noise[c, k])
                 continue
-            for s, ops in stage_times(lambda: engine.step(w, noise[c, k]), engine.device).items():  # noqa: B023
+            out = []
+            step = lambda: out.append(engine.step(w, noise[c, k]))  # noqa: B023, E731
+            for s, ops in stage_times(step, engine.device, syncs).items():
                 total[s].update(ops)
+            tokens += out[0].decoded_tokens
             steps += 1
-    return total, steps
+    return total, steps, syncs, tokens
 
 
 def spread(values: list[float]) -> dict[str, float]:
@@ -141,6 +225,12 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=1, help="timed passes over every row, interleaved")
     p.add_argument("--max-new-tokens", type=int, default=32)
     p.add_argument("--block", type=int, default=8)
+    p.add_argument(
+        "--compile-mode",
+        default="auto",
+        help="torch.compile mode of the compiled rows (auto: max-autotune on CUDA; reduce-overhead: CUDA "
+        "graphs without autotuning, minutes less to compile)",
+    )
     p.add_argument(
         "--adaptive", type=int, nargs="+", default=[8, 3, 4, 5, 6], help="num_steps then reused steps"
     )
@@ -171,25 +261,60 @@ def main() -> None:
     )
     del model
     gpu = args.device.startswith("cuda")
-    engines = {name: prepare_row(args, Switches.parse(rows_cfg[name] or {}), clips, noise) for name in names}
-    repeats: list[dict] = []
+    if gpu:
+        count_graph_recordings()
+    repeats: list[dict] = [{} for _ in range(args.repeats)]
+    profiles: dict[str, dict] = {}
+    failed: dict[str, str] = {}
     for rep in range(args.repeats):
         # every repeat runs every row once, the order rotated, so drift in the machine's speed falls on
-        # all rows alike rather than on the last ones
+        # all rows alike rather than on the last ones; each row is built (fused, compiled) for its pass
+        # and freed after it, so one row's model is on the device at a time
         order = names[rep % len(names) :] + names[: rep % len(names)]
-        results = {}
         for name in order:
-            engine, follow = engines[name]
-            r = score_row(engine, clips, noise, args.warmup, latency=statistics.median, before_step=follow)
-            results[name] = r
+            if gpu:
+                torch.cuda.reset_peak_memory_stats(args.device)
+            graphs = recorded_graphs()
+            engine = follow = None
+            try:
+                engine, follow = prepare_row(args, Switches.parse(rows_cfg[name] or {}), clips, noise)
+                r = score_row(
+                    engine, clips, noise, args.warmup, latency=statistics.median, before_step=follow
+                )
+            except Exception as err:  # noqa: BLE001 - one failing row (a GPU's first run) keeps the rest
+                traceback.print_exc()
+                print(f"repeat {rep + 1} {name:>15}: FAILED {type(err).__name__}: {err}", flush=True)
+                failed[name] = f"{type(err).__name__}: {err}"
+                del engine, follow
+                free(args.device)
+                continue
+            if gpu:
+                r["peak_memory_gb"] = torch.cuda.max_memory_allocated(args.device) / 2**30
+                r["cuda_graphs_recorded"] = recorded_graphs() - graphs
+            repeats[rep][name] = r
             print(
                 f"repeat {rep + 1} {name:>15}: "
                 + "  ".join(f"{s} {r['latency_s'][s] * 1e3:8.1f} ms" for s in [*STAGES, "total"])
                 + f"  decode {r['decode_tokens_per_s']:6.1f} tok/s"
-                + (f"  tau {r['tau']:.2f}" if r["tau"] else ""),
+                + (f"  tau {r['tau']:.2f}" if r["tau"] else "")
+                + (f"  peak {r['peak_memory_gb']:.1f} GiB" if gpu else "")
+                + (f"  graphs {r['cuda_graphs_recorded']}" if gpu else ""),
                 flush=True,
             )
-        repeats.append(results)
+            if rep == args.repeats - 1 and name in args.profile:  # after timing: the profiler's own
+                per, n, syncs, tokens = profile_row(engine, follow, clips, noise, args.warmup)
+                print(f"\nprofile of row {name} ({'device' if gpu else 'CPU'} self time, {n} steps):")
+                print(format_stage_tables(per, n))
+                per_stage = ", ".join(f"{s} {syncs[s] / n:.1f}" for s in STAGES)
+                per_token = syncs["decode"] / max(tokens, 1)
+                print(f"host syncs per step: {per_stage}; decode {per_token:.2f} per decoded token")
+                profiles[name] = {s: {op: us / n / 1e3 for op, us in ops.items()} for s, ops in per.items()}
+                profiles[name]["host_syncs_per_step"] = {s: syncs[s] / n for s in STAGES}
+            del engine, follow
+            free(args.device)
+            if args.json:  # after every row: a run cut short keeps the rows it finished
+                write_json(args, {"repeats": repeats, "profile_ms": profiles, "failed": failed})
+    names = [n for n in names if n not in failed]
     stages = [*STAGES, "total"]
 
     def ratios(row: str, ref: str, s: str) -> dict[str, float]:  # one speed-up per repeat, same pass
@@ -222,17 +347,37 @@ def main() -> None:
     taus = {n: repeats[0][n]["tau"] for n in names if repeats[0][n]["tau"]}
     if taus:
         print("tau: " + ", ".join(f"{n} {t:.2f}" for n, t in taus.items()))
-    profiles = {}
-    for name in args.profile:  # after the timed passes: the profiler's own overhead times nothing
-        per, n = profile_row(*engines[name], clips, noise, args.warmup)
-        print(f"\nprofile of row {name} ({'device' if gpu else 'CPU'} self time, {n} steps):")
-        print(format_stage_tables(per, n))
-        profiles[name] = {s: {op: us / n / 1e3 for op, us in ops.items()} for s, ops in per.items()}
     if args.json:
-        out = {"args": {k: str(v) for k, v in vars(args).items()}, "speedup": summary}
-        out.update(latency_ms=ms, repeats=repeats, profile_ms=profiles)
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+        out = {"speedup": summary, "latency_ms": ms, "repeats": repeats, "profile_ms": profiles}
+        write_json(args, {**out, "failed": failed})
+    if failed:
+        raise SystemExit(f"bench_engine: rows failed: {', '.join(failed)}")
+
+
+def write_json(args, results: dict) -> None:
+    with open(args.json, "w") as f:
+        json.dump({"args": {k: str(v) for k, v in vars(args).items()}, **results}, f, indent=2)
+
+
+_RECORDED = [0]
+
+
+def count_graph_recordings() -> None:
+    """Count the CUDA graphs the trees record (torch keeps no count of its own): a graph recorded in
+    a timed step is time the row pays."""
+    from torch._inductor.cudagraph_trees import CUDAGraphTreeManager
+
+    record = CUDAGraphTreeManager.record_function
+
+    def counted(self, *args, **kwargs):
+        _RECORDED[0] += 1
+        return record(self, *args, **kwargs)
+
+    CUDAGraphTreeManager.record_function = counted
+
+
+def recorded_graphs() -> int:
+    return _RECORDED[0]
 
 
 if __name__ == "__main__":
