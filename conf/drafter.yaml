@@ -20,6 +20,9 @@ job: drafter
 seed: 0
 summary_metrics: [tau, tau_ceiling, tau_ratio, decode_speedup]  # a sweep's summary table columns
 ckpt_path: null
+# an exact resume needs the checkpoint's data, model, seed, batch and world settings; the keys (or
+# sections) listed here may differ, e.g. [data.batch_size] (the resume is then not exact)
+resume_allow_changes: []
 base: null  # the target checkpoint dir; null = the tiny base (built by sft the first time)
 backbone: null  # a release base's backbone folder; null = its vlm_name_or_path as a folder or in the HF cache
 base_sft_overrides: []

@@ -17,6 +17,9 @@ job: sft
 seed: 0
 summary_metrics: [minade_1, minade_6, cv_ade, coc_token_accuracy]  # a sweep's summary table columns
 ckpt_path: null  # resume from a Lightning .ckpt (e.g. <run dir>/checkpoints/last.ckpt)
+# an exact resume needs the checkpoint's data, model, seed, batch and world settings; the keys (or
+# sections) listed here may differ, e.g. [data.batch_size] (the resume is then not exact)
+resume_allow_changes: []
 
 trainer:
   max_steps: 2400

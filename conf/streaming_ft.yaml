@@ -21,6 +21,9 @@ job: streaming_ft
 seed: 0
 summary_metrics: [full_base.minade_1, streaming_base.minade_1, streaming_ft.minade_1, streaming_ft.minade_6, summary.recovered_fraction_minade_1]
 ckpt_path: null  # resume from a Lightning .ckpt
+# an exact resume needs the checkpoint's data, model, seed, batch and world settings; the keys (or
+# sections) listed here may differ, e.g. [data.batch_size] (the resume is then not exact)
+resume_allow_changes: []
 base: null  # checkpoint dir to start from (config.json + safetensors + tokenizer.json); null = the tiny base
 backbone: null  # a release base's backbone folder; null = its vlm_name_or_path as a folder or in the HF cache
 base_sft_overrides: []  # sft overrides used to build the tiny base (cached per distinct list)

@@ -96,8 +96,10 @@ def pm(value: float, se: float, sign: str = "") -> str:
 
 
 def write_json(path: Path, data: Any) -> Path:
-    path.write_text(json.dumps(data, indent=2, default=str))
-    return path
+    """``data`` as JSON in ``path``, whole or not at all (``files.atomic_write_text``)."""
+    from .files import atomic_write_text
+
+    return atomic_write_text(path, json.dumps(data, indent=2, default=str))
 
 
 def subplots(*args: Any, **kwargs: Any):

@@ -292,6 +292,7 @@ class TrainingJobSchema(BaseJobSchema):
     )
 
     ckpt_path: str | None = setting()
+    resume_allow_changes: list[str] = setting()  # jobs.rundir.RUN_KEYS a resume may change
     trainer: TrainerSchema = field(default_factory=TrainerSchema)
     callbacks: dict[str, Any] | None = setting(entries=target)
 

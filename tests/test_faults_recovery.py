@@ -372,9 +372,9 @@ def test_drafter_resumed_in_another_run_dir_keeps_the_best_tau_of_before(ft_setu
 
 @pytest.mark.slow
 def test_sigterm_during_the_evaluation_leaves_the_trained_checkpoint(ft_setup):
-    """contract: a SIGTERM during the post-training evaluation ends the process (143) with the
-    finished training in checkpoints/trained.ckpt and no export; a rerun with ckpt_path=<it> trains
-    nothing and evaluates and exports."""
+    """contract: a SIGTERM during the post-training evaluation ends the job (exit 143, the line to
+    rerun) with the finished training in checkpoints/trained.ckpt and no export; a rerun with
+    ckpt_path=<it> trains nothing and evaluates and exports."""
     import signal
     import subprocess
     import sys
@@ -418,7 +418,8 @@ def test_sigterm_during_the_evaluation_leaves_the_trained_checkpoint(ft_setup):
     time.sleep(1.0)  # into the evaluation
     child.send_signal(signal.SIGTERM)
     log = child.communicate(timeout=300)[0]
-    assert child.returncode == -signal.SIGTERM, log[-3000:]  # the shell's 143
+    assert child.returncode == 128 + signal.SIGTERM, log[-3000:]
+    assert "to continue, rerun" in log and "it resumes from" in log and runner.TRAINED in log
     assert not (out / "export").exists()
     assert torch.load(trained, map_location="cpu", weights_only=True)["global_step"] == 2
     rerun = compose_ft(tmp, f"base={base}", "trainer.max_steps=2", f"paths.output_dir={tmp}/rerun_eval")

@@ -27,6 +27,7 @@ from ..export import EXPORT, resolve_export
 from ..model.presets import load_preset
 from ..paths import CONF_DIR
 from .common import to_plain, vla_config
+from .rundir import Preempted, nested_build, override, preempted
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +97,13 @@ def build_once(cache: Path, build: Callable[[], object], who: str, what: str) ->
             log.info("%s: the other process built the %s; using %s", who, what, export)
             return resolve_export(export)
         if any(p.name != BUILD_LOCK for p in cache.iterdir()):
-            log.warning("%s: %s holds an unfinished %s build (killed?); building it again", who, cache, what)
+            log.warning(
+                "%s: %s holds an unfinished %s build (stopped?); continuing it from its newest "
+                "checkpoint if it has one, else building it again",
+                who,
+                cache,
+                what,
+            )
         build()
         if not (export / "config.json").is_file():
             raise RuntimeError(f"{who}: building the {what} in {cache} finished without {export}/config.json")
@@ -115,7 +122,7 @@ def _cached_build(
 ) -> Path:
     """The step folder of ``<cache_dir>/<name>-<tag>/export``, built by running ``job`` there the first
     time (``build_once``)."""
-    job_cfg = _compose(job, [f"paths.cache_dir={cfg.paths.cache_dir}", "logger=none", *overrides])
+    job_cfg = _compose(job, [override("paths.cache_dir", cfg.paths.cache_dir), "logger=none", *overrides])
     with open_dict(job_cfg):
         for k, v in (extra or {}).items():
             job_cfg[k] = v
@@ -131,7 +138,13 @@ def _cached_build(
             " ".join(overrides) + " " if overrides else "",
         )
         job_cfg.paths.root_dir = job_cfg.paths.output_dir = str(cache)
-        importlib.import_module(f"{__package__}.{job}").run(job_cfg)
+        try:
+            with nested_build():
+                importlib.import_module(f"{__package__}.{job}").run(job_cfg)
+        except Preempted as inner:  # the build resumes in its own folder (the same tag) on the rerun
+            stopped = inner.line.split(" stopped by ", 1)[-1].split("; to continue", 1)[0]
+            what = f"while building the {name} in {cache} (`{job}` {stopped.split(' ', 1)[-1]})"
+            raise preempted(inner.signum, cfg, what) from None
 
     return build_once(cache, build, cfg.job, name)
 

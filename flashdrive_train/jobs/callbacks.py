@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,8 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+from . import rundir
 
 log = logging.getLogger(__name__)
 
@@ -58,9 +61,11 @@ class PeriodicCheckpoint(ModelCheckpoint):
 
 
 class CheckpointOnSigterm(L.Callback):
-    """On SIGTERM Lightning finishes the current step and raises ``SIGTERMException`` (a clean
-    ``SystemExit``); this saves ``<dirpath>/sigterm.ckpt`` first, with the data position and RNG state
-    of that step, so ``ckpt_path=<dirpath>/sigterm.ckpt`` continues exactly."""
+    """On a preemption signal (SIGTERM; SIGINT and SIGUSR1 too, through ``rundir.handle_preemption``)
+    Lightning finishes the current step and raises ``SIGTERMException``; this saves
+    ``<dirpath>/sigterm.ckpt`` first, with the data position and RNG state of that step, which a rerun
+    in the same run dir resumes from (``rundir.claim_run_dir``), and for a SIGUSR1 under SLURM
+    requeues the job. ``jobs.runner`` then ends the job with ``128 + signal`` and the rerun line."""
 
     def __init__(self, dirpath: str) -> None:
         self.dirpath = Path(dirpath)
@@ -70,7 +75,9 @@ class CheckpointOnSigterm(L.Callback):
             return
         path = self.dirpath / "sigterm.ckpt"
         trainer.save_checkpoint(path)
-        log.warning("SIGTERM: saved step %d to %s; resume with ckpt_path=%s", trainer.global_step, path, path)
+        setattr(trainer, rundir.PREEMPT_CHECKPOINT, path)
+        if getattr(trainer, rundir.PREEMPT_SIGNAL, None) == signal.SIGUSR1:
+            rundir.requeue_slurm_job()
 
 
 class ResumeMidEpoch(L.Callback):
@@ -254,7 +261,12 @@ class PlainTrainingProgress(L.Callback):
         self._close()
 
     def on_exception(self, trainer: L.Trainer, module: L.LightningModule, exception: BaseException) -> None:
-        self._close()
+        if self._session is not None:  # not a done line: say where it stopped
+            self._session.__exit__(type(exception), exception, exception.__traceback__)
+            self._session = self._advance = None
+            total = f" of {trainer.max_steps}" if trainer.max_steps > 0 else ""
+            why = "preempted" if isinstance(exception, SIGTERMException) else type(exception).__name__
+            log.warning("train: stopped at step %d%s (%s)", trainer.global_step, total, why)
 
     def _close(self) -> None:
         if self._session is not None:

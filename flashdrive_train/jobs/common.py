@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.syntax import Syntax
 from rich.tree import Tree
 
+from ..files import atomic_write_text
 from ..model.config import VLAConfig
 from ..schema import validate
 
@@ -47,15 +48,22 @@ def check_required(cfg: DictConfig) -> None:
 def start(cfg: DictConfig, *, print_config: bool = True) -> Path:
     """Refuse a config that does not fit the job's schema (``flashdrive_train.schema``: the CLI
     checked it already; programmatic callers get the same check) or lacks a recipe's required
-    settings, then print the resolved config as a tree and save it as ``config.yaml`` in the run dir."""
+    settings, then claim the run dir (``rundir.claim_run_dir``: never another run's; a restarted run
+    resumes from its own checkpoint), print the resolved config as a tree and save it as
+    ``config.yaml`` in the run dir. From here a preemption signal ends the job with the line to rerun
+    (``rundir.handle_preemption``)."""
+    from .rundir import claim_run_dir, handle_preemption
+
     validate(cfg)
     check_required(cfg)
+    handle_preemption(cfg)
+    claim_run_dir(cfg)  # the run dir is this run's own (or it resumes the run in it)
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     if rank_zero_only.rank != 0:  # DDP children: the run dir is rank 0's; it writes the config once
         return out
     resolved = OmegaConf.to_container(cfg, resolve=True)
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
+    atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(resolved))
     if print_config:
         console = Console()
         console.print(config_tree(cfg))

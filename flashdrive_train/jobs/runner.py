@@ -2,8 +2,9 @@
 ``task_wrapper`` is): fit; then rank 0 alone evaluates, reports and exports; the loggers are closed
 however the run ends; ``result.json`` comes last. A job's ``run(cfg)`` gives only what differs.
 
-Faults pass through untouched: a SIGTERM leaves ``sigterm.ckpt`` and a non-finite loss
-``last-good.ckpt`` (``jobs.callbacks``) and raise out of ``fit``, so neither reaches the export,
+Faults pass through untouched: a preemption signal leaves ``sigterm.ckpt`` and ends the job with
+``128 + signal`` and the line to rerun (``jobs.rundir``); a non-finite loss leaves ``last-good.ckpt``
+(``jobs.callbacks``); both raise out of ``fit``, so neither reaches the export,
 which is written atomically (``flashdrive_train.export``) and only after a finished fit. The finished
 training is saved as ``checkpoints/trained.ckpt`` before the evaluation starts: a SIGTERM or crash
 there loses no training, and a rerun with ``ckpt_path=<it>`` trains nothing (Lightning finds
@@ -13,15 +14,18 @@ there loses no training, and a rerun with ``ckpt_path=<it>`` trains nothing (Lig
 from __future__ import annotations
 
 import logging
+import signal
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import lightning as L
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig
 
 from ..export import write_export
 from ..report import RESULT, check_finite, write_json
+from . import rundir
 from .logs import Logged, log_report
 
 log = logging.getLogger(__name__)
@@ -37,6 +41,18 @@ class _TrainingRan(L.Callback):
 
     def on_train_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         self.ran = True
+
+
+def _preempted(cfg: DictConfig, trainer: L.Trainer) -> rundir.Preempted:
+    signum = getattr(trainer, rundir.PREEMPT_SIGNAL, None) or signal.SIGTERM
+    saved = getattr(trainer, rundir.PREEMPT_CHECKPOINT, None)
+    where = f"at step {trainer.global_step}"
+    what = (
+        f"{where}, saved as {saved}"
+        if saved
+        else f"{where} {rundir.where_it_stands(Path(cfg.paths.output_dir))}"
+    )
+    return rundir.preempted(signum, cfg, what)
 
 
 def finish_loggers() -> None:
@@ -75,7 +91,11 @@ def fit_evaluate_export(
     ran = _TrainingRan()
     trainer.callbacks.append(ran)
     try:
-        trainer.fit(module, **data, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
+        try:
+            with rundir.fitting(trainer):
+                trainer.fit(module, **data, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
+        except SIGTERMException:  # a preemption signal, the step finished and checkpointed
+            raise _preempted(cfg, trainer) from None
         if ran.ran or not cfg.get("ckpt_path"):
             trained = out / "checkpoints" / TRAINED
             trainer.save_checkpoint(trained)  # on every rank: a sharded strategy gathers the state

@@ -92,6 +92,7 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
         # a log file: plain lines of steps instead of a bar that draws nothing until the end
         cbs = [c for c in cbs if not isinstance(c, ProgressBar)] + [PlainTrainingProgress()]
         kwargs["enable_progress_bar"] = False
+    kwargs["plugins"] = [*(kwargs.get("plugins") or []), *trainer_plugins()]
     # whatever the callbacks group says: how a resume restores is not an option
     return L.Trainer(
         **kwargs,
@@ -99,6 +100,21 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
         logger=loggers or False,
         default_root_dir=cfg.paths.output_dir,
     )
+
+
+def trainer_plugins() -> list[Any]:
+    """Checkpoints written whole or not at all, beside their final name (``AtomicCheckpointIO``); under
+    SLURM, Lightning's SLURM environment (ranks, nodes, addresses from srun) with its requeue left to
+    ``jobs.rundir``: Lightning's own saves from inside the signal handler, wherever the step is, and
+    trains on, where ours stops at the end of the step, checkpoints it and requeues."""
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+
+    from .checkpoint_io import AtomicCheckpointIO
+
+    plugins: list[Any] = [AtomicCheckpointIO()]
+    if SLURMEnvironment.detect():
+        plugins.append(SLURMEnvironment(auto_requeue=False))
+    return plugins
 
 
 # Modules whose parameters are gains/shifts of a normalisation: decaying a gain towards 0 fights the

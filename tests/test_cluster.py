@@ -1,0 +1,288 @@
+"""Runs on a cluster: SLURM's warning signal (SIGUSR1) checkpoints the step and requeues the job, whose
+next start in the same run dir resumes at the same step and data position; Ctrl-C stops the same way;
+the launchers give every rank and every requeue one run dir. SLURM is faked: its environment
+variables, and an ``scontrol`` on PATH that records what it was asked."""
+
+import logging
+import os
+import shlex
+import signal
+import subprocess
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.hydra_config import HydraConfig
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from lightning.fabric.plugins.environments import SLURMEnvironment
+from omegaconf import OmegaConf
+from test_faults_recovery import Toy, loader
+
+from flashdrive_train.files import atomic_write_text
+from flashdrive_train.jobs import rundir, runner
+from flashdrive_train.jobs.callbacks import (
+    CheckpointOnSigterm,
+    OptimizerSettingsFromConfig,
+    PeriodicCheckpoint,
+    PlainTrainingProgress,
+    ResumeMidEpoch,
+)
+from flashdrive_train.jobs.training import trainer_plugins
+from flashdrive_train.paths import CONF_DIR
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def _signals():
+    """Jobs install their preemption handlers: put pytest's back afterwards."""
+    before = {s: signal.getsignal(s) for s in rundir.PREEMPT_SIGNALS}
+    yield
+    for s, h in before.items():
+        signal.signal(s, h)
+
+
+@pytest.fixture
+def slurm(tmp_path, monkeypatch):
+    """A fake SLURM allocation of one task; returns the file ``scontrol`` appends its arguments to."""
+    bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol_calls"
+    bin_dir.mkdir()
+    (bin_dir / "scontrol").write_text(f'#!/bin/sh\necho "$@" >> "{calls}"\n')
+    (bin_dir / "scontrol").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    for key, value in {
+        "SLURM_JOB_ID": "4242",
+        "SLURM_JOB_NAME": "streaming_ft",
+        "SLURM_NTASKS": "1",
+        "SLURM_NTASKS_PER_NODE": "1",
+        "SLURM_NNODES": "1",
+        "SLURM_NODEID": "0",
+        "SLURM_PROCID": "0",
+        "SLURM_LOCALID": "0",
+        "SLURM_NODELIST": "node001",
+    }.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.delenv("SLURM_ARRAY_JOB_ID", raising=False)
+    return calls
+
+
+class SignalAt(L.Callback):
+    """Sends this process ``signum`` once, after the training batch that makes global step ``step``."""
+
+    def __init__(self, step: int, signum: int):
+        self.step, self.signum = step, signum
+
+    def on_train_batch_end(self, trainer, *args):
+        if trainer.global_step == self.step:
+            os.kill(os.getpid(), self.signum)
+
+
+def toy_job(out: Path, max_steps: int, *callbacks: L.Callback):
+    """What a training job does around ``fit`` (``common.start``, ``training.build_trainer``,
+    ``runner.fit_evaluate_export``), for the toy model: claim the run dir (resuming the run in it),
+    take preemption signals, fit, export."""
+    cfg = OmegaConf.create(
+        {
+            "job": "toy",
+            "paths": {"output_dir": str(out)},
+            "ckpt_path": None,
+            "seed": 0,
+            "data": {"batch_size": 2},
+            "model": {"layers": 1},
+            "trainer": {"devices": 1, "num_nodes": 1},
+        }
+    )
+    rundir.handle_preemption(cfg)
+    rundir.claim_run_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg))
+    module = Toy()
+    ckpts = str(out / "checkpoints")
+    trainer = L.Trainer(
+        max_steps=max_steps,
+        max_epochs=-1,
+        plugins=trainer_plugins(),
+        callbacks=[
+            PeriodicCheckpoint(ckpts, keep=-1, every_n_train_steps=100),
+            CheckpointOnSigterm(ckpts),
+            PlainTrainingProgress(),
+            *callbacks,
+            ResumeMidEpoch(),
+            OptimizerSettingsFromConfig(),
+        ],
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=out,
+        accelerator="cpu",
+    )
+    result = runner.fit_evaluate_export(
+        cfg,
+        trainer,
+        module,
+        {"train_dataloaders": loader()},
+        job="toy",
+        evaluate=lambda: {"score": 1.0},
+        report=lambda metrics, out: None,
+        write_model=lambda d: torch.save(module.layer.state_dict(), d / "toy.pt"),
+        parent=None,
+        data_fingerprint="fp",
+    )
+    return module, result, trainer
+
+
+def test_sigusr1_checkpoints_requeues_and_the_requeued_start_resumes_exactly(tmp_path, slurm, caplog):
+    """contract: under SLURM, SIGUSR1 (sbatch --signal=SIGUSR1@90) mid-run finishes the step, saves
+    checkpoints/sigterm.ckpt, requeues the job (scontrol requeue <job id>) and exits 138 with the
+    line to rerun; the requeued start in the same run dir resumes from that checkpoint with no
+    ckpt_path given, at the same step and data position: the batches and weights of the two starts
+    equal one uninterrupted run's."""
+    straight, _, _ = toy_job(tmp_path / "straight", 5)
+    out = tmp_path / "slurm" / "4242"
+    with pytest.raises(rundir.Preempted) as stopped:
+        toy_job(out, 5, SignalAt(2, signal.SIGUSR1))
+    assert stopped.value.code == 128 + signal.SIGUSR1
+    assert "stopped by SIGUSR1 at step 2, saved as" in stopped.value.line
+    assert f"paths.output_dir={out}" in stopped.value.line  # the rerun: the same run dir
+    assert slurm.read_text().split() == ["requeue", "4242"]
+    saved = torch.load(out / "checkpoints" / "sigterm.ckpt", weights_only=True)
+    assert saved["global_step"] == 2
+    assert not (out / "export").exists() and not (out / "result.json").exists()
+
+    caplog.set_level(logging.INFO)
+    resumed, result, trainer = toy_job(out, 5)  # the requeued job: same command, same run dir
+    assert isinstance(trainer._accelerator_connector.cluster_environment, SLURMEnvironment)
+    assert "resuming from" in caplog.text and "sigterm.ckpt" in caplog.text
+    assert result["step"] == 5
+    assert len(resumed.seen) == 3  # steps 3..5 only
+    assert torch.equal(resumed.layer.weight, straight.layer.weight)
+    assert torch.equal(torch.load(out / "export" / "toy.pt")["weight"], straight.layer.weight)
+
+
+def test_the_resumed_start_sees_the_batches_the_stopped_one_did_not(tmp_path, slurm):
+    """contract: the data position survives the requeue: the stopped start's batches followed by the
+    resumed start's are the uninterrupted run's, in order."""
+    straight, _, _ = toy_job(tmp_path / "straight", 5)
+    out = tmp_path / "run"
+    seen: list = []
+
+    class Record(L.Callback):
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+            seen.append(batch.tolist())
+
+    with pytest.raises(rundir.Preempted):
+        toy_job(out, 5, Record(), SignalAt(2, signal.SIGUSR1))
+    resumed, _, _ = toy_job(out, 5)
+    assert seen + resumed.seen == straight.seen
+
+
+def test_ctrl_c_mid_training_checkpoints_and_exits_130(tmp_path, caplog):
+    """contract: Ctrl-C (SIGINT) mid-training behaves like SIGTERM: the step finishes, sigterm.ckpt
+    holds it, the job exits 130 with the line to rerun, and the progress line says where it stopped,
+    not "(done)"; the rerun in the same run dir continues to the end."""
+    caplog.set_level(logging.INFO, logger="flashdrive_train")
+    out = tmp_path / "run"
+    with pytest.raises(rundir.Preempted) as stopped:
+        toy_job(out, 5, SignalAt(2, signal.SIGINT))
+    assert stopped.value.code == 130 and "stopped by SIGINT at step 2" in stopped.value.line
+    assert torch.load(out / "checkpoints" / "sigterm.ckpt", weights_only=True)["global_step"] == 2
+    assert "(done)" not in caplog.text and "train: stopped at step 2 of 5 (preempted)" in caplog.text
+    _, result, _ = toy_job(out, 5)
+    assert result["step"] == 5
+
+
+def test_sigterm_outside_training_names_the_rerun(tmp_path):
+    """contract: a preemption signal before or after training (a prepare, a base build, the
+    evaluation) ends the job at once with 128 + signal and the line to rerun, which resumes from
+    the run's newest checkpoint."""
+    out = tmp_path / "run"
+    _, result, _ = toy_job(out, 3)
+    (out / "result.json").unlink()  # as if the evaluation had been cut short
+    cfg = OmegaConf.create({"job": "toy", "paths": {"output_dir": str(out)}})
+    rundir.handle_preemption(cfg)
+    with pytest.raises(rundir.Preempted) as stopped:
+        os.kill(os.getpid(), signal.SIGTERM)
+    assert stopped.value.code == 143
+    assert "trained.ckpt" in stopped.value.line and "it resumes from" in stopped.value.line
+
+
+# ---------------------------------------------------------------------------------------------
+# the launchers
+
+
+def _dry_run(*args: str, env: dict[str, str]) -> list[str]:
+    done = subprocess.run(
+        ["bash", str(ROOT / "scripts" / "launch.sh"), *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "DRY_RUN": "1", "PYTHON": "python", **env},
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stderr
+    return shlex.split(done.stdout)
+
+
+def _run_dir(words: list[str], monkeypatch, root: Path) -> str:
+    """The run dir Hydra composes from a launcher command's ``hydra.run.dir`` override."""
+    monkeypatch.setenv("FLASHDRIVE_ROOT", str(root))
+    (given,) = [w for w in words if w.startswith("hydra.run.dir=")]
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose("sft", overrides=[given], return_hydra_config=True)
+        HydraConfig.instance().set_config(cfg)  # ${hydra:runtime.cwd}, the root's fallback
+        return cfg.hydra.run.dir
+
+
+def test_slurm_mode_keeps_one_run_dir_under_flashdrive_root_across_requeues(tmp_path, monkeypatch):
+    """contract: launch.sh's slurm mode derives the run dir from the job id (the same on every node
+    and after every requeue) under FLASHDRIVE_ROOT, and starts one task per GPU with srun."""
+    root = tmp_path / "my root, (shared)"
+    env = {"SLURM_JOB_ID": "4242", "SLURM_NNODES": "2", "FLASHDRIVE_ROOT": str(root)}
+    words = _dry_run("slurm", "8", "sft", "data.root=/d", env=env)
+    assert words[:2] == ["srun", "--ntasks-per-node=8"]
+    assert "trainer.devices=8" in words and "trainer.num_nodes=2" in words
+    assert _run_dir(words, monkeypatch, root) == f"{root}/logs/sft/slurm/4242"  # main: ignores the root
+    assert words == _dry_run("slurm", "8", "sft", "data.root=/d", env=env)  # the requeued job's
+    array = _dry_run("slurm", "8", "sft", env={**env, "SLURM_ARRAY_JOB_ID": "9", "SLURM_ARRAY_TASK_ID": "3"})
+    assert _run_dir(array, monkeypatch, root) == f"{root}/logs/sft/slurm/9_3"
+
+
+def test_torchrun_mode_spans_nodes_with_a_c10d_rendezvous(tmp_path, monkeypatch):
+    """contract: launch.sh's torchrun mode with NNODES > 1 uses a c10d rendezvous at RDZV_ENDPOINT and
+    a run dir every node agrees on (from RUN_ID, not the clock); one node stays --standalone."""
+    env = {"NNODES": "2", "RDZV_ENDPOINT": "node001:29500", "RUN_ID": "exp7"}
+    words = _dry_run("torchrun", "8", "sft", env=env)
+    for part in ("--nnodes=2", "--rdzv-backend=c10d", "--rdzv-endpoint=node001:29500", "--rdzv-id=exp7"):
+        assert part in words
+    assert "--standalone" not in words and "trainer.num_nodes=2" in words
+    assert _run_dir(words, monkeypatch, tmp_path) == f"{tmp_path}/logs/sft/torchrun/exp7"
+    assert "--standalone" in _dry_run("torchrun", "2", "sft", env={})
+    missing = subprocess.run(
+        ["bash", str(ROOT / "scripts" / "launch.sh"), "torchrun", "8", "sft"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "DRY_RUN": "1", "NNODES": "2"},
+    )
+    assert missing.returncode != 0 and "RDZV_ENDPOINT" in missing.stderr
+
+
+def test_a_run_dir_given_to_the_launcher_reads_back_exactly(tmp_path):
+    """contract: RUN_DIR holding spaces, commas, parentheses, quotes, backslashes, non-ASCII letters
+    and ``${`` reaches Hydra as exactly that path."""
+    odd = str(tmp_path / "runs ü, (a) 'q' \"d\" ${x} back\\slash\\")
+    (given,) = [
+        w for w in _dry_run("torchrun", "1", "sft", env={"RUN_DIR": odd}) if w.startswith("hydra.run")
+    ]
+    parsed = OverridesParser.create().parse_override(given).value()
+    assert OmegaConf.create({"v": parsed}).v == odd
+
+
+def test_the_sbatch_template_asks_for_the_warning_signal_and_a_requeue():
+    """contract: scripts/slurm/train.sbatch requeues (--requeue), warns 90 s before the limit with
+    SIGUSR1 (which the job turns into a checkpoint and a requeue), runs 8 tasks per node, one per GPU,
+    and goes through launch.sh's slurm mode."""
+    text = (ROOT / "scripts" / "slurm" / "train.sbatch").read_text()
+    for line in ("#SBATCH --requeue", "#SBATCH --signal=SIGUSR1@90", "#SBATCH --ntasks-per-node=8"):
+        assert line in text
+    assert "scripts/launch.sh slurm" in text
