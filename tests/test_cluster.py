@@ -79,10 +79,10 @@ class SignalAt(L.Callback):
             os.kill(os.getpid(), self.signum)
 
 
-def toy_job(out: Path, max_steps: int, *callbacks: L.Callback):
+def toy_job(out: Path, max_steps: int, *callbacks: L.Callback, settings: dict | None = None):
     """What a training job does around ``fit`` (``common.start``, ``training.build_trainer``,
     ``runner.fit_evaluate_export``), for the toy model: claim the run dir (resuming the run in it),
-    take preemption signals, fit, export."""
+    take preemption signals, fit, export. ``settings`` are merged into its config."""
     cfg = OmegaConf.create(
         {
             "job": "toy",
@@ -94,6 +94,7 @@ def toy_job(out: Path, max_steps: int, *callbacks: L.Callback):
             "trainer": {"devices": 1, "num_nodes": 1},
         }
     )
+    cfg = OmegaConf.merge(cfg, settings or {})
     rundir.handle_preemption(cfg)
     rundir.claim_run_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,9 @@ job:
 callbacks:
   sweep_summary:
     _target_: flashdrive_train.sweep.SweepSummary
+  # a run dir holding another run is refused before Hydra writes .hydra/ into it (jobs/rundir.py)
+  claim_run_dir:
+    _target_: flashdrive_train.jobs.rundir.ClaimRunDirFirst
 # Hydra's log file keeps everything; the console shows Lightning's, rich's and our own messages
 # once each (Lightning logs to the console through its own handler).
 job_logging:

@@ -27,7 +27,7 @@ from ..export import EXPORT, resolve_export
 from ..model.presets import load_preset
 from ..paths import CONF_DIR
 from .common import to_plain, vla_config
-from .rundir import Preempted, nested_build, override, preempted
+from .rundir import Preempted, literal, nested_build, override, preempted
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,7 @@ def _cached_build(
             job,
             " ".join(overrides) + " " if overrides else "",
         )
-        job_cfg.paths.root_dir = job_cfg.paths.output_dir = str(cache)
+        job_cfg.paths.root_dir = job_cfg.paths.output_dir = literal(cache)
         try:
             with nested_build():
                 importlib.import_module(f"{__package__}.{job}").run(job_cfg)

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from hydra.experimental.callback import Callback
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf, open_dict
 
@@ -82,8 +83,16 @@ def override_value(value: Any) -> str:
     """``value`` as a Hydra override value that reads back exactly, whatever it holds (spaces, commas,
     parentheses, quotes, non-ASCII letters, ``${``): a quoted string, with the quotes, the
     backslashes before a quote or the end, and interpolation starts escaped."""
+    if re.fullmatch(r"[\w./+@%:-]+", str(value), flags=re.ASCII):  # reads back as written
+        return str(value)
     text = re.sub(r"(\\+)(?='|$)", lambda m: m.group(1) * 2, str(value))
     return "'" + text.replace("'", "\\'").replace("${", "\\${") + "'"
+
+
+def literal(value: Any) -> str:
+    """``value`` as a string to assign into an OmegaConf config that stays as written (a path holding
+    ``${`` would otherwise be read as an interpolation)."""
+    return str(value).replace("${", "\\${")
 
 
 def override(key: str, value: Any) -> str:
@@ -184,7 +193,7 @@ def _source_config(ckpt: Path) -> Path | None:
     return path if path.is_file() else None
 
 
-def claim_run_dir(cfg: DictConfig) -> Path | None:
+def claim_run_dir(cfg: DictConfig, announce: bool = True) -> Path | None:
     """Make ``cfg.paths.output_dir`` this run's own, before anything is written into it; returns the
     checkpoint the run resumes from (None: a fresh start). A folder holding a finished run, another
     job's, or one from another checkpoint is refused, naming what is there. A folder holding an
@@ -196,7 +205,7 @@ def claim_run_dir(cfg: DictConfig) -> Path | None:
     found = _present(out) if out.is_dir() else []
     if rank_zero_only.rank != 0:  # rank 0 has claimed the folder and may be writing its config
         if given is None and found and not (out / RESULT).exists():
-            return _resume_from(cfg, resumable(out / CHECKPOINTS)[:1])
+            return _resume_from(cfg, resumable(out / CHECKPOINTS)[:1], announce)
         return given
     if given is not None:
         check_checkpoint(given)
@@ -221,8 +230,8 @@ def claim_run_dir(cfg: DictConfig) -> Path | None:
                 "hydra.run.dir, or drop ckpt_path to resume this run"
             )
         if given is None:
-            given = _resume_from(cfg, resumable(out / CHECKPOINTS)[:1])
-            if given is None:
+            given = _resume_from(cfg, resumable(out / CHECKPOINTS)[:1], announce)
+            if given is None and announce:
                 log.warning(
                     "%s: %s holds an unfinished %s run with no checkpoint; starting it again",
                     cfg.job,
@@ -237,14 +246,15 @@ def claim_run_dir(cfg: DictConfig) -> Path | None:
     return given
 
 
-def _resume_from(cfg: DictConfig, newest: list[Path]) -> Path | None:
+def _resume_from(cfg: DictConfig, newest: list[Path], announce: bool) -> Path | None:
     if not newest:
         return None
     with open_dict(cfg):
-        cfg.ckpt_path = str(newest[0])
-    log.warning(
-        "%s: %s holds this run, unfinished: resuming from %s", cfg.job, cfg.paths.output_dir, newest[0]
-    )
+        cfg.ckpt_path = literal(newest[0])
+    if announce:
+        log.warning(
+            "%s: %s holds this run, unfinished: resuming from %s", cfg.job, cfg.paths.output_dir, newest[0]
+        )
     return newest[0]
 
 
@@ -370,3 +380,23 @@ def fitting(trainer: Any) -> Iterator[None]:
         yield
     finally:
         _fitting.remove(trainer)
+
+
+class ClaimRunDirFirst(Callback):
+    """A Hydra callback (``conf/hydra/default.yaml``): the run-dir check of ``claim_run_dir`` before
+    Hydra writes its ``.hydra/`` and log file into the run dir, so a refused folder is left exactly as
+    it was. The job's own ``claim_run_dir`` (``common.start``) then makes the same decision."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from hydra.core.hydra_config import HydraConfig
+
+        if "paths" not in config:
+            return
+        HydraConfig.instance().set_config(config)  # what run_job does next: ${hydra:...} resolves
+        probe = OmegaConf.masked_copy(config, [k for k in config if k != "hydra"])
+        with open_dict(probe):
+            probe.paths.output_dir = literal(Path(config.hydra.run.dir).absolute())
+        try:
+            claim_run_dir(probe, announce=False)
+        except (RunDirError, CorruptFileError, FileNotFoundError) as err:
+            raise SystemExit(f"flashdrive_train {err}") from None
