@@ -400,7 +400,7 @@ def test_sigterm_during_the_evaluation_leaves_the_trained_checkpoint(ft_setup):
         "streaming_ft.rollout=[3,4]",
         "streaming_ft.decode.max_new_tokens=4",
         "trainer.max_steps=2",
-        "eval.steps=60",  # a long evaluation, to be cut short
+        "eval.steps=16",  # as long an evaluation as the 10 s clips allow, to be cut short
         "eval.warmup=2",
     ]
     child = subprocess.Popen(
@@ -415,7 +415,7 @@ def test_sigterm_during_the_evaluation_leaves_the_trained_checkpoint(ft_setup):
             break
         time.sleep(0.1)
     assert trained.exists(), child.communicate()[0][-3000:]  # main: never written
-    time.sleep(1.0)  # into the evaluation
+    time.sleep(0.2)  # into the evaluation
     child.send_signal(signal.SIGTERM)
     log = child.communicate(timeout=300)[0]
     assert child.returncode == 128 + signal.SIGTERM, log[-3000:]

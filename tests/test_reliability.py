@@ -4,6 +4,7 @@ continue from and never a broken export."""
 import json
 import os
 import pickle
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,6 +16,7 @@ from helpers.jobs import compose_drafter, compose_ft
 
 from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.jobs.callbacks import NonFiniteLossError
+from flashdrive_train.jobs.rundir import RunDirError
 from flashdrive_train.model import load_vla
 from flashdrive_train.model.vla import AlpamayoVLA
 
@@ -36,9 +38,10 @@ def test_non_finite_loss_stops_before_the_weights_and_keeps_the_export(ft_setup,
         return loss * float("nan") if len(calls) == 3 else loss
 
     monkeypatch.setattr(AlpamayoVLA, "flow_matching_loss", poisoned)
+    failed = tmp / "nan_failed"  # its own run dir: a finished run's is refused (jobs.rundir)
     with pytest.raises(NonFiniteLossError, match=r"loss is nan at step 2.*last-good\.ckpt"):
-        streaming_ft.run(compose_ft(tmp, f"base={base}", "trainer.max_steps=6", f"paths.output_dir={out}"))
-    ckpt = torch.load(out / "checkpoints" / "last-good.ckpt", map_location="cpu", weights_only=True)
+        streaming_ft.run(compose_ft(tmp, f"base={base}", "trainer.max_steps=6", f"paths.output_dir={failed}"))
+    ckpt = torch.load(failed / "checkpoints" / "last-good.ckpt", map_location="cpu", weights_only=True)
     # the NaN at step 2 condemns the weights it came from: the last good state is the one after step 1
     # (issue 20, item 5; tests/test_faults_recovery.py)
     assert ckpt["global_step"] == 1 and ckpt["last_good"] == {
@@ -47,7 +50,8 @@ def test_non_finite_loss_stops_before_the_weights_and_keeps_the_export(ft_setup,
         "reason": "training loss is nan at step 2; stopped before its update",
     }
     assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
-    assert (out / "export").resolve() == shown  # the failed run wrote no export
+    assert not (failed / "export").exists()  # the failed run wrote no export
+    assert (out / "export").resolve() == shown
     load_vla(base, overlay=out / "export")
     assert json.loads((out / "export" / "metadata.json").read_text())["step"] == first["step"]
 
@@ -84,8 +88,8 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(ft_setup):
     assert started.exists(), child.communicate()[0][-3000:]
     child.send_signal(signal.SIGTERM)
     log = child.communicate(timeout=300)[0]
-    assert child.returncode == 0, log[-3000:]
-    assert "SIGTERM: saved step" in log
+    assert child.returncode == 128 + signal.SIGTERM, log[-3000:]  # preempted: not a success
+    assert "stopped by SIGTERM at step" in log and "to continue, rerun" in log
     ckpt = torch.load(out / "checkpoints" / "sigterm.ckpt", map_location="cpu", weights_only=True)
     assert 2 <= ckpt["global_step"] < 500
     assert not (out / "export").exists()  # stopped early: no export of a half-trained expert
@@ -174,5 +178,10 @@ def test_drafter_resume_with_another_block_size_is_refused(ft_setup):
     tmp, _, base = ft_setup
     drafter.run(compose_drafter(tmp, base, "d_b4", "trainer.max_steps=2"))
     resume = compose_drafter(tmp, base, "d_b8", "block=8", f"ckpt_path={tmp}/d_b4/checkpoints/last.ckpt")
+    with pytest.raises(RunDirError, match=r"settings differ .*: block: 4 -> 8"):  # its run's config.yaml
+        drafter.run(resume)
+    moved = tmp / "d_b4_last.ckpt"  # away from its run: the checkpoint's own record refuses it
+    shutil.copy(tmp / "d_b4" / "checkpoints" / "last.ckpt", moved)
+    resume = compose_drafter(tmp, base, "d_b8_moved", "block=8", f"ckpt_path={moved}")
     with pytest.raises(ValueError, match=r"block_size=4, but this run has block=8; resume with block=4"):
         drafter.run(resume)

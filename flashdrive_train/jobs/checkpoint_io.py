@@ -28,7 +28,8 @@ NOT_RESUMED = ("last-good.ckpt",)
 def checkpoint_problem(path: str | Path) -> str | None:
     """What is wrong with the checkpoint file ``path`` (None: it is whole). ``torch.save`` writes a zip
     archive whose directory comes last, so a truncated or empty file has none: checking for it reads
-    the file's end, not its gigabytes."""
+    the file's end, not its gigabytes. A file in torch's legacy pickle format is left to ``torch.load``
+    (with ``weights_only``, which refuses anything but tensors and plain data)."""
     path = Path(path)
     if not path.is_file():
         return "no such file"
@@ -37,6 +38,9 @@ def checkpoint_problem(path: str | Path) -> str | None:
             if not any(n.endswith("/data.pkl") or n == "data.pkl" for n in archive.namelist()):
                 return f"a zip archive without torch's data.pkl ({size_of(path)})"
     except (zipfile.BadZipFile, OSError, EOFError) as err:
+        with open(path, "rb") as f:
+            if f.read(1) == b"\x80":  # torch's legacy (pickle) format: torch.load (weights only) reads it
+                return None
         return f"not a whole torch checkpoint ({size_of(path)}: {err})"
     return None
 

@@ -53,7 +53,8 @@ RUN_KEYS = (
     "trainer.devices",
     "trainer.num_nodes",
     "trainer.accumulate_grad_batches",
-    "streaming_ft.rollout",
+    "streaming_ft.rollout",  # the rollout lengths the samples are drawn with
+    "block",  # the drafter's block size
 )
 # where the data lies and how it is read, not what it is
 NOT_RUN_DEFINING = (
