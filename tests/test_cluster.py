@@ -287,3 +287,73 @@ def test_the_sbatch_template_asks_for_the_warning_signal_and_a_requeue():
     for line in ("#SBATCH --requeue", "#SBATCH --signal=SIGUSR1@90", "#SBATCH --ntasks-per-node=8"):
         assert line in text
     assert "scripts/launch.sh slurm" in text
+
+
+@pytest.mark.slow
+def test_a_requeued_cli_run_resumes_and_exports_what_an_uninterrupted_run_does(tmp_path):
+    """contract: `sft` under (faked) SLURM gets SIGUSR1 mid-training: it exits 138 having checkpointed
+    the step and called `scontrol requeue <job id>`; the same command started again (the requeued
+    job) resumes in the same run dir from that checkpoint and exports the same weights, bit for bit,
+    as an uninterrupted run."""
+    import sys
+    import time
+
+    from test_faults_recovery import _same_export
+
+    bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol_calls"
+    bin_dir.mkdir()
+    (bin_dir / "scontrol").write_text(f'#!/bin/sh\necho "$@" >> "{calls}"\n')
+    (bin_dir / "scontrol").chmod(0o755)
+    env = {**os.environ, "FLASHDRIVE_ROOT": str(tmp_path), "FLASHDRIVE_CACHE": str(tmp_path / "cache")}
+    env["OMP_NUM_THREADS"] = "1"
+    slurm = {
+        **env,
+        "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}",
+        "SLURM_JOB_ID": "77",
+        "SLURM_JOB_NAME": "sft",
+        "SLURM_NTASKS": "1",
+        **{k: "0" for k in ("SLURM_PROCID", "SLURM_LOCALID", "SLURM_NODEID")},
+        "SLURM_NNODES": "1",
+        "SLURM_NODELIST": "node001",
+    }
+    run = ["debug=fdr", "trainer.fast_dev_run=false", "trainer.max_steps=12", "logger=none"]
+    run += ["callbacks.checkpoint.every_n_train_steps=2", "data.prepare_workers=0"]
+    straight = tmp_path / "straight"
+    done = subprocess.run(
+        [sys.executable, "-m", "flashdrive_train", "sft", *run, f"hydra.run.dir={straight}"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+
+    out = tmp_path / "logs" / "sft" / "slurm" / "77"  # what launch.sh's slurm mode gives
+    cmd = [
+        sys.executable,
+        "-m",
+        "flashdrive_train",
+        "sft",
+        *run,
+        "hydra.run.dir=${paths.log_dir}/sft/slurm/77",
+    ]
+    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=slurm)
+    end = time.time() + 300
+    while not list((out / "checkpoints").glob("step*.ckpt")) and child.poll() is None and time.time() < end:
+        time.sleep(0.05)
+    child.send_signal(signal.SIGUSR1)
+    log = child.communicate(timeout=300)[0]
+    assert child.returncode == 128 + signal.SIGUSR1, log[-3000:]
+    assert calls.read_text().split() == ["requeue", "77"]
+    stopped = torch.load(out / "checkpoints" / "sigterm.ckpt", weights_only=True)["global_step"]
+    assert 2 <= stopped < 12 and not (out / "export").exists()
+
+    requeued = subprocess.run(cmd, capture_output=True, text=True, env=slurm, timeout=600)
+    assert requeued.returncode == 0, requeued.stderr[-3000:]
+    assert f"resuming from {out}/checkpoints/sigterm.ckpt" in requeued.stdout + requeued.stderr
+    assert json_step(out) == 12
+    _same_export(straight, out)
+
+
+def json_step(run_dir: Path) -> int:
+    return OmegaConf.load(run_dir / "result.json").step

@@ -82,8 +82,9 @@ class RunDirError(RuntimeError):
 
 def override_value(value: Any) -> str:
     """``value`` as a Hydra override value that reads back exactly, whatever it holds (spaces, commas,
-    parentheses, quotes, non-ASCII letters, ``${``): a quoted string, with the quotes, the
-    backslashes before a quote or the end, and interpolation starts escaped."""
+    parentheses, quotes, non-ASCII letters, ``${``): as written when it is plain (letters, digits and
+    ``./+@%:-_``), else a quoted string with the quotes, the backslashes before a quote or the end,
+    and interpolation starts escaped."""
     if re.fullmatch(r"[\w./+@%:-]+", str(value), flags=re.ASCII):  # reads back as written
         return str(value)
     text = re.sub(r"(\\+)(?='|$)", lambda m: m.group(1) * 2, str(value))
@@ -312,7 +313,7 @@ def rerun_command(cfg: DictConfig) -> str:
 def preempted(signum: int, cfg: DictConfig, what: str) -> Preempted:
     """The ``Preempted`` exit of this job, its line logged once (by the outermost job)."""
     line = f"{cfg.job}: stopped by {signal_name(signum)} {what}; to continue, rerun {rerun_command(cfg)}"
-    if _nested == 0:
+    if _nested == 0 and rank_zero_only.rank == 0:
         log.error("%s", line)
     return Preempted(signum, line)
 
