@@ -259,3 +259,31 @@ def test_preempted_during_the_nested_base_build_the_rerun_continues_that_build(t
     )
     assert other.returncode == 1 and f"{out} holds config.yaml, result.json" in other.stderr
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before  # .hydra/ included
+
+
+def test_a_checkpoint_moved_from_its_run_still_refuses_other_settings(tmp_path):
+    """contract: checkpoints carry their run-defining settings and world size, so a resume from one
+    away from its run dir (no config.yaml beside it) is refused too, naming each difference."""
+    import lightning as L
+    from test_faults_recovery import Toy, loader
+
+    from flashdrive_train.jobs.callbacks import SameRunSettings
+
+    def fit(settings, ckpt=None):
+        cfg = OmegaConf.create({"data": {"batch_size": 2}, "model": {"layers": 1}, "seed": 0, **settings})
+        trainer = L.Trainer(
+            max_steps=3,
+            callbacks=[SameRunSettings(cfg)],
+            logger=False,
+            enable_checkpointing=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            accelerator="cpu",
+        )
+        trainer.fit(Toy(), loader(), ckpt_path=ckpt, weights_only=True)
+        return trainer
+
+    fit({}).save_checkpoint(tmp_path / "moved.ckpt")
+    with pytest.raises(rundir.RunDirError, match=r"moved\.ckpt: not an exact resume: .*seed: 0 -> 3"):
+        fit({"seed": 3}, tmp_path / "moved.ckpt")
+    fit({"seed": 3, "resume_allow_changes": ["seed"]}, tmp_path / "moved.ckpt")

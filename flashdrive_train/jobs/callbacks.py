@@ -80,6 +80,40 @@ class CheckpointOnSigterm(L.Callback):
             rundir.requeue_slurm_job()
 
 
+class SameRunSettings(L.Callback):
+    """Checkpoints record the run-defining settings (``rundir.RUN_KEYS``) and the world size they were
+    trained with; a resume from one whose settings differ from this run's is refused, naming each,
+    unless ``resume_allow_changes`` lists them. ``rundir.claim_run_dir`` checks the same against the
+    run's config.yaml before any work; this also covers a checkpoint moved away from its run."""
+
+    KEY = "run_settings"
+
+    def __init__(self, cfg: Any) -> None:
+        self.settings = rundir.run_settings(cfg)
+        self.allowed = [str(a) for a in (cfg.get(rundir.ALLOW_CHANGES) or [])]
+
+    def _now(self, trainer: L.Trainer) -> dict[str, Any]:
+        return {**self.settings, "world_size": trainer.world_size}
+
+    def on_save_checkpoint(self, trainer: L.Trainer, module: L.LightningModule, checkpoint: dict) -> None:
+        checkpoint[self.KEY] = self._now(trainer)
+
+    def on_load_checkpoint(self, trainer: L.Trainer, module: L.LightningModule, checkpoint: dict) -> None:
+        before = checkpoint.get(self.KEY)
+        if before is None:  # saved before checkpoints recorded their settings
+            return
+        world = {"trainer", "trainer.devices", "trainer.num_nodes"} & set(self.allowed)
+        allowed = [*self.allowed, *(["world_size"] if world else [])]
+        diff = rundir.changed_settings(before, self._now(trainer), allowed)
+        if diff:
+            keys = ",".join(d.split(":")[0] for d in diff)
+            raise rundir.RunDirError(
+                f"ckpt_path={trainer.ckpt_path}: not an exact resume: these settings differ from the "
+                f"checkpoint's run: {'; '.join(diff)}. Run with its settings, or continue anyway (not an "
+                f"exact resume) with {rundir.ALLOW_CHANGES}=[{keys}]"
+            )
+
+
 class ResumeMidEpoch(L.Callback):
     """Makes a resume continue exactly where the checkpoint was taken; Lightning (2.x) gets two cases
     wrong, and this fixes the loop state such checkpoints record:

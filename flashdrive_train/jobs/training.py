@@ -20,7 +20,12 @@ from ..data.prepare import PreparedClips, load_prepared, prepare_configured
 from ..data.windows import WindowSpec
 from ..model.config import VLAConfig
 from ..model.text import RMSNorm
-from .callbacks import OptimizerSettingsFromConfig, PlainTrainingProgress, ResumeMidEpoch
+from .callbacks import (
+    OptimizerSettingsFromConfig,
+    PlainTrainingProgress,
+    ResumeMidEpoch,
+    SameRunSettings,
+)
 from .common import to_plain
 from .logs import build_loggers
 
@@ -96,7 +101,7 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
     # whatever the callbacks group says: how a resume restores is not an option
     return L.Trainer(
         **kwargs,
-        callbacks=[*cbs, *callbacks, ResumeMidEpoch(), OptimizerSettingsFromConfig()],
+        callbacks=[*cbs, *callbacks, ResumeMidEpoch(), OptimizerSettingsFromConfig(), SameRunSettings(cfg)],
         logger=loggers or False,
         default_root_dir=cfg.paths.output_dir,
     )
