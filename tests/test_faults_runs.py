@@ -132,6 +132,30 @@ def test_a_full_disk_mid_checkpoint_names_the_file_and_keeps_the_last_whole_one(
     assert checkpoint_io.resumable(path.parent) == [path]
 
 
+def test_checkpoints_never_go_through_the_system_temp_folder(tmp_path, monkeypatch):
+    """contract: a checkpoint is written beside its final name, so an unusable (full, missing) temp
+    folder does not stop checkpointing (Lightning's TorchCheckpointIO stages it there)."""
+    import tempfile
+
+    from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "no such tmp"))
+    with pytest.raises(FileNotFoundError, match="no such tmp"):  # main: what the jobs used
+        TorchCheckpointIO().save_checkpoint({"step": 1}, tmp_path / "lightning.ckpt")
+    checkpoint_io.AtomicCheckpointIO().save_checkpoint({"step": 1}, tmp_path / "ours.ckpt")
+    assert torch.load(tmp_path / "ours.ckpt", weights_only=True) == {"step": 1}
+
+
+def test_the_jobs_trainer_writes_checkpoints_atomically(tmp_path):
+    """contract: every job's Trainer (training.build_trainer) saves through AtomicCheckpointIO."""
+    from helpers.jobs import compose_job
+
+    from flashdrive_train.jobs.training import build_trainer
+
+    trainer = build_trainer(compose_job("sft", tmp_path, "logger=none"))
+    assert isinstance(trainer.strategy.checkpoint_io, checkpoint_io.AtomicCheckpointIO)
+
+
 def test_atomic_write_text_leaves_the_old_file_on_failure(tmp_path, monkeypatch):
     """contract: config.yaml / result.json writes go through a same-folder temporary file: a failed
     write leaves the previous content and no temporary file."""
