@@ -311,3 +311,43 @@ def test_a_checkpoint_moved_from_its_run_still_refuses_other_settings(tmp_path):
     with pytest.raises(rundir.RunDirError, match=r"moved\.ckpt: not an exact resume: .*seed: 0 -> 3"):
         fit({"seed": 3}, tmp_path / "moved.ckpt")
     fit({"seed": 3, "resume_allow_changes": ["seed"]}, tmp_path / "moved.ckpt")
+
+
+def _unfinished(out: Path, *ckpts: str):
+    cfg = OmegaConf.create({"job": "toy", "paths": {"output_dir": str(out)}, "ckpt_path": None, "seed": 0})
+    (out / "checkpoints").mkdir(parents=True)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    for name in ckpts:
+        torch.save({"global_step": 2}, out / "checkpoints" / name)
+        time.sleep(0.01)  # distinct modification times: the newest is the last named
+    return cfg
+
+
+def test_a_run_stopped_by_a_non_finite_loss_is_not_resumed_blindly(tmp_path):
+    """contract: a restart in a run dir whose newest checkpoint is last-good.ckpt (the run stopped on a
+    NaN/inf loss) is refused, naming it: resuming its periodic checkpoint would blow up again; the
+    deliberate ckpt_path=<last-good.ckpt> is accepted."""
+    out = tmp_path / "run"
+    cfg = _unfinished(out, "step0000002.ckpt", "last-good.ckpt")
+    with pytest.raises(
+        rundir.RunDirError, match=r"stopped on a non-finite loss; .*ckpt_path=.*last-good\.ckpt"
+    ):
+        rundir.claim_run_dir(cfg)
+    deliberate = OmegaConf.merge(cfg, {"ckpt_path": str(out / "checkpoints" / "last-good.ckpt")})
+    assert rundir.claim_run_dir(deliberate) == out / "checkpoints" / "last-good.ckpt"
+
+
+def test_a_restart_keeps_the_earlier_starts_csv_metrics(tmp_path):
+    """contract: resuming in the same run dir keeps the metrics the earlier start logged (Lightning's
+    CSV logger deletes csv/metrics.csv when it starts) as csv/metrics.<n>.csv; the probe Hydra runs
+    first moves nothing."""
+    out = tmp_path / "run"
+    cfg = _unfinished(out, "last.ckpt")
+    (out / "csv").mkdir()
+    (out / "csv" / "metrics.csv").write_text("step,loss\n0,1.0\n")
+    assert rundir.claim_run_dir(cfg.copy(), probe=True) == out / "checkpoints" / "last.ckpt"
+    assert (out / "csv" / "metrics.csv").is_file()
+    assert rundir.claim_run_dir(cfg) == out / "checkpoints" / "last.ckpt"
+    assert cfg.ckpt_path == str(out / "checkpoints" / "last.ckpt")
+    assert (out / "csv" / "metrics.1.csv").read_text() == "step,loss\n0,1.0\n"
+    assert not (out / "csv" / "metrics.csv").exists()

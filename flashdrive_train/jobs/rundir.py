@@ -34,7 +34,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..files import CorruptFileError
 from ..report import RESULT
-from .checkpoint_io import check_checkpoint, resumable
+from .checkpoint_io import NOT_RESUMED, check_checkpoint, resumable
 
 log = logging.getLogger(__name__)
 
@@ -195,69 +195,83 @@ def _source_config(ckpt: Path) -> Path | None:
     return path if path.is_file() else None
 
 
-def claim_run_dir(cfg: DictConfig, announce: bool = True) -> Path | None:
+def claim_run_dir(cfg: DictConfig, probe: bool = False) -> Path | None:
     """Make ``cfg.paths.output_dir`` this run's own, before anything is written into it; returns the
     checkpoint the run resumes from (None: a fresh start). A folder holding a finished run, another
     job's, or one from another checkpoint is refused, naming what is there. A folder holding an
     unfinished run of this job resumes it: ``cfg.ckpt_path`` is set to its newest whole checkpoint
-    (unless given; one given must then lie in that folder). Every rank decides alike (each reads the
-    same folder); rank 0 alone refuses."""
+    (unless given; one given must then lie in that folder), and the CSV metrics of the earlier start
+    are kept as ``csv/metrics.<n>.csv`` (Lightning's CSV logger deletes ``metrics.csv`` when it
+    starts). Every rank decides alike (each reads the same folder); rank 0 alone refuses and writes.
+    ``probe``: decide and refuse, but neither set, log nor write (``ClaimRunDirFirst``)."""
     out = Path(cfg.paths.output_dir)
     given = Path(cfg.ckpt_path) if cfg.get("ckpt_path") else None
     found = _present(out) if out.is_dir() else []
     if rank_zero_only.rank != 0:  # rank 0 has claimed the folder and may be writing its config
         if given is None and found and not (out / RESULT).exists():
-            return _resume_from(cfg, resumable(out / CHECKPOINTS)[:1], announce)
+            newest = resumable(out / CHECKPOINTS)[:1]
+            if newest and not probe:
+                _set_ckpt_path(cfg, newest[0])
+            return newest[0] if newest else None
         return given
     if given is not None:
         check_checkpoint(given)
-    if found:
-        config = out / CONFIG
-        what = f"{out} holds {', '.join(found)}"
-        before = _read_config(config).get("job") if config.is_file() else None
-        if (out / RESULT).exists():
-            raise RunDirError(
-                f"{cfg.job}: {what}: a finished {before or 'unknown'} run; this job writes into its "
-                "own run dir: pick another hydra.run.dir (or paths.output_dir)"
-            )
-        if before != cfg.job:
-            raise RunDirError(
-                f"{cfg.job}: {what}: a run of {before or 'an unknown job (no config.yaml)'}, not of "
-                f"{cfg.job}; pick another hydra.run.dir (or paths.output_dir)"
-            )
-        if given is not None and given.resolve().parent != (out / CHECKPOINTS).resolve():
-            raise RunDirError(
-                f"{cfg.job}: {what}: an unfinished {cfg.job} run, and ckpt_path={given} is not one of its "
-                "checkpoints; resuming another run here would overwrite this one's: pick another "
-                "hydra.run.dir, or drop ckpt_path to resume this run"
-            )
-        if given is None:
-            given = _resume_from(cfg, resumable(out / CHECKPOINTS)[:1], announce)
-            if given is None and announce:
-                log.warning(
-                    "%s: %s holds an unfinished %s run with no checkpoint; starting it again",
-                    cfg.job,
-                    out,
-                    cfg.job,
-                )
-        if given is not None or (config.is_file() and found != [CONFIG]):
-            check_same_settings(cfg, given or out, config)
+    if not found:
+        if given is not None and (source := _source_config(given)) is not None:
+            check_same_settings(cfg, given, source)
         return given
-    if given is not None and (source := _source_config(given)) is not None:
-        check_same_settings(cfg, given, source)
+    config = out / CONFIG
+    what = f"{out} holds {', '.join(found)}"
+    before = _read_config(config).get("job") if config.is_file() else None
+    elsewhere = "pick another hydra.run.dir (or paths.output_dir)"
+    if (out / RESULT).exists():
+        raise RunDirError(f"{cfg.job}: {what}: a finished {before or 'unknown'} run; {elsewhere}")
+    if before != cfg.job:
+        raise RunDirError(
+            f"{cfg.job}: {what}: a run of {before or 'an unknown job (no config.yaml)'}, not of "
+            f"{cfg.job}; {elsewhere}"
+        )
+    if given is not None and given.resolve().parent != (out / CHECKPOINTS).resolve():
+        raise RunDirError(
+            f"{cfg.job}: {what}: an unfinished {cfg.job} run, and ckpt_path={given} is not one of its "
+            f"checkpoints (resuming it here would overwrite this run's): {elsewhere}, or drop ckpt_path "
+            "to resume this run"
+        )
+    auto = given is None
+    if auto:
+        newest = resumable(out / CHECKPOINTS)
+        good = out / CHECKPOINTS / NOT_RESUMED[0]
+        if good.is_file() and (not newest or good.stat().st_mtime_ns > newest[0].stat().st_mtime_ns):
+            raise RunDirError(
+                f"{cfg.job}: {what}: this run stopped on a non-finite loss; resume it deliberately from "
+                f"its last good state, ckpt_path={good} (e.g. at a lower learning rate), or {elsewhere}"
+            )
+        given = newest[0] if newest else None
+    if given is not None or found != [CONFIG]:
+        check_same_settings(cfg, given or out, config)
+    if probe:
+        return given
+    if given is None:
+        log.warning(
+            "%s: %s holds an unfinished %s run with no checkpoint; starting it again", cfg.job, out, cfg.job
+        )
+    elif auto:
+        _set_ckpt_path(cfg, given)
+        log.warning("%s: %s holds this run, unfinished: resuming from %s", cfg.job, out, given)
+    _keep_metrics(out)
     return given
 
 
-def _resume_from(cfg: DictConfig, newest: list[Path], announce: bool) -> Path | None:
-    if not newest:
-        return None
+def _set_ckpt_path(cfg: DictConfig, ckpt: Path) -> None:
     with open_dict(cfg):
-        cfg.ckpt_path = literal(newest[0])
-    if announce:
-        log.warning(
-            "%s: %s holds this run, unfinished: resuming from %s", cfg.job, cfg.paths.output_dir, newest[0]
-        )
-    return newest[0]
+        cfg.ckpt_path = literal(ckpt)
+
+
+def _keep_metrics(out: Path) -> None:
+    metrics = out / "csv" / "metrics.csv"
+    if metrics.is_file():
+        n = 1 + len(list(metrics.parent.glob("metrics.*.csv")))
+        metrics.rename(metrics.with_name(f"metrics.{n}.csv"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -399,6 +413,6 @@ class ClaimRunDirFirst(Callback):
         with open_dict(probe):
             probe.paths.output_dir = literal(Path(config.hydra.run.dir).absolute())
         try:
-            claim_run_dir(probe, announce=False)
+            claim_run_dir(probe, probe=True)
         except (RunDirError, CorruptFileError, FileNotFoundError) as err:
             raise SystemExit(f"flashdrive_train {err}") from None
