@@ -8,6 +8,7 @@ import os
 import shlex
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import lightning as L
@@ -296,7 +297,6 @@ def test_a_requeued_cli_run_resumes_and_exports_what_an_uninterrupted_run_does(t
     job) resumes in the same run dir from that checkpoint and exports the same weights, bit for bit,
     as an uninterrupted run."""
     import sys
-    import time
 
     from test_faults_recovery import _same_export
 
@@ -357,3 +357,16 @@ def test_a_requeued_cli_run_resumes_and_exports_what_an_uninterrupted_run_does(t
 
 def json_step(run_dir: Path) -> int:
     return OmegaConf.load(run_dir / "result.json").step
+
+
+def test_a_forked_child_takes_the_signal_as_usual(tmp_path):
+    """contract: the preemption handler is the job's, not its forked children's (DataLoader workers):
+    a child that gets SIGTERM dies of it, printing no rerun line of its own."""
+    rundir.handle_preemption(OmegaConf.create({"job": "toy", "paths": {"output_dir": str(tmp_path)}}))
+    pid = os.fork()
+    if pid == 0:  # the child: wait to be terminated
+        time.sleep(30)
+        os._exit(0)
+    os.kill(pid, signal.SIGTERM)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM

@@ -364,8 +364,13 @@ def handle_preemption(cfg: DictConfig) -> None:
     if threading.current_thread() is not threading.main_thread():
         return
     out = Path(cfg.paths.output_dir)
+    owner = os.getpid()
 
     def handler(signum: int, frame: Any) -> None:
+        if os.getpid() != owner:  # a forked child (a DataLoader worker): the signal's default action
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
         if _fitting:
             stop_fit(_fitting[-1], signum)
             return
