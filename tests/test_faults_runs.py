@@ -6,6 +6,7 @@ end-to-end ones (slow) run the CLI."""
 
 import errno
 import glob
+import logging
 import os
 import shlex
 import signal
@@ -166,7 +167,7 @@ def test_atomic_write_text_leaves_the_old_file_on_failure(tmp_path, monkeypatch)
     assert path.read_text() == '{"step": 1}' and os.listdir(tmp_path) == ["result.json"]
 
 
-def test_a_damaged_checkpoint_is_refused_naming_it_and_the_newest_whole_one(tmp_path):
+def test_a_damaged_checkpoint_is_refused_naming_it_and_the_newest_whole_one(tmp_path, caplog):
     """contract: resuming from a truncated or empty .ckpt names the file and what is wrong, and offers
     the newest whole checkpoint beside it; the automatic resume skips it."""
     ckpts = tmp_path / "run" / "checkpoints"
@@ -182,6 +183,11 @@ def test_a_damaged_checkpoint_is_refused_naming_it_and_the_newest_whole_one(tmp_
     with pytest.raises(CorruptFileError, match=r"empty\.ckpt: not a whole torch checkpoint \(0 bytes"):
         checkpoint_io.check_checkpoint(ckpts / "empty.ckpt")
     assert damaged not in checkpoint_io.resumable(ckpts) and good in checkpoint_io.resumable(ckpts)
+    (tmp_path / "run" / "result.json").unlink()  # as if cut short after training: it resumes
+    cfg = OmegaConf.load(tmp_path / "run" / "config.yaml")
+    with caplog.at_level(logging.WARNING, logger="flashdrive_train"):
+        assert rundir.claim_run_dir(cfg) == good  # the newest whole one, the damaged newer ones skipped
+    assert f"skipping {damaged}: not a whole torch checkpoint" in caplog.text
 
 
 # ---------------------------------------------------------------------------------------------

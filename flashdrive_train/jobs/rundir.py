@@ -34,7 +34,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..files import CorruptFileError
 from ..report import RESULT
-from .checkpoint_io import NOT_RESUMED, check_checkpoint, resumable
+from .checkpoint_io import NOT_RESUMED, check_checkpoint, checkpoint_problem, resumable
 
 log = logging.getLogger(__name__)
 
@@ -256,6 +256,8 @@ def claim_run_dir(cfg: DictConfig, probe: bool = False) -> Path | None:
             "%s: %s holds an unfinished %s run with no checkpoint; starting it again", cfg.job, out, cfg.job
         )
     elif auto:
+        for damaged in sorted(set((out / CHECKPOINTS).glob("*.ckpt")) - set(newest) - {good}):
+            log.warning("%s: skipping %s: %s", cfg.job, damaged, checkpoint_problem(damaged))
         _set_ckpt_path(cfg, given)
         log.warning("%s: %s holds this run, unfinished: resuming from %s", cfg.job, out, given)
     _keep_metrics(out)
