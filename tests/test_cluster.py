@@ -370,3 +370,77 @@ def test_a_forked_child_takes_the_signal_as_usual(tmp_path):
     os.kill(pid, signal.SIGTERM)
     _, status = os.waitpid(pid, 0)
     assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM
+
+
+@pytest.mark.slow
+def test_two_ranks_under_slurm_stop_together_requeue_once_and_resume_exactly(ft_setup, tmp_path):
+    """contract: SLURM signals every task: two DDP ranks (srun-style, one process per rank) given
+    SIGUSR1 mid-run both finish the step and exit 138; rank 0 alone requeues and prints the rerun
+    line; the requeued ranks resume from the one sigterm.ckpt in slurm/<job id>, see the samples the
+    uninterrupted two-rank run saw, and export the same expert bit for bit."""
+    import sys
+
+    from test_faults_recovery import _same_export
+
+    tmp, _, base = ft_setup
+    bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol_calls"
+    bin_dir.mkdir()
+    (bin_dir / "scontrol").write_text(f'#!/bin/sh\necho "$@" >> "{calls}"\n')
+    (bin_dir / "scontrol").chmod(0o755)
+    run = [f"base={base}", f"paths.cache_dir={tmp}/cache", "logger=none", "data.num_clips=3"]
+    run += ["eval_data.num_clips=2", "data.world.duration_s=10", "data.batch_size=2", "trainer.max_steps=8"]
+    run += [
+        "streaming_ft.rollout=[3,4]",
+        "streaming_ft.decode.max_new_tokens=4",
+        "eval.steps=5",
+        "eval.warmup=2",
+    ]
+    run += ["eval.num_samples=2", "eval.max_new_tokens=4", "eval.max_clips=1", "trainer.accelerator=cpu"]
+    run += ["trainer.devices=2", "trainer.strategy=ddp", "callbacks.checkpoint.every_n_train_steps=2"]
+
+    def ranks(job_id: str, port: int, stop: bool = False) -> list:
+        env = {**os.environ, "FLASHDRIVE_ROOT": str(tmp_path), "OMP_NUM_THREADS": "1"}
+        env.update(
+            PATH=f"{bin_dir}{os.pathsep}{os.environ['PATH']}", MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+        )
+        env.update(SLURM_JOB_ID=job_id, SLURM_JOB_NAME="ft", SLURM_NTASKS="2", SLURM_NTASKS_PER_NODE="2")
+        env.update(SLURM_NNODES="1", SLURM_NODEID="0", SLURM_NODELIST="node001")
+        out = tmp_path / "logs" / "streaming_ft" / "slurm" / job_id
+        words = [*run, f"data.record_samples={out}/seen", f"hydra.run.dir={out}"]
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-m", "flashdrive_train", "streaming_ft", *words],
+                env={**env, "SLURM_PROCID": str(r), "SLURM_LOCALID": str(r)},
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+            for r in (0, 1)
+        ]
+        if stop:
+            end = time.time() + 300
+            while not list((out / "checkpoints").glob("step*.ckpt")) and time.time() < end:
+                if any(p.poll() is not None for p in procs):
+                    break
+                time.sleep(0.05)
+            for p in procs:
+                p.send_signal(signal.SIGUSR1)
+        return [(p.communicate(timeout=600)[0], p.returncode) for p in procs]
+
+    def seen(job_id: str) -> list:
+        folder = tmp_path / "logs" / "streaming_ft" / "slurm" / job_id / "seen"
+        return [(folder / f"rank{r}.jsonl").read_text().splitlines() for r in (0, 1)]
+
+    straight = ranks("1", 29631)
+    assert [rc for _, rc in straight] == [0, 0], straight[0][0][-3000:]
+    stopped = ranks("2", 29632, stop=True)
+    assert [rc for _, rc in stopped] == [138, 138], stopped[0][0][-3000:]
+    assert calls.read_text().split() == ["requeue", "2"]  # rank 0 alone
+    assert ["to continue, rerun" in log for log, _ in stopped] == [True, False]
+    out = tmp_path / "logs" / "streaming_ft" / "slurm" / "2"
+    assert 2 <= torch.load(out / "checkpoints" / "sigterm.ckpt", weights_only=True)["global_step"] < 8
+    requeued = ranks("2", 29633)
+    assert [rc for _, rc in requeued] == [0, 0], requeued[0][0][-3000:]
+    assert f"resuming from {out}/checkpoints/sigterm.ckpt" in requeued[0][0]  # rank 0 says it
+    assert seen("2") == seen("1")  # the same samples on each rank, in order
+    _same_export(tmp_path / "logs" / "streaming_ft" / "slurm" / "1", out)
