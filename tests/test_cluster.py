@@ -345,6 +345,9 @@ def test_a_requeued_cli_run_resumes_and_exports_what_an_uninterrupted_run_does(t
     log = child.communicate(timeout=300)[0]
     assert child.returncode == 128 + signal.SIGUSR1, log[-3000:]
     assert calls.read_text().split() == ["requeue", "77"]
+    (line,) = [x for x in log.splitlines() if "to continue, rerun" in x]
+    assert "(the job is requeued: it resumes by itself)" in line
+    assert f"rerun RUN_DIR={out} sbatch scripts/slurm/train.sbatch sft debug=fdr" in line
     stopped = torch.load(out / "checkpoints" / "sigterm.ckpt", weights_only=True)["global_step"]
     assert 2 <= stopped < 12 and not (out / "export").exists()
 
@@ -363,10 +366,13 @@ def test_a_forked_child_takes_the_signal_as_usual(tmp_path):
     """contract: the preemption handler is the job's, not its forked children's (DataLoader workers):
     a child that gets SIGTERM dies of it, printing no rerun line of its own."""
     rundir.handle_preemption(OmegaConf.create({"job": "toy", "paths": {"output_dir": str(tmp_path)}}))
+    ready_r, ready_w = os.pipe()
     pid = os.fork()
-    if pid == 0:  # the child: wait to be terminated
+    if pid == 0:  # the child: say it runs (a signal before that is dropped by the fork), then wait
+        os.write(ready_w, b"1")
         time.sleep(30)
         os._exit(0)
+    os.read(ready_r, 1)
     os.kill(pid, signal.SIGTERM)
     _, status = os.waitpid(pid, 0)
     assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM

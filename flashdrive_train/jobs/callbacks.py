@@ -1,5 +1,6 @@
 """Lightning callbacks for checkpoints, faults and resumes: periodic checkpoints with retention, a
-SIGTERM (cluster preemption), a non-finite loss, and a stop at ``max_steps`` in the middle of an epoch.
+preemption signal (SIGTERM, SIGUSR1, Ctrl-C), a non-finite loss, a stop at ``max_steps`` in the middle
+of an epoch, and a resume with other run-defining settings.
 
 The first two leave a checkpoint a run can resume from with ``ckpt_path=…`` and never touch the
 export: an export is written only when a job finishes, atomically (``flashdrive_train.export``).
@@ -10,7 +11,6 @@ from __future__ import annotations
 import copy
 import logging
 import math
-import signal
 from pathlib import Path
 from typing import Any
 
@@ -76,8 +76,6 @@ class CheckpointOnSigterm(L.Callback):
         path = self.dirpath / "sigterm.ckpt"
         trainer.save_checkpoint(path)
         setattr(trainer, rundir.PREEMPT_CHECKPOINT, path)
-        if getattr(trainer, rundir.PREEMPT_SIGNAL, None) == signal.SIGUSR1:
-            rundir.requeue_slurm_job()
 
 
 class SameRunSettings(L.Callback):

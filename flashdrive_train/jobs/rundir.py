@@ -306,40 +306,54 @@ def signal_name(signum: int) -> str:
     return signal.Signals(signum).name
 
 
+# what scripts/launch.sh adds to a job's overrides itself
+LAUNCHER_KEYS = (
+    "hydra.run.dir=",
+    "ckpt_path=",
+    "trainer.devices=",
+    "trainer.num_nodes=",
+    "trainer.strategy=",
+)
+
+
 def rerun_command(cfg: DictConfig) -> str:
-    """The command that continues this run: the same job and overrides, with its run dir."""
-    out = Path(cfg.paths.output_dir)
+    """The command that continues this run: the same job and overrides in the same run dir (under
+    SLURM, the sbatch line with that run dir)."""
     from hydra.core.hydra_config import HydraConfig
 
-    if _nested == 0 and HydraConfig.initialized():
-        hydra = HydraConfig.get()
-        task = [o for o in hydra.overrides.task if not o.startswith(("hydra.run.dir=", "ckpt_path="))]
-        words = [
-            "python",
-            "-m",
-            "flashdrive_train",
-            hydra.job.config_name,
-            *task,
-            override("hydra.run.dir", out),
-        ]
-        return shlex.join(words)
-    return f"the same {cfg.job} job with paths.output_dir={out}"
+    out = Path(cfg.paths.output_dir)
+    if _nested or not HydraConfig.initialized():
+        return f"the same {cfg.job} job with paths.output_dir={out}"
+    hydra = HydraConfig.get()
+    job = hydra.job.config_name
+    if _slurm():
+        task = [o for o in hydra.overrides.task if not o.startswith(LAUNCHER_KEYS)]
+        sbatch = shlex.join(["sbatch", "scripts/slurm/train.sbatch", job, *task])
+        return f"RUN_DIR={shlex.quote(str(out))} {sbatch}"  # sbatch passes the environment on
+    task = [o for o in hydra.overrides.task if not o.startswith(("hydra.run.dir=", "ckpt_path="))]
+    return shlex.join(["python", "-m", "flashdrive_train", job, *task, override("hydra.run.dir", out)])
 
 
 def preempted(signum: int, cfg: DictConfig, what: str) -> Preempted:
     """The ``Preempted`` exit of this job, its line logged once (by the outermost job)."""
+    if signum == signal.SIGUSR1 and _slurm():
+        what += " (the job is requeued: it resumes by itself)"
     line = f"{cfg.job}: stopped by {signal_name(signum)} {what}; to continue, rerun {rerun_command(cfg)}"
     if _nested == 0 and rank_zero_only.rank == 0:
         log.error("%s", line)
     return Preempted(signum, line)
 
 
+def _slurm() -> bool:
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+
+    return SLURMEnvironment.detect()
+
+
 def requeue_slurm_job() -> None:
     """``scontrol requeue`` this SLURM job (rank 0; its array task if any), as Lightning's SLURM
     environment does; the requeued job starts again in the same run dir and resumes."""
-    from lightning.fabric.plugins.environments import SLURMEnvironment
-
-    if not SLURMEnvironment.detect() or rank_zero_only.rank != 0:
+    if not _slurm() or rank_zero_only.rank != 0:
         return
     array = os.environ.get("SLURM_ARRAY_JOB_ID")
     job = f"{array}_{os.environ['SLURM_ARRAY_TASK_ID']}" if array else os.environ["SLURM_JOB_ID"]

@@ -46,6 +46,8 @@ class _TrainingRan(L.Callback):
 def _preempted(cfg: DictConfig, trainer: L.Trainer) -> rundir.Preempted:
     signum = getattr(trainer, rundir.PREEMPT_SIGNAL, None) or signal.SIGTERM
     saved = getattr(trainer, rundir.PREEMPT_CHECKPOINT, None)
+    if signum == signal.SIGUSR1:  # SLURM's warning before the time limit: the step is saved, requeue
+        rundir.requeue_slurm_job()
     where = f"at step {trainer.global_step}"
     what = (
         f"{where}, saved as {saved}"
