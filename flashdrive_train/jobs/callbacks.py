@@ -1,5 +1,6 @@
 """Lightning callbacks for checkpoints, faults and resumes: periodic checkpoints with retention, a
-SIGTERM (cluster preemption), a non-finite loss, and a stop at ``max_steps`` in the middle of an epoch.
+preemption signal (SIGTERM, SIGUSR1, Ctrl-C), a non-finite loss, a stop at ``max_steps`` in the middle
+of an epoch, and a resume with other run-defining settings.
 
 The first two leave a checkpoint a run can resume from with ``ckpt_path=…`` and never touch the
 export: an export is written only when a job finishes, atomically (``flashdrive_train.export``).
@@ -17,6 +18,8 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+from . import rundir
 
 log = logging.getLogger(__name__)
 
@@ -58,9 +61,11 @@ class PeriodicCheckpoint(ModelCheckpoint):
 
 
 class CheckpointOnSigterm(L.Callback):
-    """On SIGTERM Lightning finishes the current step and raises ``SIGTERMException`` (a clean
-    ``SystemExit``); this saves ``<dirpath>/sigterm.ckpt`` first, with the data position and RNG state
-    of that step, so ``ckpt_path=<dirpath>/sigterm.ckpt`` continues exactly."""
+    """On a preemption signal (SIGTERM; SIGINT and SIGUSR1 too, through ``rundir.handle_preemption``)
+    Lightning finishes the current step and raises ``SIGTERMException``; this saves
+    ``<dirpath>/sigterm.ckpt`` first, with the data position and RNG state of that step, which a rerun
+    in the same run dir resumes from (``rundir.claim_run_dir``), and for a SIGUSR1 under SLURM
+    requeues the job. ``jobs.runner`` then ends the job with ``128 + signal`` and the rerun line."""
 
     def __init__(self, dirpath: str) -> None:
         self.dirpath = Path(dirpath)
@@ -70,7 +75,41 @@ class CheckpointOnSigterm(L.Callback):
             return
         path = self.dirpath / "sigterm.ckpt"
         trainer.save_checkpoint(path)
-        log.warning("SIGTERM: saved step %d to %s; resume with ckpt_path=%s", trainer.global_step, path, path)
+        setattr(trainer, rundir.PREEMPT_CHECKPOINT, path)
+
+
+class SameRunSettings(L.Callback):
+    """Checkpoints record the run-defining settings (``rundir.RUN_KEYS``) and the world size they were
+    trained with; a resume from one whose settings differ from this run's is refused, naming each,
+    unless ``resume_allow_changes`` lists them. ``rundir.claim_run_dir`` checks the same against the
+    run's config.yaml before any work; this also covers a checkpoint moved away from its run."""
+
+    KEY = "run_settings"
+
+    def __init__(self, cfg: Any) -> None:
+        self.settings = rundir.run_settings(cfg)
+        self.allowed = [str(a) for a in (cfg.get(rundir.ALLOW_CHANGES) or [])]
+
+    def _now(self, trainer: L.Trainer) -> dict[str, Any]:
+        return {**self.settings, "world_size": trainer.world_size}
+
+    def on_save_checkpoint(self, trainer: L.Trainer, module: L.LightningModule, checkpoint: dict) -> None:
+        checkpoint[self.KEY] = self._now(trainer)
+
+    def on_load_checkpoint(self, trainer: L.Trainer, module: L.LightningModule, checkpoint: dict) -> None:
+        before = checkpoint.get(self.KEY)
+        if before is None:  # saved before checkpoints recorded their settings
+            return
+        world = {"trainer", "trainer.devices", "trainer.num_nodes"} & set(self.allowed)
+        allowed = [*self.allowed, *(["world_size"] if world else [])]
+        diff = rundir.changed_settings(before, self._now(trainer), allowed)
+        if diff:
+            keys = ",".join(d.split(":")[0] for d in diff)
+            raise rundir.RunDirError(
+                f"ckpt_path={trainer.ckpt_path}: not an exact resume: these settings differ from the "
+                f"checkpoint's run: {'; '.join(diff)}. Run with its settings, or continue anyway (not an "
+                f"exact resume) with {rundir.ALLOW_CHANGES}=[{keys}]"
+            )
 
 
 class ResumeMidEpoch(L.Callback):
@@ -255,7 +294,12 @@ class PlainTrainingProgress(L.Callback):
         self._close()
 
     def on_exception(self, trainer: L.Trainer, module: L.LightningModule, exception: BaseException) -> None:
-        self._close()
+        if self._session is not None:  # not a done line: say where it stopped
+            self._session.__exit__(type(exception), exception, exception.__traceback__)
+            self._session = self._advance = None
+            total = f" of {trainer.max_steps}" if trainer.max_steps > 0 else ""
+            why = "preempted" if isinstance(exception, SIGTERMException) else type(exception).__name__
+            log.warning("train: stopped at step %d%s (%s)", trainer.global_step, total, why)
 
     def _close(self) -> None:
         if self._session is not None:
