@@ -313,10 +313,11 @@ def test_prepare_deletes_nothing_it_did_not_write(tmp_path):
             prepare(FakeSource({"c0": fake_clip("c0")}), out, CFG, progress=False)
         assert (out / rel).read_text() == "x"
         assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == [rel]
-    # files beside the ones prepare writes stay; a finished prepare leaves only its own besides them
+    # files put beside the ones prepare wrote stay; a rerun leaves only its own besides them
     out = tmp_path / "clean"
-    out.mkdir()
+    prepare(FakeSource({"c0": fake_clip("c0")}), out, CFG, part_size=1, progress=False)
     (out / "notes.txt").write_text("x")
+    (out / "summary.json").unlink()  # the rerun prepares again
     prepare(FakeSource({"c0": fake_clip("c0")}), out, CFG, part_size=1, progress=False)
     assert sorted(p.name for p in out.iterdir()) == [
         ".prepare.lock",

@@ -10,13 +10,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import hashlib
 import io
 import json
 import multiprocessing as mp
 import multiprocessing.connection
-import re
 import signal
 import time
 from collections import Counter
@@ -36,6 +34,7 @@ from ..model.image_processing import resize_frames, resized_size
 from ..progress import counting
 from .clip import Clip, ClipError, ClipSource
 from .png_check import damaged_frames
+from .prepared_folder import SETTINGS, SUMMARY, check_folder, read_record, remove_ours, write_lock
 from .sources import make_source
 from .windows import WindowSpec, valid_t0_indices
 
@@ -189,62 +188,15 @@ class PrepareSettings:
         return Path(root) / f"{self.source.get('source', 'clips')}-{self.fingerprint}"
 
 
-# What prepare writes in its folder. It deletes nothing else: a user's file where prepare would write
-# (dataset/, parts/) stops it before it writes anything; other files beside those are left alone.
-_PART = re.compile(r"(\.tmp-)?part-\d{5}")
-_DATASET_FILES = re.compile(
-    r"(data-\d{5}-of-\d{5}\.arrow|dataset_info\.json|state\.json|flashdrive_part\.json)"
-)
-
-
-def _foreign(out: Path) -> list[Path]:
-    """Files and folders where prepare writes (and later replaces) that prepare did not write."""
-    if out.exists() and not out.is_dir():
-        return [out]
-    found = []
-    for name in ("dataset", ".tmp-dataset"):
-        if (out / name).exists():
-            found += _foreign_in_dataset(out / name)
-    if (out / "parts").exists():
-        if not (out / "parts").is_dir():
-            return [*found, out / "parts"]
-        for part in sorted((out / "parts").iterdir()):
-            found += _foreign_in_dataset(part) if _PART.fullmatch(part.name) else [part]
-    return found
-
-
-def _foreign_in_dataset(folder: Path) -> list[Path]:
-    if not folder.is_dir():
-        return [folder]
-    return [f for f in sorted(folder.iterdir()) if not (_DATASET_FILES.fullmatch(f.name) and f.is_file())]
-
-
-def _remove_ours(folder: Path) -> None:
-    """Delete a dataset folder prepare wrote, file by file: only names it writes, then the (now empty)
-    folder; anything else in it makes this fail instead of going with it."""
-    if not folder.exists():
-        return
-    for f in folder.iterdir():
-        if _DATASET_FILES.fullmatch(f.name) and f.is_file():
-            f.unlink()
-    try:
-        folder.rmdir()
-    except OSError as err:
-        raise FileExistsError(
-            f"{folder} holds files prepare did not write ({sorted(p.name for p in folder.iterdir())}); "
-            "it deletes only its own: move them away"
-        ) from err
-
-
 def _atomic_save(ds: datasets.Dataset | None, dest: Path, extra: dict[str, Any]) -> None:
     """Save (a part with no kept clip saves only its manifest) to a temporary folder, then rename."""
     tmp = dest.with_name(f".tmp-{dest.name}")
-    _remove_ours(tmp)
+    remove_ours(tmp)
     if ds is not None:
         ds.save_to_disk(str(tmp))
     tmp.mkdir(parents=True, exist_ok=True)
     (tmp / "flashdrive_part.json").write_text(json.dumps(extra, indent=2))
-    _remove_ours(dest)
+    remove_ours(dest)
     tmp.rename(dest)
 
 
@@ -258,35 +210,54 @@ def prepare(
     progress: bool = True,
     num_workers: int = 0,
     settings: PrepareSettings | None = None,
+    cache: bool = False,
 ) -> PrepareSummary:
     """Prepare every clip of ``source`` into ``out_dir/dataset``; reuse what an identical run left.
 
     ``out_dir`` must be new, empty or a folder prepare wrote for the same settings (its
     settings.json): anything else is refused before a file is written, and nothing prepare did not
-    write is ever deleted. ``settings``: ``PrepareSettings.of(source, model_cfg)`` when the caller has it.
+    write is ever deleted (``prepared_folder``). ``settings``: ``PrepareSettings.of(source, model_cfg)``
+    when the caller has it. ``cache``: ``out`` is the project's cache folder for these settings, so a
+    damaged record in it is rebuilt rather than named for the user to clear.
     """
     out = Path(out_dir)
     settings = settings or PrepareSettings.of(source, model_cfg)
     config_fp = settings.fingerprint
-    final = out / "dataset"
-    summary_path = out / "summary.json"
-    _check_folder(out, config_fp)  # before anything is written
+    check_folder(out, config_fp, cache=cache)  # before anything is written
+    done = _complete(out, config_fp, cache=cache, locked=False)
+    if done is not None:  # read without the write lock: a complete read-only cache is usable
+        return done
     out.mkdir(parents=True, exist_ok=True)
-    # one prepare per folder at a time: two jobs started together (a sweep, sft + streaming_ft) wait
-    # for the first, then reuse its result instead of racing on the same parts
-    with open(out / ".prepare.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        _check_folder(out, config_fp)  # what the prepare we waited for left
-        if final.is_dir() and summary_path.is_file():
-            prev = json.loads(summary_path.read_text())
-            if prev.get("config_fingerprint") == config_fp and _dataset_fingerprint(final) == prev.get(
-                "fingerprint"
-            ):
-                return PrepareSummary(**prev)
-        settings_path = out / "settings.json"
-        if not settings_path.is_file():
+    with write_lock(out):
+        check_folder(out, config_fp, cache=cache, locked=True)  # what the prepare we waited for left
+        settings_path = out / SETTINGS
+        if not settings_path.is_file():  # new, or a damaged one of the cache deleted
             settings_path.write_text(json.dumps({**settings.to_dict(), "fingerprint": config_fp}, indent=2))
+        done = _complete(out, config_fp, cache=cache, locked=True)
+        if done is not None:
+            return done
         return _prepare_locked(source, out, settings, part_size, strict, progress, num_workers)
+
+
+def _complete(out: Path, config_fp: str, *, cache: bool, locked: bool) -> PrepareSummary | None:
+    """The summary of a finished prepare of these settings in ``out``, else None (a damaged record in
+    the cache counts as unfinished: ``read_record``)."""
+    final, summary_path = out / "dataset", out / SUMMARY
+    if not final.is_dir():
+        return None
+    recorded = read_record(out / SETTINGS, "prepare's settings record", out, cache=cache, locked=locked)
+    if recorded is None or recorded.get("fingerprint") != config_fp:
+        return None
+    prev = read_record(summary_path, "prepare's summary", out, cache=cache, locked=locked)
+    if prev is None or prev.get("config_fingerprint") != config_fp:
+        return None
+    meta = read_record(final / "flashdrive_part.json", "prepare's manifest", out, cache=cache, locked=locked)
+    if meta is None or meta.get("fingerprint") != prev.get("fingerprint"):
+        return None
+    try:
+        return PrepareSummary(**prev)
+    except TypeError as err:
+        raise CorruptFileError(f"{summary_path}: {err}; expected prepare's summary") from None
 
 
 def prepare_configured(
@@ -300,7 +271,8 @@ def prepare_configured(
     spec = WindowSpec.from_config(model_cfg.window)
     source = make_source(data_cfg, model_cfg.window.cameras, spec)
     settings = PrepareSettings.of(source, model_cfg)
-    if data_cfg.get("prepared_dir"):
+    cache = not data_cfg.get("prepared_dir")
+    if not cache:
         out = Path(data_cfg["prepared_dir"])
     elif data_cfg.get("prepared_root"):
         out = settings.default_dir(data_cfg["prepared_root"])
@@ -318,32 +290,9 @@ def prepare_configured(
         progress=progress,
         num_workers=data_cfg.get("prepare_workers", 0),
         settings=settings,
+        cache=cache,
     )
     return out, summary
-
-
-def _check_folder(out: Path, config_fp: str) -> None:
-    foreign = _foreign(out)
-    if foreign:
-        names = ", ".join(str(p) for p in foreign[:5]) + (
-            f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
-        )
-        raise FileExistsError(
-            f"prepare: {out} holds files prepare did not write ({names}); it deletes only what it "
-            "wrote, so point data.prepared_dir at a new or empty folder"
-        )
-    if not out.is_dir() or not any(out.iterdir()):
-        return
-    settings_path = out / "settings.json"
-    recorded = json.loads(settings_path.read_text()).get("fingerprint") if settings_path.is_file() else None
-    if recorded is None and not any((out / n).exists() for n in ("dataset", "parts", "summary.json")):
-        return  # only a lock left by a prepare that stopped before writing
-    if recorded != config_fp:
-        raise FileExistsError(
-            f"prepare: {out} holds data prepared with other settings ({settings_path}: fingerprint "
-            f"{recorded}, these settings: {config_fp}); leave data.prepared_dir unset (each setting gets "
-            "its own folder) or pick another"
-        )
 
 
 def _dataset_fingerprint(final: Path) -> str | None:
@@ -374,8 +323,8 @@ def _prepare_locked(source, out, settings, part_size, strict, progress, num_work
             dest = parts_dir / f"part-{p:05d}"
             meta_path = dest / "flashdrive_part.json"
             part_fp = _hash({"config": config_fp, "part": p, "ids": chunk})
-            if meta_path.is_file() and json.loads(meta_path.read_text()).get("fingerprint") == part_fp:
-                meta = json.loads(meta_path.read_text())
+            meta = read_record(meta_path, "prepare's part manifest", out, cache=True, locked=True)
+            if meta is not None and meta.get("fingerprint") == part_fp:  # a damaged one is redone
                 skipped.update(meta["skipped"])
                 part_paths.append(dest)
                 reused += 1
@@ -419,7 +368,7 @@ def _prepare_locked(source, out, settings, part_size, strict, progress, num_work
     _atomic_save(merged, final, {"fingerprint": fingerprint})
     del merged  # its arrow files are the parts', removed next
     for p in part_paths:  # everything now lives in the final dataset
-        _remove_ours(p)
+        remove_ours(p)
     if not any(parts_dir.iterdir()):
         parts_dir.rmdir()
     summary = PrepareSummary(
@@ -470,11 +419,14 @@ def _load_row(source: ClipSource, clip_id: str, cameras, size, spec) -> dict[str
 
 def _worker(conn, source: ClipSource, cameras, size, spec) -> None:
     """A worker's loop: a clip id in, ("row", row or ClipError) or ("error", exception) out; None or
-    the parent's end closing stops it."""
+    the parent's end closing stops it. Ctrl-C reaches the whole process group: the parent alone acts
+    on it (it stops its workers), so a worker ignores SIGINT, and one whose parent is gone (its pipe
+    closed: stopped, killed) ends quietly instead of printing a BrokenPipeError."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     while True:
         try:
             clip_id = conn.recv()
-        except EOFError:
+        except (EOFError, ConnectionResetError):
             return
         if clip_id is None:
             return
@@ -483,10 +435,19 @@ def _worker(conn, source: ClipSource, cameras, size, spec) -> None:
         except Exception as err:
             reply = ("error", err)
         try:
-            conn.send(reply)
-        except Exception as err:  # it does not pickle: send what it said
-            what = f"clip {clip_id}: {type(reply[1]).__name__}: {reply[1]} (not picklable: {err!r})"
-            conn.send(("error", RuntimeError(what)))
+            _reply(conn, clip_id, reply)
+        except (BrokenPipeError, ConnectionResetError):
+            return
+
+
+def _reply(conn, clip_id: str, reply: tuple[str, Any]) -> None:
+    try:
+        conn.send(reply)
+    except (BrokenPipeError, ConnectionResetError):
+        raise
+    except Exception as err:  # it does not pickle: send what it said
+        what = f"clip {clip_id}: {type(reply[1]).__name__}: {reply[1]} (not picklable: {err!r})"
+        conn.send(("error", RuntimeError(what)))
 
 
 def _rows(
