@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from .backbone import PREPROCESSOR_FILE, Backbone, read_backbone, resolve_backbone
+from .checkpoint_checks import ARCHITECTURES, check_alpamayo_config
 from .config import (
     ActionInProjConfig,
     ActionSpaceConfig,
@@ -34,7 +35,7 @@ from .config import (
 )
 from .loading import (
     CheckpointMismatchError,
-    check_shapes,
+    check_stored,
     load_into_meta,
     materialize_meta_buffers,
     read_config_json,
@@ -65,7 +66,7 @@ ALPAMAYO_1_5_OMITTED: tuple[str, ...] = (
     "action_space.curvature_std",
 )
 
-_ARCH = {"alpamayo_r1": "AlpamayoR1", "alpamayo1_5": "Alpamayo1_5"}
+_ARCH = ARCHITECTURES
 _REAL_BACKBONE = "nvidia/Cosmos-Reason2-8B"  # Alpamayo's training configs (alpamayo_arch.md §1)
 
 
@@ -619,9 +620,7 @@ def load_vla(
         model = AlpamayoVLA(cfg)
     stored = stored_tensors(path)
     _refuse_partial_export(path, stored)
-    check_shapes(
-        model, {k: v.shape for k, v in stored.items()}, source=source, allow_missing=ALPAMAYO_1_5_OMITTED
-    )
+    check_stored(model, stored, source=source, allow_missing=ALPAMAYO_1_5_OMITTED)
     if overlay is not None:  # before any weight is read
         check_overlay(overlay, path, cfg, model=model)
     load_into_meta(model, stored, dtype_for=dtype_for, device=device)
@@ -681,8 +680,7 @@ def check_base(base_dir: str | Path, *, backbone: str | Path | None = None) -> V
         model = AlpamayoVLA(cfg)
     stored = stored_tensors(base_dir)
     _refuse_partial_export(base_dir, stored)
-    shapes = {k: v.shape for k, v in stored.items()}
-    check_shapes(model, shapes, source=str(base_dir), allow_missing=ALPAMAYO_1_5_OMITTED)
+    check_stored(model, stored, source=str(base_dir), allow_missing=ALPAMAYO_1_5_OMITTED)
     return cfg
 
 
@@ -700,6 +698,7 @@ def _base_config(path: Path) -> dict[str, Any]:
         )
     if meta.get("job") == "streaming_ft":
         _refuse_overlay_as_base(path, parent, "is a streaming_ft export, an overlay of the action head")
+    check_alpamayo_config(d, path / "config.json")
     return d
 
 

@@ -74,6 +74,12 @@ def safetensors_files(path: str | Path) -> dict[Path, list[str] | None]:
     index = path / INDEX_FILE
     if index.is_file():
         weight_map = _weight_map(index)
+        outside = sorted({n for n in weight_map.values() if Path(n).name != n or n in (".", "..")})
+        if outside:
+            raise CorruptFileError(
+                f"{index} names shards outside its folder ({', '.join(map(repr, outside[:3]))}); expected "
+                f"plain file names of shards in {path}"
+            )
         files: dict[Path, list[str]] = {}
         for key, name in weight_map.items():
             files.setdefault(path / name, []).append(key)
@@ -207,6 +213,39 @@ def check_shapes(
         raise CheckpointMismatchError("\n".join(lines))
 
 
+# safetensors' names of the floating dtypes (a floating parameter must be stored as one of them)
+FLOAT_DTYPES = frozenset({"F64", "F32", "F16", "BF16", "F8_E4M3", "F8_E5M2"})
+
+
+def check_stored(
+    module: nn.Module,
+    stored: Mapping[str, StoredTensor],
+    *,
+    source: str,
+    allow_missing: Iterable[str] = (),
+) -> None:
+    """``check_shapes``, then every stored tensor's kind against the module's: a floating parameter
+    or buffer stored as an integer (or the reverse) is refused naming the tensor, its shard and both
+    dtypes, from the headers, before any weight is read."""
+    check_shapes(module, {k: v.shape for k, v in stored.items()}, source=source, allow_missing=allow_missing)
+    expected = module.state_dict()
+
+    def want(t: Tensor) -> str:
+        return "a floating dtype" if t.is_floating_point() else str(t.dtype).removeprefix("torch.")
+
+    wrong = [
+        f"{k} in {spec.file.name}: stored as {spec.dtype}, expected {want(expected[k])}"
+        for k, spec in stored.items()
+        if (spec.dtype in FLOAT_DTYPES) != expected[k].is_floating_point()
+    ]
+    if wrong:
+        raise CheckpointMismatchError(
+            f"{source}: {len(wrong)} tensors of the wrong kind (floating point vs integer), e.g. "
+            + "; ".join(wrong[:5])
+            + ". The checkpoint was written wrong or edited: copy or download it again"
+        )
+
+
 def load_into_meta(
     module: nn.Module,
     stored: Mapping[str, StoredTensor],
@@ -220,7 +259,9 @@ def load_into_meta(
     to ``dtype_for(name)`` on ``device`` (floating tensors; others keep their dtype), then assigned as
     the module's parameter or buffer (``load_state_dict(assign=True)``, so no second copy is made and
     a bf16 tensor loaded as bf16 is never widened). Names and shapes must have been checked
-    (``check_shapes``); tensors the checkpoint lacks stay on the meta device for the caller.
+    (``check_stored``); tensors the checkpoint lacks stay on the meta device for the caller. A floating
+    tensor holding NaN or inf (after the cast: an fp32 value past fp16's range is one) is refused
+    naming it and its shard, once that shard is read.
     """
     by_file: dict[Path, list[str]] = {}
     for key, spec in stored.items():
@@ -232,6 +273,13 @@ def load_into_meta(
             for key in keys:
                 t = f.get_tensor(key)
                 state[key] = t.to(dtype_for(key)) if t.is_floating_point() else t
+        bad = [k for k in keys if state[k].is_floating_point() and not bool(torch.isfinite(state[k]).all())]
+        if bad:
+            more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+            raise CorruptFileError(
+                f"{file}: {len(bad)} tensors hold NaN or inf ({', '.join(bad[:5])}{more}); expected finite "
+                "weights: the file is damaged or a run that diverged wrote it"
+            )
     module.load_state_dict(state, strict=False, assign=True)
 
 
@@ -264,7 +312,7 @@ def load_vlm(
         model = VLM(cfg)
     stored = stored_tensors(path)
     tied = {"lm_head.weight"} if cfg.tie_word_embeddings else set()
-    check_shapes(model, {k: v.shape for k, v in stored.items()}, source=str(path), allow_missing=tied)
+    check_stored(model, stored, source=str(path), allow_missing=tied)
     if cfg.tie_word_embeddings:
         stored = {k: v for k, v in stored.items() if k != "lm_head.weight"}
     load_into_meta(model, stored, dtype_for=lambda _: dtype, device=device)
