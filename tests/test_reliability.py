@@ -113,8 +113,9 @@ def test_untrusted_checkpoint_is_never_unpickled(ft_setup):
     tmp, _, base = ft_setup
     marker = tmp / "pwned"
     evil = tmp / "evil.ckpt"
-    with open(evil, "wb") as f:
-        pickle.dump({"state_dict": {}, "payload": _Exploit(marker)}, f)
+    torch.save(
+        {"state_dict": {}, "payload": _Exploit(marker)}, evil
+    )  # a whole archive: its unpickler refuses
     with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
         streaming_ft.run(
             compose_ft(

@@ -47,9 +47,13 @@ def check_required(cfg: DictConfig) -> None:
 def start(cfg: DictConfig, *, print_config: bool = True) -> Path:
     """Refuse a config that does not fit the job's schema (``flashdrive_train.schema``: the CLI
     checked it already; programmatic callers get the same check) or lacks a recipe's required
-    settings, then print the resolved config as a tree and save it as ``config.yaml`` in the run dir."""
+    settings or names an input path that is missing or of the wrong kind (``preflight``), then print
+    the resolved config as a tree and save it as ``config.yaml`` in the run dir."""
+    from .preflight import check_inputs  # it imports torch (the checkpoint check): after validate
+
     validate(cfg)
     check_required(cfg)
+    check_inputs(cfg)
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     if rank_zero_only.rank != 0:  # DDP children: the run dir is rank 0's; it writes the config once

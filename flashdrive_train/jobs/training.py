@@ -14,6 +14,7 @@ from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ProgressBar
 from omegaconf import DictConfig
 
+from ..ckpt_check import JOB_KEY
 from ..data.datamodule import DrivingDataModule, EvalClips, RolloutDataset
 from ..data.evalset import SYNTHETIC, check_eval_data, describe
 from ..data.prepare import PreparedClips, load_prepared, prepare_configured
@@ -81,6 +82,17 @@ def resolve_precision(trainer_cfg: dict[str, Any]) -> str:
     return "bf16-mixed" if gpu else "32-true"
 
 
+class RecordJob(L.Callback):
+    """Names the job in every checkpoint (``ckpt_check.JOB_KEY``), so a resume by another job is
+    refused naming both before it builds anything."""
+
+    def __init__(self, job: str):
+        self.job = job
+
+    def on_save_checkpoint(self, trainer: L.Trainer, module: L.LightningModule, checkpoint: dict) -> None:
+        checkpoint[JOB_KEY] = self.job
+
+
 def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Trainer:
     loggers = build_loggers(cfg)  # given the resolved config as hyperparameters
     cbs = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
@@ -95,7 +107,7 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
     # whatever the callbacks group says: how a resume restores is not an option
     return L.Trainer(
         **kwargs,
-        callbacks=[*cbs, *callbacks, ResumeMidEpoch(), OptimizerSettingsFromConfig()],
+        callbacks=[*cbs, *callbacks, ResumeMidEpoch(), OptimizerSettingsFromConfig(), RecordJob(cfg.job)],
         logger=loggers or False,
         default_root_dir=cfg.paths.output_dir,
     )
