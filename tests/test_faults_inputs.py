@@ -31,6 +31,7 @@ from flashdrive_train.files import CorruptFileError
 from flashdrive_train.jobs.training import RecordJob
 from flashdrive_train.model.checkpoint import check_base, load_vla
 from flashdrive_train.model.config import ConfigFieldError
+from flashdrive_train.model.config_limits import ConfigRangeError, check_memory_plan
 from flashdrive_train.model.loading import CheckpointMismatchError
 from flashdrive_train.model.presets import load_preset
 
@@ -220,8 +221,8 @@ def test_a_nan_or_inf_base_weight_is_refused_at_load(release, copy, bad):
         return t
 
     name = _edit_shard(copy, poison)
-    want = rf"{at(copy / SHARD)}: 1 tensors hold NaN or inf \({re.escape(name)}\)"
-    with pytest.raises(CorruptFileError, match=want):
+    want = rf"{at(copy)}: 1 tensors hold NaN or inf, e.g. {re.escape(name)} \(in {SHARD}\)"
+    with pytest.raises(CheckpointMismatchError, match=want):
         load_vla(copy, backbone=release.backbone)
 
 
@@ -259,6 +260,31 @@ def test_an_index_naming_a_shard_outside_its_folder_is_refused(release, copy):
     want = rf"{at(copy / INDEX)} names shards outside its folder \('\.\./outside\.safetensors'\)"
     with pytest.raises(CorruptFileError, match=want):
         check_base(copy, backbone=release.backbone)
+
+
+def test_an_architecture_field_out_of_any_sane_range_is_named_before_a_module_is_built(release, tmp_path):
+    """contract: a backbone config.json claiming more text layers than 8x any preset's fails naming the
+    file, the key and the range, before anything is built (100,000 layers used to run for minutes to
+    8 GB; 300 here keeps this test fast even without the check, which then fails on the shapes)."""
+    backbone = shutil.copytree(release.backbone, tmp_path / "backbone")
+    d = json.loads((backbone / "config.json").read_text())
+    d["text_config"]["num_hidden_layers"] = 300
+    (backbone / "config.json").write_text(json.dumps(d))
+    want = rf"{at(backbone / 'config.json')}: text_config: num_hidden_layers=300 outside any sane range"
+    with pytest.raises(ConfigRangeError, match=want + r" .*num_hidden_layers <= 288"):
+        check_base(release.checkpoint, backbone=backbone)
+
+
+def test_a_model_far_larger_than_the_machine_is_refused_before_allocation():
+    """contract: a model whose bf16 parameters exceed 4x the machine's RAM and GPU memory is refused
+    naming its size fields; the presets that fit pass."""
+    real = load_preset("alpamayo_r1")  # ~10.9B parameters: ~20 GiB in bf16
+    with pytest.raises(
+        ConfigRangeError, match=r"x: the model would hold about 20 GiB .*num_hidden_layers=36"
+    ):
+        check_memory_plan(real, "x", available=2**30)
+    check_memory_plan(real, "x", available=8 * 2**30)
+    check_memory_plan(CFG, "x")
 
 
 # ------------------------------------------------------------------ prepared folders

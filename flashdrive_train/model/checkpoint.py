@@ -33,6 +33,7 @@ from .config import (
     WindowConfig,
     check_field_types,
 )
+from .config_limits import check_memory_plan
 from .loading import (
     CheckpointMismatchError,
     check_stored,
@@ -616,6 +617,7 @@ def load_vla(
     def dtype_for(name: str) -> torch.dtype:
         return torch.float32 if name.split(".", 1)[0] in fp32 else run_dtype
 
+    check_memory_plan(cfg, str(path / "config.json"))  # before a module is built
     with torch.device("meta"):
         model = AlpamayoVLA(cfg)
     stored = stored_tensors(path)
@@ -676,6 +678,7 @@ def check_base(base_dir: str | Path, *, backbone: str | Path | None = None) -> V
         raise _no_tokenizer(base_dir, found)
     cfg = vla_config_from_alpamayo(d, str(base_dir / "config.json"), backbone=found, token_to_id=lookup)
     load_tokenizer(base_dir, cfg, backbone=found)
+    check_memory_plan(cfg, str(base_dir / "config.json"))  # before a module is built
     with torch.device("meta"):
         model = AlpamayoVLA(cfg)
     stored = stored_tensors(base_dir)

@@ -20,6 +20,12 @@ class ConfigFieldError(ValueError):
     """A field of a checkpoint's config.json of the wrong type, or a required one absent."""
 
 
+def _check_ranges(section: str, values: Any, where: str) -> None:
+    from .config_limits import check_ranges  # it reads these classes' defaults
+
+    check_ranges(section, values, where)
+
+
 @functools.cache
 def _field_types(cls: type) -> dict[str, Any]:
     names = {f.name for f in dataclasses.fields(cls)}
@@ -112,6 +118,7 @@ class TextConfig:
     hidden_act: str = "silu"
 
     def __post_init__(self) -> None:
+        _check_ranges("text", self, "text config")
         self.mrope_section = tuple(self.mrope_section)
         if sum(self.mrope_section) * 2 != self.head_dim:
             raise ValueError(
@@ -135,6 +142,7 @@ class TextConfig:
         require_keys(t, (*required, "num_attention_heads"), where)
         rope = t.get("rope_parameters") or t.get("rope_scaling") or {}
         check_field_types(cls, rope, f"{where}.rope_parameters")
+        _check_ranges("text", t, where)  # naming the file's key (construction would say "text config")
         return cls(
             vocab_size=t["vocab_size"],
             hidden_size=t["hidden_size"],
@@ -182,6 +190,7 @@ class VisionConfig:
     hidden_act: str = "gelu_pytorch_tanh"
 
     def __post_init__(self) -> None:
+        _check_ranges("vision", self, "vision config")
         self.deepstack_visual_indexes = tuple(self.deepstack_visual_indexes)
         side = int(round(self.num_position_embeddings**0.5))
         if side * side != self.num_position_embeddings:
@@ -243,6 +252,7 @@ class VLMConfig:
         required += ("temporal_patch_size", "spatial_merge_size", "out_hidden_size")
         required += ("num_position_embeddings", "deepstack_visual_indexes")
         require_keys(v, required, f"{where}: vision_config")
+        _check_ranges("vision", v, f"{where}: vision_config")
         vision = VisionConfig(
             depth=v["depth"],
             hidden_size=v["hidden_size"],
@@ -334,6 +344,7 @@ class ExpertConfig:
     dtype: str | None = None
 
     def __post_init__(self) -> None:
+        _check_ranges("expert", self, "expert config")
         names = {f.name for f in dataclasses.fields(TextConfig)}
         bad = sorted(set(self.overrides) - names)
         if bad:
@@ -370,6 +381,7 @@ class ExpertConfig:
         """
         where = f"{source}: expert_cfg"
         check_field_types(TextConfig, expert_cfg, where)
+        _check_ranges("expert", expert_cfg, where)
         base_hf = vlm_text.to_hf()
         understood = set(base_hf) | {f.name for f in dataclasses.fields(TextConfig)} | {"rope_scaling"}
         unknown = sorted(set(expert_cfg) - understood - EXPERT_CFG_RUN_KEYS)
