@@ -28,7 +28,7 @@ from flashdrive_train.data.clip import Clip, ClipError
 from flashdrive_train.data.prepare import prepare, prepare_configured
 from flashdrive_train.data.windows import WindowSpec
 from flashdrive_train.files import CorruptFileError
-from flashdrive_train.jobs.training import RecordJob
+from flashdrive_train.jobs.training import RecordJob, build_trainer
 from flashdrive_train.model.checkpoint import check_base, load_vla
 from flashdrive_train.model.config import ConfigFieldError
 from flashdrive_train.model.config_limits import ConfigRangeError, check_memory_plan
@@ -155,6 +155,8 @@ def test_a_checkpoint_of_another_job_is_refused_naming_both(tmp_path):
     path = tmp_path / "sft.ckpt"
     trainer.save_checkpoint(path)
     assert check_checkpoint_file(path, job="sft")["global_step"] == 1
+    jobs = [c.job for c in build_trainer(compose_job("sft", tmp_path)).callbacks if isinstance(c, RecordJob)]
+    assert jobs == ["sft"]  # every job's trainer records it
     want = rf"ckpt_path={at(path)} is a sft checkpoint \(step 1\); this is streaming_ft"
     with pytest.raises(CheckpointJobError, match=want):
         check_checkpoint_file(path, job="streaming_ft")
