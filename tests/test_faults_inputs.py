@@ -23,6 +23,7 @@ from helpers.release import write_release
 from safetensors.torch import load_file, save_file
 
 import flashdrive_train.data.prepare as prep
+import flashdrive_train.data.prepare_workers as prepare_workers
 from flashdrive_train.ckpt_check import CheckpointJobError, check_checkpoint_file
 from flashdrive_train.data.clip import Clip, ClipError
 from flashdrive_train.data.prepare import prepare, prepare_configured
@@ -402,7 +403,7 @@ def test_a_worker_exits_quietly_on_sigint_and_a_closed_pipe(tmp_path):
 
     def worker():
         mine.close()  # as a forkserver's child, it holds only its own end
-        prep._worker(theirs, _Slow(), CFG.window.cameras, (32, 32), spec)
+        prepare_workers._worker(theirs, _Slow(), CFG.window.cameras, (32, 32), spec)
 
     proc = ctx.Process(target=worker)
     proc.start()
