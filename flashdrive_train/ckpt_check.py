@@ -45,33 +45,55 @@ def checkpoint_job(ckpt: dict[str, Any]) -> str | None:
     return None
 
 
-def _check_archive(path: Path) -> None:
-    """A zip archive with a torch pickle whose every record lies inside the file."""
-    what = f"{path}: {size_of(path)}"
-    if path.stat().st_size == 0:
-        raise CorruptFileError(f"{path}: empty (0 bytes); expected {EXPECTED}")
-    if not zipfile.is_zipfile(path):
-        raise CorruptFileError(
-            f"{what}, not a whole checkpoint archive (no zip directory at its end: cut short, e.g. by a "
-            f"full disk while it was written, or not a checkpoint); expected {EXPECTED}"
-        )
-    with zipfile.ZipFile(path) as z:
-        infos = z.infolist()
+# never resumed from automatically: last-good.ckpt is the state before a blow-up, to be resumed from
+# deliberately (e.g. at a lower learning rate)
+NOT_RESUMED = ("last-good.ckpt",)
+
+
+def checkpoint_problem(path: str | Path) -> str | None:
+    """What is wrong with the checkpoint file ``path`` (None: it is whole), read from its zip directory
+    only. A file in torch's legacy pickle format is left to ``torch.load`` (weights only)."""
+    path = Path(path)
+    if not path.is_file():
+        return "no such file"
     size = path.stat().st_size
-    if not any(i.filename.endswith("data.pkl") for i in infos):
-        raise CorruptFileError(
-            f"{what}, a zip archive without a torch pickle (data.pkl); expected {EXPECTED}"
+    if size == 0:
+        return "empty (0 bytes)"
+    with open(path, "rb") as f:
+        if f.read(1) == b"\x80":  # torch's legacy (pickle) format
+            return None
+    if not zipfile.is_zipfile(path):
+        return (
+            f"{size_of(path)}, not a whole checkpoint archive (no zip directory at its end: cut short, "
+            "e.g. by a full disk while it was written, or not a checkpoint)"
         )
+    try:
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+    except (zipfile.BadZipFile, OSError, EOFError) as err:
+        return f"{size_of(path)}, not a whole checkpoint archive ({err})"
+    if not any(i.filename.endswith("data.pkl") for i in infos):
+        return f"{size_of(path)}, a zip archive without a torch pickle (data.pkl)"
     outside = [i.filename for i in infos if i.header_offset + i.compress_size > size]
     if outside:
-        raise CorruptFileError(f"{what}: records {outside[:3]} end past the file's end; expected {EXPECTED}")
+        return f"{size_of(path)}, not a whole checkpoint archive (records {outside[:3]} end past its end)"
+    return None
 
 
-def check_checkpoint_file(
-    path: str | Path, *, job: str | None = None, arg: str = "ckpt_path"
-) -> dict[str, Any]:
-    """Refuse ``path`` unless it is a whole Lightning checkpoint (of ``job``, when given), naming the
-    file and what was expected; returns it loaded with its tensors memory-mapped (cheap at any size)."""
+def resumable(folder: str | Path) -> list[Path]:
+    """The whole checkpoints in ``folder`` a run may resume from, newest first (by modification
+    time: a periodic, the last, the preemption and the finished-training checkpoint alike)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    found = [p for p in folder.glob("*.ckpt") if p.name not in NOT_RESUMED and p.is_file()]
+    found.sort(key=lambda p: p.stat().st_mtime_ns, reverse=True)
+    return [p for p in found if checkpoint_problem(p) is None]
+
+
+def check_whole(path: str | Path, arg: str = "ckpt_path") -> None:
+    """Refuse a missing, empty, truncated or garbage checkpoint file, naming it and what was expected,
+    and offering the newest whole checkpoint beside it."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{arg}={path}: no such file; expected {EXPECTED}")
@@ -80,7 +102,21 @@ def check_checkpoint_file(
         raise IsADirectoryError(
             f"{arg}={path} is a folder; expected a .ckpt file{f' (it holds {inside})' if inside else ''}"
         )
-    _check_archive(path)
+    problem = checkpoint_problem(path)
+    if problem is None:
+        return
+    others = [p for p in resumable(path.parent) if p != path]
+    offer = f"; the newest whole checkpoint there is {others[0]} (ckpt_path={others[0]})" if others else ""
+    raise CorruptFileError(f"{arg}={path}: {problem}; expected {EXPECTED}{offer}")
+
+
+def check_checkpoint_file(
+    path: str | Path, *, job: str | None = None, arg: str = "ckpt_path"
+) -> dict[str, Any]:
+    """Refuse ``path`` unless it is a whole Lightning checkpoint (of ``job``, when given), naming the
+    file and what was expected; returns it loaded with its tensors memory-mapped (cheap at any size)."""
+    path = Path(path)
+    check_whole(path, arg)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except pickle.UnpicklingError as err:  # what it would run is refused: said as torch says it

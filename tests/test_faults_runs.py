@@ -20,6 +20,7 @@ import torch
 from omegaconf import OmegaConf
 from test_cluster import SignalAt, toy_job
 
+from flashdrive_train.ckpt_check import check_whole, resumable
 from flashdrive_train.files import CorruptFileError, atomic_write_text
 from flashdrive_train.jobs import base, checkpoint_io, rundir
 
@@ -130,7 +131,7 @@ def test_a_full_disk_mid_checkpoint_names_the_file_and_keeps_the_last_whole_one(
     monkeypatch.setattr(torch, "save", real_save)
     assert os.listdir(path.parent) == ["last.ckpt"]  # main: an 8.5 of 12.7 MB file under its name
     assert torch.load(path, weights_only=True)["global_step"] == 2
-    assert checkpoint_io.resumable(path.parent) == [path]
+    assert resumable(path.parent) == [path]
 
 
 def test_checkpoints_never_go_through_the_system_temp_folder(tmp_path, monkeypatch):
@@ -176,18 +177,18 @@ def test_a_damaged_checkpoint_is_refused_naming_it_and_the_newest_whole_one(tmp_
     damaged = ckpts / "step0000009.ckpt"
     damaged.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     with pytest.raises(
-        CorruptFileError, match=r"step0000009\.ckpt: not a whole torch checkpoint .*newest whole"
+        CorruptFileError, match=r"step0000009\.ckpt: .*not a whole checkpoint archive.*newest whole"
     ):
-        checkpoint_io.check_checkpoint(damaged)
+        check_whole(damaged)
     (ckpts / "empty.ckpt").write_bytes(b"")
-    with pytest.raises(CorruptFileError, match=r"empty\.ckpt: not a whole torch checkpoint \(0 bytes"):
-        checkpoint_io.check_checkpoint(ckpts / "empty.ckpt")
-    assert damaged not in checkpoint_io.resumable(ckpts) and good in checkpoint_io.resumable(ckpts)
+    with pytest.raises(CorruptFileError, match=r"empty\.ckpt: empty \(0 bytes\)"):
+        check_whole(ckpts / "empty.ckpt")
+    assert damaged not in resumable(ckpts) and good in resumable(ckpts)
     (tmp_path / "run" / "result.json").unlink()  # as if cut short after training: it resumes
     cfg = OmegaConf.load(tmp_path / "run" / "config.yaml")
     with caplog.at_level(logging.WARNING, logger="flashdrive_train"):
         assert rundir.claim_run_dir(cfg) == good  # the newest whole one, the damaged newer ones skipped
-    assert f"skipping {damaged}: not a whole torch checkpoint" in caplog.text
+    assert f"skipping {damaged}: " in caplog.text and "not a whole checkpoint archive" in caplog.text
 
 
 # ---------------------------------------------------------------------------------------------

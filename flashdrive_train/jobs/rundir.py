@@ -32,9 +32,9 @@ from hydra.experimental.callback import Callback
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from ..ckpt_check import NOT_RESUMED, check_whole, checkpoint_problem, resumable
 from ..files import CorruptFileError
 from ..report import RESULT
-from .checkpoint_io import NOT_RESUMED, check_checkpoint, checkpoint_problem, resumable
 
 log = logging.getLogger(__name__)
 
@@ -215,7 +215,7 @@ def claim_run_dir(cfg: DictConfig, probe: bool = False) -> Path | None:
             return newest[0] if newest else None
         return given
     if given is not None:
-        check_checkpoint(given)
+        check_whole(given)
     if not found:
         if given is not None and (source := _source_config(given)) is not None:
             check_same_settings(cfg, given, source)
