@@ -107,10 +107,18 @@ def _losses(run_dir):
     return out
 
 
-def test_run_exports_and_resumes_exactly(prepared):
+def test_run_exports_and_resumes_exactly(prepared, monkeypatch):
     tmp, _, _, _ = prepared
     cfg = compose_sft(tmp, "trainer.max_steps=6", f"paths.output_dir={tmp}/a", "export.hf_vlm=true")
+    # spies: the held-out evaluation runs on the trainer's device, where teardown no longer leaves it
+    trainers, evaluated = [], []
+    build_trainer, evaluate = sft.build_trainer, sft.evaluate
+    monkeypatch.setattr(sft, "build_trainer", lambda c: trainers.append(build_trainer(c)) or trainers[-1])
+    monkeypatch.setattr(
+        sft, "evaluate", lambda m, *a: evaluated.append(next(m.parameters()).device) or evaluate(m, *a)
+    )
     result = sft.run(cfg)
+    assert evaluated == [trainers[0].strategy.root_device]
     assert result["step"] == 6 and set(result) >= {"minade_1", "minade_2", "cv_ade", "coc_token_accuracy"}
     # the export reloads through load_vla and equals the trained weights in the last checkpoint
     exported = load_vla(tmp / "a" / "export")

@@ -89,14 +89,16 @@ def predict(
         generator=generator,
     )
     # drawn sample-major (sample k's noise for every window, then sample k+1's): the order a seeded
-    # evaluation's figures are defined by
+    # evaluation's figures are defined by; on the generator's device, so a CPU-seeded evaluation
+    # draws the same noise whichever device the model is on
+    on = generator.device if generator is not None else device
     noise = torch.stack(
         [
-            torch.randn(len(windows), model.n_waypoints, 2, generator=generator, device=device)
+            torch.randn(len(windows), model.n_waypoints, 2, generator=generator, device=on)
             for _ in range(num_samples)
         ],
         1,
-    )
+    ).to(device)
     return Prediction(
         xyz=sample_trajectories(model, dec, batch.hist_xyz, batch.hist_rot, noise, num_steps),
         coc=dec.coc,

@@ -263,6 +263,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
     def held_out() -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
+        model.to(trainer.strategy.root_device)  # Lightning's teardown has moved it to the CPU
         windows = held_out_set.windows(eval_cfg["max_windows_per_clip"])[: eval_cfg.get("max_windows")]
         return {
             **evaluate(model, builder, windows, eval_cfg, cfg.seed, examples),
