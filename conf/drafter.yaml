@@ -48,6 +48,13 @@ drafter:
   rollout: [2, 5]
   offline_cache: null  # a folder: captured blocks are kept there (datasets shards) and reused by later runs
   decode: {max_new_tokens: 24}  # the target's CoC, greedy as it is served
+  # blocks per window and step, drawn uniformly from its CoC anchors (SpecForge's num_anchors);
+  # null: every CoC token anchors a block
+  num_anchors: null
+  # blocks per cross-entropy chunk: the head's [chunk, block-1, vocab] logits are recomputed in
+  # backward one chunk at a time, so the full logits never exist; null: all blocks at once
+  loss_chunk: null
+  activation_checkpointing: false  # recompute the drafter layers' activations in backward
   optimizer: {lr: 3.0e-3, weight_decay: 0.01, warmup: 30}
 
 eval:  # closed-loop draft + verify against the frozen target on windows of the eval set (eval_data)

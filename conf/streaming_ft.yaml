@@ -41,6 +41,9 @@ streaming_ft:
   # gains +0.138 +- 0.029 m minADE_1 over the base expert on the streaming cache
   optimizer: {lr: 2.0e-5, weight_decay: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8}
   warmup: 20  # steps of linear warm-up, then cosine to 0.1x
+  # recompute each expert layer's activations in backward, keeping only its input (the real recipes:
+  # true; `describe job=streaming_ft` shows what it saves)
+  activation_checkpointing: false
 
 eval:  # the eval set's clips (eval_data) streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)
   max_clips: null  # null: every clip of the eval set (eval_data.num_clips); a number: its first n

@@ -364,6 +364,7 @@ class StreamingFTSection:
     decode: DecodeSchema = field(default_factory=DecodeSchema)
     optimizer: AdamWSchema = field(default_factory=AdamWSchema)
     warmup: float = setting(at_least(0))
+    activation_checkpointing: bool = setting()
 
 
 @dataclass
@@ -416,6 +417,9 @@ class DrafterSection:
     context: str = setting(one_of(*DRAFTER_CONTEXTS))
     rollout: list[int] = setting(ordered_pair(1))
     offline_cache: str | None = setting()
+    num_anchors: int | None = setting(at_least(1))
+    loss_chunk: int | None = setting(at_least(1))
+    activation_checkpointing: bool = setting()
     decode: DrafterDecodeSchema = field(default_factory=DrafterDecodeSchema)
     optimizer: OptimizerSchema = field(default_factory=OptimizerSchema)
 

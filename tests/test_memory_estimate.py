@@ -41,15 +41,25 @@ def test_sizes_by_hand():
     n_frozen = sum(p.numel() for p in model.parameters()) - n_train
     assert abs(n_train / 1e9 - 2.28) < 0.01  # the expert and its projections (alpamayo_arch.md §5)
     assert ddp.parts["trained weights (fp32 masters)"] * GIB == n_train * 4
-    assert ddp.parts["gradients + AdamW moments"] * GIB == n_train * 12
+    assert ddp.parts["gradients (fp32)"] * GIB == n_train * 4
+    assert ddp.parts["AdamW moments (fp32)"] * GIB == n_train * 8
+    assert ddp.parts["DDP gradient buckets"] * GIB == n_train * 4
     assert ddp.parts["frozen weights"] * GIB == n_frozen * 2
     assert ddp.parts["rollout KV caches"] * GIB == 4 * 3284 * 147456
     fp32 = estimate_streaming_ft(model, cfg, batch=4, rollout_max=17, coc_tokens=256, trained=TRAINED).plans[
         0
     ]
     assert fp32.parts["frozen weights"] == 2 * ddp.parts["frozen weights"]
-    # FSDP shards the frozen part, activation checkpointing shrinks the activations
-    assert est.plans[2].parts["frozen weights"] < ddp.parts["frozen weights"] / 4
+    # FSDP (SHARD_GRAD_OP over 8) shards the trained state and keeps the gathered fp32 parameters;
+    # the frozen parts stay whole; activation checkpointing shrinks the activations
+    fsdp = est.plans[2]
+    assert fsdp.name == "FSDPx8" and "DDP gradient buckets" not in fsdp.parts
+    assert fsdp.parts["frozen weights"] == ddp.parts["frozen weights"]
+    for part in ("trained weights (fp32 masters)", "gradients (fp32)", "AdamW moments (fp32)"):
+        assert fsdp.parts[part] == ddp.parts[part] / 8
+    assert fsdp.parts["FSDP gathered parameters"] * GIB == n_train * 4
+    layer = sum(p.numel() for p in model.expert.layers[0].parameters())
+    assert fsdp.parts["FSDP unsharded gradients"] * GIB == 2 * layer * 4  # two expert layers in flight
     assert est.plans[1].parts["gradient-step activations"] < ddp.parts["gradient-step activations"] / 4
 
 
@@ -84,6 +94,15 @@ def test_describe_prints_the_recipes_estimate(tmp_path, capsys):
     assert saved["batch"] == 32 and saved["recipe"] == "streaming_ft/alpamayo1_5"  # the recipe's batch
     assert out["memory"]["plans"]["DDP"]["fits"] is False  # the paper's batch does not fit plain DDP
     assert saved["max_batch"]["DDP"] > 0
+    mine = saved["as_configured"]  # the recipe's own plan: trainer=fsdp's 8 GPUs, checkpointing on
+    assert mine["plan"] == "as configured: FSDPx8 + AC" and mine["fits"] is True
+    assert mine["levers"] == {
+        "strategy": "fsdp_shard_grad_op",
+        "world": 8,
+        "checkpointing": True,
+        "precision": "bf16-mixed",
+    }
+    assert mine["total_gib"] == saved["plans"]["FSDPx8 + AC"]["total_gib"] == sum(mine["parts"].values())
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose(
             "describe",
@@ -94,4 +113,38 @@ def test_describe_prints_the_recipes_estimate(tmp_path, capsys):
                 f"paths.root_dir={tmp_path}",
             ],
         )
-    assert describe.run(cfg)["memory"]["batch"] == 64
+    drafter = describe.run(cfg)["memory"]
+    assert drafter["batch"] == 8 and drafter["as_configured"]["plan"] == "as configured: DDP + AC"
+
+
+def test_every_real_recipe_fits_74_gib_per_gpu_as_configured():
+    """The shipped recipes at the authors' global batch on 8 GPUs, each rank under 74 GiB by the
+    estimate of the plan they run; and the levers matter: the same batches under plain DDP do not fit
+    (streaming_ft 1.5), and every CoC anchor with the logits whole would not (drafter)."""
+    import dataclasses
+
+    from flashdrive_train.jobs.describe import compose_recipe, memory_estimate
+    from flashdrive_train.model.drafter import Drafter, drafter_config_for
+    from flashdrive_train.model.memory import estimate_drafter
+
+    cases = {
+        "alpamayo1_5": ["streaming_ft/alpamayo1_5", "drafter/alpamayo1_5", "drafter/alpamayo1_5_b16"],
+        "alpamayo_r1": ["streaming_ft/alpamayo_r1", "streaming_ft/paper", "drafter/alpamayo_r1"],
+    }
+    totals = {}
+    for preset, recipes in cases.items():
+        cfg = load_preset(preset)
+        with torch.device("meta"):
+            model = AlpamayoVLA(cfg)
+        for recipe in recipes:
+            est, mine, _ = memory_estimate(model, cfg, recipe.split("/")[0], recipe)
+            assert mine.levers.world == 8 and mine.total < 74, (recipe, mine.name, mine.total)
+            totals[recipe] = (mine.total, est.plans[0].total)
+    assert totals["streaming_ft/alpamayo1_5"][1] > 100  # plain DDP, no checkpointing
+    rc = compose_recipe("drafter", "drafter/alpamayo1_5", "alpamayo1_5")
+    cfg = dataclasses.replace(load_preset("alpamayo1_5"), dtype="bfloat16")
+    with torch.device("meta"):
+        model = AlpamayoVLA(cfg)
+        drafter = Drafter(drafter_config_for(cfg, target_layer_ids=list(rc.drafter.target_layer_ids)))
+    every = estimate_drafter(model, drafter, cfg, batch=8, block=8, coc_tokens=256, streaming=True)
+    assert every.plans[1].parts["logits + cross-entropy"] > 30  # 2048 blocks' logits at once

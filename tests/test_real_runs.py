@@ -30,7 +30,8 @@ from flashdrive_train.model.cameras import CAMERAS
 
 CLIPS = [f"c{i}" for i in range(4)]
 SECONDS = 11.0  # a window needs 8 s of poses; the longest rollout (17) 1.6 s more
-SIZE = ["trainer.max_steps=2", "data.batch_size=2"]
+# trainer=default: the CPU trainer in place of the recipes' 8-GPU presets (trainer=fsdp / ddp)
+SIZE = ["trainer=default", "trainer.max_steps=2", "data.batch_size=2"]
 STREAMING_FT = [*SIZE, "eval.steps=6", "eval.warmup=2", "eval.max_clips=2", "eval.max_new_tokens=8"]
 STREAMING_FT += ["streaming_ft.decode.max_new_tokens=8"]
 DRAFTER = [*SIZE, "drafter.target_layer_ids=[0,1,2]", "drafter.decode.max_new_tokens=8"]

@@ -54,11 +54,11 @@ def composed(job, *overrides):
             "drafter",
             "drafter/alpamayo1_5",
             "alpamayo1_5",
-            64,
+            8,
             {"block": 8, "drafter.num_hidden_layers": 2, "drafter.target_layer_ids": [24, 30, 31, 32, 34]},
         ),
-        ("drafter", "drafter/alpamayo1_5_b16", "alpamayo1_5", 64, {"block": 16}),
-        ("drafter", "drafter/alpamayo_r1", "alpamayo_r1", 64, {"block": 8}),
+        ("drafter", "drafter/alpamayo1_5_b16", "alpamayo1_5", 8, {"block": 16}),
+        ("drafter", "drafter/alpamayo_r1", "alpamayo_r1", 8, {"block": 8}),
     ],
 )
 def test_paper_recipes_compose_with_the_papers_settings(job, recipe, model, batch, extra):
@@ -69,6 +69,26 @@ def test_paper_recipes_compose_with_the_papers_settings(job, recipe, model, batc
     for key, want in extra.items():
         assert OmegaConf.to_container(OmegaConf.create({"v": OmegaConf.select(cfg, key)}))["v"] == want, key
     assert set(cfg.required) == {"base", "data.root"}
+
+
+DRAFTERS = ["drafter/alpamayo1_5", "drafter/alpamayo1_5_b16", "drafter/alpamayo_r1"]
+
+
+@pytest.mark.parametrize(
+    "recipe", ["streaming_ft/alpamayo1_5", "streaming_ft/alpamayo_r1", "streaming_ft/paper", *DRAFTERS]
+)
+def test_real_recipes_run_the_authors_global_batch_on_8_gpus(recipe):
+    """The authors' global batch per optimizer step: streaming_ft counts rollout samples per GPU (their
+    per-rank DataLoader: 16 for R1, 32 for 1.5), the drafter 64 offline blocks per GPU (here windows x
+    num_anchors), each on 8 GPUs, with no gradient accumulation."""
+    job = recipe.split("/")[0]
+    cfg = composed(job, f"experiment={recipe}")
+    world = cfg.trainer.devices * cfg.trainer.num_nodes * cfg.trainer.get("accumulate_grad_batches", 1)
+    per_gpu = cfg.data.batch_size * (cfg.drafter.num_anchors if job == "drafter" else 1)
+    want = {"streaming_ft/alpamayo1_5": 32}.get(recipe, 16) if job == "streaming_ft" else 64
+    assert world == 8 and per_gpu == want
+    assert cfg.trainer.strategy == ("fsdp_shard_grad_op" if job == "streaming_ft" else "ddp")
+    assert cfg[job].activation_checkpointing is True
 
 
 @pytest.mark.parametrize("recipe", ["alpamayo1_5", "alpamayo1_5_b16", "alpamayo_r1"])

@@ -3,7 +3,7 @@
 accelerator: auto
 devices: 1
 num_nodes: 1
-strategy: auto  # ddp for several devices/nodes (scripts/launch.sh); the drafter's frozen target: fsdp
+strategy: auto  # presets: trainer=gpu | ddp | fsdp (fsdp_shard_grad_op, jobs/training.py)
 precision: auto
 max_steps: 1000
 max_epochs: -1

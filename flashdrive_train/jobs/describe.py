@@ -7,6 +7,7 @@ model (``experiment=<job>/<model_type>``, e.g. streaming_ft/alpamayo1_5), else `
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -14,11 +15,25 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from ..model.config import VLAConfig
-from ..model.memory import MemoryEstimate, estimate_drafter, estimate_streaming_ft, max_batch_that_fits
+from ..model.memory import (
+    DDP,
+    FULL_SHARD,
+    SHARD_GRAD_OP,
+    SINGLE,
+    STRATEGIES,
+    Levers,
+    MemoryEstimate,
+    MemoryPlan,
+    compared_levers,
+    estimate_drafter,
+    estimate_streaming_ft,
+    max_batch_that_fits,
+)
 from ..model.vla import AlpamayoVLA
 from ..paths import CONF_DIR, RECIPES_DIR
 from ..report import Table, show, write_json
 from ..schema import validate
+from .common import to_plain
 from .logs import Logged, record
 
 # Components in Alpamayo's checkpoint layout, most specific prefix first.
@@ -66,15 +81,53 @@ def compose_recipe(job: str, recipe: str | None, model_type: str) -> DictConfig:
         return compose(job, overrides=overrides)
 
 
+def configured_levers(rc: DictConfig, job: str) -> Levers:
+    """The levers the recipe's own configuration runs: strategy and world size from ``trainer``
+    (``devices`` x ``num_nodes``), precision as the job resolves it, activation checkpointing from
+    the job's section."""
+    from .training import resolve_precision
+
+    tr = to_plain(rc.trainer)
+    devices = tr.get("devices", 1)
+    if isinstance(devices, (list, tuple)):
+        n = len(devices)
+    elif isinstance(devices, str) and devices.strip("-").isdigit():
+        n = int(devices)
+    elif isinstance(devices, int):
+        n = devices
+    else:
+        raise ValueError(
+            f"describe: trainer.devices={devices!r}; the estimate needs the number of GPUs per node: "
+            "set trainer.devices=N"
+        )
+    if n < 1:
+        raise ValueError(f"describe: trainer.devices={devices!r}; set trainer.devices=N (GPUs per node)")
+    world = n * int(tr.get("num_nodes", 1))
+    strategy = str(tr.get("strategy", "auto"))
+    if strategy == "auto":
+        strategy = SINGLE if world == 1 else DDP
+    elif strategy.startswith("ddp"):
+        strategy = DDP
+    elif strategy not in STRATEGIES:
+        raise ValueError(
+            f"describe: trainer.strategy={strategy!r} is not a plan the estimate models; expected auto, ddp, "
+            f"{SHARD_GRAD_OP} or {FULL_SHARD} (Lightning's plain 'fsdp' has no wrap policy for the trained "
+            "layers: use trainer=fsdp)"
+        )
+    section = rc.get(job) or {}
+    return Levers(strategy, world, bool(section.get("activation_checkpointing")), resolve_precision(tr))
+
+
 def memory_estimate(
     model: AlpamayoVLA, vla_cfg: VLAConfig, job: str, recipe: str | None
-) -> tuple[MemoryEstimate, dict]:
-    """The job's per-GPU estimate at the recipe's batch, and the largest batch that fits each plan."""
-    import dataclasses
-
+) -> tuple[MemoryEstimate, MemoryPlan, dict]:
+    """The job's per-GPU estimate at the recipe's batch for the compared plans, the plan of the
+    recipe's own configuration, and the largest batch that fits each."""
     rc = compose_recipe(job, recipe, vla_cfg.model_type)
     vla_cfg = dataclasses.replace(vla_cfg, dtype=str(rc.model.get("dtype", vla_cfg.dtype)))
     batch = int(rc.data.batch_size)
+    mine = configured_levers(rc, job)
+    levers = [*compared_levers(mine.world if mine.world > 1 else 8, mine.precision), mine]
     if job == "streaming_ft":
         from .streaming_ft import TRAINED
 
@@ -88,6 +141,7 @@ def memory_estimate(
                 rollout_max=int(sf.rollout[1]),
                 coc_tokens=int(sf.decode.max_new_tokens),
                 trained=tuple(TRAINED),
+                levers=levers,
             )
     else:
         from ..model.drafter import Drafter, drafter_config_for
@@ -114,18 +168,29 @@ def memory_estimate(
                 block=int(rc.block),
                 coc_tokens=int(dc.decode.max_new_tokens),
                 streaming=dc.context == "streaming",
+                num_anchors=dc.get("num_anchors"),
+                loss_chunk=dc.get("loss_chunk"),
+                levers=levers,
             )
 
     est = at(batch)
-    fits = {p.name: max_batch_that_fits(at, est.budget_gib, i) for i, p in enumerate(est.plans)}
-    return est, {
-        "recipe": recipe or f"{job}/{vla_cfg.model_type}",
-        "precision": str(rc.trainer.get("precision")),
-        "max_batch": fits,
-    }
+    fits = [max_batch_that_fits(at, est.budget_gib, i) for i in range(len(est.plans))]
+    configured = est.plans.pop()
+    configured.name = f"as configured: {configured.name}"
+    max_batch = {p.name: n for p, n in zip(est.plans, fits, strict=False)}
+    return (
+        est,
+        configured,
+        {
+            "recipe": recipe or f"{job}/{vla_cfg.model_type}",
+            "precision": mine.precision,
+            "max_batch": max_batch,
+            "configured_max_batch": fits[-1],
+        },
+    )
 
 
-def print_estimate(est: MemoryEstimate, info: dict) -> None:
+def print_estimate(est: MemoryEstimate, configured: MemoryPlan, info: dict) -> None:
     title = f"{est.job} per-GPU memory (GiB), batch {est.batch} per GPU, recipe {info['recipe']}"
     table = Table(title, ["component", *(p.name for p in est.plans)])
     for name in dict.fromkeys(k for p in est.plans for k in p.parts):
@@ -135,12 +200,36 @@ def print_estimate(est: MemoryEstimate, info: dict) -> None:
         f"fits {est.budget_gib:.1f} GiB (80 GB)?", *("yes" if est.fits(p) else "no" for p in est.plans)
     )
     table.add_row("largest batch that fits", *(str(info["max_batch"][p.name]) for p in est.plans))
+    lv = configured.levers
+    mine = Table(
+        f"{est.job} {configured.name} ({lv.strategy}, {lv.world} GPUs, {lv.precision}), "
+        f"batch {est.batch} per GPU",
+        ["component", "GiB"],
+    )
+    for name, gib in configured.parts.items():
+        mine.add_row(name, f"{gib:.1f}")
+    mine.add_row("total", f"{configured.total:.1f}")
+    mine.add_row(f"fits {est.budget_gib:.1f} GiB (80 GB)?", "yes" if est.fits(configured) else "no")
+    mine.add_row("largest batch that fits", str(info["configured_max_batch"]))
     notes = [f"  {note}" for note in est.notes]
     show(
         table,
+        mine,
         *notes,
         "  an estimate of the large tensors only; leave a few GB for the CUDA context and fragmentation",
+        min_width=110,
     )
+
+
+def plan_summary(est: MemoryEstimate, plan: MemoryPlan) -> dict[str, Any]:
+    levers = dataclasses.asdict(plan.levers) if plan.levers else {}
+    return {
+        "plan": plan.name,
+        "total_gib": plan.total,
+        "fits": est.fits(plan),
+        "levers": levers,
+        "parts": plan.parts,
+    }
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
@@ -163,13 +252,15 @@ def _describe(cfg: DictConfig) -> tuple[dict[str, Any], Table]:
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "model_summary.json", counts)
     if cfg.job in ESTIMATED_JOBS:
-        est, info = memory_estimate(model, vla_cfg, cfg.job, cfg.get("recipe"))
-        print_estimate(est, info)
+        est, configured, info = memory_estimate(model, vla_cfg, cfg.job, cfg.get("recipe"))
+        print_estimate(est, configured, info)
         summary = {
             "job": est.job,
             "batch": est.batch,
             "seq_len": est.seq_len,
+            "budget_gib": est.budget_gib,
             **info,
+            "as_configured": plan_summary(est, configured),
             "plans": {p.name: {"total_gib": p.total, "fits": est.fits(p), **p.parts} for p in est.plans},
         }
         write_json(out / "memory_estimate.json", summary)

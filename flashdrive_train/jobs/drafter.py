@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig
+from torch.utils.checkpoint import checkpoint
 from torch.utils.data import DataLoader
 
 from ..data.batch import IGNORE, BatchBuilder
@@ -45,12 +46,14 @@ from .logs import Logged
 from .runner import fit_evaluate_export
 from .trained_state import TrainedStateOnly
 from .training import (
+    ShardedGradientClipping,
     build_datamodule,
     build_trainer,
     ensure_prepared,
     eval_set,
     param_groups,
     run_steps,
+    step_generator,
     warmup_cosine,
 )
 
@@ -81,7 +84,59 @@ def make_blocks(ids: torch.Tensor, feats: torch.Tensor, first: int, last: int, b
     return ids[anchors], ctx, labels
 
 
-class DrafterModule(TrainedStateOnly, L.LightningModule):
+def sample_anchors(
+    parts: Sequence[tuple[torch.Tensor, ...]], k: int | None, generator: torch.Generator
+) -> list[tuple[torch.Tensor, ...]]:
+    """``k`` blocks of each window's (SpecForge's ``num_anchors``), drawn uniformly without
+    replacement and kept in anchor order; all of a window's blocks where it has ``k`` or fewer, and
+    every block when ``k`` is None. ``parts``: per window the tensors of ``make_blocks``, block-major."""
+    out = []
+    for part in parts:
+        n = len(part[0])
+        if k is None or n <= k:
+            out.append(tuple(part))
+            continue
+        keep = torch.randperm(n, generator=generator)[:k].sort().values
+        out.append(tuple(t[keep] for t in part))
+    return out
+
+
+def weighted_block_ce(
+    hidden: torch.Tensor,
+    lm_head: torch.nn.Module,
+    labels: torch.Tensor,
+    weights: torch.Tensor,
+    chunk: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The prefix-weighted cross-entropy of blocks whose hidden states are ``hidden`` [N, blk-1, H]
+    (labels [N, blk-1], IGNORE where past cot_end; ``weights`` [blk-1]), and the accuracy per block
+    position. With ``chunk``, ``chunk`` blocks at a time, each chunk's head, logits and cross-entropy
+    recomputed in backward (``torch.utils.checkpoint``): only one chunk's [chunk, blk-1, vocab] logits
+    ever exist, and loss and gradients equal the unchunked ones up to summation order."""
+    valid = labels != IGNORE
+    w = weights[None] * valid
+
+    def terms(h: torch.Tensor, y: torch.Tensor, wy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        logits = lm_head(h.to(lm_head.weight.dtype))
+        ce = F.cross_entropy(logits.transpose(1, 2).float(), y, ignore_index=IGNORE, reduction="none")
+        hits = (logits.argmax(-1) == y).float().sum(0)  # an IGNORE label equals no argmax
+        return (ce * wy).sum(), hits
+
+    if chunk is None:
+        total, hits = terms(hidden, labels, w)
+    else:
+        parts = [
+            checkpoint(
+                terms, hidden[i : i + chunk], labels[i : i + chunk], w[i : i + chunk], use_reentrant=False
+            )
+            for i in range(0, hidden.shape[0], chunk)
+        ]
+        total = torch.stack([p[0] for p in parts]).sum()
+        hits = torch.stack([p[1] for p in parts]).sum(0)
+    return total / w.sum().clamp_min(1e-8), hits / valid.sum(0).clamp_min(1)
+
+
+class DrafterModule(TrainedStateOnly, ShardedGradientClipping, L.LightningModule):
     trained_prefixes = ("drafter.",)  # checkpoints hold the drafter only, not the frozen target
 
     def __init__(
@@ -92,10 +147,12 @@ class DrafterModule(TrainedStateOnly, L.LightningModule):
         cfg: dict[str, Any],
         total_steps: int,
         max_new_tokens: int,
+        seed: int = 0,
     ):
         super().__init__()
         self.target, self.drafter, self.builder, self.cfg = target, drafter, builder, cfg
-        self.total_steps, self.max_new_tokens = total_steps, max_new_tokens
+        self.total_steps, self.max_new_tokens, self.seed = total_steps, max_new_tokens, seed
+        drafter.checkpoint_layers = bool(cfg.get("activation_checkpointing"))
         target.requires_grad_(False)
         target.eval()
         gamma = cfg.get("gamma") or default_gamma(drafter.cfg.block_size)
@@ -158,6 +215,10 @@ class DrafterModule(TrainedStateOnly, L.LightningModule):
             for i, part in fresh.items():
                 cache.put(keys[i], *part)
         parts = [fresh[i] if i in fresh else cache.get(k) for i, k in enumerate(keys)]
+        # anchors drawn from (seed, step): a resumed run trains on the same blocks
+        parts = sample_anchors(
+            parts, self.cfg.get("num_anchors"), step_generator(self.seed, self.global_step)
+        )
         return tuple(torch.cat(p) for p in zip(*parts, strict=True))
 
     def _capture(self, samples: Sequence[Sequence[Window]]) -> list[tuple[torch.Tensor, ...]]:
@@ -189,12 +250,8 @@ class DrafterModule(TrainedStateOnly, L.LightningModule):
         self, anchor: torch.Tensor, ctx: torch.Tensor, labels: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         lm = self.target.vlm
-        logits = self.drafter.logits(lm.model.language_model.embed_tokens, lm.lm_head, anchor, ctx)
-        ce = F.cross_entropy(logits.transpose(1, 2).float(), labels, ignore_index=IGNORE, reduction="none")
-        valid = (labels != IGNORE).float()
-        w = self.weights[None] * valid
-        acc = ((logits.argmax(-1) == labels).float() * valid).sum(0) / valid.sum(0).clamp_min(1)
-        return (ce * w).sum() / w.sum().clamp_min(1e-8), acc
+        hidden = self.drafter.hidden(lm.model.language_model.embed_tokens, anchor, ctx)
+        return weighted_block_ce(hidden, lm.lm_head, labels, self.weights, self.cfg.get("loss_chunk"))
 
     def training_step(self, samples: list[list[Window]], batch_idx: int) -> torch.Tensor:
         anchor, ctx, labels = self.blocks(samples)
@@ -296,7 +353,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     )
     trainer = build_trainer(cfg, callbacks=[best])
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
-    module = DrafterModule(target, drafter, builder, dcfg, total, dcfg["decode"]["max_new_tokens"])
+    module = DrafterModule(target, drafter, builder, dcfg, total, dcfg["decode"]["max_new_tokens"], cfg.seed)
     module.frozen_from = fingerprint
     module.best_tau_checkpoint = best
     if dcfg.get("offline_cache"):

@@ -40,6 +40,7 @@ from .logs import Logged
 from .runner import fit_evaluate_export
 from .trained_state import TrainedStateOnly
 from .training import (
+    ShardedGradientClipping,
     build_datamodule,
     build_trainer,
     ensure_prepared,
@@ -94,7 +95,7 @@ def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: dict[str, Any]
         return state.decode(logits, generator=generator, **decode)
 
 
-class StreamingFTModule(TrainedStateOnly, L.LightningModule):
+class StreamingFTModule(TrainedStateOnly, ShardedGradientClipping, L.LightningModule):
     """Checkpoints hold the trained parts only (``TrainedStateOnly``): the frozen VLM comes from the
     base, whose fingerprint is ``base_fingerprint``."""
 
@@ -113,6 +114,7 @@ class StreamingFTModule(TrainedStateOnly, L.LightningModule):
         self.frozen_from = base_fingerprint
         model.vlm.requires_grad_(False)
         model.vlm.eval()
+        model.expert.checkpoint_layers = bool(cfg.get("activation_checkpointing"))
 
     def train(self, mode: bool = True) -> StreamingFTModule:
         super().train(mode)

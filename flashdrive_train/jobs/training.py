@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -12,6 +13,7 @@ import rich
 import torch
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ProgressBar
+from lightning.pytorch.strategies import FSDPStrategy, StrategyRegistry
 from omegaconf import DictConfig
 
 from ..data.datamodule import DrivingDataModule, EvalClips, RolloutDataset
@@ -19,7 +21,7 @@ from ..data.evalset import SYNTHETIC, check_eval_data, describe
 from ..data.prepare import PreparedClips, load_prepared, prepare_configured
 from ..data.windows import WindowSpec
 from ..model.config import VLAConfig
-from ..model.text import RMSNorm
+from ..model.text import DecoderLayer, RMSNorm
 from .callbacks import OptimizerSettingsFromConfig, PlainTrainingProgress, ResumeMidEpoch
 from .common import to_plain
 from .logs import build_loggers
@@ -79,6 +81,81 @@ def resolve_precision(trainer_cfg: dict[str, Any]) -> str:
         return p
     gpu = trainer_cfg.get("accelerator", "auto") in ("auto", "gpu", "cuda") and torch.cuda.is_available()
     return "bf16-mixed" if gpu else "32-true"
+
+
+def frozen_modules(root: torch.nn.Module) -> list[torch.nn.Module]:
+    """The largest submodules of ``root`` that hold parameters and train none (the frozen VLM or
+    target): sharding leaves them out, so each rank keeps them whole."""
+    out = []
+    for child in root.children():
+        params = list(child.parameters())
+        if params and not any(p.requires_grad for p in params):
+            out.append(child)
+        elif any(p.requires_grad for p in params):
+            out += frozen_modules(child)
+    return out
+
+
+def _trained_layer(module: torch.nn.Module) -> bool:
+    params = list(module.parameters())
+    return isinstance(module, DecoderLayer) and bool(params) and all(p.requires_grad for p in params)
+
+
+class TrainedPartsFSDP(FSDPStrategy):
+    """Lightning's FSDP over the parts a job trains, the way the authors' DeepSpeed ZeRO-2 path
+    shards: each trained ``DecoderLayer`` (the expert's or the drafter's) is one FSDP unit, the
+    remaining trained parameters the root unit, and the frozen modules (``frozen_modules``) are
+    ``ignored_modules``, replicated on every rank, since all of them run without gradient at every
+    rollout step and gathering them each time would only add traffic. Gradients and AdamW state are
+    sharded over the ranks (``SHARD_GRAD_OP`` keeps the gathered parameters from forward to
+    backward; ``FULL_SHARD`` gathers them again in backward). Parameters stay fp32 (FSDP's mixed
+    precision off): ``bf16-mixed`` is Lightning's autocast, as under DDP, so both compute alike."""
+
+    def __init__(self, sharding_strategy: str = "SHARD_GRAD_OP", **kwargs: Any) -> None:
+        from torch.distributed.fsdp import MixedPrecision
+        from torch.distributed.fsdp.wrap import lambda_auto_wrap_policy
+
+        kwargs.setdefault(
+            "auto_wrap_policy", functools.partial(lambda_auto_wrap_policy, lambda_fn=_trained_layer)
+        )
+        kwargs.setdefault("mixed_precision", MixedPrecision())
+        kwargs.setdefault("state_dict_type", "full")
+        super().__init__(sharding_strategy=sharding_strategy, **kwargs)
+
+    def _setup_model(self, model: torch.nn.Module) -> torch.nn.Module:
+        self.kwargs["ignored_modules"] = frozen_modules(model)
+        return super()._setup_model(model)
+
+
+# strategy names for trainer.strategy (conf/trainer/fsdp.yaml): a plain string, as the schema types it
+FSDP_STRATEGIES = {"fsdp_shard_grad_op": "SHARD_GRAD_OP", "fsdp_full_shard": "FULL_SHARD"}
+for _name, _sharding in FSDP_STRATEGIES.items():
+    if _name not in StrategyRegistry:
+        StrategyRegistry.register(
+            _name,
+            TrainedPartsFSDP,
+            description=f"FSDP ({_sharding}) of the trained layers; frozen parts replicated",
+            sharding_strategy=_sharding,
+        )
+
+
+class ShardedGradientClipping:
+    """Mixin for a ``LightningModule`` (listed before it): clips by norm under FSDP too, through the
+    root unit's ``clip_grad_norm_`` (Lightning refuses ``gradient_clip_algorithm="norm"`` there, since
+    a plain norm over sharded gradients is a shard's); under every other strategy Lightning's own."""
+
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None):
+        from torch.distributed.fsdp import FullyShardedDataParallel
+
+        model = self.trainer.model
+        if isinstance(model, FullyShardedDataParallel) and gradient_clip_val:
+            if gradient_clip_algorithm not in (None, "norm"):
+                raise ValueError(
+                    f"trainer.gradient_clip_algorithm={gradient_clip_algorithm!r}: FSDP clips by norm"
+                )
+            model.clip_grad_norm_(gradient_clip_val)
+            return
+        super().configure_gradient_clipping(optimizer, gradient_clip_val, gradient_clip_algorithm)
 
 
 def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Trainer:

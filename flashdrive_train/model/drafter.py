@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 from safetensors import safe_open
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from ..files import read_json_object
 from .config import TextConfig, VLAConfig
@@ -128,6 +129,8 @@ class Drafter(nn.Module):
         self.fc = nn.Linear(len(cfg.target_layer_ids) * cfg.hidden_size, cfg.hidden_size, bias=False)
         self.hidden_norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
         self.rotary = MRoPE(text)
+        # activation checkpointing of the layers under grad (``drafter.activation_checkpointing``)
+        self.checkpoint_layers = False
 
     def block_ids(self, anchor: Tensor) -> Tensor:
         """[B, blk] token ids [anchor, MASK x (blk-1)] for anchor ids [B] (dflash_generate's block)."""
@@ -151,8 +154,13 @@ class Drafter(nn.Module):
         The drafter computes in its own dtype (fp32 masters) and the frozen target's embeddings and head
         in theirs (bf16 in the real-run recipes); outside autocast (the closed-loop eval) each side's
         input is cast at the boundary, inside it autocast picks the same kernels as before."""
-        hidden = self(self.embed_block(embed_tokens, anchor), context, context_mask)[:, 1:]
-        return lm_head(hidden.to(lm_head.weight.dtype))
+        return lm_head(self.hidden(embed_tokens, anchor, context, context_mask).to(lm_head.weight.dtype))
+
+    def hidden(
+        self, embed_tokens: nn.Embedding, anchor: Tensor, context: Tensor, context_mask: Tensor | None = None
+    ) -> Tensor:
+        """[B, blk-1, H]: the drafter's hidden states of block positions 1.. (what the head reads)."""
+        return self(self.embed_block(embed_tokens, anchor), context, context_mask)[:, 1:]
 
     def propose(
         self,
@@ -182,8 +190,9 @@ class Drafter(nn.Module):
             key_mask = torch.cat([context_mask.bool(), block_keys], 1)
         a = Attend.over_context(ctx, cos, sin, key_mask)  # non-causal: the block sees all of itself
         h = block_embeds
+        ckpt = self.checkpoint_layers and torch.is_grad_enabled()
         for layer in self.layers:
-            h = layer(h, a)
+            h = checkpoint(layer, h, a, use_reentrant=False) if ckpt else layer(h, a)
         return self.norm(h)
 
 

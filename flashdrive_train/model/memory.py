@@ -1,28 +1,34 @@
-"""Per-GPU memory of the training jobs, estimated from the model's shapes and the recipe's settings.
+"""Per-GPU memory of the training jobs, estimated from the model's shapes and the levers a run uses.
 
 An estimate for planning a run, not a measurement: it counts the large tensors each job holds at
-its peak and leaves out the allocator's fragmentation and the CUDA context (a few GB). What it counts:
+its peak and leaves out the allocator's fragmentation and the CUDA context (a few GB); a test
+checks it against the peak measured on CPU (``tests/test_memory_measured.py``), and
+``scripts/gpu_memory_check.py`` against ``torch.cuda.max_memory_allocated``. What it counts:
 
-- weights: frozen parts in ``model.dtype``, trained parts as fp32 masters (4 B/param);
-- optimizer: fp32 gradients (4 B) + AdamW's two moments (8 B) per trained parameter, and DDP's
-  gradient buckets (another 4 B; none with FSDP);
-- rollout KV caches (streaming_ft): per sample the streaming state's pre-RoPE keys and values over the
-  whole prompt (one copy: keys are rotated one layer at a time when read);
-- gradient-step activations: the expert's saved tensors for its 64 action tokens in every layer, and,
-  in every layer, the cache's keys/values concatenated with the action tokens' (saved for backward:
+- weights: frozen parts in ``model.dtype``, replicated on every rank (the jobs shard trained parts
+  only: ``jobs.training.TrainedPartsFSDP``); trained parts as fp32 masters (4 B/param);
+- trained state: fp32 gradients (4 B) and AdamW's two moments (8 B) per trained parameter; under
+  DDP its gradient buckets (another 4 B); under FSDP masters, gradients and moments divided by the
+  world size, plus the gathered fp32 parameters (all of them from forward to backward with
+  ``SHARD_GRAD_OP``, two units at a time with ``FULL_SHARD``) and two units' unsharded gradients;
+- rollout KV caches (streaming_ft): per sample the streaming state's pre-RoPE keys and values over
+  the whole prompt (one copy: keys are rotated one layer at a time when read);
+- gradient-step activations: the expert's saved tensors for its action tokens in every layer, and
+  in every layer the cache's keys/values concatenated with the action tokens' (saved for backward:
   one more KV cache); with activation checkpointing only each layer's input is kept and one layer's
   working set is recomputed at a time;
 - the frozen VLM's no-grad step: one layer's working set over the batch's prompts at a time;
-- drafter: the target's capture caches for the batch, and the drafter's logits over every anchor's
-  block (bf16 and the fp32 copy cross-entropy takes, each with its gradient).
+- drafter: the target's capture caches and tapped hidden states for the batch, the context features
+  of every CoC anchor, the drafter's activations for the sampled anchors (``num_anchors``) and the
+  head's logits with the cross-entropy's copies and their gradients, over ``loss_chunk`` blocks at
+  a time when the loss is chunked, else over all of them.
 
-Plans: DDP, or FSDPx<world> (the frozen parts sharded over ``world`` GPUs, one layer gathered at a
-time; the trained parts stay replicated), each with or without AC (activation checkpointing of the
-trained layers). Sizes are GiB (2^30 bytes).
+Activations are 2 bytes under bf16/fp16 autocast, 4 under fp32. Sizes are GiB (2^30 bytes).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -34,11 +40,52 @@ GIB = float(2**30)
 # text tokens of Alpamayo's prompt besides images, history and CoC: chat markers, the system prompt
 # and the instruction (about 40 with Qwen's tokenizer) with margin
 PROMPT_TEXT_TOKENS = 64
-PLAN_LEGEND = "AC: activation checkpointing of the trained layers; FSDPx8: frozen parts sharded over 8 GPUs"
+# trainer.strategy values the estimate models (the FSDP names are jobs.training.FSDP_STRATEGIES')
+SINGLE, DDP, SHARD_GRAD_OP, FULL_SHARD = "single", "ddp", "fsdp_shard_grad_op", "fsdp_full_shard"
+STRATEGIES = (SINGLE, DDP, SHARD_GRAD_OP, FULL_SHARD)
+PLAN_LEGEND = (
+    "AC: activation checkpointing of the trained layers; FSDPxN: gradients and AdamW state of the "
+    "trained layers sharded over N GPUs (SHARD_GRAD_OP), frozen parts replicated"
+)
 
 
 def _bytes(dtype: str) -> int:
     return torch.empty(0, dtype=getattr(torch, dtype)).element_size()
+
+
+def activation_bytes(precision: str) -> int:
+    """Bytes per activation element under a Lightning precision: 2 with 16-bit autocast, else 4."""
+    return 2 if str(precision).startswith(("bf16", "16")) else 4
+
+
+@dataclass(frozen=True)
+class Levers:
+    """How a job runs on each GPU, as far as memory goes: the plan an estimate is of."""
+
+    strategy: str = DDP
+    world: int = 8
+    checkpointing: bool = False
+    precision: str = "bf16-mixed"
+
+    def __post_init__(self) -> None:
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"memory estimate: strategy {self.strategy!r}, expected one of {STRATEGIES}")
+
+    @property
+    def name(self) -> str:
+        base = {SINGLE: "1 GPU", DDP: "DDP", SHARD_GRAD_OP: f"FSDPx{self.world}"}.get(
+            self.strategy, f"FSDP-full x{self.world}"
+        )
+        return base + (" + AC" if self.checkpointing else "")
+
+
+def compared_levers(world: int = 8, precision: str = "bf16-mixed") -> list[Levers]:
+    """The plans describe compares: DDP and FSDP, each with and without activation checkpointing."""
+    return [
+        Levers(strategy, world, ckpt, precision)
+        for strategy in (DDP, SHARD_GRAD_OP)
+        for ckpt in (False, True)
+    ]
 
 
 def prompt_tokens(cfg: VLAConfig, coc_tokens: int) -> int:
@@ -68,6 +115,7 @@ class MemoryPlan:
 
     name: str
     parts: dict[str, float] = field(default_factory=dict)
+    levers: Levers | None = None
 
     @property
     def total(self) -> float:
@@ -87,31 +135,24 @@ class MemoryEstimate:
         return plan.total <= self.budget_gib
 
 
-def _plans(
-    name_parts: dict[str, float],
-    frozen_gib: float,
-    largest_frozen_gib: float,
-    world: int,
-    act_full: float,
-    act_ckpt: float,
-    ddp_buckets: float,
-) -> list[MemoryPlan]:
-    out = []
-    for fsdp in (False, True):
-        for ckpt in (False, True):
-            parts = dict(name_parts)
-            parts["frozen weights"] = (frozen_gib / world + largest_frozen_gib) if fsdp else frozen_gib
-            if not fsdp:
-                parts["DDP gradient buckets"] = ddp_buckets
-            parts["gradient-step activations"] = act_ckpt if ckpt else act_full
-            label = f"FSDPx{world}" if fsdp else "DDP"
-            out.append(MemoryPlan(label + (" + AC" if ckpt else ""), parts))
-    return out
-
-
-def _largest_layer_params(model: torch.nn.Module) -> int:
-    layers = model.vlm.model.language_model.layers
-    return max(sum(p.numel() for p in layer.parameters()) for layer in layers)
+def trained_state(n_train: int, largest_unit: int, levers: Levers) -> dict[str, float]:
+    """fp32 masters, gradients and AdamW moments of ``n_train`` trained parameters on one rank, and
+    what the strategy adds (DDP's buckets, FSDP's gathered parameters and unsharded gradients)."""
+    shard = levers.world if levers.strategy in (SHARD_GRAD_OP, FULL_SHARD) else 1
+    parts = {
+        "trained weights (fp32 masters)": n_train * 4 / shard / GIB,
+        "gradients (fp32)": n_train * 4 / shard / GIB,
+        "AdamW moments (fp32)": n_train * 8 / shard / GIB,
+    }
+    if levers.strategy == DDP:
+        parts["DDP gradient buckets"] = n_train * 4 / GIB
+    elif shard > 1:
+        gathered = (
+            n_train if levers.strategy == SHARD_GRAD_OP else 2 * largest_unit
+        )  # the next one prefetched
+        parts["FSDP gathered parameters"] = gathered * 4 / GIB
+        parts["FSDP unsharded gradients"] = 2 * largest_unit * 4 / GIB
+    return parts
 
 
 def estimate_streaming_ft(
@@ -122,37 +163,45 @@ def estimate_streaming_ft(
     rollout_max: int,
     coc_tokens: int,
     trained: tuple[str, ...],
-    world: int = 8,
+    levers: Sequence[Levers] | None = None,
 ) -> MemoryEstimate:
-    """streaming_ft: frozen VLM, trained expert and projections; the batch's rollout caches."""
-    n_train = sum(p.numel() for n, p in model.named_parameters() if n.split(".", 1)[0] in trained)
-    n_frozen = sum(p.numel() for n, p in model.named_parameters() if n.split(".", 1)[0] not in trained)
-    frozen_b, act_b = _bytes(cfg.dtype), 2  # activations under bf16 autocast
+    """streaming_ft: frozen VLM, trained expert and projections; the batch's rollout caches. One
+    plan per ``levers`` (default ``compared_levers()``)."""
+    levers = list(levers or compared_levers())
+    parts_of = dict(model.named_children())
+    trained_mods = [parts_of[name] for name in trained]
+    n_train = sum(p.numel() for m in trained_mods for p in m.parameters())
+    n_frozen = sum(p.numel() for p in model.parameters()) - n_train
+    per_layer = [sum(p.numel() for p in layer.parameters()) for layer in model.expert.layers]
+    unit = max([n_train - sum(per_layer), *per_layer])  # a trained layer, or the root unit's rest
+    frozen_b = _bytes(cfg.dtype)
     s = prompt_tokens(cfg, coc_tokens)
     t, e = cfg.vlm.text, cfg.expert_text
     n_act = cfg.action_space.n_waypoints
-    kv_tok = kv_bytes_per_token(t, cfg.dtype)
-    kv_cache = batch * s * kv_tok / GIB
-    expert_saved = batch * n_act * e.num_hidden_layers * _layer_activation_elems(e) * act_b / GIB
-    concat_kv = batch * (s + n_act) * kv_bytes_per_token(t, "bfloat16") / GIB  # every layer's, once
-    ckpt_inputs = batch * n_act * e.num_hidden_layers * e.hidden_size * act_b / GIB
-    one_layer = (expert_saved + concat_kv) / e.num_hidden_layers
-    vlm_step = batch * s * (2 * t.intermediate_size + 4 * t.hidden_size) * act_b / GIB
-    common = {
-        "trained weights (fp32 masters)": n_train * 4 / GIB,
-        "gradients + AdamW moments": n_train * 12 / GIB,
-        "rollout KV caches": kv_cache,
-        "frozen VLM step (one layer)": vlm_step,
-    }
-    plans = _plans(
-        common,
-        n_frozen * frozen_b / GIB,
-        _largest_layer_params(model) * frozen_b / GIB,
-        world,
-        expert_saved + concat_kv,
-        ckpt_inputs + one_layer,
-        n_train * 4 / GIB,
-    )
+    kv_cache = batch * s * kv_bytes_per_token(t, cfg.dtype) / GIB
+    plans = []
+    for lv in levers:
+        act_b = activation_bytes(lv.precision)
+        act_dtype = "bfloat16" if act_b == 2 else "float32"
+        expert_saved = batch * n_act * e.num_hidden_layers * _layer_activation_elems(e) * act_b / GIB
+        concat_kv = batch * (s + n_act) * kv_bytes_per_token(t, act_dtype) / GIB  # every layer's, once
+        if lv.checkpointing:
+            inputs = batch * n_act * e.num_hidden_layers * e.hidden_size * act_b / GIB
+            acts = inputs + (expert_saved + concat_kv) / e.num_hidden_layers
+        else:
+            acts = expert_saved + concat_kv
+        parts = {
+            "frozen weights": n_frozen * frozen_b / GIB,
+            **trained_state(n_train, unit, lv),
+            "rollout KV caches": kv_cache,
+            "frozen VLM step (one layer)": batch
+            * s
+            * (2 * t.intermediate_size + 4 * t.hidden_size)
+            * act_b
+            / GIB,
+            "gradient-step activations": acts,
+        }
+        plans.append(MemoryPlan(lv.name, parts, lv))
     notes = [
         f"prompt {s} tokens per window (images, history, {PROMPT_TEXT_TOKENS} text tokens, "
         f"{coc_tokens} CoC); "
@@ -161,6 +210,12 @@ def estimate_streaming_ft(
         PLAN_LEGEND,
     ]
     return MemoryEstimate("streaming_ft", batch, s, plans, notes)
+
+
+def logits_bytes_per_element(act_b: int) -> int:
+    """The head's logits and what cross-entropy keeps of them, with their gradients: the logits, the
+    fp32 copy cross-entropy takes under 16-bit autocast, its log-softmax; each again in backward."""
+    return 2 * (act_b + (4 if act_b < 4 else 0) + 4)
 
 
 def estimate_drafter(
@@ -172,56 +227,76 @@ def estimate_drafter(
     block: int,
     coc_tokens: int,
     streaming: bool,
-    world: int = 8,
+    num_anchors: int | None = None,
+    loss_chunk: int | None = None,
+    levers: Sequence[Levers] | None = None,
 ) -> MemoryEstimate:
-    """drafter: the frozen target whole, the trained drafter; every CoC token of the batch anchors a block."""
+    """drafter: the frozen target whole, the trained drafter; each of ``batch`` windows anchors a
+    block on every CoC token, of which ``num_anchors`` (None: all) train per step."""
+    levers = list(levers or compared_levers())
     n_train = sum(p.numel() for p in drafter.parameters())
     n_frozen = sum(p.numel() for p in model.parameters())
-    frozen_b, act_b = _bytes(cfg.dtype), 2
+    per_layer = [sum(p.numel() for p in layer.parameters()) for layer in drafter.layers]
+    unit = max([n_train - sum(per_layer), *per_layer])
+    frozen_b = _bytes(cfg.dtype)
     s = prompt_tokens(cfg, coc_tokens)
     t = cfg.vlm.text
-    anchors = batch * coc_tokens
     dcfg = drafter.cfg
-    capture = batch * s * kv_bytes_per_token(t, cfg.dtype) / GIB  # full prefill or the streaming state's
-    feats = anchors * dcfg.context_len * len(dcfg.target_layer_ids or [0]) * t.hidden_size * act_b / GIB
-    layer = TextConfig(**{**t.__dict__, "num_hidden_layers": dcfg.num_hidden_layers})
-    drafter_act = (
-        anchors
-        * (block + dcfg.context_len)
-        * dcfg.num_hidden_layers
-        * _layer_activation_elems(layer)
-        * act_b
-        / GIB
-    )
-    logits = anchors * block * t.vocab_size * (2 + 4) * 2 / GIB  # bf16 + fp32 copy, each with its gradient
-    common = {
-        "trained weights (fp32 masters)": n_train * 4 / GIB,
-        "gradients + AdamW moments": n_train * 12 / GIB,
-        "target capture KV caches": capture,
-        "captured context features": feats,
-        "drafter logits over all blocks": logits,
-        "frozen target step (one layer)": batch
-        * s
-        * (2 * t.intermediate_size + 4 * t.hidden_size)
-        * act_b
-        / GIB,
-    }
-    ckpt = anchors * (block + dcfg.context_len) * dcfg.num_hidden_layers * layer.hidden_size * act_b / GIB
-    plans = _plans(
-        common,
-        n_frozen * frozen_b / GIB,
-        _largest_layer_params(model) * frozen_b / GIB,
-        world,
-        drafter_act,
-        ckpt + drafter_act / dcfg.num_hidden_layers,
-        n_train * 4 / GIB,
+    taps, ctx_len = len(dcfg.target_layer_ids or [0]), dcfg.context_len
+    every = batch * coc_tokens  # blocks captured (make_blocks: one per CoC token)
+    anchors = batch * min(num_anchors or coc_tokens, coc_tokens)  # blocks trained this step
+    chunk = anchors if loss_chunk is None else min(loss_chunk, anchors)
+    layer = dcfg.text_config()
+    kv_dim = layer.num_key_value_heads * layer.head_dim
+    plans = []
+    for lv in levers:
+        act_b = activation_bytes(lv.precision)
+        # per block and drafter layer: the block's queries, norms and MLP; keys/values over context + block
+        per_layer = block * (_layer_activation_elems(layer) - 4 * kv_dim - layer.hidden_size) + (
+            ctx_len + block
+        ) * (layer.hidden_size + 4 * kv_dim)
+        drafter_act = anchors * dcfg.num_hidden_layers * per_layer * act_b / GIB
+        if lv.checkpointing:
+            inputs = anchors * block * dcfg.num_hidden_layers * layer.hidden_size * act_b / GIB
+            drafter_act = inputs + drafter_act / dcfg.num_hidden_layers
+        # fc's input in the drafter's fp32 (and autocast's 16-bit copy), its fused output
+        fusion = (
+            anchors
+            * ctx_len
+            * (taps * t.hidden_size * (4 + (act_b if act_b < 4 else 0)) + 2 * t.hidden_size * act_b)
+        )
+        head = (
+            anchors * (block - 1) * t.hidden_size * (4 + act_b)
+        )  # hidden states the head reads, and their grad
+        parts = {
+            "frozen weights": n_frozen * frozen_b / GIB,
+            **trained_state(n_train, unit, lv),
+            "target capture KV caches": batch * s * kv_bytes_per_token(t, cfg.dtype) / GIB,
+            "captured hidden states": batch * s * taps * t.hidden_size * frozen_b / GIB,
+            "context features (every block)": every * ctx_len * taps * t.hidden_size * frozen_b / GIB,
+            "frozen target step (one layer)": batch
+            * s
+            * (2 * t.intermediate_size + 4 * t.hidden_size)
+            * act_b
+            / GIB,
+            "drafter activations": drafter_act + (fusion + head) / GIB,
+            "logits + cross-entropy": chunk
+            * (block - 1)
+            * t.vocab_size
+            * logits_bytes_per_element(act_b)
+            / GIB,
+        }
+        plans.append(MemoryPlan(lv.name, parts, lv))
+    sampled = f"{num_anchors} per window" if num_anchors else "every CoC token"
+    chunked = (
+        f"cross-entropy over {loss_chunk} blocks at a time"
+        if loss_chunk
+        else "cross-entropy over all blocks at once"
     )
     notes = [
-        f"prompt {s} tokens per window; {anchors} anchors per step ({batch} windows x {coc_tokens} CoC "
-        "tokens), "
-        f"block {block}, context {dcfg.context_len}"
-        + (", contexts captured under streaming" if streaming else "")
-        + "; every CoC token up to decode.max_new_tokens counted as an anchor (an upper bound)",
+        f"prompt {s} tokens per window; {anchors} blocks trained per step ({batch} windows, {sampled}; "
+        f"{coc_tokens} CoC tokens each, decode.max_new_tokens, an upper bound), block {block}, "
+        f"context {ctx_len}, {chunked}" + (", contexts captured under streaming" if streaming else ""),
         f"the whole target is resident in {cfg.dtype}; the drafter has {n_train / 1e9:.2f}B parameters",
         PLAN_LEGEND,
     ]
@@ -242,8 +317,10 @@ def max_batch_that_fits(estimate_at, budget_gib: float, plan_index: int, upto: i
 
 
 __all__ = [
+    "Levers",
     "MemoryEstimate",
     "MemoryPlan",
+    "compared_levers",
     "estimate_drafter",
     "estimate_streaming_ft",
     "max_batch_that_fits",

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.attention.bias import CausalBias, causal_lower_right
+from torch.utils.checkpoint import checkpoint
 
 from flashdrive_train.model.config import TextConfig
 from flashdrive_train.model.kv_cache import KVCache
@@ -248,6 +249,9 @@ class TextModel(nn.Module):
         self.layers = nn.ModuleList(DecoderLayer(cfg, i) for i in range(cfg.num_hidden_layers))
         self.norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
         self.rotary_emb = MRoPE(cfg)
+        # activation checkpointing of the layers under grad: each layer's input is kept and its working
+        # set recomputed in backward (the trained expert's switch; the frozen VLM runs without grad)
+        self.checkpoint_layers = False
 
     def forward(
         self,
@@ -337,8 +341,9 @@ class TextModel(nn.Module):
         h = inputs_embeds
         hidden = [h] if output_hidden_states else None
         feats = deepstack[1] if deepstack is not None else []
+        ckpt = self.checkpoint_layers and torch.is_grad_enabled()
         for i, layer in enumerate(self.layers):
-            h = layer(h, a)
+            h = checkpoint(layer, h, a, use_reentrant=False) if ckpt else layer(h, a)
             if hidden is not None:
                 hidden.append(h)
             if i < len(feats):

@@ -6,12 +6,17 @@
 #   python -m flashdrive_train prepare model=alpamayo1_5 data=physical_ai_av data.root=/data/PhysicalAI-AV
 # then:
 #   python -m flashdrive_train drafter experiment=drafter/alpamayo1_5_b16 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
-# Per GPU (`describe model=alpamayo1_5 job=drafter recipe=drafter/alpamayo1_5_b16`): ~717 GiB at 64
-# windows (block-16 logits of every CoC anchor); no plan fits 80 GB. Under DDP: data.batch_size<=2.
+# Batch: the authors' 64 per GPU are offline *blocks* (one anchor each, shuffled over all captured
+# samples), 512 per optimizer step on their 8 GPUs. Here a step captures 8 windows per GPU online
+# and trains num_anchors=8 blocks drawn from each window's CoC anchors: 64 blocks per GPU (fewer
+# where a CoC has under 8 tokens), 512 on trainer=ddp's 8 GPUs.
+# Per GPU (`describe model=alpamayo1_5 job=drafter recipe=drafter/alpamayo1_5_b16`): ~38 GiB as
+# configured (DDP + activation checkpointing, 64 blocks of 16, cross-entropy in chunks of 16).
 defaults:
   - override /model: alpamayo1_5
   - override /data: physical_ai_av
   - override /logger: wandb
+  - override /trainer: ddp
 
 required:  # the job refuses to start without these
   base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
@@ -20,7 +25,7 @@ model:
   dtype: bfloat16  # the frozen target loaded straight into bf16; the drafter keeps fp32 masters
 block: 16
 data:
-  batch_size: 64
+  batch_size: 8  # windows per GPU and step
 trainer:
   max_steps: -1
   max_epochs: 15
@@ -36,6 +41,9 @@ drafter:
   context: streaming
   target_layer_ids: [24, 30, 31, 32, 34]
   gamma: 3
+  num_anchors: 8  # blocks per window and step: 8 windows x 8 = the authors' 64 blocks per GPU
+  loss_chunk: 16  # blocks per cross-entropy chunk: the [blocks, block-1, vocab] logits never exist whole
+  activation_checkpointing: true
   optimizer: {lr: 2.4e-3, weight_decay: 0.01, warmup: 0.1}
   decode: {max_new_tokens: 256}
 eval:

@@ -7,12 +7,18 @@
 #   python -m flashdrive_train prepare model=alpamayo_r1 data=physical_ai_av data.root=/data/PhysicalAI-AV
 # then:
 #   python -m flashdrive_train drafter experiment=drafter/alpamayo_r1 base=/ckpt/Alpamayo-R1-10B data.root=/data/PhysicalAI-AV
-# Per GPU (`describe model=alpamayo_r1 job=drafter`): ~445 GiB at 64 windows (logits of every CoC
-# anchor's block ~228 GiB); no plan fits 80 GB. Under DDP: data.batch_size<=3 windows.
+# Batch: the authors' 64 per GPU are offline *blocks* (one anchor each, shuffled over all captured
+# samples), 512 per optimizer step on their 8 GPUs. Here a step captures 8 windows per GPU online
+# and trains num_anchors=8 blocks drawn from each window's CoC anchors: 64 blocks per GPU (fewer
+# where a CoC has under 8 tokens), 512 on trainer=ddp's 8 GPUs.
+# Per GPU (`describe model=alpamayo_r1 job=drafter`): ~37 GiB as configured
+# (DDP + activation checkpointing, 64 blocks, cross-entropy in chunks of 16); every CoC anchor of
+# 64 windows, the authors' 64 read as windows, would take ~395 GiB.
 defaults:
   - override /model: alpamayo_r1
   - override /data: physical_ai_av
   - override /logger: wandb
+  - override /trainer: ddp
 
 required:  # the job refuses to start without these
   base: a local Alpamayo checkpoint directory (config.json + safetensors shards)
@@ -21,7 +27,7 @@ model:
   dtype: bfloat16  # the frozen target loaded straight into bf16; the drafter keeps fp32 masters
 block: 8
 data:
-  batch_size: 64
+  batch_size: 8  # windows per GPU and step
 trainer:
   max_steps: -1
   max_epochs: 15
@@ -37,6 +43,9 @@ drafter:
   context: streaming
   target_layer_ids: [24, 30, 31, 32, 34]
   gamma: 3
+  num_anchors: 8  # blocks per window and step: 8 windows x 8 = the authors' 64 blocks per GPU
+  loss_chunk: 16  # blocks per cross-entropy chunk: the [blocks, block-1, vocab] logits never exist whole
+  activation_checkpointing: true
   optimizer: {lr: 2.4e-3, weight_decay: 0.01, warmup: 0.1}
   decode: {max_new_tokens: 256}
 eval:

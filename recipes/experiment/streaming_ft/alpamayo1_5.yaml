@@ -6,9 +6,12 @@
 #   python -m flashdrive_train prepare model=alpamayo1_5 data=physical_ai_av data.root=/data/PhysicalAI-AV
 # then:
 #   python -m flashdrive_train streaming_ft experiment=streaming_ft/alpamayo1_5 base=/ckpt/Alpamayo-1.5-10B data.root=/data/PhysicalAI-AV
-# Per GPU (`describe model=alpamayo1_5 job=streaming_ft`): ~104 GiB at batch 32 under DDP, over an 80 GB
-# GPU; ~60 GiB with FSDP of the frozen VLM over 8 GPUs + activation checkpointing of the expert, which
-# the jobs do not implement yet. Under DDP: data.batch_size<=11 (trainer.accumulate_grad_batches=3).
+# Batch: rollout samples per GPU, as the authors' per-rank DataLoader counts them
+# (v1.5: 32 per GPU on 8 GPUs = 256 per optimizer step);
+# trainer=fsdp (from streaming_ft/paper) runs 8 GPUs.
+# Per GPU (`describe model=alpamayo1_5 job=streaming_ft`): ~104 GiB at batch 32
+# under DDP; as configured (FSDP of the expert layers over 8 GPUs, SHARD_GRAD_OP, + activation
+# checkpointing of the expert) ~53 GiB.
 defaults:
   - streaming_ft/paper
   - override /model: alpamayo1_5

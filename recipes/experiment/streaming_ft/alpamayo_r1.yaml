@@ -5,9 +5,12 @@
 #   python -m flashdrive_train prepare model=alpamayo_r1 data=physical_ai_av data.root=/data/PhysicalAI-AV
 # then:
 #   python -m flashdrive_train streaming_ft experiment=streaming_ft/alpamayo_r1 base=/ckpt/Alpamayo-R1-10B data.root=/data/PhysicalAI-AV
-# Per GPU (`describe model=alpamayo_r1 job=streaming_ft`): ~81 GiB at batch 16 under DDP, over an 80 GB
-# GPU; ~71 GiB with activation checkpointing of the expert (not implemented yet). Under DDP:
-# data.batch_size<=11 (trainer.accumulate_grad_batches=2 for 16 per GPU).
+# Batch: rollout samples per GPU, as the authors' per-rank DataLoader counts them
+# (v1: 16 per GPU on 8 GPUs = 128 per optimizer step);
+# trainer=fsdp (from streaming_ft/paper) runs 8 GPUs.
+# Per GPU (`describe model=alpamayo_r1 job=streaming_ft`): ~81 GiB at batch 16
+# under DDP; as configured (FSDP of the expert layers over 8 GPUs, SHARD_GRAD_OP, + activation
+# checkpointing of the expert) ~41 GiB.
 defaults:
   - streaming_ft/paper
   - override /model: alpamayo_r1
