@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
@@ -45,7 +46,17 @@ def test_sizes_by_hand():
     assert ddp.parts["AdamW moments (fp32)"] * GIB == n_train * 8
     assert ddp.parts["DDP gradient buckets"] * GIB == n_train * 4
     assert ddp.parts["frozen weights"] * GIB == n_frozen * 2
-    assert ddp.parts["rollout KV caches"] * GIB == 4 * 3284 * 147456
+    # the streamed prompt (through <|cot_start|>), and its rotated copy with room for 256 CoC tokens,
+    # cot_end, traj_future_start and the 64 action tokens
+    assert ddp.parts["streaming KV cache (pre-RoPE)"] * GIB == 4 * 3026 * 147456
+    assert ddp.parts["rotated KV cache (decode, expert)"] * GIB == 4 * (3026 + 256 + 2 + 64) * 147456
+    # 4 samples x 4 views x (4 frames + 16 later windows' newest) x 720 patches x 1536 fp32 values
+    assert ddp.parts["rollout pixel values"] * GIB == 4 * 4 * (4 + 16) * 720 * 1536 * 4
+    # the peak is the largest phase: what persists plus the phase's own parts
+    persistent = sum(ddp.parts[k] for k in ddp.persistent if k in ddp.parts)
+    prefill = ddp.parts["streaming KV cache (pre-RoPE)"] + ddp.parts["frozen VLM step (one layer)"]
+    assert ddp.phase_totals()["rollout prefill"] == pytest.approx(persistent + prefill)
+    assert ddp.total == max(ddp.phase_totals().values()) < sum(ddp.parts.values())
     fp32 = estimate_streaming_ft(model, cfg, batch=4, rollout_max=17, coc_tokens=256, trained=TRAINED).plans[
         0
     ]
@@ -102,7 +113,8 @@ def test_describe_prints_the_recipes_estimate(tmp_path, capsys):
         "checkpointing": True,
         "precision": "bf16-mixed",
     }
-    assert mine["total_gib"] == saved["plans"]["FSDPx8 + AC"]["total_gib"] == sum(mine["parts"].values())
+    assert mine["total_gib"] == saved["plans"]["FSDPx8 + AC"]["total_gib"] == max(mine["phases_gib"].values())
+    assert mine["peak_phase"] in ("rollout prefill", "CoC decode")  # the two caches or one + a VLM layer
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose(
             "describe",

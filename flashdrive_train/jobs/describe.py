@@ -195,7 +195,9 @@ def print_estimate(est: MemoryEstimate, configured: MemoryPlan, info: dict) -> N
     table = Table(title, ["component", *(p.name for p in est.plans)])
     for name in dict.fromkeys(k for p in est.plans for k in p.parts):
         table.add_row(name, *(f"{p.parts[name]:.1f}" if name in p.parts else "-" for p in est.plans))
-    table.add_row("total", *(f"{p.total:.1f}" for p in est.plans))
+    for phase in est.plans[0].phase_totals():
+        table.add_row(f"in {phase}", *(f"{p.phase_totals()[phase]:.1f}" for p in est.plans))
+    table.add_row("total (the largest phase)", *(f"{p.total:.1f}" for p in est.plans))
     table.add_row(
         f"fits {est.budget_gib:.1f} GiB (80 GB)?", *("yes" if est.fits(p) else "no" for p in est.plans)
     )
@@ -208,7 +210,9 @@ def print_estimate(est: MemoryEstimate, configured: MemoryPlan, info: dict) -> N
     )
     for name, gib in configured.parts.items():
         mine.add_row(name, f"{gib:.1f}")
-    mine.add_row("total", f"{configured.total:.1f}")
+    for phase, gib in configured.phase_totals().items():
+        mine.add_row(f"in {phase}", f"{gib:.1f}")
+    mine.add_row(f"total (peak in {configured.peak_phase})", f"{configured.total:.1f}")
     mine.add_row(f"fits {est.budget_gib:.1f} GiB (80 GB)?", "yes" if est.fits(configured) else "no")
     mine.add_row("largest batch that fits", str(info["configured_max_batch"]))
     notes = [f"  {note}" for note in est.notes]
@@ -227,7 +231,9 @@ def plan_summary(est: MemoryEstimate, plan: MemoryPlan) -> dict[str, Any]:
         "plan": plan.name,
         "total_gib": plan.total,
         "fits": est.fits(plan),
+        "peak_phase": plan.peak_phase,
         "levers": levers,
+        "phases_gib": plan.phase_totals(),
         "parts": plan.parts,
     }
 
@@ -261,7 +267,10 @@ def _describe(cfg: DictConfig) -> tuple[dict[str, Any], Table]:
             "budget_gib": est.budget_gib,
             **info,
             "as_configured": plan_summary(est, configured),
-            "plans": {p.name: {"total_gib": p.total, "fits": est.fits(p), **p.parts} for p in est.plans},
+            "plans": {
+                p.name: {"total_gib": p.total, "fits": est.fits(p), "peak_phase": p.peak_phase, **p.parts}
+                for p in est.plans
+            },
         }
         write_json(out / "memory_estimate.json", summary)
         return {**counts, "memory": summary}, table

@@ -11,19 +11,26 @@ checks it against the peak measured on CPU (``tests/test_memory_measured.py``), 
   DDP its gradient buckets (another 4 B); under FSDP masters, gradients and moments divided by the
   world size, plus the gathered fp32 parameters (all of them from forward to backward with
   ``SHARD_GRAD_OP``, two units at a time with ``FULL_SHARD``) and two units' unsharded gradients;
-- rollout KV caches (streaming_ft): per sample the streaming state's pre-RoPE keys and values over
-  the whole prompt (one copy: keys are rotated one layer at a time when read);
+- the batch's fp32 pixel values on the device (streaming_ft: every window of the longest rollout;
+  drafter: one window step's, preprocessed on the host);
+- KV caches: per sample the streaming state's pre-RoPE keys and values over the prompt, and the
+  rotated copy the CoC decode and the expert read (with room for the CoC and the action tokens);
 - gradient-step activations: the expert's saved tensors for its action tokens in every layer, and
   in every layer the cache's keys/values concatenated with the action tokens' (saved for backward:
   one more KV cache); with activation checkpointing only each layer's input is kept and one layer's
   working set is recomputed at a time;
-- the frozen VLM's no-grad step: one layer's working set over the batch's prompts at a time;
-- drafter: the target's capture caches and tapped hidden states for the batch, the context features
+- the frozen VLM's no-grad step: one layer's working set over the batch's prompts at a time and the
+  visual features DeepStack injects;
+- drafter: the target's capture caches, every layer's hidden states over the tokens captured (and
+  a full prefill's logits over the prompt), the tapped states for the batch, the context features
   of every CoC anchor, the drafter's activations for the sampled anchors (``num_anchors``) and the
   head's logits with the cross-entropy's copies and their gradients, over ``loss_chunk`` blocks at
   a time when the loss is chunked, else over all of them.
 
-Activations are 2 bytes under bf16/fp16 autocast, 4 under fp32. Sizes are GiB (2^30 bytes).
+Each plan sums what is live in each phase of a step (the persistent weights and optimizer state,
+plus: the rollout's prefills, its CoC decode, the gradient step, the optimizer step; the drafter's
+capture prefill and features instead of the rollout) and takes the largest. Activations are 2
+bytes under bf16/fp16 autocast, 4 under fp32. Sizes are GiB (2^30 bytes).
 """
 
 from __future__ import annotations
@@ -111,15 +118,30 @@ def _layer_activation_elems(t: TextConfig) -> int:
 
 @dataclass
 class MemoryPlan:
-    """One way to run a job on one GPU: its components in GiB."""
+    """One way to run a job on one GPU: its components in GiB, and which are live when. The
+    ``persistent`` parts live throughout; each phase adds its own (``phases``); the peak is the
+    largest phase's sum. Without phases every part counts at once."""
 
     name: str
     parts: dict[str, float] = field(default_factory=dict)
     levers: Levers | None = None
+    persistent: tuple[str, ...] = ()
+    phases: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def phase_totals(self) -> dict[str, float]:
+        if not self.phases:
+            return {"all": sum(self.parts.values())}
+        base = sum(self.parts.get(k, 0.0) for k in self.persistent)
+        return {ph: base + sum(self.parts.get(k, 0.0) for k in ks) for ph, ks in self.phases.items()}
 
     @property
     def total(self) -> float:
-        return sum(self.parts.values())
+        return max(self.phase_totals().values())
+
+    @property
+    def peak_phase(self) -> str:
+        totals = self.phase_totals()
+        return max(totals, key=totals.get)
 
 
 @dataclass
@@ -135,14 +157,26 @@ class MemoryEstimate:
         return plan.total <= self.budget_gib
 
 
+PERSISTENT = (
+    "frozen weights",
+    "trained weights (fp32 masters)",
+    "AdamW moments (fp32)",
+    "DDP gradient buckets",
+)
+GRADIENTS = ("gradients (fp32)", "FSDP gathered parameters", "FSDP unsharded gradients")
+OPTIMIZER = ("gradients (fp32)", "AdamW update temporaries")
+
+
 def trained_state(n_train: int, largest_unit: int, levers: Levers) -> dict[str, float]:
     """fp32 masters, gradients and AdamW moments of ``n_train`` trained parameters on one rank, and
-    what the strategy adds (DDP's buckets, FSDP's gathered parameters and unsharded gradients)."""
+    what the strategy adds (DDP's buckets, FSDP's gathered parameters and unsharded gradients), and
+    the optimizer step's temporaries (one fp32 copy of the rank's parameters: foreach AdamW)."""
     shard = levers.world if levers.strategy in (SHARD_GRAD_OP, FULL_SHARD) else 1
     parts = {
         "trained weights (fp32 masters)": n_train * 4 / shard / GIB,
         "gradients (fp32)": n_train * 4 / shard / GIB,
         "AdamW moments (fp32)": n_train * 8 / shard / GIB,
+        "AdamW update temporaries": n_train * 4 / shard / GIB,
     }
     if levers.strategy == DDP:
         parts["DDP gradient buckets"] = n_train * 4 / GIB
@@ -153,6 +187,37 @@ def trained_state(n_train: int, largest_unit: int, levers: Levers) -> dict[str, 
         parts["FSDP gathered parameters"] = gathered * 4 / GIB
         parts["FSDP unsharded gradients"] = 2 * largest_unit * 4 / GIB
     return parts
+
+
+def image_tokens(cfg: VLAConfig) -> int:
+    """Merged visual tokens of one image (what the language model reads per frame)."""
+    w = cfg.window
+    return num_image_tokens(w.image_height, w.image_width, cfg.image, cfg.vlm.vision)
+
+
+def pixel_bytes(cfg: VLAConfig, images: int) -> int:
+    """fp32 pixel values of ``images`` frames as the vision tower takes them (patch vectors of
+    channels x temporal patch x patch^2, ``spatial_merge_size``^2 patches per visual token)."""
+    v = cfg.vlm.vision
+    patches = image_tokens(cfg) * v.spatial_merge_size**2
+    return images * patches * v.in_channels * v.temporal_patch_size * v.patch_size**2 * 4
+
+
+def vlm_step_bytes(cfg: VLAConfig, batch: int, tokens: int, act_b: int) -> float:
+    """A no-grad forward of the frozen VLM over ``tokens`` per sample, at its largest: one decoder
+    layer's SwiGLU (gate, up, their activation and product) and hidden states (embeddings, residual,
+    norm, output), and the visual features kept for DeepStack injection (every image of the window)."""
+    t = cfg.vlm.text
+    layer = batch * tokens * (4 * t.intermediate_size + 4 * t.hidden_size) * act_b
+    images = len(cfg.window.cameras) * cfg.window.num_frames
+    deepstack = 1 + len(cfg.vlm.vision.deepstack_visual_indexes)
+    return layer + batch * images * image_tokens(cfg) * t.hidden_size * deepstack * act_b
+
+
+def step_tokens(cfg: VLAConfig) -> int:
+    """Slots a streaming step recomputes: each view's newest frame and the text after the frames."""
+    w = cfg.window
+    return len(w.cameras) * (image_tokens(cfg) + 2) + 3 * w.num_history_steps + 2 + PROMPT_TEXT_TOKENS
 
 
 def estimate_streaming_ft(
@@ -166,7 +231,10 @@ def estimate_streaming_ft(
     levers: Sequence[Levers] | None = None,
 ) -> MemoryEstimate:
     """streaming_ft: frozen VLM, trained expert and projections; the batch's rollout caches. One
-    plan per ``levers`` (default ``compared_levers()``)."""
+    plan per ``levers`` (default ``compared_levers()``). Phases: the rollout's prefills (the
+    streaming cache and one VLM layer's working set), the CoC decode (the streaming cache and its
+    rotated copy, with room for the CoC and the action tokens), the expert's gradient step (the
+    rotated cache, activations, gradients) and the optimizer step."""
     levers = list(levers or compared_levers())
     parts_of = dict(model.named_children())
     trained_mods = [parts_of[name] for name in trained]
@@ -178,13 +246,14 @@ def estimate_streaming_ft(
     s = prompt_tokens(cfg, coc_tokens)
     t, e = cfg.vlm.text, cfg.expert_text
     n_act = cfg.action_space.n_waypoints
-    kv_cache = batch * s * kv_bytes_per_token(t, cfg.dtype) / GIB
+    kv_tok = kv_bytes_per_token(t, cfg.dtype)
+    prompt = s - coc_tokens - 2  # the streamed prompt, through <|cot_start|>
+    n_cams, frames = len(cfg.window.cameras), cfg.window.num_frames
     plans = []
     for lv in levers:
         act_b = activation_bytes(lv.precision)
-        act_dtype = "bfloat16" if act_b == 2 else "float32"
         expert_saved = batch * n_act * e.num_hidden_layers * _layer_activation_elems(e) * act_b / GIB
-        concat_kv = batch * (s + n_act) * kv_bytes_per_token(t, act_dtype) / GIB  # every layer's, once
+        concat_kv = batch * (s + n_act) * kv_tok / GIB  # every layer's cache + action K/V, once
         if lv.checkpointing:
             inputs = batch * n_act * e.num_hidden_layers * e.hidden_size * act_b / GIB
             acts = inputs + (expert_saved + concat_kv) / e.num_hidden_layers
@@ -193,15 +262,20 @@ def estimate_streaming_ft(
         parts = {
             "frozen weights": n_frozen * frozen_b / GIB,
             **trained_state(n_train, unit, lv),
-            "rollout KV caches": kv_cache,
-            "frozen VLM step (one layer)": batch
-            * s
-            * (2 * t.intermediate_size + 4 * t.hidden_size)
-            * act_b
-            / GIB,
+            # the batch on the device through the step: all frames of window 1, the newest of each later one
+            "rollout pixel values": batch * pixel_bytes(cfg, n_cams * (frames + rollout_max - 1)) / GIB,
+            "streaming KV cache (pre-RoPE)": batch * prompt * kv_tok / GIB,
+            "rotated KV cache (decode, expert)": batch * (prompt + coc_tokens + 2 + n_act) * kv_tok / GIB,
+            "frozen VLM step (one layer)": vlm_step_bytes(cfg, batch, prompt, act_b) / GIB,
             "gradient-step activations": acts,
         }
-        plans.append(MemoryPlan(lv.name, parts, lv))
+        phases = {
+            "rollout prefill": ("streaming KV cache (pre-RoPE)", "frozen VLM step (one layer)"),
+            "CoC decode": ("streaming KV cache (pre-RoPE)", "rotated KV cache (decode, expert)"),
+            "gradient step": ("rotated KV cache (decode, expert)", "gradient-step activations", *GRADIENTS),
+            "optimizer step": OPTIMIZER,
+        }
+        plans.append(MemoryPlan(lv.name, parts, lv, (*PERSISTENT, "rollout pixel values"), phases))
     notes = [
         f"prompt {s} tokens per window (images, history, {PROMPT_TEXT_TOKENS} text tokens, "
         f"{coc_tokens} CoC); "
@@ -232,7 +306,10 @@ def estimate_drafter(
     levers: Sequence[Levers] | None = None,
 ) -> MemoryEstimate:
     """drafter: the frozen target whole, the trained drafter; each of ``batch`` windows anchors a
-    block on every CoC token, of which ``num_anchors`` (None: all) train per step."""
+    block on every CoC token, of which ``num_anchors`` (None: all) train per step. Phases: the
+    capture's prefill (caches, one target layer's working set, every layer's hidden states over the
+    tokens captured, and under a full prefill the prompt's logits), its features (the tapped states
+    of prompt + CoC and every block's context), the drafter's gradient step, the optimizer step."""
     levers = list(levers or compared_levers())
     n_train = sum(p.numel() for p in drafter.parameters())
     n_frozen = sum(p.numel() for p in model.parameters())
@@ -240,6 +317,7 @@ def estimate_drafter(
     unit = max([n_train - sum(per_layer), *per_layer])
     frozen_b = _bytes(cfg.dtype)
     s = prompt_tokens(cfg, coc_tokens)
+    prompt = s - coc_tokens - 2
     t = cfg.vlm.text
     dcfg = drafter.cfg
     taps, ctx_len = len(dcfg.target_layer_ids or [0]), dcfg.context_len
@@ -248,6 +326,11 @@ def estimate_drafter(
     chunk = anchors if loss_chunk is None else min(loss_chunk, anchors)
     layer = dcfg.text_config()
     kv_dim = layer.num_key_value_heads * layer.head_dim
+    kv_tok = kv_bytes_per_token(t, cfg.dtype)
+    room = coc_tokens + 2 + cfg.action_space.n_waypoints
+    caches = batch * ((2 * prompt + room) if streaming else (prompt + room)) * kv_tok
+    captured = step_tokens(cfg) if streaming else prompt  # tokens whose every layer's states are kept
+    images = len(cfg.window.cameras) * cfg.window.num_frames
     plans = []
     for lv in levers:
         act_b = activation_bytes(lv.precision)
@@ -268,17 +351,22 @@ def estimate_drafter(
         head = (
             anchors * (block - 1) * t.hidden_size * (4 + act_b)
         )  # hidden states the head reads, and their grad
+        feats_row = taps * t.hidden_size * frozen_b
         parts = {
             "frozen weights": n_frozen * frozen_b / GIB,
             **trained_state(n_train, unit, lv),
-            "target capture KV caches": batch * s * kv_bytes_per_token(t, cfg.dtype) / GIB,
-            "captured hidden states": batch * s * taps * t.hidden_size * frozen_b / GIB,
-            "context features (every block)": every * ctx_len * taps * t.hidden_size * frozen_b / GIB,
-            "frozen target step (one layer)": batch
-            * s
-            * (2 * t.intermediate_size + 4 * t.hidden_size)
-            * act_b
+            "pixel values (one window step)": batch * pixel_bytes(cfg, images) / GIB,
+            "target capture KV caches": caches / GIB,
+            "frozen target step (one layer)": vlm_step_bytes(cfg, batch, prompt, act_b) / GIB,
+            "every layer's hidden states (capture)": (t.num_hidden_layers + 1)
+            * batch
+            * captured
+            * t.hidden_size
+            * frozen_b
             / GIB,
+            "tapped features (prompt + CoC)": 2 * batch * (prompt + coc_tokens + 1) * feats_row / GIB,
+            "context features (every block)": every * ctx_len * feats_row / GIB,
+            "context features (trained blocks)": anchors * ctx_len * feats_row / GIB,
             "drafter activations": drafter_act + (fusion + head) / GIB,
             "logits + cross-entropy": chunk
             * (block - 1)
@@ -286,7 +374,31 @@ def estimate_drafter(
             * logits_bytes_per_element(act_b)
             / GIB,
         }
-        plans.append(MemoryPlan(lv.name, parts, lv))
+        prefill = [
+            "pixel values (one window step)",
+            "target capture KV caches",
+            "frozen target step (one layer)",
+            "every layer's hidden states (capture)",
+        ]
+        if not streaming:  # a full prefill's logits over every prompt token
+            parts["prompt logits (full prefill)"] = batch * prompt * t.vocab_size * act_b / GIB
+            prefill.append("prompt logits (full prefill)")
+        phases = {
+            "capture prefill": tuple(prefill),
+            "capture features": (
+                "target capture KV caches",
+                "tapped features (prompt + CoC)",
+                "context features (every block)",
+            ),
+            "gradient step": (
+                "context features (trained blocks)",
+                "drafter activations",
+                "logits + cross-entropy",
+                *GRADIENTS,
+            ),
+            "optimizer step": OPTIMIZER,
+        }
+        plans.append(MemoryPlan(lv.name, parts, lv, PERSISTENT, phases))
     sampled = f"{num_anchors} per window" if num_anchors else "every CoC token"
     chunked = (
         f"cross-entropy over {loss_chunk} blocks at a time"

@@ -10,8 +10,9 @@
 # samples), 512 per optimizer step on their 8 GPUs. Here a step captures 8 windows per GPU online
 # and trains num_anchors=8 blocks drawn from each window's CoC anchors: 64 blocks per GPU (fewer
 # where a CoC has under 8 tokens), 512 on trainer=ddp's 8 GPUs.
-# Per GPU (`describe model=alpamayo1_5 job=drafter recipe=drafter/alpamayo1_5_b16`): ~38 GiB as
-# configured (DDP + activation checkpointing, 64 blocks of 16, cross-entropy in chunks of 16).
+# Per GPU (`describe model=alpamayo1_5 job=drafter recipe=drafter/alpamayo1_5_b16`): ~41 GiB as
+# configured (DDP + activation checkpointing, 64 blocks of 16, cross-entropy in chunks of 16); every
+# CoC anchor of 64 windows with the logits whole would take ~862 GiB.
 defaults:
   - override /model: alpamayo1_5
   - override /data: physical_ai_av

@@ -11,9 +11,9 @@
 # samples), 512 per optimizer step on their 8 GPUs. Here a step captures 8 windows per GPU online
 # and trains num_anchors=8 blocks drawn from each window's CoC anchors: 64 blocks per GPU (fewer
 # where a CoC has under 8 tokens), 512 on trainer=ddp's 8 GPUs.
-# Per GPU (`describe model=alpamayo_r1 job=drafter`): ~37 GiB as configured
+# Per GPU (`describe model=alpamayo_r1 job=drafter`): ~41 GiB as configured
 # (DDP + activation checkpointing, 64 blocks, cross-entropy in chunks of 16); every CoC anchor of
-# 64 windows, the authors' 64 read as windows, would take ~395 GiB.
+# 64 windows (the authors' 64 read as windows) with the logits whole would take ~435 GiB.
 defaults:
   - override /model: alpamayo_r1
   - override /data: physical_ai_av

@@ -9,9 +9,9 @@
 # Batch: rollout samples per GPU, as the authors' per-rank DataLoader counts them
 # (v1.5: 32 per GPU on 8 GPUs = 256 per optimizer step);
 # trainer=fsdp (from streaming_ft/paper) runs 8 GPUs.
-# Per GPU (`describe model=alpamayo1_5 job=streaming_ft`): ~104 GiB at batch 32
+# Per GPU (`describe model=alpamayo1_5 job=streaming_ft`): ~107 GiB at batch 32
 # under DDP; as configured (FSDP of the expert layers over 8 GPUs, SHARD_GRAD_OP, + activation
-# checkpointing of the expert) ~53 GiB.
+# checkpointing of the expert) ~58 GiB, its peak the CoC decode (two KV caches).
 defaults:
   - streaming_ft/paper
   - override /model: alpamayo1_5

@@ -8,9 +8,9 @@
 # Batch: rollout samples per GPU, as the authors' per-rank DataLoader counts them
 # (v1: 16 per GPU on 8 GPUs = 128 per optimizer step);
 # trainer=fsdp (from streaming_ft/paper) runs 8 GPUs.
-# Per GPU (`describe model=alpamayo_r1 job=streaming_ft`): ~81 GiB at batch 16
+# Per GPU (`describe model=alpamayo_r1 job=streaming_ft`): ~83 GiB at batch 16
 # under DDP; as configured (FSDP of the expert layers over 8 GPUs, SHARD_GRAD_OP, + activation
-# checkpointing of the expert) ~41 GiB.
+# checkpointing of the expert) ~43 GiB.
 defaults:
   - streaming_ft/paper
   - override /model: alpamayo_r1

@@ -8,9 +8,9 @@
 # Batch: the authors' data.batch_size counts rollout samples (L consecutive windows, one loss each)
 # per GPU (each torchrun rank builds its own DataLoader); v1 (R1) 16 per GPU on 8 GPUs = 128 per
 # optimizer step, no accumulation. Here the same: 16 per GPU on trainer=fsdp's 8 GPUs.
-# Per GPU (`describe model=alpamayo_r1 job=streaming_ft recipe=streaming_ft/paper`): ~81 GiB under
+# Per GPU (`describe model=alpamayo_r1 job=streaming_ft recipe=streaming_ft/paper`): ~83 GiB under
 # DDP; as configured (FSDP of the expert layers over 8 GPUs, SHARD_GRAD_OP, + activation
-# checkpointing of the expert) ~41 GiB.
+# checkpointing of the expert) ~43 GiB.
 defaults:
   - override /trainer: fsdp
 model:
