@@ -6,6 +6,7 @@ the history tokens and the action targets cannot drift apart between them.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
@@ -71,6 +72,14 @@ class BatchBuilder:
         self.prompts = PromptBuilder(tokenizer, self.cfg)
         self.pad_id = tokenizer.token_to_id("<|endoftext|>")
         self.future_tokens = future_tokens
+        self.device: torch.device | None = None  # where batches go; None: the host (a DataLoader's)
+
+    def on(self, device: torch.device | str) -> BatchBuilder:
+        """This builder with its batches moved to ``device``: for batches built inside a step (the
+        drafter's captures and closed loop), where Lightning cannot move them."""
+        other = copy.copy(self)
+        other.device = torch.device(device)
+        return other
 
     def coc_ids(self, text: str) -> list[int]:
         return self.prompts.encode_text(text)
@@ -142,7 +151,7 @@ class BatchBuilder:
             input_ids[b, : len(ids)] = torch.tensor(ids)
             label_t[b, : len(lab)] = torch.tensor(lab)
             mask[b, : len(ids)] = True
-        return VLABatch(
+        batch = VLABatch(
             input_ids=input_ids,
             attention_mask=mask,
             labels=label_t,
@@ -158,3 +167,4 @@ class BatchBuilder:
             t0_us=[int(w.t0_us) for w in windows],
             cocs=[w.coc for w in windows],
         )
+        return batch if self.device is None else batch.to(self.device)

@@ -112,8 +112,8 @@ def _decode_and_capture(
     cot_end = target.token_ids["cot_end"]
     rows = [c + [cot_end] for c in dec.coc]
     T = max(map(len, rows))
-    coc = torch.full((B, T), builder.pad_id, dtype=torch.long)
-    mask = torch.zeros(B, P + T, dtype=torch.bool)
+    coc = torch.full((B, T), builder.pad_id, dtype=torch.long, device=prompt_ids.device)
+    mask = torch.zeros(B, P + T, dtype=torch.bool, device=prompt_ids.device)
     mask[:, :P] = True
     for r, row in enumerate(rows):
         coc[r, : len(row)] = torch.tensor(row)

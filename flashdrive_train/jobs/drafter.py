@@ -77,7 +77,7 @@ def make_blocks(ids: torch.Tensor, feats: torch.Tensor, first: int, last: int, b
     the ``context_len`` tokens before it and labels ids[a+1 : a+block] up to ``last`` (cot_end)."""
     anchors = torch.arange(first, last)
     ctx = torch.stack([feats[a - context_len : a] for a in anchors.tolist()])
-    labels = torch.full((len(anchors), block - 1), IGNORE, dtype=torch.long)
+    labels = torch.full((len(anchors), block - 1), IGNORE, dtype=torch.long, device=ids.device)
     for i, a in enumerate(anchors.tolist()):
         n = min(block - 1, last - a)
         labels[i, :n] = ids[a + 1 : a + 1 + n]
@@ -225,11 +225,15 @@ class DrafterModule(TrainedStateOnly, ShardedGradientClipping, L.LightningModule
         d = self.drafter.cfg
         if self.cfg.get("context", "full") == "streaming":
             ids, feats, first, ends = capture_streaming(
-                self.target, self.builder, samples, d.target_layer_ids, self.max_new_tokens
+                self.target, self.builder.on(self.device), samples, d.target_layer_ids, self.max_new_tokens
             )
         else:
             ids, feats, first, ends = capture(
-                self.target, self.builder, [s[-1] for s in samples], d.target_layer_ids, self.max_new_tokens
+                self.target,
+                self.builder.on(self.device),
+                [s[-1] for s in samples],
+                d.target_layer_ids,
+                self.max_new_tokens,
             )
         return [
             make_blocks(ids[r], feats[r], first, ends[r], d.block_size, d.context_len)
@@ -261,9 +265,8 @@ class DrafterModule(TrainedStateOnly, ShardedGradientClipping, L.LightningModule
         return loss
 
     def validation_step(self, rollouts: list[list[Window]], batch_idx: int) -> None:
-        self.val_stats += closed_loop(self.target, self.drafter, self.builder, rollouts, self.max_new_tokens)[
-            0
-        ]
+        builder = self.builder.on(self.device)
+        self.val_stats += closed_loop(self.target, self.drafter, builder, rollouts, self.max_new_tokens)[0]
 
     def on_validation_epoch_end(self) -> None:
         if not self.val_stats:
