@@ -143,3 +143,69 @@ def test_trainer_strategy_names_build_the_trained_parts_fsdp(name):
     trainer = L.Trainer(strategy=name, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False)
     assert isinstance(trainer.strategy, TrainedPartsFSDP)
     assert trainer.strategy.sharding_strategy.name == name.removeprefix("fsdp_").upper()
+
+
+def _ft_run(tmp, base, name: str, strategy: str, steps: int, *extra: str):
+    from helpers.cli import cli
+
+    run = tmp / name
+    r = cli(
+        "streaming_ft",
+        f"base={base}",
+        f"paths.root_dir={tmp}",
+        f"paths.cache_dir={tmp}/cache",
+        "logger=none",
+        "data.num_clips=3",
+        "eval_data.num_clips=2",
+        "data.world.duration_s=10",
+        "data.batch_size=2",
+        f"trainer.max_steps={steps}",
+        "trainer.accelerator=cpu",
+        "trainer.devices=2",
+        f"trainer.strategy={strategy}",
+        "streaming_ft.rollout=[3,4]",
+        "streaming_ft.decode.max_new_tokens=4",
+        "streaming_ft.activation_checkpointing=true",
+        "eval.steps=5",
+        "eval.warmup=2",
+        "eval.num_samples=2",
+        "eval.max_new_tokens=4",
+        "eval.max_clips=1",
+        f"hydra.run.dir={run}",
+        *extra,
+        timeout=900,
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    return run
+
+
+@pytest.mark.slow  # four two-rank CPU runs, ~1-2 min each on two cores
+def test_streaming_ft_under_fsdp_exports_the_ddp_weights_and_resumes_exactly(ft_setup):
+    """The job with trainer.strategy=fsdp_shard_grad_op on two CPU ranks: its export equals the same
+    run's under DDP (float tolerance: reduce-scatter and all-reduce sum in other orders); its
+    checkpoint holds the trained parts whole (the export's values); a run stopped after step 1 and
+    resumed from that sharded run's last.ckpt exports exactly the uninterrupted run's weights."""
+    from safetensors.torch import load_file
+
+    tmp, _, base = ft_setup
+    fsdp = _ft_run(tmp, base, "fsdp", "fsdp_shard_grad_op", 2)
+    ddp = _ft_run(tmp, base, "ddp", "ddp", 2)
+    first = _ft_run(tmp, base, "fsdp_1", "fsdp_shard_grad_op", 1)
+    resumed = _ft_run(
+        tmp, base, "fsdp_resumed", "fsdp_shard_grad_op", 2, f"ckpt_path={first}/checkpoints/last.ckpt"
+    )
+    exports = {run.name: load_file(str(run / "export" / "model.safetensors")) for run in (fsdp, ddp, resumed)}
+    assert set(exports["fsdp"]) == set(exports["ddp"]) and exports["fsdp"]
+    for name, value in exports["ddp"].items():
+        torch.testing.assert_close(exports["fsdp"][name], value, rtol=1e-5, atol=1e-6, msg=name)
+    assert all(torch.equal(exports["fsdp_resumed"][k], v) for k, v in exports["fsdp"].items())
+    ckpt = torch.load(fsdp / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
+    trained = {k.removeprefix("model."): v for k, v in ckpt.items()}
+    assert set(trained) == set(exports["fsdp"])
+    assert all(torch.equal(trained[k], v) for k, v in exports["fsdp"].items())
+    moved = [
+        k
+        for k, v in exports["fsdp"].items()
+        if not torch.equal(v, load_file(str(base / "model.safetensors"))[k])
+    ]
+    assert moved  # two steps trained something

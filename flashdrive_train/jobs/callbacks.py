@@ -155,7 +155,8 @@ def _host_copy(obj: Any, shared: set[int]) -> Any:
 
 
 def _trainable(module: L.LightningModule) -> list[torch.Tensor]:
-    return [p for p in module.parameters() if p.requires_grad]
+    # under FSDP a rank's views of parameters outside its shard are empty
+    return [p for p in module.parameters() if p.requires_grad and p.numel()]
 
 
 class StopOnNonFiniteLoss(L.Callback):

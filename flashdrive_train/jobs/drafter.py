@@ -46,7 +46,7 @@ from .logs import Logged
 from .runner import fit_evaluate_export
 from .trained_state import TrainedStateOnly
 from .training import (
-    ShardedGradientClipping,
+    ShardedTraining,
     build_datamodule,
     build_trainer,
     ensure_prepared,
@@ -54,6 +54,7 @@ from .training import (
     param_groups,
     run_steps,
     step_generator,
+    unwrap_fsdp,
     warmup_cosine,
 )
 
@@ -136,7 +137,7 @@ def weighted_block_ce(
     return total / w.sum().clamp_min(1e-8), hits / valid.sum(0).clamp_min(1)
 
 
-class DrafterModule(TrainedStateOnly, ShardedGradientClipping, L.LightningModule):
+class DrafterModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
     trained_prefixes = ("drafter.",)  # checkpoints hold the drafter only, not the frozen target
 
     def __init__(
@@ -381,6 +382,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         )
 
     def held_out() -> dict[str, Any]:
+        unwrap_fsdp(module, module.full_trained_state)  # the drafter whole again, for eval and export
         chosen = module.best_tau()
         if chosen is not None:
             state = torch.load(chosen["path"], map_location="cpu", weights_only=True)["state_dict"]

@@ -40,7 +40,7 @@ from .logs import Logged
 from .runner import fit_evaluate_export
 from .trained_state import TrainedStateOnly
 from .training import (
-    ShardedGradientClipping,
+    ShardedTraining,
     build_datamodule,
     build_trainer,
     ensure_prepared,
@@ -48,6 +48,7 @@ from .training import (
     param_groups,
     run_steps,
     step_generator,
+    unwrap_fsdp,
     warmup_cosine,
 )
 
@@ -95,7 +96,7 @@ def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: dict[str, Any]
         return state.decode(logits, generator=generator, **decode)
 
 
-class StreamingFTModule(TrainedStateOnly, ShardedGradientClipping, L.LightningModule):
+class StreamingFTModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
     """Checkpoints hold the trained parts only (``TrainedStateOnly``): the frozen VLM comes from the
     base, whose fingerprint is ``base_fingerprint``."""
 
@@ -411,6 +412,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     module = StreamingFTModule(model, sft, total, cfg.seed, fingerprint)
 
     def held_out() -> dict[str, Any]:
+        unwrap_fsdp(module, module.full_trained_state)  # the trained parts whole again, for eval and export
         eval_cfg = to_plain(cfg.eval)
         base, _ = load_base(base_dir, **base_options(cfg))
         result = evaluate_streaming(
