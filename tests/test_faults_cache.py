@@ -1,4 +1,4 @@
-"""Issue 20, items 3 and 7 (part): the cached builds under a lock, exports that record the step folder
+"""The cached builds under a lock, exports that record the step folder
 they used and follow the umask, the documented world override, a refused empty held-out split."""
 
 from __future__ import annotations

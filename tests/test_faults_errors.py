@@ -1,4 +1,4 @@
-"""Issue 20 item 6, file errors: every corrupt input is an error naming the file (and the key, clip or
+"""File errors: every corrupt input is an error naming the file (and the key, clip or
 tensor) and what was expected, raised before any work that needs it (weights, training) starts."""
 
 import json

@@ -304,7 +304,7 @@ def test_an_unexpected_error_in_a_worker_stops_naming_the_clip(tmp_path):
 
 
 def test_prepare_deletes_nothing_it_did_not_write(tmp_path):
-    """Issue 20 item 1: a user's file in dataset/ (or anywhere in the folder) stops prepare, untouched."""
+    """A user's file in dataset/ (or anywhere in the folder) stops prepare, untouched."""
     for rel in ("dataset/important.txt", "parts/important.txt", "parts/part-00000/mine.bin"):
         out = tmp_path / rel.replace("/", "_")
         (out / rel).parent.mkdir(parents=True)
@@ -342,7 +342,7 @@ def _world(**kw):
 
 
 def test_the_folder_key_names_every_setting_that_shapes_the_data(bad_pav):
-    """Issue 20 item 2: data.world (and every other setting) is in the key; the same settings meet."""
+    """data.world (and every other setting) is in the key; the same settings meet."""
     key = lambda src, cfg=CFG: PrepareSettings.of(src, cfg).default_dir("/c").name  # noqa: E731
     base = key(_world(duration_s=10.0))
     assert base == key(_world(duration_s=10.0)) and base.startswith("synthetic-")
@@ -419,7 +419,7 @@ def test_prepared_frames_that_do_not_decode_name_the_clip(tmp_path):
 
 
 def test_cli_prepare_with_default_workers_on_bad_clips(bad_pav, tmp_path):
-    """Issue 15's repro: `prepare data=physical_ai_av` with its default prepare_workers: 2 on a copy
+    """`prepare data=physical_ai_av` with its default prepare_workers: 2 on a copy
     with bad clips finished instead of hanging, keeping the good ones, in the folder jobs look in."""
     from helpers.cli import cli
 

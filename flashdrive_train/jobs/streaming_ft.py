@@ -38,6 +38,7 @@ from .base import base_options, resolve_base
 from .common import start, to_plain
 from .logs import Logged
 from .runner import fit_evaluate_export
+from .sharding import ShardedTraining, unwrap_fsdp
 from .train_stats import StepCounts
 from .trained_state import TrainedStateOnly
 from .training import (
@@ -95,7 +96,7 @@ def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: dict[str, Any]
         return state.decode(logits, generator=generator, **decode)
 
 
-class StreamingFTModule(TrainedStateOnly, L.LightningModule):
+class StreamingFTModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
     """Checkpoints hold the trained parts only (``TrainedStateOnly``): the frozen VLM comes from the
     base, whose fingerprint is ``base_fingerprint``."""
 
@@ -114,6 +115,7 @@ class StreamingFTModule(TrainedStateOnly, L.LightningModule):
         self.frozen_from = base_fingerprint
         model.vlm.requires_grad_(False)
         model.vlm.eval()
+        model.expert.checkpoint_layers = bool(cfg.get("activation_checkpointing"))
 
     def train(self, mode: bool = True) -> StreamingFTModule:
         super().train(mode)
@@ -414,6 +416,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     module = StreamingFTModule(model, sft, total, cfg.seed, fingerprint)
 
     def held_out() -> dict[str, Any]:
+        unwrap_fsdp(module, module.full_trained_state)  # the trained parts whole again, for eval and export
         eval_cfg = to_plain(cfg.eval)
         # on the training device: Lightning's teardown has moved the trained model to the CPU
         device = trainer.strategy.root_device

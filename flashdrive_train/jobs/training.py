@@ -29,6 +29,7 @@ from .callbacks import (
 )
 from .common import to_plain
 from .logs import build_loggers
+from .sharding import register_strategies
 from .train_stats import TrainingStats
 
 log = logging.getLogger(__name__)
@@ -117,6 +118,7 @@ def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Tr
         cbs = [c for c in cbs if not isinstance(c, ProgressBar)] + [PlainTrainingProgress()]
         kwargs["enable_progress_bar"] = False
     kwargs["plugins"] = [*(kwargs.get("plugins") or []), *trainer_plugins()]
+    register_strategies()
     # whatever the callbacks group says: how a resume restores is not an option
     return L.Trainer(
         **kwargs,
