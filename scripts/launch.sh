@@ -3,7 +3,8 @@
 # is a timestamp, which ranks started a second apart would not agree on) and, under SLURM, by every
 # requeue of the job: a job started in a run dir that holds its own unfinished run resumes from its
 # newest checkpoint. Lightning's DDP picks the ranks up from torchrun's or SLURM's environment; rank 0
-# alone writes the config and the export.
+# alone writes the config and the export. The strategy is the recipe's (trainer=ddp | fsdp presets;
+# the default `auto` is DDP over several devices): the launcher sets only the ranks and the run dir.
 #
 #   scripts/launch.sh torchrun GPUS JOB [overrides]    one node: GPUS processes (torchrun --standalone)
 #   NNODES=N RDZV_ENDPOINT=host:port RUN_ID=name scripts/launch.sh torchrun GPUS JOB [overrides]
@@ -57,7 +58,7 @@ case "$mode" in
       where=runs/$(date +%Y-%m-%d_%H-%M-%S)
     fi
     cmd=("$python" -m torch.distributed.run "${launcher[@]}" --nproc-per-node="$gpus" -m flashdrive_train "$job"
-         "$(run_dir_override "$where")" "trainer.devices=$gpus" "trainer.num_nodes=$nnodes" trainer.strategy=ddp "$@")
+         "$(run_dir_override "$where")" "trainer.devices=$gpus" "trainer.num_nodes=$nnodes" "$@")
     ;;
   slurm)
     : "${SLURM_JOB_ID:?slurm mode runs inside an sbatch allocation}"
@@ -65,7 +66,7 @@ case "$mode" in
     id=${SLURM_ARRAY_JOB_ID:+${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID:-0}}
     id=${id:-$SLURM_JOB_ID}
     cmd=(srun --ntasks-per-node="$gpus" "$python" -m flashdrive_train "$job" "$(run_dir_override "slurm/$id")"
-         "trainer.devices=$gpus" "trainer.num_nodes=${SLURM_NNODES:-1}" trainer.strategy=ddp "$@")
+         "trainer.devices=$gpus" "trainer.num_nodes=${SLURM_NNODES:-1}" "$@")
     ;;
   *) echo "launch.sh: mode must be torchrun or slurm, got '$mode'" >&2; exit 2 ;;
 esac

@@ -31,7 +31,7 @@ from flashdrive_train.jobs.callbacks import (
     ResumeMidEpoch,
 )
 from flashdrive_train.jobs.training import trainer_plugins
-from flashdrive_train.paths import CONF_DIR
+from flashdrive_train.paths import CONF_DIR, RECIPES_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -450,3 +450,18 @@ def test_two_ranks_under_slurm_stop_together_requeue_once_and_resume_exactly(ft_
     assert f"resuming from {out}/checkpoints/sigterm.ckpt" in requeued[0][0]  # rank 0 says it
     assert seen("2") == seen("1")  # the same samples on each rank, in order
     _same_export(tmp_path / "logs" / "streaming_ft" / "slurm" / "1", out)
+
+
+@pytest.mark.parametrize("mode", ["torchrun", "slurm"])
+def test_the_launcher_keeps_the_recipe_s_strategy(mode, monkeypatch, tmp_path):
+    """contract: launch.sh sets the ranks (devices, nodes) and the run dir, never the strategy, so a
+    recipe that shards (streaming_ft's trainer=fsdp) still shards when launched on 8 GPUs."""
+    env = {"SLURM_JOB_ID": "7", "SLURM_NNODES": "1"} if mode == "slurm" else {}
+    words = _dry_run(mode, "8", "streaming_ft", "experiment=streaming_ft/alpamayo1_5", env=env)
+    overrides = words[words.index("streaming_ft") + 1 :]
+    assert not any(w.startswith("trainer.strategy=") for w in overrides)
+    monkeypatch.setenv("FLASHDRIVE_ROOT", str(tmp_path))
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        searchpath = f"hydra.searchpath=[file://{RECIPES_DIR}]"
+        cfg = compose("streaming_ft", overrides=[searchpath, *overrides])
+    assert cfg.trainer.strategy == "fsdp_shard_grad_op" and cfg.trainer.devices == 8
