@@ -186,3 +186,28 @@ def test_drafter_resume_with_another_block_size_is_refused(ft_setup):
     resume = compose_drafter(tmp, base, "d_b8_moved", "block=8", f"ckpt_path={moved}")
     with pytest.raises(ValueError, match=r"block_size=4, but this run has block=8; resume with block=4"):
         drafter.run(resume)
+
+
+def test_every_rank_stops_when_one_rank_s_loss_or_weights_go_non_finite(tmp_path):
+    """contract: the non-finite check is decided over all ranks (a rank that stopped alone would leave
+    the others waiting at the next collective); here this rank is finite and another is not."""
+    from types import SimpleNamespace
+
+    from flashdrive_train.jobs.callbacks import NonFiniteLossError, StopOnNonFiniteLoss
+
+    asked = []
+
+    def any_rank(decision, all=True):
+        asked.append((decision, all))
+        return True  # another rank's is non-finite
+
+    trainer = SimpleNamespace(
+        strategy=SimpleNamespace(reduce_boolean_decision=any_rank), world_size=2, global_step=3
+    )
+    stop = StopOnNonFiniteLoss(str(tmp_path), keep_last_good=False)
+    with pytest.raises(NonFiniteLossError, match="a rank's training loss is non-finite .*1.0.* at step 3"):
+        stop.on_before_backward(trainer, None, torch.tensor(1.0))
+    module = torch.nn.Linear(2, 2)
+    with pytest.raises(NonFiniteLossError, match="trained weights are non-finite"):
+        stop.on_train_batch_end(trainer, module)
+    assert asked == [(False, False), (False, False)]  # this rank's own verdict, "any" over ranks

@@ -198,6 +198,12 @@ def _trainable(module: L.LightningModule) -> list[torch.Tensor]:
     return [p for p in module.parameters() if p.requires_grad and p.numel()]
 
 
+def _on_any_rank(trainer: L.Trainer, bad: bool) -> bool:
+    """Whether ``bad`` holds on any rank: every rank stops together, or the others would wait at the
+    next collective for one that stopped alone."""
+    return bool(trainer.strategy.reduce_boolean_decision(bad, all=False))
+
+
 class StopOnNonFiniteLoss(L.Callback):
     """Stop at the first NaN/inf training loss (before its backward) or non-finite trained weight (after
     an update), and keep as ``<dirpath>/last-good.ckpt`` the last *good* state: the latest one whose
@@ -231,9 +237,14 @@ class StopOnNonFiniteLoss(L.Callback):
 
     def on_before_backward(self, trainer: L.Trainer, module: L.LightningModule, loss: torch.Tensor) -> None:
         value = float(loss.detach())
-        if not math.isfinite(value):
+        if _on_any_rank(trainer, not math.isfinite(value)):
             step = trainer.global_step
-            self._stop(trainer, f"training loss is {value} at step {step}; stopped before its update")
+            what = (
+                f"training loss is {value}"
+                if trainer.world_size == 1
+                else f"a rank's training loss is non-finite (this rank's: {value})"
+            )
+            self._stop(trainer, f"{what} at step {step}; stopped before its update")
 
     def on_before_optimizer_step(self, trainer: L.Trainer, module: L.LightningModule, optimizer) -> None:
         # every loss of this step was finite: the weights it started from are good
@@ -242,7 +253,10 @@ class StopOnNonFiniteLoss(L.Callback):
 
     def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, *args: Any) -> None:
         params = _trainable(module)
-        if params and not bool(torch.stack(torch._foreach_norm(params, float("inf"))).isfinite().all()):
+        bad = bool(params) and not bool(
+            torch.stack(torch._foreach_norm(params, float("inf"))).isfinite().all()
+        )
+        if _on_any_rank(trainer, bad):  # a sharded strategy holds a shard of the weights on each rank
             step = trainer.global_step - 1
             self._stop(trainer, f"trained weights are non-finite after step {step}'s update; stopped")
         self._pending = self._snapshot(trainer, module)
