@@ -178,12 +178,25 @@ def test_offline_cache_reuses_captured_blocks(tmp_path):
     assert len(HiddenStateCache(tmp_path, {**settings, "taps": [1]})) == 0  # other settings: other folder
 
 
-def test_job_scores_the_held_out_closed_loop_on_the_context_asked(ft_setup):
+def test_job_scores_the_held_out_closed_loop_on_the_context_asked(ft_setup, monkeypatch):
     """A full-context drafter scored on streaming contexts (eval.context=streaming): the job's τ is
-    the closed loop over its held-out rollouts of eval.rollout windows, recomputed from the export."""
+    the closed loop over its held-out rollouts of eval.rollout windows, recomputed from the export;
+    after fit it runs on the trainer's device (teardown leaves the module on the CPU)."""
     tmp, _, base = ft_setup
     cfg = compose_drafter(tmp, base, "d_eval_streaming", "eval.context=streaming", "eval.rollout=3")
+    trainers, scored = [], []
+    build_trainer, loop = job.build_trainer, job.closed_loop
+    monkeypatch.setattr(
+        job, "build_trainer", lambda *a, **k: trainers.append(build_trainer(*a, **k)) or trainers[-1]
+    )
+
+    def spy(target, drafter, *args):
+        scored.append({next(m.parameters()).device for m in (target, drafter)})
+        return loop(target, drafter, *args)
+
+    monkeypatch.setattr(job, "closed_loop", spy)
     result = job.run(cfg)
+    assert scored[-1] == {trainers[0].strategy.root_device}
     assert (result["context"], result["eval_context"], result["eval_rollout"]) == ("full", "streaming", 3)
     check_drafter_export(result["export"], base, read_vla_config(base).vlm.text)  # records its target
     target, tok = load_base(base)

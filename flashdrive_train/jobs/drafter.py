@@ -390,8 +390,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             state = torch.load(chosen["path"], map_location="cpu", weights_only=True)["state_dict"]
             module.load_state_dict(state)
             log.info("drafter: best τ checkpoint %s (τ %.3f)", chosen["path"], chosen["score"])
+        device = trainer.strategy.root_device  # Lightning's teardown has moved the module to the CPU
+        module.to(device)
         what = "drafter: closed-loop evaluation"
-        pairs, t_plain, t_spec = closed_loop(target, drafter, builder, val, eval_cfg["max_new_tokens"], what)
+        on = builder.on(device)
+        pairs, t_plain, t_spec = closed_loop(target, drafter, on, val, eval_cfg["max_new_tokens"], what)
         summary = summarize(pairs, block)
         summary.update(
             block=block,
