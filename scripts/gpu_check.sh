@@ -5,9 +5,10 @@
 # rows on Alpamayo 1.5-10B-shaped random weights in bf16 (ms per stage beside the paper's Table 1,
 # peak memory, CUDA graphs recorded; $OUT/gpu_bench.json, written after every row). Each part runs
 # under its own time limit and the next part runs whatever the last one did; one summary line per
-# part at the end. Sized for one 10-minute call:
+# part at the end. Sized for one 10-minute call; the memory check is a second:
 #   bash scripts/gpu_wheels.sh    # here, once: gpu_wheels/ (a few MB)
-#   run(command="bash scripts/gpu_check.sh", carry=["gpu_wheels"], timeout_s=600)
+#   bash scripts/gpu_check.sh                 # on the GPU machine, carrying gpu_wheels/
+#   PARTS=memory bash scripts/gpu_check.sh    # the training steps' memory against the estimate
 # PY: the image's python (default python3; never the checkout's .venv, built for another machine).
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -17,6 +18,10 @@ WHEELS=${WHEELS:-gpu_wheels}
 SITE=${SITE:-${TMPDIR:-/tmp}/flashdrive_gpu_site}
 TEST_S=${TEST_S:-180}
 BENCH_S=${BENCH_S:-360}
+MEMORY_S=${MEMORY_S:-240}
+# what to run after the wheels, device and imports: tests and bench fill one 10-minute call; the
+# memory check is a second one (PARTS=memory bash scripts/gpu_check.sh)
+PARTS=${PARTS:-tests bench}
 mkdir -p "$OUT"
 SUMMARY=()
 
@@ -69,12 +74,17 @@ export PYTHONPATH="$PWD:$SITE${PYTHONPATH:+:$PYTHONPATH}"
 part "wheels" install_wheels
 part "device" device
 part "imports" imports
+wants() { [[ " $PARTS " == *" $1 "* ]]; }
 # only tests/test_gpu.py: --noconftest keeps the suite's conftest (data preparation, the job stack) out
-part "tests/test_gpu.py" timeout "$TEST_S" "$PY" -m pytest -q -p no:cacheprovider --noconftest -m gpu \
-  tests/test_gpu.py
+wants tests && part "tests/test_gpu.py" timeout "$TEST_S" "$PY" -m pytest -q -p no:cacheprovider \
+  --noconftest -m gpu tests/test_gpu.py
 # one clip of 5 windows, 3 of them warm-up (compilation, CUDA-graph capture, the first full prefill);
 # reduce-overhead: CUDA graphs without max-autotune's GEMM search, which alone outlasts the call
-part "bench (baseline, system, all)" timeout "$BENCH_S" "$PY" scripts/bench_engine.py --model alpamayo1_5 \
-  --device cuda --dtype bfloat16 --rows baseline system all --compile-mode reduce-overhead --steps 5 \
-  --warmup 3 --max-new-tokens 32 --repeats 1 --json "$OUT/gpu_bench.json"
+wants bench && part "bench (baseline, system, all)" timeout "$BENCH_S" "$PY" scripts/bench_engine.py \
+  --model alpamayo1_5 --device cuda --dtype bfloat16 --rows baseline system all \
+  --compile-mode reduce-overhead --steps 5 --warmup 3 --max-new-tokens 32 --repeats 1 \
+  --json "$OUT/gpu_bench.json"
+# the training steps' peak memory against describe's estimate (small and Alpamayo 1.5 shapes)
+wants memory && part "memory estimate vs max_memory_allocated" timeout "$MEMORY_S" "$PY" \
+  scripts/gpu_memory_check.py --json "$OUT/gpu_memory.json"
 printf '%s\n' "${SUMMARY[@]}"

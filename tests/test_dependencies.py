@@ -120,3 +120,22 @@ def test_lock_pins_every_direct_dependency_inside_its_declared_range():
             continue
         assert name in locked, f"requirements.lock lacks {name}"
         assert req.specifier.contains(locked[name], prereleases=True), f"{name}=={locked[name]} not in {req}"
+
+
+def test_the_engine_and_the_training_steps_import_nothing_the_gpu_image_lacks():
+    """contract: scripts/gpu_check.sh runs on an image with torch, lightning, transformers, safetensors
+    and pyarrow plus the carried pure-Python wheels (scripts/gpu_wheels.sh): the engine, the bench and
+    the jobs' training modules (the memory check's steps) import none of what it lacks."""
+    import subprocess
+
+    # (scipy comes in through Lightning's torchmetrics where it is installed: the image's own business)
+    lacking = ["datasets", "av", "torchao", "wandb", "dflash", "physical_ai_av", "pandas"]
+    code = (
+        "import sys; sys.path.insert(0, 'scripts');"
+        "import flashdrive_train.inference.engine, flashdrive_train.inference.scoring, bench_engine;"
+        "import flashdrive_train.jobs.streaming_ft, flashdrive_train.jobs.drafter;"
+        f"print(sorted(m for m in {lacking!r} if m in sys.modules))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "[]", done.stdout

@@ -16,14 +16,17 @@ import json
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import datasets
 import torch
 
 from .prepare import load_validated
 
 Key = tuple[str, int, int]
+
+
+if TYPE_CHECKING:
+    import datasets
 
 
 def fingerprint(settings: dict[str, Any]) -> str:
@@ -69,6 +72,8 @@ class HiddenStateCache:
 
     def flush(self) -> Path | None:
         """Write the rows added since the last flush as a new shard."""
+        import datasets  # imported where used: the engine's imports need none of it
+
         if not self.new:
             return None
         keys = list(self.new)

@@ -12,11 +12,13 @@ from __future__ import annotations
 import struct
 import zlib
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import datasets
 import numpy as np
 import pyarrow as pa
+
+if TYPE_CHECKING:
+    import datasets
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _U32 = struct.Struct(">I")

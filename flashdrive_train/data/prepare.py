@@ -17,9 +17,8 @@ from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import datasets
 import numpy as np
 import torch
 from PIL import Image
@@ -41,7 +40,13 @@ from .windows import WindowSpec, valid_t0_indices
 FORMAT_VERSION = 3
 
 
+if TYPE_CHECKING:
+    import datasets
+
+
 def features(num_cameras: int) -> datasets.Features:
+    import datasets  # imported where used: the engine's imports need none of it
+
     return datasets.Features(
         {
             "clip_id": datasets.Value("string"),
@@ -299,6 +304,8 @@ def _dataset_fingerprint(final: Path) -> str | None:
 
 
 def _prepare_locked(source, out, settings, part_size, strict, progress, num_workers) -> PrepareSummary:
+    import datasets  # imported where used: the engine's imports need none of it
+
     final = out / "dataset"
     summary_path = out / "summary.json"
     ids, cameras, size, spec, config_fp = (
@@ -437,6 +444,8 @@ def load_validated(folder: Path, what: str, remedy: str) -> datasets.Dataset:
     """``datasets.load_from_disk(folder)`` with its Arrow buffers validated (offsets and lengths in
     bounds, strings UTF-8; ~1 ms for 192 clips), so damaged buffers fail here as a ``CorruptFileError``
     ("<what> does not load (...); <remedy>") instead of crashing the process when a row is read."""
+    import datasets  # imported where used: the engine's imports need none of it
+
     try:
         ds = datasets.load_from_disk(str(folder))
         ds.data.table.validate(full=True)
