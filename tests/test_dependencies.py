@@ -25,7 +25,9 @@ HOST_PROVIDED = {"alpasim_driver": REPO / "flashdrive_train" / "integrations" / 
 
 
 # extras a user installs for one feature: the package imports them inside the functions that need them
-FEATURE_EXTRAS = ("quant",)
+FEATURE_EXTRAS = ("quant", "w4a8_fp8")
+# modules of extras that install only on a CUDA machine, so this one cannot map them to their wheel
+CUDA_ONLY = {"fbgemm_gpu": "fbgemm-gpu-genai"}
 
 
 def _module_level(tree: ast.AST):
@@ -70,7 +72,7 @@ def test_every_third_party_import_of_the_package_is_a_declared_dependency():
             outside = sorted(str(f) for f in files if HOST_PROVIDED[module] not in f.parents)
             assert not outside, f"{module} is provided by its host only inside its plugin: {outside}"
             continue
-        dists = {floors.normalize(d) for d in providers.get(module, [module])}
+        dists = {floors.normalize(d) for d in providers.get(module, [CUDA_ONLY.get(module, module)])}
         if dists & optional and module in at_module_level:
             eager[module] = sorted(str(f) for f in at_module_level[module])
         elif not dists & (declared | optional):
