@@ -60,9 +60,11 @@ def show(*items: Table | str, min_width: int | None = None) -> None:
 
 
 def write_markdown(path: Path, *blocks: str) -> Path:
-    """A markdown document of ``blocks`` (titles, tables, notes) separated by blank lines."""
-    path.write_text("\n\n".join(blocks) + "\n")
-    return path
+    """A markdown document of ``blocks`` (titles, tables, notes) separated by blank lines, whole or not
+    at all (``files.atomic_write_text``)."""
+    from .files import atomic_write_text
+
+    return atomic_write_text(path, "\n\n".join(blocks) + "\n")
 
 
 class NonFiniteMetricError(ValueError):
@@ -115,10 +117,12 @@ def subplots(*args: Any, **kwargs: Any):
 def save_figure(fig, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
+    from .files import atomic_write
+
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
+    atomic_write(path, lambda f: fig.savefig(f, dpi=DPI, format=Path(path).suffix.lstrip(".") or "png"))
     plt.close(fig)
-    return path
+    return Path(path)
 
 
 def value_at(result: Any, path: str) -> Any:

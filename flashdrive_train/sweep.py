@@ -16,6 +16,7 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from .files import atomic_write_text
 from .report import RESULT, Table, value_at, write_json
 
 log = logging.getLogger(__name__)
@@ -75,6 +76,6 @@ class SweepSummary(Callback):
         metrics = list(OmegaConf.to_container(config.get("summary_metrics") or [], resolve=True))
         summary = summarize(sweep_dir, metrics)
         md = markdown(summary)
-        (sweep_dir / "summary.md").write_text(md)
+        atomic_write_text(sweep_dir / "summary.md", md)
         write_json(sweep_dir / "summary.json", summary)
         print(f"\nsweep summary ({sweep_dir / 'summary.md'}):\n{md}", flush=True)

@@ -358,3 +358,32 @@ def test_a_restart_keeps_the_earlier_starts_csv_metrics(tmp_path):
     assert cfg.ckpt_path == str(out / "checkpoints" / "last.ckpt")
     assert (out / "csv" / "metrics.1.csv").read_text() == "step,loss\n0,1.0\n"
     assert not (out / "csv" / "metrics.csv").exists()
+
+
+def test_report_files_are_whole_or_not_at_all(tmp_path, monkeypatch):
+    """contract: the report's markdown, CSV tables, PNGs and the config tree go through the same
+    same-folder write as checkpoints: on a full disk the file of that name keeps its old content and no
+    partial or temporary file is left."""
+    from flashdrive_train.jobs.logs import write_table_csv
+    from flashdrive_train.report import Table, save_figure, subplots, write_markdown
+
+    table = Table("t", ["a", "b"])
+    table.add_row("1", "2")
+    fig, _ = subplots()
+    writers = {
+        "report.md": lambda p: write_markdown(p, "# new"),
+        "table.csv": lambda p: write_table_csv(table, p),
+        "plot.png": lambda p: save_figure(fig, p),
+    }
+    for name in writers:
+        (tmp_path / name).write_text("old")
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    for name, write in writers.items():
+        with pytest.raises(OSError, match=rf"{name}: could not be written"):
+            write(tmp_path / name)
+        assert (tmp_path / name).read_text() == "old", name
+    assert sorted(os.listdir(tmp_path)) == sorted(writers)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any
 
@@ -69,8 +70,9 @@ def start(cfg: DictConfig, *, print_config: bool = True) -> Path:
     if print_config:
         console = Console()
         console.print(config_tree(cfg))
-        with (out / "config_tree.log").open("w") as f:
-            Console(file=f, width=120).print(config_tree(cfg))
+        text = io.StringIO()
+        Console(file=text, width=120).print(config_tree(cfg))
+        atomic_write_text(out / "config_tree.log", text.getvalue())
     return out
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ from hydra.utils import instantiate
 from lightning.pytorch.loggers import CSVLogger, Logger, WandbLogger
 from omegaconf import DictConfig, OmegaConf
 
+from ..files import atomic_write_text
 from ..report import Table
 
 # wandb shows about this much of a run name; a longer one is cut and ends in a hash of the whole
@@ -127,11 +129,11 @@ def _safe(key: str) -> str:
 
 
 def write_table_csv(table: Table, path: Path) -> Path:
-    with path.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(table.columns)
-        writer.writerows(table.rows)
-    return path
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(table.columns)
+    writer.writerows(table.rows)
+    return atomic_write_text(path, text.getvalue())
 
 
 def log_report(
