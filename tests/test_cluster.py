@@ -15,7 +15,6 @@ import lightning as L
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from lightning.fabric.plugins.environments import SLURMEnvironment
 from omegaconf import OmegaConf
@@ -232,7 +231,6 @@ def _run_dir(words: list[str], monkeypatch, root: Path) -> str:
     (given,) = [w for w in words if w.startswith("hydra.run.dir=")]
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose("sft", overrides=[given], return_hydra_config=True)
-        HydraConfig.instance().set_config(cfg)  # ${hydra:runtime.cwd}, the root's fallback
         return cfg.hydra.run.dir
 
 
