@@ -7,7 +7,6 @@ dropped, so that the argv Lightning re-launches DDP children with still names th
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import difflib
 import importlib
 import os
@@ -188,15 +187,15 @@ def _check_config(job: str, cfg: Any, label: str = "") -> None:
 
 
 def _trainer_keywords(overrides: list[str]) -> list[str]:
-    """``trainer.K=v`` for any Lightning Trainer keyword K (``schema.TrainerSchema``) becomes
+    """``trainer.K=v`` for any Lightning Trainer keyword K (``choices.TRAINER_KEYWORDS``) becomes
     ``++trainer.K=v`` where ``conf/trainer/default.yaml`` does not set K, so every Trainer argument
     takes a plain override, as Lightning's own CLI allows; other keys still fail as mistyped."""
     from omegaconf import OmegaConf
 
-    from .schema import TrainerSchema
+    from .choices import TRAINER_KEYWORDS
 
     listed = set(OmegaConf.load(CONF_DIR / "trainer" / "default.yaml").keys())
-    keywords = {f.name for f in dataclasses.fields(TrainerSchema)} - listed
+    keywords = set(TRAINER_KEYWORDS) - listed
     out = []
     for override in overrides:
         key = _plain_key(override)

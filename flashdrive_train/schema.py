@@ -26,7 +26,16 @@ from typing import Any, ClassVar, Union
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
-from .data.evalset import SOURCES as EVAL_DATA_SOURCES
+from .choices import (
+    DRAFTER_CONTEXTS,
+    DRAFTER_MASK_TOKENS,
+    ESTIMATED_JOBS,
+    EVAL_DATA_SOURCES,
+    PRECISIONS,
+    QUANT_MODES,
+    ROW_SWITCHES,
+    TRAINER_KEYWORDS,
+)
 from .data.evalset import eval_data_errors
 
 
@@ -110,16 +119,6 @@ class PathsSchema:
     cache_dir: str = setting()
 
 
-# Lightning's accepted ``precision`` values (``lightning.fabric.connector._PRECISION_INPUT``, checked
-# against Lightning's own signature in tests) and ours: "auto" (jobs.training.resolve_precision).
-PRECISIONS = (
-    "auto",
-    *(64, 32, 16, "64", "32", "16", "bf16"),
-    *("transformer-engine", "transformer-engine-float16", "16-true", "16-mixed", "bf16-true"),
-    *("bf16-mixed", "32-true", "64-true"),
-)
-
-
 def _devices(v: Any) -> str | None:
     ok = (
         (isinstance(v, int) and not isinstance(v, bool) and v >= -1)
@@ -133,51 +132,56 @@ def _deterministic(v: Any) -> str | None:
     return None if v is None or isinstance(v, bool) or v == "warn" else "true, false, 'warn' or null"
 
 
-@dataclass
-class TrainerSchema:
-    """``lightning.Trainer``'s keyword arguments with Lightning 2.x's types, less the three that
-    ``jobs.training.build_trainer`` passes itself (``logger``, ``callbacks``, ``default_root_dir``:
-    set them through the ``logger``/``callbacks`` groups and ``paths``) and ``plugins`` (objects)."""
+# Types and ranges of the Trainer keywords worth refusing before any work (a bad value of another
+# keyword, e.g. ``accelerator``, is refused by Lightning when the trainer is built)
+_TRAINER_TYPED: dict[str, tuple[Any, Check | None]] = {
+    "devices": (Any, _devices),
+    "num_nodes": (int, at_least(1)),
+    "precision": (int | str | None, one_of(*PRECISIONS, None)),
+    "fast_dev_run": (int | bool, at_least(0)),
+    "max_epochs": (int | None, at_least(-1)),
+    "min_epochs": (int | None, at_least(0)),
+    "max_steps": (int, at_least(-1)),
+    "min_steps": (int | None, at_least(0)),
+    "limit_train_batches": (int | float | None, at_least(0)),
+    "limit_val_batches": (int | float | None, at_least(0)),
+    "limit_test_batches": (int | float | None, at_least(0)),
+    "limit_predict_batches": (int | float | None, at_least(0)),
+    "overfit_batches": (int | float, at_least(0)),
+    "val_check_interval": (Any, above(0)),  # steps (int), an epoch fraction, a time, or null
+    "check_val_every_n_epoch": (int | None, at_least(1)),
+    "num_sanity_val_steps": (int | None, at_least(-1)),
+    "log_every_n_steps": (int | None, at_least(1)),
+    "enable_checkpointing": (bool | None, None),
+    "enable_progress_bar": (bool | None, None),
+    "enable_model_summary": (bool | None, None),
+    "accumulate_grad_batches": (int, at_least(1)),
+    "gradient_clip_val": (int | float | None, at_least(0)),
+    "gradient_clip_algorithm": (str | None, one_of("norm", "value", None)),
+    "deterministic": (Any, _deterministic),
+    "benchmark": (bool | None, None),
+    "inference_mode": (bool, None),
+    "use_distributed_sampler": (bool, None),
+    "detect_anomaly": (bool, None),
+    "barebones": (bool, None),
+    "sync_batchnorm": (bool, None),
+    "reload_dataloaders_every_n_epochs": (int, at_least(0)),
+    "enable_autolog_hparams": (bool, None),
+}
 
-    closed: ClassVar[bool] = True  # Lightning refuses an unknown keyword anyway, after the prepare
 
-    accelerator: str = setting()
-    strategy: str = setting()
-    devices: Any = setting(_devices)
-    num_nodes: int = setting(at_least(1))
-    precision: int | str | None = setting(one_of(*PRECISIONS, None))
-    fast_dev_run: int | bool = setting(at_least(0))
-    max_epochs: int | None = setting(at_least(-1))
-    min_epochs: int | None = setting(at_least(0))
-    max_steps: int = setting(at_least(-1))
-    min_steps: int | None = setting(at_least(0))
-    max_time: Any = setting()  # "DD:HH:MM:SS" or {days: .., hours: ..}
-    limit_train_batches: int | float | None = setting(at_least(0))
-    limit_val_batches: int | float | None = setting(at_least(0))
-    limit_test_batches: int | float | None = setting(at_least(0))
-    limit_predict_batches: int | float | None = setting(at_least(0))
-    overfit_batches: int | float = setting(at_least(0))
-    val_check_interval: Any = setting(above(0))  # steps (int), an epoch fraction, a time, or null
-    check_val_every_n_epoch: int | None = setting(at_least(1))
-    num_sanity_val_steps: int | None = setting(at_least(-1))
-    log_every_n_steps: int | None = setting(at_least(1))
-    enable_checkpointing: bool | None = setting()
-    enable_progress_bar: bool | None = setting()
-    enable_model_summary: bool | None = setting()
-    accumulate_grad_batches: int = setting(at_least(1))
-    gradient_clip_val: int | float | None = setting(at_least(0))
-    gradient_clip_algorithm: str | None = setting(one_of("norm", "value", None))
-    deterministic: Any = setting(_deterministic)
-    benchmark: bool | None = setting()
-    inference_mode: bool = setting()
-    use_distributed_sampler: bool = setting()
-    profiler: str | None = setting()
-    detect_anomaly: bool = setting()
-    barebones: bool = setting()
-    sync_batchnorm: bool = setting()
-    reload_dataloaders_every_n_epochs: int = setting(at_least(0))
-    enable_autolog_hparams: bool = setting()
-    model_registry: str | None = setting()
+# ``lightning.Trainer``'s keyword arguments (``choices.TRAINER_KEYWORDS``: all but those
+# ``jobs.training.build_trainer`` passes itself); closed, as Lightning refuses an unknown keyword anyway
+def _trainer_field(keyword: str) -> tuple[str, Any, Any]:
+    tp, check = _TRAINER_TYPED.get(keyword, (Any, None))
+    return keyword, tp, setting(check)
+
+
+TrainerSchema = dataclasses.make_dataclass(
+    "TrainerSchema",
+    [_trainer_field(k) for k in TRAINER_KEYWORDS],
+    namespace={"__module__": __name__, "closed": True},
+)
 
 
 @dataclass
@@ -386,22 +390,6 @@ class StreamingFTSchema(TrainingJobSchema):
     eval: StreamingEvalSchema = field(default_factory=StreamingEvalSchema)
 
 
-# the prefill a drafter's contexts are captured under (jobs.drafter.CONTEXTS; a test keeps them equal)
-DRAFTER_CONTEXTS = ("full", "streaming")
-# the special tokens a drafter's MASK may be (model.drafter.MASK_TOKEN_KEYS; a test keeps them equal)
-DRAFTER_MASK_TOKENS = (
-    "image_pre_tkn",
-    "traj_history_pre_tkn",
-    "meta_action_start",
-    "meta_action_end",
-    "traj_future_pre_tkn",
-    "vectorized_wm",
-    "vectorized_wm_start",
-    "vectorized_wm_end",
-    "vectorized_wm_pre_tkn",
-)
-
-
 @dataclass
 class DrafterDecodeSchema:
     max_new_tokens: int = setting(at_least(1))
@@ -435,12 +423,6 @@ class DrafterSchema(TrainingJobSchema):
     block: int = setting(at_least(2))  # the drafter's block size (the paper's: 8 and 16)
     drafter: DrafterSection = field(default_factory=DrafterSection)
     eval: DrafterEvalSchema = field(default_factory=DrafterEvalSchema)
-
-
-# the engine switches a row of eval may set (inference.engine.SWITCHES; a test keeps them equal)
-ROW_SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant")
-# inference.quant.QUANT_MODES (a test keeps them equal)
-QUANT_MODES = ("none", "int8", "w4a8", "w4a8_reference", "w4a8_fp8", "w4a8_fp8_reference")
 
 
 def _some_rows(v: Any) -> str | None:
@@ -545,8 +527,8 @@ class PrepareSchema(DataJobSchema):
     pass
 
 
-# describe's own job word and the jobs it estimates (jobs.describe.ESTIMATED_JOBS; a test keeps them equal)
-DESCRIBED_JOBS = ("describe", "streaming_ft", "drafter")
+# describe's own job word and the jobs it estimates
+DESCRIBED_JOBS = ("describe", *ESTIMATED_JOBS)
 
 
 @dataclass

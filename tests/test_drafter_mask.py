@@ -9,12 +9,10 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from flashdrive_train import schema
 from flashdrive_train.data.world import coc_grammar
 from flashdrive_train.model.cameras import CAMERA_DISPLAY_NAMES
 from flashdrive_train.model.drafter import (
     LEGACY_MASK_EMBEDDING_FILE,
-    MASK_TOKEN_KEYS,
     Drafter,
     dflash_config,
     drafter_config_for,
@@ -31,7 +29,6 @@ def test_mask_is_a_reserved_row_of_every_presets_table():
     """contract: for every preset the MASK id is one of Alpamayo's unused specials, inside the target's
     vocabulary (the export's vocab_size is the target's), and Alpamayo's real id is 155672, named
     <|image_pre_tkn|> by R1's tokenizer and <|_padding_0|> by 1.5's."""
-    assert schema.DRAFTER_MASK_TOKENS == MASK_TOKEN_KEYS  # the schema's copy stays the code's
     for name in preset_names():
         cfg = load_preset(name)
         dc = drafter_config_for(cfg)

@@ -10,10 +10,8 @@ from helpers.jobs import compose_ft
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from flashdrive_train import cli, schema
-from flashdrive_train.inference.engine import SWITCHES
-from flashdrive_train.inference.quant import QUANT_MODES
-from flashdrive_train.jobs import describe, drafter, streaming_ft
+from flashdrive_train import choices, cli, schema
+from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.paths import CONF_DIR, RECIPES_DIR
 from flashdrive_train.schema import ConfigError, validate
 
@@ -164,16 +162,13 @@ def test_every_shipped_config_validates():
                 validate(_composed(job, *run), job)
 
 
-def test_the_schemas_follow_the_code_they_describe():
-    """The schema's copies of the code's own lists stay equal to them: Lightning's Trainer arguments
-    and precisions, the drafter's contexts, the engine's switches, the jobs describe estimates."""
+def test_the_trainer_choices_are_lightnings():
+    """Lightning's own Trainer signature: every keyword a config may give it (all but those
+    build_trainer passes itself) and every precision it accepts, plus our "auto"."""
     params = inspect.signature(L.Trainer.__init__).parameters
-    passed_by_build_trainer = {"self", "logger", "callbacks", "default_root_dir", "plugins"}
-    assert set(schema._fields(schema.TrainerSchema)) == set(params) - passed_by_build_trainer
+    assert choices.TRAINER_KEYWORDS == tuple(k for k in params if k not in {"self", *choices.TRAINER_PASSED})
+    assert set(schema._fields(schema.TrainerSchema)) == set(choices.TRAINER_KEYWORDS)
     literals = typing.get_args(params["precision"].annotation)
     lightning = {v for lit in literals for v in typing.get_args(lit)}
-    assert set(schema.PRECISIONS) == lightning | {"auto"}
-    assert schema.DRAFTER_CONTEXTS == drafter.CONTEXTS and schema.ROW_SWITCHES == SWITCHES
-    assert schema.QUANT_MODES == QUANT_MODES
-    assert schema.DESCRIBED_JOBS == ("describe", *describe.ESTIMATED_JOBS)
+    assert set(choices.PRECISIONS) == lightning | {"auto"}
     assert OmegaConf.is_config(OmegaConf.structured(schema.SCHEMAS["eval"]))

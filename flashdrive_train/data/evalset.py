@@ -15,8 +15,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-SYNTHETIC, HELD_OUT = "synthetic", "held_out"
-SOURCES = (SYNTHETIC, HELD_OUT)
+from ..choices import EVAL_DATA_HELD_OUT, EVAL_DATA_SOURCES, EVAL_DATA_SYNTHETIC
+
+SYNTHETIC, HELD_OUT, SOURCES = EVAL_DATA_SYNTHETIC, EVAL_DATA_HELD_OUT, EVAL_DATA_SOURCES
 
 
 def seed_range(cfg: Mapping[str, Any]) -> tuple[int, int]:

@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from ..choices import ROW_SWITCHES as SWITCHES
 from ..data.batch import BatchBuilder
 from ..data.windows import Window
 from ..model.checkpoint import load_base, torch_dtype
@@ -42,7 +43,6 @@ from .streaming import StreamingState
 
 STAGES = ("encode", "prefill", "decode", "action")
 STAGE_RANGE = "stage:"  # + the stage: torch.profiler's name for each stage's range (scripts/bench_engine.py)
-SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant")
 
 
 @dataclass(frozen=True)

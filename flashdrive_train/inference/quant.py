@@ -34,7 +34,8 @@ import re
 import torch
 from torch import nn
 
-QUANT_MODES = ("none", "int8", "w4a8", "w4a8_reference", "w4a8_fp8", "w4a8_fp8_reference")
+from ..choices import QUANT_MODES
+
 # device types with a kernel for each mode (torchao 0.18, fbgemm-gpu-genai for w4a8_fp8)
 KERNELS = {
     "int8": {"cpu", "cuda"},

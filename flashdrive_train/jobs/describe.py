@@ -13,6 +13,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..choices import ESTIMATED_JOBS
 from ..model.config import VLAConfig
 from ..model.memory import MemoryEstimate, estimate_drafter, estimate_streaming_ft, max_batch_that_fits
 from ..model.vla import AlpamayoVLA
@@ -44,9 +45,6 @@ def count_parameters(model: torch.nn.Module) -> dict[str, int]:
             raise KeyError(f"parameter {pname} belongs to no known component")
     counts["total"] = sum(counts.values())
     return counts
-
-
-ESTIMATED_JOBS = ("streaming_ft", "drafter")
 
 
 def compose_recipe(job: str, recipe: str | None, model_type: str) -> DictConfig:

@@ -27,6 +27,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig
 from torch.utils.data import DataLoader
 
+from ..choices import DRAFTER_CONTEXTS as CONTEXTS
 from ..data.batch import IGNORE, BatchBuilder
 from ..data.datamodule import DrivingDataModule
 from ..data.hidden_cache import HiddenStateCache
@@ -56,8 +57,6 @@ from .training import (
 )
 
 log = logging.getLogger(__name__)
-
-CONTEXTS = ("full", "streaming")  # the prefill a drafter's contexts are captured under
 
 
 def default_gamma(block: int) -> float:

@@ -22,20 +22,21 @@ import torch
 from safetensors import safe_open
 from torch import Tensor, nn
 
+from ..choices import DRAFTER_MASK_TOKENS
 from ..files import read_json_object
 from .config import TextConfig, VLAConfig
 from .loading import check_shapes, read_config_json
 from .provenance import check_kind, check_recorded_base, iter_tensors, nonfinite, refuse_nonfinite
 from .rope import MRoPE
 from .text import Attend, DecoderLayer, RMSNorm
-from .tokens import ALPAMAYO1_5_RENAMES, SPECIAL_KEYS, TokenIds, special_token_names
+from .tokens import SPECIAL_KEYS, TokenIds, special_token_names
 
 # The MASK token: a row of the target's embedding table that no prompt or CoC holds and the target is
 # never trained to produce. Alpamayo's table has no spare rows (NVIDIA resizes Qwen3-VL's 151936 rows
 # to exactly the tokenizer's 155697, so Qwen's padding rows hold <i0>..<i266>), but Alpamayo adds nine
 # special tokens that no prompt uses; Alpamayo 1.5 renames them <|_padding_0|>..<|_padding_8|>. MASK is
 # the first: R1's <|image_pre_tkn|>, 1.5's <|_padding_0|> (id 155672 in both). The keys are R1's names.
-MASK_TOKEN_KEYS: tuple[str, ...] = tuple(k for k in SPECIAL_KEYS if k in ALPAMAYO1_5_RENAMES)
+MASK_TOKEN_KEYS: tuple[str, ...] = DRAFTER_MASK_TOKENS
 DEFAULT_MASK_TOKEN = MASK_TOKEN_KEYS[0]
 
 

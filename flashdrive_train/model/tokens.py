@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 from tokenizers import Tokenizer
 
+from ..choices import DRAFTER_MASK_TOKENS
 from .cameras import camera_label, in_index_order
 from .config import TokenConfig, VLAConfig
 
@@ -54,17 +55,7 @@ SPECIAL_KEYS: tuple[str, ...] = (
 
 # Alpamayo 1.5 renames the slots it does not use to ``_padding_k`` (alpamayo1_5 models/base_model.py);
 # the ids stay, only the token strings differ.
-ALPAMAYO1_5_RENAMES: dict[str, str] = {
-    "image_pre_tkn": "_padding_0",
-    "traj_history_pre_tkn": "_padding_1",
-    "meta_action_start": "_padding_2",
-    "meta_action_end": "_padding_3",
-    "traj_future_pre_tkn": "_padding_4",
-    "vectorized_wm": "_padding_5",
-    "vectorized_wm_start": "_padding_6",
-    "vectorized_wm_end": "_padding_7",
-    "vectorized_wm_pre_tkn": "_padding_8",
-}
+ALPAMAYO1_5_RENAMES: dict[str, str] = {k: f"_padding_{i}" for i, k in enumerate(DRAFTER_MASK_TOKENS)}
 
 # Qwen's own specials that the prompt uses; they live inside the base vocabulary.
 QWEN_SPECIALS: tuple[str, ...] = (
