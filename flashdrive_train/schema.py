@@ -17,11 +17,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import types
 import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Union
+from typing import Any, ClassVar
 
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
@@ -37,6 +36,7 @@ from .choices import (
     TRAINER_KEYWORDS,
 )
 from .data.evalset import eval_data_errors
+from .typecheck import UNIONS, field_types, type_name
 
 
 class ConfigError(ValueError):
@@ -596,29 +596,6 @@ def _is_interpolation(v: Any) -> bool:
     return isinstance(v, str) and "${" in v
 
 
-@functools.cache
-def _fields(cls: type) -> dict[str, Any]:
-    """A schema dataclass's fields and their resolved types (ClassVars left out)."""
-    hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
-
-
-UNIONS = (Union, types.UnionType)
-
-
-def _type_name(tp: Any) -> str:
-    if tp is type(None):
-        return "null"
-    args = typing.get_args(tp)
-    if typing.get_origin(tp) in UNIONS:
-        return " | ".join(_type_name(a) for a in args)
-    if typing.get_origin(tp) is list:
-        return f"a list of {_type_name(args[0])}" if args else "a list"
-    if typing.get_origin(tp) is dict or dataclasses.is_dataclass(tp):
-        return "a mapping"
-    return getattr(tp, "__name__", str(tp))
-
-
 def _field_type(cls: type, path: str) -> Any:
     """The annotated type at ``path`` (``a.b[0].c``) below dataclass ``cls``; None if not found."""
     tp: Any = cls
@@ -635,7 +612,7 @@ def _field_type(cls: type, path: str) -> Any:
         elif origin is dict:
             tp = args[1] if args else None
         elif dataclasses.is_dataclass(tp):
-            tp = _fields(tp).get(part)
+            tp = field_types(tp).get(part)
         else:
             return None
         if tp is None:
@@ -653,7 +630,7 @@ def _open_sections(node: DictConfig, cls: type) -> None:
     """Structured configs refuse unknown keys; every section but a ``closed`` one accepts them."""
     if not _is_closed(cls):
         OmegaConf.set_struct(node, False)
-    for name, tp in _fields(cls).items():
+    for name, tp in field_types(cls).items():
         if dataclasses.is_dataclass(tp) and OmegaConf.is_dict(node._get_node(name)):
             _open_sections(node[name], tp)
 
@@ -670,19 +647,19 @@ def _type_error(cls: type, err: OmegaConfBaseException, key: str, value: Any, pr
     if isinstance(err, ConfigKeyError):
         parent = str(err.full_key).rpartition(".")[0]
         where = _field_type(cls, parent) if parent else cls
-        valid = sorted(_fields(where)) if dataclasses.is_dataclass(where) else []
+        valid = sorted(field_types(where)) if dataclasses.is_dataclass(where) else []
         return f"{prefix}{err.full_key}: unknown key; expected one of {', '.join(valid)}"
     # a whole section replaced by a scalar is reported without a key: name the section
     full_key, value = (str(err.full_key), err.value) if err.full_key else (key, value)
     tp = _field_type(cls, full_key)
-    want = _type_name(tp) if tp is not None else err.msg.splitlines()[0]
+    want = type_name(tp) if tp is not None else err.msg.splitlines()[0]
     return f"{prefix}{full_key}={value!r}: expected {want}"
 
 
 def _type_errors(cls: type, values: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
     """``values`` merged into ``cls``'s structured config: {top-level key: what is wrong below it}.
     A merge stops at its first error, so a bad key is set aside and the rest merged again."""
-    fields = _fields(cls)
+    fields = field_types(cls)
     extra = [k for k in values if k not in fields] if _is_closed(cls) else []
     errors = {k: f"{prefix}{k}: unknown key; expected one of {', '.join(sorted(fields))}" for k in extra}
     todo = {k: v for k, v in values.items() if k in fields}
@@ -709,7 +686,7 @@ def _merge_fails(cls: type, key: str, value: Any) -> bool:
 def _value_errors(cls: type, values: Mapping[str, Any], prefix: str = "") -> list[str]:
     """Every field's check and every section's ``cross_checks``, below dataclass ``cls``."""
     errors = list(getattr(cls, "cross_checks", lambda v, p: [])(values, prefix))
-    hints = _fields(cls)
+    hints = field_types(cls)
     for f in dataclasses.fields(cls):
         if f.name not in values:
             continue
@@ -750,7 +727,7 @@ def validate(cfg: DictConfig | Mapping[str, Any], job: str | None = None) -> Non
     job = job or cfg.get("job")
     cls = SCHEMAS.get(job, JobSchema)
     if OmegaConf.is_config(cfg):  # only the declared keys: resolving all of ``hydra`` costs time
-        values = {k: _leaf(cfg, k) for k in _fields(cls) if k in cfg}
+        values = {k: _leaf(cfg, k) for k in field_types(cls) if k in cfg}
     else:
         values = dict(cfg)
     type_errors = _type_errors(cls, values)

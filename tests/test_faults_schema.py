@@ -14,6 +14,7 @@ from flashdrive_train import choices, cli, schema
 from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.paths import CONF_DIR, RECIPES_DIR
 from flashdrive_train.schema import ConfigError, validate
+from flashdrive_train.typecheck import field_types
 
 
 def refused(tmp_path, job: str, *overrides: str) -> str:
@@ -167,7 +168,7 @@ def test_the_trainer_choices_are_lightnings():
     build_trainer passes itself) and every precision it accepts, plus our "auto"."""
     params = inspect.signature(L.Trainer.__init__).parameters
     assert choices.TRAINER_KEYWORDS == tuple(k for k in params if k not in {"self", *choices.TRAINER_PASSED})
-    assert set(schema._fields(schema.TrainerSchema)) == set(choices.TRAINER_KEYWORDS)
+    assert set(field_types(schema.TrainerSchema)) == set(choices.TRAINER_KEYWORDS)
     literals = typing.get_args(params["precision"].annotation)
     lightning = {v for lit in literals for v in typing.get_args(lit)}
     assert set(choices.PRECISIONS) == lightning | {"auto"}

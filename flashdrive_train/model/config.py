@@ -7,14 +7,11 @@ checkpoint's config maps onto them key for key. Presets live as YAML in ``conf/m
 from __future__ import annotations
 
 import dataclasses
-import functools
-import numbers
-import types
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..typecheck import field_types, fits, type_name
 from .cameras import in_index_order
 
 
@@ -28,56 +25,6 @@ def _check_ranges(section: str, values: Any, where: str) -> None:
     check_ranges(section, values, where)
 
 
-@functools.cache
-def _field_types(cls: type) -> dict[str, Any]:
-    names = {f.name for f in dataclasses.fields(cls)}
-    return {k: v for k, v in typing.get_type_hints(cls).items() if k in names}
-
-
-def _is(value: Any, tp: Any) -> bool:
-    """Whether a JSON value fits a field annotation (an int fits a float; a list fits a tuple)."""
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if tp is Any:
-        return True
-    if origin in (typing.Union, types.UnionType):
-        return any(_is(value, a) for a in args)
-    if tp is type(None):
-        return value is None
-    if tp is bool:
-        return isinstance(value, bool)
-    if tp in (int, float):
-        kind = numbers.Integral if tp is int else numbers.Real
-        return isinstance(value, kind) and not isinstance(value, bool)
-    if tp is str:
-        return isinstance(value, str)
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            return False
-        if len(args) == 2 and args[1] is Ellipsis:
-            return all(_is(v, args[0]) for v in value)
-        return len(value) == len(args) and all(_is(v, a) for v, a in zip(value, args, strict=True))
-    if origin is dict or tp is dict:
-        return isinstance(value, Mapping)
-    if dataclasses.is_dataclass(tp):
-        return isinstance(value, tp | Mapping)
-    return True
-
-
-def _describe(tp: Any) -> str:
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_describe(a) for a in args)
-    if tp is type(None):
-        return "null"
-    if origin is tuple:
-        if len(args) == 2 and args[1] is Ellipsis:
-            return f"a list of {_describe(args[0])}"
-        return f"a list of {len(args)} ({', '.join(_describe(a) for a in args)})"
-    if origin is dict or tp is dict:
-        return "an object"
-    return getattr(tp, "__name__", str(tp))
-
-
 def check_field_types(schema: type | Mapping[str, Any], values: Any, where: str) -> None:
     """Refuse a config section whose value is not an object, or any of whose keys that ``schema`` (a
     dataclass, or key -> type) knows holds a value of another type: one ``ConfigFieldError`` naming
@@ -85,12 +32,13 @@ def check_field_types(schema: type | Mapping[str, Any], values: Any, where: str)
     the key, the value and the type expected. Keys the schema does not know are left to the caller."""
     if not isinstance(values, Mapping):
         raise ConfigFieldError(f"{where} is {values!r}; expected an object")
-    types_ = _field_types(schema) if isinstance(schema, type) else schema
+    types_ = field_types(schema) if isinstance(schema, type) else schema
     sep = " " if where.endswith(":") else "."
     for key, value in values.items():
-        if key in types_ and not _is(value, types_[key]):
+        if key in types_ and not fits(value, types_[key]):
+            want = type_name(types_[key], mapping="an object")  # JSON's word for a mapping
             raise ConfigFieldError(
-                f"{where}{sep}{key}={value!r} is a {type(value).__name__}; expected {_describe(types_[key])}"
+                f"{where}{sep}{key}={value!r} is a {type(value).__name__}; expected {want}"
             )
 
 
