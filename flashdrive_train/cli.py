@@ -234,6 +234,9 @@ def check_overrides(job: str, overrides: list[str], multirun: bool = False) -> N
     from hydra import initialize_config_dir
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
+    from .compose import register_structured_configs
+
+    register_structured_configs()
     parsed = OverridesParser.create().parse_overrides(overrides)
     fixed = [o for o, p in zip(overrides, parsed, strict=True) if not p.is_sweep_override()]
     with initialize_config_dir(str(CONF_DIR), version_base="1.3", job_name=job):
@@ -296,6 +299,9 @@ def _main(argv: list[str] | None) -> int:
 
     import hydra
 
+    from .compose import register_structured_configs
+
+    register_structured_configs()
     sys.argv = [sys.argv[0], *hydra_argv]
     hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=None)(_task)()
     return 0

@@ -16,17 +16,3 @@ def _find(name: str) -> Path:
 
 CONF_DIR = _find("conf")
 RECIPES_DIR = _find("recipes")
-
-
-def register_structured_configs() -> None:
-    """Config nodes whose defaults live in code, one source of truth: ``data/world/synthetic`` is
-    ``SyntheticWorldConfig`` (``conf/data/synthetic.yaml`` picks it), so every world setting shows in a
-    run's config and takes a plain, type-checked override such as ``data.world.duration_s=10``."""
-    from hydra.core.config_store import ConfigStore
-
-    from .data.world.config import SyntheticWorldConfig
-
-    ConfigStore.instance().store(group="data/world", name="synthetic", node=SyntheticWorldConfig)
-
-
-register_structured_configs()  # every composer finds the config tree here (CONF_DIR)

@@ -18,6 +18,10 @@ from typing import Any
 UNIONS = (typing.Union, types.UnionType)
 
 
+class ConfigFieldError(ValueError):
+    """A field of a checkpoint's config.json of the wrong type, or a required one absent."""
+
+
 @functools.cache
 def field_types(cls: type) -> dict[str, Any]:
     """A dataclass's fields and their resolved types (ClassVars left out)."""

@@ -39,6 +39,7 @@ from omegaconf import OmegaConf
 from tokenizers import AddedToken, Tokenizer, models
 
 from flashdrive_train.data.batch import BatchBuilder
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
 from flashdrive_train.inference.profiling import format_stage_tables, stage_times
@@ -47,12 +48,7 @@ from flashdrive_train.inference.scoring import score_row
 from flashdrive_train.inference.speculative import ReferenceDrafter
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.presets import load_preset
-from flashdrive_train.model.tokenizer import (
-    add_alpamayo_tokens,
-    build_tiny_tokenizer,
-    prompt_words,
-    word_tokenizer,
-)
+from flashdrive_train.model.tokenizer import add_alpamayo_tokens, prompt_words, word_tokenizer
 from flashdrive_train.model.tokens import QWEN_SPECIALS
 from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.paths import CONF_DIR

@@ -24,10 +24,10 @@ import torch
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.windows import Window
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.inference.streaming import StreamingState
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import load_preset
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 
 

@@ -29,6 +29,7 @@ from omegaconf import OmegaConf
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.windows import Window
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.inference.streaming import StreamingLayout, StreamingState
 from flashdrive_train.model.checkpoint import load_base
 from flashdrive_train.model.config import VLAConfig
@@ -36,7 +37,6 @@ from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import PRESET_DIR
 from flashdrive_train.model.rope import apply_rope
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 
 
@@ -163,9 +163,11 @@ def eval_clips(model: AlpamayoVLA, n: int, steps: int, overrides: list[str]) -> 
     (``conf/eval_data``, prepared and cached by the jobs' own code)."""
     from hydra import compose, initialize_config_dir
 
+    from flashdrive_train.compose import register_structured_configs
     from flashdrive_train.jobs.training import eval_set
     from flashdrive_train.paths import CONF_DIR
 
+    register_structured_configs()
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose("streaming_ft", overrides=["paths.output_dir=.", *overrides])
     return eval_set(cfg, model.cfg, None).clips(steps, n)
@@ -176,10 +178,12 @@ def minade_gap(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespa
     noise, as streaming_ft's report computes it (its ``eval`` settings)."""
     from hydra import compose, initialize_config_dir
 
+    from flashdrive_train.compose import register_structured_configs
     from flashdrive_train.jobs.common import to_plain
     from flashdrive_train.jobs.streaming_ft import evaluate_streaming, plan_shift
     from flashdrive_train.paths import CONF_DIR
 
+    register_structured_configs()
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         eval_cfg = to_plain(compose("streaming_ft", overrides=["paths.output_dir=.", *args.overrides]).eval)
     clips = eval_clips(model, args.gap_clips, eval_cfg["steps"], args.overrides)

@@ -11,10 +11,10 @@ import pytest  # noqa: E402
 import torch
 from helpers.jobs import EVAL_SETS_ENV, compose_ft
 
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.jobs.common import vla_config
 from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import save_vla
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 
 

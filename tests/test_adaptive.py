@@ -53,10 +53,10 @@ def test_velocity_job_plots_and_scores_its_proposals(tmp_path):
     from helpers.jobs import compose_ft
     from hydra import compose, initialize_config_dir
 
+    from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
     from flashdrive_train.jobs import velocity
     from flashdrive_train.jobs.common import vla_config
     from flashdrive_train.model import save_vla
-    from flashdrive_train.model.tokenizer import build_tiny_tokenizer
     from flashdrive_train.model.vla import AlpamayoVLA
     from flashdrive_train.paths import CONF_DIR
 

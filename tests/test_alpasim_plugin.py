@@ -18,6 +18,7 @@ from helpers.exports import write_drafter, write_overlay
 from helpers.models import make_model
 
 from flashdrive_train.data.windows import Window
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import Engine, EngineConfig, Switches
 from flashdrive_train.integrations.alpasim.convert import ego_history
@@ -31,7 +32,6 @@ from flashdrive_train.integrations.alpasim.serve import session_aware
 from flashdrive_train.model import save_vla
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.init import init_weights
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 
 STEP_US, HIST, FRAMES, CALLS, MAX_NEW = 100_000, 16, 4, 3, 8
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import save_file
 
 from flashdrive_train.data.world import coc_grammar
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.cameras import CAMERA_DISPLAY_NAMES
 from flashdrive_train.model.drafter import (
     LEGACY_MASK_EMBEDDING_FILE,
@@ -21,7 +22,6 @@ from flashdrive_train.model.drafter import (
     save_drafter,
 )
 from flashdrive_train.model.presets import load_preset, preset_names
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.tokens import PromptBuilder, TokenIds
 
 

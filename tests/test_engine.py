@@ -191,9 +191,9 @@ def test_bad_engine_settings_are_named(world):
 def test_engine_loads_base_overlay_and_drafter_exports(world, tmp_path):
     from helpers.exports import write_drafter, write_overlay
 
+    from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
     from flashdrive_train.model import save_vla
     from flashdrive_train.model.drafter import save_drafter
-    from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 
     model, _, drafter, windows, noise = world
     save_vla(model, tmp_path / "base")
@@ -272,8 +272,8 @@ def test_engine_loads_every_weight_in_its_dtype(world, tmp_path):
     same values as rounding the fp32 weights), and the engine steps in it."""
     from helpers.exports import write_drafter, write_overlay
 
+    from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
     from flashdrive_train.model import save_vla
-    from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 
     model, _, drafter, windows, noise = world
     save_vla(model, tmp_path / "base")

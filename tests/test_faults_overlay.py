@@ -11,6 +11,7 @@ from helpers.exports import write_drafter, write_metadata, write_overlay
 from helpers.models import make_model
 from hydra import compose, initialize_config_dir
 
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.jobs import eval as eval_job
 from flashdrive_train.model import checkpoint
 from flashdrive_train.model.checkpoint import check_base, load_vla, overlay_state, save_vla
@@ -23,7 +24,6 @@ from flashdrive_train.model.drafter import (
 )
 from flashdrive_train.model.loading import CheckpointMismatchError, write_safetensors_dir
 from flashdrive_train.model.provenance import base_fingerprint
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.paths import CONF_DIR
 
 

@@ -8,10 +8,10 @@ import pytest
 import torch
 from helpers.models import builder_for, clip_windows, make_model
 
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.config import DiffusionConfig
 from flashdrive_train.model.flow_matching import FlowMatching
 from flashdrive_train.model.kv_cache import KVCache
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.tokens import PromptBuilder, TokenIds, remove_nav_text
 from flashdrive_train.model.vla import UnguidedBranch, action_positions
 

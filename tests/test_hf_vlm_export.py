@@ -12,12 +12,13 @@ import pytest
 import torch
 from helpers.hf import open_processor
 
+from flashdrive_train.data.world.tokenizer import write_tiny_backbone_tokenizer
 from flashdrive_train.model.config import VLMConfig
 from flashdrive_train.model.hf_vlm import read_chat_template, write_hf_vlm
 from flashdrive_train.model.image_processing import num_image_tokens, preprocess_images
 from flashdrive_train.model.loading import load_vlm
 from flashdrive_train.model.presets import load_preset
-from flashdrive_train.model.tokenizer import load_alpamayo_tokenizer, write_tiny_backbone_tokenizer
+from flashdrive_train.model.tokenizer import load_alpamayo_tokenizer
 from flashdrive_train.model.tokens import INSTRUCTION, SYSTEM_PROMPT, PromptBuilder, TokenIds
 
 ATOL = 1e-4
@@ -169,7 +170,7 @@ def test_writing_needs_no_transformers(tmp_path):
         "from flashdrive_train.model.hf_vlm import read_chat_template, write_hf_vlm\n"
         "from flashdrive_train.model.presets import load_preset\n"
         "from flashdrive_train.model.tokenizer import load_alpamayo_tokenizer\n"
-        "from flashdrive_train.model.tokenizer import write_tiny_backbone_tokenizer\n"
+        "from flashdrive_train.data.world.tokenizer import write_tiny_backbone_tokenizer\n"
         "from flashdrive_train.model.vlm import VLM\n"
         "cfg = load_preset('tiny')\n"
         f"b = write_tiny_backbone_tokenizer({str(tmp_path / 'b')!r}, None, cfg.tokens.base_vocab_size)\n"

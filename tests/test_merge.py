@@ -13,11 +13,11 @@ from helpers.release import OMITTED_IN_1_5, write_release
 from hydra import compose, initialize_config_dir
 from safetensors.torch import load_file
 
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.jobs import merge
 from flashdrive_train.model import save_vla
 from flashdrive_train.model.checkpoint import load_vla
 from flashdrive_train.model.loading import CheckpointMismatchError
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.tokens import TokenIds
 from flashdrive_train.model.vla import EXPERT_PARTS
 from flashdrive_train.paths import CONF_DIR

@@ -262,7 +262,7 @@ def _tokenizer_ids(world):
     added tokens land one id off the checkpoint's."""
     import shutil
 
-    from flashdrive_train.model.tokenizer import write_tiny_backbone_tokenizer
+    from flashdrive_train.data.world.tokenizer import write_tiny_backbone_tokenizer
 
     rel = world["releases"]["alpamayo1_5"]
     backbone = world["root"] / "bad" / "backbone_plus_one"

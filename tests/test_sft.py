@@ -11,12 +11,12 @@ from helpers.models import make_model
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.datamodule import DrivingDataModule
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.jobs import sft
 from flashdrive_train.jobs.common import vla_config
 from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import load_vla
 from flashdrive_train.model.loading import load_vlm as load_vlm_folder
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 
 

@@ -17,13 +17,12 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 from .clip import ClipError, ClipSource
+from .clip_row import clip_to_row
 
 _ATTEMPTS = 2  # a clip whose worker dies is tried once more in a fresh worker, then skipped
 
 
 def _load_row(source: ClipSource, clip_id: str, cameras, size, spec) -> dict[str, Any] | ClipError:
-    from .prepare import clip_to_row  # prepare imports this module
-
     try:
         return clip_to_row(source.load(clip_id), cameras, size, spec)
     except ClipError as err:

@@ -19,24 +19,15 @@ from collections.abc import Callable
 from pathlib import Path
 
 from filelock import FileLock, Timeout
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from ..compose import compose_job
 from ..export import EXPORT, resolve_export
 from ..model.presets import load_preset
-from ..paths import CONF_DIR
 from .common import to_plain, vla_config
 from .rundir import Preempted, literal, nested_build, override, preempted
 
 log = logging.getLogger(__name__)
-
-
-def _compose(job: str, overrides: list[str]) -> DictConfig:
-    if GlobalHydra.instance().is_initialized():  # inside a running job
-        return compose(job, overrides=overrides)
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose(job, overrides=overrides)
 
 
 def _recipe_tag(job_cfg: DictConfig, parent: Path | None) -> str:
@@ -122,7 +113,7 @@ def _cached_build(
 ) -> Path:
     """The step folder of ``<cache_dir>/<name>-<tag>/export``, built by running ``job`` there the first
     time (``build_once``)."""
-    job_cfg = _compose(job, [override("paths.cache_dir", cfg.paths.cache_dir), "logger=none", *overrides])
+    job_cfg = compose_job(job, [override("paths.cache_dir", cfg.paths.cache_dir), "logger=none", *overrides])
     with open_dict(job_cfg):
         for k, v in (extra or {}).items():
             job_cfg[k] = v

@@ -14,10 +14,11 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from ..choices import ESTIMATED_JOBS
+from ..compose import compose_job
 from ..model.config import VLAConfig
 from ..model.memory import MemoryEstimate, estimate_drafter, estimate_streaming_ft, max_batch_that_fits
 from ..model.vla import AlpamayoVLA
-from ..paths import CONF_DIR, RECIPES_DIR
+from ..paths import RECIPES_DIR
 from ..report import Table, show, write_json
 from ..schema import validate
 from .logs import Logged, record
@@ -49,19 +50,13 @@ def count_parameters(model: torch.nn.Module) -> dict[str, int]:
 
 def compose_recipe(job: str, recipe: str | None, model_type: str) -> DictConfig:
     """The job's config under ``recipe`` (default ``<job>/<model_type>`` when that recipe exists)."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
     name = recipe or f"{job}/{model_type}"
     if not (RECIPES_DIR / "experiment" / f"{name}.yaml").is_file():
         if recipe:
             raise FileNotFoundError(f"recipe={recipe}: no recipes/experiment/{recipe}.yaml")
         name = None
     overrides = [f"hydra.searchpath=[file://{RECIPES_DIR}]"] + ([f"experiment={name}"] if name else [])
-    if GlobalHydra.instance().is_initialized():
-        return compose(job, overrides=overrides)
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose(job, overrides=overrides)
+    return compose_job(job, overrides)
 
 
 def memory_estimate(

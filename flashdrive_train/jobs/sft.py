@@ -22,13 +22,13 @@ from omegaconf import DictConfig
 from ..data.batch import IGNORE, BatchBuilder, VLABatch
 from ..data.windows import Window
 from ..data.world.coc_grammar import template_of
+from ..data.world.tokenizer import build_tiny_tokenizer
 from ..inference.baselines import constant_velocity
 from ..inference.predict import Prediction, predict
 from ..metrics import ade, clip_mean_se, mean_of_clip_means, min_ade, token_accuracy
 from ..model.checkpoint import save_vla
 from ..model.hf_vlm import HF_VLM_DIR, read_chat_template, write_hf_vlm
 from ..model.kv_cache import KVCache
-from ..model.tokenizer import build_tiny_tokenizer
 from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
 from ..progress import track
 from ..report import Table, save_figure, show, subplots

@@ -11,18 +11,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..typecheck import field_types, fits, type_name
+from ..typecheck import ConfigFieldError, field_types, fits, type_name
 from .cameras import in_index_order
-
-
-class ConfigFieldError(ValueError):
-    """A field of a checkpoint's config.json of the wrong type, or a required one absent."""
+from .config_limits import check_ranges
 
 
 def _check_ranges(section: str, values: Any, where: str) -> None:
-    from .config_limits import check_ranges  # it reads these classes' defaults
-
-    check_ranges(section, values, where)
+    sized = {"text": TextConfig, "vision": VisionConfig, "expert": ExpertConfig}[section]
+    check_ranges(section, values, where, sized)  # the limits scale with these classes' defaults
 
 
 def check_field_types(schema: type | Mapping[str, Any], values: Any, where: str) -> None:

@@ -18,7 +18,7 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from ..paths import CONF_DIR
-from .config import ConfigFieldError, ExpertConfig, TextConfig, VisionConfig
+from ..typecheck import ConfigFieldError
 
 FACTOR = 8
 MEMORY_FACTOR = 4
@@ -43,14 +43,12 @@ class ConfigRangeError(ConfigFieldError):
 
 
 @functools.cache
-def limits() -> dict[str, dict[str, int]]:
-    """section -> field -> the largest value allowed (``FACTOR`` x the largest preset's or default's).
-    Presets are read as YAML, not built: building one checks its ranges."""
-    defaults = {  # the real model's sizes (read, not constructed: construction checks the ranges)
-        s: {f.name: f.default for f in dataclasses.fields(cls)}
-        for s, cls in (("text", TextConfig), ("vision", VisionConfig), ("expert", ExpertConfig))
-    }
-    largest = {s: {f: defaults[s][f] for f in FIELDS[s]} for s in FIELDS}
+def limits(section: str, sized: type) -> dict[str, int]:
+    """field -> the largest value allowed in ``section`` (``FACTOR`` x the largest that any preset or
+    ``sized``'s defaults, the real model's sizes, give it). Presets are read as YAML, not built, and
+    the defaults read, not constructed: construction checks the ranges."""
+    defaults = {f.name: f.default for f in dataclasses.fields(sized)}
+    largest = {f: defaults[f] for f in FIELDS[section]}
     for path in sorted((CONF_DIR / "model").glob("*.yaml")):
         preset = OmegaConf.to_container(OmegaConf.load(path))
         sections = {
@@ -58,27 +56,28 @@ def limits() -> dict[str, dict[str, int]]:
             "vision": (preset.get("vlm") or {}).get("vision") or {},
             "expert": preset.get("expert") or {},
         }
-        for s, values in sections.items():
-            for f in FIELDS[s]:
-                if isinstance(values.get(f), int):
-                    largest[s][f] = max(largest[s][f], values[f])
-    return {s: {f: FACTOR * v for f, v in fields.items()} for s, fields in largest.items()}
+        values = sections[section]
+        for f in FIELDS[section]:
+            if isinstance(values.get(f), int):
+                largest[f] = max(largest[f], values[f])
+    return {f: FACTOR * v for f, v in largest.items()}
 
 
-def check_ranges(section: str, values: Mapping[str, Any] | Any, where: str) -> None:
-    """Refuse a ``section`` ("text", "vision", "expert") whose size fields lie outside 1..limit, naming
-    ``where`` (the file and key, e.g. ``<file>: text_config``), the field, its value and the range."""
+def check_ranges(section: str, values: Mapping[str, Any] | Any, where: str, sized: type) -> None:
+    """Refuse a ``section`` ("text", "vision", "expert"; its dataclass ``sized``) whose size fields lie
+    outside 1..limit, naming ``where`` (the file and key, e.g. ``<file>: text_config``), the field, its
+    value and the range."""
     if not isinstance(values, Mapping):
         values = dataclasses.asdict(values)
     bad = []
-    for field, most in limits()[section].items():
+    for field, most in limits(section, sized).items():
         v = values.get(field)
         if isinstance(v, int) and not isinstance(v, bool) and not 1 <= v <= most:
             bad.append(f"{field}={v}")
     if bad:
         raise ConfigRangeError(
             f"{where}: {', '.join(bad)} outside any sane range (1 to {FACTOR}x the largest preset's: "
-            + ", ".join(f"{f} <= {limits()[section][f]}" for f in (b.split("=")[0] for b in bad))
+            + ", ".join(f"{f} <= {limits(section, sized)[f]}" for f in (b.split("=")[0] for b in bad))
             + "); expected an Alpamayo/Qwen3-VL architecture"
         )
 

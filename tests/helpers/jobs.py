@@ -6,6 +6,7 @@ import os
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
+from flashdrive_train.compose import register_structured_configs
 from flashdrive_train.paths import CONF_DIR
 
 SMALL_RUN = [
@@ -17,6 +18,9 @@ SMALL_RUN = [
     "trainer.log_every_n_steps=1",
     "callbacks.checkpoint.every_n_train_steps=2",
 ]
+
+# every test composes through Hydra (here, or with initialize_config_dir itself); conftest imports this
+register_structured_configs()
 
 
 # a folder for prepared eval sets shared by the session's tests (conftest sets it): keyed by their

@@ -24,9 +24,9 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
+from flashdrive_train.data.world.tokenizer import write_tiny_backbone_tokenizer
 from flashdrive_train.model.config import VLAConfig
 from flashdrive_train.model.presets import load_preset
-from flashdrive_train.model.tokenizer import write_tiny_backbone_tokenizer
 from flashdrive_train.model.vla import AlpamayoVLA
 
 HUB_ID = "flashdrive-fixtures/Qwen3-VL-tiny-Instruct"  # a hub-style id no hub serves

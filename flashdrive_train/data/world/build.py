@@ -11,7 +11,39 @@ import numpy as np
 from .config import CROSSWALK_SETBACK_M, DriverConfig, ScenarioSpec, SyntheticWorldConfig, TrafficConfig
 from .lights import Signals
 from .render import KIND_PLAIN, KIND_SIGNAL, FrameObjects
-from .road import RoadGeometry, curvature_profile, positions_along, speed_allowed
+from .road import RoadGeometry, positions_along
+
+
+def curvature_profile(
+    rng: np.random.Generator,
+    sc: ScenarioSpec,
+    s_begin: float,
+    s_end: float,
+    ds: float = 0.5,
+    ramp_m: float = 25.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centreline curvature profile: straights, then curves entered and left along linear
+    curvature ramps (clothoids), so heading and curvature stay continuous."""
+    s = np.arange(s_begin, s_end + ds, ds)
+    kappa = np.zeros_like(s)
+    pos = 0.0 + rng.uniform(0.3, 1.0) * sc.straight_length[0]  # the ego starts on a straight
+    while pos < s_end:
+        length = rng.uniform(*sc.curve_length)
+        k = rng.uniform(*sc.curve_curvature) * rng.choice((-1.0, 1.0))
+        knots = np.array([pos, pos + ramp_m, pos + ramp_m + length, pos + 2 * ramp_m + length])
+        kappa += np.interp(s, knots, [0.0, k, k, 0.0], left=0.0, right=0.0)
+        pos = knots[-1] + rng.uniform(*sc.straight_length)
+    return s, kappa
+
+
+def speed_allowed(road: RoadGeometry, d: DriverConfig, v_cap: float) -> np.ndarray:
+    """Highest speed at each s from which every curve ahead can be taken: min over s' >= s of
+    sqrt(v_curve(s')^2 + 2 b (s' - s)), done as a reverse running minimum."""
+    v_curve = np.minimum(np.sqrt(d.lat_accel_max / np.maximum(np.abs(road.curvature), 1e-9)), v_cap)
+    s = road.s
+    term = v_curve**2 + 2 * d.curve_preview_decel * s
+    run = np.minimum.accumulate(term[::-1])[::-1]
+    return np.sqrt(np.maximum(run - 2 * d.curve_preview_decel * s, 0.0))
 
 
 def pick_scenario(rng: np.random.Generator, scenarios: tuple[ScenarioSpec, ...]) -> ScenarioSpec:

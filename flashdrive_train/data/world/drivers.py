@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
 
 from .build import World
 from .config import CROSSWALK_PASSED_M, CROSSWALK_SETBACK_M, STOPPED_SPEED, DriverConfig, SyntheticWorldConfig
+from .lane_change import LaneChange
 from .lights import LightState
 from .observation import CrosswalksView, LeadView, LightView, Observation
 
@@ -62,31 +62,6 @@ def stop_accel(v: np.ndarray, dist: np.ndarray, lag: np.ndarray, d: DriverConfig
         np.where(x >= 0.5, -b * (x - 0.5) / 0.5, d.max_free_accel * np.clip((0.5 - x) / 0.25, 0.0, 1.0)),
     )
     return np.where(g < 0.3, -d.comfort_decel, a)
-
-
-def smoothstep5(u: float) -> tuple[float, float]:
-    """Quintic 0->1 with zero slope and curvature at both ends, and its derivative."""
-    u = min(max(u, 0.0), 1.0)
-    return u**3 * (10 - 15 * u + 6 * u * u), 30 * u * u * (1 - u) ** 2
-
-
-@dataclass
-class LaneChange:
-    """The ego's manoeuvre: a quintic lateral profile over arc length (heading independent of speed)."""
-
-    lane_from: int
-    lane_to: int
-    s0: float
-    d0: float
-    delta: float
-    length: float
-    t0: float
-    passing: bool
-
-    def lateral(self, s: float) -> tuple[float, float]:
-        """(d, dd/ds) at arc length s."""
-        q, dq = smoothstep5((s - self.s0) / self.length)
-        return self.d0 + self.delta * q, self.delta * dq / self.length
 
 
 class Simulation:

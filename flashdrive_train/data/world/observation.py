@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .lane_change import LaneChange
 from .lights import LightState
-
-if TYPE_CHECKING:  # the driver model builds observations
-    from .drivers import LaneChange
 
 
 @dataclass(frozen=True)
