@@ -1,31 +1,16 @@
-"""Typed schemas of every config group, checked before a job does any work.
-
-The YAML under ``conf/`` holds the values; these dataclasses hold only types and constraints (every
-field defaults to ``???``), so no default lives in two places. ``validate(cfg, job)`` merges the
-composed config into the job's schema (OmegaConf structured configs: a wrong type is refused naming
-the key), then applies each field's range/choice check and the cross-field checks, and raises one
-``ConfigError`` listing every bad key with its value and what was expected.
-
-Sections are open (extra keys, e.g. ``+data.foo``, pass untyped) except where an unknown key fails
-later anyway: ``trainer`` (Lightning's keyword arguments), ``model`` (``VLAConfig``) and
-``data.world`` (``SyntheticWorldConfig``). The last two are typed by the code's own dataclasses,
-checked after the cheap checks pass: importing them imports torch, so a bad trainer, data or job
-override is refused first, in a fraction of a second.
-"""
+"""Every config group's schema and each job's: types and constraints only (every field defaults to
+``???``: the values live in ``conf/``)."""
 
 from __future__ import annotations
 
 import dataclasses
-import functools
-import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
-from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+from omegaconf import MISSING
 
-from .choices import (
+from ..choices import (
     DRAFTER_CONTEXTS,
     DRAFTER_MASK_TOKENS,
     ESTIMATED_JOBS,
@@ -35,77 +20,20 @@ from .choices import (
     ROW_SWITCHES,
     TRAINER_KEYWORDS,
 )
-from .data.evalset import eval_data_errors
-from .typecheck import UNIONS, field_types, type_name
-
-
-class ConfigError(ValueError):
-    """A composed config that does not fit its schema; the message names every bad key."""
-
-
-# A check returns None for a good value, else what was expected ("an int >= 1").
-Check = Callable[[Any], str | None]
-
-
-def setting(check: Check | None = None, *, entries: Check | None = None) -> Any:
-    """A schema field: its type is the annotation, its value comes from the YAML (``???`` here);
-    ``check`` applies to the value, ``entries`` to each value of a mapping (named by its key)."""
-    return field(default=MISSING, metadata={"check": check, "entries": entries})
-
-
-def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def at_least(lo: float) -> Check:
-    return lambda v: None if not _number(v) or v >= lo else f">= {lo}"
-
-
-def above(lo: float) -> Check:
-    return lambda v: None if not _number(v) or v > lo else f"> {lo}"
-
-
-def between(lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False) -> Check:
-    want = f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
-
-    def check(v: Any) -> str | None:
-        if not _number(v):
-            return None
-        low_ok = v > lo if lo_open else v >= lo
-        high_ok = v < hi if hi_open else v <= hi
-        return None if low_ok and high_ok else want
-
-    return check
-
-
-def one_of(*choices: Any) -> Check:
-    names = ", ".join("null" if c is None else str(c) for c in choices)
-    return lambda v: None if v in choices else f"one of {names}"
-
-
-def each(check: Check) -> Check:
-    def run(v: Any) -> str | None:
-        bad = [x for x in v if check(x) is not None] if isinstance(v, list) else []
-        return f"every item {check(bad[0])}" if bad else None
-
-    return run
-
-
-def ordered_pair(lo: int) -> Check:
-    """``[lo, hi]`` with ``lo`` at least ``lo`` and ``lo <= hi`` (a range of lengths)."""
-
-    def check(v: Any) -> str | None:
-        ok = isinstance(v, list) and len(v) == 2 and all(_number(x) for x in v)
-        return None if ok and lo <= v[0] <= v[1] else f"[lo, hi] with {lo} <= lo <= hi"
-
-    return check
-
-
-def target(v: Any) -> str | None:
-    """An entry of a group of Hydra ``_target_`` nodes (loggers, callbacks), instantiated as written."""
-    ok = isinstance(v, Mapping) and isinstance(v.get("_target_"), str)
-    return None if ok else "a mapping with a '_target_' class path"
-
+from ..data.evalset import eval_data_errors
+from .checks import (
+    Check,
+    above,
+    at_least,
+    between,
+    each,
+    is_interpolation,
+    is_number,
+    one_of,
+    ordered_pair,
+    setting,
+    target,
+)
 
 # ---------------------------------------------------------------------------------------------
 # sections shared by several jobs
@@ -284,7 +212,7 @@ def _checkpoint_keep(v: Mapping[str, Any], prefix: str) -> list[str]:
     entry = callbacks.get("checkpoint") if isinstance(callbacks, Mapping) else None
     keep = entry.get("keep", 0) if isinstance(entry, Mapping) else 0
     ok = isinstance(keep, int) and not isinstance(keep, bool) and keep >= -1
-    if ok or keep == MISSING or _is_interpolation(keep):
+    if ok or keep == MISSING or is_interpolation(keep):
         return []
     return [f"{prefix}callbacks.checkpoint.keep={keep!r}: expected an int >= -1 (-1: keep all)"]
 
@@ -303,7 +231,7 @@ class TrainingJobSchema(BaseJobSchema):
 
 def _warmup_before_steps(v: Mapping[str, Any], prefix: str) -> list[str]:
     warmup, steps = v.get("warmup"), v.get("steps")
-    if _number(warmup) and _number(steps) and warmup >= steps:
+    if is_number(warmup) and is_number(steps) and warmup >= steps:
         return [f"{prefix}warmup={warmup}: expected < {prefix}steps={steps} (no window would be scored)"]
     return []
 
@@ -448,7 +376,7 @@ class AdaptiveSchema:
     @staticmethod
     def cross_checks(v: Mapping[str, Any], prefix: str) -> list[str]:
         n, reuse = v.get("num_steps"), v.get("reuse")
-        bad = [r for r in reuse or [] if _number(n) and _number(r) and r >= n]
+        bad = [r for r in reuse or [] if is_number(n) and is_number(r) and r >= n]
         return [f"{prefix}reuse={reuse}: expected steps in 1..{prefix}num_steps-1 ({n - 1})"] if bad else []
 
 
@@ -563,185 +491,3 @@ SCHEMAS: dict[str, type] = {
     "describe": DescribeSchema,
     "merge": MergeSchema,
 }
-
-
-# ---------------------------------------------------------------------------------------------
-# validation
-
-
-def _plain(node: Any) -> Any:
-    """``node`` as plain containers, every interpolation that resolves here resolved, and the rest
-    (``${hydra:…}`` before Hydra runs) kept as written: the job's own check sees them resolved."""
-    if OmegaConf.is_dict(node):
-        return {k: _leaf(node, k) for k in node.keys()}
-    if OmegaConf.is_list(node):
-        return [_leaf(node, i) for i in range(len(node))]
-    return node
-
-
-def _leaf(node: DictConfig | ListConfig, key: Any) -> Any:
-    if OmegaConf.is_missing(node, key):
-        return MISSING
-    try:
-        value = node[key]
-    except OmegaConfBaseException:
-        return node._get_node(key)._value()  # the interpolation as written
-    if OmegaConf.is_config(value) and OmegaConf.is_interpolation(node, key):
-        # a whole section taken from another (eval_data.world: ${data.world}) is checked there, once
-        return node._get_node(key)._value()
-    return _plain(value)
-
-
-def _is_interpolation(v: Any) -> bool:
-    return isinstance(v, str) and "${" in v
-
-
-def _field_type(cls: type, path: str) -> Any:
-    """The annotated type at ``path`` (``a.b[0].c``) below dataclass ``cls``; None if not found."""
-    tp: Any = cls
-    for part in path.replace("[", ".[").split("."):
-        if not part:
-            continue
-        origin, args = typing.get_origin(tp), typing.get_args(tp)
-        if origin in UNIONS:  # X | None: look inside X
-            inner = [a for a in args if a is not type(None)]
-            tp = inner[0] if len(inner) == 1 else tp
-            origin, args = typing.get_origin(tp), typing.get_args(tp)
-        if part.startswith("["):
-            tp = args[0] if origin is list and args else None
-        elif origin is dict:
-            tp = args[1] if args else None
-        elif dataclasses.is_dataclass(tp):
-            tp = field_types(tp).get(part)
-        else:
-            return None
-        if tp is None:
-            return None
-    return tp
-
-
-def _is_closed(cls: type) -> bool:
-    """Schemas of this module are open unless marked ``closed``; the code's own dataclasses (model,
-    world) are closed: their constructors refuse an unknown key."""
-    return getattr(cls, "closed", cls.__module__ != __name__)
-
-
-def _open_sections(node: DictConfig, cls: type) -> None:
-    """Structured configs refuse unknown keys; every section but a ``closed`` one accepts them."""
-    if not _is_closed(cls):
-        OmegaConf.set_struct(node, False)
-    for name, tp in field_types(cls).items():
-        if dataclasses.is_dataclass(tp) and OmegaConf.is_dict(node._get_node(name)):
-            _open_sections(node[name], tp)
-
-
-@functools.cache
-def _structured(cls: type) -> DictConfig:
-    """``cls`` as an OmegaConf structured config, its open sections opened (merges copy it)."""
-    schema = OmegaConf.structured(cls)
-    _open_sections(schema, cls)
-    return schema
-
-
-def _type_error(cls: type, err: OmegaConfBaseException, key: str, value: Any, prefix: str) -> str:
-    if isinstance(err, ConfigKeyError):
-        parent = str(err.full_key).rpartition(".")[0]
-        where = _field_type(cls, parent) if parent else cls
-        valid = sorted(field_types(where)) if dataclasses.is_dataclass(where) else []
-        return f"{prefix}{err.full_key}: unknown key; expected one of {', '.join(valid)}"
-    # a whole section replaced by a scalar is reported without a key: name the section
-    full_key, value = (str(err.full_key), err.value) if err.full_key else (key, value)
-    tp = _field_type(cls, full_key)
-    want = type_name(tp) if tp is not None else err.msg.splitlines()[0]
-    return f"{prefix}{full_key}={value!r}: expected {want}"
-
-
-def _type_errors(cls: type, values: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
-    """``values`` merged into ``cls``'s structured config: {top-level key: what is wrong below it}.
-    A merge stops at its first error, so a bad key is set aside and the rest merged again."""
-    fields = field_types(cls)
-    extra = [k for k in values if k not in fields] if _is_closed(cls) else []
-    errors = {k: f"{prefix}{k}: unknown key; expected one of {', '.join(sorted(fields))}" for k in extra}
-    todo = {k: v for k, v in values.items() if k in fields}
-    while todo:
-        try:
-            OmegaConf.merge(_structured(cls), todo)
-            break
-        except (ConfigKeyError, ValidationError) as err:
-            key = str(err.full_key).split(".")[0].split("[")[0]
-            if key not in todo:  # no key named: find the section one merge at a time
-                key = next(k for k in todo if _merge_fails(cls, k, todo[k]))
-            errors[key] = _type_error(cls, err, key, todo.pop(key), prefix)
-    return errors
-
-
-def _merge_fails(cls: type, key: str, value: Any) -> bool:
-    try:
-        OmegaConf.merge(_structured(cls), {key: value})
-    except (ConfigKeyError, ValidationError):
-        return True
-    return False
-
-
-def _value_errors(cls: type, values: Mapping[str, Any], prefix: str = "") -> list[str]:
-    """Every field's check and every section's ``cross_checks``, below dataclass ``cls``."""
-    errors = list(getattr(cls, "cross_checks", lambda v, p: [])(values, prefix))
-    hints = field_types(cls)
-    for f in dataclasses.fields(cls):
-        if f.name not in values:
-            continue
-        v = values[f.name]
-        if v == MISSING or _is_interpolation(v):
-            continue
-        check, entries = f.metadata.get("check"), f.metadata.get("entries")
-        want = check(v) if check and v is not None else None
-        if want:
-            errors.append(f"{prefix}{f.name}={v!r}: expected {want}")
-        for k, x in v.items() if entries and isinstance(v, Mapping) else ():
-            if want := entries(x):
-                errors.append(f"{prefix}{f.name}.{k}={x!r}: expected {want}")
-        if dataclasses.is_dataclass(hints[f.name]) and isinstance(v, Mapping):
-            errors += _value_errors(hints[f.name], v, f"{prefix}{f.name}.")
-    return errors
-
-
-def _dataclass_errors(cls: type, values: Any, key: str) -> list[str]:
-    """``values`` against one of the code's own dataclasses (closed): types, then construction,
-    whose ``__post_init__`` checks the cross-field rules (e.g. ``model.dtype``, head sizes)."""
-    if not isinstance(values, Mapping):
-        return [f"{key}={values!r}: expected a mapping"]
-    errors = list(_type_errors(cls, values, f"{key}.").values())
-    if errors or any(_is_interpolation(v) for v in values.values()):
-        return errors
-    try:
-        cls(**values)
-    except (TypeError, ValueError) as err:  # their messages name the key (``model.dtype=…``) or part
-        return [str(err) if str(err).startswith(f"{key}.") else f"{key}: {err}"]
-    return []
-
-
-def validate(cfg: DictConfig | Mapping[str, Any], job: str | None = None) -> None:
-    """Refuse ``cfg`` (``job``'s composed config; ``job`` defaults to ``cfg.job``) unless it fits
-    ``SCHEMAS[job]``: every key's type, range and choice, naming each bad key, its value and what was
-    expected. Keys the schema does not declare (``hydra``, a recipe's own) are not looked at."""
-    job = job or cfg.get("job")
-    cls = SCHEMAS.get(job, JobSchema)
-    if OmegaConf.is_config(cfg):  # only the declared keys: resolving all of ``hydra`` costs time
-        values = {k: _leaf(cfg, k) for k in field_types(cls) if k in cfg}
-    else:
-        values = dict(cfg)
-    type_errors = _type_errors(cls, values)
-    typed = {k: v for k, v in values.items() if k not in type_errors}
-    errors = [*type_errors.values(), *_value_errors(cls, typed)]
-    if not errors:  # the code's own dataclasses import torch: a cheap refusal comes first
-        from .model.config import VLAConfig
-
-        if "model" in values:
-            errors += _dataclass_errors(VLAConfig, values["model"], "model")
-        world = values.get("data", {}).get("world") if isinstance(values.get("data"), Mapping) else None
-        if world:
-            from .data.world import SyntheticWorldConfig
-
-            errors += _dataclass_errors(SyntheticWorldConfig, world, "data.world")
-    if errors:
-        raise ConfigError("invalid config:\n  " + "\n  ".join(errors))
