@@ -14,23 +14,14 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+from helpers.toy_fit import SignalAt, toy_job
 from hydra import compose, initialize_config_dir
 from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from lightning.fabric.plugins.environments import SLURMEnvironment
 from omegaconf import OmegaConf
-from test_faults_recovery import Toy, loader
 
-from flashdrive_train.files import atomic_write_text
-from flashdrive_train.jobs import rundir, runner
-from flashdrive_train.jobs.callbacks import (
-    CheckpointOnSigterm,
-    OptimizerSettingsFromConfig,
-    PeriodicCheckpoint,
-    PlainTrainingProgress,
-    ResumeMidEpoch,
-)
-from flashdrive_train.jobs.training import trainer_plugins
+from flashdrive_train.jobs import rundir
 from flashdrive_train.paths import CONF_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,72 +58,6 @@ def slurm(tmp_path, monkeypatch):
         monkeypatch.setenv(key, value)
     monkeypatch.delenv("SLURM_ARRAY_JOB_ID", raising=False)
     return calls
-
-
-class SignalAt(L.Callback):
-    """Sends this process ``signum`` once, after the training batch that makes global step ``step``."""
-
-    def __init__(self, step: int, signum: int):
-        self.step, self.signum = step, signum
-
-    def on_train_batch_end(self, trainer, *args):
-        if trainer.global_step == self.step:
-            os.kill(os.getpid(), self.signum)
-
-
-def toy_job(out: Path, max_steps: int, *callbacks: L.Callback, settings: dict | None = None):
-    """What a training job does around ``fit`` (``common.start``, ``training.build_trainer``,
-    ``runner.fit_evaluate_export``), for the toy model: claim the run dir (resuming the run in it),
-    take preemption signals, fit, export. ``settings`` are merged into its config."""
-    cfg = OmegaConf.create(
-        {
-            "job": "toy",
-            "paths": {"output_dir": str(out)},
-            "ckpt_path": None,
-            "seed": 0,
-            "data": {"batch_size": 2},
-            "model": {"layers": 1},
-            "trainer": {"devices": 1, "num_nodes": 1},
-        }
-    )
-    cfg = OmegaConf.merge(cfg, settings or {})
-    rundir.handle_preemption(cfg)
-    rundir.claim_run_dir(cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg))
-    module = Toy()
-    ckpts = str(out / "checkpoints")
-    trainer = L.Trainer(
-        max_steps=max_steps,
-        max_epochs=-1,
-        plugins=trainer_plugins(),
-        callbacks=[
-            PeriodicCheckpoint(ckpts, keep=-1, every_n_train_steps=100),
-            CheckpointOnSigterm(ckpts),
-            PlainTrainingProgress(),
-            *callbacks,
-            ResumeMidEpoch(),
-            OptimizerSettingsFromConfig(),
-        ],
-        logger=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        default_root_dir=out,
-        accelerator="cpu",
-    )
-    result = runner.fit_evaluate_export(
-        cfg,
-        trainer,
-        module,
-        {"train_dataloaders": loader()},
-        job="toy",
-        evaluate=lambda: {"score": 1.0},
-        report=lambda metrics, out: None,
-        write_model=lambda d: torch.save(module.layer.state_dict(), d / "toy.pt"),
-        parent=None,
-        data_fingerprint="fp",
-    )
-    return module, result, trainer
 
 
 def test_sigusr1_checkpoints_requeues_and_the_requeued_start_resumes_exactly(tmp_path, slurm, caplog):
@@ -298,7 +223,7 @@ def test_a_requeued_cli_run_resumes_and_exports_what_an_uninterrupted_run_does(t
     as an uninterrupted run."""
     import sys
 
-    from test_faults_recovery import _same_export
+    from helpers.toy_fit import same_export
 
     bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol_calls"
     bin_dir.mkdir()
@@ -355,7 +280,7 @@ def test_a_requeued_cli_run_resumes_and_exports_what_an_uninterrupted_run_does(t
     assert requeued.returncode == 0, requeued.stderr[-3000:]
     assert f"resuming from {out}/checkpoints/sigterm.ckpt" in requeued.stdout + requeued.stderr
     assert json_step(out) == 12
-    _same_export(straight, out)
+    same_export(straight, out)
 
 
 def json_step(run_dir: Path) -> int:
@@ -386,7 +311,7 @@ def test_two_ranks_under_slurm_stop_together_requeue_once_and_resume_exactly(ft_
     uninterrupted two-rank run saw, and export the same expert bit for bit."""
     import sys
 
-    from test_faults_recovery import _same_export
+    from helpers.toy_fit import same_export
 
     tmp, _, base = ft_setup
     bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol_calls"
@@ -449,4 +374,4 @@ def test_two_ranks_under_slurm_stop_together_requeue_once_and_resume_exactly(ft_
     assert [rc for _, rc in requeued] == [0, 0], requeued[0][0][-3000:]
     assert f"resuming from {out}/checkpoints/sigterm.ckpt" in requeued[0][0]  # rank 0 says it
     assert seen("2") == seen("1")  # the same samples on each rank, in order
-    _same_export(tmp_path / "logs" / "streaming_ft" / "slurm" / "1", out)
+    same_export(tmp_path / "logs" / "streaming_ft" / "slurm" / "1", out)

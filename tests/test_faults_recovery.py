@@ -7,12 +7,10 @@ import json
 import lightning as L
 import pytest
 import torch
+from helpers.toy_fit import Toy, loader, same_export
 from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import OmegaConf
 
-from flashdrive_train.data.datamodule import ResumableLoader
-from flashdrive_train.data.samplers import RolloutBatchSampler
-from flashdrive_train.data.windows import WindowSpec
 from flashdrive_train.jobs import runner
 from flashdrive_train.jobs.callbacks import (
     LAST_GOOD,
@@ -21,41 +19,6 @@ from flashdrive_train.jobs.callbacks import (
     ResumeMidEpoch,
     StopOnNonFiniteLoss,
 )
-
-SPEC = WindowSpec(num_frames=2, num_history_steps=2, num_future_steps=2)
-POSES = [9, 9, 9]  # 7 windows per clip; with a cap of 2 per clip: 6 samples, 3 batches of 2 per epoch
-
-
-class _Keys(torch.utils.data.Dataset):
-    def __getitem__(self, sample):
-        return sample
-
-
-def loader() -> ResumableLoader:
-    sampler = RolloutBatchSampler(POSES, SPEC, batch_size=2, per_clip_cap=2, seed=0)
-    return ResumableLoader(_Keys(), batch_sampler=sampler, collate_fn=keys_tensor)
-
-
-def keys_tensor(samples) -> torch.Tensor:
-    return torch.tensor([[s.clip_index + 1.0, s.start_i0 / 10.0] for s in samples])
-
-
-class Toy(L.LightningModule):
-    """A linear fit of the sample keys; ``poison``: the global steps whose loss is made NaN."""
-
-    def __init__(self, lr: float = 1e-2, poison: tuple[int, ...] = (), sgd: bool = False):
-        super().__init__()
-        torch.manual_seed(0)
-        self.layer = torch.nn.Linear(2, 1)
-        self.lr, self.poison, self.sgd, self.seen = lr, poison, sgd, []
-
-    def training_step(self, batch, batch_idx):
-        self.seen.append(batch.tolist())
-        loss = ((self.layer(batch).squeeze(-1) - batch[:, 0]) ** 2).mean()
-        return loss * float("nan") if self.global_step in self.poison else loss
-
-    def configure_optimizers(self):
-        return (torch.optim.SGD if self.sgd else torch.optim.AdamW)(self.parameters(), lr=self.lr)
 
 
 def fit(tmp_path, max_steps: int, module: Toy, ckpt=None, callbacks=()) -> L.Trainer:
@@ -261,15 +224,6 @@ def test_a_cut_short_evaluation_loses_no_training(tmp_path):
 SMALL_EPOCHS = ["data.per_clip_cap=2", "data.prepare_workers=0"]
 
 
-def _same_export(a, b) -> None:
-    from flashdrive_train.model.loading import read_safetensors_dir
-
-    x, y = read_safetensors_dir(a / "export"), read_safetensors_dir(b / "export")
-    assert set(x) == set(y) and all(torch.equal(x[k], y[k]) for k in x), [
-        k for k in x if not torch.equal(x[k], y[k])
-    ]
-
-
 @pytest.mark.slow
 def test_sft_blow_up_leaves_a_last_good_that_resumes_at_a_sane_lr(tmp_path):
     """contract: after a loss blow-up (`sft debug=fdr trainer.fast_dev_run=3 sft.stage1.lr=1e30`)
@@ -308,7 +262,7 @@ def test_sft_resumes_exactly_mid_epoch(tmp_path):
     sft.run(compose_job("sft", tmp_path, *run, f"paths.output_dir={a}"))
     ckpt = f"ckpt_path={a}/checkpoints/step0000003.ckpt"
     assert sft.run(compose_job("sft", tmp_path, *run, ckpt, f"paths.output_dir={b}"))["step"] == 5
-    _same_export(a, b)
+    same_export(a, b)
 
 
 @pytest.mark.slow
@@ -325,7 +279,7 @@ def test_streaming_ft_resumes_exactly_mid_epoch(ft_setup):
     streaming_ft.run(compose_ft(tmp, *run, *SMALL_EPOCHS, f"paths.output_dir={a}"))
     ckpt = f"ckpt_path={a}/checkpoints/step0000003.ckpt"
     streaming_ft.run(compose_ft(tmp, *run, *SMALL_EPOCHS, ckpt, f"paths.output_dir={b}"))
-    _same_export(a, b)
+    same_export(a, b)
 
 
 @pytest.mark.slow
@@ -348,7 +302,7 @@ def test_drafter_resumes_exactly_from_a_max_steps_stop(ft_setup):
     periodic = [f"ckpt_path={tmp}/d5/checkpoints/step0000003.ckpt", "trainer.max_steps=5", *run]
     drafter.run(compose_drafter(tmp, base, "d5from3", *periodic))
     for other in ("d3to5", "d5from3"):
-        _same_export(tmp / "d5", tmp / other)
+        same_export(tmp / "d5", tmp / other)
     epoch = lambda r: torch.load(tmp / r / "checkpoints" / runner.TRAINED, weights_only=True)["epoch"]  # noqa: E731
     assert epoch("d3to5") == epoch("d5")  # main: one epoch further
 
@@ -366,7 +320,7 @@ def test_drafter_resumed_in_another_run_dir_keeps_the_best_tau_of_before(ft_setu
     drafter.run(compose_drafter(tmp, base, "v6", *run, "callbacks.checkpoint.every_n_train_steps=3"))
     resumed = [f"ckpt_path={tmp}/v6/checkpoints/step0000003.ckpt", *run]
     drafter.run(compose_drafter(tmp, base, "v6from3", *resumed))
-    _same_export(tmp / "v6", tmp / "v6from3")  # main: the best of steps 4 and 6 only
+    same_export(tmp / "v6", tmp / "v6from3")  # main: the best of steps 4 and 6 only
 
 
 @pytest.mark.slow

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers.toy_fit import SignalAt, toy_job
 from omegaconf import OmegaConf
-from test_cluster import SignalAt, toy_job
 
 from flashdrive_train.ckpt_check import check_whole, resumable
 from flashdrive_train.files import CorruptFileError, atomic_write_text
@@ -296,7 +296,7 @@ def test_a_checkpoint_moved_from_its_run_still_refuses_other_settings(tmp_path):
     """contract: checkpoints carry their run-defining settings and world size, so a resume from one
     away from its run dir (no config.yaml beside it) is refused too, naming each difference."""
     import lightning as L
-    from test_faults_recovery import Toy, loader
+    from helpers.toy_fit import Toy, loader
 
     from flashdrive_train.jobs.callbacks import SameRunSettings
 

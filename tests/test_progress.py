@@ -152,7 +152,7 @@ def test_sft_evaluation_emits_its_progress_lines(caplog):
 def test_eval_rows_and_shard_loading_show_their_counts(caplog, tmp_path):
     """contract: score_row counts the compile warm-up and the scored steps; loading a sharded
     checkpoint counts its shards."""
-    from test_scoring import CLIPS, Engine
+    from helpers.scoring import CLIPS, Engine
 
     from flashdrive_train.inference.scoring import score_row
     from flashdrive_train.model.loading import load_into_meta, stored_tensors, write_safetensors_dir
