@@ -206,7 +206,7 @@ def test_a_cut_short_evaluation_loses_no_training(tmp_path):
     trained = Toy()
     with pytest.raises(KeyboardInterrupt):
         _end(tmp_path / "run", trained, None, killed)
-    ckpt = tmp_path / "run" / "checkpoints" / runner.TRAINED
+    ckpt = tmp_path / "run" / "checkpoints" / runner.TRAINED_CKPT
     assert torch.load(ckpt, map_location="cpu", weights_only=True)["global_step"] == 3  # main: absent
     assert not (tmp_path / "run" / "export").exists()
     rerun = Toy()
@@ -303,7 +303,7 @@ def test_drafter_resumes_exactly_from_a_max_steps_stop(ft_setup):
     drafter.run(compose_drafter(tmp, base, "d5from3", *periodic))
     for other in ("d3to5", "d5from3"):
         same_export(tmp / "d5", tmp / other)
-    epoch = lambda r: torch.load(tmp / r / "checkpoints" / runner.TRAINED, weights_only=True)["epoch"]  # noqa: E731
+    epoch = lambda r: torch.load(tmp / r / "checkpoints" / runner.TRAINED_CKPT, weights_only=True)["epoch"]  # noqa: E731
     assert epoch("d3to5") == epoch("d5")  # main: one epoch further
 
 
@@ -362,7 +362,7 @@ def test_sigterm_during_the_evaluation_leaves_the_trained_checkpoint(ft_setup):
         stderr=subprocess.STDOUT,
         text=True,
     )
-    trained = out / "checkpoints" / runner.TRAINED
+    trained = out / "checkpoints" / runner.TRAINED_CKPT
     for _ in range(1800):
         if trained.exists() or child.poll() is not None:
             break
@@ -372,7 +372,7 @@ def test_sigterm_during_the_evaluation_leaves_the_trained_checkpoint(ft_setup):
     child.send_signal(signal.SIGTERM)
     log = child.communicate(timeout=300)[0]
     assert child.returncode == 128 + signal.SIGTERM, log[-3000:]
-    assert "to continue, rerun" in log and "it resumes from" in log and runner.TRAINED in log
+    assert "to continue, rerun" in log and "it resumes from" in log and runner.TRAINED_CKPT in log
     assert not (out / "export").exists()
     assert torch.load(trained, map_location="cpu", weights_only=True)["global_step"] == 2
     rerun = compose_ft(tmp, f"base={base}", "trainer.max_steps=2", f"paths.output_dir={tmp}/rerun_eval")

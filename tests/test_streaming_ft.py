@@ -63,8 +63,8 @@ def test_only_expert_and_projections_train(ft_setup):
     assert not model.vlm.training and not any(p.requires_grad for p in model.vlm.parameters())
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
     assert changed, "nothing trained"
-    assert all(k.split(".", 1)[0] in streaming_ft.TRAINED for k in changed), sorted(changed)
-    for part in streaming_ft.TRAINED:  # each trained part moved
+    assert all(k.split(".", 1)[0] in streaming_ft.TRAINED_PARTS for k in changed), sorted(changed)
+    for part in streaming_ft.TRAINED_PARTS:  # each trained part moved
         assert any(k.startswith(part + ".") for k in changed), part
     assert set(rec.Ls) <= {3, 4} and len(rec.losses) == 6
 
@@ -124,7 +124,7 @@ def test_run_exports_an_overlay_and_reports_three_settings(ft_setup, monkeypatch
     export = tmp / "a" / "export"
     tensors = read_safetensors_dir(export)
     model = load_vla(base)
-    want = {k for k in model.state_dict() if k.split(".", 1)[0] in streaming_ft.TRAINED}
+    want = {k for k in model.state_dict() if k.split(".", 1)[0] in streaming_ft.TRAINED_PARTS}
     assert set(tensors) == want  # exactly the trained parts, under Alpamayo's names
     # base + overlay == the trained weights of the last checkpoint
     merged = load_vla(base, overlay=export)

@@ -69,7 +69,7 @@ def memory_estimate(
     vla_cfg = dataclasses.replace(vla_cfg, dtype=str(rc.model.get("dtype", vla_cfg.dtype)))
     batch = int(rc.data.batch_size)
     if job == "streaming_ft":
-        from .streaming_ft import TRAINED
+        from .streaming_ft import TRAINED_PARTS
 
         sf = rc.streaming_ft
 
@@ -80,7 +80,7 @@ def memory_estimate(
                 batch=b,
                 rollout_max=int(sf.rollout[1]),
                 coc_tokens=int(sf.decode.max_new_tokens),
-                trained=tuple(TRAINED),
+                trained=tuple(TRAINED_PARTS),
             )
     else:
         from ..model.drafter import Drafter, drafter_config_for

@@ -30,7 +30,7 @@ from .logs import Logged, log_report
 
 log = logging.getLogger(__name__)
 
-TRAINED = "trained.ckpt"  # under <run dir>/checkpoints: the finished training, saved before evaluation
+TRAINED_CKPT = "trained.ckpt"  # under <run dir>/checkpoints: the finished training, saved before evaluation
 
 
 class _TrainingRan(L.Callback):
@@ -99,7 +99,7 @@ def fit_evaluate_export(
         except SIGTERMException:  # a preemption signal, the step finished and checkpointed
             raise _preempted(cfg, trainer) from None
         if ran.ran or not cfg.get("ckpt_path"):
-            trained = out / "checkpoints" / TRAINED
+            trained = out / "checkpoints" / TRAINED_CKPT
             trainer.save_checkpoint(trained)  # on every rank: a sharded strategy gathers the state
         else:  # resumed from a finished training: that checkpoint is the trained one
             trained = Path(cfg.ckpt_path)

@@ -53,7 +53,7 @@ from .training import (
 
 log = logging.getLogger(__name__)
 
-TRAINED = EXPERT_PARTS
+TRAINED_PARTS = EXPERT_PARTS  # the model parts streaming_ft trains (and exports as overlays)
 
 
 @dataclass
@@ -82,7 +82,7 @@ class RolloutCollate:
 
 def trained_part(name: str) -> bool:
     """Whether a parameter/state name of the VLA belongs to a part this job trains."""
-    return name.split(".", 1)[0] in TRAINED
+    return name.split(".", 1)[0] in TRAINED_PARTS
 
 
 def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: dict[str, Any], generator=None):
@@ -99,7 +99,7 @@ class StreamingFTModule(TrainedStateOnly, L.LightningModule):
     """Checkpoints hold the trained parts only (``TrainedStateOnly``): the frozen VLM comes from the
     base, whose fingerprint is ``base_fingerprint``."""
 
-    trained_prefixes = tuple(f"model.{part}." for part in TRAINED)
+    trained_prefixes = tuple(f"model.{part}." for part in TRAINED_PARTS)
 
     def __init__(
         self,
@@ -226,7 +226,10 @@ def evaluate_streaming(
         "by_step": {
             "steps": sorted(set(since)),
             **{
-                s: [mean_of_clip_means(*_at(per[s]["m1"], clip_ids, since, k)) for k in sorted(set(since))]
+                s: [
+                    mean_of_clip_means(*_scored_at_step(per[s]["m1"], clip_ids, since, k))
+                    for k in sorted(set(since))
+                ]
                 for s in SETTINGS
             },
         }
@@ -237,9 +240,13 @@ def evaluate_streaming(
             f"streaming_ft eval: no scored window after eval.warmup={eval_cfg['warmup']} streaming steps "
             f"(eval.steps={len(clips[0])}, eval.every={eval_cfg['every']})"
         )
-    shift, spread, same_coc = _kept(shift, keep), _kept(spread, keep) if spread else [], _kept(same_coc, keep)
-    clip_ids, refs, templates = _kept(clip_ids, keep), _kept(refs, keep), _kept(templates, keep)
-    per = {s: {m: _kept(v, keep) for m, v in r.items()} for s, r in per.items()}
+    shift, spread, same_coc = (
+        _selected(shift, keep),
+        _selected(spread, keep) if spread else [],
+        _selected(same_coc, keep),
+    )
+    clip_ids, refs, templates = _selected(clip_ids, keep), _selected(refs, keep), _selected(templates, keep)
+    per = {s: {m: _selected(v, keep) for m, v in r.items()} for s, r in per.items()}
     for name, r in per.items():
         out[name] = {
             "minade_1": mean_of_clip_means(r["m1"], clip_ids),
@@ -282,14 +289,15 @@ def evaluate_streaming(
     return out
 
 
-def _kept(values: list, keep: list[bool]) -> list:
+def _selected(values: list, keep: list[bool]) -> list:
+    """The ``values`` whose ``keep`` is true."""
     return [v for v, ok in zip(values, keep, strict=True) if ok]
 
 
-def _at(values: list[float], clip_ids: list[str], since: list[int], k: int) -> tuple[list, list]:
+def _scored_at_step(values: list[float], clip_ids: list[str], since: list[int], k: int) -> tuple[list, list]:
     """The values and clip ids of the windows scored ``k`` streaming steps after the full prefill."""
     keep = [s == k for s in since]
-    return _kept(values, keep), _kept(clip_ids, keep)
+    return _selected(values, keep), _selected(clip_ids, keep)
 
 
 def report(result: dict[str, Any], out: Path, k: int) -> Logged:
@@ -401,17 +409,17 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     # base and dataset are checked (and the data prepared) before any weight is read
     prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
     fingerprint = base_fingerprint(base_dir)  # of the weights loaded now, recorded in the export
-    model, tokenizer = load_base(base_dir, **base_options(cfg), keep_fp32=TRAINED)  # fp32 masters
+    model, tokenizer = load_base(base_dir, **base_options(cfg), keep_fp32=TRAINED_PARTS)  # fp32 masters
     log.info("streaming_ft: base %s (%s)", base_dir, fingerprint)
-    sft = to_plain(cfg.streaming_ft)
+    ft_settings = to_plain(cfg.streaming_ft)
     builder = BatchBuilder(model, tokenizer)
     dm = build_datamodule(
-        cfg, prepared_dir, model.cfg, RolloutCollate(builder), l_range=tuple(sft["rollout"])
+        cfg, prepared_dir, model.cfg, RolloutCollate(builder), l_range=tuple(ft_settings["rollout"])
     )
     held_out_set = eval_set(cfg, model.cfg, dm)  # prepared now: a bad eval_data fails before training
     trainer = build_trainer(cfg)
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
-    module = StreamingFTModule(model, sft, total, cfg.seed, fingerprint)
+    module = StreamingFTModule(model, ft_settings, total, cfg.seed, fingerprint)
 
     def held_out() -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
@@ -439,6 +447,6 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         write_model=lambda d: save_overlay(model, d),
         parent=base_dir,
         data_fingerprint=prep["fingerprint"],
-        metadata={"overlays": list(TRAINED), "base_fingerprint": fingerprint},
+        metadata={"overlays": list(TRAINED_PARTS), "base_fingerprint": fingerprint},
         undefined_ok=undefined_ok(cfg.eval.num_samples),
     )
