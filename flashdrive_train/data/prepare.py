@@ -249,6 +249,49 @@ def _dataset_fingerprint(final: Path) -> str | None:
 def _prepare_locked(source, out, settings, part_size, strict, progress, num_workers) -> PrepareSummary:
     final = out / "dataset"
     summary_path = out / "summary.json"
+    config_fp = settings.fingerprint
+
+    datasets.disable_progress_bars()  # ours is the one bar over clips
+    t_start = time.perf_counter()
+    parts_dir = out / "parts"
+    written = _write_parts(source, out, settings, part_size, strict, progress, num_workers)
+    part_paths, skipped, reused = written
+
+    parts = [p for p in part_paths if json.loads((p / "flashdrive_part.json").read_text())["kept"]]
+    if not parts:
+        raise _none_kept(settings, skipped)
+    merged = datasets.concatenate_datasets([datasets.load_from_disk(str(p)) for p in parts])
+    kept_ids = list(merged["clip_id"])
+    fingerprint = _hash({"config": config_fp, "kept": kept_ids})
+    checksum = content_checksum(_read_meta(merged))
+    _atomic_save(merged, final, {"fingerprint": fingerprint})
+    del merged  # its arrow files are the parts', removed next
+    for p in part_paths:  # everything now lives in the final dataset
+        remove_ours(p)
+    if not any(parts_dir.iterdir()):
+        parts_dir.rmdir()
+    summary = PrepareSummary(
+        fingerprint=fingerprint,
+        kept=len(kept_ids),
+        skipped=dict(Counter(skipped.values())),
+        skipped_clips=skipped,
+        bytes_on_disk=_dir_bytes(final),
+        seconds=time.perf_counter() - t_start,
+        reused_parts=reused,
+        config_fingerprint=config_fp,
+        content_checksum=checksum,
+    )
+    tmp = summary_path.with_name(".tmp-summary.json")
+    tmp.write_text(json.dumps(summary.to_dict(), indent=2))
+    tmp.rename(summary_path)
+    return summary
+
+
+def _write_parts(
+    source, out: Path, settings, part_size: int, strict: bool, progress: bool, num_workers: int
+) -> tuple[list[Path], dict[str, str], int]:
+    """Every part of ``part_size`` clips under ``out/parts``, each reused when its manifest matches:
+    (the parts' folders, clip id -> why it was skipped, how many parts were reused)."""
     ids, cameras, size, spec, config_fp = (
         list(settings.clip_ids),
         settings.cameras,
@@ -256,9 +299,6 @@ def _prepare_locked(source, out, settings, part_size, strict, progress, num_work
         settings.spec,
         settings.fingerprint,
     )
-
-    datasets.disable_progress_bars()  # ours is the one bar over clips
-    t_start = time.perf_counter()
     parts_dir = out / "parts"
     parts_dir.mkdir(parents=True, exist_ok=True)
     skipped: dict[str, str] = {}
@@ -292,46 +332,22 @@ def _prepare_locked(source, out, settings, part_size, strict, progress, num_work
             _atomic_save(ds, dest, {"fingerprint": part_fp, "skipped": part_skipped, "kept": len(rows)})
             skipped.update(part_skipped)
             part_paths.append(dest)
+    return part_paths, skipped, reused
 
-    parts = [p for p in part_paths if json.loads((p / "flashdrive_part.json").read_text())["kept"]]
-    if not parts:
-        counts = dict(Counter(skipped.values()))
-        hint = (
-            f"; a window of model.window (num_frames={spec.num_frames}, "
-            f"num_history_steps={spec.num_history_steps}, "
-            f"num_future_steps={spec.num_future_steps}) needs {spec.min_poses} poses "
-            f"({spec.min_poses * spec.step_us / 1e6:.1f} s) per clip"
-            if ClipError.TOO_SHORT in counts
-            else ""
-        )
-        raise ValueError(
-            f"prepare kept no clip of {len(ids)} from {settings.source}; skipped: {counts}{hint}"
-        )
-    merged = datasets.concatenate_datasets([datasets.load_from_disk(str(p)) for p in parts])
-    kept_ids = list(merged["clip_id"])
-    fingerprint = _hash({"config": config_fp, "kept": kept_ids})
-    checksum = content_checksum(_read_meta(merged))
-    _atomic_save(merged, final, {"fingerprint": fingerprint})
-    del merged  # its arrow files are the parts', removed next
-    for p in part_paths:  # everything now lives in the final dataset
-        remove_ours(p)
-    if not any(parts_dir.iterdir()):
-        parts_dir.rmdir()
-    summary = PrepareSummary(
-        fingerprint=fingerprint,
-        kept=len(kept_ids),
-        skipped=dict(Counter(skipped.values())),
-        skipped_clips=skipped,
-        bytes_on_disk=_dir_bytes(final),
-        seconds=time.perf_counter() - t_start,
-        reused_parts=reused,
-        config_fingerprint=config_fp,
-        content_checksum=checksum,
+
+def _none_kept(settings, skipped: dict[str, str]) -> ValueError:
+    """Prepare kept no clip: the reasons counted, and for too-short clips what a window needs."""
+    ids, spec = list(settings.clip_ids), settings.spec
+    counts = dict(Counter(skipped.values()))
+    hint = (
+        f"; a window of model.window (num_frames={spec.num_frames}, "
+        f"num_history_steps={spec.num_history_steps}, "
+        f"num_future_steps={spec.num_future_steps}) needs {spec.min_poses} poses "
+        f"({spec.min_poses * spec.step_us / 1e6:.1f} s) per clip"
+        if ClipError.TOO_SHORT in counts
+        else ""
     )
-    tmp = summary_path.with_name(".tmp-summary.json")
-    tmp.write_text(json.dumps(summary.to_dict(), indent=2))
-    tmp.rename(summary_path)
-    return summary
+    return ValueError(f"prepare kept no clip of {len(ids)} from {settings.source}; skipped: {counts}{hint}")
 
 
 def _report_skip(err: ClipError, progress: bool) -> None:

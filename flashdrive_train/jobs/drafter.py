@@ -263,16 +263,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     fingerprint = base_fingerprint(base_dir)  # of the target loaded now, recorded in the export
     target, tokenizer = load_base(base_dir, **base_options(cfg))
     dcfg = to_plain(cfg.drafter)
-    drafter = Drafter(
-        drafter_config_for(
-            target.cfg,
-            dcfg["mask_token"],
-            block_size=block,
-            num_hidden_layers=dcfg["num_hidden_layers"],
-            context_len=dcfg["context_len"],
-            target_layer_ids=list(dcfg["target_layer_ids"] or []),
-        )
-    )
+    drafter = _new_drafter(target, dcfg, block)
     builder = BatchBuilder(target, tokenizer)
     eval_cfg = to_plain(cfg.eval)
     eval_context = eval_cfg.get("context") or dcfg["context"]
@@ -302,34 +293,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     module.frozen_from = fingerprint
     module.best_tau_checkpoint = best
     if dcfg.get("offline_cache"):
-        module.hidden_cache = HiddenStateCache(
-            dcfg["offline_cache"],
-            {
-                "target": str(base_dir),
-                "target_metadata": read_export_metadata(base_dir),
-                "target_fingerprint": fingerprint,  # another base at the same path is another cache
-                "taps": drafter.cfg.target_layer_ids,
-                "context": dcfg["context"],
-                "decode": dcfg["decode"],
-                "block": block,
-                "context_len": drafter.cfg.context_len,
-                "data": prep["fingerprint"],
-            },
-        )
-        log.info(
-            "drafter: offline cache %s (%d samples already captured)",
-            module.hidden_cache.dir,
-            len(module.hidden_cache),
-        )
+        module.hidden_cache = _offline_cache(dcfg, base_dir, fingerprint, drafter, prep["fingerprint"])
 
     def held_out() -> dict[str, Any]:
-        chosen = module.best_tau()
-        if chosen is not None:
-            state = torch.load(chosen["path"], map_location="cpu", weights_only=True)["state_dict"]
-            module.load_state_dict(state)
-            log.info("drafter: best τ checkpoint %s (τ %.3f)", chosen["path"], chosen["score"])
-        what = "drafter: closed-loop evaluation"
-        pairs, t_plain, t_spec = closed_loop(target, drafter, builder, val, eval_cfg["max_new_tokens"], what)
+        pairs, t_plain, t_spec = _best_tau_closed_loop(module, val, eval_cfg["max_new_tokens"])
         summary = summarize(pairs, block)
         summary.update(
             block=block,
@@ -365,6 +332,57 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         },
         undefined_ok=("tau_se", "tau_ceiling_se"),  # standard errors over clips: NaN below 2 clips
     )
+
+
+def _new_drafter(target: AlpamayoVLA, dcfg: dict[str, Any], block: int) -> Drafter:
+    """A fresh drafter for ``target`` under the ``drafter`` section's shape."""
+    return Drafter(
+        drafter_config_for(
+            target.cfg,
+            dcfg["mask_token"],
+            block_size=block,
+            num_hidden_layers=dcfg["num_hidden_layers"],
+            context_len=dcfg["context_len"],
+            target_layer_ids=list(dcfg["target_layer_ids"] or []),
+        )
+    )
+
+
+def _offline_cache(
+    dcfg: dict[str, Any], base_dir: Path, fingerprint: str, drafter: Drafter, data_fingerprint: str
+) -> HiddenStateCache:
+    """The captured hidden states of ``drafter.offline_cache``, keyed by everything that shapes them."""
+    cache = HiddenStateCache(
+        dcfg["offline_cache"],
+        {
+            "target": str(base_dir),
+            "target_metadata": read_export_metadata(base_dir),
+            "target_fingerprint": fingerprint,  # another base at the same path is another cache
+            "taps": drafter.cfg.target_layer_ids,
+            "context": dcfg["context"],
+            "decode": dcfg["decode"],
+            "block": drafter.cfg.block_size,
+            "context_len": drafter.cfg.context_len,
+            "data": data_fingerprint,
+        },
+    )
+    log.info("drafter: offline cache %s (%d samples already captured)", cache.dir, len(cache))
+    return cache
+
+
+def _best_tau_closed_loop(
+    module: DrafterModule, val: list[list[Window]], max_new_tokens: int
+) -> tuple[list, float, float]:
+    """The best-τ checkpoint's drafter (the last one's without it) drafting ``val``'s last windows in
+    closed loop: ``closed_loop``'s (plain, speculative) pairs and its plain and speculative seconds."""
+    chosen = module.best_tau()
+    if chosen is not None:
+        state = torch.load(chosen["path"], map_location="cpu", weights_only=True)["state_dict"]
+        module.load_state_dict(state)
+        log.info("drafter: best τ checkpoint %s (τ %.3f)", chosen["path"], chosen["score"])
+    what = "drafter: closed-loop evaluation"
+    target, drafter, builder = module.target, module.drafter, module.builder
+    return closed_loop(target, drafter, builder, val, max_new_tokens, what)
 
 
 def _train_loader(dm: DrivingDataModule, trainer: L.Trainer) -> DataLoader:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -165,6 +165,37 @@ def undefined_ok(k: int) -> tuple[str, ...]:
     return (*UNDEFINED_OK, *(f"summary.{s}_se_minade_{k}" for s in SETTINGS))
 
 
+@dataclass
+class WindowScores:
+    """One entry per scored window: each setting's minADE_1, minADE_k and CoC, the window's clip,
+    reference CoC ids and template, and its streaming steps since the full prefill; and what streaming
+    changes (plan shift, same CoC) against the sampler's own spread."""
+
+    per: dict[str, dict[str, list]] = field(
+        default_factory=lambda: {s: {"m1": [], "mk": [], "coc": []} for s in SETTINGS}
+    )
+    clip_ids: list[str] = field(default_factory=list)
+    refs: list[list[int]] = field(default_factory=list)
+    templates: list[str | None] = field(default_factory=list)
+    since: list[int] = field(default_factory=list)
+    shift: list[float] = field(default_factory=list)
+    spread: list[float] = field(default_factory=list)
+    same_coc: list[float] = field(default_factory=list)
+
+    def selected(self, keep: list[bool]) -> WindowScores:
+        """The windows whose ``keep`` is true."""
+        return WindowScores(
+            per={s: {m: _selected(v, keep) for m, v in r.items()} for s, r in self.per.items()},
+            clip_ids=_selected(self.clip_ids, keep),
+            refs=_selected(self.refs, keep),
+            templates=_selected(self.templates, keep),
+            since=_selected(self.since, keep),
+            shift=_selected(self.shift, keep),
+            spread=_selected(self.spread, keep) if self.spread else [],
+            same_coc=_selected(self.same_coc, keep),
+        )
+
+
 @torch.no_grad()
 def evaluate_streaming(
     base: AlpamayoVLA,
@@ -177,6 +208,42 @@ def evaluate_streaming(
     """Stream held-out clips in lockstep and score windows after warm-up three ways: full recompute
     with the base expert, streaming with the base expert, streaming with the fine-tuned expert. All
     three see the same noise per (window, sample); the two streaming settings share the CoC."""
+    scores = _score_windows(base, tuned, builder, clips, eval_cfg, seed)
+    # minADE_1 against streaming steps since the full prefill (step 0 is the full prefill itself:
+    # streaming equals full recompute there), then the summary over the steps after warm-up only
+    steps = sorted(set(scores.since))
+    out: dict[str, Any] = {
+        "by_step": {
+            "steps": steps,
+            **{
+                s: [
+                    mean_of_clip_means(
+                        *_scored_at_step(scores.per[s]["m1"], scores.clip_ids, scores.since, k)
+                    )
+                    for k in steps
+                ]
+                for s in SETTINGS
+            },
+        }
+    }
+    keep = [k >= eval_cfg["warmup"] for k in scores.since]
+    if not any(keep):
+        raise ValueError(
+            f"streaming_ft eval: no scored window after eval.warmup={eval_cfg['warmup']} streaming steps "
+            f"(eval.steps={len(clips[0])}, eval.every={eval_cfg['every']})"
+        )
+    return {**out, **_summary(scores.selected(keep), eval_cfg["num_samples"])}
+
+
+def _score_windows(
+    base: AlpamayoVLA,
+    tuned: AlpamayoVLA,
+    builder: BatchBuilder,
+    clips: list[list[Window]],
+    eval_cfg: dict[str, Any],
+    seed: int,
+) -> WindowScores:
+    """Every ``eval.every``-th window of the clips streamed in lockstep, scored in the three settings."""
     base.eval()
     tuned.eval()
     device = next(base.parameters()).device  # batches and noise go to the models' device
@@ -184,9 +251,8 @@ def evaluate_streaming(
     k_samples, num_steps = eval_cfg["num_samples"], eval_cfg.get("num_steps")
     dec_kw = {"max_new_tokens": eval_cfg["max_new_tokens"]}
     g = torch.Generator().manual_seed(seed)
-    per: dict[str, dict[str, list]] = {s: {"m1": [], "mk": [], "coc": []} for s in SETTINGS}
-    clip_ids, refs, templates, since = [], [], [], []  # since: streaming steps since the full prefill
-    shift, spread, same_coc = [], [], []  # what streaming changes, and the sampler's own scale
+    scores = WindowScores()
+    per = scores.per
     for k in track(range(len(clips[0])), "streaming_ft: held-out streaming", unit="steps"):
         ws = [c[k] for c in clips]
         logits = state.step(state.batch(builder, ws).to(device))
@@ -212,41 +278,23 @@ def evaluate_streaming(
             per[name]["coc"] += dec.coc
         # the same noise draw planned from the streamed and the recomputed cache: how far the stale
         # cache moves the plan; two noise draws of one cache: how far the sampler alone moves it
-        shift += ade(plans["streaming_base"][:, 0], plans["full_base"][:, 0]).tolist()
+        scores.shift += ade(plans["streaming_base"][:, 0], plans["full_base"][:, 0]).tolist()
         if k_samples > 1:
-            spread += ade(plans["full_base"][:, 1], plans["full_base"][:, 0]).tolist()
-        same_coc += [float(a == b) for a, b in zip(stream.coc, recompute.coc, strict=True)]
-        clip_ids += [w.clip_id for w in ws]
-        refs += [builder.coc_ids(w.coc) for w in ws]
-        templates += [template_of(w.coc) for w in ws]
-        since += [k] * len(ws)
-    # minADE_1 against streaming steps since the full prefill (step 0 is the full prefill itself:
-    # streaming equals full recompute there), then the summary over the steps after warm-up only
-    out: dict[str, Any] = {
-        "by_step": {
-            "steps": sorted(set(since)),
-            **{
-                s: [
-                    mean_of_clip_means(*_scored_at_step(per[s]["m1"], clip_ids, since, k))
-                    for k in sorted(set(since))
-                ]
-                for s in SETTINGS
-            },
-        }
-    }
-    keep = [k >= eval_cfg["warmup"] for k in since]
-    if not any(keep):
-        raise ValueError(
-            f"streaming_ft eval: no scored window after eval.warmup={eval_cfg['warmup']} streaming steps "
-            f"(eval.steps={len(clips[0])}, eval.every={eval_cfg['every']})"
-        )
-    shift, spread, same_coc = (
-        _selected(shift, keep),
-        _selected(spread, keep) if spread else [],
-        _selected(same_coc, keep),
-    )
-    clip_ids, refs, templates = _selected(clip_ids, keep), _selected(refs, keep), _selected(templates, keep)
-    per = {s: {m: _selected(v, keep) for m, v in r.items()} for s, r in per.items()}
+            scores.spread += ade(plans["full_base"][:, 1], plans["full_base"][:, 0]).tolist()
+        scores.same_coc += [float(a == b) for a, b in zip(stream.coc, recompute.coc, strict=True)]
+        scores.clip_ids += [w.clip_id for w in ws]
+        scores.refs += [builder.coc_ids(w.coc) for w in ws]
+        scores.templates += [template_of(w.coc) for w in ws]
+        scores.since += [k] * len(ws)
+    return scores
+
+
+def _summary(scores: WindowScores, k_samples: int) -> dict[str, Any]:
+    """Each setting's minADE_1, minADE_k and CoC accuracy over ``scores`` (the windows after warm-up),
+    and the summary: the streaming gap, the fine-tune's gain, their standard errors."""
+    per, clip_ids, refs, templates = scores.per, scores.clip_ids, scores.refs, scores.templates
+    shift, spread, same_coc = scores.shift, scores.spread, scores.same_coc
+    out: dict[str, Any] = {}
     for name, r in per.items():
         out[name] = {
             "minade_1": mean_of_clip_means(r["m1"], clip_ids),

@@ -20,6 +20,7 @@ from .config import (
     DiffusionConfig,
     ExpertConfig,
     ImageProcessorConfig,
+    TokenConfig,
     VLAConfig,
     VLMConfig,
     WindowConfig,
@@ -244,6 +245,51 @@ def _check_token_fields(cfg: VLAConfig, d: dict[str, Any], source: str) -> None:
             raise ValueError(f"{source}: {key}={d[key]} but this model's window gives {want}")
 
 
+def _vlm_config(d: dict[str, Any], source: str, backbone: Backbone | None) -> tuple[VLMConfig, Any]:
+    """The VLM's shapes (``vlm_config``, else the backbone folder's config.json, whose preprocessor
+    config comes back too), its text vocabulary resized to ``vocab_size`` as NVIDIA does."""
+    proc = None
+    if "vlm_config" in d:
+        vlm = VLMConfig.from_hf(d["vlm_config"], f"{source}: vlm_config")
+    elif backbone is not None:
+        try:
+            vlm = VLMConfig.from_hf(backbone.config, str(backbone.path / "config.json"))
+        except ConfigFieldError:
+            raise
+        except (KeyError, ValueError) as err:
+            raise ValueError(
+                f"{backbone.path / 'config.json'}: not a usable Qwen3-VL config ({err!s})"
+            ) from None
+        proc = backbone.image_processor
+    else:
+        raise ValueError(
+            f"{source}: names its backbone by vlm_name_or_path={d.get('vlm_name_or_path')!r} and inlines no "
+            "vlm_config; the backbone folder is needed for its shapes (read_vla_config resolves it)"
+        )
+    if "vocab_size" in d:  # NVIDIA: vlm_config.text_config.vocab_size = config.vocab_size
+        vlm = dataclasses.replace(vlm, text=dataclasses.replace(vlm.text, vocab_size=d["vocab_size"]))
+    return vlm, proc
+
+
+def _token_config(
+    base: TokenConfig, d: dict[str, Any], source: str, token_to_id: TokenLookup | None
+) -> TokenConfig:
+    """The trajectory tokenizers' vocabulary and bins and the chat-token ids; unset: ``base``'s."""
+    hist = d.get("hist_traj_tokenizer_cfg", {})
+    fut = d.get("traj_tokenizer_cfg", {})
+    return dataclasses.replace(
+        base,
+        base_vocab_size=d.get("traj_token_start_idx", base.base_vocab_size),
+        traj_vocab_size=d.get("traj_vocab_size", base.traj_vocab_size),
+        num_history_bins=hist.get("num_bins", base.num_history_bins),
+        num_future_bins=fut.get("num_bins", base.num_future_bins),
+        future_action_bound=float(fut.get("dims_max", [base.future_action_bound])[0]),
+        history_delta_min=tuple(hist.get("ego_xyz_min", base.history_delta_min)),
+        history_delta_max=tuple(hist.get("ego_xyz_max", base.history_delta_max)),
+        **_chat_ids(d, source, token_to_id),
+    )
+
+
 def vla_config_from_alpamayo(
     d: dict[str, Any],
     source: str = "config.json",
@@ -271,39 +317,8 @@ def vla_config_from_alpamayo(
         raise ValueError(
             f"{source}: vlm_backend={d.get('vlm_backend')!r}; only 'qwenvl3' (Qwen3-VL) is supported"
         )
-    proc = None
-    if "vlm_config" in d:
-        vlm = VLMConfig.from_hf(d["vlm_config"], f"{source}: vlm_config")
-    elif backbone is not None:
-        try:
-            vlm = VLMConfig.from_hf(backbone.config, str(backbone.path / "config.json"))
-        except ConfigFieldError:
-            raise
-        except (KeyError, ValueError) as err:
-            raise ValueError(
-                f"{backbone.path / 'config.json'}: not a usable Qwen3-VL config ({err!s})"
-            ) from None
-        proc = backbone.image_processor
-    else:
-        raise ValueError(
-            f"{source}: names its backbone by vlm_name_or_path={d.get('vlm_name_or_path')!r} and inlines no "
-            "vlm_config; the backbone folder is needed for its shapes (read_vla_config resolves it)"
-        )
-    if "vocab_size" in d:  # NVIDIA: vlm_config.text_config.vocab_size = config.vocab_size
-        vlm = dataclasses.replace(vlm, text=dataclasses.replace(vlm.text, vocab_size=d["vocab_size"]))
-    hist = d.get("hist_traj_tokenizer_cfg", {})
-    fut = d.get("traj_tokenizer_cfg", {})
-    tokens = dataclasses.replace(
-        base.tokens,
-        base_vocab_size=d.get("traj_token_start_idx", base.tokens.base_vocab_size),
-        traj_vocab_size=d.get("traj_vocab_size", base.tokens.traj_vocab_size),
-        num_history_bins=hist.get("num_bins", base.tokens.num_history_bins),
-        num_future_bins=fut.get("num_bins", base.tokens.num_future_bins),
-        future_action_bound=float(fut.get("dims_max", [base.tokens.future_action_bound])[0]),
-        history_delta_min=tuple(hist.get("ego_xyz_min", base.tokens.history_delta_min)),
-        history_delta_max=tuple(hist.get("ego_xyz_max", base.tokens.history_delta_max)),
-        **_chat_ids(d, source, token_to_id),
-    )
+    vlm, proc = _vlm_config(d, source, backbone)
+    tokens = _token_config(base.tokens, d, source, token_to_id)
     cfg = VLAConfig(
         model_type=model_type,
         vlm=vlm,

@@ -10,7 +10,7 @@ from .coc_grammar import SceneState
 from .config import CROSSWALK_PASSED_M, HIGH_SPEED, SLOW_SPEED, STOPPED_SPEED, SyntheticWorldConfig
 from .drivers import MIN_STOP_GAP_M
 from .lights import LightState
-from .observation import Observation
+from .observation import CrosswalksView, LeadView, LightView, Observation
 from .road import RoadGeometry
 
 # Events count only within these ranges of the ego (m): a light change, a lead's brake lamps, a
@@ -52,71 +52,12 @@ def scene_state(
     lead_here = lead is not None and lead.gap < cfg.lead_mention_m
     light = obs.light
     if light is not None and light.dist < cfg.light_mention_m:
-        st, dist = light.state, light.dist
-        f["light"] = st
-        f["light_near"] = dist < cfg.near_m
-        f["light_just_changed"] = light.since < cfg.just_changed_s
-        # behind its line for a stop; for a green any close car ahead: past the line or not looks the same
-        queue_m = cfg.queue_mention_m if st == LightState.GREEN else min(dist, cfg.queue_mention_m)
-        f["queued"] = lead_here and lead.gap < queue_m
-        # deceleration a stop needs (behind the queued car: about one car length and gap earlier)
-        stop_at = (
-            dist - cfg.driver.stop_margin_m - (cfg.traffic.car_size_m[0] + cfg.driver.min_gap_m) * f["queued"]
-        )
-        b_req = v * v / (2.0 * max(stop_at, MIN_STOP_GAP_M))
-        f["light_brake_firm"] = b_req > cfg.driver.comfort_decel
-        f["light_far"] = b_req < 0.5 * cfg.driver.comfort_decel
-        if st == LightState.GREEN:
-            # it starts the ego when the history shows the ego slow ("low" speed) near it: the moment
-            # it turned green is not visible in a few frames
-            starting = v < SLOW_SPEED and dist < cfg.light_start_m
-            f["light_action"] = "start" if starting else "go"
-        elif light.stopping:
-            f["light_action"] = "wait" if v < STOPPED_SPEED else "stop"
-        else:
-            f["light_action"] = "go"
+        f.update(_light_facts(light, v, lead, lead_here, cfg))
     if lead_here:
-        gap, lv = lead.gap, lead.speed
-        f["lead_near"] = gap < cfg.near_m
-        if lead.braking and lv >= STOPPED_SPEED:
-            f["lead"] = "braking"
-        elif lv < STOPPED_SPEED:
-            f["lead"] = "stopped"
-        elif lead.accel > 0.3 and lv > v + 0.5:  # accelerating and already opening the gap
-            f["lead"] = "pulling_away"
-        elif v - lv > 1.5:
-            f["lead"] = "closing"
-        else:
-            f["lead"] = "following"
-    # pedestrian: the nearest crosswalk ahead with someone at it
-    cw = obs.crosswalks
-    if cw is not None:
-        cd = cw.dist
-        near = (cd > CROSSWALK_PASSED_M) & (cd < cfg.pedestrian_mention_m)
-        for c in np.flatnonzero(near)[np.argsort(cd[near])]:
-            side = "right" if peds.direction[c] > 0 else "left"
-            if cw.conflict[c]:
-                f.update(
-                    pedestrian="crossing", pedestrian_side=side, pedestrian_near=bool(cd[c] < cfg.near_m)
-                )
-            elif cw.walking[c] and cw.on_road[c]:
-                f.update(pedestrian="cleared", pedestrian_side=side)
-            elif cw.waiting[c] and cd[c] < PEDESTRIAN_WAITING_M:
-                f.update(pedestrian="waiting", pedestrian_side=side)
-            else:
-                continue
-            break
-    # road shape
-    lo, hi = cfg.curve_preview_m
-    ks = np.interp(s + np.arange(lo, hi, 2.5), road.s, road.curvature)
-    kmax = ks[np.argmax(np.abs(ks))]
-    k_here = float(np.interp(s, road.s, road.curvature))
-    thr = cfg.curve_mention_curvature
-    if abs(k_here) > thr:
-        f.update(curve="left" if k_here > 0 else "right", in_curve=True)
-    elif abs(kmax) > thr:
-        v_ahead = np.interp(s + np.arange(0.0, hi, 2.5), road.s, v_allow).min()
-        f.update(curve="left" if kmax > 0 else "right", curve_slow=bool(v_ahead < v - 1.0))
+        f.update(_lead_facts(lead, v, cfg))
+    if obs.crosswalks is not None:
+        f.update(_pedestrian_facts(obs.crosswalks, peds, cfg))
+    f.update(_curve_facts(s, road, v_allow, v, cfg))
     lc = obs.lane_change
     if lc is not None:
         f.update(
@@ -126,6 +67,91 @@ def scene_state(
         )
     f["speed_up"] = v < obs.allowed_speed - 2.0
     return SceneState(**f)
+
+
+def _light_facts(
+    light: LightView, v: float, lead: LeadView | None, lead_here: bool, cfg: SyntheticWorldConfig
+) -> dict:
+    """The traffic light within mention range: its colour, distance, the queue before it, the braking
+    a stop needs and the ego's action."""
+    f: dict = {}
+    st, dist = light.state, light.dist
+    f["light"] = st
+    f["light_near"] = dist < cfg.near_m
+    f["light_just_changed"] = light.since < cfg.just_changed_s
+    # behind its line for a stop; for a green any close car ahead: past the line or not looks the same
+    queue_m = cfg.queue_mention_m if st == LightState.GREEN else min(dist, cfg.queue_mention_m)
+    f["queued"] = lead_here and lead.gap < queue_m
+    # deceleration a stop needs (behind the queued car: about one car length and gap earlier)
+    stop_at = (
+        dist - cfg.driver.stop_margin_m - (cfg.traffic.car_size_m[0] + cfg.driver.min_gap_m) * f["queued"]
+    )
+    b_req = v * v / (2.0 * max(stop_at, MIN_STOP_GAP_M))
+    f["light_brake_firm"] = b_req > cfg.driver.comfort_decel
+    f["light_far"] = b_req < 0.5 * cfg.driver.comfort_decel
+    if st == LightState.GREEN:
+        # it starts the ego when the history shows the ego slow ("low" speed) near it: the moment
+        # it turned green is not visible in a few frames
+        starting = v < SLOW_SPEED and dist < cfg.light_start_m
+        f["light_action"] = "start" if starting else "go"
+    elif light.stopping:
+        f["light_action"] = "wait" if v < STOPPED_SPEED else "stop"
+    else:
+        f["light_action"] = "go"
+    return f
+
+
+def _lead_facts(lead: LeadView, v: float, cfg: SyntheticWorldConfig) -> dict:
+    """The car ahead within mention range: near or not, and what it does against the ego."""
+    gap, lv = lead.gap, lead.speed
+    f: dict = {"lead_near": gap < cfg.near_m}
+    if lead.braking and lv >= STOPPED_SPEED:
+        f["lead"] = "braking"
+    elif lv < STOPPED_SPEED:
+        f["lead"] = "stopped"
+    elif lead.accel > 0.3 and lv > v + 0.5:  # accelerating and already opening the gap
+        f["lead"] = "pulling_away"
+    elif v - lv > 1.5:
+        f["lead"] = "closing"
+    else:
+        f["lead"] = "following"
+    return f
+
+
+def _pedestrian_facts(cw: CrosswalksView, peds: Pedestrians, cfg: SyntheticWorldConfig) -> dict:
+    """The nearest crosswalk ahead with someone at it: crossing, cleared or waiting, and from where."""
+    cd = cw.dist
+    near = (cd > CROSSWALK_PASSED_M) & (cd < cfg.pedestrian_mention_m)
+    for c in np.flatnonzero(near)[np.argsort(cd[near])]:
+        side = "right" if peds.direction[c] > 0 else "left"
+        if cw.conflict[c]:
+            return {
+                "pedestrian": "crossing",
+                "pedestrian_side": side,
+                "pedestrian_near": bool(cd[c] < cfg.near_m),
+            }
+        if cw.walking[c] and cw.on_road[c]:
+            return {"pedestrian": "cleared", "pedestrian_side": side}
+        if cw.waiting[c] and cd[c] < PEDESTRIAN_WAITING_M:
+            return {"pedestrian": "waiting", "pedestrian_side": side}
+    return {}
+
+
+def _curve_facts(
+    s: float, road: RoadGeometry, v_allow: np.ndarray, v: float, cfg: SyntheticWorldConfig
+) -> dict:
+    """The road's shape: in a curve, or one ahead within the preview and whether it slows the ego."""
+    lo, hi = cfg.curve_preview_m
+    ks = np.interp(s + np.arange(lo, hi, 2.5), road.s, road.curvature)
+    kmax = ks[np.argmax(np.abs(ks))]
+    k_here = float(np.interp(s, road.s, road.curvature))
+    thr = cfg.curve_mention_curvature
+    if abs(k_here) > thr:
+        return {"curve": "left" if k_here > 0 else "right", "in_curve": True}
+    if abs(kmax) > thr:
+        v_ahead = np.interp(s + np.arange(0.0, hi, 2.5), road.s, v_allow).min()
+        return {"curve": "left" if kmax > 0 else "right", "curve_slow": bool(v_ahead < v - 1.0)}
+    return {}
 
 
 def detect_events(
