@@ -18,10 +18,11 @@ Clip layout: ``round(duration_s * hz) + 1`` poses (201 for 20 s at 10 Hz: both e
 frame is the ego frame of the first pose.
 
 Modules: ``config`` (the knobs), ``road`` (centreline and lanes), ``lights`` (``LightState``, signal
-timing), ``build`` (a clip's world drawn from its seed), ``drivers`` (driver model and step loop),
+timing), ``build`` (a clip's world drawn from its seed: curvature, markings, cars, the speed curves
+allow), ``drivers`` (driver model and step loop), ``lane_change`` (the ego's manoeuvre),
 ``observation`` (what the ego observes per pose), ``scene`` (scene states, events), ``coc_grammar``
 (scene state -> CoC text), ``render`` (the pinhole renderer), ``trace`` (simulate, render,
-``generate_clip``).
+``generate_clip``), ``tokenizer`` (the tiny stand-in's tokenizer over the world's CoC words).
 """
 
 from __future__ import annotations
