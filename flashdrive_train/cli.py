@@ -7,7 +7,6 @@ dropped, so that the argv Lightning re-launches DDP children with still names th
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import difflib
 import importlib
 import os
@@ -188,15 +187,15 @@ def _check_config(job: str, cfg: Any, label: str = "") -> None:
 
 
 def _trainer_keywords(overrides: list[str]) -> list[str]:
-    """``trainer.K=v`` for any Lightning Trainer keyword K (``schema.TrainerSchema``) becomes
+    """``trainer.K=v`` for any Lightning Trainer keyword K (``choices.TRAINER_KEYWORDS``) becomes
     ``++trainer.K=v`` where ``conf/trainer/default.yaml`` does not set K, so every Trainer argument
     takes a plain override, as Lightning's own CLI allows; other keys still fail as mistyped."""
     from omegaconf import OmegaConf
 
-    from .schema import TrainerSchema
+    from .choices import TRAINER_KEYWORDS
 
     listed = set(OmegaConf.load(CONF_DIR / "trainer" / "default.yaml").keys())
-    keywords = {f.name for f in dataclasses.fields(TrainerSchema)} - listed
+    keywords = set(TRAINER_KEYWORDS) - listed
     out = []
     for override in overrides:
         key = _plain_key(override)
@@ -235,6 +234,9 @@ def check_overrides(job: str, overrides: list[str], multirun: bool = False) -> N
     from hydra import initialize_config_dir
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
+    from .compose import register_structured_configs
+
+    register_structured_configs()
     parsed = OverridesParser.create().parse_overrides(overrides)
     fixed = [o for o, p in zip(overrides, parsed, strict=True) if not p.is_sweep_override()]
     with initialize_config_dir(str(CONF_DIR), version_base="1.3", job_name=job):
@@ -297,6 +299,9 @@ def _main(argv: list[str] | None) -> int:
 
     import hydra
 
+    from .compose import register_structured_configs
+
+    register_structured_configs()
     sys.argv = [sys.argv[0], *hydra_argv]
     hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=None)(_task)()
     return 0

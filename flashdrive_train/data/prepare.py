@@ -20,19 +20,18 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 from PIL import Image
 
 from ..files import CorruptFileError, read_json_object
 from ..model.config import VLAConfig
-from ..model.image_processing import resize_frames, resized_size
+from ..model.image_processing import resized_size
 from ..progress import counting
-from .clip import Clip, ClipError, ClipSource
+from .clip import ClipError, ClipSource
 from .png_check import damaged_frames
 from .prepare_workers import load_rows
 from .prepared_folder import SETTINGS, SUMMARY, check_folder, read_record, remove_ours, write_lock
 from .sources import make_source
-from .windows import WindowSpec, valid_t0_indices
+from .windows import WindowSpec
 
 # bump when the row layout or what a folder records changes: invalidates every prepared fingerprint
 # (2: settings.json, the window spec in every fingerprint, a content checksum in summary.json; 3: frames
@@ -62,59 +61,8 @@ def features(num_cameras: int) -> datasets.Features:
     )
 
 
-def _png(frame: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(frame).save(buf, format="PNG", compress_level=1)  # fast; PNG stays lossless
-    return buf.getvalue()
-
-
 def decode_png(data: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
-
-
-def _on_grid(frames: np.ndarray, frame_ts: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The latest frame at or before each grid time (the first frame before the video starts), and
-    that frame's own timestamp."""
-    idx = np.clip(np.searchsorted(frame_ts, grid, side="right") - 1, 0, len(frames) - 1)
-    return frames[idx], frame_ts[idx]
-
-
-def clip_to_row(
-    clip: Clip, cameras: Sequence[str], size: tuple[int, int], spec: WindowSpec
-) -> dict[str, Any]:
-    """Validate a clip and turn it into a dataset row; raises ClipError with a countable reason."""
-    missing = [c for c in cameras if c not in clip.frames]
-    if missing:
-        raise ClipError(clip.clip_id, ClipError.MISSING_CAMERA, f"{missing} not among {list(clip.frames)}")
-    if not (np.isfinite(clip.xyz).all() and np.isfinite(clip.quat).all()):
-        raise ClipError(clip.clip_id, ClipError.NON_FINITE_POSES, "xyz or quaternion holds NaN/inf")
-    grid = np.asarray(clip.pose_timestamps, np.int64)
-    if len(valid_t0_indices(len(grid), spec)) == 0:
-        raise ClipError(
-            clip.clip_id, ClipError.TOO_SHORT, f"{len(grid)} poses; one window needs {spec.min_poses}"
-        )
-    h, w = size
-    per_cam, per_cam_ts = [], []
-    for cam in cameras:
-        frames, ts = _on_grid(
-            np.asarray(clip.frames[cam]), np.asarray(clip.frame_timestamps[cam], np.int64), grid
-        )
-        if frames.shape[1:3] != (h, w):
-            x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
-            frames = np.ascontiguousarray(resize_frames(x, h, w).permute(0, 2, 3, 1).numpy())
-        per_cam.append(frames)
-        per_cam_ts.append(ts)
-    stacked = np.stack(per_cam, axis=1)  # [N, n_cam, H, W, 3]
-    return {
-        "clip_id": clip.clip_id,
-        "cameras": list(cameras),
-        "frames": [{"bytes": _png(f), "path": None} for f in stacked.reshape(-1, h, w, 3)],
-        "frame_timestamps": np.stack(per_cam_ts, axis=1),
-        "pose_timestamps": grid,
-        "xyz": np.asarray(clip.xyz, np.float64),
-        "quat": np.asarray(clip.quat, np.float64),
-        "coc": [clip.coc.get(int(t), "") for t in grid],
-    }
 
 
 @dataclass
@@ -308,6 +256,49 @@ def _prepare_locked(source, out, settings, part_size, strict, progress, num_work
 
     final = out / "dataset"
     summary_path = out / "summary.json"
+    config_fp = settings.fingerprint
+
+    datasets.disable_progress_bars()  # ours is the one bar over clips
+    t_start = time.perf_counter()
+    parts_dir = out / "parts"
+    written = _write_parts(source, out, settings, part_size, strict, progress, num_workers)
+    part_paths, skipped, reused = written
+
+    parts = [p for p in part_paths if json.loads((p / "flashdrive_part.json").read_text())["kept"]]
+    if not parts:
+        raise _none_kept(settings, skipped)
+    merged = datasets.concatenate_datasets([datasets.load_from_disk(str(p)) for p in parts])
+    kept_ids = list(merged["clip_id"])
+    fingerprint = _hash({"config": config_fp, "kept": kept_ids})
+    checksum = content_checksum(_read_meta(merged))
+    _atomic_save(merged, final, {"fingerprint": fingerprint})
+    del merged  # its arrow files are the parts', removed next
+    for p in part_paths:  # everything now lives in the final dataset
+        remove_ours(p)
+    if not any(parts_dir.iterdir()):
+        parts_dir.rmdir()
+    summary = PrepareSummary(
+        fingerprint=fingerprint,
+        kept=len(kept_ids),
+        skipped=dict(Counter(skipped.values())),
+        skipped_clips=skipped,
+        bytes_on_disk=_dir_bytes(final),
+        seconds=time.perf_counter() - t_start,
+        reused_parts=reused,
+        config_fingerprint=config_fp,
+        content_checksum=checksum,
+    )
+    tmp = summary_path.with_name(".tmp-summary.json")
+    tmp.write_text(json.dumps(summary.to_dict(), indent=2))
+    tmp.rename(summary_path)
+    return summary
+
+
+def _write_parts(
+    source, out: Path, settings, part_size: int, strict: bool, progress: bool, num_workers: int
+) -> tuple[list[Path], dict[str, str], int]:
+    """Every part of ``part_size`` clips under ``out/parts``, each reused when its manifest matches:
+    (the parts' folders, clip id -> why it was skipped, how many parts were reused)."""
     ids, cameras, size, spec, config_fp = (
         list(settings.clip_ids),
         settings.cameras,
@@ -315,9 +306,6 @@ def _prepare_locked(source, out, settings, part_size, strict, progress, num_work
         settings.spec,
         settings.fingerprint,
     )
-
-    datasets.disable_progress_bars()  # ours is the one bar over clips
-    t_start = time.perf_counter()
     parts_dir = out / "parts"
     parts_dir.mkdir(parents=True, exist_ok=True)
     skipped: dict[str, str] = {}
@@ -351,46 +339,22 @@ def _prepare_locked(source, out, settings, part_size, strict, progress, num_work
             _atomic_save(ds, dest, {"fingerprint": part_fp, "skipped": part_skipped, "kept": len(rows)})
             skipped.update(part_skipped)
             part_paths.append(dest)
+    return part_paths, skipped, reused
 
-    parts = [p for p in part_paths if json.loads((p / "flashdrive_part.json").read_text())["kept"]]
-    if not parts:
-        counts = dict(Counter(skipped.values()))
-        hint = (
-            f"; a window of model.window (num_frames={spec.num_frames}, "
-            f"num_history_steps={spec.num_history_steps}, "
-            f"num_future_steps={spec.num_future_steps}) needs {spec.min_poses} poses "
-            f"({spec.min_poses * spec.step_us / 1e6:.1f} s) per clip"
-            if ClipError.TOO_SHORT in counts
-            else ""
-        )
-        raise ValueError(
-            f"prepare kept no clip of {len(ids)} from {settings.source}; skipped: {counts}{hint}"
-        )
-    merged = datasets.concatenate_datasets([datasets.load_from_disk(str(p)) for p in parts])
-    kept_ids = list(merged["clip_id"])
-    fingerprint = _hash({"config": config_fp, "kept": kept_ids})
-    checksum = content_checksum(_read_meta(merged))
-    _atomic_save(merged, final, {"fingerprint": fingerprint})
-    del merged  # its arrow files are the parts', removed next
-    for p in part_paths:  # everything now lives in the final dataset
-        remove_ours(p)
-    if not any(parts_dir.iterdir()):
-        parts_dir.rmdir()
-    summary = PrepareSummary(
-        fingerprint=fingerprint,
-        kept=len(kept_ids),
-        skipped=dict(Counter(skipped.values())),
-        skipped_clips=skipped,
-        bytes_on_disk=_dir_bytes(final),
-        seconds=time.perf_counter() - t_start,
-        reused_parts=reused,
-        config_fingerprint=config_fp,
-        content_checksum=checksum,
+
+def _none_kept(settings, skipped: dict[str, str]) -> ValueError:
+    """Prepare kept no clip: the reasons counted, and for too-short clips what a window needs."""
+    ids, spec = list(settings.clip_ids), settings.spec
+    counts = dict(Counter(skipped.values()))
+    hint = (
+        f"; a window of model.window (num_frames={spec.num_frames}, "
+        f"num_history_steps={spec.num_history_steps}, "
+        f"num_future_steps={spec.num_future_steps}) needs {spec.min_poses} poses "
+        f"({spec.min_poses * spec.step_us / 1e6:.1f} s) per clip"
+        if ClipError.TOO_SHORT in counts
+        else ""
     )
-    tmp = summary_path.with_name(".tmp-summary.json")
-    tmp.write_text(json.dumps(summary.to_dict(), indent=2))
-    tmp.rename(summary_path)
-    return summary
+    return ValueError(f"prepare kept no clip of {len(ids)} from {settings.source}; skipped: {counts}{hint}")
 
 
 def _report_skip(err: ClipError, progress: bool) -> None:

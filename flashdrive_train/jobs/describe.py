@@ -14,6 +14,8 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..choices import ESTIMATED_JOBS
+from ..compose import compose_job
 from ..model.config import VLAConfig
 from ..model.memory import (
     DDP,
@@ -30,7 +32,7 @@ from ..model.memory import (
     max_batch_that_fits,
 )
 from ..model.vla import AlpamayoVLA
-from ..paths import CONF_DIR, RECIPES_DIR
+from ..paths import RECIPES_DIR
 from ..report import Table, show, write_json
 from ..schema import validate
 from .common import to_plain
@@ -61,24 +63,15 @@ def count_parameters(model: torch.nn.Module) -> dict[str, int]:
     return counts
 
 
-ESTIMATED_JOBS = ("streaming_ft", "drafter")
-
-
 def compose_recipe(job: str, recipe: str | None, model_type: str) -> DictConfig:
     """The job's config under ``recipe`` (default ``<job>/<model_type>`` when that recipe exists)."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
     name = recipe or f"{job}/{model_type}"
     if not (RECIPES_DIR / "experiment" / f"{name}.yaml").is_file():
         if recipe:
             raise FileNotFoundError(f"recipe={recipe}: no recipes/experiment/{recipe}.yaml")
         name = None
     overrides = [f"hydra.searchpath=[file://{RECIPES_DIR}]"] + ([f"experiment={name}"] if name else [])
-    if GlobalHydra.instance().is_initialized():
-        return compose(job, overrides=overrides)
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose(job, overrides=overrides)
+    return compose_job(job, overrides)
 
 
 def configured_levers(rc: DictConfig, job: str) -> Levers:
@@ -129,7 +122,7 @@ def memory_estimate(
     mine = configured_levers(rc, job)
     levers = [*compared_levers(mine.world if mine.world > 1 else 8, mine.precision), mine]
     if job == "streaming_ft":
-        from .streaming_ft import TRAINED
+        from .streaming_ft import TRAINED_PARTS
 
         sf = rc.streaming_ft
 
@@ -140,7 +133,7 @@ def memory_estimate(
                 batch=b,
                 rollout_max=int(sf.rollout[1]),
                 coc_tokens=int(sf.decode.max_new_tokens),
-                trained=tuple(TRAINED),
+                trained=tuple(TRAINED_PARTS),
                 levers=levers,
             )
     else:
