@@ -299,6 +299,8 @@ def _write_parts(
 ) -> tuple[list[Path], dict[str, str], int]:
     """Every part of ``part_size`` clips under ``out/parts``, each reused when its manifest matches:
     (the parts' folders, clip id -> why it was skipped, how many parts were reused)."""
+    import datasets  # imported where used: the engine's imports need none of it
+
     ids, cameras, size, spec, config_fp = (
         list(settings.clip_ids),
         settings.cameras,
