@@ -308,7 +308,10 @@ def test_optuna_sweep_as_typed_from_another_directory(tmp_path):
     sweep = only_sweep_dir(tmp_path, "streaming_ft")
     summary = json.loads((sweep / "summary.json").read_text())
     assert [row["job"] for row in summary["rows"]] == ["0", "1"]
-    assert set(summary["swept"]) == {"streaming_ft.optimizer.lr", "streaming_ft.warmup"}
+    # the summary's swept keys are those whose values differ: lr always (a continuous draw), warm-up
+    # where the two trials drew different steps
+    assert "streaming_ft.optimizer.lr" in summary["swept"]
+    assert set(summary["swept"]) <= {"streaming_ft.optimizer.lr", "streaming_ft.warmup"}
     for row in summary["rows"]:
         result = json.loads((sweep / row["job"] / "result.json").read_text())
         got = row["metrics"]["streaming_ft.minade_1"]

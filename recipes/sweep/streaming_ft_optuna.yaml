@@ -10,6 +10,8 @@ hydra:
   mode: MULTIRUN
   sweeper:
     direction: minimize
+    sampler:
+      seed: 0  # the same trials on a rerun
     n_trials: 8
     n_jobs: 1
     params:
