@@ -110,7 +110,7 @@ def _preset(preset: str, device: str) -> VLAConfig:
     """The preset, its frozen parts in bf16 on CUDA (as the real recipes load them), its special
     token ids those of the stand-in tokenizer (``_builder``'s; Qwen's ids for the real presets): the
     shapes, all the estimate reads, are the preset's."""
-    from flashdrive_train.model.tokenizer import build_tiny_tokenizer
+    from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 
     cfg = load_preset(preset)
     tok = build_tiny_tokenizer(cfg)
@@ -132,7 +132,7 @@ def _preset(preset: str, device: str) -> VLAConfig:
 def _builder(model: AlpamayoVLA):
     """A batch builder with a tokenizer whose ids are the preset's (the real presets' too)."""
     from flashdrive_train.data.batch import BatchBuilder
-    from flashdrive_train.model.tokenizer import build_tiny_tokenizer
+    from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 
     return BatchBuilder(model, build_tiny_tokenizer(model.cfg))
 
@@ -212,7 +212,7 @@ def measure_streaming_ft(
         batch=batch,
         rollout_max=length,
         coc_tokens=coc,
-        trained=streaming_ft.TRAINED,
+        trained=streaming_ft.TRAINED_PARTS,
         levers=[_levers(ckpt, device)],
     )
     return measured, est.plans[0], phases
