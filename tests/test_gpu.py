@@ -166,3 +166,37 @@ def test_cuda_a_freed_bench_row_leaves_no_memory_behind():
     del engine, model, builder
     bench.free("cuda")
     assert torch.cuda.memory_allocated() <= before + 2**20
+
+
+@pytest.mark.parametrize("speculative", [False, True], ids=["decode", "speculative"])
+def test_cuda_graph_recordings_per_row_stay_constant_after_the_first_clip(monkeypatch, speculative):
+    """With one cache bucket over the whole allocated cache (``cache_bucket`` >= its capacity) every
+    decode token, verify block, tail and expert call of any clip reads the same key length: a second
+    clip, with its own CoC lengths, records no CUDA graph the first did not (the trees' recordings
+    counted as ``scripts/bench_engine.py`` counts them)."""
+    from torch._inductor.cudagraph_trees import CUDAGraphTreeManager
+
+    recorded = [0]
+    record = CUDAGraphTreeManager.record_function
+
+    def counted(self, *args, **kwargs):
+        recorded[0] += 1
+        return record(self, *args, **kwargs)
+
+    monkeypatch.setattr(CUDAGraphTreeManager, "record_function", counted)
+    torch._dynamo.reset()
+    model = make_model(layers=2).to("cuda", torch.bfloat16)
+    torch.manual_seed(1)
+    drafter = Drafter(drafter_config_for(model.cfg, block_size=4)).to("cuda", torch.bfloat16).eval()
+    sw = Switches(streaming=True, speculative=speculative, compile=True)
+    cfg = EngineConfig(max_new_tokens=12, compile_mode="reduce-overhead", cache_bucket=1 << 16)
+    engine = Engine(copy.deepcopy(model), builder_for(model), sw, cfg, copy.deepcopy(drafter))
+    noise = torch.randn(3, 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(2))
+    counts = []
+    for seed in (5, 6):
+        engine.reset()
+        for i, w in enumerate(clip_windows(model, 3, seed=seed)):
+            engine.step(w, noise[i].to(torch.bfloat16))
+        counts.append(recorded[0])
+    assert counts[0] > 0 and counts[1] == counts[0], counts
+    torch._dynamo.reset()

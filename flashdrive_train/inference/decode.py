@@ -26,13 +26,18 @@ def cache_room(model: AlpamayoVLA, max_new_tokens: int, draft_block: int = 0) ->
 
 
 def new_cache(
-    model: AlpamayoVLA, prompt_len: int, room: int, pre_rope: bool = False, batch: int | None = None
+    model: AlpamayoVLA,
+    prompt_len: int,
+    room: int,
+    pre_rope: bool = False,
+    batch: int | None = None,
+    bucket: int | None = None,
 ) -> KVCache:
     """An empty static cache of the VLM for a prompt of ``prompt_len`` tokens plus ``room``; with
     ``batch``, its buffers allocated now in the language model's dtype and device (``KVCache.allocate``:
-    the engine's, for CUDA graphs), else on the first write."""
+    the engine's, for CUDA graphs), else on the first write; ``bucket``: see ``KVCache``."""
     text = model.cfg.vlm.text
-    cache = KVCache(text.num_hidden_layers, prompt_len + room, pre_rope=pre_rope)
+    cache = KVCache(text.num_hidden_layers, prompt_len + room, pre_rope=pre_rope, bucket=bucket)
     if batch is not None:
         weight = next(model.vlm.model.language_model.parameters())
         cache.allocate(batch, text.num_key_value_heads, text.head_dim, weight.dtype, weight.device)

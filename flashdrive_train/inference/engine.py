@@ -77,6 +77,9 @@ class EngineConfig:
     adaptive: AdaptiveSteps = field(default_factory=AdaptiveSteps)
     compile_mode: str = "auto"  # auto: max-autotune (CUDA graphs) on CUDA, default on CPU
     quant_group_size: int = 32  # input channels per 4-bit weight scale (w4a8)
+    # compiled rows: the decode cache is read at its length rounded up to this many slots (padding
+    # masked), so the compiled decoders record one CUDA graph per bucket, not one per cache length
+    cache_bucket: int = 32
     temperature: float = 0.0  # speculative decoding is greedy; sampling only without it
     top_p: float = 1.0
 
@@ -176,10 +179,14 @@ class Engine:
         # one code object (TextModel.forward) serves the full and streaming prefill, decode, verify and
         # the expert, each its own graph: dynamo's default of 8 per code object would fall back to eager
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-        lm = self.model.vlm.model.language_model
+        decoders = (self.model.vlm.model.language_model, self.model.expert)
         for part in self.compiled_parts():
-            # the decoder sees a growing cache while decoding: dynamic shapes, one graph for every length
-            part.compile(mode=mode, dynamic=True) if part is lm else part.compile(mode=mode)
+            if any(part is d for d in decoders):
+                # their layers only, dynamic: one dynamo graph over the cache's buckets, each bucket
+                # (and token count) its own CUDA graph; the cache's bookkeeping stays eager
+                part.compile_layers(mode=mode, dynamic=True)
+            else:
+                part.compile(mode=mode)
 
     def compiled_parts(self) -> list[torch.nn.Module]:
         """The modules ``compile`` compiles, each its own graph (CUDA graphs on CUDA): the vision tower,
@@ -204,7 +211,8 @@ class Engine:
         step (a clip's prompts have one length), so its buffers keep their addresses."""
         cap = prompt_len + self.room
         if self._cache is None or self._cache.capacity != cap:
-            self._cache = new_cache(self.model, prompt_len, self.room, batch=1)
+            bucket = self.cfg.cache_bucket if self.switches.compile else None  # eager: exact lengths
+            self._cache = new_cache(self.model, prompt_len, self.room, batch=1, bucket=bucket)
         self._cache.clear()
         return self._cache
 

@@ -31,10 +31,17 @@ class KVCache:
         keeps tensors of its own).
     """
 
-    def __init__(self, num_layers: int, capacity: int, pre_rope: bool = False) -> None:
+    def __init__(
+        self, num_layers: int, capacity: int, pre_rope: bool = False, bucket: int | None = None
+    ) -> None:
         if capacity < 1:
             raise ValueError(f"KVCache: capacity must be >= 1 slot, got {capacity}")
+        if bucket is not None and (bucket < 1 or pre_rope):
+            raise ValueError(f"KVCache: bucket={bucket} needs a post-RoPE cache and >= 1 slot")
         self.capacity, self.pre_rope = capacity, pre_rope
+        # readers past a non-empty cache attend over ``padded`` slots, the rest masked (TextModel): a
+        # compiled decoder then sees one key length per bucket, not one per token (CUDA graphs)
+        self.bucket = bucket
         self.length = 0
         self._k: list[Tensor | None] = [None] * num_layers
         self._v: list[Tensor | None] = [None] * num_layers
@@ -127,6 +134,28 @@ class KVCache:
         self._check_room(T, "read with")
         keys[:, :, n : n + T], values[:, :, n : n + T] = k, v
         return keys[:, :, : n + T], values[:, :, : n + T]
+
+    def padded(self, length: int) -> int:
+        """``length`` rounded up to a multiple of ``bucket`` (at most ``capacity``): the key slots a
+        bucketed reader attends over."""
+        if self.bucket is None:
+            return length
+        return min(self.capacity, -(-length // self.bucket) * self.bucket)
+
+    def write_slots(
+        self, layer: int, k: Tensor, v: Tensor, slots: Tensor, upto: int
+    ) -> tuple[Tensor, Tensor]:
+        """Write layer ``layer``'s k/v [B, n_kv, T, D] at slots [T] (a tensor: no Python int of the
+        length reaches a compiled graph) and return views of its first ``upto`` slots. The caller
+        keeps ``length`` and masks every slot it must not read (a read's scratch slots included)."""
+        if self._k[layer] is None:
+            B, n_kv, _, D = k.shape
+            self._k[layer] = k.new_zeros(B, n_kv, self.capacity, D)
+            self._v[layer] = v.new_zeros(B, n_kv, self.capacity, v.shape[-1])
+        keys, values = self._k[layer], self._v[layer]
+        keys.index_copy_(2, slots, k)
+        values.index_copy_(2, slots, v)
+        return keys[:, :, :upto], values[:, :, :upto]
 
     def crop(self, length: int) -> None:
         """Keep the first ``length`` slots (no-op past the current length); the buffers stay."""

@@ -107,6 +107,9 @@ class Attend:
     # [B, C, hidden]: states whose keys/values (projected by each layer) come before the new tokens'
     # and which ask no queries (DFlash's fused target context); not combined with a cache
     context: Tensor | None = None
+    # a bucketed cache (``KVCache.bucket``): the new K/V's slots [T] and the key slots read (padded)
+    slots: Tensor | None = None
+    kv_len: int | None = None
 
     @classmethod
     def over_context(
@@ -171,7 +174,9 @@ class TextAttention(nn.Module):
         elif cache is None or not cache.pre_rope:
             k = apply_rope(k, a.cos, a.sin)
         if cache is not None:
-            if a.write_cache:
+            if a.slots is not None:
+                k, v = cache.write_slots(self.layer_idx, k, v, a.slots, a.kv_len)
+            elif a.write_cache:
                 k, v = cache.update(self.layer_idx, k, v, a.cache_index)
             else:
                 k, v = cache.read(self.layer_idx, k, v)
@@ -315,6 +320,11 @@ class TextModel(nn.Module):
             position_ids = (start[:, None] + torch.arange(T, device=dev)).expand(3, B, T)
         cos, sin = self.rotary_emb(position_ids)
 
+        if cache is not None and cache.bucket is not None and cached and not torch.is_grad_enabled():
+            a = self._bucketed(
+                cos, sin, position_ids, attention_mask, cache, cache_index, write_cache, causal
+            )
+            return self._layers(inputs_embeds, a, deepstack, output_hidden_states)
         kv_cos = kv_sin = None
         kv_len = T
         if cache is not None:
@@ -348,7 +358,72 @@ class TextModel(nn.Module):
             row_ok = mask.any(-1, keepdim=True)
             mask = mask | ~row_ok  # an all-False row would make some SDPA kernels return NaN
         a = Attend(cos, sin, kv_cos, kv_sin, mask, row_ok, is_causal, cache, cache_index, write_cache)
+        return self._layers(inputs_embeds, a, deepstack, output_hidden_states)
 
+    def compile_layers(self, **kwargs) -> None:
+        """``torch.compile`` the decoder layers and final norm (``_layers``) with ``kwargs``; the rest
+        of ``forward`` (the cache's bookkeeping, positions, masks) stays eager, so no Python int of a
+        cache length enters a graph: over a bucketed cache its graphs see one shape per bucket."""
+        self._compiled_layers = torch.compile(self._layers, **kwargs)
+
+    def _bucketed(
+        self,
+        cos: Tensor,
+        sin: Tensor,
+        position_ids: Tensor,
+        attention_mask: Tensor | None,
+        cache: KVCache,
+        cache_index: Tensor | None,
+        write_cache: bool,
+        causal: bool,
+    ) -> Attend:
+        """The ``Attend`` of T new tokens over a non-empty bucketed cache: the new K/V go to their slots
+        (appended, ``cache_index``, or a read's scratch slots past the cache) and every query attends
+        over ``cache.padded`` key slots under a bool mask that hides the slots it must not read (the
+        same keys as the exact path; only the padded slots' zero weights are added in)."""
+        T, dev = position_ids.shape[-1], position_ids.device
+        n = cache.length
+        if attention_mask is not None:
+            S = n + T if (cache_index is None or not write_cache) else n
+            if (
+                attention_mask.dtype != torch.bool
+                or attention_mask.ndim != 4
+                or attention_mask.shape[-2:] != (T, S)
+            ):
+                raise ValueError(
+                    f"attention_mask must be bool [B, 1, {T}, {S}] (new tokens x keys read), "
+                    f"got {attention_mask.dtype} {tuple(attention_mask.shape)}"
+                )
+        if not write_cache:
+            cache._check_room(T, "read with")
+            slots, kv_len = n + torch.arange(T, device=dev), n + T
+        else:
+            cache.write_positions(position_ids, cache_index)
+            kv_len = cache.length
+            slots = n + torch.arange(T, device=dev) if cache_index is None else cache_index
+        L = cache.padded(kv_len)
+        if attention_mask is not None:
+            mask = F.pad(attention_mask, (0, L - attention_mask.shape[-1]), value=False)
+        elif causal:
+            mask = causal_mask(slots, L)  # key slot <= query slot: nothing past the cache's end
+        else:
+            mask = (torch.arange(L, device=dev) < kv_len)[None, None, None, :]
+        row_ok = mask.any(-1, keepdim=True)
+        mask = mask | ~row_ok
+        return Attend(
+            cos, sin, None, None, mask, row_ok, False, cache, None, write_cache, slots=slots, kv_len=L
+        )
+
+    def _layers(
+        self,
+        inputs_embeds: Tensor,
+        a: Attend,
+        deepstack: tuple[Tensor, list[Tensor]] | None,
+        output_hidden_states: bool,
+    ) -> TextOutput:
+        compiled = self.__dict__.get("_compiled_layers")
+        if compiled is not None and not torch.compiler.is_compiling():
+            return compiled(inputs_embeds, a, deepstack, output_hidden_states)
         h = inputs_embeds
         hidden = [h] if output_hidden_states else None
         feats = deepstack[1] if deepstack is not None else []
