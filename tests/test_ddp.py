@@ -98,3 +98,45 @@ def test_two_rank_ddp(ft_setup, job, launcher):
         exported = load_drafter(run / "export").state_dict()
         trained = {k.removeprefix("drafter."): v for k, v in ckpt.items() if k.startswith("drafter.")}
     assert trained and all(torch.equal(exported[k], v) for k, v in trained.items())
+
+
+@pytest.mark.slow  # ~25 s: two ranks through prepare, four steps and the held-out evaluation
+def test_two_rank_sft_across_its_stage_boundary(tmp_path):
+    """sft on two gloo ranks through both stages (2 steps of VLM CE, 2 of the expert's flow matching):
+    each stage leaves the other's parameters without gradients, which DDP, finding no gradient for a
+    parameter it was built to reduce, refuses unless told the set of used parameters changes
+    (``find_unused_parameters``). AdamW never stepped a part in the stage that left it unused: each
+    parameter's step count is its own stage's 2 (a zero gradient in the other stage would count)."""
+    run = tmp_path / "ddp_sft"
+    r = subprocess.run(
+        [
+            "bash",
+            str(REPO / "scripts" / "launch.sh"),
+            "torchrun",
+            "2",
+            "sft",
+            f"paths.root_dir={tmp_path}",
+            f"paths.cache_dir={tmp_path}/cache",
+            "logger=none",
+            "data.num_clips=3",
+            "eval_data.num_clips=2",
+            "data.world.duration_s=10",
+            "data.batch_size=2",
+            "trainer.max_steps=4",
+            "trainer.accelerator=cpu",
+            "sft.stage1_fraction=0.5",
+            "eval.max_windows=2",
+            "eval.num_samples=2",
+            "eval.max_new_tokens=4",
+            "eval.batch_size=2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "RUN_DIR": str(run), "PYTHON": sys.executable},
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert ckpt["global_step"] == 4
+    steps = [float(st["step"]) for opt in ckpt["optimizer_states"] for st in opt["state"].values()]
+    assert steps and all(n == 2 for n in steps), sorted(set(steps))

@@ -89,6 +89,19 @@ def assistant_ce(logits: torch.Tensor, batch: VLABatch) -> tuple[torch.Tensor, t
     return ce_coc, (per_tok[fut].mean() if bool(fut.any()) else None)
 
 
+def find_unused_parameters(trainer: L.Trainer) -> None:
+    """Under DDP, have it look for the parameters a step leaves without gradients: stage 1 never runs
+    the expert and stage 2 runs the VLM without grad, so the set of used parameters changes at the
+    boundary, which a static graph cannot express and DDP's default refuses at the first step. What
+    ``strategy=ddp_find_unused_parameters_true`` does, for whichever DDP strategy the config names
+    (set before fit wraps the model). Unused parameters keep no gradient, so AdamW skips them as it
+    does in one process (its step counts per stage)."""
+    from lightning.pytorch.strategies import DDPStrategy
+
+    if isinstance(trainer.strategy, DDPStrategy):
+        trainer.strategy._ddp_kwargs["find_unused_parameters"] = True
+
+
 class SFTModule(L.LightningModule):
     def __init__(self, model: AlpamayoVLA, sft: dict[str, Any], max_steps: int, seed: int):
         super().__init__()
@@ -257,6 +270,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     dm = build_datamodule(cfg, prepared_dir, model_cfg, lambda items: builder([w[0] for w in items]))
     held_out_set = eval_set(cfg, model_cfg, dm)  # prepared now: a bad eval_data fails before training
     trainer = build_trainer(cfg)
+    find_unused_parameters(trainer)
     module = SFTModule(model, sft, trainer.max_steps, cfg.seed)
 
     examples: list[dict[str, Any]] = []
