@@ -298,3 +298,30 @@ def test_engine_loads_every_weight_in_its_dtype(world, tmp_path):
     for k, window in enumerate(windows):
         out = engine.step(window, noise[k, :1])
         assert torch.isfinite(out.xyz).all() and out.spec.rounds >= 1
+
+
+def test_batches_for_a_cuda_engine_take_pixels_through_pinned_memory(world, monkeypatch):
+    """``BatchBuilder.on``: pinned by default only for a CUDA target; with ``pin`` the pixel values go
+    through ``pin_memory`` and a non-blocking copy, and the batch equals the unpinned one. This CPU-only
+    torch has no pinned-memory allocator (``pin_memory`` raises without an accelerator), so the pin is
+    a recording stand-in here; tests/test_gpu.py's engine runs take the real one."""
+    _, builder, _, windows, _ = world
+    assert builder.on("cuda").pin and not builder.on("cpu").pin and not builder.pin
+    pinned = []
+    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda t: (pinned.append(t.shape), t.clone())[1])
+    real_to = torch.Tensor.to
+    blocking = []
+
+    def to(t, *args, **kwargs):
+        blocking.append(kwargs.get("non_blocking", False))
+        return real_to(t, *args, **kwargs)
+
+    plain = builder.on("cpu")([windows[0]], with_coc=False)
+    assert not pinned
+    monkeypatch.setattr(torch.Tensor, "to", to)
+    got = builder.on("cpu", pin=True)([windows[0]], with_coc=False)
+    assert pinned == [plain.pixel_values.shape] and True in blocking
+    for name in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "hist_xyz"):
+        assert torch.equal(getattr(got, name), getattr(plain, name)), name
+    engine = Engine(copy.deepcopy(world[0]), builder, Switches())
+    assert engine.builder.device == engine.device and not engine.builder.pin  # a CPU engine: no pinning

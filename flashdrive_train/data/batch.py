@@ -73,12 +73,16 @@ class BatchBuilder:
         self.pad_id = tokenizer.token_to_id("<|endoftext|>")
         self.future_tokens = future_tokens
         self.device: torch.device | None = None  # where batches go; None: the host (a DataLoader's)
+        self.pin = False  # pixel values through page-locked memory on their way to ``device``
 
-    def on(self, device: torch.device | str) -> BatchBuilder:
+    def on(self, device: torch.device | str, pin: bool | None = None) -> BatchBuilder:
         """This builder with its batches moved to ``device``: for batches built inside a step (the
-        drafter's captures and closed loop), where Lightning cannot move them."""
+        drafter's captures and closed loop, the engine), where Lightning cannot move them. ``pin``
+        (default: ``device`` is CUDA): the pixel values, ~70 MB a window at Alpamayo's size, are
+        copied into page-locked memory and from there to the device without blocking the host."""
         other = copy.copy(self)
         other.device = torch.device(device)
+        other.pin = other.device.type == "cuda" if pin is None else pin
         return other
 
     def coc_ids(self, text: str) -> list[int]:
@@ -167,4 +171,9 @@ class BatchBuilder:
             t0_us=[int(w.t0_us) for w in windows],
             cocs=[w.coc for w in windows],
         )
-        return batch if self.device is None else batch.to(self.device)
+        if self.device is None:
+            return batch
+        if self.pin:
+            # the caching host allocator hands back a pinned block only after its last copy is done
+            batch.pixel_values = batch.pixel_values.pin_memory().to(self.device, non_blocking=True)
+        return batch.to(self.device)

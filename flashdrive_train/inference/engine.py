@@ -122,7 +122,9 @@ class Engine:
         cfg: EngineConfig | None = None,
         drafter: Drafter | None = None,
     ) -> None:
-        self.model, self.builder, self.switches = model.eval(), builder, switches
+        self.model, self.switches = model.eval(), switches
+        self.device = next(model.parameters()).device
+        self.builder = builder.on(self.device)  # on CUDA: pixels through pinned memory, copied async
         self.cfg = cfg or EngineConfig()
         if switches.speculative:
             if drafter is None:
@@ -130,7 +132,6 @@ class Engine:
             if self.cfg.temperature > 0:
                 raise ValueError("engine: speculative decoding is greedy; set temperature=0")
         self.drafter = drafter.eval() if drafter is not None else None
-        self.device = next(model.parameters()).device
         self.reuse = self.cfg.adaptive.schedule() if switches.adaptive_steps else None
         self.num_steps = self.cfg.adaptive.num_steps if switches.adaptive_steps else self.cfg.num_steps
         if switches.fused:
