@@ -18,6 +18,7 @@ decode 2.9x, action 2.4x, end to end 2.9x.
     python scripts/bench_engine.py --model small --repeats 3 --json bench.json   # docs/engine.md's CPU table
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16   # CUDA graphs
     python scripts/bench_engine.py --rows all --quant int8 w4a8_reference   # quantised weights, vs all
+    python scripts/bench_engine.py --rows baseline --quant int8 --quant-rows baseline   # eager int8
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16 --rows all \
         --quant w4a8_fp8 --compile-mode reduce-overhead   # FP8 x INT4 (fbgemm-gpu-genai, sm_90+)
     python scripts/bench_engine.py --rows system speculative --profile system speculative   # ops per stage
@@ -182,7 +183,8 @@ TOKENS = "decode tok/s"  # the summary's per-token decode column
 def comparisons(names: list[str]) -> list[tuple[str, str]]:
     """(row, reference) pairs the benchmark reports, among the rows it ran."""
     pairs = [(n, "system") for n in TECHNIQUES if n in names and "system" in names]
-    pairs += [(n, "all") for n in names if n.startswith("all+") and "all" in names]  # --quant
+    quantised = [n.split("+")[0] for n in names if "+" in n]  # --quant: each against its own row
+    pairs += [(n, q) for n, q in zip([n for n in names if "+" in n], quantised, strict=True) if q in names]
     pairs += [(n, names[0]) for n in names[1:] if n in ("system", "all") or "system" not in names]
     return list(dict.fromkeys(pairs))
 
@@ -238,6 +240,9 @@ def main() -> None:
     p.add_argument(
         "--quant", nargs="*", default=[], choices=QUANT_MODES[1:], help="also run the all row in these modes"
     )
+    p.add_argument(
+        "--quant-rows", nargs="*", default=["all"], help="the rows --quant also runs (default: all)"
+    )
     p.add_argument("--profile", nargs="*", default=[], help="rows to profile after timing: top ops per stage")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json", default=None, help="also write the results here")
@@ -249,8 +254,9 @@ def main() -> None:
     rows_cfg = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "eval.yaml").rows)
     names = args.rows or list(rows_cfg)
     for mode in args.quant:  # the paper's last row: all techniques with quantised weights, against all
-        rows_cfg[f"all+{mode}"] = {**(rows_cfg["all"] or {}), "quant": mode}
-        names.append(f"all+{mode}")
+        for base in args.quant_rows:
+            rows_cfg[f"{base}+{mode}"] = {**(rows_cfg[base] or {}), "quant": mode}
+            names.append(f"{base}+{mode}")
     unknown = sorted(set(args.profile) - set(names))
     if unknown:
         p.error(f"--profile {' '.join(unknown)}: not among the rows run ({', '.join(names)})")

@@ -2,8 +2,12 @@
 
   none            the weights as loaded
   int8            int8 weights with one scale per output row, activations in the engine's dtype
-                  (torchao ``Int8WeightOnlyConfig``; eager casts the int8 weight up on every call,
-                  torch.compile fuses that cast into the matmul's loads)
+                  (torchao ``Int8WeightOnlyConfig``). Eager casts the whole int8 weight up to the
+                  activations' dtype on every call: torchao 0.18's ``Int8Tensor`` runs a weight-only
+                  linear as ``mm(x, qdata.t().to(x.dtype)) * scale`` and offers no layout or kernel
+                  that reads int8 directly (its version-1 packed layouts are gone), so only a compiled
+                  row avoids the cast, which inductor fuses into the matmul's loads; the eager row is
+                  the accuracy row (``docs/engine.md`` gives its CPU cost)
   w4a8            the paper's W4A8 row (ParoQuant weights, Marlin kernels): 4-bit weights in groups of
                   ``group_size`` input channels, int8 activations per token. torchao 0.18 has no W4A8
                   kernel for any device, so this fails naming the device, rather than run slower than
