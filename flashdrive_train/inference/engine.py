@@ -191,7 +191,8 @@ class Engine:
 
     def compiled_parts(self) -> list[torch.nn.Module]:
         """The modules ``compile`` compiles, each its own graph (CUDA graphs on CUDA): the vision tower,
-        the language model, the expert, its action projections and the drafter."""
+        the language model and the expert (their decoder layers: ``TextModel.compile_layers``), the
+        action projections and the drafter."""
         m = self.model
         parts = [
             m.vlm.model.visual,
