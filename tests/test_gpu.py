@@ -20,17 +20,21 @@ pytestmark = [
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-@pytest.mark.parametrize("path", ["decode", "prefill", "verify"])
+@pytest.mark.parametrize("path", ["decode", "prefill", "verify", "bucketed_decode", "bucketed_verify"])
 def test_cuda_attention_paths_equal_the_masked_reference(path, dtype):
+    """bucketed: the queries' slots end 20 before the keys' (a cache read at its padded length), under
+    a bool mask: the memory-efficient kernel over query heads packed per KV head."""
     g = torch.Generator(device="cuda").manual_seed(0)
     B, H, KV, D, S = 1, 8, 2, 64, 300
-    T = {"decode": 1, "prefill": S, "verify": 9}[path]
+    T = {"decode": 1, "prefill": S, "verify": 9, "bucketed_decode": 1, "bucketed_verify": 9}[path]
     q, k, v = (
         torch.randn(B, h, n, D, generator=g, device="cuda", dtype=dtype)
         for h, n in ((H, T), (KV, S), (KV, S))
     )
-    allowed = causal_mask(torch.arange(S - T, S, device="cuda"), S)
+    end = S - 20 if path.startswith("bucketed") else S
+    allowed = causal_mask(torch.arange(end - T, end, device="cuda"), S)
     mask = chunk_causal_mask(T, S, q.device) if path == "verify" else None
+    mask = allowed if path.startswith("bucketed") else mask
     out = attention(q, k, v, mask, is_causal=path == "prefill", gqa=True)
     rep = H // KV
     ref = torch.nn.functional.scaled_dot_product_attention(

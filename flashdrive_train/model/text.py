@@ -72,20 +72,28 @@ def attention(
         block's [T, S] elsewhere, hidden slots.
 
     On CUDA the first two run the flash kernel; a bool mask runs SDPA's memory-efficient kernel, which
-    takes a mask but not GQA (flash takes GQA but no mask): there k/v are expanded to q's heads
-    (``expand_kv``), else the call would fall to the math kernel (fp32 scores, materialised). ``gqa``:
-    k/v have fewer heads than q (the module's config says so: a shape comparison would be symbolic under
+    takes a mask but not GQA (flash takes GQA but no mask), else the call would fall to the math kernel
+    (fp32 scores, materialised): there (``pack_gqa``) the query heads sharing a KV head are packed as
+    rows of one head, q [B, n_kv, rep * T, D] under the mask repeated per packed head, so no K/V is
+    copied (a bucketed decode reads the whole padded cache under a mask every token). ``gqa``: k/v
+    have fewer heads than q (the module's config says so: a shape comparison would be symbolic under
     torch.compile, and SDPA takes a plain bool only).
     """
-    if gqa and expand_kv(q, mask):
-        rep = q.shape[1] // k.shape[1]
-        k, v, gqa = k.repeat_interleave(rep, 1), v.repeat_interleave(rep, 1), False
+    if gqa and pack_gqa(q, mask):
+        B, H, T, D = q.shape
+        n_kv = k.shape[1]
+        rep = H // n_kv
+        # query head h reads KV head h // rep (SDPA's GQA): rows (r, t) of packed head g are head g*rep+r
+        packed = q.reshape(B, n_kv, rep * T, D)
+        rows = mask.expand(*mask.shape[:2], T, mask.shape[-1]).repeat(1, 1, rep, 1)
+        y = F.scaled_dot_product_attention(packed, k, v, attn_mask=rows)
+        return y.reshape(B, H, T, D)
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, enable_gqa=gqa)
 
 
-def expand_kv(q: Tensor, mask: Tensor | None) -> bool:
-    """Whether a GQA call repeats k/v per query head: a tensor mask on CUDA (see ``attention``). The
-    CPU's math kernel repeats them itself, so elsewhere nothing changes."""
+def pack_gqa(q: Tensor, mask: Tensor | None) -> bool:
+    """Whether a GQA call packs its query heads per KV head: a tensor mask on CUDA (see ``attention``).
+    The CPU's math kernel handles GQA itself, so elsewhere nothing changes."""
     return q.is_cuda and isinstance(mask, Tensor) and not isinstance(mask, CausalBias)
 
 
