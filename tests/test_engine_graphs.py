@@ -107,3 +107,16 @@ def test_the_spy_sees_one_signature_per_length_with_one_slot_buckets(world, monk
     decode = [s for (_, h), s in spy.decoder_groups(hidden).items() if h == (1, 1, hidden)]
     assert len(decode) == 1 and len(decode[0]) >= out.decoded_tokens - 2
     torch._dynamo.reset()
+
+
+def test_the_bucket_is_a_setting_of_every_engine_config():
+    """engine.cache_bucket (conf/eval.yaml, closed_loop.yaml, the AlpaSim driver's) reaches the engine."""
+    from omegaconf import OmegaConf
+
+    from flashdrive_train.jobs.eval import engine_config
+    from flashdrive_train.paths import CONF_DIR
+
+    for conf in ("eval.yaml", "closed_loop.yaml", "integrations/alpasim_driver.yaml"):
+        e = OmegaConf.to_container(OmegaConf.load(CONF_DIR / conf).engine)
+        assert engine_config(e, {"max_new_tokens": 4}).cache_bucket == e["cache_bucket"] == 32, conf
+        assert engine_config({**e, "cache_bucket": 8}, {"max_new_tokens": 4}).cache_bucket == 8

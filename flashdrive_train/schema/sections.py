@@ -391,6 +391,7 @@ class EngineSchema:
     compile_mode: str = setting()
     dtype: str = setting(one_of("auto", "float32", "bfloat16", "float16"))
     quant_group_size: int = setting(at_least(1))
+    cache_bucket: int = setting(at_least(1))
 
 
 @dataclass

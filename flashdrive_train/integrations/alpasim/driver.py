@@ -51,6 +51,7 @@ class EngineSettings:
     adaptive: AdaptiveSettings = field(default_factory=AdaptiveSettings)
     compile_mode: str = MISSING
     quant_group_size: int = MISSING
+    cache_bucket: int = MISSING
     max_new_tokens: int = MISSING
 
 
