@@ -31,6 +31,8 @@ engine:
   compile_mode: auto
   dtype: auto  # weights and activations: auto = bfloat16 on CUDA (the release's), model.dtype elsewhere (float32)
   quant_group_size: 32  # input channels per 4-bit weight scale, for a row with quant: w4a8 / w4a8_reference
+  guidance_weight: null  # a guidance row's w in (1 - w) v_uncond + w v_cond; null = config.json's inference_guidance_weight
+  noise_temperature: 1.0  # the flow-matching start is noise * this (Alpamayo 1.5's diffusion temperature)
 
 closed_loop:
   max_clips: 4  # the eval set's first clips (eval_data), one episode each; null: all

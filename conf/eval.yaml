@@ -31,6 +31,8 @@ engine:
   compile_mode: auto  # torch.compile mode; auto = max-autotune (CUDA graphs) on CUDA, default on CPU
   dtype: auto  # weights and activations: auto = bfloat16 on CUDA (the release's), model.dtype elsewhere (float32)
   quant_group_size: 32  # input channels per 4-bit weight scale, for a row with quant: w4a8 / w4a8_reference
+  guidance_weight: null  # a guidance row's w in (1 - w) v_uncond + w v_cond; null = config.json's inference_guidance_weight
+  noise_temperature: 1.0  # the flow-matching start is noise * this (Alpamayo 1.5's diffusion temperature)
 
 eval:
   max_clips: 4  # the eval set's first clips (eval_data); null: all (6 rows x 20 steps each: slow on CPU)
@@ -46,6 +48,9 @@ eval:
 # the paper's ablation: the baseline, system optimisations, each technique on top of them, all together.
 # A row may also set quant: int8 | w4a8 | w4a8_reference (inference/quant.py), e.g. the paper's last row:
 # +rows.all_w4a8='{fused: true, compile: true, streaming: true, speculative: true, adaptive_steps: true, quant: w4a8}'
+# A row may set guidance: true on an Alpamayo 1.5 model trained for classifier-free guidance over the
+# navigation text (config.json diffusion_cfg.use_classifier_free_guidance) whose eval data has nav_text:
+# +rows.guided='{fused: true, compile: true, guidance: true}' engine.guidance_weight=1.5
 rows:
   baseline: {}
   system: {fused: true, compile: true}

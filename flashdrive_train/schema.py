@@ -438,7 +438,7 @@ class DrafterSchema(TrainingJobSchema):
 
 
 # the engine switches a row of eval may set (inference.engine.SWITCHES; a test keeps them equal)
-ROW_SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant")
+ROW_SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant", "guidance")
 # inference.quant.QUANT_MODES (a test keeps them equal)
 QUANT_MODES = ("none", "int8", "w4a8", "w4a8_reference", "w4a8_fp8", "w4a8_fp8_reference")
 
@@ -477,6 +477,10 @@ class EngineSchema:
     compile_mode: str = setting()
     dtype: str = setting(one_of("auto", "float32", "bfloat16", "float16"))
     quant_group_size: int = setting(at_least(1))
+    # a guidance row's blend weight (null: config.json's inference_guidance_weight) and the flow's
+    # initial-noise scale; optional, so configs written before them still validate
+    guidance_weight: float | None = field(default=None, metadata={"check": None, "entries": None})
+    noise_temperature: float = field(default=1.0, metadata={"check": above(0), "entries": None})
 
 
 @dataclass

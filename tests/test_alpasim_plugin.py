@@ -368,3 +368,16 @@ def test_sessions_keep_static_caches_from_one_pool(served):
     assert [t.data_ptr() for t in driver._states["r"].cache.keys] == held["p"]
     plugin.end_session("q")
     plugin.end_session("r")
+
+
+def test_a_guidance_row_is_refused_as_alpasim_gives_no_navigation():
+    """AlpaSim's Alpamayo wrappers pass no navigation text (the route command is encoded as None), so
+    a guidance row has no route span to guide with: refused at start, before any weight is read."""
+    from flashdrive_train.integrations.alpasim.driver import DriverSettings, build_engine
+
+    settings = DriverSettings(
+        base="/nonexistent", backbone=None, dtype=None, streaming_ft=None, drafter=None,
+        switches={"guidance": True}, num_samples=1,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=r"switches.guidance=true: AlpaSim gives Alpamayo no navigation"):
+        build_engine(settings, "cpu")

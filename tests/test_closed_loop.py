@@ -77,7 +77,7 @@ def test_every_engine_row_drives_the_loop(parts, name):
 @pytest.mark.slow  # torch.compile on CPU: tens of seconds
 @pytest.mark.parametrize(
     "sw",
-    [Switches(compile=True), Switches(**{s: True for s in SWITCHES if s != "quant"})],
+    [Switches(compile=True), Switches(**{s: True for s in SWITCHES if s not in ("quant", "guidance")})],
     ids=Switches.label,
 )
 def test_compiled_rows_drive_the_loop(parts, sw):

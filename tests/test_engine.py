@@ -245,11 +245,11 @@ def test_engine_attends_without_masks_where_none_is_needed(world, monkeypatch, s
 
     monkeypatch.setattr(text, "attention", spy)
     engine.step(windows[0], noise[0])
-    ptr = engine._cache.keys[0].data_ptr()
+    ptr = engine._caches["guided"].keys[0].data_ptr()
     assert set(kinds) == {"causal", "none"} | ({"verify"} if speculative else set())
     kinds.clear()
     engine.step(windows[1], noise[1])
-    assert engine._cache.keys[0].data_ptr() == ptr
+    assert engine._caches["guided"].keys[0].data_ptr() == ptr
     lay = engine.state.layout
     block = ("block", (1, 1, len(lay.step_slots()), lay.length))
     assert set(kinds) == {block, "none"} | ({"verify"} if speculative else set())

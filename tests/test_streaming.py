@@ -288,3 +288,22 @@ def test_a_static_state_streams_the_same_into_buffers_it_keeps_from_clip_to_clip
     for a, b in zip(logits[False], logits[True], strict=True):
         torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-6)
     assert [t.data_ptr() for t in addresses[0]] == [t.data_ptr() for t in addresses[1]]
+
+
+def test_a_route_text_of_another_length_starts_the_stream_again():
+    """The navigation text sits in the tail: one of another length changes the prompt's layout, so
+    ``batch`` resets the state and gives a full batch (exact), and one of the same length streams."""
+    model = make_model(layers=1, model_type="alpamayo1_5")
+    b = builder_for(model)
+    ws = clip_windows(model, 3)
+    navs = ("Turn left", "Turn right", "Continue straight ahead")
+    ws = [dataclasses.replace(w, nav_text=n) for w, n in zip(ws, navs, strict=True)]
+    state = StreamingState(model)
+    state.step(state.batch(b, [ws[0]]))
+    same = state.batch(b, [ws[1]])
+    assert state.steps == 1 and same.image_grid_thw.shape[0] == VIEWS  # "left"/"right": one token each
+    state.step(same)
+    longer = state.batch(b, [ws[2]])
+    assert state.steps == 0 and state.layout is None and longer.image_grid_thw.shape[0] == VIEWS * FRAMES
+    state.step(longer)
+    assert state.layout.length == longer.input_ids.shape[1]

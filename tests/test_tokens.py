@@ -434,12 +434,16 @@ def test_labels_follow_the_windows_cameras(tmp_path):
         b.build(4, hist, cameras=["camera_roof"], num_views=1)
 
 
-def test_guidance_over_nav_text_is_one_clear_error():
-    """Classifier-free guidance (1.5's second, unguided cache without the route span) is not built:
-    asking for it fails at config time, naming the setting, rather than sampling unguided silently."""
+def test_guidance_settings_are_read_and_type_checked():
+    """Alpamayo 1.5's guidance settings build (the engine's guided rows sample with them); a setting of
+    the wrong kind fails at config time naming it."""
     from flashdrive_train.model.config import DiffusionConfig, VLAConfig
 
-    msg = r"use_classifier_free_guidance=true \(inference_guidance_weight=1.5\).*unsupported"
-    with pytest.raises(ValueError, match=msg):
-        VLAConfig(diffusion={"use_classifier_free_guidance": True, "inference_guidance_weight": 1.5})
-    assert DiffusionConfig(inference_guidance_weight=1.5).use_classifier_free_guidance is False
+    cfg = VLAConfig(diffusion={"use_classifier_free_guidance": True, "inference_guidance_weight": 1.5})
+    d = cfg.diffusion
+    assert d.use_classifier_free_guidance is True and d.inference_guidance_weight == 1.5
+    assert DiffusionConfig(inference_guidance_weight=2).inference_guidance_weight == 2.0
+    with pytest.raises(ValueError, match=r"use_classifier_free_guidance='yes'; expected true or false"):
+        DiffusionConfig(use_classifier_free_guidance="yes")
+    with pytest.raises(ValueError, match=r"inference_guidance_weight=nan; expected a finite number"):
+        DiffusionConfig(inference_guidance_weight=float("nan"))

@@ -10,6 +10,10 @@ Each FlashDrive technique is a switch over the same pipeline and the same interf
   compile         ``torch.compile`` of every stage's modules; on CUDA in a CUDA-graph mode
   quant           weight quantisation of the transformer blocks (``quant.QUANT_MODES``: none, int8,
                   w4a8, w4a8_reference, w4a8_fp8, w4a8_fp8_reference), after fusing and before compiling
+  guidance        Alpamayo 1.5's classifier-free guidance over the navigation text (``guidance``): the
+                  prompt without its route span prefilled on a second cache (a second
+                  ``StreamingState`` when streaming), the guided CoC replayed on it, the two velocities
+                  blended at every Euler step with ``EngineConfig.guidance_weight``
 
 The engine owns its model (fusing and compiling change it in place) and runs one clip at a time,
 batch 1, as a car would. ``step`` returns the CoC, the trajectories and each stage's latency; stages
@@ -26,15 +30,16 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..data.batch import BatchBuilder
+from ..data.batch import BatchBuilder, VLABatch
 from ..data.windows import Window
 from ..model.checkpoint import load_base, torch_dtype
 from ..model.drafter import Drafter, check_drafter_export, load_drafter
 from ..model.kv_cache import KVCache
 from ..model.text import fuse_projections
-from ..model.vla import AlpamayoVLA
+from ..model.vla import AlpamayoVLA, UnguidedBranch
 from .adaptive import AdaptiveSteps
 from .decode import MAX_NEW_TOKENS, Decoded, cache_room, decode_after_prefill, new_cache
+from .guidance import check_guidance, replay_coc, unguided_batch
 from .predict import sample_poses
 from .quant import QUANT_MODES, quantize
 from .speculative import SpecStats, speculative_decode, tapped
@@ -42,7 +47,7 @@ from .streaming import StreamingState
 
 STAGES = ("encode", "prefill", "decode", "action")
 STAGE_RANGE = "stage:"  # + the stage: torch.profiler's name for each stage's range (scripts/bench_engine.py)
-SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant")
+SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant", "guidance")
 
 
 @dataclass(frozen=True)
@@ -53,6 +58,7 @@ class Switches:
     fused: bool = False
     compile: bool = False
     quant: str = "none"  # quant.QUANT_MODES
+    guidance: bool = False
 
     @classmethod
     def parse(cls, d: dict) -> Switches:
@@ -79,6 +85,8 @@ class EngineConfig:
     quant_group_size: int = 32  # input channels per 4-bit weight scale (w4a8)
     temperature: float = 0.0  # speculative decoding is greedy; sampling only without it
     top_p: float = 1.0
+    guidance_weight: float | None = None  # a guidance row's w; None: config.json's inference_guidance_weight
+    noise_temperature: float = 1.0  # the flow's start is noise * this (Alpamayo 1.5's diffusion temperature)
 
 
 @dataclass
@@ -137,10 +145,15 @@ class Engine:
         quantize(model, switches.quant, self.cfg.quant_group_size)
         if switches.compile:
             self._compile()
+        if switches.guidance:
+            check_guidance(model)
         self.state = StreamingState(model, static=True) if switches.streaming else None
+        # the unguided prompt's own streaming state: its slots are fixed by its own first window
+        guided_stream = switches.streaming and switches.guidance
+        self.unguided_state = StreamingState(model, static=True) if guided_stream else None
         block = self.drafter.cfg.block_size if switches.speculative else 0
         self.room = cache_room(model, self.cfg.max_new_tokens, block)
-        self._cache: KVCache | None = None  # the clip's decode cache, reused step after step
+        self._caches: dict[str, KVCache] = {}  # the clip's decode caches (guided, unguided), reused
         self.latency: dict[str, float] = {}
 
     @classmethod
@@ -196,17 +209,19 @@ class Engine:
 
     def reset(self) -> None:
         """Start a new clip."""
-        if self.state is not None:
-            self.state.reset()
+        for state in (self.state, self.unguided_state):
+            if state is not None:
+                state.reset()
 
-    def _clip_cache(self, prompt_len: int) -> KVCache:
+    def _clip_cache(self, prompt_len: int, which: str = "guided") -> KVCache:
         """The decode cache for a prompt of ``prompt_len`` tokens: preallocated once and cleared each
         step (a clip's prompts have one length), so its buffers keep their addresses."""
         cap = prompt_len + self.room
-        if self._cache is None or self._cache.capacity != cap:
-            self._cache = new_cache(self.model, prompt_len, self.room, batch=1)
-        self._cache.clear()
-        return self._cache
+        cache = self._caches.get(which)
+        if cache is None or cache.capacity != cap:
+            cache = self._caches[which] = new_cache(self.model, prompt_len, self.room, batch=1)
+        cache.clear()
+        return cache
 
     @contextmanager
     def _stage(self, name: str):
@@ -229,9 +244,12 @@ class Engine:
         torch.compiler.cudagraph_mark_step_begin()
         if self.state is not None:  # the clip's first window in full, each view's newest frame after
             batch = self.state.batch(self.builder, [window]).to(self.device)
+            if self.unguided_state is not None and self.state.steps == 0:
+                self.unguided_state.reset()  # the guided stream started again: the batch is a full one
         else:
             batch = self.builder([window], with_coc=False).to(self.device)
         spec = self.switches.speculative
+        unguided = unguided_batch(batch, self.model) if self.switches.guidance else None
         with self._stage("encode"):
             images = self.model.vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
         # Each stage lets go of the compiled outputs it read before the next stage's compiled calls, so
@@ -258,12 +276,28 @@ class Engine:
                 logits, hidden = res.logits[:, -1], res.hidden_states
                 del res
             ctx = self._context(hidden)
-            del images, hidden
+            del hidden
+            # the same images, read again by the prompt without its route span
+            ucache = self._prefill_unguided(unguided, images) if unguided is not None else None
+            del images
         with self._stage("decode"):
             dec, stats = self._decode(logits, ctx, cache, generator)
-        xyz, rot = self._act(dec, batch, noise)
+            branch = replay_coc(self.model, ucache, dec) if ucache is not None else None
+        xyz, rot = self._act(dec, batch, noise, branch)
         tokens = len(dec.coc[0]) + 2
         return StepOutput(dec.coc[0], xyz, dict(self.latency), tokens, stats, rot)
+
+    def _prefill_unguided(self, batch: VLABatch, images: tuple[Tensor, list[Tensor]]) -> KVCache:
+        """The unguided prompt's decode cache, prefilled (streamed when the row streams)."""
+        if self.unguided_state is not None:
+            self.unguided_state.prefill(batch, images)
+            cache = self._clip_cache(batch.input_ids.shape[1], "unguided")
+            return self.unguided_state.read_cache(self.room, cache)
+        cache = self._clip_cache(batch.input_ids.shape[1], "unguided")
+        self.model.vlm(
+            batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images, cache=cache, logits_to_keep=1
+        )
+        return cache
 
     def _context(self, hidden: tuple[Tensor, ...] | None) -> Tensor | None:
         """The drafter's context from the prefill's hidden states (a new tensor: they can go)."""
@@ -290,13 +324,24 @@ class Engine:
         )
         return dec, None
 
-    def _act(self, dec: Decoded, batch, noise: Tensor) -> tuple[Tensor, Tensor]:
+    def _act(
+        self, dec: Decoded, batch, noise: Tensor, unguided: UnguidedBranch | None = None
+    ) -> tuple[Tensor, Tensor]:
         """(positions [K, 64, 3], rotations [K, 64, 3, 3]) of the K draws."""
         noise = noise[None].to(self.device)  # [1, K, 64, 2]: the clip is a batch of one
 
         def draw(nz: Tensor) -> tuple[Tensor, Tensor]:
             xyz, rot = sample_poses(
-                self.model, dec, batch.hist_xyz, batch.hist_rot, nz, self.num_steps, self.reuse
+                self.model,
+                dec,
+                batch.hist_xyz,
+                batch.hist_rot,
+                nz,
+                self.num_steps,
+                self.reuse,
+                unguided=unguided,
+                guidance_weight=self.cfg.guidance_weight,
+                temperature=self.cfg.noise_temperature,
             )
             return xyz[0], rot[0]
 

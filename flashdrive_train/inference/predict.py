@@ -9,7 +9,7 @@ import torch
 
 from ..data.batch import BatchBuilder
 from ..data.windows import Window
-from ..model.vla import AlpamayoVLA, action_positions
+from ..model.vla import AlpamayoVLA, UnguidedBranch, action_positions
 from .decode import Decoded, decode_coc
 
 
@@ -32,17 +32,29 @@ def sample_poses(
     noise: torch.Tensor,
     num_steps: int | None = None,
     reuse: list[bool] | None = None,
+    unguided: UnguidedBranch | None = None,
+    guidance_weight: float | None = None,
+    temperature: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """([B, K, 64, 3] positions, [B, K, 64, 3, 3] rotations), ego frame at t0, from the expert over a
     decoded cache, one per noise draw ``noise`` [B, K, 64, 2]; the same noise gives the same draw for
     any expert. The rotations are the action space's own (the heading it integrated), which finite
     differences of the positions cannot recover at standstill or in reverse. ``reuse``: the
-    adaptive-step schedule (``FlowMatching.sample``)."""
+    adaptive-step schedule (``FlowMatching.sample``); ``unguided``, ``guidance_weight`` and
+    ``temperature``: classifier-free guidance and the initial-noise scale (``sample_actions``)."""
     pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
     xyz, rot = [], []
     for k in range(noise.shape[1]):
         actions = model.sample_actions(
-            dec.cache, pos, dec.visible, num_steps=num_steps, noise=noise[:, k], reuse=reuse
+            dec.cache,
+            pos,
+            dec.visible,
+            num_steps=num_steps,
+            noise=noise[:, k],
+            reuse=reuse,
+            unguided=unguided,
+            guidance_weight=guidance_weight,
+            temperature=temperature,
         )
         p, r = model.action_space.action_to_traj(actions, hist_xyz, hist_rot)
         xyz.append(p)

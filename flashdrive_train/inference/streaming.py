@@ -137,8 +137,15 @@ class StreamingState:
         self.cache, self.layout, self.steps, self._slots = None, None, 0, None
 
     def batch(self, builder: BatchBuilder, windows: Sequence[Window]) -> VLABatch:
-        """The batch the next ``step`` takes for ``windows`` (see ``window_batch``)."""
-        return window_batch(builder, windows, first=self.steps == 0)
+        """The batch the next ``step`` takes for ``windows`` (see ``window_batch``). A prompt whose
+        length differs from the clip's layout (a navigation text of another length in the tail) starts
+        the clip's stream again: the state resets and the batch is a full one, so the step is exact."""
+        if self.steps:
+            batch = window_batch(builder, windows, first=False)
+            if batch.input_ids.shape[1] == self.layout.length:
+                return batch
+            self.reset()
+        return window_batch(builder, windows, first=True)
 
     @torch.no_grad()
     def step(self, batch: VLABatch, output_hidden_states: bool = False):

@@ -44,6 +44,8 @@ def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
         adaptive=AdaptiveSteps(num_steps=a["num_steps"], reuse=tuple(a["reuse"])),
         compile_mode=e["compile_mode"],
         quant_group_size=e["quant_group_size"],
+        guidance_weight=e.get("guidance_weight"),
+        noise_temperature=e.get("noise_temperature", 1.0),
     )
 
 

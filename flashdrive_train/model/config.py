@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import numbers
 import types
 import typing
@@ -487,20 +488,22 @@ class DiffusionConfig:
     beta_alpha: float = 1.5
     beta_beta: float = 1.0
     t_max: float = 0.999
-    # Alpamayo 1.5's classifier-free guidance over the navigation text (diffusion/base.py, flow_matching.py)
+    # Alpamayo 1.5's classifier-free guidance over the navigation text (diffusion/base.py,
+    # flow_matching.py): whether the checkpoint was trained for it, and the blend weight w of
+    # v = (1 - w) v_uncond + w v_cond the engine's ``guidance`` rows sample with
     use_classifier_free_guidance: bool = False
     inference_guidance_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.use_classifier_free_guidance:
+        if not isinstance(self.use_classifier_free_guidance, bool):
             raise ValueError(
-                "diffusion.use_classifier_free_guidance=true (inference_guidance_weight="
-                f"{self.inference_guidance_weight}): classifier-free guidance is unsupported. Alpamayo 1.5 "
-                "samples it with a second, unguided KV cache of the prompt without its "
-                "<|route_start|>...<|route_end|> span "
-                "(sample_trajectories_from_data_with_vlm_rollout_cfg_nav); "
-                "this engine builds none. Set it false: navigation text still conditions the prompt."
+                f"diffusion.use_classifier_free_guidance={self.use_classifier_free_guidance!r}; "
+                "expected true or false"
             )
+        w = self.inference_guidance_weight
+        if isinstance(w, bool) or not isinstance(w, int | float) or not math.isfinite(w):
+            raise ValueError(f"diffusion.inference_guidance_weight={w!r}; expected a finite number")
+        self.inference_guidance_weight = float(w)
 
 
 @dataclass

@@ -100,6 +100,13 @@ def build_engine(settings: DriverSettings, device: str | torch.device) -> Engine
     from ...model.checkpoint import check_base
 
     switches = Switches.parse(settings.switches)
+    if switches.guidance:
+        # AlpaSim's Alpamayo wrappers encode its route command as None and build the prompt without
+        # navigation text (alpamayo_base._encode_command, create_message): no route span to remove
+        raise ValueError(
+            "switches.guidance=true: AlpaSim gives Alpamayo no navigation text (its wrappers drop the "
+            "route command), so there is no route span to guide with; set guidance false"
+        )
     base = Path(settings.base)
     ft = Path(settings.streaming_ft) if switches.streaming else None
     drafter = Path(settings.drafter) if switches.speculative else None
