@@ -193,6 +193,7 @@ class DataSchema:
     root: str | None = setting()
     clip_ids: list[str] | None = setting()
     max_clips: int | None = setting(at_least(1))
+    nav_table: str | None = setting()  # a navigation table (data/nav_table.py)
     # prepare
     prepared_dir: str | None = setting()
     prepared_root: str = setting()

@@ -493,3 +493,54 @@ def test_a_clip_whose_worker_died_once_is_retried_and_kept(bad_pav, tmp_path):
     kind, s = within(120, lambda: prepare(src, tmp_path / "p", CFG, progress=False, num_workers=2).to_dict())
     assert kind == "ok", s
     assert os.path.exists(src.marker) and s["kept"] == 2 and s["skipped"] == {}
+
+
+def test_prepared_rows_keep_the_navigation_text(tmp_path):
+    """A clip's per-pose navigation comes back in its windows (None at a pose without one); a clip of a
+    source without navigation gives windows with nav_text None (no route span)."""
+    with_nav = fake_clip("nav", seed=1)
+    with_nav.nav = {
+        int(t): f"Turn left in {90 - i}m" for i, t in enumerate(with_nav.pose_timestamps) if i != 25
+    }
+    s = prepare(FakeSource({"nav": with_nav, "plain": fake_clip("plain")}), tmp_path, CFG, progress=False)
+    assert s.kept == 2
+    clips = PreparedClips(load_prepared(tmp_path, cameras=CAMS)[0])
+    spec = WindowSpec.from_config(CFG.window)
+    row = clips.row(clips.clip_ids.index("nav"))
+    assert cut_window(row, 20, spec).nav_text == "Turn left in 70m"
+    assert cut_window(row, 25, spec).nav_text is None
+    assert cut_window(clips.row(clips.clip_ids.index("plain")), 20, spec).nav_text is None
+
+
+def test_physical_ai_av_takes_navigation_from_a_user_table(tmp_path):
+    """data.nav_table, in NVIDIA's annotation layout (a JSON list of clip_id / t0_relative / nav_text,
+    alpamayo-recipes data/pai_nav.py) or as CSV: each instruction on the clip's nearest pose, none
+    elsewhere; the table's content is part of the fingerprint; a table without its columns is named."""
+    clip = fake_clip("pav0")
+    for cam in CAMS:  # smooth frames, so the codec error stays small
+        clip.frames[cam] = np.broadcast_to(
+            np.linspace(0, 255, 64, dtype=np.uint8)[None, None, :, None], (90, 64, 64, 3)
+        ).copy()
+    writer.write_dataset([clip], tmp_path / "pav")
+    t0 = int(clip.pose_timestamps[20])
+    notes = [
+        {"clip_id": "pav0", "t0": 99, "t0_relative": t0 + 15_000, "nav_text": "Turn left in 11m", "cot": "x"},
+        {"clip_id": "other", "t0_relative": t0, "nav_text": "Turn right in 5m"},
+    ]
+    (tmp_path / "nav.json").write_text(json.dumps(notes))
+    (tmp_path / "nav.csv").write_text(f"clip_id,t0_us,nav_text\npav0,{t0},Continue straight\n")
+    spec = WindowSpec.from_config(CFG.window)
+    data = {"source": "physical_ai_av", "root": str(tmp_path / "pav")}
+    prints = set()
+    for table, want in (("nav.json", "Turn left in 11m"), ("nav.csv", "Continue straight")):
+        src = make_source({**data, "nav_table": str(tmp_path / table)}, CAMS)
+        prints.add(PrepareSettings.of(src, CFG).fingerprint)
+        prepare(src, tmp_path / table.replace(".", "_"), CFG, progress=False)
+        row = PreparedClips(load_prepared(tmp_path / table.replace(".", "_"))[0]).row(0)
+        assert cut_window(row, 20, spec).nav_text == want
+        assert cut_window(row, 21, spec).nav_text is None and cut_window(row, 19, spec).nav_text is None
+    prints.add(PrepareSettings.of(make_source(data, CAMS), CFG).fingerprint)
+    assert len(prints) == 3
+    (tmp_path / "bad.csv").write_text("clip_id,time,nav_text\npav0,1,x\n")
+    with pytest.raises(ValueError, match=r"bad.csv'.*no column t0_relative; expected clip_id, nav_text"):
+        make_source({**data, "nav_table": str(tmp_path / "bad.csv")}, CAMS)

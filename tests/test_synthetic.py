@@ -364,7 +364,7 @@ def test_world_output_is_pinned_to_its_version():
     from flashdrive_train.data.world import WORLD_VERSION
     from flashdrive_train.data.world.scene import EVENT_NAMES
 
-    assert WORLD_VERSION == 7
+    assert WORLD_VERSION == 8
     for seed, (scenario, coc_sha, events, last_xy) in WORLD_GOLDEN.items():
         tr = simulate(seed, CFG)
         assert tr.scenario == scenario
@@ -383,3 +383,67 @@ def test_one_light_encoding():
     assert [s.word for s in LightState] == list(SLOTS["colour"])
     st = SceneState(speed="moderate", light=LightState.YELLOW, light_action="go")
     assert coc_text(st) == "the traffic light ahead is yellow and late so keep going through the intersection"
+
+
+# ---------------------------------------------------------------------------------------------
+# navigation
+
+# seed -> sha256 prefix of everything an 8 s clip held before it had navigation (frames, timestamps,
+# poses, CoC), computed with WORLD_VERSION 7's code: the navigation text draws nothing from the world
+NO_NAV_CLIP_SHA = {0: "020e6ad6f454b96c", 3: "a86f921cf3137035"}
+# seed -> sha256 prefix of the clip's navigation texts (20 s, the default world)
+NAV_GOLDEN = {0: "9a069fc009d3a917", 2: "cf298728fe550d1a", 4: "f8074bdb2a7e2d17"}
+
+
+def _clip_sha(clip: Clip) -> str:
+    h = hashlib.sha256()
+    h.update(clip.clip_id.encode())
+    for cam in sorted(clip.frames):
+        h.update(cam.encode())
+        h.update(np.ascontiguousarray(clip.frames[cam]).tobytes())
+        h.update(np.ascontiguousarray(clip.frame_timestamps[cam]).tobytes())
+    for a in (clip.pose_timestamps, clip.xyz, clip.quat):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update("\n".join(f"{t}:{c}" for t, c in sorted(clip.coc.items())).encode())
+    return h.hexdigest()[:16]
+
+
+def test_navigation_leaves_every_other_field_of_a_clip_as_it_was():
+    """contract: a clip with navigation equals, field for field and byte for byte, the clip the world
+    made before it had navigation; the new field holds one instruction per pose timestamp."""
+    cfg = SyntheticWorldConfig(duration_s=8.0)
+    for seed, sha in NO_NAV_CLIP_SHA.items():
+        clip = generate_clip(seed, cfg)
+        assert _clip_sha(clip) == sha, f"seed {seed}"
+        assert sorted(clip.nav) == [int(t) for t in clip.pose_timestamps]
+    for seed, sha in NAV_GOLDEN.items():
+        assert hashlib.sha256("\n".join(simulate(seed, CFG).nav).encode()).hexdigest()[:16] == sha
+
+
+def test_navigation_is_true_to_the_road(traces):
+    """Each instruction names the road's next bend the way it turns: 'Turn'/'Bear' <side> in <d>m
+    with the bend <d> m (rounded to 10) ahead, 'Follow the road <side>' inside it, 'Continue
+    straight' with no bend within the look-ahead; its words are the tokenizer's."""
+    from flashdrive_train.data.world.navigation import LOOKAHEAD_M, NAV_WORDS, bends
+
+    seen = set()
+    for tr in traces:
+        b = [x for x in bends(tr.road) if abs(x[2]) >= np.radians(15)]
+        for s, text in zip(tr.ego_s, tr.nav, strict=True):
+            words = text.split()
+            assert set(words) <= set(NAV_WORDS) | set(COC_WORDS), text
+            nxt = next((x for x in b if x[1] > s), None)
+            if words[0] == "Continue":
+                assert nxt is None or nxt[0] - s > LOOKAHEAD_M, (tr.seed, s, text)
+                seen.add("straight")
+                continue
+            side = "left" if nxt[2] > 0 else "right"
+            if words[0] == "Follow":
+                assert nxt[0] <= s and words[-1] == side
+            else:
+                dist = float(words[-1].removesuffix("m"))
+                ahead = nxt[0] - s
+                assert words[1] == side and (abs(ahead - dist) <= 5 + 1e-9 or (dist == 10 and ahead < 10))
+                assert (words[0] == "Turn") == (abs(nxt[2]) >= np.radians(60))
+            seen.add(f"{words[0]} {side}")
+    assert {"straight", "Follow left", "Follow right", "Bear left", "Bear right", "Turn right"} <= seen

@@ -5,6 +5,10 @@ source: physical_ai_av
 root: ???
 clip_ids: null  # a list of clip UUIDs; null = every valid clip in clip_index.parquet
 max_clips: null
+# navigation per window (Alpamayo 1.5's route text): a .json list of NVIDIA's navigation annotations
+# (clip_id, t0_relative, nav_text: alpamayo-recipes data/pai_nav.py) or a .csv / .parquet with those
+# columns (or t0_us for the time); each instruction goes to the clip's nearest pose. null: none
+nav_table: null
 # Prepared once per distinct setting, shared by `prepare` and every job: null = the folder
 # <prepared_root>/<source>-<fingerprint of every setting that shapes the data> (source settings, clip
 # ids, cameras, image size, window shape). A folder set here must be new, empty or prepared for the

@@ -120,8 +120,9 @@ class BatchBuilder:
             coc = (
                 None if not with_coc else coc_override[b] if coc_override is not None else self.coc_ids(w.coc)
             )
+            nav = w.nav_text if cfg.route_in_prompt else None  # R1 prompts have no route span
             lay: PromptLayout = self.prompts.build(
-                per_image, hist_ids[b].tolist(), coc_ids=coc, cameras=w.cameras, nav_text=w.nav_text
+                per_image, hist_ids[b].tolist(), coc_ids=coc, cameras=w.cameras, nav_text=nav
             )
             ids = list(lay.input_ids)
             lab = [IGNORE] * len(ids)

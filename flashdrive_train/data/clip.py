@@ -24,6 +24,8 @@ class Clip:
     quat: np.ndarray  # float64 [M, 4], (qx, qy, qz, qw) world-from-ego, as egomotion parquets store it
     # chain-of-causation text per t0 (µs); empty when the source has none
     coc: dict[int, str] = field(default_factory=dict)
+    # navigation instruction per t0 (µs), Alpamayo 1.5's route text; empty when the source has none
+    nav: dict[int, str] = field(default_factory=dict)
 
     @property
     def cameras(self) -> tuple[str, ...]:

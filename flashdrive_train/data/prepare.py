@@ -37,8 +37,8 @@ from .windows import WindowSpec, valid_t0_indices
 
 # bump when the row layout or what a folder records changes: invalidates every prepared fingerprint
 # (2: settings.json, the window spec in every fingerprint, a content checksum in summary.json; 3: frames
-# resized through the processor's uint8 path, model.image_processing.resize_frames)
-FORMAT_VERSION = 3
+# resized through the processor's uint8 path, model.image_processing.resize_frames; 4: a nav_text column)
+FORMAT_VERSION = 4
 
 
 def features(num_cameras: int) -> datasets.Features:
@@ -53,6 +53,8 @@ def features(num_cameras: int) -> datasets.Features:
             "xyz": datasets.Array2D((None, 3), "float64"),
             "quat": datasets.Array2D((None, 4), "float64"),
             "coc": datasets.Sequence(datasets.Value("string")),
+            # the navigation instruction per pose (null where it has none); null for a clip without any
+            "nav_text": datasets.Sequence(datasets.Value("string")),
         }
     )
 
@@ -109,6 +111,7 @@ def clip_to_row(
         "xyz": np.asarray(clip.xyz, np.float64),
         "quat": np.asarray(clip.quat, np.float64),
         "coc": [clip.coc.get(int(t), "") for t in grid],
+        "nav_text": [clip.nav.get(int(t)) for t in grid] if clip.nav else None,
     }
 
 
@@ -493,7 +496,7 @@ class ClipFrames:
         return f"{self.cameras[c]}; " if c < len(self.cameras) else ""
 
 
-_META = ("clip_id", "cameras", "pose_timestamps", "xyz", "quat", "coc", "frame_timestamps")
+_META = ("clip_id", "cameras", "pose_timestamps", "xyz", "quat", "coc", "nav_text", "frame_timestamps")
 
 
 def _read_meta(ds: datasets.Dataset) -> list[dict[str, Any]]:
@@ -506,17 +509,20 @@ def _read_meta(ds: datasets.Dataset) -> list[dict[str, Any]]:
             "xyz": np.asarray(r["xyz"], np.float64),
             "quat": np.asarray(r["quat"], np.float64),
             "coc": list(r["coc"]),
+            "nav_text": None if r["nav_text"] is None else list(r["nav_text"]),
         }
         for r in ds.select_columns(list(_META))
     ]
 
 
 def content_checksum(rows: Sequence[Mapping[str, Any]]) -> str:
-    """sha256 of every clip's id, cameras, timestamps, poses and CoC texts. Not the frames: each PNG
-    carries its own CRCs, which ``PreparedClips`` checks (``png_check``) without hashing anything."""
+    """sha256 of every clip's id, cameras, timestamps, poses, CoC and navigation texts. Not the frames:
+    each PNG carries its own CRCs, which ``PreparedClips`` checks (``png_check``) without hashing."""
     h = hashlib.sha256()
     for r in rows:
-        h.update(json.dumps([r["clip_id"], list(r["cameras"]), list(r["coc"])]).encode())
+        nav = r.get("nav_text")
+        nav = None if nav is None else list(nav)
+        h.update(json.dumps([r["clip_id"], list(r["cameras"]), list(r["coc"]), nav]).encode())
         for key in ("pose_timestamps", "frame_timestamps", "xyz", "quat"):
             a = np.ascontiguousarray(r[key])
             h.update(f"{key}{a.dtype.str}{a.shape}".encode())

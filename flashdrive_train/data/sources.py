@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from .clip import Clip, ClipSource
 from .windows import WindowSpec
+
+
+def _sha(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
 class SyntheticSource:
@@ -57,8 +63,12 @@ class PhysicalAIAVSource:
         cameras: Sequence[str],
         clip_ids: Sequence[str] | None = None,
         max_clips: int | None = None,
+        nav_table: str | Path | None = None,
     ):
+        """``nav_table``: a navigation table (``nav_table.read_nav_table``) whose instructions the clips
+        carry; None: the clips have no navigation."""
         from . import physical_ai_av as pai
+        from .nav_table import read_nav_table
 
         self.root = pai.resolve_root(root)
         self.cameras = list(cameras)
@@ -75,14 +85,21 @@ class PhysicalAIAVSource:
             ids = pai.list_clips(self.root)
         self.ids = ids[:max_clips] if max_clips else ids
         pai.check_cameras(self.root, self.cameras, self.ids)
+        self.nav_table = None if nav_table is None else Path(nav_table)
+        self.nav = read_nav_table(self.nav_table) if self.nav_table is not None else {}
 
     def clip_ids(self) -> list[str]:
         return self.ids
 
     def load(self, clip_id: str) -> Clip:
-        from .physical_ai_av import read_clip
+        from .nav_table import nav_on_poses
+        from .physical_ai_av import GRID_US, read_clip
 
-        return read_clip(self.root, clip_id, self.cameras)
+        clip = read_clip(self.root, clip_id, self.cameras)
+        entries = self.nav.get(clip_id) or self.nav.get(clip.clip_id)  # the UUID or the project's id
+        if entries:
+            clip.nav = nav_on_poses(entries, clip.pose_timestamps, GRID_US)
+        return clip
 
     def describe(self) -> dict[str, Any]:
         from .physical_ai_av import GRID_US
@@ -93,6 +110,8 @@ class PhysicalAIAVSource:
             "root": str(self.root.resolve()),
             "cameras": self.cameras,
             "grid_us": GRID_US,
+            # the table by content: an edited table is other data
+            "nav_table": self.nav_table and {"path": str(self.nav_table.resolve()), "sha256": _sha(self.nav)},
         }
 
 
@@ -110,5 +129,7 @@ def make_source(
                 f"data.root={root!r}: point it at a local PhysicalAI-AV copy, "
                 "e.g. data.root=/datasets/PhysicalAI-AV"
             )
-        return PhysicalAIAVSource(root, cameras, data_cfg.get("clip_ids"), data_cfg.get("max_clips"))
+        return PhysicalAIAVSource(
+            root, cameras, data_cfg.get("clip_ids"), data_cfg.get("max_clips"), data_cfg.get("nav_table")
+        )
     raise ValueError(f"data.source={kind!r}; expected 'synthetic' or 'physical_ai_av'")

@@ -558,6 +558,10 @@ class WindowConfig:
 # helper labels every camera and frame whenever the loader's camera_indices are passed, as all its
 # examples do (helper.create_message, test_inference.py)
 LABELLED_MODEL_TYPES = frozenset({"alpamayo1_5"})
+# The model types whose prompts carry a window's navigation text in the route span: Alpamayo 1.5's
+# chat template has a route component (alpamayo-recipes chat_template/r1_5.py, nav.yaml; NVIDIA's 1.5
+# helper adds the span whenever nav_text is given); R1's has none, so R1 prompts never change with it
+ROUTE_MODEL_TYPES = frozenset({"alpamayo1_5"})
 
 
 @dataclass
@@ -619,6 +623,11 @@ class VLAConfig:
         if self.include_frame_nums is None:
             return self.model_type in LABELLED_MODEL_TYPES
         return self.include_frame_nums
+
+    @property
+    def route_in_prompt(self) -> bool:
+        """Whether prompts put a window's navigation text in ``<|route_start|>`` … ``<|route_end|>``."""
+        return self.model_type in ROUTE_MODEL_TYPES
 
     @property
     def expert_text(self) -> TextConfig:

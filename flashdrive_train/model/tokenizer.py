@@ -165,13 +165,14 @@ def write_tiny_backbone_tokenizer(
     ``tokenizer_config.json`` and ``chat_template.json`` (the project's ChatML template, in Qwen3-VL's
     format); returns the folder.
 
-    Its text vocabulary is the prompt's words plus ``words`` (default: the synthetic world's CoC words),
+    Its text vocabulary is the prompt's words plus ``words`` (default: the synthetic world's CoC words,
+    then its navigation words: appended, so every earlier word keeps its id),
     padded to ``base_vocab_size`` entries (default: the tiny preset's ``tokens.base_vocab_size``).
     """
     if words is None:
-        from ..data.world import COC_WORDS  # the world's vocabulary; model/ otherwise needs no data/
+        from ..data.world import COC_WORDS, NAV_WORDS  # the world's; model/ otherwise needs no data/
 
-        words = COC_WORDS
+        words = [*COC_WORDS, *(w for w in NAV_WORDS if w not in COC_WORDS)]
     if base_vocab_size is None:
         from .presets import load_preset
 

@@ -84,8 +84,8 @@ INSTRUCTION = (
 
 # The prompt's token layout and the tiny tokenizer's vocabulary, versioned: a cached build trained on
 # another version's prompts is rebuilt, not reused (jobs/base.py _recipe_tag). 2: Qwen's ChatML newlines,
-# 1.5's labels and route span, the tiny backbone's newline token and label words.
-PROMPT_FORMAT_VERSION = 2
+# 1.5's labels and route span, the tiny backbone's newline token and label words; 3: its navigation words.
+PROMPT_FORMAT_VERSION = 3
 
 
 def special(key: str) -> str:

@@ -11,7 +11,8 @@ also overtakes slow cars and moves back when the lane is clear, and reacts with 
 The reaction delay is what makes the cameras matter: a light that turns yellow, a brake lamp that
 comes on or a lead car that pulls away at t0 changes the ego's next seconds but is not in its history
 yet, and for an event at t0 only the newest frame shows it. Each 0.1 s step also gets a
-chain-of-causation sentence from the observable scene (``coc_grammar``).
+chain-of-causation sentence from the observable scene (``coc_grammar``) and a navigation instruction
+from the road ahead (``navigation``).
 
 Clip layout: ``round(duration_s * hz) + 1`` poses (201 for 20 s at 10 Hz: both ends included, so
 ``Clip.duration_us`` is exactly 20 s), µs timestamps from 0, one frame per camera per pose. The world
@@ -20,8 +21,8 @@ frame is the ego frame of the first pose.
 Modules: ``config`` (the knobs), ``road`` (centreline and lanes), ``lights`` (``LightState``, signal
 timing), ``build`` (a clip's world drawn from its seed), ``drivers`` (driver model and step loop),
 ``observation`` (what the ego observes per pose), ``scene`` (scene states, events), ``coc_grammar``
-(scene state -> CoC text), ``render`` (the pinhole renderer), ``trace`` (simulate, render,
-``generate_clip``).
+(scene state -> CoC text), ``navigation`` (road ahead -> navigation text), ``render`` (the pinhole
+renderer), ``trace`` (simulate, render, ``generate_clip``).
 """
 
 from __future__ import annotations
@@ -29,14 +30,16 @@ from __future__ import annotations
 from .coc_grammar import COC_WORDS, SceneState, coc_text
 from .config import DriverConfig, ScenarioSpec, SyntheticWorldConfig, TrafficConfig
 from .lights import LightState
+from .navigation import NAV_WORDS, nav_texts
 from .road import RoadGeometry
 
-# Bump whenever generated clips change for the same seed and config (simulation, rendering or the
-# CoC grammar): prepared datasets fingerprint it, so a stale cache is never reused.
-WORLD_VERSION = 7
+# Bump whenever generated clips change for the same seed and config (simulation, rendering, the
+# CoC grammar or the navigation text): prepared datasets fingerprint it, so a stale cache is never reused.
+WORLD_VERSION = 8
 
 __all__ = [
     "COC_WORDS",
+    "NAV_WORDS",
     "WORLD_VERSION",
     "DriverConfig",
     "LightState",
@@ -49,6 +52,7 @@ __all__ = [
     "coc_at",
     "coc_text",
     "generate_clip",
+    "nav_texts",
     "render_trace",
     "scene_state_at",
     "simulate",

@@ -4,7 +4,7 @@ scene states, CoC, events), and render the trace into a ``Clip``."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -16,6 +16,7 @@ from .coc_grammar import SceneState, coc_text
 from .config import SyntheticWorldConfig
 from .drivers import Simulation
 from .lights import NO_LIGHT
+from .navigation import nav_texts
 from .render import KIND_CAR, KIND_PEDESTRIAN, KIND_SIGNAL, Camera, FrameObjects, render_frames
 from .road import RoadGeometry
 from .scene import detect_events, scene_state
@@ -56,6 +57,7 @@ class WorldTrace:
     states: list[SceneState]
     coc: list[str]
     events: dict[str, np.ndarray]  # name -> bool [M]
+    nav: list[str] = field(default_factory=list)  # per step: the route's next instruction (navigation)
 
 
 def simulate(seed: int, cfg: SyntheticWorldConfig | None = None) -> WorldTrace:
@@ -137,6 +139,7 @@ def finish_trace(seed: int, cfg: SyntheticWorldConfig, world: World, rec: dict) 
         states=states,
         coc=coc,
         events=events,
+        nav=nav_texts(road, es),
         lead_gap=np.array([o.lead.gap if o.lead is not None else np.inf for o in observed]),
         light_dist=np.array([o.light.dist if o.light is not None else np.inf for o in observed]),
         light_colour=np.array([int(o.light.state) if o.light is not None else NO_LIGHT for o in observed]),
@@ -203,7 +206,8 @@ def render_trace(
 
 
 def generate_clip(seed: int, cfg: SyntheticWorldConfig | None = None, spec: WindowSpec | None = None) -> Clip:
-    """One synthetic clip: 4 cameras at 10 Hz, ego poses and a CoC per pose timestamp.
+    """One synthetic clip: 4 cameras at 10 Hz, ego poses, a CoC and a navigation instruction per pose
+    timestamp.
 
     ``spec``: render only the frames some window of that shape reads; the others (the first poses of
     the history and the last 6.4 s of future, about 40% of a 20 s clip) stay black.
@@ -228,4 +232,5 @@ def generate_clip(seed: int, cfg: SyntheticWorldConfig | None = None, spec: Wind
         xyz=trace.xyz,
         quat=trace.quat,
         coc={int(t): text for t, text in zip(trace.t_us, trace.coc, strict=True)},
+        nav={int(t): text for t, text in zip(trace.t_us, trace.nav, strict=True)},
     )
