@@ -200,3 +200,28 @@ def test_guidance_settings_round_trip_through_config_json():
         ConfigFieldError, match=r"config.json: diffusion_cfg.use_classifier_free_guidance='true'"
     ):
         vla_config_from_alpamayo(d)
+
+
+def test_eval_takes_a_guided_row_and_its_weight():
+    """The eval config's documented guided row validates; its weight and noise temperature reach the
+    engine; a non-boolean guidance and a non-positive temperature are refused naming the key."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from flashdrive_train.jobs.eval import engine_config
+    from flashdrive_train.paths import CONF_DIR
+    from flashdrive_train.schema import ConfigError, validate
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        row = "+rows.guided={fused: true, compile: true, guidance: true}"
+        cfg = compose("eval", overrides=[row, "engine.guidance_weight=1.5", "engine.noise_temperature=0.8"])
+        validate(cfg, "eval")
+        assert Switches.parse(OmegaConf.to_container(cfg.rows.guided)).guidance is True
+        e = engine_config(OmegaConf.to_container(cfg.engine), OmegaConf.to_container(cfg.eval))
+        assert (e.guidance_weight, e.noise_temperature) == (1.5, 0.8)
+        for bad, message in (
+            ("+rows.guided={guidance: 1}", "true or false for guidance"),
+            ("engine.noise_temperature=0", "engine.noise_temperature=0: expected > 0"),
+        ):
+            with pytest.raises(ConfigError, match=message):
+                validate(compose("eval", overrides=[bad]), "eval")

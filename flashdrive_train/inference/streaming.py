@@ -179,7 +179,8 @@ class StreamingState:
         if not first and P != self.layout.length:
             raise ValueError(
                 f"streaming step {self.steps}: the window's prompt has {P} tokens, but the "
-                f"layout of the clip's first window has {self.layout.length}"
+                f"layout of the clip's first window has {self.layout.length} (a navigation text of "
+                "another token length changes the prompt: StreamingState.batch starts the stream again)"
             )
 
     @torch.no_grad()
@@ -192,7 +193,10 @@ class StreamingState:
         if self.cache is None:
             layouts = {StreamingLayout.from_ids(row, self.model.cfg) for row in batch.input_ids.tolist()}
             if len(layouts) != 1:
-                raise ValueError("first streaming step: the clips' prompts differ in layout; one is needed")
+                raise ValueError(
+                    "first streaming step: the clips' prompts differ in layout; one is needed (clips "
+                    "whose navigation texts differ in token length stream apart)"
+                )
             self.layout = layouts.pop()
             self.cache = self._first_cache(batch.input_ids.shape[0])
             out = vlm(
