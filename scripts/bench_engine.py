@@ -21,11 +21,16 @@ decode 2.9x, action 2.4x, end to end 2.9x.
     python scripts/bench_engine.py --model alpamayo1_5 --device cuda --dtype bfloat16 --rows all \
         --quant w4a8_fp8 --compile-mode reduce-overhead   # FP8 x INT4 (fbgemm-gpu-genai, sm_90+)
     python scripts/bench_engine.py --rows system speculative --profile system speculative   # ops per stage
+    python scripts/bench_engine.py --model tiny --rows baseline streaming --guidance   # each row guided too
+
+--guidance makes the preset an Alpamayo 1.5 trained for classifier-free guidance, gives every window a
+navigation text and runs each row also with ``guidance`` (row+guidance, against the row).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import statistics
@@ -71,12 +76,19 @@ def built_as(device: str, dtype: torch.dtype):
         torch.set_default_dtype(default)
 
 
-def build(preset: str, device: str = "cpu", dtype: torch.dtype = torch.float32):
+NAV_TEXT = "Turn left in 40m"  # every window's navigation text under --guidance
+
+
+def build(preset: str, device: str = "cpu", dtype: torch.dtype = torch.float32, guided: bool = False):
     """Random weights, built on the device in the benchmark's dtype (the cast only reaches buffers
-    made in an explicit dtype)."""
+    made in an explicit dtype); ``guided``: as an Alpamayo 1.5 trained for guidance over navigation."""
     torch.manual_seed(0)
+    cfg = load_preset(preset)
+    if guided:
+        diffusion = dataclasses.replace(cfg.diffusion, use_classifier_free_guidance=True)
+        cfg = dataclasses.replace(cfg, model_type="alpamayo1_5", diffusion=diffusion)
     with built_as(device, dtype):
-        model = AlpamayoVLA(load_preset(preset))
+        model = AlpamayoVLA(cfg)
     model = model.to(dtype).eval()
     return model, BatchBuilder(model, bench_tokenizer(model.cfg))
 
@@ -116,7 +128,7 @@ def bench_tokenizer(cfg) -> Tokenizer:
 
 
 def make_engine(args, switches: Switches, cfg: EngineConfig):
-    model, builder = build(args.model, args.device, args.dtype)
+    model, builder = build(args.model, args.device, args.dtype, args.guidance)
     drafter = None
     if switches.speculative:
         torch.manual_seed(1)
@@ -183,6 +195,7 @@ def comparisons(names: list[str]) -> list[tuple[str, str]]:
     """(row, reference) pairs the benchmark reports, among the rows it ran."""
     pairs = [(n, "system") for n in TECHNIQUES if n in names and "system" in names]
     pairs += [(n, "all") for n in names if n.startswith("all+") and "all" in names]  # --quant
+    pairs += [(n, n.removesuffix("+guidance")) for n in names if n.endswith("+guidance")]  # --guidance
     pairs += [(n, names[0]) for n in names[1:] if n in ("system", "all") or "system" not in names]
     return list(dict.fromkeys(pairs))
 
@@ -239,6 +252,7 @@ def main() -> None:
         "--quant", nargs="*", default=[], choices=QUANT_MODES[1:], help="also run the all row in these modes"
     )
     p.add_argument("--profile", nargs="*", default=[], help="rows to profile after timing: top ops per stage")
+    p.add_argument("--guidance", action="store_true", help="a 1.5 guided preset; each row also guided")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json", default=None, help="also write the results here")
     args = p.parse_args()
@@ -251,11 +265,17 @@ def main() -> None:
     for mode in args.quant:  # the paper's last row: all techniques with quantised weights, against all
         rows_cfg[f"all+{mode}"] = {**(rows_cfg["all"] or {}), "quant": mode}
         names.append(f"all+{mode}")
+    if args.guidance:
+        for name in list(names):
+            rows_cfg[f"{name}+guidance"] = {**(rows_cfg[name] or {}), "guidance": True}
+            names.append(f"{name}+guidance")
     unknown = sorted(set(args.profile) - set(names))
     if unknown:
         p.error(f"--profile {' '.join(unknown)}: not among the rows run ({', '.join(names)})")
     model, _ = build(args.model, "meta")  # shapes only: the clips need the window config
     clips = [clip_windows(model, args.steps, seed=s) for s in range(args.clips)]
+    if args.guidance:
+        clips = [[dataclasses.replace(w, nav_text=NAV_TEXT) for w in clip] for clip in clips]
     noise = torch.randn(
         args.clips, args.steps, 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(0)
     )

@@ -33,11 +33,11 @@ def test_the_bench_builds_one_row_at_a_time_and_writes_each_row(monkeypatch, tmp
     alive_at_build: list[int] = []
     build = bench.build
 
-    def spy(preset, device="cpu", dtype=torch.float32):
+    def spy(preset, device="cpu", dtype=torch.float32, guided=False):
         if device != "meta":
             gc.collect()
             alive_at_build.append(sum(r() is not None for r in built))
-        model, builder = build(preset, device, dtype)
+        model, builder = build(preset, device, dtype, guided)
         if device != "meta":
             built.append(weakref.ref(model))
         return model, builder
@@ -98,3 +98,17 @@ def test_the_bench_prompts_a_release_shaped_vocabulary():
     window = bench.clip_windows(model, 1)[0]
     out = engine.step(window, torch.randn(1, model.n_waypoints, 2))
     assert torch.isfinite(out.xyz).all() and len(out.coc) <= 3
+
+
+def test_the_bench_runs_each_row_guided_too(monkeypatch, tmp_path):
+    """--guidance: a 1.5 guidance preset, every window with navigation, each row beside its guided
+    twin, and the twin compared against it."""
+    bench = load_bench()
+    monkeypatch.setattr(Engine, "_compile", lambda self: None)
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--model", "tiny", "--steps", "2", "--warmup", "1", "--max-new-tokens", "3"]
+    monkeypatch.setattr(sys, "argv", [*argv, "--rows", "baseline", "--guidance", "--json", str(out)])
+    bench.main()
+    result = json.loads(out.read_text())
+    assert set(result["latency_ms"]) == {"baseline", "baseline+guidance"}
+    assert "baseline+guidance vs baseline" in result["speedup"]
