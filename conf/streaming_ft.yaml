@@ -44,6 +44,10 @@ streaming_ft:
   # gains +0.138 +- 0.029 m minADE_1 over the base expert on the streaming cache
   optimizer: {lr: 2.0e-5, weight_decay: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8}
   warmup: 20  # steps of linear warm-up, then cosine to 0.1x
+  # on a base trained for guidance over navigation (1.5, config.json use_classifier_free_guidance): the
+  # share of samples that train with the route span removed, so the expert keeps both conditions the
+  # guided sampler blends (jobs/nav_rollouts.py; NVIDIA's public recipes drop none). Ignored elsewhere.
+  nav_drop: 0.5
 
 eval:  # the eval set's clips (eval_data) streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)
   max_clips: null  # null: every clip of the eval set (eval_data.num_clips); a number: its first n

@@ -366,6 +366,7 @@ class StreamingFTSection:
     decode: DecodeSchema = field(default_factory=DecodeSchema)
     optimizer: AdamWSchema = field(default_factory=AdamWSchema)
     warmup: float = setting(at_least(0))
+    nav_drop: float = setting(between(0, 1))  # on a guidance-trained base: samples without navigation
 
 
 @dataclass

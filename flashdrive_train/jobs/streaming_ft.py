@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ from ..report import Table, save_figure, show, subplots, write_json, write_markd
 from .base import base_options, resolve_base
 from .common import start, to_plain
 from .logs import Logged
+from .nav_rollouts import evaluate_navigation, guided, navigation_groups, without_navigation
 from .runner import fit_evaluate_export
 from .train_stats import StepCounts
 from .trained_state import TrainedStateOnly
@@ -59,25 +60,39 @@ TRAINED = EXPERT_PARTS
 @dataclass
 class Rollout:
     """One batch of rollout samples: per step the windows of every sample, as ``StreamingState.step``
-    takes them (step 0 with all frames, later steps with each view's newest frame only)."""
+    takes them (step 0 with all frames, later steps with each view's newest frame only). ``others``:
+    further groups of the batch's samples, each streamed on its own, whose prompts differ in length
+    from ``steps``' (navigation texts of another token length, or none: ``nav_rollouts``)."""
 
     steps: list[VLABatch]
+    others: list[list[VLABatch]] = field(default_factory=list)
 
     @property
     def L(self) -> int:
         return len(self.steps)
 
+    @property
+    def groups(self) -> list[list[VLABatch]]:
+        return [self.steps, *self.others]
+
     def to(self, device: torch.device | str) -> Rollout:  # Lightning moves batches through .to()
-        return Rollout([b.to(device) for b in self.steps])
+        return Rollout([b.to(device) for b in self.steps], [[b.to(device) for b in g] for g in self.others])
 
 
 class RolloutCollate:
-    def __init__(self, builder: BatchBuilder):
-        self.builder = builder
+    """``nav_drop``: the share of samples that train without navigation (``nav_rollouts``), on prompts
+    that carry it; ``seed`` picks them."""
+
+    def __init__(self, builder: BatchBuilder, nav_drop: float = 0.0, seed: int = 0):
+        self.builder, self.nav_drop, self.seed = builder, nav_drop, seed
 
     def __call__(self, samples: Sequence[list[Window]]) -> Rollout:
         n = len(samples[0])
-        return Rollout([window_batch(self.builder, [s[k] for s in samples], first=k == 0) for k in range(n)])
+        groups = [samples]  # without a route span (R1) every sample's prompt has one length
+        if self.builder.cfg.route_in_prompt:
+            groups = navigation_groups(self.builder, samples, self.nav_drop, self.seed)
+        b = [[window_batch(self.builder, [s[k] for s in g], first=k == 0) for k in range(n)] for g in groups]
+        return Rollout(b[0], b[1:])
 
 
 def trained_part(name: str) -> bool:
@@ -122,17 +137,21 @@ class StreamingFTModule(TrainedStateOnly, L.LightningModule):
 
     def training_step(self, rollout: Rollout, batch_idx: int) -> torch.Tensor:
         # a sample is one rollout; its tokens, what each of its L steps fed the VLM
-        tokens = sum(int(b.attention_mask.sum()) for b in rollout.steps)
-        self.step_counts = StepCounts(rollout.steps[-1].input_ids.shape[0], tokens)
+        tokens = sum(int(b.attention_mask.sum()) for group in rollout.groups for b in group)
+        n = sum(group[-1].input_ids.shape[0] for group in rollout.groups)
+        self.step_counts = StepCounts(n, tokens)
         g = step_generator(self.seed, self.global_step, rollout.steps[-1].actions.device)
-        dec = streaming_cache(self.model, rollout, self.cfg["decode"], generator=g)
-        last = rollout.steps[-1]
-        pos = action_positions(dec.cache.positions, dec.traj_future_start, self.model.n_waypoints)
-        noise = torch.randn(last.actions.shape, generator=g, device=last.actions.device)
-        t = self.model.flow.sample_t(last.actions.shape[0], generator=g, device=last.actions.device)
-        loss = self.model.flow_matching_loss(last.actions, dec.cache, pos, dec.visible, noise=noise, t=t)
-        self.log("train/flow", loss, prog_bar=True, batch_size=last.actions.shape[0])
-        self.log("train/L", float(rollout.L), batch_size=last.actions.shape[0])
+        loss = 0.0
+        for group in rollout.groups:  # the mean over the batch's samples, one streaming cache per group
+            dec = streaming_cache(self.model, Rollout(group), self.cfg["decode"], generator=g)
+            last = group[-1]
+            pos = action_positions(dec.cache.positions, dec.traj_future_start, self.model.n_waypoints)
+            noise = torch.randn(last.actions.shape, generator=g, device=last.actions.device)
+            t = self.model.flow.sample_t(last.actions.shape[0], generator=g, device=last.actions.device)
+            part = self.model.flow_matching_loss(last.actions, dec.cache, pos, dec.visible, noise=noise, t=t)
+            loss = part if len(rollout.groups) == 1 else loss + part * (last.actions.shape[0] / n)
+        self.log("train/flow", loss, prog_bar=True, batch_size=n)
+        self.log("train/L", float(rollout.L), batch_size=n)
         return loss
 
     def configure_optimizers(self):
@@ -162,7 +181,8 @@ UNDEFINED_OK = (
 
 def undefined_ok(k: int) -> tuple[str, ...]:
     """``UNDEFINED_OK`` and the standard errors of minADE_k (``eval.num_samples``)."""
-    return (*UNDEFINED_OK, *(f"summary.{s}_se_minade_{k}" for s in SETTINGS))
+    nav = (f"navigation.{p}.minade_1_se" for p in ("with_navigation", "without_navigation", "guided"))
+    return (*UNDEFINED_OK, *(f"summary.{s}_se_minade_{k}" for s in SETTINGS), *nav)
 
 
 @torch.no_grad()
@@ -318,6 +338,18 @@ def report(result: dict[str, Any], out: Path, k: int) -> Logged:
             per.add_row(t, f"{full[t]:.3f}", f"{stream[t]:.3f}")
         show(per)
         logged.tables["coc_by_template"] = per
+    if "navigation" in result:  # a guidance-trained base: both conditions, and their blend
+        nav = result["navigation"]
+        first = next(iter(nav.values()))
+        t = Table(
+            f"streaming_ft: the fine-tuned expert on the streaming engine, {first['windows']} windows",
+            ["prompt", "minade_1", f"minade_{k}"],
+        )
+        for name, r in nav.items():
+            t.add_row(name.replace("_", " "), f"{r['minade_1']:.3f}", f"{r[f'minade_{k}']:.3f}")
+        show(t)
+        write_markdown(out / "navigation_table.md", t.markdown())
+        logged.tables["navigation"] = t
     return logged
 
 
@@ -405,9 +437,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     log.info("streaming_ft: base %s (%s)", base_dir, fingerprint)
     sft = to_plain(cfg.streaming_ft)
     builder = BatchBuilder(model, tokenizer)
-    dm = build_datamodule(
-        cfg, prepared_dir, model.cfg, RolloutCollate(builder), l_range=tuple(sft["rollout"])
-    )
+    collate = RolloutCollate(builder, sft["nav_drop"] if guided(model) else 0.0, cfg.seed)
+    dm = build_datamodule(cfg, prepared_dir, model.cfg, collate, l_range=tuple(sft["rollout"]))
     held_out_set = eval_set(cfg, model.cfg, dm)  # prepared now: a bad eval_data fails before training
     trainer = build_trainer(cfg)
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
@@ -418,14 +449,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         # on the training device: Lightning's teardown has moved the trained model to the CPU
         device = trainer.strategy.root_device
         base, _ = load_base(base_dir, **base_options(cfg), device=device)
-        result = evaluate_streaming(
-            base,
-            model.to(device),
-            builder,
-            held_out_set.clips(eval_cfg["steps"], eval_cfg.get("max_clips")),
-            eval_cfg,
-            cfg.seed,
-        )
+        clips = held_out_set.clips(eval_cfg["steps"], eval_cfg.get("max_clips"))
+        # the clips stream in lockstep, one slot layout for all: route texts of other lengths cannot
+        # share it, so the streaming gap is measured without navigation and navigation apart, below
+        plain = without_navigation(clips) if model.cfg.route_in_prompt else clips
+        result = evaluate_streaming(base, model.to(device), builder, plain, eval_cfg, cfg.seed)
+        if guided(model):
+            result["navigation"] = evaluate_navigation(model, builder, clips, eval_cfg, cfg.seed)
         return {**result, "eval_set": held_out_set.info()}
 
     return fit_evaluate_export(
