@@ -1,6 +1,7 @@
 """Alpamayo 1.5's classifier-free guidance over the navigation text, at the model level: the unguided
 prompt (NVIDIA's ``nav_utils.remove_nav_text``), the blended Euler velocity at every step
-(``flow_matching._guided_v``) and the initial-noise temperature. The engine does not wire it yet."""
+(``flow_matching._guided_v``) and the initial-noise temperature; the engine's guided rows are
+tests/test_engine_guidance.py."""
 
 import dataclasses
 
