@@ -243,13 +243,15 @@ class Engine:
         # one is a compiled output: the caches are static buffers allocated outside the graphs.
         torch.compiler.cudagraph_mark_step_begin()
         if self.state is not None:  # the clip's first window in full, each view's newest frame after
-            batch = self.state.batch(self.builder, [window]).to(self.device)
+            batch = self.state.batch(self.builder, [window])
             if self.unguided_state is not None and self.state.steps == 0:
                 self.unguided_state.reset()  # the guided stream started again: the batch is a full one
         else:
-            batch = self.builder([window], with_coc=False).to(self.device)
+            batch = self.builder([window], with_coc=False)
+        # cut on the host, where the batch is built: reading the ids off the device would be a sync
+        unguided = unguided_batch(batch, self.model).to(self.device) if self.switches.guidance else None
+        batch = batch.to(self.device)
         spec = self.switches.speculative
-        unguided = unguided_batch(batch, self.model) if self.switches.guidance else None
         with self._stage("encode"):
             images = self.model.vlm.encode_images(batch.pixel_values, batch.image_grid_thw)
         # Each stage lets go of the compiled outputs it read before the next stage's compiled calls, so

@@ -31,8 +31,8 @@ def check_guidance(model: AlpamayoVLA) -> None:
 
 def unguided_batch(batch: VLABatch, model: AlpamayoVLA) -> VLABatch:
     """The batch of one window without its route span: the token rows cut as ``remove_nav_text``
-    cuts them, the images (and their order) unchanged. A prompt without a span (a window with
-    ``nav_text=None``) is refused: guidance has nothing to remove."""
+    cuts them, the image grid (and the images' order) unchanged, no pixels. A prompt without a span
+    (a window with ``nav_text=None``) is refused: guidance has nothing to remove."""
     if batch.input_ids.shape[0] != 1:
         raise ValueError(f"guidance: the engine's batch is one window, got {batch.input_ids.shape[0]}")
     ids = model.token_ids
@@ -55,6 +55,7 @@ def unguided_batch(batch: VLABatch, model: AlpamayoVLA) -> VLABatch:
     tfs = batch.traj_future_start
     return dataclasses.replace(
         batch,
+        pixel_values=batch.pixel_values[:0],  # none: the guided batch's encoded images are read again
         input_ids=rows(batch.input_ids),
         attention_mask=rows(batch.attention_mask),
         labels=rows(batch.labels),
