@@ -47,6 +47,10 @@ streaming_ft:
   # recompute each expert layer's activations in backward, keeping only its input (the real recipes:
   # true; `describe job=streaming_ft` shows what it saves)
   activation_checkpointing: false
+  # on a base trained for guidance over navigation (1.5, config.json use_classifier_free_guidance): the
+  # share of samples that train with the route span removed, so the expert keeps both conditions the
+  # guided sampler blends (jobs/nav_rollouts.py; NVIDIA's public recipes drop none). Ignored elsewhere.
+  nav_drop: 0.5
 
 eval:  # the eval set's clips (eval_data) streamed in lockstep; full recompute vs streaming (base / fine-tuned expert)
   max_clips: null  # null: every clip of the eval set (eval_data.num_clips); a number: its first n

@@ -11,7 +11,7 @@ from __future__ import annotations
 QUANT_MODES = ("none", "int8", "w4a8", "w4a8_reference", "w4a8_fp8", "w4a8_fp8_reference")
 
 # the engine switches a row of eval may set (inference.engine.Switches)
-ROW_SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant")
+ROW_SWITCHES = ("streaming", "speculative", "adaptive_steps", "fused", "compile", "quant", "guidance")
 
 # the prefill a drafter's contexts are captured under (jobs.drafter)
 DRAFTER_CONTEXTS = ("full", "streaming")

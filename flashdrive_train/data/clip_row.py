@@ -64,4 +64,5 @@ def clip_to_row(
         "xyz": np.asarray(clip.xyz, np.float64),
         "quat": np.asarray(clip.quat, np.float64),
         "coc": [clip.coc.get(int(t), "") for t in grid],
+        "nav_text": [clip.nav.get(int(t)) for t in grid] if clip.nav else None,
     }

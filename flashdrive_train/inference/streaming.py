@@ -137,8 +137,15 @@ class StreamingState:
         self.cache, self.layout, self.steps, self._slots = None, None, 0, None
 
     def batch(self, builder: BatchBuilder, windows: Sequence[Window]) -> VLABatch:
-        """The batch the next ``step`` takes for ``windows`` (see ``window_batch``)."""
-        return window_batch(builder, windows, first=self.steps == 0)
+        """The batch the next ``step`` takes for ``windows`` (see ``window_batch``). A prompt whose
+        length differs from the clip's layout (a navigation text of another length in the tail) starts
+        the clip's stream again: the state resets and the batch is a full one, so the step is exact."""
+        if self.steps:
+            batch = window_batch(builder, windows, first=False)
+            if batch.input_ids.shape[1] == self.layout.length:
+                return batch
+            self.reset()
+        return window_batch(builder, windows, first=True)
 
     @torch.no_grad()
     def step(self, batch: VLABatch, output_hidden_states: bool = False):
@@ -172,7 +179,8 @@ class StreamingState:
         if not first and P != self.layout.length:
             raise ValueError(
                 f"streaming step {self.steps}: the window's prompt has {P} tokens, but the "
-                f"layout of the clip's first window has {self.layout.length}"
+                f"layout of the clip's first window has {self.layout.length} (a navigation text of "
+                "another token length changes the prompt: StreamingState.batch starts the stream again)"
             )
 
     @torch.no_grad()
@@ -185,7 +193,10 @@ class StreamingState:
         if self.cache is None:
             layouts = {StreamingLayout.from_ids(row, self.model.cfg) for row in batch.input_ids.tolist()}
             if len(layouts) != 1:
-                raise ValueError("first streaming step: the clips' prompts differ in layout; one is needed")
+                raise ValueError(
+                    "first streaming step: the clips' prompts differ in layout; one is needed (clips "
+                    "whose navigation texts differ in token length stream apart)"
+                )
             self.layout = layouts.pop()
             self.cache = self._first_cache(batch.input_ids.shape[0])
             out = vlm(

@@ -45,6 +45,8 @@ def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
         compile_mode=e["compile_mode"],
         quant_group_size=e["quant_group_size"],
         cache_bucket=e["cache_bucket"],
+        guidance_weight=e.get("guidance_weight"),
+        noise_temperature=e.get("noise_temperature", 1.0),
     )
 
 

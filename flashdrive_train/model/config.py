@@ -7,6 +7,7 @@ checkpoint's config maps onto them key for key. Presets live as YAML in ``conf/m
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -431,20 +432,22 @@ class DiffusionConfig:
     beta_alpha: float = 1.5
     beta_beta: float = 1.0
     t_max: float = 0.999
-    # Alpamayo 1.5's classifier-free guidance over the navigation text (diffusion/base.py, flow_matching.py)
+    # Alpamayo 1.5's classifier-free guidance over the navigation text (diffusion/base.py,
+    # flow_matching.py): whether the checkpoint was trained for it, and the blend weight w of
+    # v = (1 - w) v_uncond + w v_cond the engine's ``guidance`` rows sample with
     use_classifier_free_guidance: bool = False
     inference_guidance_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.use_classifier_free_guidance:
+        if not isinstance(self.use_classifier_free_guidance, bool):
             raise ValueError(
-                "diffusion.use_classifier_free_guidance=true (inference_guidance_weight="
-                f"{self.inference_guidance_weight}): classifier-free guidance is unsupported. Alpamayo 1.5 "
-                "samples it with a second, unguided KV cache of the prompt without its "
-                "<|route_start|>...<|route_end|> span "
-                "(sample_trajectories_from_data_with_vlm_rollout_cfg_nav); "
-                "this engine builds none. Set it false: navigation text still conditions the prompt."
+                f"diffusion.use_classifier_free_guidance={self.use_classifier_free_guidance!r}; "
+                "expected true or false"
             )
+        w = self.inference_guidance_weight
+        if isinstance(w, bool) or not isinstance(w, int | float) or not math.isfinite(w):
+            raise ValueError(f"diffusion.inference_guidance_weight={w!r}; expected a finite number")
+        self.inference_guidance_weight = float(w)
 
 
 @dataclass
@@ -499,6 +502,10 @@ class WindowConfig:
 # helper labels every camera and frame whenever the loader's camera_indices are passed, as all its
 # examples do (helper.create_message, test_inference.py)
 LABELLED_MODEL_TYPES = frozenset({"alpamayo1_5"})
+# The model types whose prompts carry a window's navigation text in the route span: Alpamayo 1.5's
+# chat template has a route component (alpamayo-recipes chat_template/r1_5.py, nav.yaml; NVIDIA's 1.5
+# helper adds the span whenever nav_text is given); R1's has none, so R1 prompts never change with it
+ROUTE_MODEL_TYPES = frozenset({"alpamayo1_5"})
 
 
 @dataclass
@@ -560,6 +567,11 @@ class VLAConfig:
         if self.include_frame_nums is None:
             return self.model_type in LABELLED_MODEL_TYPES
         return self.include_frame_nums
+
+    @property
+    def route_in_prompt(self) -> bool:
+        """Whether prompts put a window's navigation text in ``<|route_start|>`` … ``<|route_end|>``."""
+        return self.model_type in ROUTE_MODEL_TYPES
 
     @property
     def expert_text(self) -> TextConfig:

@@ -125,6 +125,7 @@ class DataSchema:
     root: str | None = setting()
     clip_ids: list[str] | None = setting()
     max_clips: int | None = setting(at_least(1))
+    nav_table: str | None = setting()  # a navigation table (data/nav_table.py)
     # prepare
     prepared_dir: str | None = setting()
     prepared_root: str = setting()
@@ -298,6 +299,7 @@ class StreamingFTSection:
     optimizer: AdamWSchema = field(default_factory=AdamWSchema)
     warmup: float = setting(at_least(0))
     activation_checkpointing: bool = setting()
+    nav_drop: float = setting(between(0, 1))  # on a guidance-trained base: samples without navigation
 
 
 @dataclass
@@ -392,6 +394,10 @@ class EngineSchema:
     dtype: str = setting(one_of("auto", "float32", "bfloat16", "float16"))
     quant_group_size: int = setting(at_least(1))
     cache_bucket: int = setting(at_least(1))
+    # a guidance row's blend weight (null: config.json's inference_guidance_weight) and the flow's
+    # initial-noise scale; optional, so configs written before them still validate
+    guidance_weight: float | None = field(default=None, metadata={"check": None, "entries": None})
+    noise_temperature: float = field(default=1.0, metadata={"check": above(0), "entries": None})
 
 
 @dataclass

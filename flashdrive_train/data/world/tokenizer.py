@@ -20,6 +20,7 @@ from ...model.tokenizer import (
 )
 from ...model.tokens import QWEN_SPECIALS
 from .coc_grammar import COC_WORDS
+from .navigation import NAV_WORDS
 
 
 def write_tiny_backbone_tokenizer(
@@ -29,11 +30,12 @@ def write_tiny_backbone_tokenizer(
     ``tokenizer_config.json`` and ``chat_template.json`` (the project's ChatML template, in Qwen3-VL's
     format); returns the folder.
 
-    Its text vocabulary is the prompt's words plus ``words`` (default: the synthetic world's CoC words),
+    Its text vocabulary is the prompt's words plus ``words`` (default: the synthetic world's CoC words,
+    then its navigation words: appended, so every earlier word keeps its id),
     padded to ``base_vocab_size`` entries (default: the tiny preset's ``tokens.base_vocab_size``).
     """
     if words is None:
-        words = COC_WORDS
+        words = [*COC_WORDS, *(w for w in NAV_WORDS if w not in COC_WORDS)]
     if base_vocab_size is None:
         from ...model.presets import load_preset
 
