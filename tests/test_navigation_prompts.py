@@ -8,7 +8,8 @@ from helpers.models import builder_for, clip_windows, make_model
 
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.world import COC_WORDS, NAV_WORDS, SyntheticWorldConfig, simulate
-from flashdrive_train.model.tokenizer import build_tiny_tokenizer, prompt_words, word_tokenizer
+from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
+from flashdrive_train.model.tokenizer import prompt_words, word_tokenizer
 from flashdrive_train.model.tokens import remove_nav_text
 
 
