@@ -173,16 +173,20 @@ def test_concurrent_prepares_of_one_folder_share_the_work(tmp_path):
 
     clips = {f"c{i}": fake_clip(f"c{i}", seed=i) for i in range(4)}
     sources = [FakeSource(clips), FakeSource(clips)]
-    results = [None, None]
+    results, errors = [None, None], []
 
     def run(i):
-        results[i] = prepare(sources[i], tmp_path, CFG, part_size=2, progress=False)
+        try:
+            results[i] = prepare(sources[i], tmp_path, CFG, part_size=2, progress=False)
+        except Exception as err:  # a thread's error would otherwise show only as a None result
+            errors.append(err)
 
     threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
+    assert not errors, errors  # the one that waited read a whole settings.json, never a half-written one
     assert results[0].fingerprint == results[1].fingerprint and results[0].kept == 4
     assert sorted(len(s.loads) for s in sources) == [0, 4]  # exactly one of them did the work
 

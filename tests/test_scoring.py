@@ -24,7 +24,7 @@ def test_a_row_scores_the_steps_after_warmup_with_the_hook_before_each():
     assert row["minade_2"] == 0.0
     assert row["coc_token_accuracy"] == 0.5 and row["tau"] == 3.0 and row["windows"] == 4
     assert row["switches"] == {
-        **dict.fromkeys(("streaming", "adaptive_steps", "fused", "compile"), False),
+        **dict.fromkeys(("streaming", "adaptive_steps", "fused", "compile", "guidance"), False),
         "speculative": True,
         "quant": "none",
     }

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image
 
-from ..files import CorruptFileError, read_json_object
+from ..files import CorruptFileError, atomic_write_text, read_json_object
 from ..model.config import VLAConfig
 from ..model.image_processing import resized_size
 from ..progress import counting
@@ -185,7 +185,9 @@ def prepare(
         check_folder(out, config_fp, cache=cache, locked=True)  # what the prepare we waited for left
         settings_path = out / SETTINGS
         if not settings_path.is_file():  # new, or a damaged one of the cache deleted
-            settings_path.write_text(json.dumps({**settings.to_dict(), "fingerprint": config_fp}, indent=2))
+            # whole or absent: another job checks it without the lock (a complete read-only cache)
+            record = {**settings.to_dict(), "fingerprint": config_fp}
+            atomic_write_text(settings_path, json.dumps(record, indent=2))
         done = _complete(out, config_fp, cache=cache, locked=True)
         if done is not None:
             return done

@@ -27,7 +27,10 @@ log = logging.getLogger(__name__)
 LOCK = ".prepare.lock"
 SETTINGS, SUMMARY = "settings.json", "summary.json"
 # every name prepare writes at the folder's top level
-OWN = frozenset({LOCK, SETTINGS, SUMMARY, f".tmp-{SUMMARY}", "dataset", ".tmp-dataset", "parts"})
+# (settings.json.tmp: its atomic write, files.atomic_write, in flight or cut short)
+OWN = frozenset(
+    {LOCK, SETTINGS, f"{SETTINGS}.tmp", SUMMARY, f".tmp-{SUMMARY}", "dataset", ".tmp-dataset", "parts"}
+)
 PART = re.compile(r"(\.tmp-)?part-\d{5}")
 DATASET_FILES = re.compile(
     r"(data-\d{5}-of-\d{5}\.arrow|dataset_info\.json|state\.json|flashdrive_part\.json)"
