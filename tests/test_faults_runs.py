@@ -387,3 +387,19 @@ def test_report_files_are_whole_or_not_at_all(tmp_path, monkeypatch):
             write(tmp_path / name)
         assert (tmp_path / name).read_text() == "old", name
     assert sorted(os.listdir(tmp_path)) == sorted(writers)
+
+
+def test_callbacks_and_loggers_take_a_path_holding_an_interpolation_sign(tmp_path):
+    """contract: a run dir holding ``${`` reaches the checkpoint callbacks and the logger as written
+    (Hydra's instantiate resolved their entries twice and read it as an interpolation)."""
+    from helpers.jobs import compose_job
+
+    from flashdrive_train.jobs.callbacks import PeriodicCheckpoint
+    from flashdrive_train.jobs.training import build_trainer
+
+    odd = tmp_path / "run ${x} ü"
+    cfg = compose_job("sft", tmp_path, "logger=csv", rundir.override("paths.output_dir", odd))
+    trainer = build_trainer(cfg)
+    (periodic,) = [c for c in trainer.callbacks if isinstance(c, PeriodicCheckpoint)]
+    assert str(periodic.dirpath) == f"{odd}/checkpoints"
+    assert trainer.logger.save_dir == str(odd)

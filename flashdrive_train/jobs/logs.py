@@ -23,12 +23,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hydra.utils import instantiate
 from lightning.pytorch.loggers import CSVLogger, Logger, WandbLogger
 from omegaconf import DictConfig, OmegaConf
 
 from ..files import atomic_write_text
 from ..report import Table
+from .rundir import build_object
 
 # wandb shows about this much of a run name; a longer one is cut and ends in a hash of the whole
 # name, so two long override lists never share a name
@@ -102,7 +102,7 @@ def build_loggers(cfg: DictConfig) -> list[Logger]:
     loggers = []
     for entry in entries.values():
         given = {k: v for k, v in derived.items() if k in entry and entry[k] is None and v is not None}
-        loggers.append(instantiate(entry, **given))
+        loggers.append(build_object(entry, **given))
     if loggers:
         hparams = OmegaConf.to_container(cfg, resolve=True)
         for logger in loggers:

@@ -97,6 +97,21 @@ def literal(value: Any) -> str:
     return str(value).replace("${", "\\${")
 
 
+def build_object(node: Any, **kwargs: Any) -> Any:
+    """``node``'s ``_target_`` called with its other keys, resolved once (and ``kwargs``): Hydra's
+    ``instantiate`` resolves a config again after resolving it, which reads a path holding ``${`` as an
+    interpolation. For the flat callback and logger entries of ``conf/``."""
+    from hydra.utils import get_object
+    from omegaconf import OmegaConf
+
+    spec = OmegaConf.to_container(node, resolve=True)
+    nested = [k for k, v in spec.items() if isinstance(v, dict) and "_target_" in v]
+    if nested:
+        raise ValueError(f"{spec['_target_']}: nested _target_ entries {nested} are not built here")
+    target = get_object(spec.pop("_target_"))
+    return target(**{**spec, **kwargs})  # kwargs over the entry's own, as instantiate merges them
+
+
 def override(key: str, value: Any) -> str:
     """``key=<value>`` for a Hydra command line or ``compose``, quoted by ``override_value``."""
     return f"{key}={override_value(value)}"

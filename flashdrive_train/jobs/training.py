@@ -10,7 +10,6 @@ from typing import Any
 import lightning as L
 import rich
 import torch
-from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ProgressBar
 from omegaconf import DictConfig
 
@@ -29,6 +28,7 @@ from .callbacks import (
 )
 from .common import to_plain
 from .logs import build_loggers
+from .rundir import build_object
 from .sharding import register_strategies
 from .train_stats import TrainingStats
 
@@ -102,7 +102,7 @@ class RecordJob(L.Callback):
 
 def build_trainer(cfg: DictConfig, callbacks: Sequence[L.Callback] = ()) -> L.Trainer:
     loggers = build_loggers(cfg)  # given the resolved config as hyperparameters
-    cbs = [instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
+    cbs = [build_object(c) for c in (cfg.get("callbacks") or {}).values()]
     if not loggers:  # Lightning refuses an LR monitor without a logger
         cbs = [c for c in cbs if not isinstance(c, LearningRateMonitor)]
     kwargs = to_plain(cfg.trainer)
