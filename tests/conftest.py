@@ -7,15 +7,27 @@ os.environ.setdefault("WANDB_MODE", "disabled")
 # runs, prepare and DataLoader workers) inherit it, so threads do not oversubscribe a small machine
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import signal  # noqa: E402
+
 import pytest  # noqa: E402
 import torch
 from helpers.jobs import EVAL_SETS_ENV, compose_ft
 
 from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.jobs.common import vla_config
+from flashdrive_train.jobs.rundir import PREEMPT_SIGNALS
 from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import save_vla
 from flashdrive_train.model.vla import AlpamayoVLA
+
+
+@pytest.fixture(autouse=True)
+def _signals():
+    """Jobs run in-process install their preemption handlers: put pytest's back after each test."""
+    before = {s: signal.getsignal(s) for s in PREEMPT_SIGNALS}
+    yield
+    for s, h in before.items():
+        signal.signal(s, h)
 
 
 @pytest.fixture(autouse=True)

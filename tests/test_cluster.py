@@ -26,15 +26,6 @@ from flashdrive_train.paths import CONF_DIR, RECIPES_DIR
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True)
-def _signals():
-    """Jobs install their preemption handlers: put pytest's back afterwards."""
-    before = {s: signal.getsignal(s) for s in rundir.PREEMPT_SIGNALS}
-    yield
-    for s, h in before.items():
-        signal.signal(s, h)
-
-
 @pytest.fixture
 def slurm(tmp_path, monkeypatch):
     """A fake SLURM allocation of one task; returns the file ``scontrol`` appends its arguments to."""

@@ -27,14 +27,6 @@ from flashdrive_train.jobs import base, checkpoint_io, rundir
 ODD = "cache ü, (x) 'q' \"d\" b\\"  # non-ASCII letters, space, comma, parentheses, quotes, backslash
 
 
-@pytest.fixture(autouse=True)
-def _signals():
-    before = {s: signal.getsignal(s) for s in rundir.PREEMPT_SIGNALS}
-    yield
-    for s, h in before.items():
-        signal.signal(s, h)
-
-
 # ---------------------------------------------------------------------------------------------
 # paths of any characters
 
