@@ -279,17 +279,17 @@ def context_swap(
     rows = []
     for k in range(len(own_clips[0])):
         ws = [c[k] for c in own_clips]
-        own_logits = own.step(own.batch(builder, ws))
-        swapped_logits = swapped.step(swapped.batch(builder, ws))  # a streaming step from the first
+        own_step = own.step(own.batch(builder, ws))
+        swapped_step = swapped.step(swapped.batch(builder, ws))  # a streaming step from the first
         if k < F - 1:  # the swapped cache still holds the other clip's frames
             continue
         full = builder(ws, with_coc=False)
         noise = torch.randn(len(ws), 1, model.n_waypoints, 2, generator=g)
         err, plan = {}, {}
-        for name, state, logits in (("own", own, own_logits), ("swapped", swapped, swapped_logits)):
+        for name, state, step in (("own", own, own_step), ("swapped", swapped, swapped_step)):
             xyz = sample_trajectories(
                 model,
-                state.decode(logits, max_new_tokens=max_new_tokens),
+                state.decode(step, max_new_tokens=max_new_tokens),
                 full.hist_xyz,
                 full.hist_rot,
                 noise,
@@ -356,9 +356,7 @@ def expert_reads(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window
         slot_kind = torch.cat((kind, torch.full((C - P,), 3), torch.full((S - C,), 4)))
         sums[attn.layer_idx] += [float(p[slot_kind == c].sum()) for c in range(5)]
 
-    dec = decode_coc(
-        model, b.input_ids, b.attention_mask, b.pixel_values, b.image_grid_thw, max_new_tokens=24
-    )
+    dec = decode_coc(model, b, max_new_tokens=24)
     handles = [layer.self_attn.register_forward_hook(hook) for layer in model.expert.layers]
     try:
         noise = torch.randn(len(windows), 1, model.n_waypoints, 2, generator=torch.Generator().manual_seed(0))

@@ -229,7 +229,7 @@ def test_plugin_predict_equals_the_engine_per_session(served):
             np.testing.assert_array_equal(pred.headings, headings_from_rotations(step.rot[0]))
             assert pred.reasoning_text == ref.builder.prompts.tok.decode(step.coc)
     assert (
-        ref.state.steps == CALLS
+        ref.session().steps == CALLS
     )  # the reference streamed too: the plugin's later calls were streaming steps
 
     plugin.end_session("a")
@@ -352,20 +352,20 @@ def test_sessions_keep_static_caches_from_one_pool(served):
     """Every session streams into static buffers allocated before its first forward (CUDA graphs
     replay over them), and a session started after one ended takes over the ended one's buffers."""
     root, plugin, cameras, shape = served
-    driver = plugin.driver
+    engine = plugin.driver.engine
     inputs = {s: alpasim_inputs(7 + i, 2, shape, cameras, session_seed=90 + i) for i, s in enumerate("pq")}
     for k in range(2):
         with plugin.sessions(["p", "q"]):
             plugin.predict_batch([inputs["p"][k], inputs["q"][k]])
-    states = {s: driver._states[s] for s in "pq"}
-    assert all(st.static and st.pool is driver._pool for st in states.values())
+    states = {s: engine.session(s).state for s in "pq"}
+    assert all(st.static and st.pool is engine._pool for st in states.values())
     held = {s: [t.data_ptr() for t in states[s].cache.keys] for s in "pq"}
     assert held["p"] != held["q"]  # live sessions never share a cache
     plugin.end_session("p")
-    assert len(driver._pool) >= 1
+    assert "p" not in engine.sessions and len(engine._pool) >= 1
     with plugin.sessions(["r"]):
         plugin.predict_batch([inputs["p"][0]])
-    assert [t.data_ptr() for t in driver._states["r"].cache.keys] == held["p"]
+    assert [t.data_ptr() for t in engine.session("r").state.cache.keys] == held["p"]
     plugin.end_session("q")
     plugin.end_session("r")
 

@@ -161,10 +161,7 @@ def test_adaptive_steps_reuse_the_cached_velocity(world):
     batch = builder([windows[0]], with_coc=False)
     dec = decode_coc(
         model,
-        batch.input_ids,
-        batch.attention_mask,
-        batch.pixel_values,
-        batch.image_grid_thw,
+        batch,
         max_new_tokens=MAX_NEW,
     )
     pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)
@@ -250,7 +247,7 @@ def test_engine_attends_without_masks_where_none_is_needed(world, monkeypatch, s
     kinds.clear()
     engine.step(windows[1], noise[1])
     assert engine._caches["guided"].keys[0].data_ptr() == ptr
-    lay = engine.state.layout
+    lay = engine.session().state.layout
     block = ("block", (1, 1, len(lay.step_slots()), lay.length))
     assert set(kinds) == {block, "none"} | ({"verify"} if speculative else set())
 

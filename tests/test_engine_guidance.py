@@ -133,8 +133,9 @@ def test_streaming_guided_equals_full_recompute_guided_in_a_one_layer_model(worl
             engine.step(w, noise[i])
     finally:
         torch.set_default_dtype(dtype)
-    assert engine.state.steps == engine.unguided_state.steps == STEPS  # streamed, not restarted
-    assert engine.unguided_state.layout.length < engine.state.layout.length  # the span is gone
+    clip = engine.session()
+    assert clip.state.steps == clip.unguided.steps == STEPS  # streamed, not restarted
+    assert clip.unguided.layout.length < clip.state.layout.length  # the span is gone
 
 
 def test_guided_speculative_coc_equals_guided_greedy(world):

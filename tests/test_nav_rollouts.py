@@ -33,7 +33,7 @@ def test_the_last_windows_route_text_at_every_step_leaves_the_same_cache():
     for windows in (ws, last):
         state = StreamingState(model)
         for w in windows:
-            logits = state.step(state.batch(b, [w]))
+            logits = state.step(state.batch(b, [w])).logits
         assert state.steps == 3  # streamed: the texts share one length
         outs.append(logits)
     assert torch.equal(outs[0], outs[1])

@@ -5,13 +5,9 @@ import pytest
 import torch
 from helpers.models import builder_for, clip_windows, make_model
 
-from flashdrive_train.inference.decode import decode_coc
-from flashdrive_train.inference.speculative import (
-    ReferenceDrafter,
-    SpecStats,
-    prefill_with_context,
-    speculative_decode,
-)
+from flashdrive_train.inference.decode import cache_room, decode_coc, new_cache
+from flashdrive_train.inference.prefill import prefill
+from flashdrive_train.inference.speculative import ReferenceDrafter, SpecStats, speculative_decode
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 
 MAX_NEW = 20
@@ -39,15 +35,14 @@ class OracleDrafter(ReferenceDrafter):
 
 
 def plain(model, builder, window):
-    full = builder([window], with_coc=False)
-    return decode_coc(
-        model,
-        full.input_ids,
-        full.attention_mask,
-        full.pixel_values,
-        full.image_grid_thw,
-        max_new_tokens=MAX_NEW,
-    )
+    return decode_coc(model, builder([window], with_coc=False), max_new_tokens=MAX_NEW)
+
+
+def prefill_with_context(model, drafter, batch):
+    """(logits, the drafter's context, the prompt's cache with room for a speculative decode)."""
+    room = cache_room(model, MAX_NEW, drafter.cfg.block_size)
+    pre = prefill(model, batch, new_cache(model, batch.input_ids.shape[1], room), hidden=True)
+    return pre.logits, pre.drafter_context(drafter.cfg), pre.cache
 
 
 @pytest.mark.parametrize("block", [4, 8, 16])

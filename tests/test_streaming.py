@@ -19,7 +19,7 @@ def run_stream(model, builder, windows_per_clip: list[list[Window]]):
     for k in range(len(windows_per_clip[0])):
         ws = [clip[k] for clip in windows_per_clip]
         full = builder(ws, with_coc=False)
-        logits = state.step(state.batch(builder, ws))
+        logits = state.step(state.batch(builder, ws)).logits
         with torch.no_grad():
             ref = model.vlm(full.input_ids, full.pixel_values, full.image_grid_thw, logits_to_keep=1).logits[
                 :, -1
@@ -140,10 +140,10 @@ def test_decode_after_streaming_sees_only_the_prompt_and_its_own_tokens():
         assert (
             d1.cache.length > lay.length and state.cache.length == lay.length
         )  # decoding reads a rotated copy
-        logits = state.step(state.batch(b, [clip[1]]))
+        step = state.step(state.batch(b, [clip[1]]))
         assert state.cache.length == lay.length
-        d2 = state.decode(logits, max_new_tokens=8)
-        outs.append((d2.coc, logits))
+        d2 = state.decode(step, max_new_tokens=8)
+        outs.append((d2.coc, step.logits))
         assert int(d2.traj_future_start[0]) == d2.cache.length - 1
     assert outs[0][0] == outs[1][0] and torch.equal(outs[0][1], outs[1][1])
 
@@ -153,9 +153,7 @@ def test_streaming_decode_matches_full_decode_on_the_first_step():
     b = builder_for(model)
     ws = [clip_windows(model, 1, seed=s)[0] for s in (0, 1)]
     full = b(ws, with_coc=False)
-    ref = decode_coc(
-        model, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, max_new_tokens=6
-    )
+    ref = decode_coc(model, full, max_new_tokens=6)
     state = StreamingState(model)
     dec = state.decode(state.step(full), max_new_tokens=6)
     assert dec.coc == ref.coc
@@ -281,7 +279,7 @@ def test_a_static_state_streams_the_same_into_buffers_it_keeps_from_clip_to_clip
         for clip in clips:
             state.reset()
             for w in clip:
-                logits[static].append(state.step(state.batch(builder, [w])))
+                logits[static].append(state.step(state.batch(builder, [w])).logits)
             if static:
                 # the views themselves, kept alive: a freed buffer's address could be handed out again
                 addresses.append((*state.cache.keys, *state.cache.values))

@@ -12,12 +12,11 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ..data.batch import BatchBuilder
+from ..data.batch import BatchBuilder, VLABatch
 from ..data.windows import Window
-from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
 from .decode import cache_room, decode_after_prefill, new_cache
-from .speculative import tapped
+from .prefill import Prefilled, prefill, tapped
 from .streaming import StreamingState
 
 # ids [B, T], feats [B, T, F], the first CoC index, the <|cot_end|> index per row
@@ -41,24 +40,8 @@ def capture(
     cot_end index per row)."""
     gen = builder(windows, with_coc=False)
     cache = new_cache(target, gen.input_ids.shape[1], cache_room(target, max_new_tokens))
-    out = target.vlm(
-        gen.input_ids,
-        gen.pixel_values,
-        gen.image_grid_thw,
-        attention_mask=gen.attention_mask,
-        cache=cache,
-        output_hidden_states=True,
-    )
-    return _decode_and_capture(
-        target,
-        builder,
-        gen.input_ids,
-        tapped(out.hidden_states, layer_ids),
-        out.logits[:, -1],
-        cache,
-        layer_ids,
-        max_new_tokens,
-    )
+    pre = prefill(target, gen, cache, padded=True, hidden=True)
+    return _decode_and_capture(target, builder, gen, pre.tapped(layer_ids), pre, layer_ids, max_new_tokens)
 
 
 @torch.no_grad()
@@ -74,47 +57,39 @@ def capture_streaming(
     (newest frames, history/text tail) have features; the context never reaches further back."""
     state = StreamingState(target)
     n = len(rollouts[0])
-    for k in range(n):
-        batch = state.batch(builder, [r[k] for r in rollouts])
-        res = state.step(batch, output_hidden_states=k == n - 1)
-    logits, hidden, slots = res
-    feats = tapped(hidden, layer_ids)
+    for k in range(n - 1):
+        state.step(state.batch(builder, [r[k] for r in rollouts]))
+    batch = state.batch(builder, [r[-1] for r in rollouts])
+    cache = new_cache(target, batch.input_ids.shape[1], cache_room(target, max_new_tokens))
+    pre = prefill(target, batch, cache, stream=state, hidden=True)
+    feats = pre.tapped(layer_ids)
     prompt_feats = feats.new_zeros(feats.shape[0], state.layout.length, feats.shape[-1])
-    prompt_feats[:, slots] = feats
-    return _decode_and_capture(
-        target,
-        builder,
-        batch.input_ids,
-        prompt_feats,
-        logits,
-        state.read_cache(cache_room(target, max_new_tokens)),
-        layer_ids,
-        max_new_tokens,
-    )
+    prompt_feats[:, pre.slots if pre.slots is not None else slice(None)] = feats
+    return _decode_and_capture(target, builder, batch, prompt_feats, pre, layer_ids, max_new_tokens)
 
 
 def _decode_and_capture(
     target: AlpamayoVLA,
     builder: BatchBuilder,
-    prompt_ids: Tensor,
+    prompt: VLABatch,
     prompt_feats: Tensor,
-    logits: Tensor,
-    cache: KVCache,
+    pre: Prefilled,
     layer_ids: Sequence[int],
     max_new_tokens: int,
 ) -> Captured:
     """Decode the CoC greedily after a prefill, then run it (+ ``<|cot_end|>``) back through the
     prompt's cache for its hidden states."""
+    prompt_ids = prompt.input_ids
     B, P = prompt_ids.shape
-    mask = torch.ones(B, P, dtype=torch.bool, device=prompt_ids.device)
-    dec = decode_after_prefill(target, logits, cache, mask, max_new_tokens=max_new_tokens)
+    cache, prompt_mask = pre.cache, prompt.attention_mask.bool()
+    dec = decode_after_prefill(target, pre.logits, cache, prompt_mask, max_new_tokens=max_new_tokens)
     cache.crop(P)
     cot_end = target.token_ids["cot_end"]
     rows = [c + [cot_end] for c in dec.coc]
     T = max(map(len, rows))
     coc = torch.full((B, T), builder.pad_id, dtype=torch.long, device=prompt_ids.device)
     mask = torch.zeros(B, P + T, dtype=torch.bool, device=prompt_ids.device)
-    mask[:, :P] = True
+    mask[:, :P] = prompt_mask
     for r, row in enumerate(rows):
         coc[r, : len(row)] = torch.tensor(row)
         mask[r, P : P + len(row)] = True

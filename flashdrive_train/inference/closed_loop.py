@@ -23,8 +23,9 @@ from ..model.drafter import Drafter
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
 from ..progress import track
-from .decode import cache_room, decode_after_prefill
-from .speculative import ReferenceDrafter, SpecStats, prefill_with_context, speculative_decode, tapped
+from .decode import cache_room, decode_after_prefill, new_cache
+from .prefill import prefill
+from .speculative import ReferenceDrafter, SpecStats, speculative_decode
 from .streaming import StreamingState
 
 log = logging.getLogger(__name__)
@@ -43,15 +44,15 @@ def drafting_prefill(
     one-window rollout, else the streaming state's step after the earlier windows, its context the
     tapped states of the slots it recomputed (what the engine's streaming + speculative path hands
     the drafter)."""
-    if len(rollout) == 1:
-        batch = builder([rollout[0]], with_coc=False)
-        return prefill_with_context(target, drafter, batch, max_new_tokens=max_new_tokens)
-    state = StreamingState(target)
+    state = StreamingState(target) if len(rollout) > 1 else None
     for w in rollout[:-1]:
         state.step(state.batch(builder, [w]))
-    logits, hidden, _ = state.step(state.batch(builder, [rollout[-1]]), output_hidden_states=True)
-    ctx = tapped(hidden, drafter.cfg.target_layer_ids)[:, -drafter.cfg.context_len :]
-    return logits, ctx, state.read_cache(cache_room(target, max_new_tokens, drafter.cfg.block_size))
+    last = [rollout[-1]]
+    batch = state.batch(builder, last) if state is not None else builder(last, with_coc=False)
+    room = cache_room(target, max_new_tokens, drafter.cfg.block_size)
+    cache = new_cache(target, batch.input_ids.shape[1], room)
+    pre = prefill(target, batch, cache, stream=state, hidden=True)
+    return pre.logits, pre.drafter_context(drafter.cfg), pre.cache
 
 
 @torch.no_grad()

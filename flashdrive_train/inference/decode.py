@@ -12,8 +12,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..data.batch import VLABatch
+from ..model.constrained import ban, banned_ids, greedy
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
+from .prefill import prefill_prompt
 
 MAX_NEW_TOKENS = 64  # the decoders' default CoC budget
 
@@ -62,10 +65,12 @@ def host_list(t: Tensor) -> list:
         return t.tolist()
 
 
-def _pick(logits: Tensor, temperature: float, top_p: float, generator: torch.Generator | None) -> Tensor:
+def _pick(
+    logits: Tensor, banned: Tensor, temperature: float, top_p: float, generator: torch.Generator | None
+) -> Tensor:
     if temperature <= 0:
-        return logits.argmax(-1)
-    probs = torch.softmax(logits.float() / temperature, -1)
+        return greedy(logits, banned)
+    probs = torch.softmax(ban(logits, banned).float() / temperature, -1)
     sorted_p, idx = probs.sort(-1, descending=True)
     keep = sorted_p.cumsum(-1) - sorted_p < top_p  # smallest set whose mass reaches top_p
     sorted_p = sorted_p * keep
@@ -76,10 +81,7 @@ def _pick(logits: Tensor, temperature: float, top_p: float, generator: torch.Gen
 @torch.no_grad()
 def decode_coc(
     model: AlpamayoVLA,
-    input_ids: Tensor,
-    attention_mask: Tensor,
-    pixel_values: Tensor,
-    image_grid_thw: Tensor,
+    batch: VLABatch,
     *,
     max_new_tokens: int = MAX_NEW_TOKENS,
     temperature: float = 0.0,
@@ -87,17 +89,16 @@ def decode_coc(
     generator: torch.Generator | None = None,
     cache: KVCache | None = None,
 ) -> Decoded:
-    """Prefill prompts ending at ``<|cot_start|>`` and decode each row's CoC (greedy at temperature 0)."""
-    B, P = input_ids.shape
+    """Prefill ``batch``'s right-padded prompts, each ending at ``<|cot_start|>``, and decode each row's
+    CoC (greedy at temperature 0)."""
+    P = batch.input_ids.shape[1]
     cache = cache if cache is not None else new_cache(model, P, cache_room(model, max_new_tokens))
-    out = model.vlm(input_ids, pixel_values, image_grid_thw, attention_mask=attention_mask, cache=cache)
-    last = attention_mask.long().sum(1) - 1
-    logits = out.logits[torch.arange(B), last]
+    pre = prefill_prompt(model, batch, cache, padded=True)
     return decode_after_prefill(
         model,
-        logits,
+        pre.logits,
         cache,
-        attention_mask.bool(),
+        batch.attention_mask.bool(),
         max_new_tokens=max_new_tokens,
         temperature=temperature,
         top_p=top_p,
@@ -127,9 +128,8 @@ def decode_after_prefill(
     """
     ids = model.token_ids
     cot_end, tfs = ids["cot_end"], ids["traj_future_start"]
-    logits = logits.clone()  # banned ids are masked in place
     device = logits.device
-    banned = torch.tensor(list(ids.traj_token_ids), device=device)
+    banned = banned_ids(ids, device)
     B = logits.shape[0]
     if mask.shape != (B, cache.length):
         raise ValueError(f"mask must be [B, cache length] = [{B}, {cache.length}], got {tuple(mask.shape)}")
@@ -140,8 +140,7 @@ def decode_after_prefill(
     # step's from the host copy below
     unmasked = host_list(mask.all().reshape(1))[0]
     for step in range(max_new_tokens + 2):
-        logits[:, banned] = float("-inf")
-        nxt = _pick(logits, temperature, top_p, generator)
+        nxt = _pick(logits, banned, temperature, top_p, generator)
         force_end = (state == 0) & (step >= max_new_tokens)
         nxt = torch.where(force_end, torch.full_like(nxt, cot_end), nxt)
         nxt = torch.where(state == 1, torch.full_like(nxt, tfs), nxt)  # after <|cot_end|> comes tfs

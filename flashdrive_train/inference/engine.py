@@ -23,6 +23,7 @@ are timed with a device synchronisation at both ends, so on a GPU they are wall-
 from __future__ import annotations
 
 import time
+from collections.abc import Hashable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,8 +43,9 @@ from .adaptive import AdaptiveSteps
 from .decode import MAX_NEW_TOKENS, Decoded, cache_room, decode_after_prefill, new_cache
 from .guidance import check_guidance, replay_coc, unguided_batch
 from .predict import sample_poses
+from .prefill import prefill
 from .quant import QUANT_MODES, quantize
-from .speculative import SpecStats, speculative_decode, tapped
+from .speculative import SpecStats, speculative_decode
 from .streaming import StreamingState
 
 STAGES = ("encode", "prefill", "decode", "action")
@@ -90,6 +92,28 @@ class EngineConfig:
     top_p: float = 1.0
     guidance_weight: float | None = None  # a guidance row's w; None: config.json's inference_guidance_weight
     noise_temperature: float = 1.0  # the flow's start is noise * this (Alpamayo 1.5's diffusion temperature)
+
+
+DEFAULT_SESSION = "clip"  # the session of a caller that streams one clip at a time
+
+
+@dataclass
+class Session:
+    """One clip's streaming states: the prompt's and, on a guidance row, the unguided prompt's. The
+    decode caches are the engine's, shared by its sessions: a step fills them afresh."""
+
+    state: StreamingState | None
+    unguided: StreamingState | None
+
+    @property
+    def steps(self) -> int:
+        """Windows streamed since the clip's full prefill (0: the next step is one)."""
+        return self.state.steps if self.state is not None else 0
+
+    def reset(self) -> None:
+        for state in (self.state, self.unguided):
+            if state is not None:
+                state.reset()
 
 
 @dataclass
@@ -151,10 +175,10 @@ class Engine:
             self._compile()
         if switches.guidance:
             check_guidance(model)
-        self.state = StreamingState(model, static=True) if switches.streaming else None
-        # the unguided prompt's own streaming state: its slots are fixed by its own first window
-        guided_stream = switches.streaming and switches.guidance
-        self.unguided_state = StreamingState(model, static=True) if guided_stream else None
+        # every session's streaming caches are static (CUDA graphs replay over their buffers) and drawn
+        # from one pool: an ended session's buffers go to the next one instead of new graphs over new ones
+        self._pool: list[KVCache] = []
+        self._sessions: dict[Hashable, Session] = {}
         block = self.drafter.cfg.block_size if switches.speculative else 0
         self.room = cache_room(model, self.cfg.max_new_tokens, block)
         self._caches: dict[str, KVCache] = {}  # the clip's decode caches (guided, unguided), reused
@@ -216,11 +240,35 @@ class Engine:
         ]
         return parts + ([self.drafter] if self.drafter is not None else [])
 
-    def reset(self) -> None:
-        """Start a new clip."""
-        for state in (self.state, self.unguided_state):
-            if state is not None:
-                state.reset()
+    def session(self, key: Hashable = DEFAULT_SESSION) -> Session:
+        """The streaming session ``key`` (a clip; an AlpaSim simulation), opened on first use. A row that
+        does not stream keeps nothing from step to step: its sessions hold no state."""
+        if not self.switches.streaming:
+            return Session(None, None)
+        found = self._sessions.get(key)
+        if found is None:
+            # the unguided prompt has its own stream: its slots are fixed by its own first window
+            unguided = self._stream() if self.switches.guidance else None
+            found = self._sessions[key] = Session(self._stream(), unguided)
+        return found
+
+    def _stream(self) -> StreamingState:
+        return StreamingState(self.model, static=True, pool=self._pool)
+
+    def reset(self, key: Hashable = DEFAULT_SESSION) -> None:
+        """Start a new clip in session ``key``: its next step is a full prefill."""
+        self.session(key).reset()
+
+    def end_session(self, key: Hashable) -> None:
+        """Close session ``key``, its caches back to the pool (a session never opened is no error)."""
+        found = self._sessions.pop(key, None)
+        if found is not None:
+            found.reset()
+
+    @property
+    def sessions(self) -> list[Hashable]:
+        """The open sessions."""
+        return list(self._sessions)
 
     def _clip_cache(self, prompt_len: int, which: str = "guided") -> KVCache:
         """The decode cache for a prompt of ``prompt_len`` tokens: preallocated once and cleared each
@@ -243,8 +291,15 @@ class Engine:
         self.latency[name] = time.perf_counter() - t
 
     @torch.no_grad()
-    def step(self, window: Window, noise: Tensor, generator: torch.Generator | None = None) -> StepOutput:
-        """One window of the current clip; ``noise`` [K, 64, 2] the flow-matching draws."""
+    def step(
+        self,
+        window: Window,
+        noise: Tensor,
+        generator: torch.Generator | None = None,
+        *,
+        session: Hashable = DEFAULT_SESSION,
+    ) -> StepOutput:
+        """One window of session ``session``'s current clip; ``noise`` [K, 64, 2] the flow-matching draws."""
         self.latency = {}
         # CUDA-graph trees: one generation per step. Without the marker every compiled call starts a
         # new generation and frees the outputs of the calls before it, which the next module still
@@ -252,10 +307,11 @@ class Engine:
         # a generation a live output is never overwritten. Nothing a step returns or keeps for the next
         # one is a compiled output: the caches are static buffers allocated outside the graphs.
         torch.compiler.cudagraph_mark_step_begin()
-        if self.state is not None:  # the clip's first window in full, each view's newest frame after
-            batch = self.state.batch(self.builder, [window])
-            if self.unguided_state is not None and self.state.steps == 0:
-                self.unguided_state.reset()  # the guided stream started again: the batch is a full one
+        stream = self.session(session)
+        if stream.state is not None:  # the clip's first window in full, each view's newest frame after
+            batch = stream.state.batch(self.builder, [window])
+            if stream.unguided is not None and stream.state.steps == 0:
+                stream.unguided.reset()  # the guided stream started again: the batch is a full one
         else:
             batch = self.builder([window], with_coc=False)
         # cut on the host, where the batch is built: reading the ids off the device would be a sync
@@ -269,28 +325,13 @@ class Engine:
         # recorded once per shape, not again under each history of live outputs (DeepStack features,
         # the prefill's hidden states) that came before it.
         with self._stage("prefill"):
-            if self.state is not None:
-                out = self.state.prefill(batch, images, output_hidden_states=spec)
-                logits, hidden = (out[0], out[1]) if spec else (out, None)
-                del out
-                # rotated once into the decode cache; the streaming cache stays pre-RoPE
-                cache = self.state.read_cache(self.room, self._clip_cache(batch.input_ids.shape[1]))
-            else:
-                cache = self._clip_cache(batch.input_ids.shape[1])
-                res = self.model.vlm(
-                    batch.input_ids,
-                    image_grid_thw=batch.image_grid_thw,
-                    images=images,
-                    cache=cache,
-                    logits_to_keep=1,
-                    output_hidden_states=spec,
-                )
-                logits, hidden = res.logits[:, -1], res.hidden_states
-                del res
-            ctx = self._context(hidden)
-            del hidden
+            cache = self._clip_cache(batch.input_ids.shape[1])
+            # a streaming step's keys are rotated once into the decode cache; its own stays pre-RoPE
+            pre = prefill(self.model, batch, cache, stream=stream.state, images=images, hidden=spec)
+            logits, ctx = pre.logits, (pre.drafter_context(self.drafter.cfg) if spec else None)
+            del pre
             # the same images, read again by the prompt without its route span
-            ucache = self._prefill_unguided(unguided, images) if unguided is not None else None
+            ucache = None if unguided is None else self._prefill_unguided(unguided, images, stream.unguided)
             del images
         with self._stage("decode"):
             dec, stats = self._decode(logits, ctx, cache, generator)
@@ -299,23 +340,12 @@ class Engine:
         tokens = len(dec.coc[0]) + 2
         return StepOutput(dec.coc[0], xyz, dict(self.latency), tokens, stats, rot)
 
-    def _prefill_unguided(self, batch: VLABatch, images: tuple[Tensor, list[Tensor]]) -> KVCache:
+    def _prefill_unguided(
+        self, batch: VLABatch, images: tuple[Tensor, list[Tensor]], stream: StreamingState | None
+    ) -> KVCache:
         """The unguided prompt's decode cache, prefilled (streamed when the row streams)."""
-        if self.unguided_state is not None:
-            self.unguided_state.prefill(batch, images)
-            cache = self._clip_cache(batch.input_ids.shape[1], "unguided")
-            return self.unguided_state.read_cache(self.room, cache)
         cache = self._clip_cache(batch.input_ids.shape[1], "unguided")
-        self.model.vlm(
-            batch.input_ids, image_grid_thw=batch.image_grid_thw, images=images, cache=cache, logits_to_keep=1
-        )
-        return cache
-
-    def _context(self, hidden: tuple[Tensor, ...] | None) -> Tensor | None:
-        """The drafter's context from the prefill's hidden states (a new tensor: they can go)."""
-        if hidden is None:
-            return None
-        return tapped(hidden, self.drafter.cfg.target_layer_ids)[:, -self.drafter.cfg.context_len :]
+        return prefill(self.model, batch, cache, stream=stream, images=images).cache
 
     def _decode(
         self, logits: Tensor, ctx: Tensor | None, cache: KVCache, generator

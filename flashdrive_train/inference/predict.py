@@ -92,10 +92,7 @@ def predict(
     batch = builder(windows, with_coc=False).to(device)
     dec = decode_coc(
         model,
-        batch.input_ids,
-        batch.attention_mask,
-        batch.pixel_values,
-        batch.image_grid_thw,
+        batch,
         max_new_tokens=max_new_tokens,
         temperature=temperature,
         generator=generator,

@@ -16,10 +16,12 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from ..model.drafter import Drafter, DrafterConfig, greedy
+from ..model.constrained import banned_ids, greedy
+from ..model.drafter import Drafter, DrafterConfig
 from ..model.kv_cache import KVCache
 from ..model.vla import AlpamayoVLA
-from .decode import MAX_NEW_TOKENS, Decoded, cache_room, host_list, new_cache
+from .decode import MAX_NEW_TOKENS, Decoded, host_list
+from .prefill import tapped
 
 
 @dataclass
@@ -65,15 +67,6 @@ class SpecStats:
         return counts
 
 
-def tapped(hidden_states: tuple[Tensor, ...], layer_ids: list[int]) -> Tensor:
-    """[B, T, taps*H]: the outputs of the tapped decoder layers (DFlash's ``extract_context_feature``)."""
-    return torch.cat([hidden_states[i + 1] for i in layer_ids], -1)
-
-
-def _greedy(logits: Tensor, banned: Tensor) -> Tensor:
-    return greedy(logits, banned)
-
-
 @torch.no_grad()
 def speculative_decode(
     model: AlpamayoVLA,
@@ -93,12 +86,12 @@ def speculative_decode(
         raise ValueError(f"speculative_decode runs one clip at a time, got batch {logits.shape[0]}")
     ids = model.token_ids
     cot_end, tfs = ids["cot_end"], ids["traj_future_start"]
-    banned = torch.tensor(list(ids.traj_token_ids), device=logits.device)
+    banned = banned_ids(ids, logits.device)
     embed, head = model.vlm.model.language_model.embed_tokens, model.vlm.lm_head
     C = drafter.cfg.context_len
     prompt_len = cache.length
     ctx = context[:, -C:]
-    anchor = _greedy(logits[0], banned)[None]  # [1]: the last committed token, on the device
+    anchor = greedy(logits[0], banned)[None]  # [1]: the last committed token, on the device
     out = host_list(anchor)  # committed tokens; the last one is not in the cache yet
     stats = SpecStats()
     while cot_end not in out and len(out) < max_new_tokens:
@@ -106,7 +99,7 @@ def speculative_decode(
         block = torch.cat([anchor, drafts])[None]  # [1, blk]
         n_cached = cache.length
         res = model.vlm(block, cache=cache, output_hidden_states=True)
-        posterior = _greedy(res.logits[0], banned)  # the target's next token after each block position
+        posterior = greedy(res.logits[0], banned)  # the target's next token after each block position
         hidden = tapped(res.hidden_states, drafter.cfg.target_layer_ids)
         del res  # compiled outputs (CUDA graphs): dead before the next round's graphs (Engine.step)
         # the round's one device-to-host transfer: the drafts and the target's tokens; accepted are the
@@ -129,26 +122,6 @@ def speculative_decode(
     model.vlm(torch.tensor([tail], device=logits.device), cache=cache)
     visible = torch.ones(1, cache.length, dtype=torch.bool, device=logits.device)
     return Decoded([coc], cache, visible, torch.tensor([cache.length - 1], device=logits.device)), stats
-
-
-@torch.no_grad()
-def prefill_with_context(
-    model: AlpamayoVLA,
-    drafter: Drafter,
-    batch,
-    cache: KVCache | None = None,
-    max_new_tokens: int = MAX_NEW_TOKENS,
-) -> tuple[Tensor, Tensor, KVCache]:
-    """Full prefill of one prompt ending at ``<|cot_start|>``: (logits [1, V], context, cache), the
-    cache sized for a speculative or plain decode of up to ``max_new_tokens``."""
-    if cache is None:
-        room = cache_room(model, max_new_tokens, drafter.cfg.block_size)
-        cache = new_cache(model, batch.input_ids.shape[1], room)
-    out = model.vlm(
-        batch.input_ids, batch.pixel_values, batch.image_grid_thw, cache=cache, output_hidden_states=True
-    )
-    ctx = tapped(out.hidden_states, drafter.cfg.target_layer_ids)[:, -drafter.cfg.context_len :]
-    return out.logits[:, -1], ctx, cache
 
 
 class ReferenceDrafter(nn.Module):

@@ -36,6 +36,7 @@ from ..model.text import causal_mask
 from ..model.tokens import TokenIds
 from ..model.vla import AlpamayoVLA
 from .decode import MAX_NEW_TOKENS, Decoded, cache_room, decode_after_prefill, new_cache
+from .prefill import Prefilled, prefill_prompt
 
 
 @dataclass(frozen=True)
@@ -148,13 +149,13 @@ class StreamingState:
         return window_batch(builder, windows, first=True)
 
     @torch.no_grad()
-    def step(self, batch: VLABatch, output_hidden_states: bool = False):
-        """One window per clip; returns the logits [B, V] at ``<|cot_start|>``.
+    def step(self, batch: VLABatch, output_hidden_states: bool = False) -> Prefilled:
+        """One window per clip, prefilled over the clip's cache: its logits [B, V] at ``<|cot_start|>``
+        (``Prefilled.cache`` is the streaming cache itself; ``read_cache`` for decoding).
 
         The first step is a full prefill of ``batch`` (all frames); later steps take each view's newest
-        frame only: build ``batch`` with ``self.batch``. ``output_hidden_states``: also return the
-        decoder's hidden states of the slots this step computed and those slots, ``(logits,
-        hidden_states, slots)``.
+        frame only: build ``batch`` with ``self.batch``. ``output_hidden_states``: also the decoder's
+        hidden states of the slots this step computed, and those slots.
         """
         return self.prefill(batch, self.encode(batch), output_hidden_states)
 
@@ -186,7 +187,7 @@ class StreamingState:
     @torch.no_grad()
     def prefill(
         self, batch: VLABatch, images: tuple[Tensor, list[Tensor]], output_hidden_states: bool = False
-    ):
+    ) -> Prefilled:
         """``step`` after the vision tower (benchmarks time ``encode`` and this apart)."""
         vlm = self.model.vlm
         self._check(batch)
@@ -199,19 +200,8 @@ class StreamingState:
                 )
             self.layout = layouts.pop()
             self.cache = self._first_cache(batch.input_ids.shape[0])
-            out = vlm(
-                batch.input_ids,
-                image_grid_thw=batch.image_grid_thw,
-                images=images,
-                cache=self.cache,
-                logits_to_keep=1,
-                output_hidden_states=output_hidden_states,
-            )
             self.steps = 1
-            if output_hidden_states:
-                slots = torch.arange(self.layout.length, device=batch.input_ids.device)
-                return out.logits[:, -1], out.hidden_states, slots
-            return out.logits[:, -1]
+            return prefill_prompt(self.model, batch, self.cache, images=images, hidden=output_hidden_states)
         layout, cache = self.layout, self.cache
         if self._slots is None:  # once per clip: each step's copy to the device would be a host sync
             device = batch.input_ids.device
@@ -230,7 +220,7 @@ class StreamingState:
         )
         self.steps += 1
         logits = vlm.lm_head(out.last_hidden_state[:, -1])
-        return (logits, out.hidden_states, slots) if output_hidden_states else logits
+        return Prefilled(logits, cache, out.hidden_states, slots if output_hidden_states else None)
 
     def _first_cache(self, batch: int) -> KVCache:
         length = self.layout.length
@@ -265,10 +255,11 @@ class StreamingState:
             into.update(i, apply_rope(k, cos, sin), v)
         return into
 
-    def decode(self, logits: Tensor, max_new_tokens: int = MAX_NEW_TOKENS, **decode_kwargs) -> Decoded:
-        """Decode the CoC after ``step`` (see ``decode_after_prefill``) over ``read_cache``; every
-        decode step reads the prompt plus the row's own generated tokens."""
+    def decode(self, step: Prefilled, max_new_tokens: int = MAX_NEW_TOKENS, **decode_kwargs) -> Decoded:
+        """Decode the CoC after ``step``'s prefill (see ``decode_after_prefill``) over ``read_cache``;
+        every decode step reads the prompt plus the row's own generated tokens."""
         cache = self.read_cache(cache_room(self.model, max_new_tokens))
+        logits = step.logits
         mask = torch.ones(logits.shape[0], self.layout.length, dtype=torch.bool, device=logits.device)
         return decode_after_prefill(
             self.model, logits, cache, mask, max_new_tokens=max_new_tokens, **decode_kwargs

@@ -107,8 +107,8 @@ def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: dict[str, Any]
     state = StreamingState(model)
     with torch.no_grad():
         for batch in rollout.steps:
-            logits = state.step(batch)
-        return state.decode(logits, generator=generator, **decode)
+            step = state.step(batch)
+        return state.decode(step, generator=generator, **decode)
 
 
 class StreamingFTModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
@@ -277,15 +277,13 @@ def _score_windows(
     per = scores.per
     for k in track(range(len(clips[0])), "streaming_ft: held-out streaming", unit="steps"):
         ws = [c[k] for c in clips]
-        logits = state.step(state.batch(builder, ws).to(device))
+        step = state.step(state.batch(builder, ws).to(device))
         if k % eval_cfg["every"]:
             continue
         full = builder(ws, with_coc=False).to(device)  # the full recompute's input, the windows' poses
         noise = torch.randn(len(ws), k_samples, base.n_waypoints, 2, generator=g).to(device)
-        stream = state.decode(logits, **dec_kw)
-        recompute = decode_coc(
-            base, full.input_ids, full.attention_mask, full.pixel_values, full.image_grid_thw, **dec_kw
-        )
+        stream = state.decode(step, **dec_kw)
+        recompute = decode_coc(base, full, **dec_kw)
         plans = {}
         for name, model, dec in (
             ("full_base", base, recompute),

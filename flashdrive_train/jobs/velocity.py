@@ -56,10 +56,7 @@ def measure(
         batch = builder(ws, with_coc=False)
         dec = decode_coc(
             model,
-            batch.input_ids,
-            batch.attention_mask,
-            batch.pixel_values,
-            batch.image_grid_thw,
+            batch,
             max_new_tokens=max_new_tokens,
         )
         pos = action_positions(dec.cache.positions, dec.traj_future_start, model.n_waypoints)

@@ -26,6 +26,7 @@ from torch.utils.checkpoint import checkpoint
 from ..choices import DRAFTER_MASK_TOKENS
 from ..files import read_json_object
 from .config import TextConfig, VLAConfig
+from .constrained import greedy
 from .loading import check_shapes, read_config_json
 from .provenance import check_kind, check_recorded_base, iter_tensors, nonfinite, refuse_nonfinite
 from .rope import MRoPE
@@ -195,14 +196,6 @@ class Drafter(nn.Module):
         for layer in self.layers:
             h = checkpoint(layer, h, a, use_reentrant=False) if ckpt else layer(h, a)
         return self.norm(h)
-
-
-def greedy(logits: Tensor, banned: Tensor | None = None) -> Tensor:
-    """Argmax over the vocabulary with ``banned`` ids (the <i*> trajectory tokens) excluded."""
-    if banned is not None and len(banned):
-        logits = logits.clone()
-        logits[..., banned] = float("-inf")
-    return logits.argmax(-1)
 
 
 def drafter_config_for(target: VLAConfig, mask_token: str = DEFAULT_MASK_TOKEN, **overrides) -> DrafterConfig:

@@ -21,8 +21,8 @@ checks it against the peak measured on CPU (``tests/test_memory_measured.py``), 
   working set is recomputed at a time;
 - the frozen VLM's no-grad step: one layer's working set over the batch's prompts at a time and the
   visual features DeepStack injects;
-- drafter: the target's capture caches, every layer's hidden states over the tokens captured (and
-  a full prefill's logits over the prompt), the tapped states for the batch, the context features
+- drafter: the target's capture caches, every layer's hidden states over the tokens captured, the
+  tapped states for the batch, the context features
   of every CoC anchor, the drafter's activations for the sampled anchors (``num_anchors``) and the
   head's logits with the cross-entropy's copies and their gradients, over ``loss_chunk`` blocks at
   a time when the loss is chunked, else over all of them.
@@ -308,7 +308,7 @@ def estimate_drafter(
     """drafter: the frozen target whole, the trained drafter; each of ``batch`` windows anchors a
     block on every CoC token, of which ``num_anchors`` (None: all) train per step. Phases: the
     capture's prefill (caches, one target layer's working set, every layer's hidden states over the
-    tokens captured, and under a full prefill the prompt's logits), its features (the tapped states
+    tokens captured; the head reads each row's last prompt token only), its features (the tapped states
     of prompt + CoC and every block's context), the drafter's gradient step, the optimizer step."""
     levers = list(levers or compared_levers())
     n_train = sum(p.numel() for p in drafter.parameters())
@@ -380,9 +380,6 @@ def estimate_drafter(
             "frozen target step (one layer)",
             "every layer's hidden states (capture)",
         ]
-        if not streaming:  # a full prefill's logits over every prompt token
-            parts["prompt logits (full prefill)"] = batch * prompt * t.vocab_size * act_b / GIB
-            prefill.append("prompt logits (full prefill)")
         phases = {
             "capture prefill": tuple(prefill),
             "capture features": (

@@ -30,7 +30,6 @@ from omegaconf.errors import OmegaConfBaseException
 
 from ...data.windows import Window, WindowSpec
 from ...inference.engine import Engine, StepOutput, Switches
-from ...inference.streaming import StreamingState
 from ...paths import CONF_DIR
 from .convert import InputError, window_from_inputs
 
@@ -140,23 +139,19 @@ def flow_noise(seed: int, num_samples: int, num_waypoints: int) -> torch.Tensor:
 
 
 class FlashDriveDriver:
-    """An engine and the streaming state of each live simulation session."""
+    """An engine whose streaming sessions are AlpaSim's simulation sessions."""
 
     def __init__(self, engine: Engine, num_samples: int = 1) -> None:
         self.engine, self.num_samples = engine, num_samples
         w = engine.model.cfg.window
         self.spec = WindowSpec.from_config(w)  # the dataset's 10 Hz grid: frames, history, future
         self.cameras: tuple[str, ...] = tuple(w.cameras)
-        self._states: dict[str, StreamingState] = {}
-        # every session's state static (CUDA graphs replay over its buffers), drawing its cache from one
-        # pool: an ended session's buffers go to the next one instead of new graphs over new buffers
-        self._pool = engine.state.pool if engine.state is not None else []
         self._last_frames: dict[str, np.ndarray] = {}  # each session's previous frame timestamps
 
     @property
     def sessions(self) -> list[str]:
         """Sessions holding a streaming state."""
-        return sorted(self._states)
+        return sorted(self.engine.sessions)
 
     def window(self, camera_images: Any, ego_pose_history: Sequence[Any]) -> Window:
         s = self.spec
@@ -179,12 +174,10 @@ class FlashDriveDriver:
                     "the streaming engine needs AlpaSim's session id, which AlpaSim's model interface "
                     "does not pass: run the driver as `python -m flashdrive_train.integrations.alpasim.serve`"
                 )
-            if session_id not in self._states:
-                self._states[session_id] = self._new_state()
-            state = self._states[session_id]
+            session = self.engine.session(session_id)
             last = self._last_frames.get(session_id)
             ts = window.frame_timestamps
-            if state.steps and not (last.shape == ts.shape and np.array_equal(last[:, 1:], ts[:, :-1])):
+            if session.steps and not (last.shape == ts.shape and np.array_equal(last[:, 1:], ts[:, :-1])):
                 log.warning(
                     "session %s: frames %s do not follow the previous call's %s by one frame; "
                     "streaming starts over with a full prefill",
@@ -192,22 +185,15 @@ class FlashDriveDriver:
                     ts[:, -1].tolist(),
                     last[:, -1].tolist(),
                 )
-                state.reset()
-            self.engine.state = state  # the engine steps whichever state it holds
+                session.reset()
             self._last_frames[session_id] = ts.copy()
-        return self.engine.step(window, flow_noise(seed, self.num_samples, self.engine.model.n_waypoints))
+        noise = flow_noise(seed, self.num_samples, self.engine.model.n_waypoints)
+        return self.engine.step(window, noise, session=session_id)
 
     def end_session(self, session_id: str) -> None:
         """Drop a finished session's cache (a session never seen is no error: it had none)."""
-        state = self._states.pop(session_id, None)
+        self.engine.end_session(session_id)
         self._last_frames.pop(session_id, None)
-        if state is not None:
-            state.reset()  # its cache back to the pool
-            if self.engine.state is state:
-                self.engine.state = self._new_state()
-
-    def _new_state(self) -> StreamingState:
-        return StreamingState(self.engine.model, static=True, pool=self._pool)
 
     def coc_text(self, ids: list[int]) -> str:
         return self.engine.builder.prompts.tok.decode(ids)
