@@ -199,101 +199,105 @@ class FlashDriveDriver:
         return self.engine.builder.prompts.tok.decode(ids)
 
 
+class FlashDriveModelBase:
+    """The project's engine (any switches, a base, a streaming_ft overlay, a drafter) as an AlpaSim
+    driver model, less AlpaSim's own base class, which ``model_class`` adds; ``api`` is the module
+    holding AlpaSim's interface types. ``model.checkpoint_path`` names the plugin's settings file."""
+
+    api: ModuleType | Any
+
+    @classmethod
+    def from_config(
+        cls,
+        model_cfg: Any,
+        device: torch.device,
+        camera_ids: list[str],
+        context_length: int | None,
+        output_frequency_hz: int,
+    ) -> FlashDriveModelBase:
+        # output_frequency_hz is the driver's decision rate; waypoints come at the model's own rate,
+        # which the driver reads from output_frequency_hz (the property), as for Alpamayo's wrappers
+        settings = load_settings(model_cfg.checkpoint_path)
+        driver = FlashDriveDriver(build_engine(settings, device), settings.num_samples)
+        return cls(driver, camera_ids, context_length)
+
+    def __init__(
+        self,
+        driver: FlashDriveDriver,
+        camera_ids: Sequence[str] | None = None,
+        context_length: int | None = None,
+    ) -> None:
+        self.driver = driver
+        if camera_ids is not None and set(camera_ids) != set(driver.cameras):
+            raise ValueError(
+                f"AlpaSim inference.use_cameras={sorted(camera_ids)}: the engine's model takes the "
+                f"cameras {sorted(driver.cameras)}"
+            )
+        if context_length is not None and context_length != driver.spec.num_frames:
+            raise ValueError(
+                f"AlpaSim inference.context_length={context_length}: the engine's model takes "
+                f"{driver.spec.num_frames} frames per camera"
+            )
+        self._batch_sessions: list[str] | None = None
+
+    @property
+    def camera_ids(self) -> list[str]:
+        return list(self.driver.cameras)
+
+    @property
+    def context_length(self) -> int:
+        return self.driver.spec.num_frames
+
+    @property
+    def output_frequency_hz(self) -> int:
+        return 1_000_000 // self.driver.spec.step_us
+
+    def _encode_command(self, command: Any) -> None:
+        return None  # as Alpamayo's wrappers: the model reads navigation from its context
+
+    @contextmanager
+    def sessions(self, session_ids: Sequence[str]) -> Iterator[None]:
+        """The session id of each input of the ``predict_batch`` call made inside (``serve``)."""
+        self._batch_sessions = list(session_ids)
+        try:
+            yield
+        finally:
+            self._batch_sessions = None
+
+    def end_session(self, session_id: str) -> None:
+        self.driver.end_session(session_id)
+
+    def predict_session(self, session_id: str | None, prediction_input: Any) -> Any:
+        """``predict`` for one simulation session's input."""
+        self._validate_cameras(prediction_input.camera_images)
+        try:
+            window = self.driver.window(prediction_input.camera_images, prediction_input.ego_pose_history)
+            out = self.driver.step(session_id, window, prediction_input.inference_seed)
+        except InputError as err:
+            raise self.api.ModelInputValidationError(str(err)) from err
+        xy = out.xyz[0, :, :2].detach().cpu().double().numpy()
+        text = self.driver.coc_text(out.coc)
+        ms = ", ".join(f"{k} {1e3 * v:.1f}" for k, v in out.latency.items())
+        log.info("FlashDriveModel session %s (%s ms) chain-of-causation: %s", session_id, ms, text)
+        return self.api.ModelPrediction(
+            trajectory_xy=xy,
+            headings=headings_from_rotations(out.rot[0]),
+            reasoning_text=text,
+        )
+
+    def predict(self, prediction_input: Any) -> Any:
+        return self.predict_batch([prediction_input])[0]
+
+    def predict_batch(self, prediction_inputs: list[Any]) -> list[Any]:
+        ids = self._batch_sessions or [None] * len(prediction_inputs)
+        if len(ids) != len(prediction_inputs):
+            raise ValueError(f"{len(prediction_inputs)} inputs for {len(ids)} session ids")
+        return [self.predict_session(s, x) for s, x in zip(ids, prediction_inputs, strict=True)]
+
+
 def model_class(api: ModuleType | Any) -> type:
     """AlpaSim's ``BaseTrajectoryModel`` subclass serving the engine, over ``api`` (the module that
     defines ``BaseTrajectoryModel``, ``ModelPrediction``, ``PredictionInput`` and
-    ``ModelInputValidationError``: ``alpasim_driver.models.base``)."""
-
-    class FlashDriveModel(api.BaseTrajectoryModel):
-        """The project's engine (any switches, a base, a streaming_ft overlay, a drafter) as an AlpaSim
-        driver model; ``model.checkpoint_path`` names the plugin's settings file."""
-
-        @classmethod
-        def from_config(
-            cls,
-            model_cfg: Any,
-            device: torch.device,
-            camera_ids: list[str],
-            context_length: int | None,
-            output_frequency_hz: int,
-        ) -> FlashDriveModel:
-            # output_frequency_hz is the driver's decision rate; waypoints come at the model's own rate,
-            # which the driver reads from output_frequency_hz (the property), as for Alpamayo's wrappers
-            settings = load_settings(model_cfg.checkpoint_path)
-            driver = FlashDriveDriver(build_engine(settings, device), settings.num_samples)
-            return cls(driver, camera_ids, context_length)
-
-        def __init__(
-            self,
-            driver: FlashDriveDriver,
-            camera_ids: Sequence[str] | None = None,
-            context_length: int | None = None,
-        ) -> None:
-            self.driver = driver
-            if camera_ids is not None and set(camera_ids) != set(driver.cameras):
-                raise ValueError(
-                    f"AlpaSim inference.use_cameras={sorted(camera_ids)}: the engine's model takes the "
-                    f"cameras {sorted(driver.cameras)}"
-                )
-            if context_length is not None and context_length != driver.spec.num_frames:
-                raise ValueError(
-                    f"AlpaSim inference.context_length={context_length}: the engine's model takes "
-                    f"{driver.spec.num_frames} frames per camera"
-                )
-            self._batch_sessions: list[str] | None = None
-
-        @property
-        def camera_ids(self) -> list[str]:
-            return list(self.driver.cameras)
-
-        @property
-        def context_length(self) -> int:
-            return self.driver.spec.num_frames
-
-        @property
-        def output_frequency_hz(self) -> int:
-            return 1_000_000 // self.driver.spec.step_us
-
-        def _encode_command(self, command: Any) -> None:
-            return None  # as Alpamayo's wrappers: the model reads navigation from its context
-
-        @contextmanager
-        def sessions(self, session_ids: Sequence[str]) -> Iterator[None]:
-            """The session id of each input of the ``predict_batch`` call made inside (``serve``)."""
-            self._batch_sessions = list(session_ids)
-            try:
-                yield
-            finally:
-                self._batch_sessions = None
-
-        def end_session(self, session_id: str) -> None:
-            self.driver.end_session(session_id)
-
-        def predict_session(self, session_id: str | None, prediction_input: Any) -> Any:
-            """``predict`` for one simulation session's input."""
-            self._validate_cameras(prediction_input.camera_images)
-            try:
-                window = self.driver.window(prediction_input.camera_images, prediction_input.ego_pose_history)
-                out = self.driver.step(session_id, window, prediction_input.inference_seed)
-            except InputError as err:
-                raise api.ModelInputValidationError(str(err)) from err
-            xy = out.xyz[0, :, :2].detach().cpu().double().numpy()
-            text = self.driver.coc_text(out.coc)
-            ms = ", ".join(f"{k} {1e3 * v:.1f}" for k, v in out.latency.items())
-            log.info("FlashDriveModel session %s (%s ms) chain-of-causation: %s", session_id, ms, text)
-            return api.ModelPrediction(
-                trajectory_xy=xy,
-                headings=headings_from_rotations(out.rot[0]),
-                reasoning_text=text,
-            )
-
-        def predict(self, prediction_input: Any) -> Any:
-            return self.predict_batch([prediction_input])[0]
-
-        def predict_batch(self, prediction_inputs: list[Any]) -> list[Any]:
-            ids = self._batch_sessions or [None] * len(prediction_inputs)
-            if len(ids) != len(prediction_inputs):
-                raise ValueError(f"{len(prediction_inputs)} inputs for {len(ids)} session ids")
-            return [self.predict_session(s, x) for s, x in zip(ids, prediction_inputs, strict=True)]
-
-    return FlashDriveModel
+    ``ModelInputValidationError``: ``alpasim_driver.models.base``). The engine's methods come first in
+    the method order, so they implement AlpaSim's abstract ones."""
+    return type("FlashDriveModel", (FlashDriveModelBase, api.BaseTrajectoryModel), {"api": api})
