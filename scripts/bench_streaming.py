@@ -25,6 +25,7 @@ import torch
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.windows import Window
 from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
+from flashdrive_train.inference.prefill import prefill_prompt
 from flashdrive_train.inference.streaming import StreamingState
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.presets import load_preset
@@ -89,13 +90,8 @@ def bench_step(preset: str, batch: int, reps: int) -> dict[str, float]:
     full_images, new_images = state.encode(full), state.encode(new)
 
     def full_prefill():
-        model.vlm(
-            full.input_ids,
-            image_grid_thw=full.image_grid_thw,
-            images=full_images,
-            cache=KVCache(model.cfg.vlm.text.num_hidden_layers, full.input_ids.shape[1]),
-            logits_to_keep=1,
-        )
+        cache = KVCache(model.cfg.vlm.text.num_hidden_layers, full.input_ids.shape[1])
+        prefill_prompt(model, full, cache, images=full_images)
 
     def stream_prefill():  # every call is a genuine step: shift, then recompute the new slots
         state.prefill(new, new_images)

@@ -30,6 +30,7 @@ from omegaconf import OmegaConf
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.windows import Window
 from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
+from flashdrive_train.inference.prefill import prefill_prompt
 from flashdrive_train.inference.streaming import StreamingLayout, StreamingState
 from flashdrive_train.model.checkpoint import load_base
 from flashdrive_train.model.config import VLAConfig
@@ -63,9 +64,7 @@ def recompute(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window]) 
     """A full prefill of ``windows`` into a fresh pre-RoPE cache (what streaming approximates)."""
     b = builder(windows, with_coc=False)
     cache = KVCache(model.cfg.vlm.text.num_hidden_layers, b.input_ids.shape[1], pre_rope=True)
-    images = model.vlm.encode_images(b.pixel_values, b.image_grid_thw)
-    model.vlm(b.input_ids, image_grid_thw=b.image_grid_thw, images=images, cache=cache, logits_to_keep=1)
-    return cache
+    return prefill_prompt(model, b, cache).cache
 
 
 def rel(a: torch.Tensor, b: torch.Tensor) -> float:
