@@ -167,9 +167,15 @@ def _eval_data_apart(v: Mapping[str, Any], prefix: str) -> list[str]:
 
 
 @dataclass
-class OptimizerSchema:
+class RatesSchema:
+    """An optimizer's learning rate and weight decay."""
+
     lr: float = setting(above(0))
     weight_decay: float = setting(at_least(0))
+
+
+@dataclass
+class OptimizerSchema(RatesSchema):
     warmup: float = setting(at_least(0))  # steps, or a fraction of the run below 1
 
 
@@ -252,13 +258,12 @@ class SftSection:
 
 @dataclass
 class WindowEvalSchema:
-    """Held-out windows scored in batches (sft, velocity)."""
+    """Held-out windows scored in batches (sft, velocity: its Euler steps are ``velocity.num_steps``)."""
 
     max_windows_per_clip: int = setting(at_least(1))
     max_windows: int | None = setting(at_least(1))
     batch_size: int = setting(at_least(1))
     num_samples: int = setting(at_least(1))
-    num_steps: int | None = setting(at_least(1))
     max_new_tokens: int = setting(at_least(1))
 
 
@@ -269,6 +274,7 @@ class SftExportSchema:
 
 @dataclass
 class SftEvalSchema(WindowEvalSchema):
+    num_steps: int | None = setting(at_least(1))
     plot_windows: int = setting(at_least(0))
 
 
@@ -287,7 +293,9 @@ class DecodeSchema:
 
 
 @dataclass
-class AdamWSchema(OptimizerSchema):
+class AdamWSchema(RatesSchema):
+    """``streaming_ft.optimizer``: its warm-up is the section's own (``streaming_ft.warmup``)."""
+
     betas: list[float] = setting(each(between(0, 1, hi_open=True)))
     eps: float = setting(above(0))
 
