@@ -11,10 +11,13 @@ later anyway: ``trainer`` (Lightning's keyword arguments), ``model`` (``VLAConfi
 ``data.world`` (``SyntheticWorldConfig``). The last two are typed by the code's own dataclasses,
 checked after the cheap checks pass: importing them imports torch, so a bad trainer, data or job
 override is refused first, in a fraction of a second.
+
+After ``validate``, a job hands each component its own section as a typed object:
+``section(cfg, "drafter", DrafterSection)`` is the ``drafter`` section as a ``DrafterSection``.
 """
 
 from .checks import ConfigError
 from .sections import SCHEMAS, TrainerSchema
-from .validate import validate
+from .validate import section, validate
 
-__all__ = ["SCHEMAS", "ConfigError", "TrainerSchema", "validate"]
+__all__ = ["SCHEMAS", "ConfigError", "TrainerSchema", "section", "validate"]

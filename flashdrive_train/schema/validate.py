@@ -1,5 +1,6 @@
 """``validate(cfg, job)``: a composed config merged into its job's schema, every type, range and choice
-checked, and one ``ConfigError`` naming every bad key."""
+checked, and one ``ConfigError`` naming every bad key; ``section(cfg, key, cls)``: one validated
+section as its schema's dataclass, for the component that owns it."""
 
 from __future__ import annotations
 
@@ -7,15 +8,17 @@ import dataclasses
 import functools
 import typing
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, TypeVar
 
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
-from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+from omegaconf.errors import ConfigKeyError, MissingMandatoryValue, OmegaConfBaseException, ValidationError
 
 from ..typecheck import UNIONS, field_types, type_name
 from . import sections
 from .checks import ConfigError, is_interpolation
 from .sections import SCHEMAS, JobSchema
+
+T = TypeVar("T")
 
 
 def _plain(node: Any) -> Any:
@@ -190,3 +193,23 @@ def validate(cfg: DictConfig | Mapping[str, Any], job: str | None = None) -> Non
             errors += _dataclass_errors(SyntheticWorldConfig, world, "data.world")
     if errors:
         raise ConfigError("invalid config:\n  " + "\n  ".join(errors))
+
+
+def section(cfg: DictConfig | Mapping[str, Any], key: str, cls: type[T]) -> T:
+    """``cfg``'s section ``key`` (``drafter``, ``eval``) as an instance of its schema ``cls``
+    (``DrafterSection``), nested sections as theirs: its interpolations resolved as the job's own
+    reads resolve them (``OmegaConf.to_container(resolve=True)``), each value of its annotated type
+    (an int in a float field is a float), a key an open section does not declare kept as an attribute.
+    Every field is a setting of the YAML: one left ``???`` is a ``ConfigError`` naming it."""
+    root = cfg if OmegaConf.is_config(cfg) else OmegaConf.create(dict(cfg))
+    node = OmegaConf.select(root, key, throw_on_missing=False)
+    if not OmegaConf.is_dict(node):
+        raise ConfigError(f"invalid config:\n  {key}={node!r}: expected a section ({cls.__name__})")
+    values = OmegaConf.to_container(node, resolve=True)
+    try:
+        return OmegaConf.to_object(OmegaConf.merge(_structured(cls), values))
+    except MissingMandatoryValue as err:
+        raise ConfigError(f"invalid config:\n  {key}.{err.full_key}: unset; expected a value") from None
+    except (ConfigKeyError, ValidationError):
+        errors = _type_errors(cls, values, f"{key}.").values()
+        raise ConfigError("invalid config:\n  " + "\n  ".join(errors)) from None
