@@ -7,6 +7,7 @@ import pytest
 import torch
 from helpers.jobs import compose_drafter
 from helpers.models import builder_for, clip_windows, make_model
+from helpers.sections import conf_section
 
 from flashdrive_train.data.batch import IGNORE
 from flashdrive_train.data.datamodule import DrivingDataModule
@@ -18,6 +19,7 @@ from flashdrive_train.jobs import drafter as job
 from flashdrive_train.jobs.training import build_datamodule, ensure_prepared, eval_set
 from flashdrive_train.model.checkpoint import load_base, read_vla_config
 from flashdrive_train.model.drafter import Drafter, check_drafter_export, drafter_config_for, load_drafter
+from flashdrive_train.schema.sections import DrafterSection
 
 
 def test_blocks_context_and_labels_line_up():
@@ -131,14 +133,9 @@ def test_overfit_one_clip_reaches_full_block_acceptance():
     window = clip_windows(target, 1, seed=3)[0]
     torch.manual_seed(0)
     drafter = Drafter(drafter_config_for(target.cfg, block_size=4, num_hidden_layers=1))
-    module = job.DrafterModule(
-        target,
-        drafter,
-        b,
-        {"optimizer": {"lr": 1e-2, "weight_decay": 0.0, "warmup": 1}},
-        total_steps=1,
-        max_new_tokens=16,
-    )
+    rates = {"lr": 1e-2, "weight_decay": 0.0, "warmup": 1}
+    d = conf_section("drafter", "drafter", DrafterSection, optimizer=rates)
+    module = job.DrafterModule(target, drafter, b, d, total_steps=1, max_new_tokens=16)
     anchor, ctx, labels = module.blocks([[window]])
     opt = torch.optim.Adam(drafter.parameters(), lr=1e-2)
     for _ in range(150):
@@ -158,18 +155,14 @@ def test_offline_cache_reuses_captured_blocks(tmp_path):
     b = builder_for(target)
     samples = [[w] for w in clip_windows(target, 3, seed=4)]
     settings = {"target": "t", "taps": [0, 1]}
+    d = conf_section("drafter", "drafter", DrafterSection)
     module = job.DrafterModule(
-        target,
-        Drafter(drafter_config_for(target.cfg, block_size=4)),
-        b,
-        {"optimizer": {}},
-        total_steps=1,
-        max_new_tokens=6,
+        target, Drafter(drafter_config_for(target.cfg, block_size=4)), b, d, total_steps=1, max_new_tokens=6
     )
     module.hidden_cache = HiddenStateCache(tmp_path, settings)
     fresh = module.blocks(samples)
     module.hidden_cache.flush()
-    again = job.DrafterModule(target, module.drafter, b, {"optimizer": {}}, total_steps=1, max_new_tokens=6)
+    again = job.DrafterModule(target, module.drafter, b, d, total_steps=1, max_new_tokens=6)
     again.hidden_cache = HiddenStateCache(tmp_path, settings)
     assert len(again.hidden_cache) == 3
     again._capture = lambda s: (_ for _ in ()).throw(AssertionError("captured although cached"))

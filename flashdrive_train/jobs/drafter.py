@@ -28,7 +28,6 @@ from omegaconf import DictConfig
 from torch.utils.checkpoint import checkpoint
 from torch.utils.data import DataLoader
 
-from ..choices import DRAFTER_CONTEXTS as CONTEXTS
 from ..data.batch import IGNORE, BatchBuilder
 from ..data.datamodule import DrivingDataModule
 from ..data.hidden_cache import HiddenStateCache
@@ -41,8 +40,10 @@ from ..model.drafter import Drafter, drafter_config_for, save_drafter
 from ..model.provenance import base_fingerprint, read_export_metadata
 from ..model.vla import AlpamayoVLA
 from ..report import Table, pm, save_figure, show, subplots, write_json
+from ..schema import section
+from ..schema.sections import DrafterEvalSchema, DrafterSection
 from .base import base_options, resolve_base
-from .common import start, to_plain
+from .common import start
 from .logs import Logged
 from .runner import fit_evaluate_export
 from .sharding import ShardedTraining, unwrap_fsdp
@@ -144,7 +145,7 @@ class DrafterModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
         target: AlpamayoVLA,
         drafter: Drafter,
         builder: BatchBuilder,
-        cfg: dict[str, Any],
+        cfg: DrafterSection,
         total_steps: int,
         max_new_tokens: int,
         seed: int = 0,
@@ -152,10 +153,10 @@ class DrafterModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
         super().__init__()
         self.target, self.drafter, self.builder, self.cfg = target, drafter, builder, cfg
         self.total_steps, self.max_new_tokens, self.seed = total_steps, max_new_tokens, seed
-        drafter.checkpoint_layers = bool(cfg.get("activation_checkpointing"))
+        drafter.checkpoint_layers = cfg.activation_checkpointing
         target.requires_grad_(False)
         target.eval()
-        gamma = cfg.get("gamma") or default_gamma(drafter.cfg.block_size)
+        gamma = cfg.gamma or default_gamma(drafter.cfg.block_size)
         self.register_buffer("weights", position_weights(drafter.cfg.block_size, gamma), persistent=False)
         self.val_stats: list[tuple[SpecStats, SpecStats]] = []
         self.hidden_cache: HiddenStateCache | None = None  # set by run() when drafter.offline_cache is
@@ -216,14 +217,12 @@ class DrafterModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
                 cache.put(keys[i], *part)
         parts = [fresh[i] if i in fresh else cache.get(k) for i, k in enumerate(keys)]
         # anchors drawn from (seed, step): a resumed run trains on the same blocks
-        parts = sample_anchors(
-            parts, self.cfg.get("num_anchors"), step_generator(self.seed, self.global_step)
-        )
+        parts = sample_anchors(parts, self.cfg.num_anchors, step_generator(self.seed, self.global_step))
         return tuple(torch.cat(p) for p in zip(*parts, strict=True))
 
     def _capture(self, samples: Sequence[Sequence[Window]]) -> list[tuple[torch.Tensor, ...]]:
         d = self.drafter.cfg
-        if self.cfg.get("context", "full") == "streaming":
+        if self.cfg.context == "streaming":
             ids, feats, first, ends = capture_streaming(
                 self.target, self.builder.on(self.device), samples, d.target_layer_ids, self.max_new_tokens
             )
@@ -255,7 +254,7 @@ class DrafterModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         lm = self.target.vlm
         hidden = self.drafter.hidden(lm.model.language_model.embed_tokens, anchor, ctx)
-        return weighted_block_ce(hidden, lm.lm_head, labels, self.weights, self.cfg.get("loss_chunk"))
+        return weighted_block_ce(hidden, lm.lm_head, labels, self.weights, self.cfg.loss_chunk)
 
     def training_step(self, samples: list[list[Window]], batch_idx: int) -> torch.Tensor:
         anchor, ctx, labels = self.blocks(samples)
@@ -280,10 +279,10 @@ class DrafterModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
         self.val_stats = []
 
     def configure_optimizers(self):
-        o = self.cfg["optimizer"]
-        opt = torch.optim.AdamW(param_groups(self.drafter, o["lr"], o["weight_decay"]))
+        o = self.cfg.optimizer
+        opt = torch.optim.AdamW(param_groups(self.drafter, o.lr, o.weight_decay))
         n = run_steps(self, self.total_steps)
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 0, n, o["warmup"]))
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, 0, n, o.warmup))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
@@ -322,22 +321,18 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
     fingerprint = base_fingerprint(base_dir)  # of the target loaded now, recorded in the export
     target, tokenizer = load_base(base_dir, **base_options(cfg))
-    dcfg = to_plain(cfg.drafter)
-    drafter = _new_drafter(target, dcfg, block)
+    d = section(cfg, "drafter", DrafterSection)
+    e = section(cfg, "eval", DrafterEvalSchema)
+    drafter = _new_drafter(target, d, block)
     builder = BatchBuilder(target, tokenizer)
-    eval_cfg = to_plain(cfg.eval)
-    eval_context = eval_cfg.get("context") or dcfg["context"]
-    for key, value in (("drafter.context", dcfg["context"]), ("eval.context", eval_context)):
-        if value not in CONTEXTS:
-            raise ValueError(f"{key}={value!r}: expected one of {', '.join(CONTEXTS)}")
-    streaming = dcfg["context"] == "streaming"
+    eval_context = e.context or d.context
     dm = build_datamodule(
-        cfg, prepared_dir, target.cfg, list, l_range=tuple(dcfg["rollout"]) if streaming else (1, 1)
+        cfg, prepared_dir, target.cfg, list, l_range=tuple(d.rollout) if d.context == "streaming" else (1, 1)
     )
     # held-out rollouts: the last window is drafted, after eval.rollout - 1 streamed ones if streaming
-    steps = int(eval_cfg["rollout"]) if eval_context == "streaming" else 1
+    steps = e.rollout if eval_context == "streaming" else 1
     held_out_set = eval_set(cfg, target.cfg, dm)
-    val = held_out_set.rollouts(eval_cfg["windows_per_clip"], steps)[: eval_cfg.get("max_windows")]
+    val = held_out_set.rollouts(e.windows_per_clip, steps)[: e.max_windows]
     val_loader = DataLoader(_Rollouts(val), batch_size=8, collate_fn=list)
     best = ModelCheckpoint(
         dirpath=Path(cfg.paths.output_dir) / "checkpoints",
@@ -349,20 +344,20 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     )
     trainer = build_trainer(cfg, callbacks=[best])
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
-    module = DrafterModule(target, drafter, builder, dcfg, total, dcfg["decode"]["max_new_tokens"], cfg.seed)
+    module = DrafterModule(target, drafter, builder, d, total, d.decode.max_new_tokens, cfg.seed)
     module.frozen_from = fingerprint
     module.best_tau_checkpoint = best
-    if dcfg.get("offline_cache"):
-        module.hidden_cache = _offline_cache(dcfg, base_dir, fingerprint, drafter, prep["fingerprint"])
+    if d.offline_cache:
+        module.hidden_cache = _offline_cache(d, base_dir, fingerprint, drafter, prep["fingerprint"])
 
     def held_out() -> dict[str, Any]:
         unwrap_fsdp(module, module.full_trained_state)  # the drafter whole again, for eval and export
         device = trainer.strategy.root_device  # Lightning's teardown has moved the module to the CPU
-        pairs, t_plain, t_spec = _best_tau_closed_loop(module, val, eval_cfg["max_new_tokens"], device)
+        pairs, t_plain, t_spec = _best_tau_closed_loop(module, val, e.max_new_tokens, device)
         summary = summarize(pairs, block)
         summary.update(
             block=block,
-            context=dcfg["context"],
+            context=d.context,
             eval_context=eval_context,
             eval_rollout=steps,
             clips=len({r[-1].clip_id for r in val}),
@@ -396,33 +391,34 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     )
 
 
-def _new_drafter(target: AlpamayoVLA, dcfg: dict[str, Any], block: int) -> Drafter:
+def _new_drafter(target: AlpamayoVLA, d: DrafterSection, block: int) -> Drafter:
     """A fresh drafter for ``target`` under the ``drafter`` section's shape."""
     return Drafter(
         drafter_config_for(
             target.cfg,
-            dcfg["mask_token"],
+            d.mask_token,
             block_size=block,
-            num_hidden_layers=dcfg["num_hidden_layers"],
-            context_len=dcfg["context_len"],
-            target_layer_ids=list(dcfg["target_layer_ids"] or []),
+            num_hidden_layers=d.num_hidden_layers,
+            context_len=d.context_len,
+            target_layer_ids=list(d.target_layer_ids or []),
         )
     )
 
 
 def _offline_cache(
-    dcfg: dict[str, Any], base_dir: Path, fingerprint: str, drafter: Drafter, data_fingerprint: str
+    d: DrafterSection, base_dir: Path, fingerprint: str, drafter: Drafter, data_fingerprint: str
 ) -> HiddenStateCache:
-    """The captured hidden states of ``drafter.offline_cache``, keyed by everything that shapes them."""
+    """The captured hidden states of ``drafter.offline_cache``, keyed by everything that shapes them
+    (the key's values plain, as the cache records them)."""
     cache = HiddenStateCache(
-        dcfg["offline_cache"],
+        d.offline_cache,
         {
             "target": str(base_dir),
             "target_metadata": read_export_metadata(base_dir),
             "target_fingerprint": fingerprint,  # another base at the same path is another cache
             "taps": drafter.cfg.target_layer_ids,
-            "context": dcfg["context"],
-            "decode": dcfg["decode"],
+            "context": d.context,
+            "decode": dataclasses.asdict(d.decode),
             "block": drafter.cfg.block_size,
             "context_len": drafter.cfg.context_len,
             "data": data_fingerprint,

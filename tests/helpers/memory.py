@@ -234,7 +234,9 @@ def measure_drafter(
     import flashdrive_train.data.batch as batch_module
     from flashdrive_train.jobs import drafter as drafter_job
     from flashdrive_train.model.drafter import Drafter, drafter_config_for
+    from flashdrive_train.schema.sections import DrafterSection
     from helpers.models import clip_windows
+    from helpers.sections import conf_section
 
     torch.manual_seed(0)
     cfg = _preset(preset, device)
@@ -244,13 +246,16 @@ def measure_drafter(
     target.to(getattr(torch, cfg.dtype))
     builder = _builder(target)
     samples = [clip_windows(target, length, seed=i) for i in range(batch)]
-    dcfg = {
-        "context": "streaming",
-        "optimizer": {"lr": 1e-3, "weight_decay": 0.01, "warmup": 1},
-        "num_anchors": num_anchors,
-        "loss_chunk": loss_chunk,
-        "activation_checkpointing": ckpt,
-    }
+    dcfg = conf_section(
+        "drafter",
+        "drafter",
+        DrafterSection,
+        context="streaming",
+        optimizer={"lr": 1e-3, "weight_decay": 0.01, "warmup": 1},
+        num_anchors=num_anchors,
+        loss_chunk=loss_chunk,
+        activation_checkpointing=ckpt,
+    )
     module = drafter_job.DrafterModule(target, drafter, builder, dcfg, total_steps=2, max_new_tokens=coc)
     opt = module.configure_optimizers()["optimizer"]
     preprocess = batch_module.preprocess_images
