@@ -7,7 +7,6 @@ import pytest
 import torch
 from helpers.jobs import compose_drafter
 from helpers.models import builder_for, clip_windows, make_model
-from helpers.sections import conf_section
 
 from flashdrive_train.data.batch import IGNORE
 from flashdrive_train.data.datamodule import DrivingDataModule
@@ -19,6 +18,7 @@ from flashdrive_train.jobs import drafter as job
 from flashdrive_train.jobs.training import build_datamodule, ensure_prepared, eval_set
 from flashdrive_train.model.checkpoint import load_base, read_vla_config
 from flashdrive_train.model.drafter import Drafter, check_drafter_export, drafter_config_for, load_drafter
+from flashdrive_train.schema import default_section
 from flashdrive_train.schema.sections import DrafterSection
 
 
@@ -134,7 +134,7 @@ def test_overfit_one_clip_reaches_full_block_acceptance():
     torch.manual_seed(0)
     drafter = Drafter(drafter_config_for(target.cfg, block_size=4, num_hidden_layers=1))
     rates = {"lr": 1e-2, "weight_decay": 0.0, "warmup": 1}
-    d = conf_section("drafter", "drafter", DrafterSection, optimizer=rates)
+    d = default_section("drafter", "drafter", DrafterSection, optimizer=rates)
     module = job.DrafterModule(target, drafter, b, d, total_steps=1, max_new_tokens=16)
     anchor, ctx, labels = module.blocks([[window]])
     opt = torch.optim.Adam(drafter.parameters(), lr=1e-2)
@@ -155,7 +155,7 @@ def test_offline_cache_reuses_captured_blocks(tmp_path):
     b = builder_for(target)
     samples = [[w] for w in clip_windows(target, 3, seed=4)]
     settings = {"target": "t", "taps": [0, 1]}
-    d = conf_section("drafter", "drafter", DrafterSection)
+    d = default_section("drafter", "drafter", DrafterSection)
     module = job.DrafterModule(
         target, Drafter(drafter_config_for(target.cfg, block_size=4)), b, d, total_steps=1, max_new_tokens=6
     )

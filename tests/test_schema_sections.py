@@ -10,7 +10,7 @@ from omegaconf import OmegaConf
 
 from flashdrive_train import cli
 from flashdrive_train.paths import CONF_DIR, RECIPES_DIR
-from flashdrive_train.schema import SCHEMAS, ConfigError, section
+from flashdrive_train.schema import SCHEMAS, ConfigError, default_section, section
 from flashdrive_train.schema.sections import DrafterSection, OptimizerSchema
 from flashdrive_train.typecheck import field_types
 
@@ -56,6 +56,13 @@ def test_a_section_is_typed_resolved_and_keeps_undeclared_keys():
     assert d.optimizer.warmup == 30 and isinstance(d.optimizer.warmup, float)  # its annotated type
     assert d.note == "kept" and "note" not in dataclasses.asdict(d)
     assert section(OmegaConf.to_container(cfg), "drafter", DrafterSection) == d  # a plain mapping too
+
+
+def test_a_jobs_default_section_takes_overrides():
+    d = default_section("drafter", "drafter", DrafterSection, optimizer={"lr": 1e-2}, context="streaming")
+    yaml = section(_drafter_yaml(), "drafter", DrafterSection)
+    assert d.optimizer == dataclasses.replace(yaml.optimizer, lr=1e-2)  # the rest of it: the YAML's
+    assert d == dataclasses.replace(yaml, context="streaming", optimizer=d.optimizer)
 
 
 @pytest.mark.parametrize(

@@ -3,12 +3,12 @@ decided on the real module tree by module type (the action encoder's RMSNorms at
 ``action_in_proj.encoder.trunk.{2,5}`` have no "norm" in their names, so a name list would decay them)."""
 
 from helpers.models import builder_for, make_model
-from helpers.sections import conf_section
 
 from flashdrive_train.jobs import drafter as drafter_job
 from flashdrive_train.jobs import sft, streaming_ft
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.vla import EXPERT_PARTS
+from flashdrive_train.schema import default_section
 from flashdrive_train.schema.sections import DrafterSection
 
 WD = 0.05
@@ -80,7 +80,7 @@ def test_drafter_decays_no_norm_gain_or_bias():
     target = make_model(layers=2)
     d = Drafter(drafter_config_for(target.cfg, block_size=4, num_hidden_layers=1))
     rates = {"lr": 1e-3, "weight_decay": WD, "warmup": 1}
-    opts = conf_section("drafter", "drafter", DrafterSection, optimizer=rates)
+    opts = default_section("drafter", "drafter", DrafterSection, optimizer=rates)
     module = drafter_job.DrafterModule(target, d, builder_for(target), opts, total_steps=2, max_new_tokens=4)
     decayed, undecayed = split(module.configure_optimizers()["optimizer"].param_groups, d)
     check(decayed, undecayed, {n for n, _ in d.named_parameters()}, expected_no_decay(d))

@@ -18,6 +18,6 @@ After ``validate``, a job hands each component its own section as a typed object
 
 from .checks import ConfigError
 from .sections import SCHEMAS, TrainerSchema
-from .validate import section, validate
+from .validate import default_section, section, validate
 
-__all__ = ["SCHEMAS", "ConfigError", "TrainerSchema", "section", "validate"]
+__all__ = ["SCHEMAS", "ConfigError", "TrainerSchema", "default_section", "section", "validate"]

@@ -1,6 +1,7 @@
 """``validate(cfg, job)``: a composed config merged into its job's schema, every type, range and choice
 checked, and one ``ConfigError`` naming every bad key; ``section(cfg, key, cls)``: one validated
-section as its schema's dataclass, for the component that owns it."""
+section as its schema's dataclass, for the component that owns it (``default_section``: a job's own
+defaults as one, for code that builds a component without composing a job)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from typing import Any, TypeVar
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, MissingMandatoryValue, OmegaConfBaseException, ValidationError
 
+from ..paths import CONF_DIR
 from ..typecheck import UNIONS, field_types, type_name
 from . import sections
 from .checks import ConfigError, is_interpolation
@@ -213,3 +215,10 @@ def section(cfg: DictConfig | Mapping[str, Any], key: str, cls: type[T]) -> T:
     except (ConfigKeyError, ValidationError):
         errors = _type_errors(cls, values, f"{key}.").values()
         raise ConfigError("invalid config:\n  " + "\n  ".join(errors)) from None
+
+
+def default_section(job: str, key: str, cls: type[T], **overrides: Any) -> T:
+    """``key``'s section of ``conf/<job>.yaml`` (the job's own values, no recipe) as ``cls``, with
+    ``overrides`` merged in (a nested section's as a mapping: ``optimizer={"lr": 1e-2}``)."""
+    node = OmegaConf.merge(OmegaConf.load(CONF_DIR / f"{job}.yaml")[key], overrides)
+    return section({key: node}, key, cls)

@@ -234,9 +234,9 @@ def measure_drafter(
     import flashdrive_train.data.batch as batch_module
     from flashdrive_train.jobs import drafter as drafter_job
     from flashdrive_train.model.drafter import Drafter, drafter_config_for
+    from flashdrive_train.schema import default_section
     from flashdrive_train.schema.sections import DrafterSection
     from helpers.models import clip_windows
-    from helpers.sections import conf_section
 
     torch.manual_seed(0)
     cfg = _preset(preset, device)
@@ -246,7 +246,7 @@ def measure_drafter(
     target.to(getattr(torch, cfg.dtype))
     builder = _builder(target)
     samples = [clip_windows(target, length, seed=i) for i in range(batch)]
-    dcfg = conf_section(
+    dcfg = default_section(
         "drafter",
         "drafter",
         DrafterSection,
