@@ -115,11 +115,14 @@ def _train_step_peak(preset: str, L: int, batch: int, queue) -> None:
     # here, not at the top: bench_engine imports this module's clips on a GPU image without the
     # training stack (datasets)
     from flashdrive_train.jobs import streaming_ft
+    from flashdrive_train.schema import default_section
+    from flashdrive_train.schema.sections import StreamingFTSection
 
     model, builder = build(preset)
     collate = streaming_ft.RolloutCollate(builder)
     rollout = collate([clip_windows(model, L, seed=s) for s in range(batch)])
-    cfg = {"decode": {"temperature": 0.0, "top_p": 1.0, "max_new_tokens": 8}, "optimizer": {}, "warmup": 1}
+    decode = {"temperature": 0.0, "top_p": 1.0, "max_new_tokens": 8}
+    cfg = default_section("streaming_ft", "streaming_ft", StreamingFTSection, decode=decode, warmup=1)
     module = streaming_ft.StreamingFTModule(model, cfg, total_steps=1, seed=0)
     module.log = lambda *a, **k: None  # no trainer attached: nothing to log to
     rss = lambda: int(open("/proc/self/statm").read().split()[1]) * resource.getpagesize()  # noqa: E731

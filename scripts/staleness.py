@@ -179,14 +179,16 @@ def minade_gap(model: AlpamayoVLA, builder: BatchBuilder, args: argparse.Namespa
     from hydra import compose, initialize_config_dir
 
     from flashdrive_train.compose import register_structured_configs
-    from flashdrive_train.jobs.common import to_plain
     from flashdrive_train.jobs.streaming_ft import evaluate_streaming, plan_shift
     from flashdrive_train.paths import CONF_DIR
+    from flashdrive_train.schema import section
+    from flashdrive_train.schema.sections import StreamingEvalSchema
 
     register_structured_configs()
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        eval_cfg = to_plain(compose("streaming_ft", overrides=["paths.output_dir=.", *args.overrides]).eval)
-    clips = eval_clips(model, args.gap_clips, eval_cfg["steps"], args.overrides)
+        composed = compose("streaming_ft", overrides=["paths.output_dir=.", *args.overrides])
+        eval_cfg = section(composed, "eval", StreamingEvalSchema)
+    clips = eval_clips(model, args.gap_clips, eval_cfg.steps, args.overrides)
     r = evaluate_streaming(model, model, builder, clips, eval_cfg, seed=0)
     s = r["summary"]
     print(

@@ -14,7 +14,8 @@ from flashdrive_train.jobs.trained_state import TrainedStateOnly
 from flashdrive_train.model.checkpoint import overlay_state
 from flashdrive_train.model.presets import load_preset
 from flashdrive_train.model.vla import AlpamayoVLA
-from flashdrive_train.schema import ConfigError, validate
+from flashdrive_train.schema import ConfigError, default_section, validate
+from flashdrive_train.schema.sections import StreamingFTSection
 
 
 class Line(L.LightningModule):
@@ -120,7 +121,8 @@ def test_a_streaming_ft_checkpoint_holds_the_trained_parts_only():
     """contract: streaming_ft's Lightning state is exactly its export's tensors (expert and action
     projections), whose parameters are all the module's trainable ones; no frozen VLM tensor."""
     model = AlpamayoVLA(load_preset("tiny"))
-    module = streaming_ft.StreamingFTModule(model, {}, total_steps=1, seed=0)
+    ft = default_section("streaming_ft", "streaming_ft", StreamingFTSection)
+    module = streaming_ft.StreamingFTModule(model, ft, total_steps=1, seed=0)
     state = module.state_dict()
     assert {k.removeprefix("model.") for k in state} == set(overlay_state(model))  # main: the VLM too
     params = dict(module.named_parameters())

@@ -11,6 +11,8 @@ from helpers.models import builder_for, clip_windows, make_model
 from flashdrive_train.inference.streaming import StreamingState
 from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.jobs.nav_rollouts import drops_navigation, evaluate_navigation, navigation_groups
+from flashdrive_train.schema import default_section
+from flashdrive_train.schema.sections import StreamingEvalSchema, StreamingFTSection
 
 NAVS = ("Turn left in 40m", "Bear left in 30m", "Bear right in 20m")  # one token a word: one length
 
@@ -74,7 +76,8 @@ def test_a_batch_of_two_route_lengths_streams_in_two_groups():
     ]
     rollout = streaming_ft.RolloutCollate(b)(samples)
     assert [g[-1].input_ids.shape[0] for g in rollout.groups] == [2, 1]
-    ft = {"decode": {"temperature": 0.0, "top_p": 1.0, "max_new_tokens": 3}}
+    decode = {"temperature": 0.0, "top_p": 1.0, "max_new_tokens": 3}
+    ft = default_section("streaming_ft", "streaming_ft", StreamingFTSection, decode=decode)
     module = streaming_ft.StreamingFTModule(model, ft, total_steps=1, seed=0)
     loss = module.training_step(rollout, 0)
     loss.backward()
@@ -91,7 +94,9 @@ def test_the_report_scores_the_expert_with_and_without_navigation_and_guided():
     clips = [
         [dataclasses.replace(w, nav_text=NAVS[0]) for w in clip_windows(model, 3, seed=s)] for s in (0, 1)
     ]
-    cfg = {"num_samples": 2, "max_new_tokens": 3, "warmup": 1, "num_steps": 4}
+    cfg = default_section(
+        "streaming_ft", "eval", StreamingEvalSchema, num_samples=2, max_new_tokens=3, warmup=1, num_steps=4
+    )
     out = evaluate_navigation(model, b, clips, cfg, seed=0)
     assert set(out) == {"with_navigation", "without_navigation", "guided"}
     assert out["with_navigation"]["windows"] == 4

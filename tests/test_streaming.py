@@ -251,13 +251,16 @@ def test_the_streaming_report_measures_how_far_streaming_moves_the_plan(layers):
     cache): zero where streaming is exact (one layer), and the CoC the same in every window; with two
     layers the stale KV move the plan."""
     from flashdrive_train.jobs.streaming_ft import evaluate_streaming
+    from flashdrive_train.schema import default_section
+    from flashdrive_train.schema.sections import StreamingEvalSchema
 
     model = make_model(layers=layers)
     b = builder_for(model)
     clips = [
         [dataclasses.replace(w, clip_id=f"c{s}") for w in clip_windows(model, 4, seed=s)] for s in (0, 1)
     ]
-    cfg = {"num_samples": 2, "num_steps": 2, "max_new_tokens": 3, "every": 1, "warmup": 1}
+    settings = {"num_samples": 2, "num_steps": 2, "max_new_tokens": 3, "every": 1, "warmup": 1}
+    cfg = default_section("streaming_ft", "eval", StreamingEvalSchema, **settings)
     s = evaluate_streaming(model, model, b, clips, cfg, seed=0)["summary"]
     assert s["sampler_spread_ade_1"] > 0.0  # two noise draws: two plans
     if layers == 1:

@@ -15,13 +15,18 @@ from flashdrive_train.model import load_vla
 from flashdrive_train.model.checkpoint import load_base
 from flashdrive_train.model.loading import CheckpointMismatchError, read_safetensors_dir
 from flashdrive_train.model.provenance import base_fingerprint
+from flashdrive_train.schema import default_section
+from flashdrive_train.schema.sections import StreamingFTSection
 
-FT = {
-    "rollout": [3, 4],
-    "decode": {"temperature": 0.0, "top_p": 0.98, "max_new_tokens": 4},
-    "optimizer": {"lr": 3e-3, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eps": 1e-8},
-    "warmup": 2,
-}
+FT = default_section(
+    "streaming_ft",
+    "streaming_ft",
+    StreamingFTSection,
+    rollout=[3, 4],
+    decode={"temperature": 0.0, "top_p": 0.98, "max_new_tokens": 4},
+    optimizer={"lr": 3e-3, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eps": 1e-8},
+    warmup=2,
+)
 
 
 class Recorder(L.Callback):
@@ -85,7 +90,7 @@ def test_rollout_keeps_no_graph_and_the_loss_reaches_the_expert(ft_setup):
         and rollout.steps[1].image_grid_thw.shape[0] == 2 * 4
     )
     module = streaming_ft.StreamingFTModule(model, FT, total_steps=1, seed=0)
-    dec = streaming_ft.streaming_cache(model, rollout, FT["decode"])
+    dec = streaming_ft.streaming_cache(model, rollout, FT.decode)
     assert all(not k.requires_grad and k.grad_fn is None for k in dec.cache.keys)
     loss = module.training_step(rollout, 0)
     loss.backward()

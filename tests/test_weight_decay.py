@@ -9,7 +9,7 @@ from flashdrive_train.jobs import sft, streaming_ft
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.vla import EXPERT_PARTS
 from flashdrive_train.schema import default_section
-from flashdrive_train.schema.sections import DrafterSection
+from flashdrive_train.schema.sections import DrafterSection, StreamingFTSection
 
 WD = 0.05
 
@@ -45,7 +45,8 @@ def check(decayed, undecayed, trained, no_decay):
 def test_streaming_ft_decays_no_norm_gain_or_bias():
     model = make_model(layers=2)
     opts = {"lr": 1e-3, "weight_decay": WD, "betas": [0.9, 0.999], "eps": 1e-8}
-    module = streaming_ft.StreamingFTModule(model, {"optimizer": opts, "warmup": 1}, total_steps=2, seed=0)
+    ft = default_section("streaming_ft", "streaming_ft", StreamingFTSection, optimizer=opts, warmup=1)
+    module = streaming_ft.StreamingFTModule(model, ft, total_steps=2, seed=0)
     opt = module.configure_optimizers()["optimizer"]
     decayed, undecayed = split(opt.param_groups, model)
     trained = {n for n, _ in model.named_parameters() if n.split(".", 1)[0] in EXPERT_PARTS}

@@ -321,18 +321,17 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
     fingerprint = base_fingerprint(base_dir)  # of the target loaded now, recorded in the export
     target, tokenizer = load_base(base_dir, **base_options(cfg))
-    d = section(cfg, "drafter", DrafterSection)
-    e = section(cfg, "eval", DrafterEvalSchema)
-    drafter = _new_drafter(target, d, block)
+    dcfg = section(cfg, "drafter", DrafterSection)
+    eval_cfg = section(cfg, "eval", DrafterEvalSchema)
+    drafter = _new_drafter(target, dcfg, block)
     builder = BatchBuilder(target, tokenizer)
-    eval_context = e.context or d.context
-    dm = build_datamodule(
-        cfg, prepared_dir, target.cfg, list, l_range=tuple(d.rollout) if d.context == "streaming" else (1, 1)
-    )
+    eval_context = eval_cfg.context or dcfg.context
+    l_range = tuple(dcfg.rollout) if dcfg.context == "streaming" else (1, 1)
+    dm = build_datamodule(cfg, prepared_dir, target.cfg, list, l_range=l_range)
     # held-out rollouts: the last window is drafted, after eval.rollout - 1 streamed ones if streaming
-    steps = e.rollout if eval_context == "streaming" else 1
+    steps = eval_cfg.rollout if eval_context == "streaming" else 1
     held_out_set = eval_set(cfg, target.cfg, dm)
-    val = held_out_set.rollouts(e.windows_per_clip, steps)[: e.max_windows]
+    val = held_out_set.rollouts(eval_cfg.windows_per_clip, steps)[: eval_cfg.max_windows]
     val_loader = DataLoader(_Rollouts(val), batch_size=8, collate_fn=list)
     best = ModelCheckpoint(
         dirpath=Path(cfg.paths.output_dir) / "checkpoints",
@@ -344,20 +343,20 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     )
     trainer = build_trainer(cfg, callbacks=[best])
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
-    module = DrafterModule(target, drafter, builder, d, total, d.decode.max_new_tokens, cfg.seed)
+    module = DrafterModule(target, drafter, builder, dcfg, total, dcfg.decode.max_new_tokens, cfg.seed)
     module.frozen_from = fingerprint
     module.best_tau_checkpoint = best
-    if d.offline_cache:
-        module.hidden_cache = _offline_cache(d, base_dir, fingerprint, drafter, prep["fingerprint"])
+    if dcfg.offline_cache:
+        module.hidden_cache = _offline_cache(dcfg, base_dir, fingerprint, drafter, prep["fingerprint"])
 
     def held_out() -> dict[str, Any]:
         unwrap_fsdp(module, module.full_trained_state)  # the drafter whole again, for eval and export
         device = trainer.strategy.root_device  # Lightning's teardown has moved the module to the CPU
-        pairs, t_plain, t_spec = _best_tau_closed_loop(module, val, e.max_new_tokens, device)
+        pairs, t_plain, t_spec = _best_tau_closed_loop(module, val, eval_cfg.max_new_tokens, device)
         summary = summarize(pairs, block)
         summary.update(
             block=block,
-            context=d.context,
+            context=dcfg.context,
             eval_context=eval_context,
             eval_rollout=steps,
             clips=len({r[-1].clip_id for r in val}),
@@ -391,34 +390,34 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     )
 
 
-def _new_drafter(target: AlpamayoVLA, d: DrafterSection, block: int) -> Drafter:
+def _new_drafter(target: AlpamayoVLA, dcfg: DrafterSection, block: int) -> Drafter:
     """A fresh drafter for ``target`` under the ``drafter`` section's shape."""
     return Drafter(
         drafter_config_for(
             target.cfg,
-            d.mask_token,
+            dcfg.mask_token,
             block_size=block,
-            num_hidden_layers=d.num_hidden_layers,
-            context_len=d.context_len,
-            target_layer_ids=list(d.target_layer_ids or []),
+            num_hidden_layers=dcfg.num_hidden_layers,
+            context_len=dcfg.context_len,
+            target_layer_ids=list(dcfg.target_layer_ids or []),
         )
     )
 
 
 def _offline_cache(
-    d: DrafterSection, base_dir: Path, fingerprint: str, drafter: Drafter, data_fingerprint: str
+    dcfg: DrafterSection, base_dir: Path, fingerprint: str, drafter: Drafter, data_fingerprint: str
 ) -> HiddenStateCache:
     """The captured hidden states of ``drafter.offline_cache``, keyed by everything that shapes them
     (the key's values plain, as the cache records them)."""
     cache = HiddenStateCache(
-        d.offline_cache,
+        dcfg.offline_cache,
         {
             "target": str(base_dir),
             "target_metadata": read_export_metadata(base_dir),
             "target_fingerprint": fingerprint,  # another base at the same path is another cache
             "taps": drafter.cfg.target_layer_ids,
-            "context": d.context,
-            "decode": dataclasses.asdict(d.decode),
+            "context": dcfg.context,
+            "decode": dataclasses.asdict(dcfg.decode),
             "block": drafter.cfg.block_size,
             "context_len": drafter.cfg.context_len,
             "data": data_fingerprint,

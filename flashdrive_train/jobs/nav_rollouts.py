@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 from collections.abc import Sequence
-from typing import Any
 
 import torch
 
@@ -30,6 +29,7 @@ from ..data.windows import Window
 from ..inference.engine import Engine, EngineConfig, Switches
 from ..inference.scoring import score_row
 from ..model.vla import AlpamayoVLA
+from ..schema.sections import StreamingEvalSchema
 
 
 def guided(model: AlpamayoVLA) -> bool:
@@ -66,17 +66,17 @@ def evaluate_navigation(
     tuned: AlpamayoVLA,
     builder: BatchBuilder,
     clips: Sequence[Sequence[Window]],
-    eval_cfg: dict[str, Any],
+    eval_cfg: StreamingEvalSchema,
     seed: int,
 ) -> dict[str, dict[str, float]]:
     """The fine-tuned expert on the streaming engine, clip by clip, with each window's navigation,
     without it, and guided (the blend at the checkpoint's ``inference_guidance_weight``): minADE over
     the windows after ``eval.warmup``, the same noise in all three."""
-    k = eval_cfg["num_samples"]
+    k = eval_cfg.num_samples
     noise = torch.randn(
         len(clips), len(clips[0]), k, tuned.n_waypoints, 2, generator=torch.Generator().manual_seed(seed)
     )
-    cfg = EngineConfig(max_new_tokens=eval_cfg["max_new_tokens"], num_steps=eval_cfg.get("num_steps"))
+    cfg = EngineConfig(max_new_tokens=eval_cfg.max_new_tokens, num_steps=eval_cfg.num_steps)
     rows = {
         "with_navigation": (Switches(streaming=True), clips),
         "without_navigation": (Switches(streaming=True), without_navigation(clips)),
@@ -85,6 +85,6 @@ def evaluate_navigation(
     out = {}
     for name, (switches, row_clips) in rows.items():
         engine = Engine(tuned, builder, switches, cfg)  # no switch that changes the model
-        r = score_row(engine, row_clips, noise, eval_cfg["warmup"], name=f"navigation {name}")
+        r = score_row(engine, row_clips, noise, eval_cfg.warmup, name=f"navigation {name}")
         out[name] = {m: r[m] for m in ("minade_1", f"minade_{k}", "minade_1_se", "windows")}
     return out

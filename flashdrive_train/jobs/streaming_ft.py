@@ -34,8 +34,10 @@ from ..model.provenance import base_fingerprint
 from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
 from ..progress import track
 from ..report import Table, save_figure, show, subplots, write_json, write_markdown
+from ..schema import section
+from ..schema.sections import DecodeSchema, StreamingEvalSchema, StreamingFTSection
 from .base import base_options, resolve_base
-from .common import start, to_plain
+from .common import start
 from .logs import Logged
 from .nav_rollouts import evaluate_navigation, guided, navigation_groups, without_navigation
 from .runner import fit_evaluate_export
@@ -101,14 +103,21 @@ def trained_part(name: str) -> bool:
     return name.split(".", 1)[0] in TRAINED_PARTS
 
 
-def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: dict[str, Any], generator=None):
-    """Run a rollout through the frozen VLM: steps 1..L-1 prefill only, step L also decodes the CoC.
-    Returns the decoded streaming cache of the last window (no autograd graph anywhere)."""
+def streaming_cache(model: AlpamayoVLA, rollout: Rollout, decode: DecodeSchema, generator=None):
+    """Run a rollout through the frozen VLM: steps 1..L-1 prefill only, step L also decodes the CoC
+    (``streaming_ft.decode``). Returns the decoded streaming cache of the last window (no autograd
+    graph anywhere)."""
     state = StreamingState(model)
     with torch.no_grad():
         for batch in rollout.steps:
             logits = state.step(batch)
-        return state.decode(logits, generator=generator, **decode)
+        return state.decode(
+            logits,
+            generator=generator,
+            temperature=decode.temperature,
+            top_p=decode.top_p,
+            max_new_tokens=decode.max_new_tokens,
+        )
 
 
 class StreamingFTModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
@@ -120,7 +129,7 @@ class StreamingFTModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
     def __init__(
         self,
         model: AlpamayoVLA,
-        cfg: dict[str, Any],
+        cfg: StreamingFTSection,
         total_steps: int,
         seed: int,
         base_fingerprint: str | None = None,
@@ -130,7 +139,7 @@ class StreamingFTModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
         self.frozen_from = base_fingerprint
         model.vlm.requires_grad_(False)
         model.vlm.eval()
-        model.expert.checkpoint_layers = bool(cfg.get("activation_checkpointing"))
+        model.expert.checkpoint_layers = cfg.activation_checkpointing
 
     def train(self, mode: bool = True) -> StreamingFTModule:
         super().train(mode)
@@ -145,7 +154,7 @@ class StreamingFTModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
         g = step_generator(self.seed, self.global_step, rollout.steps[-1].actions.device)
         loss = 0.0
         for group in rollout.groups:  # the mean over the batch's samples, one streaming cache per group
-            dec = streaming_cache(self.model, Rollout(group), self.cfg["decode"], generator=g)
+            dec = streaming_cache(self.model, Rollout(group), self.cfg.decode, generator=g)
             last = group[-1]
             pos = action_positions(dec.cache.positions, dec.traj_future_start, self.model.n_waypoints)
             noise = torch.randn(last.actions.shape, generator=g, device=last.actions.device)
@@ -157,10 +166,10 @@ class StreamingFTModule(TrainedStateOnly, ShardedTraining, L.LightningModule):
         return loss
 
     def configure_optimizers(self):
-        o = self.cfg["optimizer"]
-        groups = param_groups(self.model, o["lr"], o["weight_decay"], trained_part)
-        opt = torch.optim.AdamW(groups, betas=tuple(o["betas"]), eps=o["eps"])
-        n, w = run_steps(self, self.total_steps), self.cfg["warmup"]
+        o = self.cfg.optimizer
+        groups = param_groups(self.model, o.lr, o.weight_decay, trained_part)
+        opt = torch.optim.AdamW(groups, betas=tuple(o.betas), eps=o.eps)
+        n, w = run_steps(self, self.total_steps), self.cfg.warmup
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: warmup_cosine(step, 0, n, w))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
@@ -224,7 +233,7 @@ def evaluate_streaming(
     tuned: AlpamayoVLA,
     builder: BatchBuilder,
     clips: list[list[Window]],
-    eval_cfg: dict[str, Any],
+    eval_cfg: StreamingEvalSchema,
     seed: int,
 ) -> dict[str, dict[str, float]]:
     """Stream held-out clips in lockstep and score windows after warm-up three ways: full recompute
@@ -248,13 +257,13 @@ def evaluate_streaming(
             },
         }
     }
-    keep = [k >= eval_cfg["warmup"] for k in scores.since]
-    if not any(keep):
+    keep = [k >= eval_cfg.warmup for k in scores.since]
+    if not any(keep):  # warmup < steps (the schema's check), but every may skip the steps after it
         raise ValueError(
-            f"streaming_ft eval: no scored window after eval.warmup={eval_cfg['warmup']} streaming steps "
-            f"(eval.steps={len(clips[0])}, eval.every={eval_cfg['every']})"
+            f"streaming_ft eval: no scored window after eval.warmup={eval_cfg.warmup} streaming steps "
+            f"(eval.steps={len(clips[0])}, eval.every={eval_cfg.every})"
         )
-    return {**out, **_summary(scores.selected(keep), eval_cfg["num_samples"])}
+    return {**out, **_summary(scores.selected(keep), eval_cfg.num_samples)}
 
 
 def _score_windows(
@@ -262,7 +271,7 @@ def _score_windows(
     tuned: AlpamayoVLA,
     builder: BatchBuilder,
     clips: list[list[Window]],
-    eval_cfg: dict[str, Any],
+    eval_cfg: StreamingEvalSchema,
     seed: int,
 ) -> WindowScores:
     """Every ``eval.every``-th window of the clips streamed in lockstep, scored in the three settings."""
@@ -270,15 +279,15 @@ def _score_windows(
     tuned.eval()
     device = next(base.parameters()).device  # batches and noise go to the models' device
     state = StreamingState(base)  # the VLM is frozen: base and tuned share its weights
-    k_samples, num_steps = eval_cfg["num_samples"], eval_cfg.get("num_steps")
-    dec_kw = {"max_new_tokens": eval_cfg["max_new_tokens"]}
+    k_samples, num_steps = eval_cfg.num_samples, eval_cfg.num_steps
+    dec_kw = {"max_new_tokens": eval_cfg.max_new_tokens}
     g = torch.Generator().manual_seed(seed)
     scores = WindowScores()
     per = scores.per
     for k in track(range(len(clips[0])), "streaming_ft: held-out streaming", unit="steps"):
         ws = [c[k] for c in clips]
         logits = state.step(state.batch(builder, ws).to(device))
-        if k % eval_cfg["every"]:
+        if k % eval_cfg.every:
             continue
         full = builder(ws, with_coc=False).to(device)  # the full recompute's input, the windows' poses
         noise = torch.randn(len(ws), k_samples, base.n_waypoints, 2, generator=g).to(device)
@@ -493,22 +502,22 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     fingerprint = base_fingerprint(base_dir)  # of the weights loaded now, recorded in the export
     model, tokenizer = load_base(base_dir, **base_options(cfg), keep_fp32=TRAINED_PARTS)  # fp32 masters
     log.info("streaming_ft: base %s (%s)", base_dir, fingerprint)
-    ft_settings = to_plain(cfg.streaming_ft)
+    ft = section(cfg, "streaming_ft", StreamingFTSection)
+    eval_cfg = section(cfg, "eval", StreamingEvalSchema)
     builder = BatchBuilder(model, tokenizer)
-    collate = RolloutCollate(builder, ft_settings["nav_drop"] if guided(model) else 0.0, cfg.seed)
-    dm = build_datamodule(cfg, prepared_dir, model.cfg, collate, l_range=tuple(ft_settings["rollout"]))
+    collate = RolloutCollate(builder, ft.nav_drop if guided(model) else 0.0, cfg.seed)
+    dm = build_datamodule(cfg, prepared_dir, model.cfg, collate, l_range=tuple(ft.rollout))
     held_out_set = eval_set(cfg, model.cfg, dm)  # prepared now: a bad eval_data fails before training
     trainer = build_trainer(cfg)
     total = trainer.max_steps  # -1 for epoch-based runs: estimated once the trainer is attached
-    module = StreamingFTModule(model, ft_settings, total, cfg.seed, fingerprint)
+    module = StreamingFTModule(model, ft, total, cfg.seed, fingerprint)
 
     def held_out() -> dict[str, Any]:
         unwrap_fsdp(module, module.full_trained_state)  # the trained parts whole again, for eval and export
-        eval_cfg = to_plain(cfg.eval)
         # on the training device: Lightning's teardown has moved the trained model to the CPU
         device = trainer.strategy.root_device
         base, _ = load_base(base_dir, **base_options(cfg), device=device)
-        clips = held_out_set.clips(eval_cfg["steps"], eval_cfg.get("max_clips"))
+        clips = held_out_set.clips(eval_cfg.steps, eval_cfg.max_clips)
         # the clips stream in lockstep, one slot layout for all: route texts of other lengths cannot
         # share it, so the streaming gap is measured without navigation and navigation apart, below
         plain = without_navigation(clips) if model.cfg.route_in_prompt else clips
@@ -524,10 +533,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         {"datamodule": dm},
         job="streaming_ft",
         evaluate=held_out,
-        report=lambda metrics, out: report(metrics, out, cfg.eval.num_samples),
+        report=lambda metrics, out: report(metrics, out, eval_cfg.num_samples),
         write_model=lambda d: save_overlay(model, d),
         parent=base_dir,
         data_fingerprint=prep["fingerprint"],
         metadata={"overlays": list(TRAINED_PARTS), "base_fingerprint": fingerprint},
-        undefined_ok=undefined_ok(cfg.eval.num_samples),
+        undefined_ok=undefined_ok(eval_cfg.num_samples),
     )

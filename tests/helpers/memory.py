@@ -165,6 +165,8 @@ def measure_streaming_ft(
 ) -> tuple[float, MemoryPlan, dict]:
     """(measured GiB, the estimate's plan, measured peak per phase on CPU) of a streaming_ft step."""
     from flashdrive_train.jobs import streaming_ft
+    from flashdrive_train.schema import default_section
+    from flashdrive_train.schema.sections import StreamingFTSection
     from helpers.models import clip_windows
 
     torch.manual_seed(0)
@@ -175,13 +177,16 @@ def measure_streaming_ft(
     builder = _builder(model)
     windows = [clip_windows(model, length, seed=i) for i in range(batch)]
     rollout = streaming_ft.RolloutCollate(builder)(windows).to(device)  # Lightning moves the batch
-    ft = {
-        "rollout": [length, length],
-        "decode": {"temperature": 0.0, "top_p": 0.98, "max_new_tokens": coc},
-        "optimizer": {"lr": 1e-4, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eps": 1e-8},
-        "warmup": 1,
-        "activation_checkpointing": ckpt,
-    }
+    ft = default_section(
+        "streaming_ft",
+        "streaming_ft",
+        StreamingFTSection,
+        rollout=[length, length],
+        decode={"temperature": 0.0, "top_p": 0.98, "max_new_tokens": coc},
+        optimizer={"lr": 1e-4, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eps": 1e-8},
+        warmup=1,
+        activation_checkpointing=ckpt,
+    )
     module = streaming_ft.StreamingFTModule(model, ft, total_steps=2, seed=0)
     opt = module.configure_optimizers()["optimizer"]
     inputs = [getattr(b, f.name) for b in rollout.steps for f in dataclasses.fields(b)]
