@@ -18,6 +18,8 @@ from flashdrive_train.jobs.training import ensure_prepared
 from flashdrive_train.model import load_vla
 from flashdrive_train.model.loading import load_vlm as load_vlm_folder
 from flashdrive_train.model.vla import AlpamayoVLA
+from flashdrive_train.schema import default_section
+from flashdrive_train.schema.sections import SftSection
 
 
 def compose_sft(tmp_path, *overrides):
@@ -68,12 +70,15 @@ def test_stages_learn_and_stage2_freezes_vlm(prepared):
         per_clip_cap=2,
     )
     total = 24
-    opts = {
-        "stage1_fraction": 0.5,
-        "future_loss_weight": 1.0,
-        "stage1": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
-        "stage2": {"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
-    }
+    opts = default_section(
+        "sft",
+        "sft",
+        SftSection,
+        stage1_fraction=0.5,
+        future_loss_weight=1.0,
+        stage1={"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
+        stage2={"lr": 3e-3, "weight_decay": 0.0, "warmup": 2},
+    )
     module = sft.SFTModule(model, opts, total, seed=0)
     rec = Recorder(boundary=module.stage1_steps)
     trainer = L.Trainer(
@@ -151,11 +156,14 @@ def test_an_epoch_based_run_splits_its_stages_on_the_steps_it_will_take():
     """An epoch-based run (trainer.max_steps=-1, max_epochs=N, as the paper recipes train) splits
     stage 1 / stage 2 and their schedules at stage1_fraction of the steps Lightning estimates, not of 1
     step (which put the whole run in stage 2, at a zero learning rate after its first step)."""
-    opts = {
-        "stage1_fraction": 0.25,
-        "stage1": {"lr": 1e-3, "weight_decay": 0.0, "warmup": 0},
-        "stage2": {"lr": 1e-3, "weight_decay": 0.0, "warmup": 0},
-    }
+    opts = default_section(
+        "sft",
+        "sft",
+        SftSection,
+        stage1_fraction=0.25,
+        stage1={"lr": 1e-3, "weight_decay": 0.0, "warmup": 0},
+        stage2={"lr": 1e-3, "weight_decay": 0.0, "warmup": 0},
+    )
     module = sft.SFTModule(make_model(layers=1), opts, max_steps=-1, seed=0)
     module.trainer = SimpleNamespace(estimated_stepping_batches=40)  # what configure_optimizers reads
     sched = module.configure_optimizers()["lr_scheduler"]["scheduler"]

@@ -9,7 +9,7 @@ from flashdrive_train.jobs import sft, streaming_ft
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.vla import EXPERT_PARTS
 from flashdrive_train.schema import default_section
-from flashdrive_train.schema.sections import DrafterSection, StreamingFTSection
+from flashdrive_train.schema.sections import DrafterSection, SftSection, StreamingFTSection
 
 WD = 0.05
 
@@ -61,7 +61,7 @@ def test_streaming_ft_decays_no_norm_gain_or_bias():
 def test_sft_decays_no_norm_gain_or_bias():
     model = make_model(layers=2)
     stage = {"lr": 1e-3, "weight_decay": WD, "warmup": 1}
-    opts = {"stage1_fraction": 0.5, "stage1": stage, "stage2": stage}
+    opts = default_section("sft", "sft", SftSection, stage1_fraction=0.5, stage1=stage, stage2=stage)
     opt = sft.SFTModule(model, opts, max_steps=4, seed=0).configure_optimizers()["optimizer"]
     vlm = {id(p) for p in model.vlm.parameters()}
     vlm_groups = [g for g in opt.param_groups if all(id(p) in vlm for p in g["params"])]

@@ -32,7 +32,9 @@ from ..model.kv_cache import KVCache
 from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
 from ..progress import track
 from ..report import Table, save_figure, show, subplots
-from .common import start, to_plain, vla_config
+from ..schema import section
+from ..schema.sections import SftEvalSchema, SftExportSchema, SftSection
+from .common import start, vla_config
 from .logs import Logged
 from .runner import fit_evaluate_export
 from .train_stats import StepCounts
@@ -103,7 +105,7 @@ def find_unused_parameters(trainer: L.Trainer) -> None:
 
 
 class SFTModule(L.LightningModule):
-    def __init__(self, model: AlpamayoVLA, sft: dict[str, Any], max_steps: int, seed: int):
+    def __init__(self, model: AlpamayoVLA, sft: SftSection, max_steps: int, seed: int):
         super().__init__()
         self.model, self.sft, self.seed = model, sft, seed
         self.max_steps = max_steps  # trainer.max_steps; <= 0: an epoch-based run, counted at fit time
@@ -111,7 +113,7 @@ class SFTModule(L.LightningModule):
 
     def _split(self, total_steps: int) -> None:
         self.total_steps = total_steps
-        self.stage1_steps = int(round(self.sft["stage1_fraction"] * total_steps))
+        self.stage1_steps = int(round(self.sft.stage1_fraction * total_steps))
 
     @property
     def stage(self) -> int:
@@ -138,7 +140,7 @@ class SFTModule(L.LightningModule):
             ce_coc, ce_future = assistant_ce(logits, batch)
             # each part a mean over its own tokens: the ~20 CoC tokens would otherwise drown among
             # the 129 discrete future tokens
-            loss = ce_coc + (self.sft["future_loss_weight"] * ce_future if ce_future is not None else 0.0)
+            loss = ce_coc + (self.sft.future_loss_weight * ce_future if ce_future is not None else 0.0)
             self.log("train/ce", loss, prog_bar=True)
             self.log("train/ce_coc", ce_coc)
             if ce_future is not None:
@@ -154,16 +156,16 @@ class SFTModule(L.LightningModule):
         return loss
 
     def configure_optimizers(self):
-        s1, s2 = self.sft["stage1"], self.sft["stage2"]
-        vlm = param_groups(self.model.vlm, s1["lr"], s1["weight_decay"])
+        s1, s2 = self.sft.stage1, self.sft.stage2
+        vlm = param_groups(self.model.vlm, s1.lr, s1.weight_decay)
         expert = param_groups(
-            self.model, s2["lr"], s2["weight_decay"], lambda n: n.split(".", 1)[0] in EXPERT_PARTS
+            self.model, s2.lr, s2.weight_decay, lambda n: n.split(".", 1)[0] in EXPERT_PARTS
         )
         opt = torch.optim.AdamW(vlm + expert, betas=(0.9, 0.95))
         self._split(run_steps(self, self.max_steps))  # the stage split and schedules of this run's steps
         n1, n2 = self.stage1_steps, self.total_steps - self.stage1_steps
-        stage1 = lambda step: warmup_cosine(step, 0, n1, s1["warmup"])  # noqa: E731
-        stage2 = lambda step: warmup_cosine(step, n1, n2, s2["warmup"])  # noqa: E731
+        stage1 = lambda step: warmup_cosine(step, 0, n1, s1.warmup)  # noqa: E731
+        stage2 = lambda step: warmup_cosine(step, n1, n2, s2.warmup)  # noqa: E731
         sched = torch.optim.lr_scheduler.LambdaLR(opt, [stage1] * len(vlm) + [stage2] * len(expert))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
@@ -176,7 +178,7 @@ def evaluate(
     model: AlpamayoVLA,
     builder: BatchBuilder,
     windows,
-    eval_cfg: dict[str, Any],
+    eval_cfg: SftEvalSchema,
     seed: int,
     examples: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
@@ -188,16 +190,16 @@ def evaluate(
     model.eval()
     g = torch.Generator().manual_seed(seed)
     m1, mk, cv, clips, coc_pred, coc_ref, templates = [], [], [], [], [], [], []
-    bs = eval_cfg["batch_size"]
+    bs = eval_cfg.batch_size
     for i in track(range(0, len(windows), bs), "sft: held-out evaluation", unit="batches"):
         chunk = windows[i : i + bs]
         p = predict(
             model,
             builder,
             chunk,
-            num_samples=eval_cfg["num_samples"],
-            num_steps=eval_cfg.get("num_steps"),
-            max_new_tokens=eval_cfg["max_new_tokens"],
+            num_samples=eval_cfg.num_samples,
+            num_steps=eval_cfg.num_steps,
+            max_new_tokens=eval_cfg.max_new_tokens,
             generator=g,
         )
         best, first = min_ade(p.xyz, p.fut_xyz)
@@ -210,9 +212,9 @@ def evaluate(
         coc_ref += p.reference_coc
         templates += [template_of(w.coc) for w in chunk]
         if examples is not None:
-            wanted = eval_cfg.get("plot_windows", 0) - len(examples)
+            wanted = eval_cfg.plot_windows - len(examples)
             examples += [example(w, p, j, float(first[j])) for j, w in enumerate(chunk[: max(0, wanted)])]
-    k = eval_cfg["num_samples"]
+    k = eval_cfg.num_samples
     by_template = {
         key: token_accuracy(
             [c for c, t in zip(coc_pred, templates, strict=True) if t == key],
@@ -262,11 +264,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     prepared_dir, prep = ensure_prepared(cfg, model_cfg)
     # the tiny backbone's tokenizer folder, then Alpamayo's tokens: the way a real backbone's are added
     tokenizer = build_tiny_tokenizer(model_cfg, out / "backbone")
+    sft = section(cfg, "sft", SftSection)
+    eval_cfg = section(cfg, "eval", SftEvalSchema)
+    export = section(cfg, "export", SftExportSchema)
     # export.hf_vlm: read before training, so a backbone without a template fails before any work
-    chat_template = read_chat_template(out / "backbone") if cfg.export.hf_vlm else None
+    chat_template = read_chat_template(out / "backbone") if export.hf_vlm else None
     model = AlpamayoVLA(model_cfg)
-    sft = to_plain(cfg.sft)
-    builder = BatchBuilder(model, tokenizer, future_tokens=sft["future_tokens"])
+    builder = BatchBuilder(model, tokenizer, future_tokens=sft.future_tokens)
     dm = build_datamodule(cfg, prepared_dir, model_cfg, lambda items: builder([w[0] for w in items]))
     held_out_set = eval_set(cfg, model_cfg, dm)  # prepared now: a bad eval_data fails before training
     trainer = build_trainer(cfg)
@@ -276,9 +280,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     examples: list[dict[str, Any]] = []
 
     def held_out() -> dict[str, Any]:
-        eval_cfg = to_plain(cfg.eval)
         model.to(trainer.strategy.root_device)  # Lightning's teardown has moved it to the CPU
-        windows = held_out_set.windows(eval_cfg["max_windows_per_clip"])[: eval_cfg.get("max_windows")]
+        windows = held_out_set.windows(eval_cfg.max_windows_per_clip)[: eval_cfg.max_windows]
         return {
             **evaluate(model, builder, windows, eval_cfg, cfg.seed, examples),
             "eval_set": held_out_set.info(),
@@ -301,7 +304,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         write_model=write,
         parent=None,
         data_fingerprint=prep["fingerprint"],
-        undefined_ok=undefined_ok(cfg.eval.num_samples),
+        undefined_ok=undefined_ok(eval_cfg.num_samples),
     )
 
 
