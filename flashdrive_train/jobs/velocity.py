@@ -26,8 +26,10 @@ from ..model.checkpoint import check_base, load_base
 from ..model.vla import action_positions
 from ..progress import track
 from ..report import RESULT, Table, save_figure, show, subplots, write_json
+from ..schema import section
+from ..schema.sections import VelocitySection, WindowEvalSchema
 from .base import base_options, resolve_base
-from .common import start, to_plain
+from .common import start
 from .logs import Logged, record
 from .training import build_datamodule, ensure_prepared, eval_set
 
@@ -100,17 +102,17 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
     model, tokenizer = load_base(base_dir, **base_options(cfg))
     model.eval()
-    v, ev = to_plain(cfg.velocity), to_plain(cfg.eval)
+    v, ev = section(cfg, "velocity", VelocitySection), section(cfg, "eval", WindowEvalSchema)
     dm = build_datamodule(cfg, prepared_dir, model.cfg, collate=None)
     held_out_set = eval_set(cfg, model.cfg, dm)
-    windows = held_out_set.windows(ev["max_windows_per_clip"])[: ev.get("max_windows")]
+    windows = held_out_set.windows(ev.max_windows_per_clip)[: ev.max_windows]
     builder = BatchBuilder(model, tokenizer)
-    n = v["num_steps"]
-    args = (model, builder, windows, n, ev["num_samples"], ev["max_new_tokens"], ev["batch_size"], cfg.seed)
+    n = v.num_steps
+    args = (model, builder, windows, n, ev.num_samples, ev.max_new_tokens, ev.batch_size, cfg.seed)
     vel, _, _ = measure(*args)
     stats = velocity_stats(vel)
-    schedules = {f"tol {t:g}": propose_reuse(stats["rel_to"], t) for t in v["tolerances"]}
-    schedules["paper"] = list(v["paper_reuse"])
+    schedules = {f"tol {t:g}": propose_reuse(stats["rel_to"], t) for t in v.tolerances}
+    schedules["paper"] = list(v.paper_reuse)
     _, full, xyz = measure(*args, schedules=schedules)  # the same draws again (same seed), now per schedule
     rows = {
         name: {
@@ -122,7 +124,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     }
     result = {
         "windows": len(windows),
-        "samples": ev["num_samples"],
+        "samples": ev.num_samples,
         "num_steps": n,
         "base": str(base_dir),
         "cosine": stats["cosine"].tolist(),
