@@ -34,7 +34,8 @@ from ..model.memory import (
 from ..model.vla import AlpamayoVLA
 from ..paths import RECIPES_DIR
 from ..report import Table, show, write_json
-from ..schema import validate
+from ..schema import section, validate
+from ..schema.sections import DrafterSection, StreamingFTSection
 from .common import to_plain
 from .logs import Logged, record
 
@@ -74,10 +75,10 @@ def compose_recipe(job: str, recipe: str | None, model_type: str) -> DictConfig:
     return compose_job(job, overrides)
 
 
-def configured_levers(rc: DictConfig, job: str) -> Levers:
+def configured_levers(rc: DictConfig, activation_checkpointing: bool) -> Levers:
     """The levers the recipe's own configuration runs: strategy and world size from ``trainer``
-    (``devices`` x ``num_nodes``), precision as the job resolves it, activation checkpointing from
-    the job's section."""
+    (``devices`` x ``num_nodes``), precision as the job resolves it, and the job section's
+    ``activation_checkpointing``."""
     from .training import resolve_precision
 
     tr = to_plain(rc.trainer)
@@ -107,8 +108,7 @@ def configured_levers(rc: DictConfig, job: str) -> Levers:
             f"{SHARD_GRAD_OP} or {FULL_SHARD} (Lightning's plain 'fsdp' has no wrap policy for the trained "
             "layers: use trainer=fsdp)"
         )
-    section = rc.get(job) or {}
-    return Levers(strategy, world, bool(section.get("activation_checkpointing")), resolve_precision(tr))
+    return Levers(strategy, world, activation_checkpointing, resolve_precision(tr))
 
 
 def memory_estimate(
@@ -119,36 +119,35 @@ def memory_estimate(
     rc = compose_recipe(job, recipe, vla_cfg.model_type)
     vla_cfg = dataclasses.replace(vla_cfg, dtype=str(rc.model.get("dtype", vla_cfg.dtype)))
     batch = int(rc.data.batch_size)
-    mine = configured_levers(rc, job)
+    # the estimated job's own section: its rollout or block shape, decode and activation checkpointing
+    own = section(rc, job, StreamingFTSection if job == "streaming_ft" else DrafterSection)
+    mine = configured_levers(rc, own.activation_checkpointing)
     levers = [*compared_levers(mine.world if mine.world > 1 else 8, mine.precision), mine]
-    if job == "streaming_ft":
+    if isinstance(own, StreamingFTSection):
         from .streaming_ft import TRAINED_PARTS
-
-        sf = rc.streaming_ft
 
         def at(b: int) -> MemoryEstimate:
             return estimate_streaming_ft(
                 model,
                 vla_cfg,
                 batch=b,
-                rollout_max=int(sf.rollout[1]),
-                coc_tokens=int(sf.decode.max_new_tokens),
+                rollout_max=own.rollout[1],
+                coc_tokens=own.decode.max_new_tokens,
                 trained=tuple(TRAINED_PARTS),
                 levers=levers,
             )
     else:
         from ..model.drafter import Drafter, drafter_config_for
 
-        dc = rc.drafter
         with torch.device("meta"):
             drafter = Drafter(
                 drafter_config_for(
                     vla_cfg,
-                    dc.mask_token,
+                    own.mask_token,
                     block_size=int(rc.block),
-                    num_hidden_layers=int(dc.num_hidden_layers),
-                    context_len=int(dc.context_len),
-                    target_layer_ids=list(dc.target_layer_ids or []),
+                    num_hidden_layers=own.num_hidden_layers,
+                    context_len=own.context_len,
+                    target_layer_ids=list(own.target_layer_ids or []),
                 )
             )
 
@@ -159,10 +158,10 @@ def memory_estimate(
                 vla_cfg,
                 batch=b,
                 block=int(rc.block),
-                coc_tokens=int(dc.decode.max_new_tokens),
-                streaming=dc.context == "streaming",
-                num_anchors=dc.get("num_anchors"),
-                loss_chunk=dc.get("loss_chunk"),
+                coc_tokens=own.decode.max_new_tokens,
+                streaming=own.context == "streaming",
+                num_anchors=own.num_anchors,
+                loss_chunk=own.loss_chunk,
                 levers=levers,
             )
 
@@ -267,6 +266,4 @@ def _describe(cfg: DictConfig) -> tuple[dict[str, Any], Table]:
         }
         write_json(out / "memory_estimate.json", summary)
         return {**counts, "memory": summary}, table
-    elif cfg.job != "describe":
-        raise ValueError(f"describe: job={cfg.job!r}; a memory estimate exists for {list(ESTIMATED_JOBS)}")
-    return counts, table
+    return counts, table  # job=describe (the schema allows it and the estimated jobs only)
