@@ -9,7 +9,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from ..data.evalset import SYNTHETIC, check_eval_data, describe
+from ..data.evalset import SYNTHETIC, describe
 from ..data.prepare import PrepareSummary, prepare_configured
 from ..report import Table, show
 from .common import start, to_plain, vla_config
@@ -32,8 +32,9 @@ def summary_table(title: str, path: Path, summary: PrepareSummary) -> Table:
 def run(cfg: DictConfig) -> dict[str, Any]:
     start(cfg)
     model_cfg = vla_config(cfg)
+    # plain mappings, as data.prepare keys its folders by them (data's keys differ by source); start's
+    # schema check has refused an eval set that overlaps data's clips, before either is prepared
     data, eval_data = to_plain(cfg.data), to_plain(cfg.get("eval_data")) or {}
-    check_eval_data(data, eval_data)  # before either is prepared
     path, summary = prepare_configured(data, model_cfg)
     tables = {"prepared": summary_table("prepared", path, summary)}
     result = {**summary.to_dict(), "prepared_dir": str(path)}
