@@ -1,6 +1,7 @@
 """drafter training pieces: block labels/context alignment, online capture, position weights, and the
 one-clip overfit gate (full-block acceptance closed-loop against the frozen target)."""
 
+import json
 import math
 
 import pytest
@@ -169,6 +170,27 @@ def test_offline_cache_reuses_captured_blocks(tmp_path):
     for x, y in zip(fresh, again.blocks(samples), strict=True):
         assert torch.equal(x, y)
     assert len(HiddenStateCache(tmp_path, {**settings, "taps": [1]})) == 0  # other settings: other folder
+
+
+def test_the_offline_cache_is_keyed_by_plain_settings(ft_setup, monkeypatch):
+    """The cache folder is the fingerprint of plain settings (the drafter section's decode as the
+    mapping the YAML holds), so a cache an earlier run captured is found again."""
+    _, _, base = ft_setup
+    keys = []
+
+    class Recorded(list):
+        def __init__(self, root, settings):
+            super().__init__()
+            self.dir = root
+            keys.append(settings)
+
+    monkeypatch.setattr(job, "HiddenStateCache", Recorded)
+    dcfg = default_section("drafter", "drafter", DrafterSection, offline_cache="cache")
+    drafter = Drafter(drafter_config_for(read_vla_config(base), block_size=4))
+    job._offline_cache(dcfg, base, "target-fp", drafter, "data-fp")
+    (settings,) = keys
+    assert settings["decode"] == {"max_new_tokens": 24} and settings["context"] == "full"
+    assert json.loads(json.dumps(settings)) == settings  # plain values only: no object named by its repr
 
 
 def test_job_scores_the_held_out_closed_loop_on_the_context_asked(ft_setup, monkeypatch):
