@@ -1,6 +1,7 @@
 """drafter training pieces: block labels/context alignment, online capture, position weights, and the
 one-clip overfit gate (full-block acceptance closed-loop against the frozen target)."""
 
+import json
 import math
 
 import pytest
@@ -18,6 +19,8 @@ from flashdrive_train.jobs import drafter as job
 from flashdrive_train.jobs.training import build_datamodule, ensure_prepared, eval_set
 from flashdrive_train.model.checkpoint import load_base, read_vla_config
 from flashdrive_train.model.drafter import Drafter, check_drafter_export, drafter_config_for, load_drafter
+from flashdrive_train.schema import default_section
+from flashdrive_train.schema.sections import DrafterSection
 
 
 def test_blocks_context_and_labels_line_up():
@@ -131,14 +134,9 @@ def test_overfit_one_clip_reaches_full_block_acceptance():
     window = clip_windows(target, 1, seed=3)[0]
     torch.manual_seed(0)
     drafter = Drafter(drafter_config_for(target.cfg, block_size=4, num_hidden_layers=1))
-    module = job.DrafterModule(
-        target,
-        drafter,
-        b,
-        {"optimizer": {"lr": 1e-2, "weight_decay": 0.0, "warmup": 1}},
-        total_steps=1,
-        max_new_tokens=16,
-    )
+    rates = {"lr": 1e-2, "weight_decay": 0.0, "warmup": 1}
+    d = default_section("drafter", "drafter", DrafterSection, optimizer=rates)
+    module = job.DrafterModule(target, drafter, b, d, total_steps=1, max_new_tokens=16)
     anchor, ctx, labels = module.blocks([[window]])
     opt = torch.optim.Adam(drafter.parameters(), lr=1e-2)
     for _ in range(150):
@@ -158,24 +156,41 @@ def test_offline_cache_reuses_captured_blocks(tmp_path):
     b = builder_for(target)
     samples = [[w] for w in clip_windows(target, 3, seed=4)]
     settings = {"target": "t", "taps": [0, 1]}
+    d = default_section("drafter", "drafter", DrafterSection)
     module = job.DrafterModule(
-        target,
-        Drafter(drafter_config_for(target.cfg, block_size=4)),
-        b,
-        {"optimizer": {}},
-        total_steps=1,
-        max_new_tokens=6,
+        target, Drafter(drafter_config_for(target.cfg, block_size=4)), b, d, total_steps=1, max_new_tokens=6
     )
     module.hidden_cache = HiddenStateCache(tmp_path, settings)
     fresh = module.blocks(samples)
     module.hidden_cache.flush()
-    again = job.DrafterModule(target, module.drafter, b, {"optimizer": {}}, total_steps=1, max_new_tokens=6)
+    again = job.DrafterModule(target, module.drafter, b, d, total_steps=1, max_new_tokens=6)
     again.hidden_cache = HiddenStateCache(tmp_path, settings)
     assert len(again.hidden_cache) == 3
     again._capture = lambda s: (_ for _ in ()).throw(AssertionError("captured although cached"))
     for x, y in zip(fresh, again.blocks(samples), strict=True):
         assert torch.equal(x, y)
     assert len(HiddenStateCache(tmp_path, {**settings, "taps": [1]})) == 0  # other settings: other folder
+
+
+def test_the_offline_cache_is_keyed_by_plain_settings(ft_setup, monkeypatch):
+    """The cache folder is the fingerprint of plain settings (the drafter section's decode as the
+    mapping the YAML holds), so a cache an earlier run captured is found again."""
+    _, _, base = ft_setup
+    keys = []
+
+    class Recorded(list):
+        def __init__(self, root, settings):
+            super().__init__()
+            self.dir = root
+            keys.append(settings)
+
+    monkeypatch.setattr(job, "HiddenStateCache", Recorded)
+    dcfg = default_section("drafter", "drafter", DrafterSection, offline_cache="cache")
+    drafter = Drafter(drafter_config_for(read_vla_config(base), block_size=4))
+    job._offline_cache(dcfg, base, "target-fp", drafter, "data-fp")
+    (settings,) = keys
+    assert settings["decode"] == {"max_new_tokens": 24} and settings["context"] == "full"
+    assert json.loads(json.dumps(settings)) == settings  # plain values only: no object named by its repr
 
 
 def test_job_scores_the_held_out_closed_loop_on_the_context_asked(ft_setup, monkeypatch):

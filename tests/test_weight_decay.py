@@ -8,6 +8,8 @@ from flashdrive_train.jobs import drafter as drafter_job
 from flashdrive_train.jobs import sft, streaming_ft
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.vla import EXPERT_PARTS
+from flashdrive_train.schema import default_section
+from flashdrive_train.schema.sections import DrafterSection, SftSection, StreamingFTSection
 
 WD = 0.05
 
@@ -43,7 +45,8 @@ def check(decayed, undecayed, trained, no_decay):
 def test_streaming_ft_decays_no_norm_gain_or_bias():
     model = make_model(layers=2)
     opts = {"lr": 1e-3, "weight_decay": WD, "betas": [0.9, 0.999], "eps": 1e-8}
-    module = streaming_ft.StreamingFTModule(model, {"optimizer": opts, "warmup": 1}, total_steps=2, seed=0)
+    ft = default_section("streaming_ft", "streaming_ft", StreamingFTSection, optimizer=opts, warmup=1)
+    module = streaming_ft.StreamingFTModule(model, ft, total_steps=2, seed=0)
     opt = module.configure_optimizers()["optimizer"]
     decayed, undecayed = split(opt.param_groups, model)
     trained = {n for n, _ in model.named_parameters() if n.split(".", 1)[0] in EXPERT_PARTS}
@@ -58,7 +61,7 @@ def test_streaming_ft_decays_no_norm_gain_or_bias():
 def test_sft_decays_no_norm_gain_or_bias():
     model = make_model(layers=2)
     stage = {"lr": 1e-3, "weight_decay": WD, "warmup": 1}
-    opts = {"stage1_fraction": 0.5, "stage1": stage, "stage2": stage}
+    opts = default_section("sft", "sft", SftSection, stage1_fraction=0.5, stage1=stage, stage2=stage)
     opt = sft.SFTModule(model, opts, max_steps=4, seed=0).configure_optimizers()["optimizer"]
     vlm = {id(p) for p in model.vlm.parameters()}
     vlm_groups = [g for g in opt.param_groups if all(id(p) in vlm for p in g["params"])]
@@ -77,7 +80,8 @@ def test_sft_decays_no_norm_gain_or_bias():
 def test_drafter_decays_no_norm_gain_or_bias():
     target = make_model(layers=2)
     d = Drafter(drafter_config_for(target.cfg, block_size=4, num_hidden_layers=1))
-    opts = {"optimizer": {"lr": 1e-3, "weight_decay": WD, "warmup": 1}}
+    rates = {"lr": 1e-3, "weight_decay": WD, "warmup": 1}
+    opts = default_section("drafter", "drafter", DrafterSection, optimizer=rates)
     module = drafter_job.DrafterModule(target, d, builder_for(target), opts, total_steps=2, max_new_tokens=4)
     decayed, undecayed = split(module.configure_optimizers()["optimizer"].param_groups, d)
     check(decayed, undecayed, {n for n, _ in d.named_parameters()}, expected_no_decay(d))

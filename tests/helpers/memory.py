@@ -165,6 +165,8 @@ def measure_streaming_ft(
 ) -> tuple[float, MemoryPlan, dict]:
     """(measured GiB, the estimate's plan, measured peak per phase on CPU) of a streaming_ft step."""
     from flashdrive_train.jobs import streaming_ft
+    from flashdrive_train.schema import default_section
+    from flashdrive_train.schema.sections import StreamingFTSection
     from helpers.models import clip_windows
 
     torch.manual_seed(0)
@@ -175,13 +177,16 @@ def measure_streaming_ft(
     builder = _builder(model)
     windows = [clip_windows(model, length, seed=i) for i in range(batch)]
     rollout = streaming_ft.RolloutCollate(builder)(windows).to(device)  # Lightning moves the batch
-    ft = {
-        "rollout": [length, length],
-        "decode": {"temperature": 0.0, "top_p": 0.98, "max_new_tokens": coc},
-        "optimizer": {"lr": 1e-4, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eps": 1e-8},
-        "warmup": 1,
-        "activation_checkpointing": ckpt,
-    }
+    ft = default_section(
+        "streaming_ft",
+        "streaming_ft",
+        StreamingFTSection,
+        rollout=[length, length],
+        decode={"temperature": 0.0, "top_p": 0.98, "max_new_tokens": coc},
+        optimizer={"lr": 1e-4, "weight_decay": 1e-4, "betas": [0.9, 0.999], "eps": 1e-8},
+        warmup=1,
+        activation_checkpointing=ckpt,
+    )
     module = streaming_ft.StreamingFTModule(model, ft, total_steps=2, seed=0)
     opt = module.configure_optimizers()["optimizer"]
     inputs = [getattr(b, f.name) for b in rollout.steps for f in dataclasses.fields(b)]
@@ -234,6 +239,8 @@ def measure_drafter(
     import flashdrive_train.data.batch as batch_module
     from flashdrive_train.jobs import drafter as drafter_job
     from flashdrive_train.model.drafter import Drafter, drafter_config_for
+    from flashdrive_train.schema import default_section
+    from flashdrive_train.schema.sections import DrafterSection
     from helpers.models import clip_windows
 
     torch.manual_seed(0)
@@ -244,13 +251,16 @@ def measure_drafter(
     target.to(getattr(torch, cfg.dtype))
     builder = _builder(target)
     samples = [clip_windows(target, length, seed=i) for i in range(batch)]
-    dcfg = {
-        "context": "streaming",
-        "optimizer": {"lr": 1e-3, "weight_decay": 0.01, "warmup": 1},
-        "num_anchors": num_anchors,
-        "loss_chunk": loss_chunk,
-        "activation_checkpointing": ckpt,
-    }
+    dcfg = default_section(
+        "drafter",
+        "drafter",
+        DrafterSection,
+        context="streaming",
+        optimizer={"lr": 1e-3, "weight_decay": 0.01, "warmup": 1},
+        num_anchors=num_anchors,
+        loss_chunk=loss_chunk,
+        activation_checkpointing=ckpt,
+    )
     module = drafter_job.DrafterModule(target, drafter, builder, dcfg, total_steps=2, max_new_tokens=coc)
     opt = module.configure_optimizers()["optimizer"]
     preprocess = batch_module.preprocess_images
