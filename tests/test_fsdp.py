@@ -138,8 +138,9 @@ def test_two_cpu_ranks_shard_the_expert_and_match_one_process(tmp_path):
 def test_trainer_strategy_names_build_the_trained_parts_fsdp(name):
     import lightning as L
 
-    from flashdrive_train.jobs.sharding import TrainedPartsFSDP
+    from flashdrive_train.jobs.sharding import TrainedPartsFSDP, register_strategies
 
+    register_strategies()  # what build_trainer calls: importing the module registers nothing
     trainer = L.Trainer(strategy=name, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False)
     assert isinstance(trainer.strategy, TrainedPartsFSDP)
     assert trainer.strategy.sharding_strategy.name == name.removeprefix("fsdp_").upper()
