@@ -97,21 +97,23 @@ def pack_gqa(q: Tensor, mask: Tensor | None) -> bool:
     return q.is_cuda and isinstance(mask, Tensor) and not isinstance(mask, CausalBias)
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Attend:
-    """What every layer needs from one forward, computed once in ``TextModel.forward`` (or, for the
-    drafter, by ``over_context``)."""
+    """What every layer needs from one forward, computed once by a ``TextModel`` mode (or, for the
+    drafter, by ``over_context``); each sets only the fields its call needs."""
 
     cos: Tensor  # rotation of the new tokens [B, T, D]
     sin: Tensor
-    kv_cos: Tensor | None  # rotation of all keys read, for a pre-RoPE cache or a context
-    kv_sin: Tensor | None
-    mask: Tensor | None  # bool [B|1, 1, T|1, S], a CausalBias, or None: see ``attention``
-    row_ok: Tensor | None  # [B|1, 1, T, 1]: False where the given mask allowed no key at all
-    is_causal: bool
-    cache: KVCache | None
-    cache_index: Tensor | None
-    write_cache: bool
+    kv_cos: Tensor | None = None  # rotation of all keys read, for a pre-RoPE cache or a context
+    kv_sin: Tensor | None = None
+    mask: Tensor | None = None  # bool [B|1, 1, T|1, S], a CausalBias, or None: see ``attention``
+    row_ok: Tensor | None = None  # [B|1, 1, T, 1]: False where the given mask allowed no key at all
+    is_causal: bool = False
+    # the new K/V are appended to the cache, written at its slots ``cache_index``, or, with
+    # ``write_cache`` False, read after it and not kept
+    cache: KVCache | None = None
+    cache_index: Tensor | None = None
+    write_cache: bool = True
     # [B, C, hidden]: states whose keys/values (projected by each layer) come before the new tokens'
     # and which ask no queries (DFlash's fused target context); not combined with a cache
     context: Tensor | None = None
@@ -130,7 +132,7 @@ class Attend:
         """
         C = context.shape[1]
         mask = None if key_mask is None else key_mask[:, None, None, :]
-        return cls(cos[:, C:], sin[:, C:], cos, sin, mask, None, False, None, None, False, context)
+        return cls(cos=cos[:, C:], sin=sin[:, C:], kv_cos=cos, kv_sin=sin, mask=mask, context=context)
 
 
 class TextAttention(nn.Module):
@@ -365,7 +367,18 @@ class TextModel(nn.Module):
                 )
             row_ok = mask.any(-1, keepdim=True)
             mask = mask | ~row_ok  # an all-False row would make some SDPA kernels return NaN
-        a = Attend(cos, sin, kv_cos, kv_sin, mask, row_ok, is_causal, cache, cache_index, write_cache)
+        a = Attend(
+            cos=cos,
+            sin=sin,
+            kv_cos=kv_cos,
+            kv_sin=kv_sin,
+            mask=mask,
+            row_ok=row_ok,
+            is_causal=is_causal,
+            cache=cache,
+            cache_index=cache_index,
+            write_cache=write_cache,
+        )
         return self._layers(inputs_embeds, a, deepstack, output_hidden_states)
 
     def compile_layers(self, **kwargs) -> None:
@@ -419,7 +432,14 @@ class TextModel(nn.Module):
         row_ok = mask.any(-1, keepdim=True)
         mask = mask | ~row_ok
         return Attend(
-            cos, sin, None, None, mask, row_ok, False, cache, None, write_cache, slots=slots, kv_len=L
+            cos=cos,
+            sin=sin,
+            mask=mask,
+            row_ok=row_ok,
+            cache=cache,
+            write_cache=write_cache,
+            slots=slots,
+            kv_len=L,
         )
 
     def _layers(
