@@ -85,8 +85,8 @@ def test_expert_matches_nvidias_construction_with_every_expert_cfg_key(built):
     pos = (7 + torch.arange(ours.n_waypoints)).expand(3, 2, -1)
     with torch.no_grad():
         ref = expert(inputs_embeds=h, position_ids=pos).last_hidden_state
-        got = ours.expert(inputs_embeds=h, position_ids=pos).last_hidden_state
+        got = ours.expert.prefill(h, position_ids=pos).last_hidden_state
         ours.expert.norm.eps = 1e-6  # the same expert had expert_cfg's eps been dropped: visibly different
-        dropped = ours.expert(inputs_embeds=h, position_ids=pos).last_hidden_state
+        dropped = ours.expert.prefill(h, position_ids=pos).last_hidden_state
         ours.expert.norm.eps = 0.1
     assert (got - ref).abs().max().item() < ATOL < (dropped - ref).abs().max().item()

@@ -115,7 +115,9 @@ def test_text_model_matches_transformers(name):
             deepstack_visual_embeds=feats,
             output_hidden_states=True,
         )
-        out = ours(input_ids=ids, position_ids=pos, deepstack=(visual, feats), output_hidden_states=True)
+        out = ours.prefill(
+            ours.embed_tokens(ids), position_ids=pos, deepstack=(visual, feats), output_hidden_states=True
+        )
     assert max_diff(out.last_hidden_state, ref.last_hidden_state) < ATOL
     assert len(out.hidden_states) == len(ref.hidden_states) == cfg.num_hidden_layers + 1
     for a, b in zip(out.hidden_states, ref.hidden_states, strict=True):
@@ -136,7 +138,7 @@ def test_bf16_matches_transformers_bit_for_bit():
     pos = random_positions(2, 11)
     with torch.no_grad():
         ref = hf(input_ids=ids, position_ids=pos).last_hidden_state
-        out = ours(input_ids=ids, position_ids=pos).last_hidden_state
+        out = ours.prefill(ours.embed_tokens(ids), position_ids=pos).last_hidden_state
     assert out.dtype == torch.bfloat16 and torch.equal(out, ref)
 
 
@@ -152,7 +154,7 @@ def test_left_padded_batch_matches_transformers_and_has_no_nan():
     with torch.no_grad():
         ref = hf(input_ids=ids, attention_mask=pad, position_ids=pos).last_hidden_state
         mask = causal_mask(torch.arange(T), T, key_padding=pad)
-        out = ours(input_ids=ids, position_ids=pos, attention_mask=mask).last_hidden_state
+        out = ours.prefill(ours.embed_tokens(ids), position_ids=pos, attention_mask=mask).last_hidden_state
     assert not out.isnan().any()
     # every row, padding included: a padding query sees no key, so its attention output is 0 in both
     assert max_diff(out, ref) < ATOL
@@ -247,11 +249,13 @@ def test_incremental_decode_equals_full_forward(pre_rope):
     ids = torch.randint(0, cfg.vocab_size, (B, T))
     pos = random_positions(B, T)
     with torch.no_grad():
-        full = ours(input_ids=ids, position_ids=pos).last_hidden_state
+        full = ours.prefill(ours.embed_tokens(ids), position_ids=pos).last_hidden_state
         cache = KVCache(cfg.num_hidden_layers, T, pre_rope=pre_rope)
         chunks = [(0, 5), (5, 6), (6, 9), (9, 10), (10, 12)]  # prefill, single tokens, multi-token chunks
         outs = [
-            ours(input_ids=ids[:, a:b], position_ids=pos[..., a:b], cache=cache).last_hidden_state
+            (ours.prefill if a == 0 else ours.extend)(
+                ours.embed_tokens(ids[:, a:b]), position_ids=pos[..., a:b], cache=cache
+            ).last_hidden_state
             for a, b in chunks
         ]
     assert cache.length == T and torch.equal(cache.positions, pos)
@@ -266,10 +270,12 @@ def test_default_positions_continue_after_cache():
     pos = random_positions(2, 5)
     cont = pos.amax(dim=(0, 2))[:, None] + 1 + torch.arange(3)
     with torch.no_grad():
-        full = ours(input_ids=ids, position_ids=torch.cat((pos, cont.expand(3, 2, 3)), -1)).last_hidden_state
+        full = ours.prefill(
+            ours.embed_tokens(ids), position_ids=torch.cat((pos, cont.expand(3, 2, 3)), -1)
+        ).last_hidden_state
         cache = KVCache(cfg.num_hidden_layers, 8)
-        ours(input_ids=ids[:, :5], position_ids=pos, cache=cache)
-        tail = ours(input_ids=ids[:, 5:], cache=cache).last_hidden_state
+        ours.prefill(ours.embed_tokens(ids[:, :5]), position_ids=pos, cache=cache)
+        tail = ours.extend(ours.embed_tokens(ids[:, 5:]), cache=cache).last_hidden_state
     assert max_diff(tail, full[:, 5:]) < ATOL
 
 
@@ -282,7 +288,9 @@ def test_pre_rope_cache_equals_post_rope_cache():
     with torch.no_grad():
         outs = {
             p: [
-                ours(input_ids=ids[:, a:b], position_ids=pos[..., a:b], cache=c).last_hidden_state
+                (ours.prefill if a == 0 else ours.extend)(
+                    ours.embed_tokens(ids[:, a:b]), position_ids=pos[..., a:b], cache=c
+                ).last_hidden_state
                 for a, b in ((0, 7), (7, 8), (8, 10))
             ]
             for p, c in caches.items()
@@ -302,8 +310,8 @@ def test_rerotated_pre_rope_keys_equal_keys_computed_at_new_positions():
     old, new = random_positions(2, 9), random_positions(2, 9) + 100
     pre, post = KVCache(cfg.num_hidden_layers, 9, pre_rope=True), KVCache(cfg.num_hidden_layers, 9)
     with torch.no_grad():
-        ours(input_ids=ids, position_ids=old, cache=pre)
-        ours(input_ids=ids, position_ids=new, cache=post)
+        ours.prefill(ours.embed_tokens(ids), position_ids=old, cache=pre)
+        ours.prefill(ours.embed_tokens(ids), position_ids=new, cache=post)
     cos, sin = ours.rotary_emb(new)
     # layer 0's keys depend only on the tokens, so re-rotation is exact up to float rounding
     assert max_diff(apply_rope(pre.keys[0], cos, sin), post.keys[0]) < 1e-6
@@ -319,15 +327,17 @@ def test_slot_writes_and_move_equal_full_recompute_with_one_layer():
     p, f1, f2, f3, q = (torch.randint(0, cfg.vocab_size, (B, 1)) for _ in range(5))
     pos = random_positions(B, 4)
     with torch.no_grad():
-        full = ours(input_ids=torch.cat((p, f2, f3, q), 1), position_ids=pos).last_hidden_state
+        full = ours.prefill(
+            ours.embed_tokens(torch.cat((p, f2, f3, q), 1)), position_ids=pos
+        ).last_hidden_state
         cache = KVCache(1, 4, pre_rope=True)
-        ours(input_ids=torch.cat((p, f1, f2, q), 1), position_ids=pos, cache=cache)
+        ours.prefill(ours.embed_tokens(torch.cat((p, f1, f2, q), 1)), position_ids=pos, cache=cache)
         cache.move(torch.tensor([2]), torch.tensor([1]))
-        step = ours(
-            input_ids=torch.cat((f3, q), 1),
-            position_ids=pos[..., 2:],
+        step = ours.overwrite(
+            ours.embed_tokens(torch.cat((f3, q), 1)),
             cache=cache,
-            cache_index=torch.tensor([2, 3]),
+            slots=torch.tensor([2, 3]),
+            position_ids=pos[..., 2:],
         ).last_hidden_state
     assert cache.length == 4 and torch.equal(cache.positions, pos)
     assert max_diff(step, full[:, 2:]) < ATOL
@@ -343,18 +353,15 @@ def test_read_without_write_leaves_cache_untouched_and_matches_writing():
     for pre_rope in (False, True):
         cache = KVCache(cfg.num_hidden_layers, 10, pre_rope=pre_rope)
         with torch.no_grad():
-            ours(input_ids=ids[:, :7], position_ids=pos[..., :7], cache=cache)
+            ours.prefill(ours.embed_tokens(ids[:, :7]), position_ids=pos[..., :7], cache=cache)
             before = copy.deepcopy(cache)
             # bidirectional among the new tokens, like the action expert
             mask = torch.ones(2, 1, 3, 10, dtype=torch.bool)
-            read = ours(
-                input_ids=ids[:, 7:],
-                position_ids=pos[..., 7:],
-                cache=cache,
-                write_cache=False,
-                attention_mask=mask,
+            new = ours.embed_tokens(ids[:, 7:])
+            read = ours.read(
+                new, cache=cache, position_ids=pos[..., 7:], attention_mask=mask
             ).last_hidden_state
-            written = ours(input_ids=ids[:, 7:], position_ids=pos[..., 7:], cache=before, attention_mask=mask)
+            written = ours.extend(new, cache=before, position_ids=pos[..., 7:], attention_mask=mask)
         assert cache.length == 7 and torch.equal(cache.positions, pos[..., :7])
         for k, v, k0, v0 in zip(cache.keys, cache.values, before.keys, before.values, strict=True):
             assert torch.equal(k, k0[:, :, :7]) and torch.equal(v, v0[:, :, :7])
@@ -368,11 +375,13 @@ def test_crop_then_redecode():
     other = torch.randint(0, cfg.vocab_size, (1, 3))
     pos = random_positions(1, 8)
     with torch.no_grad():
-        full = ours(input_ids=ids, position_ids=pos).last_hidden_state
+        full = ours.prefill(ours.embed_tokens(ids), position_ids=pos).last_hidden_state
         cache = KVCache(cfg.num_hidden_layers, 8)
-        ours(input_ids=torch.cat((ids[:, :5], other), 1), position_ids=pos, cache=cache)
+        ours.prefill(ours.embed_tokens(torch.cat((ids[:, :5], other), 1)), position_ids=pos, cache=cache)
         cache.crop(5)
-        tail = ours(input_ids=ids[:, 5:], position_ids=pos[..., 5:], cache=cache).last_hidden_state
+        tail = ours.extend(
+            ours.embed_tokens(ids[:, 5:]), position_ids=pos[..., 5:], cache=cache
+        ).last_hidden_state
     assert cache.length == 8 and max_diff(tail, full[:, 5:]) < ATOL
 
 
@@ -405,10 +414,8 @@ def test_expert_reading_vlm_cache_matches_transformers():
         ).last_hidden_state
         for pre_rope in (False, True):
             cache = KVCache(cfg.num_hidden_layers, P + N, pre_rope=pre_rope)
-            vlm(input_ids=ids, position_ids=pos, cache=cache)
-            out = expert(
-                inputs_embeds=x, position_ids=x_pos, cache=cache, write_cache=False, attention_mask=mask
-            )
+            vlm.prefill(vlm.embed_tokens(ids), position_ids=pos, cache=cache)
+            out = expert.read(x, cache=cache, position_ids=x_pos, attention_mask=mask)
             assert cache.length == P
             assert max_diff(out.last_hidden_state, ref) < ATOL
 
@@ -429,18 +436,20 @@ def test_appended_and_index_written_cache_give_equal_outputs():
     with torch.no_grad():
         out_a = torch.cat(
             [
-                ours(input_ids=ids[:, a:b], position_ids=pos[..., a:b], cache=appended).last_hidden_state
+                (ours.prefill if a == 0 else ours.extend)(
+                    ours.embed_tokens(ids[:, a:b]), position_ids=pos[..., a:b], cache=appended
+                ).last_hidden_state
                 for a, b in ((0, 4), (4, 5), (5, 9))
             ],
             1,
         )
         garbage = torch.randint(0, cfg.vocab_size, (B, S))
-        ours(input_ids=garbage, position_ids=random_positions(B, S), cache=indexed)
-        out_i = ours(
-            input_ids=ids[:, order], position_ids=pos[..., order], cache=indexed, cache_index=order
+        ours.prefill(ours.embed_tokens(garbage), position_ids=random_positions(B, S), cache=indexed)
+        out_i = ours.overwrite(
+            ours.embed_tokens(ids[:, order]), cache=indexed, slots=order, position_ids=pos[..., order]
         ).last_hidden_state
         nxt = [
-            ours(input_ids=ids[:, S:], position_ids=pos[..., S:], cache=c).last_hidden_state
+            ours.extend(ours.embed_tokens(ids[:, S:]), position_ids=pos[..., S:], cache=c).last_hidden_state
             for c in (appended, indexed)
         ]
     assert max_diff(out_i, out_a[:, order]) < ATOL
@@ -458,20 +467,21 @@ def test_static_cache_writes_in_place_and_reads_views():
     ids = torch.randint(0, cfg.vocab_size, (1, 12))
     cache = KVCache(cfg.num_hidden_layers, 16, pre_rope=True)
     with torch.no_grad():
-        ours(input_ids=ids[:, :8], cache=cache)
+        emb = ours.embed_tokens(ids)
+        ours.prefill(emb[:, :8], cache=cache)
         ptrs = [t.data_ptr() for t in (*cache.keys, *cache.values, cache.positions)]
         for i in range(8, 11):
-            ours(input_ids=ids[:, i : i + 1], cache=cache)
+            ours.extend(emb[:, i : i + 1], cache=cache)
         cache.crop(9)
-        ours(input_ids=ids[:, 9:12], cache=cache)  # a verify-sized chunk
+        ours.extend(emb[:, 9:12], cache=cache)  # a verify-sized chunk
         cache.move(torch.tensor([2, 3]), torch.tensor([1, 2]))
-        ours(
-            input_ids=ids[:, 3:5],
-            position_ids=cache.positions[..., 3:5],
+        ours.overwrite(
+            emb[:, 3:5],
             cache=cache,
-            cache_index=torch.tensor([3, 4]),
+            slots=torch.tensor([3, 4]),
+            position_ids=cache.positions[..., 3:5],
         )
-        ours(input_ids=ids[:, :4], cache=cache, write_cache=False, causal=False)  # 4 scratch slots
+        ours.read(emb[:, :4], cache=cache)  # 4 scratch slots
     assert cache.length == 12 and cache.capacity == 16
     assert [t.data_ptr() for t in (*cache.keys, *cache.values, cache.positions)] == ptrs
     assert all(k.shape == (1, cfg.num_key_value_heads, 12, cfg.head_dim) for k in cache.keys)
@@ -490,8 +500,9 @@ def test_a_cache_allocated_up_front_keeps_its_buffers_and_equals_one_allocated_b
     ptrs = [t.data_ptr() for t in (*eager._k, *eager._v, eager._pos)]
     with torch.no_grad():
         for cache in (lazy, eager):
-            outs = [ours(input_ids=ids[:, :8], cache=cache).last_hidden_state]
-            outs += [ours(input_ids=ids[:, i : i + 1], cache=cache).last_hidden_state for i in range(8, 11)]
+            emb = ours.embed_tokens(ids)
+            outs = [ours.prefill(emb[:, :8], cache=cache).last_hidden_state]
+            outs += [ours.extend(emb[:, i : i + 1], cache=cache).last_hidden_state for i in range(8, 11)]
             cache.outs = outs
     for a, b in zip(lazy.outs, eager.outs, strict=True):
         assert torch.equal(a, b)
@@ -510,12 +521,13 @@ def test_full_cache_fails_naming_the_length():
     ids = torch.randint(0, cfg.vocab_size, (1, 8))
     cache = KVCache(cfg.num_hidden_layers, 6)
     with torch.no_grad():
-        ours(input_ids=ids[:, :5], cache=cache)
+        emb = ours.embed_tokens(ids)
+        ours.prefill(emb[:, :5], cache=cache)
         with pytest.raises(ValueError, match="cannot append 2 tokens at length 5, capacity 6"):
-            ours(input_ids=ids[:, 5:7], cache=cache)
+            ours.extend(emb[:, 5:7], cache=cache)
         with pytest.raises(ValueError, match="cannot read with 3 tokens at length 5, capacity 6"):
-            ours(input_ids=ids[:, 5:8], cache=cache, write_cache=False, causal=False)
-        ours(input_ids=ids[:, 5:6], cache=cache)  # the last slot still fits
+            ours.read(emb[:, 5:8], cache=cache)
+        ours.extend(emb[:, 5:6], cache=cache)  # the last slot still fits
     assert cache.length == 6
     with pytest.raises(ValueError, match="capacity must be >= 1"):
         KVCache(1, 0)
@@ -585,23 +597,23 @@ def test_call_sites_pass_only_the_mask_they_need(monkeypatch):
             cache = KVCache(cfg.num_hidden_layers, 16, pre_rope=True)
             calls.clear()
             steps = [
-                dict(input_ids=ids[:, :8], attention_mask=tri(8, 8)),
-                dict(input_ids=ids[:, 8:9], attention_mask=ones(1, 9)),
-                dict(input_ids=ids[:, 9:12], attention_mask=tri(3, 12)),
-                dict(
-                    input_ids=ids[:, 4:6],
-                    cache_index=torch.tensor([4, 5]),
-                    attention_mask=causal_mask(torch.tensor([4, 5]), 12),
+                (ours.prefill, ids[:, :8], dict(attention_mask=tri(8, 8))),
+                (ours.extend, ids[:, 8:9], dict(attention_mask=ones(1, 9))),
+                (ours.extend, ids[:, 9:12], dict(attention_mask=tri(3, 12))),
+                (
+                    ours.overwrite,
+                    ids[:, 4:6],
+                    dict(slots=torch.tensor([4, 5]), attention_mask=causal_mask(torch.tensor([4, 5]), 12)),
                 ),
-                dict(input_ids=ids[:, :4], write_cache=False, causal=False, attention_mask=ones(4, 16)),
+                (ours.read, ids[:, :4], dict(attention_mask=ones(4, 16))),
             ]
             res = []
-            for s in steps:
-                if "cache_index" in s:
-                    s["position_ids"] = cache.positions[..., s["cache_index"]]
+            for mode, step_ids, s in steps:
+                if "slots" in s:
+                    s["position_ids"] = cache.positions[..., s["slots"]]
                 if not masked:
                     s.pop("attention_mask")
-                res.append(ours(cache=cache, **s).last_hidden_state)
+                res.append(mode(ours.embed_tokens(step_ids), cache=cache, **s).last_hidden_state)
             (refs if masked else outs).append(res)
             if not masked:
                 kinds = [c[0] for c in calls[:: cfg.num_hidden_layers]]

@@ -190,7 +190,7 @@ class Engine:
         mode = self.cfg.compile_mode
         if mode == "auto":
             mode = "max-autotune" if self.device.type == "cuda" else "default"
-        # one code object (TextModel.forward) serves the full and streaming prefill, decode, verify and
+        # one code object (TextModel._layers) serves the full and streaming prefill, decode, verify and
         # the expert, each its own graph: dynamo's default of 8 per code object would fall back to eager
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         decoders = (self.model.vlm.model.language_model, self.model.expert)

@@ -219,12 +219,12 @@ class StreamingState:
         src, dst, slots = self._slots
         cache.move(src, dst)
         embeds, deepstack = vlm.embed(batch.input_ids[:, slots], images)
-        out = vlm.model.language_model(
-            inputs_embeds=embeds,
+        out = vlm.model.language_model.overwrite(
+            embeds,
+            cache=cache,
+            slots=slots,
             position_ids=cache.positions[:, :, slots],
             attention_mask=streaming_mask(layout, slots),
-            cache=cache,
-            cache_index=slots,
             deepstack=deepstack,
             output_hidden_states=output_hidden_states,
         )

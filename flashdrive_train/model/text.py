@@ -1,8 +1,8 @@
 """Qwen3-VL text decoder: GQA with q/k RMSNorm, interleaved mRoPE, SwiGLU, DeepStack injection.
 
 The same module is the VLM's language model and (built with ``with_embeddings=False`` from the
-expert's config, fed ``inputs_embeds``) the action expert, which reads the VLM's per-layer cache
-through ``cache=vlm_cache, write_cache=False`` without modifying it. The DFlash drafter's layers are
+expert's config) the action expert, which reads the VLM's per-layer cache through ``TextModel.read``
+without modifying it. The DFlash drafter's layers are
 the same ``DecoderLayer`` too, attending over an extra context (``Attend.over_context``).
 """
 
@@ -267,7 +267,38 @@ class TextOutput:
     hidden_states: tuple[Tensor, ...] | None = None
 
 
+def _check_mask(mask: Tensor | None, T: int, S: int) -> None:
+    """A caller's attention_mask must be bool [B|1, 1, T, S]: the new tokens x the keys the call reads."""
+    if mask is not None and (mask.dtype != torch.bool or mask.ndim != 4 or mask.shape[-2:] != (T, S)):
+        raise ValueError(
+            f"attention_mask must be bool [B, 1, {T}, {S}] (new tokens x keys read), "
+            f"got {mask.dtype} {tuple(mask.shape)}"
+        )
+
+
+def _open_empty_rows(mask: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
+    """(mask, row_ok) for ``attention``: a bool mask's rows that allow no key are opened, since an
+    all-False row makes some SDPA kernels return NaN, and ``row_ok`` zeroes those rows' outputs (as
+    transformers does for padding). None and a ``CausalBias`` pass as they are."""
+    if mask is None or isinstance(mask, CausalBias):
+        return mask, None
+    row_ok = mask.any(-1, keepdim=True)
+    return mask | ~row_ok, row_ok
+
+
 class TextModel(nn.Module):
+    """The decoder, entered by mode, each building the ``Attend`` of its call:
+
+      * ``prefill``: new tokens with no cache or appended to an empty one;
+      * ``extend``: tokens appended after a non-empty cache (decode, a verify block, a chunk);
+      * ``overwrite``: tokens whose K/V replace cache slots in place (a streaming step);
+      * ``read``: tokens attending over the cache and their own K/V, writing nothing (the expert).
+
+    Embeddings come in as ``inputs_embeds`` (the VLM embeds its tokens: ``VLM.embed``). ``forward``
+    runs the decoder layers under a built ``Attend``: the region ``compile_layers`` compiles and module
+    hooks see.
+    """
+
     def __init__(self, cfg: TextConfig, with_embeddings: bool = True) -> None:
         super().__init__()
         self.cfg = cfg
@@ -279,94 +310,32 @@ class TextModel(nn.Module):
         # set recomputed in backward (the trained expert's switch; the frozen VLM runs without grad)
         self.checkpoint_layers = False
 
-    def forward(
+    def prefill(
         self,
-        inputs_embeds: Tensor | None = None,
-        input_ids: Tensor | None = None,
+        inputs_embeds: Tensor,
+        *,
         position_ids: Tensor | None = None,
         attention_mask: Tensor | None = None,
         cache: KVCache | None = None,
-        cache_index: Tensor | None = None,
-        write_cache: bool = True,
         deepstack: tuple[Tensor, list[Tensor]] | None = None,
         output_hidden_states: bool = False,
-        causal: bool = True,
     ) -> TextOutput:
-        """Run the decoder on T new tokens.
+        """T new tokens [B, T, hidden] from nothing, appended to ``cache`` when given (it must be empty).
 
-        position_ids [3, B, T]: mRoPE positions; None = text positions continuing after the cache's
-          largest position (0 for an empty cache), which is what decoding after a prefill needs.
-        attention_mask: bool [B or 1, 1, T, S], True = may attend, over every key this forward reads:
-          the whole cache after writing (S = cache length) or, with ``write_cache=False``, the cache
-          followed by the new tokens (S = cache length + T). None = causal by slot: each new token sees
-          the slots up to its own (appended tokens sit after the cache, ``cache_index`` gives explicit
-          slots). Rows with no True give an output of exactly 0 (transformers' behaviour for padding).
-          Only what the call needs is built (see ``attention``): no mask for one appended token,
-          ``chunk_causal_mask`` for a chunk after the cache, a [T, S] block for slot writes.
-        causal: with no attention_mask, False lets every new token see every key read (the expert's
-          action tokens, bidirectional among themselves, over a fully visible cache): no mask at all.
-        cache / cache_index / write_cache: append the new K/V (cache_index None), write them at slots
-          cache_index [T], or (write_cache=False) read the cache plus the new K/V and write nothing.
-        deepstack: (visual_pos_mask [B, T], features): features[k] [N_visual, hidden] are added to the
-          visual positions' hidden states after decoder layer k.
+        position_ids [3, B, T] (None: 0..T-1). attention_mask bool [B|1, 1, T, T], True = may attend
+        (padding: ``causal_mask`` with ``key_padding``; a row with no True outputs exactly 0); None =
+        causal. deepstack (visual_pos_mask [B, T], features): features[k] [N_visual, hidden] are added
+        to the visual positions' hidden states after decoder layer k.
         """
-        if (inputs_embeds is None) == (input_ids is None):
-            raise ValueError("pass exactly one of inputs_embeds and input_ids")
-        if inputs_embeds is None:
-            if self.embed_tokens is None:
-                raise ValueError("this TextModel has no embeddings; pass inputs_embeds")
-            inputs_embeds = self.embed_tokens(input_ids)
-        B, T, _ = inputs_embeds.shape
-        dev = inputs_embeds.device
-        cached = 0 if cache is None else cache.length
-        if cache_index is not None and (cache is None or not write_cache):
-            raise ValueError("cache_index (slots to write) needs a cache and write_cache=True")
-
-        if position_ids is None:
-            if cached:
-                start = cache.positions.amax(dim=(0, 2)) + 1
-            else:
-                start = torch.zeros(B, dtype=torch.long, device=dev)
-            position_ids = (start[:, None] + torch.arange(T, device=dev)).expand(3, B, T)
-        cos, sin = self.rotary_emb(position_ids)
-
-        if cache is not None and cache.bucket is not None and cached and not torch.is_grad_enabled():
-            a = self._bucketed(
-                cos, sin, position_ids, attention_mask, cache, cache_index, write_cache, causal
-            )
-            return self._layers(inputs_embeds, a, deepstack, output_hidden_states)
+        if cache is not None and cache.length:
+            raise ValueError(f"prefill needs an empty cache, got one of length {cache.length}; use extend")
+        position_ids, cos, sin = self._rotation(inputs_embeds, position_ids, cache)
+        T = inputs_embeds.shape[1]
+        _check_mask(attention_mask, T, T)
         kv_cos = kv_sin = None
-        kv_len = T
         if cache is not None:
-            if write_cache:
-                kv_pos = cache.write_positions(position_ids, cache_index)
-                kv_len = cache.length
-            else:
-                kv_len = cached + T
-                if cache.pre_rope:
-                    kv_pos = torch.cat((cache.positions, position_ids), -1) if cached else position_ids
-            if cache.pre_rope:
-                kv_cos, kv_sin = self.rotary_emb(kv_pos)
-
-        mask, is_causal = attention_mask, False
-        appended = cache_index is None
-        if mask is None and causal:
-            if appended and cached == 0:
-                is_causal = True  # also right for T == 1; a plain bool keeps torch.compile's shapes symbolic
-            elif not appended:  # slots written in place: the [T, S] block of "key slot <= query slot"
-                mask = causal_mask(cache_index, kv_len)
-            elif T > 1:  # a chunk after the cache: causal within the chunk only
-                mask = chunk_causal_mask(T, kv_len, dev)
-            # a single appended token sees every valid slot: no mask at all
-        row_ok = None
-        if mask is not None and not isinstance(mask, CausalBias):  # a bool mask: check it
-            if mask.dtype != torch.bool or mask.ndim != 4 or mask.shape[-2:] != (T, kv_len):
-                raise ValueError(
-                    f"attention_mask must be bool [B, 1, {T}, {kv_len}] (new tokens x keys read), "
-                    f"got {mask.dtype} {tuple(mask.shape)}"
-                )
-            row_ok = mask.any(-1, keepdim=True)
-            mask = mask | ~row_ok  # an all-False row would make some SDPA kernels return NaN
+            kv_cos, kv_sin = self._record_positions(cache, position_ids)
+        mask, row_ok = _open_empty_rows(attention_mask)
         a = Attend(
             cos=cos,
             sin=sin,
@@ -374,73 +343,206 @@ class TextModel(nn.Module):
             kv_sin=kv_sin,
             mask=mask,
             row_ok=row_ok,
-            is_causal=is_causal,
+            is_causal=mask is None,  # also right for T == 1; a plain bool keeps compiled shapes symbolic
             cache=cache,
-            cache_index=cache_index,
-            write_cache=write_cache,
         )
-        return self._layers(inputs_embeds, a, deepstack, output_hidden_states)
+        return self(inputs_embeds, a, deepstack=deepstack, output_hidden_states=output_hidden_states)
+
+    def extend(
+        self,
+        inputs_embeds: Tensor,
+        *,
+        cache: KVCache,
+        position_ids: Tensor | None = None,
+        attention_mask: Tensor | None = None,
+        deepstack: tuple[Tensor, list[Tensor]] | None = None,
+        output_hidden_states: bool = False,
+    ) -> TextOutput:
+        """T >= 1 new tokens appended after a non-empty ``cache``: a decoded token, a verify block.
+
+        position_ids None: text positions after the cache's largest per row. attention_mask bool
+        [B|1, 1, T, length + T] over the cache after the append; None = every cached slot and the new
+        tokens causally (no mask for one token, ``chunk_causal_mask`` for more). deepstack and
+        output_hidden_states as in ``prefill``.
+        """
+        if not cache.length:
+            raise ValueError("extend appends after a non-empty cache; an empty one takes prefill")
+        position_ids, cos, sin = self._rotation(inputs_embeds, position_ids, cache)
+        n, T = cache.length, inputs_embeds.shape[1]
+        _check_mask(attention_mask, T, n + T)
+        if self._pads_to_bucket(cache):
+            cache.write_positions(position_ids)
+            slots = n + torch.arange(T, device=position_ids.device)
+            a = self._bucketed(cos, sin, cache, slots, cache.length, attention_mask, causal=True)
+        else:
+            kv_cos, kv_sin = self._record_positions(cache, position_ids)
+            mask = attention_mask
+            if mask is None and T > 1:  # causal within the new tokens only
+                mask = chunk_causal_mask(T, cache.length, inputs_embeds.device)
+            mask, row_ok = _open_empty_rows(mask)
+            a = Attend(cos=cos, sin=sin, kv_cos=kv_cos, kv_sin=kv_sin, mask=mask, row_ok=row_ok, cache=cache)
+        return self(inputs_embeds, a, deepstack=deepstack, output_hidden_states=output_hidden_states)
+
+    def overwrite(
+        self,
+        inputs_embeds: Tensor,
+        *,
+        cache: KVCache,
+        slots: Tensor,
+        position_ids: Tensor,
+        attention_mask: Tensor | None = None,
+        deepstack: tuple[Tensor, list[Tensor]] | None = None,
+        output_hidden_states: bool = False,
+    ) -> TextOutput:
+        """T new tokens whose K/V replace ``cache``'s slots ``slots`` [T] (below its length), at
+        position_ids [3, B, T]: a streaming step's recomputed slots.
+
+        attention_mask bool [B|1, 1, T, length] over the whole cache after the write; None = causal by
+        slot (a query sees the key slots up to its own). deepstack and output_hidden_states as in
+        ``prefill``.
+        """
+        cos, sin = self.rotary_emb(position_ids)
+        T = inputs_embeds.shape[1]
+        _check_mask(attention_mask, T, cache.length)
+        if self._pads_to_bucket(cache):
+            cache.write_positions(position_ids, slots)
+            a = self._bucketed(cos, sin, cache, slots, cache.length, attention_mask, causal=True)
+        else:
+            kv_cos, kv_sin = self._record_positions(cache, position_ids, slots)
+            mask = causal_mask(slots, cache.length) if attention_mask is None else attention_mask
+            mask, row_ok = _open_empty_rows(mask)
+            a = Attend(
+                cos=cos,
+                sin=sin,
+                kv_cos=kv_cos,
+                kv_sin=kv_sin,
+                mask=mask,
+                row_ok=row_ok,
+                cache=cache,
+                cache_index=slots,
+            )
+        return self(inputs_embeds, a, deepstack=deepstack, output_hidden_states=output_hidden_states)
+
+    def read(
+        self,
+        inputs_embeds: Tensor,
+        *,
+        cache: KVCache,
+        position_ids: Tensor | None = None,
+        attention_mask: Tensor | None = None,
+    ) -> TextOutput:
+        """T new tokens attending over ``cache`` followed by their own K/V, writing nothing (slots
+        below its length stay as they are): the action expert over the VLM's cache.
+
+        position_ids None: text positions after the cache's largest per row. attention_mask bool
+        [B|1, 1, T, length + T]; None = every key, the new tokens bidirectional among themselves.
+        """
+        position_ids, cos, sin = self._rotation(inputs_embeds, position_ids, cache)
+        n, T = cache.length, inputs_embeds.shape[1]
+        _check_mask(attention_mask, T, n + T)
+        if self._pads_to_bucket(cache):
+            cache._check_room(T, "read with")
+            slots = n + torch.arange(T, device=position_ids.device)  # scratch slots past the cache
+            a = self._bucketed(cos, sin, cache, slots, n + T, attention_mask, causal=False)
+        else:
+            kv_cos = kv_sin = None
+            if cache.pre_rope:
+                kv_pos = torch.cat((cache.positions, position_ids), -1) if n else position_ids
+                kv_cos, kv_sin = self.rotary_emb(kv_pos)
+            mask, row_ok = _open_empty_rows(attention_mask)
+            a = Attend(
+                cos=cos,
+                sin=sin,
+                kv_cos=kv_cos,
+                kv_sin=kv_sin,
+                mask=mask,
+                row_ok=row_ok,
+                cache=cache,
+                write_cache=False,
+            )
+        return self(inputs_embeds, a)
+
+    def forward(
+        self,
+        inputs_embeds: Tensor,
+        attend: Attend,
+        *,
+        deepstack: tuple[Tensor, list[Tensor]] | None = None,
+        output_hidden_states: bool = False,
+    ) -> TextOutput:
+        """The decoder layers and final norm over ``inputs_embeds`` under ``attend``, which a mode
+        builds (call ``prefill``, ``extend``, ``overwrite`` or ``read``): the compiled layers once
+        ``compile_layers`` ran."""
+        compiled = self.__dict__.get("_compiled_layers")
+        if compiled is not None and not torch.compiler.is_compiling():
+            return compiled(inputs_embeds, attend, deepstack, output_hidden_states)
+        return self._layers(inputs_embeds, attend, deepstack, output_hidden_states)
 
     def compile_layers(self, **kwargs) -> None:
-        """``torch.compile`` the decoder layers and final norm (``_layers``) with ``kwargs``; the rest
-        of ``forward`` (the cache's bookkeeping, positions, masks) stays eager, so no Python int of a
-        cache length enters a graph: over a bucketed cache its graphs see one shape per bucket."""
+        """``torch.compile`` the decoder layers and final norm (``_layers``) with ``kwargs``; the modes'
+        work (the cache's bookkeeping, positions, masks) stays eager, so no Python int of a cache
+        length enters a graph: over a bucketed cache its graphs see one shape per bucket."""
         self._compiled_layers = torch.compile(self._layers, **kwargs)
+
+    def _rotation(
+        self, inputs_embeds: Tensor, position_ids: Tensor | None, cache: KVCache | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """(position_ids, cos, sin) of the new tokens; position_ids None: text positions continuing
+        after the cache's largest position per row (from 0 with no cache or an empty one), which is
+        what decoding after a prefill needs."""
+        if position_ids is None:
+            B, T, _ = inputs_embeds.shape
+            dev = inputs_embeds.device
+            if cache is not None and cache.length:
+                start = cache.positions.amax(dim=(0, 2)) + 1
+            else:
+                start = torch.zeros(B, dtype=torch.long, device=dev)
+            position_ids = (start[:, None] + torch.arange(T, device=dev)).expand(3, B, T)
+        cos, sin = self.rotary_emb(position_ids)
+        return position_ids, cos, sin
+
+    def _record_positions(
+        self, cache: KVCache, position_ids: Tensor, slots: Tensor | None = None
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """Write the new tokens' positions into ``cache`` (appended, or at ``slots``) and return the
+        rotation of every key it then holds, which the layers apply to a pre-RoPE cache's keys
+        (None, None for a post-RoPE cache, whose keys are stored rotated)."""
+        kv_pos = cache.write_positions(position_ids, slots)
+        if not cache.pre_rope:
+            return None, None
+        return self.rotary_emb(kv_pos)
+
+    @staticmethod
+    def _pads_to_bucket(cache: KVCache) -> bool:
+        """Whether this call attends over the cache padded to its bucket (``_bucketed``): a bucketed,
+        non-empty cache, read without grad (a compiled decoder's decode, verify and expert calls)."""
+        return cache.bucket is not None and bool(cache.length) and not torch.is_grad_enabled()
 
     def _bucketed(
         self,
         cos: Tensor,
         sin: Tensor,
-        position_ids: Tensor,
-        attention_mask: Tensor | None,
         cache: KVCache,
-        cache_index: Tensor | None,
-        write_cache: bool,
+        slots: Tensor,
+        kv_len: int,
+        attention_mask: Tensor | None,
         causal: bool,
     ) -> Attend:
-        """The ``Attend`` of T new tokens over a non-empty bucketed cache: the new K/V go to their slots
-        (appended, ``cache_index``, or a read's scratch slots past the cache) and every query attends
-        over ``cache.padded`` key slots under a bool mask that hides the slots it must not read (the
-        same keys as the exact path; only the padded slots' zero weights are added in)."""
-        T, dev = position_ids.shape[-1], position_ids.device
-        n = cache.length
-        if attention_mask is not None:
-            S = n + T if (cache_index is None or not write_cache) else n
-            if (
-                attention_mask.dtype != torch.bool
-                or attention_mask.ndim != 4
-                or attention_mask.shape[-2:] != (T, S)
-            ):
-                raise ValueError(
-                    f"attention_mask must be bool [B, 1, {T}, {S}] (new tokens x keys read), "
-                    f"got {attention_mask.dtype} {tuple(attention_mask.shape)}"
-                )
-        if not write_cache:
-            cache._check_room(T, "read with")
-            slots, kv_len = n + torch.arange(T, device=dev), n + T
-        else:
-            cache.write_positions(position_ids, cache_index)
-            kv_len = cache.length
-            slots = n + torch.arange(T, device=dev) if cache_index is None else cache_index
+        """The ``Attend`` of new tokens over a non-empty bucketed cache whose positions the mode has
+        recorded: their K/V go to ``slots`` [T] (appended, overwritten, or a read's scratch slots past
+        the cache) and every query attends over ``cache.padded(kv_len)`` key slots under a bool mask
+        that hides the slots it must not read (the same keys as the exact path; only the padded slots'
+        zero weights are added in). With no ``attention_mask``: a key slot <= the query's slot when
+        ``causal``, else every slot below ``kv_len``."""
         L = cache.padded(kv_len)
         if attention_mask is not None:
             mask = F.pad(attention_mask, (0, L - attention_mask.shape[-1]), value=False)
         elif causal:
             mask = causal_mask(slots, L)  # key slot <= query slot: nothing past the cache's end
         else:
-            mask = (torch.arange(L, device=dev) < kv_len)[None, None, None, :]
-        row_ok = mask.any(-1, keepdim=True)
-        mask = mask | ~row_ok
-        return Attend(
-            cos=cos,
-            sin=sin,
-            mask=mask,
-            row_ok=row_ok,
-            cache=cache,
-            write_cache=write_cache,
-            slots=slots,
-            kv_len=L,
-        )
+            mask = (torch.arange(L, device=slots.device) < kv_len)[None, None, None, :]
+        mask, row_ok = _open_empty_rows(mask)
+        return Attend(cos=cos, sin=sin, mask=mask, row_ok=row_ok, cache=cache, slots=slots, kv_len=L)
 
     def _layers(
         self,
@@ -449,9 +551,6 @@ class TextModel(nn.Module):
         deepstack: tuple[Tensor, list[Tensor]] | None,
         output_hidden_states: bool,
     ) -> TextOutput:
-        compiled = self.__dict__.get("_compiled_layers")
-        if compiled is not None and not torch.compiler.is_compiling():
-            return compiled(inputs_embeds, a, deepstack, output_hidden_states)
         h = inputs_embeds
         hidden = [h] if output_hidden_states else None
         feats = deepstack[1] if deepstack is not None else []

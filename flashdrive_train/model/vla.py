@@ -127,14 +127,7 @@ class AlpamayoVLA(nn.Module):
         """
         h = self.action_in_proj(x_t, t)
         mask = None if prefix_visible is None else expert_attention_mask(prefix_visible, x_t.shape[1])
-        out = self.expert(
-            inputs_embeds=h,
-            position_ids=positions,
-            attention_mask=mask,
-            cache=cache,
-            write_cache=False,
-            causal=False,
-        )
+        out = self.expert.read(h, cache=cache, position_ids=positions, attention_mask=mask)
         return self.action_out_proj(out.last_hidden_state)
 
     def flow_matching_loss(

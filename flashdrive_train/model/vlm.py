@@ -3,7 +3,8 @@
 ``VLM().state_dict()`` keys equal ``Qwen3VLForConditionalGeneration``'s: ``model.visual.*``,
 ``model.language_model.*``, ``lm_head.weight``. Streaming and the action expert drive the pieces
 directly: ``encode_images`` (the vision stage), ``embed`` (token embeddings with image features
-scattered in), ``position_ids`` (3-axis positions) and ``model.language_model`` (the decoder).
+scattered in), ``position_ids`` (3-axis positions) and ``model.language_model`` (the decoder, entered
+by mode: ``TextModel``).
 """
 
 from __future__ import annotations
@@ -99,7 +100,8 @@ class VLM(nn.Module):
         logits_to_keep: int | None = None,
         images: tuple[Tensor, list[Tensor]] | None = None,
     ) -> VLMOutput:
-        """A prefill or decode step that appends to ``cache`` (if given).
+        """A prefill (no cache or an empty one) or a decode / verify step after a non-empty ``cache``;
+        either appends to ``cache`` (if given).
 
         attention_mask: 2D padding mask [B, cached + T] (1 = real token), as in transformers.
         position_ids: None = from ``position_ids()`` on an empty cache, else text positions
@@ -122,11 +124,13 @@ class VLM(nn.Module):
                     f"got {tuple(attention_mask.shape)}"
                 )
             mask = causal_mask(cached + torch.arange(T, device=input_ids.device), cached + T, attention_mask)
-        out = self.model.language_model(
-            inputs_embeds=embeds,
+        lm = self.model.language_model
+        run = lm.prefill if cached == 0 else lm.extend
+        out = run(
+            embeds,
+            cache=cache,
             position_ids=position_ids,
             attention_mask=mask,
-            cache=cache,
             deepstack=deepstack,
             output_hidden_states=output_hidden_states,
         )
