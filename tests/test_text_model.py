@@ -93,6 +93,13 @@ def random_positions(B: int, T: int) -> torch.Tensor:
     return base + torch.randint(0, 5, (3, B, T))
 
 
+def append(model: TextModel, ids: torch.Tensor, cache: KVCache, **kw) -> torch.Tensor:
+    """The last hidden state of ``ids`` appended to ``cache``: the prefill of an empty cache, else an
+    extend (as ``VLM.forward`` chooses)."""
+    run = model.prefill if cache.length == 0 else model.extend
+    return run(model.embed_tokens(ids), cache=cache, **kw).last_hidden_state
+
+
 def max_diff(a: torch.Tensor, b: torch.Tensor) -> float:
     return (a - b).abs().max().item()
 
@@ -252,12 +259,7 @@ def test_incremental_decode_equals_full_forward(pre_rope):
         full = ours.prefill(ours.embed_tokens(ids), position_ids=pos).last_hidden_state
         cache = KVCache(cfg.num_hidden_layers, T, pre_rope=pre_rope)
         chunks = [(0, 5), (5, 6), (6, 9), (9, 10), (10, 12)]  # prefill, single tokens, multi-token chunks
-        outs = [
-            (ours.prefill if a == 0 else ours.extend)(
-                ours.embed_tokens(ids[:, a:b]), position_ids=pos[..., a:b], cache=cache
-            ).last_hidden_state
-            for a, b in chunks
-        ]
+        outs = [append(ours, ids[:, a:b], cache, position_ids=pos[..., a:b]) for a, b in chunks]
     assert cache.length == T and torch.equal(cache.positions, pos)
     assert all(k.shape == (B, cfg.num_key_value_heads, T, cfg.head_dim) for k in cache.keys)
     assert max_diff(torch.cat(outs, 1), full) < ATOL
@@ -288,10 +290,7 @@ def test_pre_rope_cache_equals_post_rope_cache():
     with torch.no_grad():
         outs = {
             p: [
-                (ours.prefill if a == 0 else ours.extend)(
-                    ours.embed_tokens(ids[:, a:b]), position_ids=pos[..., a:b], cache=c
-                ).last_hidden_state
-                for a, b in ((0, 7), (7, 8), (8, 10))
+                append(ours, ids[:, a:b], c, position_ids=pos[..., a:b]) for a, b in ((0, 7), (7, 8), (8, 10))
             ]
             for p, c in caches.items()
         }
@@ -436,9 +435,7 @@ def test_appended_and_index_written_cache_give_equal_outputs():
     with torch.no_grad():
         out_a = torch.cat(
             [
-                (ours.prefill if a == 0 else ours.extend)(
-                    ours.embed_tokens(ids[:, a:b]), position_ids=pos[..., a:b], cache=appended
-                ).last_hidden_state
+                append(ours, ids[:, a:b], appended, position_ids=pos[..., a:b])
                 for a, b in ((0, 4), (4, 5), (5, 9))
             ],
             1,
@@ -531,6 +528,22 @@ def test_full_cache_fails_naming_the_length():
     assert cache.length == 6
     with pytest.raises(ValueError, match="capacity must be >= 1"):
         KVCache(1, 0)
+
+
+def test_each_mode_refuses_a_cache_of_the_other_kind():
+    """A prefill starts a cache and an extend continues one: either on the other's cache would take
+    the wrong mask path, so each names the mode to use."""
+    cfg = CONFIGS["gqa"]
+    _, ours = pair(cfg)
+    emb = ours.embed_tokens(torch.randint(0, cfg.vocab_size, (1, 4)))
+    cache = KVCache(cfg.num_hidden_layers, 8)
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="an empty one takes prefill"):
+            ours.extend(emb, cache=cache)
+        ours.prefill(emb, cache=cache)
+        with pytest.raises(ValueError, match="prefill needs an empty cache, got one of length 4; use extend"):
+            ours.prefill(emb, cache=cache)
+    assert cache.length == 4
 
 
 def _reference_attention(q, k, v, allowed):
