@@ -20,6 +20,7 @@ from helpers.models import builder_for, clip_windows, make_model
 from torch.multiprocessing.reductions import StorageWeakRef
 
 from flashdrive_train.inference.engine import Engine, EngineConfig, Switches
+from flashdrive_train.inference.prefill import Prefilled
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 
 STEPS = 3
@@ -138,7 +139,9 @@ def test_the_live_output_probe_sees_a_kept_prefill_output(world, monkeypatch):
     e = Engine(copy.deepcopy(model), builder, sw, EngineConfig(max_new_tokens=10), copy.deepcopy(drafter))
     trees = Trees(e, monkeypatch)
     kept = []
-    context = e._context
-    monkeypatch.setattr(e, "_context", lambda hidden: (kept.append(hidden), context(hidden))[1])
+    context = Prefilled.drafter_context
+    monkeypatch.setattr(
+        Prefilled, "drafter_context", lambda pre, cfg: (kept.append(pre.hidden), context(pre, cfg))[1]
+    )
     e.step(windows[0], noise[0])
     assert any(src == "prefill:TextModel" for _, _, src in trees.violations)
