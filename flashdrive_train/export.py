@@ -148,7 +148,7 @@ def write_merged(
     each of the base's weight files again under its name with the same tensors (an index's shard
     assignment kept, its ``total_size`` recomputed), every floating tensor cast to ``dtype`` (None:
     each as stored), and the base's other files (``config.json`` byte for byte, tokenizer files). The
-    overlay must be checked against the base first (``check_overlay``). Tensors the overlay holds that
+    overlay must be checked against the base first (``Base.check_overlay``). Tensors the overlay holds that
     the base's files leave out (Alpamayo 1.5's non-persistent buffers, rebuilt from the config on
     load) stay out. Returns {"from_overlay": names written from the overlay, "left_out": names left out}.
     Reads one tensor at a time, so a 10B base needs no more memory than its largest tensor."""
@@ -167,7 +167,7 @@ def write_merged(
     if unplaced:
         raise ValueError(
             f"streaming_ft={overlay}: tensors {unplaced[:5]} are in no weight file of base={base}; "
-            "check_overlay should have refused it"
+            "Base.check_overlay should have refused it"
         )
 
     def cast(t: Any) -> Any:

@@ -31,7 +31,7 @@ from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.windows import Window
 from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.inference.streaming import StreamingLayout, StreamingState
-from flashdrive_train.model.checkpoint import load_base
+from flashdrive_train.model.base import Base
 from flashdrive_train.model.config import VLAConfig
 from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.kv_cache import KVCache
@@ -371,7 +371,8 @@ def expert_reads(model: AlpamayoVLA, builder: BatchBuilder, windows: list[Window
 
 def build_model(args: argparse.Namespace) -> tuple[AlpamayoVLA, BatchBuilder, str]:
     if args.base:
-        model, tok = load_base(args.base)
+        base = Base.resolve(args.base).check()
+        model, tok = base.load(), base.tokenizer()
         return model, BatchBuilder(model, tok), f"trained {args.base}"
     raw = OmegaConf.merge(
         OmegaConf.load(PRESET_DIR / f"{args.preset}.yaml"), OmegaConf.from_dotlist(args.set)

@@ -29,7 +29,7 @@ from flashdrive_train.integrations.alpasim.driver import (
     model_class,
 )
 from flashdrive_train.integrations.alpasim.serve import session_aware
-from flashdrive_train.model import save_vla
+from flashdrive_train.model import Base, save_vla
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.init import init_weights
 
@@ -117,12 +117,13 @@ def served(tmp_path_factory):
 
 def reference_engine(root) -> Engine:
     """The engine as eval builds a row's, independently of the plugin's builder."""
+    base = Base.resolve(root / "base").check()
     return Engine.load(
-        root / "base",
+        base,
         Switches(**SWITCHES),
         EngineConfig(max_new_tokens=MAX_NEW, adaptive=AdaptiveSteps(num_steps=8, reuse=(3, 4, 5, 6))),
-        streaming_ft=root / "ft",
-        drafter=root / "dft",
+        streaming_ft=base.check_overlay(root / "ft"),
+        drafter=base.check_drafter(root / "dft"),
         dtype="float32",
     )
 

@@ -9,13 +9,9 @@ from helpers.models import tiny_inputs, tiny_vla
 from helpers.release import backbone_of, chat_token_lookup
 from safetensors.torch import load_file, save_file
 
-from flashdrive_train.model.checkpoint import (
-    ALPAMAYO_1_5_OMITTED,
-    alpamayo_config,
-    load_vla,
-    save_vla,
-    vla_config_from_alpamayo,
-)
+from flashdrive_train.model import load_vla
+from flashdrive_train.model.alpamayo_config import alpamayo_config, vla_config_from_alpamayo
+from flashdrive_train.model.checkpoint import ALPAMAYO_1_5_OMITTED, save_vla
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.loading import CheckpointMismatchError
 from flashdrive_train.model.presets import load_preset, preset_names

@@ -11,7 +11,7 @@ from hydra.utils import instantiate
 from flashdrive_train.jobs import streaming_ft
 from flashdrive_train.jobs.callbacks import PeriodicCheckpoint
 from flashdrive_train.jobs.trained_state import TrainedStateOnly
-from flashdrive_train.model.checkpoint import overlay_state
+from flashdrive_train.model.overlay import overlay_state
 from flashdrive_train.model.presets import load_preset
 from flashdrive_train.model.vla import AlpamayoVLA
 from flashdrive_train.schema import ConfigError, validate

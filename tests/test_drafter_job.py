@@ -16,8 +16,8 @@ from flashdrive_train.inference.decode import decode_after_prefill
 from flashdrive_train.inference.speculative import tapped
 from flashdrive_train.jobs import drafter as job
 from flashdrive_train.jobs.training import build_datamodule, ensure_prepared, eval_set
-from flashdrive_train.model.checkpoint import load_base, read_vla_config
-from flashdrive_train.model.drafter import Drafter, check_drafter_export, drafter_config_for, load_drafter
+from flashdrive_train.model import Base
+from flashdrive_train.model.drafter import Drafter, drafter_config_for, load_drafter
 
 
 def test_blocks_context_and_labels_line_up():
@@ -114,7 +114,7 @@ def test_closed_loop_drafts_on_the_contexts_capture_trains_on():
 
 def test_eval_rollouts_end_at_windows_with_streamed_predecessors(ft_setup):
     _, path, base = ft_setup
-    dm = DrivingDataModule(path, read_vla_config(base), list, batch_size=1, val_fraction=0.5)
+    dm = DrivingDataModule(path, Base.resolve(base).vla_config, list, batch_size=1, val_fraction=0.5)
     singles = dm.eval_rollouts(6, steps=1)
     assert [r[0].t0_us for r in singles] == [w.t0_us for w in dm.eval_windows(6)] and singles
     rollouts = dm.eval_rollouts(6, steps=4)
@@ -198,8 +198,9 @@ def test_job_scores_the_held_out_closed_loop_on_the_context_asked(ft_setup, monk
     result = job.run(cfg)
     assert scored[-1] == {trainers[0].strategy.root_device}
     assert (result["context"], result["eval_context"], result["eval_rollout"]) == ("full", "streaming", 3)
-    check_drafter_export(result["export"], base, read_vla_config(base).vlm.text)  # records its target
-    target, tok = load_base(base)
+    target_base = Base.resolve(base)
+    target_base.check_drafter(result["export"])  # records its target
+    target = target_base.load()
     prepared, _ = ensure_prepared(cfg, target.cfg)
     dm = build_datamodule(cfg, prepared, target.cfg, list, l_range=(1, 1))
     ev = cfg.eval

@@ -10,6 +10,7 @@ from helpers.models import builder_for, clip_windows, make_model
 
 from flashdrive_train.inference.adaptive import AdaptiveSteps
 from flashdrive_train.inference.engine import STAGES, Engine, EngineConfig, Switches
+from flashdrive_train.model import Base
 from flashdrive_train.model.drafter import Drafter, drafter_config_for
 from flashdrive_train.model.init import init_weights
 from flashdrive_train.model.text import fuse_projections
@@ -202,19 +203,20 @@ def test_engine_loads_base_overlay_and_drafter_exports(world, tmp_path):
     torch.nn.init.normal_(tuned.action_out_proj.weight)
     write_overlay(tuned, tmp_path / "base", tmp_path / "ft")  # the action head, with its metadata.json
     write_drafter(drafter, tmp_path / "base", tmp_path / "dft")
+    base = Base.resolve(tmp_path / "base").check()
     engine = Engine.load(
-        tmp_path / "base",
+        base,
         Switches(speculative=True),
         EngineConfig(max_new_tokens=MAX_NEW),
-        streaming_ft=tmp_path / "ft",
-        drafter=tmp_path / "dft",
+        streaming_ft=base.check_overlay(tmp_path / "ft"),
+        drafter=base.check_drafter(tmp_path / "dft"),
     )
     assert torch.equal(engine.model.action_out_proj.weight, tuned.action_out_proj.weight)
     assert engine.step(windows[0], noise[0, :1]).spec.rounds >= 1
     other = Drafter(drafter_config_for(model.cfg, hidden_size=32, block_size=4))
     save_drafter(other, tmp_path / "wrong")
     with pytest.raises(ValueError, match=r"drafter=.*wrong: built for a target with \{'hidden_size': 32"):
-        Engine.load(tmp_path / "base", Switches(speculative=True), drafter=tmp_path / "wrong")
+        base.check_drafter(tmp_path / "wrong")
 
 
 @pytest.mark.parametrize("speculative", [False, True])
@@ -281,12 +283,13 @@ def test_engine_loads_every_weight_in_its_dtype(world, tmp_path):
     write_overlay(model, tmp_path / "base", tmp_path / "ft")
     write_drafter(drafter, tmp_path / "base", tmp_path / "dft")
     switches = Switches(streaming=True, speculative=True)
+    base = Base.resolve(tmp_path / "base").check()
     engine = Engine.load(
-        tmp_path / "base",
+        base,
         switches,
         EngineConfig(max_new_tokens=MAX_NEW),
-        streaming_ft=tmp_path / "ft",
-        drafter=tmp_path / "dft",
+        streaming_ft=base.check_overlay(tmp_path / "ft"),
+        drafter=base.check_drafter(tmp_path / "dft"),
         dtype="bfloat16",
     )
     for part in (engine.model, engine.drafter):

@@ -113,7 +113,7 @@ def test_the_bucket_is_a_setting_of_every_engine_config():
     """engine.cache_bucket (conf/eval.yaml, closed_loop.yaml, the AlpaSim driver's) reaches the engine."""
     from omegaconf import OmegaConf
 
-    from flashdrive_train.jobs.eval import engine_config
+    from flashdrive_train.inference.rows import engine_config
     from flashdrive_train.paths import CONF_DIR
 
     for conf in ("eval.yaml", "closed_loop.yaml", "integrations/alpasim_driver.yaml"):

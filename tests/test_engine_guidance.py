@@ -208,7 +208,7 @@ def test_eval_takes_a_guided_row_and_its_weight():
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from flashdrive_train.jobs.eval import engine_config
+    from flashdrive_train.inference.rows import engine_config
     from flashdrive_train.paths import CONF_DIR
     from flashdrive_train.schema import ConfigError, validate
 

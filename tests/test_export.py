@@ -64,7 +64,7 @@ def test_sigkill_mid_export_leaves_the_previous_export_loadable(tmp_path):
     from flashdrive_train.model.loading import write_safetensors_dir
 
     model = make_model(layers=1)
-    from flashdrive_train.model.checkpoint import alpamayo_config
+    from flashdrive_train.model.alpamayo_config import alpamayo_config
 
     def write(d):
         write_safetensors_dir(model.state_dict(), d)

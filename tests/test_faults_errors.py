@@ -23,7 +23,7 @@ from flashdrive_train.data.prepare import PreparedClips, load_prepared, prepare
 from flashdrive_train.data.sources import PhysicalAIAVSource
 from flashdrive_train.data.windows import WindowSpec
 from flashdrive_train.files import CorruptFileError
-from flashdrive_train.model.checkpoint import check_base, load_vla, read_vla_config, save_vla
+from flashdrive_train.model import Base, load_vla, save_vla
 from flashdrive_train.model.config import ConfigFieldError
 from flashdrive_train.model.loading import CheckpointMismatchError
 from flashdrive_train.model.presets import load_preset
@@ -79,7 +79,7 @@ def test_a_damaged_shard_is_named_before_any_weight_is_read(release, copy, damag
     damage(copy / SHARD)
     want = rf"{at(copy / SHARD)}: not a readable safetensors file"
     with pytest.raises(CorruptFileError, match=want) as err:
-        check_base(copy, backbone=release.backbone)
+        Base.resolve(copy, backbone=release.backbone).check()
     assert "expected an 8-byte header length, a JSON header and the tensor data" in str(err.value)
 
 
@@ -107,7 +107,7 @@ def test_a_bad_index_is_named(release, copy, damage, error, message):
     naming the index and what it should hold."""
     damage(copy)
     with pytest.raises(error, match=rf"{at(copy / INDEX)}.*{message}"):
-        check_base(copy, backbone=release.backbone)
+        Base.resolve(copy, backbone=release.backbone).check()
 
 
 def test_a_tensor_the_index_names_but_its_shard_lacks_is_named(release, copy):
@@ -115,7 +115,7 @@ def test_a_tensor_the_index_names_but_its_shard_lacks_is_named(release, copy):
     first = next(iter(json.loads((copy / INDEX).read_text())["weight_map"]))
     _edit_json(copy / INDEX, lambda d: d["weight_map"].update({first: "model-00003-of-00003.safetensors"}))
     with pytest.raises(CheckpointMismatchError, match=rf"model-00003-of-00003.safetensors: .*lacks: {first}"):
-        check_base(copy, backbone=release.backbone)
+        Base.resolve(copy, backbone=release.backbone).check()
 
 
 @pytest.mark.parametrize(
@@ -127,7 +127,7 @@ def test_a_config_json_that_is_not_a_json_object_is_named(release, copy, text, m
     and what it should be."""
     (copy / "config.json").write_text(text)
     with pytest.raises(CorruptFileError, match=rf"{at(copy / 'config.json')}: {message}"):
-        check_base(copy, backbone=release.backbone)
+        Base.resolve(copy, backbone=release.backbone).check()
 
 
 @pytest.mark.parametrize(
@@ -159,7 +159,7 @@ def test_a_config_json_field_of_the_wrong_type_is_named(release, copy, edit, mes
     the key, the value and the type expected (not a TypeError from deep in the build)."""
     _edit_json(copy / "config.json", edit)
     with pytest.raises(ConfigFieldError, match=rf"{at(copy / 'config.json')}: {message}"):
-        check_base(copy, backbone=release.backbone)
+        Base.resolve(copy, backbone=release.backbone).check()
 
 
 def test_the_backbone_config_and_an_inlined_vlm_config_are_checked_too(release, tmp_path):
@@ -171,22 +171,22 @@ def test_the_backbone_config_and_an_inlined_vlm_config_are_checked_too(release, 
     _edit_json(cfg, lambda d: d["text_config"].update(hidden_size="abc"))
     want = rf"{at(cfg)}: text_config.hidden_size='abc' is a str; expected int"
     with pytest.raises(ConfigFieldError, match=want):
-        read_vla_config(release.checkpoint, backbone=backbone)
+        Base.resolve(release.checkpoint, backbone=backbone)
     shutil.copy(release.backbone / "config.json", cfg)
     (backbone / "preprocessor_config.json").write_text("{")
     want = rf"{at(backbone / 'preprocessor_config.json')}: not valid JSON"
     with pytest.raises(CorruptFileError, match=want):
-        read_vla_config(release.checkpoint, backbone=backbone)
+        Base.resolve(release.checkpoint, backbone=backbone)
     shutil.copy(release.backbone / "preprocessor_config.json", backbone / "preprocessor_config.json")
     (backbone / "tokenizer.json").write_bytes(b"\x00garbage")
     want = rf"{at(backbone / 'tokenizer.json')}: not a Hugging Face tokenizer file"
     with pytest.raises(CorruptFileError, match=want):
-        check_base(release.checkpoint, backbone=backbone)
+        Base.resolve(release.checkpoint, backbone=backbone).check()
     ours = save_vla(release.model, tmp_path / "ours")
     _edit_json(ours / "config.json", lambda d: d["vlm_config"]["vision_config"].pop("depth"))
     want = rf"{at(ours / 'config.json')}: vlm_config: vision_config has no depth"
     with pytest.raises(ConfigFieldError, match=want):
-        read_vla_config(ours)
+        Base.resolve(ours)
 
 
 # ------------------------------------------------------------------ prepared datasets: arrow and frames

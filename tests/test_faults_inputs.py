@@ -30,7 +30,7 @@ from flashdrive_train.data.prepare import prepare, prepare_configured
 from flashdrive_train.data.windows import WindowSpec
 from flashdrive_train.files import CorruptFileError
 from flashdrive_train.jobs.training import RecordJob, build_trainer
-from flashdrive_train.model.checkpoint import check_base, load_vla
+from flashdrive_train.model import Base, load_vla
 from flashdrive_train.model.config import ConfigFieldError
 from flashdrive_train.model.config_limits import ConfigRangeError, check_memory_plan
 from flashdrive_train.model.loading import CheckpointMismatchError
@@ -210,7 +210,7 @@ def test_a_base_tensor_stored_as_an_integer_is_named_from_the_header(release, co
         rf"{at(copy)}: 1 tensors of the wrong kind .* {re.escape(name)} in {SHARD}: stored as I64, expected"
     )
     with pytest.raises(CheckpointMismatchError, match=want):
-        check_base(copy, backbone=release.backbone)
+        Base.resolve(copy, backbone=release.backbone).check()
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
@@ -240,7 +240,7 @@ def test_another_models_config_as_base_is_named(release, tmp_path, copy):
     )
     want = rf"{at(qwen / 'config.json')}: model_type='qwen3' is not an Alpamayo checkpoint's config"
     with pytest.raises(ConfigFieldError, match=want) as err:
-        check_base(qwen)
+        Base.resolve(qwen).check()
     assert "architectures=['Qwen3ForCausalLM']" in str(err.value) and "huggingface-cli" not in str(err.value)
     d = json.loads((copy / "config.json").read_text())
     del d["vlm_name_or_path"]
@@ -248,7 +248,7 @@ def test_another_models_config_as_base_is_named(release, tmp_path, copy):
     with pytest.raises(
         ConfigFieldError, match=rf"{at(copy / 'config.json')}: vlm_name_or_path=None and no vlm"
     ):
-        check_base(copy)
+        Base.resolve(copy).check()
 
 
 def test_an_index_naming_a_shard_outside_its_folder_is_refused(release, copy):
@@ -262,7 +262,7 @@ def test_an_index_naming_a_shard_outside_its_folder_is_refused(release, copy):
     (copy / INDEX).write_text(json.dumps(index))
     want = rf"{at(copy / INDEX)} names shards outside its folder \('\.\./outside\.safetensors'\)"
     with pytest.raises(CorruptFileError, match=want):
-        check_base(copy, backbone=release.backbone)
+        Base.resolve(copy, backbone=release.backbone).check()
 
 
 def test_an_architecture_field_out_of_any_sane_range_is_named_before_a_module_is_built(release, tmp_path):
@@ -275,7 +275,7 @@ def test_an_architecture_field_out_of_any_sane_range_is_named_before_a_module_is
     (backbone / "config.json").write_text(json.dumps(d))
     want = rf"{at(backbone / 'config.json')}: text_config: num_hidden_layers=300 outside any sane range"
     with pytest.raises(ConfigRangeError, match=want + r" .*num_hidden_layers <= 288"):
-        check_base(release.checkpoint, backbone=backbone)
+        Base.resolve(release.checkpoint, backbone=backbone).check()
 
 
 def test_a_model_far_larger_than_the_machine_is_refused_before_allocation():

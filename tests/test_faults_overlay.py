@@ -12,17 +12,12 @@ from helpers.models import make_model
 from hydra import compose, initialize_config_dir
 
 from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
+from flashdrive_train.inference.rows import RowExports
 from flashdrive_train.jobs import eval as eval_job
-from flashdrive_train.model import checkpoint
-from flashdrive_train.model.checkpoint import check_base, load_vla, overlay_state, save_vla
-from flashdrive_train.model.drafter import (
-    Drafter,
-    check_drafter_export,
-    drafter_config_for,
-    load_drafter,
-    save_drafter,
-)
+from flashdrive_train.model import Base, checkpoint, load_vla, save_vla
+from flashdrive_train.model.drafter import Drafter, drafter_config_for, load_drafter, save_drafter
 from flashdrive_train.model.loading import CheckpointMismatchError, write_safetensors_dir
+from flashdrive_train.model.overlay import overlay_state
 from flashdrive_train.model.provenance import base_fingerprint
 from flashdrive_train.paths import CONF_DIR
 
@@ -129,12 +124,12 @@ def test_overlay_without_metadata_is_refused_until_vouched_for(bases, tmp_path):
 def test_drafter_on_the_wrong_target_is_refused(bases, tmp_path):
     """contract: a drafter export records its target's fingerprint and is refused on another target
     (naming both folders), or when it holds NaN/inf; its config.json stays the DFlash one."""
-    root, a, _, drafter = bases
+    root, _, _, drafter = bases
     dft = write_drafter(drafter, root / "A", tmp_path / "dft")
     assert "base_fingerprint" not in (dft / "config.json").read_text()  # DFlash's file stays DFlash's
-    assert check_drafter_export(dft, root / "A", a.cfg.vlm.text) == drafter.cfg
+    assert Base.resolve(root / "A").check_drafter(dft).cfg == drafter.cfg
     with pytest.raises(CheckpointMismatchError, match=r"drafter=.*dft was trained on another base.*B has"):
-        check_drafter_export(dft, root / "B", a.cfg.vlm.text)
+        Base.resolve(root / "B").check_drafter(dft)
     bad = copy.deepcopy(drafter)
     with torch.no_grad():
         bad.fc.weight.fill_(float("inf"))
@@ -150,7 +145,7 @@ def test_drafter_export_as_base_says_what_to_pass(bases, tmp_path):
     dft = write_drafter(drafter, root / "A", tmp_path / "dft")
     want = rf"base={dft} is a drafter export .*: pass base={root / 'A'} drafter={dft}"
     with pytest.raises(CheckpointMismatchError, match=want):
-        check_base(dft)
+        Base.resolve(dft)
     with pytest.raises(CheckpointMismatchError, match=want):
         load_vla(dft)
 
@@ -162,7 +157,7 @@ def test_overlay_as_base_says_what_to_pass(bases, tmp_path):
     ft = write_overlay(tuned, root / "A", tmp_path / "ft")
     want = rf"base={ft} is a streaming_ft export.*: pass base={root / 'A'} streaming_ft={ft}"
     with pytest.raises(CheckpointMismatchError, match=want):
-        check_base(ft)
+        Base.resolve(ft)
     (ft / "metadata.json").unlink()  # a partial checkpoint of no known job: still not a base
     with pytest.raises(
         CheckpointMismatchError, match=r"holds only \['action_in_proj', .* pass base=<its base>"
@@ -173,21 +168,22 @@ def test_overlay_as_base_says_what_to_pass(bases, tmp_path):
 def test_eval_refuses_swapped_exports_before_any_row(bases, tmp_path, monkeypatch):
     """contract: eval checks every export it will use (kind, fit, base fingerprint, finiteness) before
     data is prepared or any row runs; a swapped one says which argument it belongs to."""
-    root, a, tuned, drafter = bases
+    root, _, tuned, drafter = bases
     ft = write_overlay(tuned, root / "A", tmp_path / "ft")
     dft = write_drafter(drafter, root / "A", tmp_path / "dft")
-    eval_job.check_exports(root / "A", a.cfg, ft, dft)  # the right ones pass
+    base = Base.resolve(root / "A").check()
+    RowExports.check(base, ft, dft)  # the right ones pass
     with pytest.raises(
         CheckpointMismatchError, match=rf"streaming_ft={dft} is a `drafter` export.*drafter={dft}"
     ):
-        eval_job.check_exports(root / "A", a.cfg, dft, None)
+        RowExports.check(base, dft, None)
     with pytest.raises(
         CheckpointMismatchError, match=rf"drafter={ft} is a `streaming_ft`.*streaming_ft={ft}"
     ):
-        eval_job.check_exports(root / "A", a.cfg, None, ft)
+        RowExports.check(base, None, ft)
     (dft / "metadata.json").unlink()  # a DFlash config.json alone says what it is
     with pytest.raises(CheckpointMismatchError, match=r"is a `drafter` export \(its config.json is a DFlash"):
-        eval_job.check_exports(root / "A", a.cfg, dft, None)
+        RowExports.check(base, dft, None)
 
     def no_work(*args, **kwargs):
         raise AssertionError("eval prepared data or ran a row before checking its exports")

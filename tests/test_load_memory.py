@@ -25,7 +25,7 @@ from flashdrive_train.model.presets import load_preset
 SCRIPT = r"""
 import json, sys
 import torch, safetensors.torch, tokenizers, huggingface_hub  # every import the load makes, first
-from flashdrive_train.model.checkpoint import load_vla
+from flashdrive_train.model import load_vla
 
 def status(field):
     with open("/proc/self/status") as f:

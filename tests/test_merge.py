@@ -15,8 +15,7 @@ from safetensors.torch import load_file
 
 from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer
 from flashdrive_train.jobs import merge
-from flashdrive_train.model import save_vla
-from flashdrive_train.model.checkpoint import load_vla
+from flashdrive_train.model import load_vla, save_vla
 from flashdrive_train.model.loading import CheckpointMismatchError
 from flashdrive_train.model.tokens import TokenIds
 from flashdrive_train.model.vla import EXPERT_PARTS

@@ -12,9 +12,9 @@ from helpers.models import tiny_inputs
 from helpers.release import OMITTED_IN_1_5, install_in_hf_cache, release_config_for, write_release
 from safetensors import safe_open
 
+from flashdrive_train.model import Base, load_vla
 from flashdrive_train.model import checkpoint as ckpt_mod
 from flashdrive_train.model.backbone import BackboneNotFoundError
-from flashdrive_train.model.checkpoint import load_base, load_vla, read_vla_config
 from flashdrive_train.model.kv_cache import KVCache
 from flashdrive_train.model.loading import CheckpointMismatchError
 from flashdrive_train.model.vla import action_positions
@@ -43,7 +43,7 @@ def test_fixture_is_release_shaped(release):
 
 
 def test_release_parses_from_its_backbone(release):
-    cfg = read_vla_config(release.checkpoint, backbone=release.backbone)
+    cfg = Base.resolve(release.checkpoint, backbone=release.backbone).vla_config
     want = release.model.cfg
     assert cfg.vlm == want.vlm and cfg.tokens == want.tokens
     assert cfg.expert == dataclasses.replace(want.expert, dtype="bfloat16")  # the release's expert_cfg.dtype
@@ -106,8 +106,8 @@ def test_backbone_from_the_hugging_face_cache(release, tmp_path, monkeypatch):
 
     install_in_hf_cache(release.backbone, tmp_path / "hub", release.hub_id)
     monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
-    cfg = read_vla_config(release.checkpoint)  # no backbone option: found by its hub id in the cache
-    assert cfg == read_vla_config(release.checkpoint, backbone=release.backbone)
+    cfg = Base.resolve(release.checkpoint).vla_config  # no backbone option: found by its hub id in the cache
+    assert cfg == Base.resolve(release.checkpoint, backbone=release.backbone).vla_config
 
 
 def test_no_backbone_anywhere_is_one_error_naming_where_it_looked(release, tmp_path, monkeypatch):
@@ -120,20 +120,20 @@ def test_no_backbone_anywhere_is_one_error_naming_where_it_looked(release, tmp_p
     assert release.hub_id in msg and str(tmp_path / "empty-hub") in msg and "backbone=" in msg
     assert "config.json" in msg
     with pytest.raises(BackboneNotFoundError, match="backbone=.*nowhere.*no config.json"):
-        read_vla_config(release.checkpoint, backbone=tmp_path / "nowhere")
+        Base.resolve(release.checkpoint, backbone=tmp_path / "nowhere")
 
 
 def test_chat_ids_come_from_the_tokenizer(release):
     from tokenizers import Tokenizer
 
     tok = Tokenizer.from_file(str(release.backbone / "tokenizer.json"))
-    cfg = read_vla_config(release.checkpoint, backbone=release.backbone)
+    cfg = Base.resolve(release.checkpoint, backbone=release.backbone).vla_config
     assert (cfg.tokens.im_start_token_id, cfg.tokens.im_end_token_id) == (
         tok.token_to_id("<|im_start|>"),
         tok.token_to_id("<|im_end|>"),
     )
     moved = {"<|im_start|>": 11, "<|im_end|>": 12}.get  # a tokenizer that puts them elsewhere
-    cfg = read_vla_config(release.checkpoint, backbone=release.backbone, token_to_id=moved)
+    cfg = Base.resolve(release.checkpoint, backbone=release.backbone, token_to_id=moved).vla_config
     assert (cfg.tokens.im_start_token_id, cfg.tokens.im_end_token_id) == (11, 12)
 
 
@@ -141,7 +141,7 @@ def test_every_expert_cfg_key_applies(tmp_path):
     fx = write_release(
         tmp_path, expert_extra={"rms_norm_eps": 1e-5, "rope_theta": 1234.0, "initializer_range": 0.1}
     )
-    cfg = read_vla_config(fx.checkpoint, backbone=fx.backbone)
+    cfg = Base.resolve(fx.checkpoint, backbone=fx.backbone).vla_config
     assert cfg.expert_text.rms_norm_eps == 1e-5 and cfg.expert_text.rope_theta == 1234.0
     assert cfg.vlm.text.rms_norm_eps == 1e-6 and cfg.vlm.text.rope_theta == 10000.0  # the VLM keeps its own
     assert cfg.expert_text.hidden_size == fx.model.cfg.expert.hidden_size
@@ -215,13 +215,10 @@ def test_shape_mismatch_named_before_weights_are_read(fresh, no_weights_read):
     assert "expert.layers.0.mlp.gate_proj.weight: checkpoint [128, 64] vs model [96, 64]" in msg
 
 
-def test_load_base_on_a_release_folder(fresh):
-    model, tok = load_base(
-        fresh.checkpoint,
-        backbone=fresh.backbone,
-        dtype="bfloat16",
-        keep_fp32=("expert", "action_in_proj", "action_out_proj"),
-    )
+def test_a_release_base_loads_with_its_tokenizer(fresh):
+    base = Base.resolve(fresh.checkpoint, backbone=fresh.backbone).check()
+    tok = base.tokenizer()
+    model = base.load(dtype="bfloat16", keep_fp32=("expert", "action_in_proj", "action_out_proj"))
     ids = model.token_ids
     assert tok.get_vocab_size() == model.cfg.vlm.text.vocab_size == fresh.config["vocab_size"]
     assert (
@@ -235,10 +232,10 @@ def test_load_base_on_a_release_folder(fresh):
     )
 
 
-def test_load_base_without_a_tokenizer_anywhere(fresh, tmp_path, no_weights_read):
+def test_a_release_base_without_a_tokenizer_anywhere(fresh, tmp_path, no_weights_read):
     (fresh.backbone / "tokenizer.json").unlink()
     with pytest.raises(FileNotFoundError, match=r"no tokenizer; looked in .*tokenizer\.json.*backbone="):
-        load_base(fresh.checkpoint, backbone=fresh.backbone)
+        Base.resolve(fresh.checkpoint, backbone=fresh.backbone)
 
 
 def test_release_config_is_not_our_writer(fresh):
@@ -260,7 +257,7 @@ def test_image_statistics_come_from_the_backbone(fresh):
     proc = json.loads((fresh.backbone / "preprocessor_config.json").read_text())
     proc["image_mean"], proc["image_std"] = [0.4, 0.45, 0.5], [0.2, 0.25, 0.3]
     (fresh.backbone / "preprocessor_config.json").write_text(json.dumps(proc))
-    cfg = read_vla_config(fresh.checkpoint, backbone=fresh.backbone)
+    cfg = Base.resolve(fresh.checkpoint, backbone=fresh.backbone).vla_config
     assert cfg.image.image_mean == (0.4, 0.45, 0.5) and cfg.image.image_std == (0.2, 0.25, 0.3)
 
 
@@ -269,4 +266,5 @@ def test_vlm_name_or_path_may_be_a_local_folder(fresh, tmp_path, monkeypatch):
 
     monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "empty-hub"))
     _edit(fresh.checkpoint, vlm_name_or_path=str(fresh.backbone))  # NVIDIA's from_pretrained takes a path too
-    assert read_vla_config(fresh.checkpoint) == read_vla_config(fresh.checkpoint, backbone=fresh.backbone)
+    found = Base.resolve(fresh.checkpoint).vla_config
+    assert found == Base.resolve(fresh.checkpoint, backbone=fresh.backbone).vla_config

@@ -17,7 +17,7 @@ from helpers.release import write_release
 from safetensors.torch import load_file
 from transformers import AutoModel, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-from flashdrive_train.model.checkpoint import load_vla
+from flashdrive_train.model import load_vla
 
 ATOL = 1e-4
 # a key beyond the four widths, large enough that ignoring it would show (the VLM keeps 1e-6)

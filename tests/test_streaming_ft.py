@@ -11,8 +11,7 @@ from helpers.jobs import compose_ft
 from flashdrive_train.data.batch import BatchBuilder
 from flashdrive_train.data.datamodule import DrivingDataModule
 from flashdrive_train.jobs import streaming_ft
-from flashdrive_train.model import load_vla
-from flashdrive_train.model.checkpoint import load_base
+from flashdrive_train.model import Base, load_vla
 from flashdrive_train.model.loading import CheckpointMismatchError, read_safetensors_dir
 from flashdrive_train.model.provenance import base_fingerprint
 
@@ -35,7 +34,8 @@ class Recorder(L.Callback):
 
 def test_only_expert_and_projections_train(ft_setup):
     tmp, path, base = ft_setup
-    model, tok = load_base(base)
+    resolved = Base.resolve(base)
+    model, tok = resolved.load(), resolved.tokenizer()
     before = {k: v.clone() for k, v in model.state_dict().items()}
     builder = BatchBuilder(model, tok)
     dm = DrivingDataModule(
@@ -71,7 +71,8 @@ def test_only_expert_and_projections_train(ft_setup):
 
 def test_rollout_keeps_no_graph_and_the_loss_reaches_the_expert(ft_setup):
     tmp, path, base = ft_setup
-    model, tok = load_base(base)
+    resolved = Base.resolve(base)
+    model, tok = resolved.load(), resolved.tokenizer()
     builder = BatchBuilder(model, tok)
     dm = DrivingDataModule(
         path, model.cfg, streaming_ft.RolloutCollate(builder), batch_size=2, l_range=(4, 4), val_fraction=0.0
@@ -100,17 +101,11 @@ def test_run_exports_an_overlay_and_reports_three_settings(ft_setup, monkeypatch
     # spies: the held-out evaluation runs on the trainer's device (Lightning's teardown has moved the
     # module to the CPU by then): the base is read onto it and both models are there when scored
     trainers, loads, evaluated = [], [], []
-    build_trainer, load, evaluate = (
-        streaming_ft.build_trainer,
-        streaming_ft.load_base,
-        streaming_ft.evaluate_streaming,
-    )
+    build_trainer, load, evaluate = streaming_ft.build_trainer, Base.load, streaming_ft.evaluate_streaming
     monkeypatch.setattr(
         streaming_ft, "build_trainer", lambda c: trainers.append(build_trainer(c)) or trainers[-1]
     )
-    monkeypatch.setattr(
-        streaming_ft, "load_base", lambda *a, **k: loads.append(k.get("device")) or load(*a, **k)
-    )
+    monkeypatch.setattr(Base, "load", lambda self, **k: loads.append(k.get("device")) or load(self, **k))
 
     def spy(base_model, tuned, *args):
         evaluated.append({next(m.parameters()).device for m in (base_model, tuned)})

@@ -7,8 +7,8 @@ from helpers.release import backbone_of, chat_token_lookup, release_config_json
 
 from flashdrive_train.data.world import COC_WORDS
 from flashdrive_train.data.world.tokenizer import build_tiny_tokenizer, write_tiny_backbone_tokenizer
+from flashdrive_train.model.alpamayo_config import alpamayo_config, vla_config_from_alpamayo
 from flashdrive_train.model.cameras import CAMERAS
-from flashdrive_train.model.checkpoint import alpamayo_config, vla_config_from_alpamayo
 from flashdrive_train.model.config import ConfigFieldError, WindowConfig
 from flashdrive_train.model.presets import load_preset, preset_names
 from flashdrive_train.model.tokenizer import (

@@ -25,7 +25,6 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -33,9 +32,11 @@ from torch import Tensor
 from ..choices import ROW_SWITCHES as SWITCHES
 from ..data.batch import BatchBuilder, VLABatch
 from ..data.windows import Window
-from ..model.checkpoint import load_base, torch_dtype
-from ..model.drafter import Drafter, check_drafter_export, load_drafter
+from ..model.base import Base
+from ..model.checkpoint import torch_dtype
+from ..model.drafter import Drafter, DrafterExport
 from ..model.kv_cache import KVCache
+from ..model.overlay import Overlay
 from ..model.text import fuse_projections
 from ..model.vla import AlpamayoVLA, UnguidedBranch
 from .adaptive import AdaptiveSteps
@@ -163,27 +164,24 @@ class Engine:
     @classmethod
     def load(
         cls,
-        base: str | Path,
+        base: Base,
         switches: Switches = Switches(),
         cfg: EngineConfig | None = None,
         *,
-        streaming_ft: str | Path | None = None,
-        drafter: str | Path | None = None,
+        streaming_ft: Overlay | None = None,
+        drafter: DrafterExport | None = None,
         device: str | torch.device = "cpu",
-        backbone: str | Path | None = None,
         dtype: str | torch.dtype | None = None,
     ) -> Engine:
-        """An engine over a base checkpoint directory (with its ``tokenizer.json``), a ``streaming_ft``
-        export overlaid on its expert, and a ``drafter`` export for speculative decoding. Every weight
-        is read straight into ``dtype`` (``engine_dtype``) on ``device``: no fp32 copy of the model."""
+        """An engine over a resolved base (``Base.resolve``; its tokenizer), a ``streaming_ft`` overlay
+        on its expert and a ``drafter`` export for speculative decoding, both already checked against
+        the base (``Base.check_overlay``, ``Base.check_drafter``), so nothing is checked twice. Every
+        weight is read straight into ``dtype`` (``engine_dtype``) on ``device``: no fp32 copy of the
+        model."""
         dtype = engine_dtype(dtype, device) if not isinstance(dtype, torch.dtype) else dtype
-        model, tokenizer = load_base(
-            base, overlay=streaming_ft, backbone=backbone, dtype=dtype, device=device
-        )
-        d = None
-        if drafter is not None:
-            check_drafter_export(drafter, base, model.cfg.vlm.text)  # before its weights are read
-            d = load_drafter(drafter, device=device, dtype=dtype)
+        tokenizer = base.tokenizer()  # before any weight is read
+        model = base.load(overlay=streaming_ft, dtype=dtype, device=device)
+        d = drafter.load(device=device, dtype=dtype) if drafter is not None else None
         return cls(model, BatchBuilder(model, tokenizer), switches, cfg, d)
 
     def _compile(self) -> None:

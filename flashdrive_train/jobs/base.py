@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..compose import compose_job
 from ..export import EXPORT, resolve_export
+from ..model.base import Base
 from ..model.presets import load_preset
 from .common import to_plain, vla_config
 from .rundir import Preempted, literal, nested_build, override, preempted
@@ -165,11 +166,17 @@ def resolve_base(cfg: DictConfig) -> Path:
     return _cached_build(cfg, "sft", "tiny_base", list(to_plain(cfg.get("base_sft_overrides")) or []))
 
 
+def checked_base(cfg: DictConfig, path: Path) -> Base:
+    """The base at ``path`` (``resolve_base``'s) resolved with the job's ``backbone`` (the folder of the
+    backbone a release base names by ``vlm_name_or_path``; unset: that id as a local folder or in the
+    Hugging Face cache) and checked (``Base.check``): jobs call it first, so a bad base fails before
+    data is prepared or a weight is read."""
+    return Base.resolve(path, backbone=cfg.get("backbone")).check()
+
+
 def base_options(cfg: DictConfig) -> dict:
-    """``load_base`` keywords from a job's config: ``backbone`` (the folder of the backbone a release
-    base names by ``vlm_name_or_path``; unset: that id as a local folder or in the Hugging Face cache)
-    and ``model.dtype`` (the frozen parts' dtype)."""
-    return {"backbone": cfg.get("backbone"), "dtype": cfg.model.get("dtype", "float32")}
+    """``Base.load`` keywords from a job's config: ``model.dtype`` (the frozen parts' dtype)."""
+    return {"dtype": cfg.model.get("dtype", "float32")}
 
 
 def resolve_job_export(cfg: DictConfig, job: str) -> Path:

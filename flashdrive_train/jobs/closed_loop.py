@@ -30,17 +30,15 @@ from omegaconf import DictConfig
 from ..data.windows import WindowSpec
 from ..data.world import SyntheticWorldConfig
 from ..data.world.trace import simulate
-from ..inference.engine import STAGES, Engine, Switches
+from ..inference.engine import STAGES, Engine
+from ..inference.rows import engine_config
 from ..inference.scoring import aggregate_latency
 from ..metrics import clip_mean_se
-from ..model.checkpoint import check_base
 from ..report import RESULT, Table, pm, save_figure, show, subplots, write_json, write_markdown
 from ..sim import ClosedLoopConfig, ClosedLoopWorld, EpisodeTrace, episode_metrics
-from .base import resolve_base, resolve_job_export
 from .common import start, to_plain
-from .eval import check_exports, engine_config, latency_chart, load_row_engine
+from .eval import latency_chart, setup_rows
 from .logs import Logged, record
-from .training import build_datamodule, ensure_prepared, eval_set
 
 log = logging.getLogger(__name__)
 
@@ -176,26 +174,15 @@ def report(result: dict[str, Any], out: Path, traces: dict[str, list[EpisodeTrac
 
 def run(cfg: DictConfig) -> dict[str, Any]:
     out = start(cfg)
-    rows_cfg = {name: Switches.parse(to_plain(sw) or {}) for name, sw in to_plain(cfg.rows).items()}
-    if not rows_cfg:
-        raise ValueError("closed_loop: rows is empty; give at least one row of engine switches")
     if cfg.data.source != "synthetic":
         raise ValueError(
             f"closed_loop: data.source={cfg.data.source}: the loop runs the synthetic world only"
         )
     sim_cfg = ClosedLoopConfig.from_dict(to_plain(cfg.sim) or {})
-    base_dir = resolve_base(cfg)
-    model_cfg = check_base(base_dir, backbone=cfg.get("backbone"))
-    ft_dir = resolve_job_export(cfg, "streaming_ft") if any(s.streaming for s in rows_cfg.values()) else None
-    drafter_dir = (
-        resolve_job_export(cfg, "drafter") if any(s.speculative for s in rows_cfg.values()) else None
-    )
-    check_exports(base_dir, model_cfg, ft_dir, drafter_dir)
-    prepared_dir, prep = ensure_prepared(cfg, model_cfg)
+    setup = setup_rows(cfg, "closed_loop")
+    model_cfg, held_out_set, device = setup.base.vla_config, setup.held_out_set, setup.device
     cl = to_plain(cfg.closed_loop)
     spec = WindowSpec.from_config(model_cfg.window)
-    dm = build_datamodule(cfg, prepared_dir, model_cfg, collate=None)
-    held_out_set = eval_set(cfg, model_cfg, dm)
     clips = held_out_set.clips(1, cl.get("max_clips"))
     # the world renders at the model's frame size, as prepare resizes recorded clips to it
     world_cfg = dataclasses.replace(
@@ -210,16 +197,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             f"closed_loop.steps={steps}: expected < {world_cfg.num_poses - spec.num_past} "
             f"(a clip of {world_cfg.num_poses} poses, episodes start at pose {spec.num_past})"
         )
-    device = torch.device(
-        cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
-    )
     g = torch.Generator().manual_seed(cfg.seed)
     noise = torch.randn(len(episodes), steps, 1, model_cfg.action_space.n_waypoints, 2, generator=g)
     ecfg = engine_config(to_plain(cfg.engine), cl)
     rows, traces = {}, {}
-    for name, sw in rows_cfg.items():
+    for name, sw in setup.rows.items():
         log.info("closed_loop: row %s (%s)", name, sw.label())
-        engine = load_row_engine(cfg, base_dir, sw, ecfg, ft_dir, drafter_dir, device)
+        engine = setup.engine(sw, ecfg)
         rows[name], traces[name] = run_row(
             engine, episodes, world_cfg, spec, sim_cfg, steps, noise, cl["warmup"]
         )
@@ -232,10 +216,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "warmup": cl["warmup"],
             "plot_episodes": cl["plot_episodes"],
             "sim": dataclasses.asdict(sim_cfg),
-            "base": str(base_dir),
-            "streaming_ft": str(ft_dir) if ft_dir else None,
-            "drafter": str(drafter_dir) if drafter_dir else None,
-            "data_fingerprint": prep["fingerprint"],
+            "base": str(setup.base.path),
+            **setup.export_paths(),
+            "data_fingerprint": setup.prep["fingerprint"],
             "eval_set": held_out_set.info(),
         },
     }

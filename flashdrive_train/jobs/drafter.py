@@ -36,12 +36,11 @@ from ..data.windows import Window
 from ..inference.capture import capture, capture_streaming
 from ..inference.closed_loop import closed_loop, summarize
 from ..inference.speculative import SpecStats
-from ..model.checkpoint import check_base, load_base
 from ..model.drafter import Drafter, drafter_config_for, save_drafter
-from ..model.provenance import base_fingerprint, read_export_metadata
+from ..model.provenance import read_export_metadata
 from ..model.vla import AlpamayoVLA
 from ..report import Table, pm, save_figure, show, subplots, write_json
-from .base import base_options, resolve_base
+from .base import base_options, checked_base, resolve_base
 from .common import start, to_plain
 from .logs import Logged
 from .runner import fit_evaluate_export
@@ -319,9 +318,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     block = int(cfg.block)
     base_dir = resolve_base(cfg)
     # base and dataset are checked (and the data prepared) before any weight is read
-    prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
-    fingerprint = base_fingerprint(base_dir)  # of the target loaded now, recorded in the export
-    target, tokenizer = load_base(base_dir, **base_options(cfg))
+    base = checked_base(cfg, base_dir)
+    prepared_dir, prep = ensure_prepared(cfg, base.vla_config)
+    fingerprint = base.fingerprint  # of the target loaded now, recorded in the export
+    target, tokenizer = base.load(**base_options(cfg)), base.tokenizer()
     dcfg = to_plain(cfg.drafter)
     drafter = _new_drafter(target, dcfg, block)
     builder = BatchBuilder(target, tokenizer)

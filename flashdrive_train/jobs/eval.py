@@ -14,40 +14,26 @@ reports latency as speedups against the baseline row of the same run; millisecon
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import DictConfig
 
-from ..inference.adaptive import AdaptiveSteps
+from ..data.datamodule import EvalClips
 from ..inference.engine import STAGES, Engine, EngineConfig, Switches, engine_dtype
+from ..inference.rows import RowExports, engine_config, row_engine
 from ..inference.scoring import add_paired_differences, add_speedups, score_row
-from ..model.checkpoint import check_base, check_overlay, check_overlay_values
-from ..model.config import VLAConfig
-from ..model.drafter import check_drafter_export, check_drafter_values
+from ..model.base import Base
 from ..progress import track
 from ..report import RESULT, Table, pm, save_figure, show, subplots, write_json, write_markdown
-from .base import base_options, resolve_base, resolve_job_export
+from .base import base_options, checked_base, resolve_base, resolve_job_export
 from .common import start, to_plain
 from .logs import Logged, record
 from .training import build_datamodule, ensure_prepared, eval_set
 
 log = logging.getLogger(__name__)
-
-
-def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
-    a = e["adaptive"]
-    return EngineConfig(
-        max_new_tokens=ev["max_new_tokens"],
-        num_steps=e.get("num_steps"),
-        adaptive=AdaptiveSteps(num_steps=a["num_steps"], reuse=tuple(a["reuse"])),
-        compile_mode=e["compile_mode"],
-        quant_group_size=e["quant_group_size"],
-        cache_bucket=e["cache_bucket"],
-        guidance_weight=e.get("guidance_weight"),
-        noise_temperature=e.get("noise_temperature", 1.0),
-    )
 
 
 def report(result: dict[str, Any], out: Path) -> Logged:
@@ -109,72 +95,67 @@ def latency_chart(rows: dict[str, dict[str, Any]], gpu: bool, path: Path) -> Pat
     return save_figure(fig, path)
 
 
-def check_exports(
-    base_dir: Path, model_cfg: VLAConfig, streaming_ft: Path | None, drafter: Path | None
-) -> None:
-    """Every export the rows will use, against the base, before any row runs (or data is prepared):
-    each is the job's kind, fits the base, records the base's fingerprint and holds finite tensors."""
-    if streaming_ft is not None:
-        check_overlay(streaming_ft, base_dir, model_cfg, arg="streaming_ft")
-        check_overlay_values(streaming_ft, base_dir, arg="streaming_ft")
-    if drafter is not None:
-        check_drafter_export(drafter, base_dir, model_cfg.vlm.text)
-        check_drafter_values(drafter)
+@dataclass(frozen=True)
+class RowSetup:
+    """What every row of a table (``eval``'s, ``closed_loop``'s) runs on, set up before any row: the
+    rows' switches, the checked base and exports, the prepared held-out set, the device and the
+    engine's dtype."""
+
+    rows: dict[str, Switches]
+    base: Base
+    exports: RowExports
+    prep: dict[str, Any]  # ensure_prepared's record of the prepared data
+    held_out_set: EvalClips
+    device: torch.device
+    dtype: torch.dtype  # engine.dtype (``engine_dtype``; auto falls back to model.dtype off CUDA)
+
+    def engine(self, switches: Switches, ecfg: EngineConfig) -> Engine:
+        """The engine of one row (``inference.rows.row_engine``)."""
+        return row_engine(self.base, switches, ecfg, self.exports, device=self.device, dtype=self.dtype)
+
+    def export_paths(self) -> dict[str, str | None]:
+        """The exports' folders, as the result's meta records them."""
+        ft, drafter = self.exports.streaming_ft, self.exports.drafter
+        return {
+            "streaming_ft": str(ft.path) if ft else None,
+            "drafter": str(drafter.path) if drafter else None,
+        }
 
 
-def load_row_engine(
-    cfg: DictConfig,
-    base_dir: Path,
-    switches: Switches,
-    ecfg: EngineConfig,
-    ft_dir: Path | None,
-    drafter_dir: Path | None,
-    device: str,
-) -> Engine:
-    """The engine of one row (eval's and closed_loop's): the base, plus the streaming_ft overlay and
-    the drafter where the row's switches use them, in ``engine.dtype`` (``engine_dtype``; auto falls back
-    to ``model.dtype`` off CUDA)."""
-    options = base_options(cfg)
-    options["dtype"] = engine_dtype(cfg.engine.get("dtype", "auto"), device, options["dtype"])
-    return Engine.load(
-        base_dir,
-        switches,
-        ecfg,
-        streaming_ft=ft_dir if switches.streaming else None,
-        drafter=drafter_dir if switches.speculative else None,
-        device=device,
-        **options,
+def setup_rows(cfg: DictConfig, job: str) -> RowSetup:
+    """The rows of ``cfg.rows``, then the base and every export a row will use, checked before data is
+    prepared or a weight is read, then the prepared held-out set (``eval_set``) and the device."""
+    rows = {name: Switches.parse(to_plain(sw) or {}) for name, sw in to_plain(cfg.rows).items()}
+    if not rows:
+        raise ValueError(f"{job}: rows is empty; give at least one row of engine switches")
+    base = checked_base(cfg, resolve_base(cfg))  # before data or weights
+    ft_dir = resolve_job_export(cfg, "streaming_ft") if any(s.streaming for s in rows.values()) else None
+    drafter_dir = resolve_job_export(cfg, "drafter") if any(s.speculative for s in rows.values()) else None
+    exports = RowExports.check(base, ft_dir, drafter_dir)
+    prepared_dir, prep = ensure_prepared(cfg, base.vla_config)
+    dm = build_datamodule(cfg, prepared_dir, base.vla_config, collate=None)
+    held_out_set = eval_set(cfg, base.vla_config, dm)
+    device = torch.device(
+        cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     )
+    dtype = engine_dtype(cfg.engine.get("dtype", "auto"), device, base_options(cfg)["dtype"])
+    return RowSetup(rows, base, exports, prep, held_out_set, device, dtype)
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
     out = start(cfg)
-    rows_cfg = {name: Switches.parse(to_plain(sw) or {}) for name, sw in to_plain(cfg.rows).items()}
-    if not rows_cfg:
-        raise ValueError("eval: rows is empty; give at least one row of engine switches")
-    base_dir = resolve_base(cfg)
-    model_cfg = check_base(base_dir, backbone=cfg.get("backbone"))  # before data or weights
-    ft_dir = resolve_job_export(cfg, "streaming_ft") if any(s.streaming for s in rows_cfg.values()) else None
-    drafter_dir = (
-        resolve_job_export(cfg, "drafter") if any(s.speculative for s in rows_cfg.values()) else None
-    )
-    check_exports(base_dir, model_cfg, ft_dir, drafter_dir)
-    prepared_dir, prep = ensure_prepared(cfg, model_cfg)
+    setup = setup_rows(cfg, "eval")
+    model_cfg, held_out_set, device = setup.base.vla_config, setup.held_out_set, setup.device
     ev = to_plain(cfg.eval)
-    dm = build_datamodule(cfg, prepared_dir, model_cfg, collate=None)
-    held_out_set = eval_set(cfg, model_cfg, dm)
     clips = held_out_set.clips(ev["steps"], ev.get("max_clips"))
-    device = torch.device(
-        cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
-    )
     g = torch.Generator().manual_seed(cfg.seed)
     n_waypoints = model_cfg.action_space.n_waypoints
     noise = torch.randn(len(clips), ev["steps"], ev["num_samples"], n_waypoints, 2, generator=g)
     ecfg = engine_config(to_plain(cfg.engine), ev)
     rows = {}
-    for name, sw in track(rows_cfg.items(), "eval: rows", unit="rows"):
+    for name, sw in track(setup.rows.items(), "eval: rows", unit="rows"):
         log.info("eval: row %s (%s)", name, sw.label())
-        engine = load_row_engine(cfg, base_dir, sw, ecfg, ft_dir, drafter_dir, device)
+        engine = setup.engine(sw, ecfg)
         rows[name] = score_row(engine, clips, noise, ev["warmup"], ev["warmup_clips"], name=name)
     add_speedups(rows, next(iter(rows)))
     add_paired_differences(rows, next(iter(rows)))
@@ -192,10 +173,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "num_samples": ev["num_samples"],
             "aggregation": "mean of per-clip means",
             "latency": "per stage, mean over scored steps, first trajectory only",
-            "base": str(base_dir),
-            "streaming_ft": str(ft_dir) if ft_dir else None,
-            "drafter": str(drafter_dir) if drafter_dir else None,
-            "data_fingerprint": prep["fingerprint"],
+            "base": str(setup.base.path),
+            **setup.export_paths(),
+            "data_fingerprint": setup.prep["fingerprint"],
             "eval_set": held_out_set.info(),
         },
     }

@@ -17,11 +17,10 @@ from typing import Any
 from omegaconf import DictConfig
 
 from ..export import read_metadata, resolve_export, write_export, write_merged
-from ..model.checkpoint import check_base, check_overlay, check_overlay_values, torch_dtype
+from ..model.checkpoint import torch_dtype
 from ..model.hf_vlm import HF_VLM_DIR, write_hf_vlm_of
-from ..model.provenance import base_fingerprint
 from ..report import RESULT, write_json
-from .base import resolve_base
+from .base import checked_base, resolve_base
 from .common import start
 
 log = logging.getLogger(__name__)
@@ -46,20 +45,18 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "merge: nothing to write; set streaming_ft=<export> (base + that overlay as one checkpoint) "
             "and/or hf_vlm=true (the base's VLM as a transformers Qwen3-VL folder)"
         )
-    base = resolve_base(cfg)
-    backbone = cfg.get("backbone")
-    base_cfg = check_base(base, backbone=backbone)  # before any weight is read
-    overlay = resolve_export(Path(cfg.streaming_ft)) if cfg.get("streaming_ft") else None
-    if overlay is not None:
-        check_overlay(overlay, base, base_cfg, arg="streaming_ft")
-        check_overlay_values(overlay, base, arg="streaming_ft")
+    base = checked_base(cfg, resolve_base(cfg))  # before any weight is read
+    overlay = None
+    if cfg.get("streaming_ft"):
+        given = resolve_export(Path(cfg.streaming_ft))
+        overlay = base.check_overlay(given, arg="streaming_ft").check_values().path
     dtype = torch_dtype(cfg.dtype)
     overlay_meta = read_metadata(overlay) if overlay is not None else {}
     meta = {
         "job": "merge",
         "step": int(overlay_meta.get("step", 0)),
-        "parent_checkpoint": str(base),
-        "base_fingerprint": base_fingerprint(base),
+        "parent_checkpoint": str(base.path),
+        "base_fingerprint": base.fingerprint,
         "streaming_ft": None if overlay is None else str(overlay),
         "streaming_ft_metadata": {k: overlay_meta[k] for k in _OVERLAY_PROVENANCE if k in overlay_meta},
         "dtype": cfg.dtype,
@@ -69,10 +66,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
     def write(folder: Path) -> None:
         if overlay is not None:
-            merged.update(write_merged(base, overlay, folder, dtype=dtype))
-            log.info("merge: %d tensors from %s over %s", len(merged["from_overlay"]), overlay, base)
+            merged.update(write_merged(base.path, overlay, folder, dtype=dtype))
+            log.info("merge: %d tensors from %s over %s", len(merged["from_overlay"]), overlay, base.path)
         if cfg.hf_vlm:
-            write_hf_vlm_of(base, folder / HF_VLM_DIR, backbone=backbone, dtype=dtype)
+            write_hf_vlm_of(base, folder / HF_VLM_DIR, dtype=dtype)
 
     link = write_export(out, write, train_config=cfg, metadata=meta)
     result = {

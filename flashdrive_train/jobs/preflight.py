@@ -1,7 +1,7 @@
 """The paths a job will read, checked when it starts (``common.start``), before it prepares data, builds
 a cached base or loads a weight: each exists and is of its kind, so a mistyped ``ckpt_path`` fails in a
 second, not after minutes of prepare and a base build. What each holds is checked where it is read
-(``check_base``, ``check_overlay``), except the checkpoint, whose check is cheap (``ckpt_check``)."""
+(``Base.check``, ``Base.check_overlay``), except the checkpoint, whose check is cheap (``ckpt_check``)."""
 
 from __future__ import annotations
 

@@ -29,12 +29,11 @@ from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
 from ..inference.streaming import StreamingState, window_batch
 from ..metrics import ade, clip_mean_se, mean_of_clip_means, min_ade, paired_clip_difference, token_accuracy
-from ..model.checkpoint import check_base, load_base, save_overlay
-from ..model.provenance import base_fingerprint
+from ..model.overlay import save_overlay
 from ..model.vla import EXPERT_PARTS, AlpamayoVLA, action_positions
 from ..progress import track
 from ..report import Table, save_figure, show, subplots, write_json, write_markdown
-from .base import base_options, resolve_base
+from .base import base_options, checked_base, resolve_base
 from .common import start, to_plain
 from .logs import Logged
 from .nav_rollouts import evaluate_navigation, guided, navigation_groups, without_navigation
@@ -489,9 +488,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     L.seed_everything(cfg.seed, workers=True)
     base_dir = resolve_base(cfg)
     # base and dataset are checked (and the data prepared) before any weight is read
-    prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
-    fingerprint = base_fingerprint(base_dir)  # of the weights loaded now, recorded in the export
-    model, tokenizer = load_base(base_dir, **base_options(cfg), keep_fp32=TRAINED_PARTS)  # fp32 masters
+    base_checkpoint = checked_base(cfg, base_dir)
+    prepared_dir, prep = ensure_prepared(cfg, base_checkpoint.vla_config)
+    fingerprint = base_checkpoint.fingerprint  # of the weights loaded now, recorded in the export
+    model = base_checkpoint.load(**base_options(cfg), keep_fp32=TRAINED_PARTS)  # fp32 masters
+    tokenizer = base_checkpoint.tokenizer()
     log.info("streaming_ft: base %s (%s)", base_dir, fingerprint)
     ft_settings = to_plain(cfg.streaming_ft)
     builder = BatchBuilder(model, tokenizer)
@@ -507,7 +508,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         eval_cfg = to_plain(cfg.eval)
         # on the training device: Lightning's teardown has moved the trained model to the CPU
         device = trainer.strategy.root_device
-        base, _ = load_base(base_dir, **base_options(cfg), device=device)
+        base = base_checkpoint.load(**base_options(cfg), device=device)
         clips = held_out_set.clips(eval_cfg["steps"], eval_cfg.get("max_clips"))
         # the clips stream in lockstep, one slot layout for all: route texts of other lengths cannot
         # share it, so the streaming gap is measured without navigation and navigation apart, below

@@ -22,11 +22,10 @@ from ..inference.adaptive import AdaptiveSteps, propose_reuse, velocity_stats
 from ..inference.decode import decode_coc
 from ..inference.predict import sample_trajectories
 from ..metrics import ade
-from ..model.checkpoint import check_base, load_base
 from ..model.vla import action_positions
 from ..progress import track
 from ..report import RESULT, Table, save_figure, show, subplots, write_json
-from .base import base_options, resolve_base
+from .base import base_options, checked_base, resolve_base
 from .common import start, to_plain
 from .logs import Logged, record
 from .training import build_datamodule, ensure_prepared, eval_set
@@ -97,8 +96,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     out = start(cfg)
     base_dir = resolve_base(cfg)
     # base and dataset are checked (and the data prepared) before any weight is read
-    prepared_dir, prep = ensure_prepared(cfg, check_base(base_dir, backbone=cfg.get("backbone")))
-    model, tokenizer = load_base(base_dir, **base_options(cfg))
+    base = checked_base(cfg, base_dir)
+    prepared_dir, prep = ensure_prepared(cfg, base.vla_config)
+    model, tokenizer = base.load(**base_options(cfg)), base.tokenizer()
     model.eval()
     v, ev = to_plain(cfg.velocity), to_plain(cfg.eval)
     dm = build_datamodule(cfg, prepared_dir, model.cfg, collate=None)

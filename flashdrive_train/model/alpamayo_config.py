@@ -128,7 +128,7 @@ def _chat_ids(d: dict[str, Any], source: str, token_to_id: TokenLookup | None) -
         return {k: int(d[k]) for k in names}
     raise ValueError(
         f"{source}: the ids of <|im_start|>/<|im_end|> come from the backbone's tokenizer, and none was "
-        "given (read_vla_config reads them from the backbone folder's tokenizer.json)"
+        "given (Base.resolve reads them from the backbone folder's tokenizer.json)"
     )
 
 
@@ -264,7 +264,7 @@ def _vlm_config(d: dict[str, Any], source: str, backbone: Backbone | None) -> tu
     else:
         raise ValueError(
             f"{source}: names its backbone by vlm_name_or_path={d.get('vlm_name_or_path')!r} and inlines no "
-            "vlm_config; the backbone folder is needed for its shapes (read_vla_config resolves it)"
+            "vlm_config; the backbone folder is needed for its shapes (Base.resolve resolves it)"
         )
     if "vocab_size" in d:  # NVIDIA: vlm_config.text_config.vocab_size = config.vocab_size
         vlm = dataclasses.replace(vlm, text=dataclasses.replace(vlm.text, vocab_size=d["vocab_size"]))

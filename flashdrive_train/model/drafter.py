@@ -326,18 +326,24 @@ def _drafter_files(path: Path) -> list[Path]:
     return [path / "model.safetensors"]
 
 
-def load_drafter(path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> Drafter:
+def load_drafter(
+    path,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype | None = None,
+    *,
+    cfg: DrafterConfig | None = None,
+) -> Drafter:
     """Read a DFlash drafter directory strictly (missing or unexpected tensors name themselves; a NaN
     or inf tensor is refused), each tensor read straight into ``dtype`` (None: the default dtype, fp32,
-    its training masters'). ``check_drafter_export`` checks it against the target it serves."""
-    from pathlib import Path
-
+    its training masters'). ``cfg``: its config when already read (``DrafterExport``, which checks it
+    against the target it serves)."""
     from .loading import load_into_meta, materialize_meta_buffers, stored_tensors
 
     path = Path(path)
     _drafter_files(path)  # an earlier version's export is named before its config is read
-    config = path / "config.json"
-    cfg = drafter_config_from_dflash(read_json_object(config, "a DFlash drafter config"), str(config))
+    if cfg is None:
+        config = path / "config.json"
+        cfg = drafter_config_from_dflash(read_json_object(config, "a DFlash drafter config"), str(config))
     stored = stored_tensors(path)  # headers only: a wrong export fails before any weight is read
     missing = [k for k in DFLASH_TENSORS if k not in stored]
     if missing:
@@ -352,40 +358,55 @@ def load_drafter(path, device: str | torch.device = "cpu", dtype: torch.dtype | 
     return drafter
 
 
-def check_drafter_export(path, base, target: TextConfig, *, arg: str = "drafter") -> DrafterConfig:
-    """Refuse a drafter export that does not belong to the target ``base`` (text config ``target``),
-    naming both folders, before any weight is read: another job's export; a target hidden size,
-    vocabulary (the MASK id) or layer count other than the base's (so every tapped layer id is one of
-    its layers); tensors other than those of the drafter its config describes (names and shapes, from
-    the headers); a recorded base fingerprint other than the base's (``provenance``). Returns its
-    config."""
-    path, base = Path(path), Path(base)
-    check_kind(path, "drafter", arg)
-    files = _drafter_files(path)
-    cfg = drafter_config_from_dflash(read_config_json(path), str(path / "config.json"))
-    want = {
-        "hidden_size": target.hidden_size,
-        "vocab_size": target.vocab_size,
-        "num_target_layers": target.num_hidden_layers,
-    }
-    got = {k: getattr(cfg, k) for k in want}
-    if got != want:
-        raise ValueError(
-            f"{arg}={path}: built for a target with {got} (tapped layers {cfg.target_layer_ids}), but "
-            f"base={base} has {want}"
-        )
-    shapes = {}
-    for file in files:
-        with safe_open(str(file), framework="pt") as f:
-            shapes.update({k: tuple(f.get_slice(k).get_shape()) for k in f.keys()})  # noqa: SIM118
-    with torch.device("meta"):
-        model = Drafter(cfg)
-    check_shapes(model, shapes, source=f"{arg}={path}")
-    check_recorded_base(path, base, "drafter", arg)
-    return cfg
+@dataclass(frozen=True)
+class DrafterExport:
+    """A drafter export checked against the target base folder ``base`` (``check``), given as ``arg=``."""
 
+    path: Path
+    cfg: DrafterConfig
+    base: Path
+    arg: str = "drafter"
 
-def check_drafter_values(path, *, arg: str = "drafter") -> None:
-    """Every tensor of a drafter export is finite (read one tensor at a time)."""
-    path = Path(path)
-    refuse_nonfinite(path, nonfinite(iter_tensors(path, _drafter_files(path))), arg)
+    @classmethod
+    def check(
+        cls, path: str | Path, base: Path, target: TextConfig, fingerprint: str, *, arg: str = "drafter"
+    ) -> DrafterExport:
+        """Refuse a drafter export that does not belong to the target ``base`` (text config ``target``,
+        fingerprint ``fingerprint``), naming both folders, before any weight is read: another job's
+        export; a target hidden size, vocabulary (the MASK id) or layer count other than the base's (so
+        every tapped layer id is one of its layers); tensors other than those of the drafter its config
+        describes (names and shapes, from the headers); a recorded base fingerprint other than the
+        base's (``provenance``)."""
+        path = Path(path)
+        check_kind(path, "drafter", arg)
+        files = _drafter_files(path)
+        cfg = drafter_config_from_dflash(read_config_json(path), str(path / "config.json"))
+        want = {
+            "hidden_size": target.hidden_size,
+            "vocab_size": target.vocab_size,
+            "num_target_layers": target.num_hidden_layers,
+        }
+        got = {k: getattr(cfg, k) for k in want}
+        if got != want:
+            raise ValueError(
+                f"{arg}={path}: built for a target with {got} (tapped layers {cfg.target_layer_ids}), but "
+                f"base={base} has {want}"
+            )
+        shapes = {}
+        for file in files:
+            with safe_open(str(file), framework="pt") as f:
+                shapes.update({k: tuple(f.get_slice(k).get_shape()) for k in f.keys()})  # noqa: SIM118
+        with torch.device("meta"):
+            model = Drafter(cfg)
+        check_shapes(model, shapes, source=f"{arg}={path}")
+        check_recorded_base(path, base, fingerprint, "drafter", arg)
+        return cls(path, cfg, base, arg)
+
+    def check_values(self) -> DrafterExport:
+        """Every tensor of the export is finite (read one tensor at a time)."""
+        refuse_nonfinite(self.path, nonfinite(iter_tensors(self.path, _drafter_files(self.path))), self.arg)
+        return self
+
+    def load(self, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> Drafter:
+        """The drafter's weights (``load_drafter``), its config as checked."""
+        return load_drafter(self.path, device, dtype, cfg=self.cfg)

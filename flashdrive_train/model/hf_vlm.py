@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tokenizers import Tokenizer
@@ -22,6 +22,9 @@ from .config import ImageProcessorConfig, VisionConfig, VLMConfig
 from .loading import write_safetensors_dir
 from .tokenizer import TOKENIZER_FILE
 from .vlm import VLM
+
+if TYPE_CHECKING:
+    from .base import Base
 
 HF_VLM_DIR = "hf_vlm"  # the folder's name inside an export
 PROCESSOR_CLASS = "Qwen3VLProcessor"
@@ -200,37 +203,28 @@ def write_hf_vlm(
     return out
 
 
-def base_chat_template(base_dir: str | Path, backbone_dir: str | Path | None) -> str:
+def base_chat_template(base: Base) -> str:
     """The chat template of a base: its backbone folder's (a release's), else the base folder's own,
     else, for this project's checkpoints (they inline ``vlm_config`` and were built on the tiny
     backbone), the tiny backbone's ChatML template."""
-    from .loading import read_config_json
     from .tokenizer import CHAT_TEMPLATE
 
-    for folder in [*([backbone_dir] if backbone_dir is not None else []), base_dir]:
+    folders = [*([base.backbone.path] if base.backbone is not None else []), base.path]
+    for folder in folders:
         try:
             return read_chat_template(folder)
         except FileNotFoundError:
             continue
-    if backbone_dir is None and "vlm_config" in read_config_json(base_dir):
+    if base.backbone is None:  # config.json inlines vlm_config
         return CHAT_TEMPLATE.read_text()
-    looked = ", ".join(str(f) for f in [backbone_dir, base_dir] if f is not None)
-    raise FileNotFoundError(f"hf_vlm of base={base_dir}: no chat template in {looked}")
+    raise FileNotFoundError(f"hf_vlm of base={base.path}: no chat template in {', '.join(map(str, folders))}")
 
 
-def write_hf_vlm_of(
-    base_dir: str | Path,
-    out: str | Path,
-    *,
-    backbone: str | Path | None = None,
-    dtype: torch.dtype | None = torch.bfloat16,
-) -> Path:
-    """``write_hf_vlm`` for the VLM of a base checkpoint directory (a release or this project's): its
-    backbone resolved as ``load_base`` does, the tokenizer with Alpamayo's tokens, the backbone's chat
-    template (``base_chat_template``) and the base's image-processor settings."""
-    from .checkpoint import load_base, read_backbone_for
-
-    found = read_backbone_for(base_dir, backbone=backbone)
-    template = base_chat_template(base_dir, None if found is None else found.path)
-    model, tokenizer = load_base(base_dir, backbone=backbone, dtype=dtype)
+def write_hf_vlm_of(base: Base, out: str | Path, *, dtype: torch.dtype | None = torch.bfloat16) -> Path:
+    """``write_hf_vlm`` for the VLM of a resolved base (a release or this project's): the tokenizer
+    with Alpamayo's tokens, the backbone's chat template (``base_chat_template``) and the base's
+    image-processor settings."""
+    template = base_chat_template(base)
+    tokenizer = base.tokenizer()
+    model = base.load(dtype=dtype)
     return write_hf_vlm(model.vlm, tokenizer, model.cfg.image, out, chat_template=template, dtype=dtype)

@@ -109,10 +109,9 @@ def check_kind(export: Path, kind: str, arg: str) -> None:
     raise CheckpointMismatchError(f"{arg}={export} is a `{found}` export ({why}), not a `{kind}` one: {hint}")
 
 
-def check_recorded_base(export: Path, base: Path, kind: str, arg: str) -> None:
-    """The base fingerprint ``export`` records must be ``base``'s (module docstring)."""
+def check_recorded_base(export: Path, base: Path, actual: str, kind: str, arg: str) -> None:
+    """The base fingerprint ``export`` records must be ``actual``, ``base``'s (module docstring)."""
     meta = read_export_metadata(export)
-    actual = base_fingerprint(base)
     vouch = (
         f'if you know it was trained on base={base}, write {export / METADATA} with {{"job": "{kind}", '
         f'"base_fingerprint": "{actual}"}}'

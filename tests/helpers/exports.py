@@ -4,8 +4,8 @@
 import json
 from pathlib import Path
 
-from flashdrive_train.model.checkpoint import save_overlay
 from flashdrive_train.model.drafter import Drafter, save_drafter
+from flashdrive_train.model.overlay import save_overlay
 from flashdrive_train.model.provenance import base_fingerprint
 from flashdrive_train.model.vla import AlpamayoVLA
 

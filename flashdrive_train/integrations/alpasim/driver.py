@@ -97,8 +97,8 @@ def load_settings(path: str | Path) -> DriverSettings:
 
 def build_engine(settings: DriverSettings, device: str | torch.device) -> Engine:
     """The engine ``eval`` would build for a row with these switches: the same export checks first."""
-    from ...jobs.eval import check_exports, engine_config  # jobs sit above inference: imported here
-    from ...model.checkpoint import check_base
+    from ...inference.rows import RowExports, engine_config, row_engine
+    from ...model.base import Base
 
     switches = Switches.parse(settings.switches)
     if switches.guidance:
@@ -108,21 +108,13 @@ def build_engine(settings: DriverSettings, device: str | torch.device) -> Engine
             "switches.guidance=true: AlpaSim gives Alpamayo no navigation text (its wrappers drop the "
             "route command), so there is no route span to guide with; set guidance false"
         )
-    base = Path(settings.base)
+    base = Base.resolve(settings.base, backbone=settings.backbone).check()
     ft = Path(settings.streaming_ft) if switches.streaming else None
     drafter = Path(settings.drafter) if switches.speculative else None
-    check_exports(base, check_base(base, backbone=settings.backbone), ft, drafter)
+    exports = RowExports.check(base, ft, drafter)
     e = OmegaConf.to_container(OmegaConf.structured(settings.engine))
-    return Engine.load(
-        base,
-        switches,
-        engine_config(e, {"max_new_tokens": settings.engine.max_new_tokens}),
-        streaming_ft=ft,
-        drafter=drafter,
-        device=device,
-        backbone=settings.backbone,
-        dtype=settings.dtype,
-    )
+    ecfg = engine_config(e, {"max_new_tokens": settings.engine.max_new_tokens})
+    return row_engine(base, switches, ecfg, exports, device=device, dtype=settings.dtype)
 
 
 def headings_from_rotations(rot: torch.Tensor) -> np.ndarray:
