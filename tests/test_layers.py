@@ -7,7 +7,8 @@ from pathlib import Path
 import flashdrive_train
 
 PKG = Path(flashdrive_train.__file__).parent
-LAYERS = ("model", "data", "inference", "jobs")  # each may import those before it
+# each may import those before it: an integration (AlpaSim's driver) builds on inference, never on a job
+LAYERS = ("model", "data", "inference", "integrations", "jobs")
 
 
 def _modules() -> dict[str, Path]:
