@@ -139,9 +139,13 @@ def test_the_rank_comes_from_the_launcher_before_lightning_is_imported(monkeypat
 def test_sft_evaluation_emits_its_progress_lines(caplog):
     """contract: sft's held-out evaluation reports its batches (plain lines under pytest's capture)."""
     from flashdrive_train.jobs.sft import evaluate
+    from flashdrive_train.schema import default_section
+    from flashdrive_train.schema.sections import SftEvalSchema
 
     model = make_model(layers=1)
-    eval_cfg = {"batch_size": 1, "num_samples": 1, "num_steps": 1, "max_new_tokens": 2}
+    eval_cfg = default_section(
+        "sft", "eval", SftEvalSchema, batch_size=1, num_samples=1, num_steps=1, max_new_tokens=2
+    )
     with caplog.at_level(logging.INFO, LOGGER):
         evaluate(model, builder_for(model), clip_windows(model, 2), eval_cfg, seed=0)
     out = lines(caplog)
