@@ -109,14 +109,18 @@ def test_the_spy_sees_one_signature_per_length_with_one_slot_buckets(world, monk
     torch._dynamo.reset()
 
 
-def test_the_bucket_is_a_setting_of_every_engine_config():
+def test_the_bucket_is_a_setting_of_every_engine_config(tmp_path):
     """engine.cache_bucket (conf/eval.yaml, closed_loop.yaml, the AlpaSim driver's) reaches the engine."""
-    from omegaconf import OmegaConf
+    import dataclasses
 
     from flashdrive_train.inference.rows import engine_config
-    from flashdrive_train.paths import CONF_DIR
+    from flashdrive_train.integrations.alpasim.driver import load_settings
+    from flashdrive_train.schema import default_section
+    from flashdrive_train.schema.sections import EngineSchema
 
-    for conf in ("eval.yaml", "closed_loop.yaml", "integrations/alpasim_driver.yaml"):
-        e = OmegaConf.to_container(OmegaConf.load(CONF_DIR / conf).engine)
-        assert engine_config(e, {"max_new_tokens": 4}).cache_bucket == e["cache_bucket"] == 32, conf
-        assert engine_config({**e, "cache_bucket": 8}, {"max_new_tokens": 4}).cache_bucket == 8
+    sections = [default_section(job, "engine", EngineSchema) for job in ("eval", "closed_loop")]
+    settings = tmp_path / "driver.yaml"
+    settings.write_text("base: /ckpt\n")  # the driver's own defaults under a user's file
+    for e in [*sections, load_settings(settings).engine]:
+        assert engine_config(e, 4).cache_bucket == e.cache_bucket == 32, e
+        assert engine_config(dataclasses.replace(e, cache_bucket=8), 4).cache_bucket == 8

@@ -211,14 +211,15 @@ def test_eval_takes_a_guided_row_and_its_weight():
 
     from flashdrive_train.inference.rows import engine_config
     from flashdrive_train.paths import CONF_DIR
-    from flashdrive_train.schema import ConfigError, validate
+    from flashdrive_train.schema import ConfigError, section, validate
+    from flashdrive_train.schema.sections import EngineSchema
 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         row = "+rows.guided={fused: true, compile: true, guidance: true}"
         cfg = compose("eval", overrides=[row, "engine.guidance_weight=1.5", "engine.noise_temperature=0.8"])
         validate(cfg, "eval")
         assert Switches.parse(OmegaConf.to_container(cfg.rows.guided)).guidance is True
-        e = engine_config(OmegaConf.to_container(cfg.engine), OmegaConf.to_container(cfg.eval))
+        e = engine_config(section(cfg, "engine", EngineSchema), cfg.eval.max_new_tokens)
         assert (e.guidance_weight, e.noise_temperature) == (1.5, 0.8)
         for bad, message in (
             ("+rows.guided={guidance: 1}", "true or false for guidance"),

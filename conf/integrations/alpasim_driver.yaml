@@ -13,5 +13,6 @@ engine:  # as eval's engine section
   compile_mode: auto  # torch.compile mode; auto = max-autotune (CUDA graphs) on CUDA, default on CPU
   quant_group_size: 32  # input channels per 4-bit weight scale (switches.quant: w4a8)
   cache_bucket: 32  # compiled rows read the decode cache in buckets of this many slots: one CUDA graph per bucket
+  noise_temperature: 1.0  # the flow-matching start is noise * this (Alpamayo 1.5's diffusion temperature)
   max_new_tokens: 128  # the CoC's token budget (Alpamayo's)
 num_samples: 1  # flow-matching draws per call; AlpaSim drives draw 0, seeded by its inference_seed

@@ -17,19 +17,18 @@ from .adaptive import AdaptiveSteps
 from .engine import Engine, EngineConfig, Switches
 
 
-def engine_config(e: dict[str, Any], ev: dict[str, Any]) -> EngineConfig:
-    """The ``EngineConfig`` of an ``engine`` config section ``e``, with ``max_new_tokens`` from the
-    job's own section ``ev``."""
-    a = e["adaptive"]
+def engine_config(e: Any, max_new_tokens: int) -> EngineConfig:
+    """The ``EngineConfig`` of a typed ``engine`` section ``e`` (the jobs' ``EngineSchema``, the AlpaSim
+    driver's ``EngineSettings``: the same fields), with the job's CoC budget ``max_new_tokens``."""
     return EngineConfig(
-        max_new_tokens=ev["max_new_tokens"],
-        num_steps=e.get("num_steps"),
-        adaptive=AdaptiveSteps(num_steps=a["num_steps"], reuse=tuple(a["reuse"])),
-        compile_mode=e["compile_mode"],
-        quant_group_size=e["quant_group_size"],
-        cache_bucket=e["cache_bucket"],
-        guidance_weight=e.get("guidance_weight"),
-        noise_temperature=e.get("noise_temperature", 1.0),
+        max_new_tokens=max_new_tokens,
+        num_steps=e.num_steps,
+        adaptive=AdaptiveSteps(num_steps=e.adaptive.num_steps, reuse=tuple(e.adaptive.reuse)),
+        compile_mode=e.compile_mode,
+        quant_group_size=e.quant_group_size,
+        cache_bucket=e.cache_bucket,
+        guidance_weight=e.guidance_weight,
+        noise_temperature=e.noise_temperature,
     )
 
 

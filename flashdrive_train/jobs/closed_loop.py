@@ -35,6 +35,8 @@ from ..inference.rows import engine_config
 from ..inference.scoring import aggregate_latency
 from ..metrics import clip_mean_se
 from ..report import RESULT, Table, pm, save_figure, show, subplots, write_json, write_markdown
+from ..schema import section
+from ..schema.sections import ClosedLoopSection, EngineSchema
 from ..sim import ClosedLoopConfig, ClosedLoopWorld, EpisodeTrace, episode_metrics
 from .common import start, to_plain
 from .eval import latency_chart, setup_rows
@@ -181,9 +183,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     sim_cfg = ClosedLoopConfig.from_dict(to_plain(cfg.sim) or {})
     setup = setup_rows(cfg, "closed_loop")
     model_cfg, held_out_set, device = setup.base.vla_config, setup.held_out_set, setup.device
-    cl = to_plain(cfg.closed_loop)
+    cl = section(cfg, "closed_loop", ClosedLoopSection)
     spec = WindowSpec.from_config(model_cfg.window)
-    clips = held_out_set.clips(1, cl.get("max_clips"))
+    clips = held_out_set.clips(1, cl.max_clips)
     # the world renders at the model's frame size, as prepare resizes recorded clips to it
     world_cfg = dataclasses.replace(
         SyntheticWorldConfig(**(to_plain(cfg.data.world) or {})),
@@ -191,7 +193,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         image_width=model_cfg.window.image_width,
     )
     episodes = [(clip_seed(w[0].clip_id), spec.num_past) for w in clips]
-    steps = cl["steps"]
+    steps = cl.steps
     if spec.num_past + steps >= world_cfg.num_poses:
         raise ValueError(
             f"closed_loop.steps={steps}: expected < {world_cfg.num_poses - spec.num_past} "
@@ -199,13 +201,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         )
     g = torch.Generator().manual_seed(cfg.seed)
     noise = torch.randn(len(episodes), steps, 1, model_cfg.action_space.n_waypoints, 2, generator=g)
-    ecfg = engine_config(to_plain(cfg.engine), cl)
+    ecfg = engine_config(section(cfg, "engine", EngineSchema), cl.max_new_tokens)
     rows, traces = {}, {}
     for name, sw in setup.rows.items():
         log.info("closed_loop: row %s (%s)", name, sw.label())
         engine = setup.engine(sw, ecfg)
         rows[name], traces[name] = run_row(
-            engine, episodes, world_cfg, spec, sim_cfg, steps, noise, cl["warmup"]
+            engine, episodes, world_cfg, spec, sim_cfg, steps, noise, cl.warmup
         )
     result = {
         "rows": rows,
@@ -213,8 +215,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "device": str(device),
             "episodes": len(episodes),
             "steps": steps,
-            "warmup": cl["warmup"],
-            "plot_episodes": cl["plot_episodes"],
+            "warmup": cl.warmup,
+            "plot_episodes": cl.plot_episodes,
             "sim": dataclasses.asdict(sim_cfg),
             "base": str(setup.base.path),
             **setup.export_paths(),

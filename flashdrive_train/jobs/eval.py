@@ -28,6 +28,8 @@ from ..inference.scoring import add_paired_differences, add_speedups, score_row
 from ..model.base import Base
 from ..progress import track
 from ..report import RESULT, Table, pm, save_figure, show, subplots, write_json, write_markdown
+from ..schema import section
+from ..schema.sections import EngineSchema, TableEvalSchema
 from .base import base_options, checked_base, resolve_base, resolve_job_export
 from .common import start, to_plain
 from .logs import Logged, record
@@ -126,8 +128,6 @@ def setup_rows(cfg: DictConfig, job: str) -> RowSetup:
     """The rows of ``cfg.rows``, then the base and every export a row will use, checked before data is
     prepared or a weight is read, then the prepared held-out set (``eval_set``) and the device."""
     rows = {name: Switches.parse(to_plain(sw) or {}) for name, sw in to_plain(cfg.rows).items()}
-    if not rows:
-        raise ValueError(f"{job}: rows is empty; give at least one row of engine switches")
     base = checked_base(cfg, resolve_base(cfg))  # before data or weights
     ft_dir = resolve_job_export(cfg, "streaming_ft") if any(s.streaming for s in rows.values()) else None
     drafter_dir = resolve_job_export(cfg, "drafter") if any(s.speculative for s in rows.values()) else None
@@ -138,7 +138,7 @@ def setup_rows(cfg: DictConfig, job: str) -> RowSetup:
     device = torch.device(
         cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     )
-    dtype = engine_dtype(cfg.engine.get("dtype", "auto"), device, base_options(cfg)["dtype"])
+    dtype = engine_dtype(cfg.engine.dtype, device, base_options(cfg)["dtype"])
     return RowSetup(rows, base, exports, prep, held_out_set, device, dtype)
 
 
@@ -146,17 +146,17 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     out = start(cfg)
     setup = setup_rows(cfg, "eval")
     model_cfg, held_out_set, device = setup.base.vla_config, setup.held_out_set, setup.device
-    ev = to_plain(cfg.eval)
-    clips = held_out_set.clips(ev["steps"], ev.get("max_clips"))
+    ev = section(cfg, "eval", TableEvalSchema)
+    clips = held_out_set.clips(ev.steps, ev.max_clips)
     g = torch.Generator().manual_seed(cfg.seed)
     n_waypoints = model_cfg.action_space.n_waypoints
-    noise = torch.randn(len(clips), ev["steps"], ev["num_samples"], n_waypoints, 2, generator=g)
-    ecfg = engine_config(to_plain(cfg.engine), ev)
+    noise = torch.randn(len(clips), ev.steps, ev.num_samples, n_waypoints, 2, generator=g)
+    ecfg = engine_config(section(cfg, "engine", EngineSchema), ev.max_new_tokens)
     rows = {}
     for name, sw in track(setup.rows.items(), "eval: rows", unit="rows"):
         log.info("eval: row %s (%s)", name, sw.label())
         engine = setup.engine(sw, ecfg)
-        rows[name] = score_row(engine, clips, noise, ev["warmup"], ev["warmup_clips"], name=name)
+        rows[name] = score_row(engine, clips, noise, ev.warmup, ev.warmup_clips, name=name)
     add_speedups(rows, next(iter(rows)))
     add_paired_differences(rows, next(iter(rows)))
     # one figure per clip and row: a file of their own, not figures in every logger's summary
@@ -169,8 +169,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "baseline": next(iter(rows)),
             "clips": len(clips),
             "windows": rows[next(iter(rows))]["windows"],
-            "warmup": ev["warmup"],
-            "num_samples": ev["num_samples"],
+            "warmup": ev.warmup,
+            "num_samples": ev.num_samples,
             "aggregation": "mean of per-clip means",
             "latency": "per stage, mean over scored steps, first trajectory only",
             "base": str(setup.base.path),

@@ -51,7 +51,13 @@ class EngineSettings:
     compile_mode: str = MISSING
     quant_group_size: int = MISSING
     cache_bucket: int = MISSING
+    noise_temperature: float = MISSING
     max_new_tokens: int = MISSING
+
+    @property
+    def guidance_weight(self) -> None:
+        """No guidance row runs in AlpaSim (``build_engine`` refuses one): it passes no navigation text."""
+        return None
 
 
 @dataclass
@@ -111,8 +117,7 @@ def build_engine(settings: DriverSettings, device: str | torch.device) -> Engine
     ft = Path(settings.streaming_ft) if switches.streaming else None
     drafter = Path(settings.drafter) if switches.speculative else None
     exports = RowExports.check(base, ft, drafter)
-    e = OmegaConf.to_container(OmegaConf.structured(settings.engine))
-    ecfg = engine_config(e, {"max_new_tokens": settings.engine.max_new_tokens})
+    ecfg = engine_config(settings.engine, settings.engine.max_new_tokens)
     return row_engine(base, switches, ecfg, exports, device=device, dtype=settings.dtype)
 
 
