@@ -276,6 +276,12 @@ def _check_mask(mask: Tensor | None, T: int, S: int) -> None:
         )
 
 
+def _masked(mask: Tensor | None, **attend) -> Attend:
+    """The ``Attend`` of a call under ``mask`` (see ``_open_empty_rows``), with the rest of ``attend``."""
+    mask, row_ok = _open_empty_rows(mask)
+    return Attend(mask=mask, row_ok=row_ok, **attend)
+
+
 def _open_empty_rows(mask: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
     """(mask, row_ok) for ``attention``: a bool mask's rows that allow no key are opened, since an
     all-False row makes some SDPA kernels return NaN, and ``row_ok`` zeroes those rows' outputs (as
@@ -335,16 +341,10 @@ class TextModel(nn.Module):
         kv_cos = kv_sin = None
         if cache is not None:
             kv_cos, kv_sin = self._record_positions(cache, position_ids)
-        mask, row_ok = _open_empty_rows(attention_mask)
-        a = Attend(
-            cos=cos,
-            sin=sin,
-            kv_cos=kv_cos,
-            kv_sin=kv_sin,
-            mask=mask,
-            row_ok=row_ok,
-            is_causal=mask is None,  # also right for T == 1; a plain bool keeps compiled shapes symbolic
-            cache=cache,
+        # is_causal: also right for T == 1; a plain bool keeps compiled shapes symbolic
+        causal = attention_mask is None
+        a = _masked(
+            attention_mask, cos=cos, sin=sin, kv_cos=kv_cos, kv_sin=kv_sin, is_causal=causal, cache=cache
         )
         return self(inputs_embeds, a, deepstack=deepstack, output_hidden_states=output_hidden_states)
 
@@ -379,8 +379,7 @@ class TextModel(nn.Module):
             mask = attention_mask
             if mask is None and T > 1:  # causal within the new tokens only
                 mask = chunk_causal_mask(T, cache.length, inputs_embeds.device)
-            mask, row_ok = _open_empty_rows(mask)
-            a = Attend(cos=cos, sin=sin, kv_cos=kv_cos, kv_sin=kv_sin, mask=mask, row_ok=row_ok, cache=cache)
+            a = _masked(mask, cos=cos, sin=sin, kv_cos=kv_cos, kv_sin=kv_sin, cache=cache)
         return self(inputs_embeds, a, deepstack=deepstack, output_hidden_states=output_hidden_states)
 
     def overwrite(
@@ -410,17 +409,7 @@ class TextModel(nn.Module):
         else:
             kv_cos, kv_sin = self._record_positions(cache, position_ids, slots)
             mask = causal_mask(slots, cache.length) if attention_mask is None else attention_mask
-            mask, row_ok = _open_empty_rows(mask)
-            a = Attend(
-                cos=cos,
-                sin=sin,
-                kv_cos=kv_cos,
-                kv_sin=kv_sin,
-                mask=mask,
-                row_ok=row_ok,
-                cache=cache,
-                cache_index=slots,
-            )
+            a = _masked(mask, cos=cos, sin=sin, kv_cos=kv_cos, kv_sin=kv_sin, cache=cache, cache_index=slots)
         return self(inputs_embeds, a, deepstack=deepstack, output_hidden_states=output_hidden_states)
 
     def read(
@@ -449,16 +438,8 @@ class TextModel(nn.Module):
             if cache.pre_rope:
                 kv_pos = torch.cat((cache.positions, position_ids), -1) if n else position_ids
                 kv_cos, kv_sin = self.rotary_emb(kv_pos)
-            mask, row_ok = _open_empty_rows(attention_mask)
-            a = Attend(
-                cos=cos,
-                sin=sin,
-                kv_cos=kv_cos,
-                kv_sin=kv_sin,
-                mask=mask,
-                row_ok=row_ok,
-                cache=cache,
-                write_cache=False,
+            a = _masked(
+                attention_mask, cos=cos, sin=sin, kv_cos=kv_cos, kv_sin=kv_sin, cache=cache, write_cache=False
             )
         return self(inputs_embeds, a)
 
@@ -541,8 +522,7 @@ class TextModel(nn.Module):
             mask = causal_mask(slots, L)  # key slot <= query slot: nothing past the cache's end
         else:
             mask = (torch.arange(L, device=slots.device) < kv_len)[None, None, None, :]
-        mask, row_ok = _open_empty_rows(mask)
-        return Attend(cos=cos, sin=sin, mask=mask, row_ok=row_ok, cache=cache, slots=slots, kv_len=L)
+        return _masked(mask, cos=cos, sin=sin, cache=cache, slots=slots, kv_len=L)
 
     def _layers(
         self,
