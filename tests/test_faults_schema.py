@@ -53,6 +53,13 @@ def test_a_bad_override_is_refused_before_any_work(tmp_path, job, override, mess
     assert f"flashdrive_train {job}: invalid config" in text and message in text, text
 
 
+@pytest.mark.parametrize("job", ["eval", "closed_loop"])
+def test_a_table_without_rows_is_refused_before_any_work(tmp_path, job):
+    """The schema refuses an empty ``rows`` (the jobs themselves do not check it again)."""
+    text = refused(tmp_path, job, "~rows", "+rows={}")
+    assert "rows={}: expected at least one row of engine switches" in text, text
+
+
 def _composed(job: str, *overrides: str, hydra: bool = False):
     searchpath = f"hydra.searchpath=[file://{RECIPES_DIR}]"
     return compose(job, overrides=[searchpath, *overrides], return_hydra_config=hydra)
